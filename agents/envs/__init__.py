@@ -1,0 +1,42 @@
+"""The cart-pole swing-up task: physics, a batched simulator, a gymnasium env, evaluation."""
+
+from __future__ import annotations
+
+import gymnasium
+
+from agents.envs.evaluation import EVALUATION_STEPS, EvaluationResult, evaluate
+from agents.envs.gym_env import CartPoleSwingUp, render_state
+from agents.envs.physics import SwingUpPhysics
+from agents.envs.swingup import START_STATE, SwingUpBatch, reward
+
+ENV_ID = "CartPoleSwingUp-v0"
+
+
+def register_envs() -> None:
+    """Register ``CartPoleSwingUp-v0`` with gymnasium (calling it again does nothing).
+
+    Episodes are truncated after :data:`EVALUATION_STEPS` (2000) steps, the length of the
+    evaluation protocol; the task itself never terminates.
+    """
+    if ENV_ID in gymnasium.registry:
+        return
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="agents.envs.gym_env:CartPoleSwingUp",
+        max_episode_steps=EVALUATION_STEPS,
+    )
+
+
+__all__ = [
+    "ENV_ID",
+    "EVALUATION_STEPS",
+    "START_STATE",
+    "CartPoleSwingUp",
+    "EvaluationResult",
+    "SwingUpBatch",
+    "SwingUpPhysics",
+    "evaluate",
+    "register_envs",
+    "render_state",
+    "reward",
+]

@@ -1,0 +1,122 @@
+"""An unbounded replay memory for many seeds trained in lockstep.
+
+Every seed keeps every transition (s, a, r, s') it has seen; the seeds advance together, so they
+hold the same number of transitions. Storage grows by doubling, so appends are amortised O(1)
+and nothing is ever dropped (the paper stores all experiences).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["ReplayMemory", "sample_indices"]
+
+SAMPLING_MODES = ("transitions", "sequences")
+
+
+class ReplayMemory:
+    """Transitions of ``n_seeds`` seeds: ``state``, ``action`` value, ``reward``, ``next_state``."""
+
+    def __init__(self, n_seeds: int, state_dim: int, capacity: int = 1024,
+                 dtype: torch.dtype = torch.float32):
+        self.n_seeds = n_seeds
+        self.state_dim = state_dim
+        self.dtype = dtype
+        self.size = 0
+        self._alloc(max(1, capacity))
+
+    def _alloc(self, capacity: int) -> None:
+        old = getattr(self, "_state", None)
+        fields = {
+            "_state": (self.n_seeds, capacity, self.state_dim),
+            "_next_state": (self.n_seeds, capacity, self.state_dim),
+            "_action": (self.n_seeds, capacity),
+            "_reward": (self.n_seeds, capacity),
+        }
+        for name, shape in fields.items():
+            new = torch.empty(shape, dtype=self.dtype)
+            if old is not None:
+                new[:, : self.size] = getattr(self, name)[:, : self.size]
+            setattr(self, name, new)
+        self.capacity = capacity
+
+    def append(self, state: Tensor, action: Tensor, reward: Tensor, next_state: Tensor) -> None:
+        """Add one transition per seed: ``state [R, D]``, ``action [R]``, ``reward [R]``."""
+        if self.size == self.capacity:
+            self._alloc(2 * self.capacity)
+        i = self.size
+        self._state[:, i] = state
+        self._action[:, i] = action
+        self._reward[:, i] = reward
+        self._next_state[:, i] = next_state
+        self.size += 1
+
+    def extend(self, state: Tensor, action: Tensor, reward: Tensor, next_state: Tensor) -> None:
+        """Add ``T`` transitions per seed at once: ``state [R, T, D]``, ``action [R, T]``, ..."""
+        t = state.shape[1]
+        while self.size + t > self.capacity:
+            self._alloc(2 * self.capacity)
+        sl = slice(self.size, self.size + t)
+        self._state[:, sl] = state
+        self._action[:, sl] = action
+        self._reward[:, sl] = reward
+        self._next_state[:, sl] = next_state
+        self.size += t
+
+    def arrays(self, start: int = 0, stop: int | None = None) -> dict[str, Tensor]:
+        """Views of the stored transitions ``[R, stop - start, ...]``."""
+        sl = slice(start, self.size if stop is None else stop)
+        return {
+            "state": self._state[:, sl],
+            "action": self._action[:, sl],
+            "reward": self._reward[:, sl],
+            "next_state": self._next_state[:, sl],
+        }
+
+    def gather(self, indices: Tensor) -> dict[str, Tensor]:
+        """Transitions at ``indices [R, M, B]`` (per seed) as ``[R, M, B, ...]`` tensors."""
+        r, m, b = indices.shape
+        flat = indices.reshape(r, m * b)
+        idx_state = flat.unsqueeze(-1).expand(r, m * b, self.state_dim)
+        view = slice(0, self.size)
+        return {
+            "state": torch.gather(self._state[:, view], 1, idx_state).reshape(r, m, b, -1),
+            "next_state": torch.gather(self._next_state[:, view], 1, idx_state)
+            .reshape(r, m, b, -1),
+            "action": torch.gather(self._action[:, view], 1, flat).reshape(r, m, b),
+            "reward": torch.gather(self._reward[:, view], 1, flat).reshape(r, m, b),
+        }
+
+
+def sample_indices(
+    rngs: Sequence[np.random.Generator],
+    n_members: int,
+    batch_size: int,
+    size: int,
+    mode: str = "transitions",
+    sequence_length: int = 1000,
+) -> Tensor:
+    """Each member of each seed draws its own batch of replay indices: ``[R, M, batch]`` int64.
+
+    ``transitions``: ``batch_size`` transitions uniformly with replacement (the authors' code).
+    ``sequences``: one whole stored sequence of ``sequence_length`` consecutive transitions (the
+    paper's Algorithm 1), so ``batch_size`` must equal ``sequence_length``.
+    Every seed draws from its own generator: a seed samples the same whether alone or not.
+    """
+    if mode not in SAMPLING_MODES:
+        raise ValueError(f"unknown sampling mode {mode!r}; choose one of {SAMPLING_MODES}")
+    if size <= 0:
+        raise ValueError("the replay memory is empty")
+    if mode == "transitions":
+        draws = [rng.integers(0, size, size=(n_members, batch_size)) for rng in rngs]
+        return torch.from_numpy(np.stack(draws))
+    n_sequences = size // sequence_length
+    if n_sequences == 0:
+        raise ValueError("no complete sequence stored yet")
+    starts = np.stack([rng.integers(0, n_sequences, size=n_members) for rng in rngs])
+    offsets = np.arange(sequence_length)
+    return torch.from_numpy(starts[..., None] * sequence_length + offsets)
