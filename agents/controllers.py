@@ -9,8 +9,6 @@ back towards the centre of the track.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
@@ -102,4 +100,3 @@ def evaluate_controller(physics: SwingUpPhysics | None = None, steps: int = 2000
 
 if __name__ == "__main__":  # python -m agents.controllers
     print(evaluate_controller())
-    _ = math.pi

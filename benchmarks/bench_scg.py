@@ -58,12 +58,17 @@ def make_problem(generator: torch.Generator):
 
 
 def floor_three_forwards(params, x, chunk: int = 50) -> None:
-    """Three forward passes written tightly: preallocated buffers, cache-sized chunks."""
-    w0, b0, w1, b1 = (p.reshape(-1, *p.shape[2:]) for p in params)
-    xs = x.reshape(-1, SAMPLES, 5)
-    n = xs.shape[0]
-    hidden = torch.empty(chunk, SAMPLES, HIDDEN)
-    out = torch.empty(chunk, SAMPLES, 1)
+    """Three forward passes written tightly: preallocated buffers, cache-sized chunks.
+
+    ``params`` ``[*batch, ...]`` of a one-hidden-layer network, ``x`` ``[*batch, N, in]``.
+    """
+    batch_ndim = x.ndim - 2
+    w0, b0, w1, b1 = (p.reshape(-1, *p.shape[batch_ndim:]) for p in params)
+    xs = x.reshape(-1, *x.shape[batch_ndim:])
+    n, samples, hidden_units = xs.shape[0], xs.shape[1], w0.shape[-1]
+    chunk = min(chunk, n)
+    hidden = torch.empty(chunk, samples, hidden_units)
+    out = torch.empty(chunk, samples, w1.shape[-1])
     for _ in range(3):
         for start in range(0, n, chunk):
             m = min(chunk, n - start)

@@ -212,3 +212,13 @@ def test_q_values_used_for_acting_match_the_network():
     q = learner.q_values(states)
     expected = q_all_actions(learner.params, states[:, None, None, :].float())[:, :, 0]
     torch.testing.assert_close(q, expected)
+
+
+def test_default_solved_threshold_follows_the_reference_controller():
+    # docs/reproduction.md: 1800 if the controller reaches 1900, else its return minus 100.
+    from agents.controllers import evaluate_controller
+    from agents.crowd import DEFAULT_SOLVED
+
+    achievable = evaluate_controller()["return"]
+    expected = 1800.0 if achievable >= 1900 else achievable - 100
+    assert DEFAULT_SOLVED == expected == CrowdQConfig().solved_threshold

@@ -47,6 +47,18 @@ def _train(args: argparse.Namespace) -> int:
     return run_training(args)
 
 
+def _summary(args: argparse.Namespace) -> int:
+    from volatility.records import RunError
+    from volatility.summary import format_table, summarize
+
+    try:
+        groups = summarize(Path(args.runs), tuple(args.by), args.final_window)
+    except RunError as error:
+        raise UsageError(str(error)) from None
+    print(format_table(groups))
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from volatility.demo import run_demo
 
@@ -99,6 +111,20 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--device", default="cpu", help="torch device (only cpu in this version)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(handler=_train)
+
+    summary = sub.add_parser(
+        "summary",
+        help="print the Figure 1 numbers of the runs below a folder (solving, forgetting)",
+        description="Per ensemble size: the fraction of runs solved by given training steps, "
+        "the median first-solve step, the mean evaluation return over the last steps and the "
+        "catastrophic-forgetting events (evaluations below half the threshold after solving).",
+    )
+    summary.add_argument("runs", help="a run directory or a folder of runs")
+    summary.add_argument("--by", type=int, nargs="+", default=[170_000, 300_000], metavar="STEP",
+                         help="report the fraction solved by these steps (default 170000 300000)")
+    summary.add_argument("--final-window", type=int, default=50_000,
+                         help="steps at the end over which the mean return is taken (50000)")
+    summary.set_defaults(handler=_summary)
 
     demo = sub.add_parser(
         "demo",

@@ -54,25 +54,32 @@ def run_training(args: argparse.Namespace) -> int:
     configs = [config_from_args(args, n) for n in sizes]
     for config in configs:
         started = time.perf_counter()
-        bar = tqdm(total=config.total_steps, unit="step", unit_scale=True, dynamic_ncols=True,
-                   desc=f"N_e={config.ensemble_size} x {len(seeds)} seeds",
-                   disable=args.no_progress)
-
-        def show(p: EpisodeProgress, bar=bar) -> None:
-            bar.update(p.step - bar.n)  # a resumed run jumps to where it was
-            post = {"solved": f"{p.solved}/{p.seeds}"}
-            if p.last_returns:
-                post["eval"] = f"{min(p.last_returns):.0f}..{max(p.last_returns):.0f}"
-            bar.set_postfix(post, refresh=False)
-
         try:
-            paths = train_swingup(config, seeds, args.out, resume=args.resume, force=args.force,
-                                  flush_every=args.flush_every, threads=args.threads,
-                                  on_episode=show)
+            paths = train_with_progress(config, seeds, args.out, resume=args.resume,
+                                        force=args.force, flush_every=args.flush_every,
+                                        threads=args.threads, progress=not args.no_progress)
         except RunStoreError as error:
-            bar.close()
             raise UsageError(str(error)) from None
-        bar.close()
         print(f"N_e={config.ensemble_size}: {len(paths)} runs in {args.out} "
               f"({time.perf_counter() - started:.0f} s)")
     return 0
+
+
+def train_with_progress(config: CrowdQConfig, seeds: list[int], out, *, progress: bool = True,
+                        **options) -> list:
+    """:func:`agents.training.train_swingup` with a progress bar (steps, steps/s, solved seeds,
+    the range of the latest evaluation returns)."""
+    bar = tqdm(total=config.total_steps, unit="step", unit_scale=True, dynamic_ncols=True,
+               desc=f"N_e={config.ensemble_size} x {len(seeds)} seeds", disable=not progress)
+
+    def show(p: EpisodeProgress) -> None:
+        bar.update(p.step - bar.n)  # a resumed run jumps to where it was
+        post = {"solved": f"{p.solved}/{p.seeds}"}
+        if p.last_returns:
+            post["eval"] = f"{min(p.last_returns):.0f}..{max(p.last_returns):.0f}"
+        bar.set_postfix(post, refresh=False)
+
+    try:
+        return train_swingup(config, seeds, out, on_episode=show, **options)
+    finally:
+        bar.close()
