@@ -24,7 +24,7 @@ from agents.envs import (
     render_state,
     reward,
 )
-from agents.envs.physics import Dynamics, wrap_angle
+from agents.envs.physics import Dynamics, _wrap, crossing_fraction, dense_output, wrap_angle
 
 PHYSICS = SwingUpPhysics()
 LIMIT = PHYSICS.x_limit
@@ -154,6 +154,19 @@ def test_wall_impulse_reverses_and_scales_the_cart_velocity():
     np.testing.assert_allclose(dynamics.energy(elastic), dynamics.energy(before), rtol=1e-14)
 
 
+def test_crossing_fraction_finds_the_root_of_the_dense_output():
+    """x(u) of a step's extension, a cubic: one Newton correction lands on its root."""
+    h, x0 = 1 / 60, -0.01  # starts 1 cm inside the wall, relative position
+    k1, k23, k4 = 1.0, 2.05, 1.1  # x rows of the slopes: accelerating outward
+    end = dense_output(x0, k1, k23, k4, h, 1.0)
+    assert end == pytest.approx(x0 + h / 6 * (k1 + 2 * k23 + k4))  # u = 1: the RK4 step
+    linear = x0 / (x0 - end)  # the guess: 0.2 mm off
+    u = crossing_fraction(x0, h * k1, h * k23, h * k4)
+    assert 0.0 < u < 1.0
+    missed = abs(dense_output(x0, k1, k23, k4, h, u))
+    assert missed < 1e-6 and missed < 1e-2 * abs(dense_output(x0, k1, k23, k4, h, linear))
+
+
 def test_a_wall_hit_halves_the_cart_speed_in_a_step():
     """Pole hanging at rest: the cart coasts into the wall at 1 m/s and comes back at 0.5."""
     physics = dataclasses.replace(PHYSICS, cart_friction=0.0)
@@ -229,6 +242,9 @@ def test_angle_wrapping():
     wrapped = wrap_angle(theta)
     assert (wrapped > -math.pi).all() and (wrapped <= math.pi).all()
     np.testing.assert_allclose(np.exp(1j * wrapped), np.exp(1j * theta), atol=1e-12)
+    # The compiled step wraps with the same operations, so to the same floats.
+    for value in [*cases, *theta[:200], np.nextafter(-math.pi, 0), 1e6 * math.pi]:
+        assert _wrap(value) == wrap_angle(value), value
 
 
 def test_simulator_wraps_theta():
@@ -259,7 +275,39 @@ def test_batch_equals_single_carts():
         single = SwingUpBatch(1)
         single.reset(starts[i])
         alone = torch.stack([single.step(a[i : i + 1])[0][0] for a in actions])
-        torch.testing.assert_close(alone, together[:, i], rtol=0, atol=1e-12)
+        # The kernel loops over carts with scalar arithmetic: nothing couples the columns.
+        assert torch.equal(alone, together[:, i]), i
+
+
+def reference_control_step(dynamics: Dynamics, s: np.ndarray, push: np.ndarray) -> np.ndarray:
+    """One control step of classical RK4 in numpy with :meth:`Dynamics.derivative`, no walls."""
+    h = dynamics.physics.integrator_dt
+    for _ in range(dynamics.steps_per_control):
+        k1 = dynamics.derivative(s, push)
+        k2 = dynamics.derivative(s + 0.5 * h * k1, push)
+        k3 = dynamics.derivative(s + 0.5 * h * k2, push)
+        k4 = dynamics.derivative(s + h * k3, push)
+        s = s + h / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+    return s
+
+
+def test_compiled_step_matches_a_numpy_rk4_reference_in_free_flight():
+    """Walls out of reach: each control step is RK4 on the numpy derivative, to rounding."""
+    physics = dataclasses.replace(PHYSICS, wall_x=1e4)  # friction and pushes stay on
+    dynamics = Dynamics(physics)
+    n = 200
+    simulation = SwingUpBatch(n, physics)
+    simulation.reset(random_states(n, seed=6, spin=8.0))
+    actions = torch.randint(-1, 2, (100, n), generator=torch.Generator().manual_seed(3))
+    for a in actions:
+        before = simulation.state.numpy().T.copy()
+        push = dynamics.generalized_force(a.numpy().astype(np.float64))
+        expected = reference_control_step(dynamics, before, push)
+        np.testing.assert_allclose(dynamics.integrate(before, push), expected, rtol=0, atol=1e-12)
+        state = simulation.step(a)[0].numpy().T
+        np.testing.assert_allclose(state[[0, 1, 3]], expected[[0, 1, 3]], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(wrap_angle(state[2] - expected[2]), 0.0, atol=1e-12)
+    assert simulation.state[:, 0].abs().max() > 1.0  # the carts did travel
 
 
 def test_reset_step_shapes_dtypes_and_no_aliasing():
@@ -278,12 +326,19 @@ def test_reset_step_shapes_dtypes_and_no_aliasing():
 
 
 @pytest.mark.parametrize(
-    "actions", [[0, 0, 2], [0, 0.5, 0], [0, float("nan"), 0], [0, 1], [[0, 1, 0]], "left"]
+    "actions",
+    [[0, 0, 2], [0, 0.5, 0], [0, math.nan, 0], [math.inf, 0, 0], [0, 1], [[0, 1, 0]], "left"],
 )
 def test_invalid_actions_raise(actions):
     simulation = SwingUpBatch(3)
+    simulation.reset(random_states(3, seed=5))
+    before = simulation.state
     with pytest.raises(ValueError):
         simulation.step(actions if isinstance(actions, str) else np.array(actions))
+    assert torch.equal(simulation.state, before)  # a rejected step changes nothing
+    if not isinstance(actions, str) and np.shape(actions) == (3,):
+        with pytest.raises(ValueError):
+            simulation.validate_actions(np.array(actions))
 
 
 def test_invalid_states_raise():

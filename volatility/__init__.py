@@ -2,14 +2,64 @@
 
 Reads runs in the documented run format (``docs/run-format.md``), evaluates argmax_a Q over grids
 of states for every checkpoint and measures how the decision space moves. The command-line tool
-``volatility`` is a thin layer over this package's public functions.
+``volatility`` is a thin layer over this package's public functions::
+
+    import volatility as vol
+
+    runs = vol.open_runs("runs/repro")
+    run = runs.groups["swingup-crowdq-e20"][0]
+    q = vol.q_values(run, vol.StateGrid(), updates=slice(-50, None))
+    changes = vol.decision_changes(vol.ensemble_decision(q))
+    ds = vol.analyze(runs, window="solved")  # per ensemble size; ds.to_netcdf("volatility.nc")
+
+``docs/analysis.md`` defines the dimensions, windows and metrics.
 """
 
+from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
 try:
     __version__ = version("crowd-volatility")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+# The public API, re-exported flat but imported on first use (PEP 562): the command line
+# imports this package for __version__ and should not pay for torch and xarray to print --help.
+_EXPORTS = {
+    "open_run": "volatility.run",
+    "open_runs": "volatility.run",
+    "Run": "volatility.run",
+    "RunCollection": "volatility.run",
+    "RunError": "volatility.records",
+    "StateGrid": "volatility.grid",
+    "q_values": "volatility.qvalues",
+    "iter_q_values": "volatility.qvalues",
+    "q_values_at_states": "volatility.qvalues",
+    "greedy_actions": "volatility.metrics",
+    "ensemble_decision": "volatility.metrics",
+    "majority_size": "volatility.metrics",
+    "decision_changes": "volatility.metrics",
+    "change_fraction": "volatility.metrics",
+    "policy_churn": "volatility.metrics",
+    "policy_churn_on_states": "volatility.metrics",
+    "select_window": "volatility.metrics",
+    "parse_window": "volatility.metrics",
+    "NeverSolvedError": "volatility.metrics",
+    "EmptyWindowError": "volatility.metrics",
+    "analyze": "volatility.analysis",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value  # later look-ups skip this function
+        return value
+    raise AttributeError(f"module 'volatility' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -1,18 +1,30 @@
-"""Cart-pole swing-up physics: constants and the numpy kernels of the equations of motion.
+"""Cart-pole swing-up physics: constants, the equations of motion and the compiled integrator.
 
 Coordinates are ``q = (x, theta)``: ``x`` is the cart centre on the track, ``theta`` the pole
 angle from the upward vertical (0 up, +-pi down, positive clockwise so that the pole tip is at
 ``x + L sin(theta)``, height ``L cos(theta)`` above the pivot). A state is the column
-``(x, x_dot, theta, theta_dot)``; the kernels work on arrays of shape ``(4, n)`` (one column per
-cart) in float64, because numpy's per-call overhead, not arithmetic, is what a small batch costs.
-The derivation of every formula is in ``docs/simulator.md``.
+``(x, x_dot, theta, theta_dot)``; batches are float64 arrays of shape ``(4, n)``, one column per
+cart. The derivation of every formula is in ``docs/simulator.md``.
+
+The integrator (:meth:`Dynamics.integrate`, :meth:`Dynamics.step`) is a numba kernel: a plain
+loop over carts with scalar arithmetic per cart. In numpy a batch of 30 carts cost 0.2-0.7 ms
+per control step, nearly all of it per-call overhead (about 20 calls per derivative, and many
+more on the wall-collision path, which a cart resting against a wall takes every internal step);
+compiled, it costs microseconds, and each cart's result depends on its own column only. All the
+kernels live in this file on purpose: numba's on-disk cache is invalidated when the file of the
+cached function changes, not when a function it calls from another file does. The numpy
+:meth:`Dynamics.derivative` is the readable reference that the tests compare the kernel with.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
+import numba
 import numpy as np
 
 #: Velocity scale (m/s) of the smooth sign ``tanh(v / FRICTION_SMOOTHING)`` in Coulomb friction.
@@ -20,7 +32,29 @@ FRICTION_SMOOTHING = 0.01
 
 TWO_PI = 2.0 * math.pi
 
-_VELOCITY_ROWS = np.array([1, 1, 3, 3])
+_F = TypeVar("_F", bound=Callable)
+_uncached: list[str] = []
+
+
+def _compiled(function: _F) -> _F:
+    """``numba.njit(cache=True)`` with numpy's floating-point error model (no division checks).
+
+    The machine code is cached next to this file (``__pycache__``), or in the user's cache
+    directory where that is read-only; where neither is writable it is compiled without a cache
+    (on the first call in every process, a few seconds) instead of failing at import, with one
+    warning.
+    """
+    try:
+        return numba.njit(cache=True, error_model="numpy")(function)
+    except RuntimeError as error:  # numba found no writable cache directory
+        if not _uncached:
+            warnings.warn(
+                f"{error}: the simulator kernels are compiled without a cache",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        _uncached.append(function.__name__)
+        return numba.njit(error_model="numpy")(function)
 
 
 @dataclass(frozen=True)
@@ -108,15 +142,18 @@ class SwingUpPhysics:
 
 
 class Dynamics:
-    """The equations of motion of one :class:`SwingUpPhysics`, evaluated on ``(4, n)`` arrays.
+    """The equations of motion of one :class:`SwingUpPhysics` and its compiled integrator.
 
-    The constants are folded once here so that each kernel needs few numpy calls. Dividing the
-    cart equation by ``m l`` gives, with ``p = m l / J`` and ``c, s = cos(theta), sin(theta)``::
+    The constants are folded once here. Dividing the cart equation by ``m l`` gives, with
+    ``p = m l / J`` and ``c, s = cos(theta), sin(theta)``::
 
         x_ddot     = [(F + F_fric) / (m l) + s (theta_dot^2 - g p c)] / [(M + m) / (m l) - p c^2]
         theta_ddot = p (g s - c x_ddot)
 
     which is the analytic solution of ``A(theta) q_ddot = rhs`` (see ``docs/simulator.md``).
+    :meth:`derivative`, :meth:`energy` and :meth:`wall_impulse` work on ``(4, n)`` arrays;
+    :meth:`integrate` and :meth:`step` run the compiled kernel, which takes the constants as
+    plain floats and ints (:attr:`kernel_constants`).
     """
 
     def __init__(self, physics: SwingUpPhysics) -> None:
@@ -134,88 +171,52 @@ class Dynamics:
         self.force_per_action = physics.force / self.ml
         self.friction = physics.cart_friction * total_mass * physics.gravity / self.ml
         self.steps_per_control = physics.substeps * physics.integrator_steps
-        self._coefficients: dict[int, tuple[np.ndarray, ...]] = {}
-
-    def coefficients(self, n: int) -> tuple[np.ndarray, ...]:
-        """The constants ``p, g p, friction, mass ratio, 1 / smoothing`` as arrays of length n.
-
-        A numpy operation between two arrays costs less than one with a Python float, and a
-        small batch is all per-call overhead, so :meth:`derivative` uses these (cached per n).
-        """
-        found = self._coefficients.get(n)
-        if found is None:
-            values = (self.p, self.gp, self.friction, self.mass_ratio, 1.0 / FRICTION_SMOOTHING)
-            found = self._coefficients[n] = tuple(np.full(n, value) for value in values)
-        return found
+        #: The arguments of :func:`_advance` after the state and push, in its order.
+        self.kernel_constants: tuple[float | int, ...] = (
+            float(physics.integrator_dt),
+            int(self.steps_per_control),
+            float(physics.x_limit),
+            float(physics.restitution),
+            float(self.p),
+            float(self.gp),
+            float(self.friction),
+            1.0 / FRICTION_SMOOTHING,
+            float(self.mass_ratio),
+        )
 
     def generalized_force(self, actions: np.ndarray) -> np.ndarray:
         """The push ``F / (m l)`` of each cart for actions in {-1, 0, +1}."""
         return actions * self.force_per_action
 
-    def derivative(
-        self, s: np.ndarray, push: np.ndarray, coefficients: tuple[np.ndarray, ...] | None = None
-    ) -> np.ndarray:
-        """Time derivative of states ``s`` (4, n) under scaled pushes ``push`` (n,)."""
-        if coefficients is None:
-            coefficients = self.coefficients(s.shape[1])
-        p, gp, friction, mass_ratio, inv_smoothing = coefficients
+    def derivative(self, s: np.ndarray, push: np.ndarray) -> np.ndarray:
+        """Time derivative of states ``s`` (4, n) under scaled pushes ``push`` (n,).
+
+        The numpy reference of the compiled :func:`_accelerations` (same formula, same order of
+        operations); the integrator does not use it, the tests compare the two.
+        """
         v, th, w = s[1], s[2], s[3]
         c = np.cos(th)
         sn = np.sin(th)
-        pc = p * c
-        num = w * w
-        num -= gp * c
-        num *= sn
-        num += push
+        pc = self.p * c
+        num = (w * w - self.gp * c) * sn + push
         if self.friction:
             # Coulomb friction with a smooth sign: an exact sign would make the right side
             # discontinuous at v = 0, which a fixed-step RK4 integrates badly.
-            num -= friction * np.tanh(v * inv_smoothing)
-        # Rows 0 and 2 of the derivative are the velocities; rows 1 and 3 are overwritten.
-        ds = s.take(_VELOCITY_ROWS, axis=0)
-        acc = np.divide(num, mass_ratio - pc * c, out=ds[1])
-        np.subtract(gp * sn, pc * acc, out=ds[3])
-        return ds
-
-    def rk4(self, s: np.ndarray, h: float | np.ndarray, push: np.ndarray) -> np.ndarray:
-        """One classical RK4 step of length ``h`` (a scalar or one per cart) from ``s``."""
-        return self.rk4_stages(s, h, push)[0]
-
-    def rk4_stages(
-        self, s: np.ndarray, h: float | np.ndarray, push: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """An RK4 step, returning the new state and the slopes ``k1, k2 + k3, k4``.
-
-        The slopes define the step's continuous extension (:func:`dense_output`).
-        """
-        coefficients = self.coefficients(s.shape[1])
-        half = 0.5 * h
-        k1 = self.derivative(s, push, coefficients)
-        k2 = self.derivative(s + half * k1, push, coefficients)
-        k3 = self.derivative(s + half * k2, push, coefficients)
-        k4 = self.derivative(s + h * k3, push, coefficients)
-        k2 += k3
-        new = k2 + k2
-        new += k1
-        new += k4
-        new *= h / 6.0
-        new += s
-        return new, k1, k2, k4
+            num = num - self.friction * np.tanh(v * (1.0 / FRICTION_SMOOTHING))
+        acc = num / (self.mass_ratio - pc * c)
+        return np.stack([v, acc, w, self.gp * sn - pc * acc])
 
     def wall_impulse(self, s: np.ndarray, restitution: float) -> np.ndarray:
-        """Bounce carts that touch a wall, ``s`` (4, n), in place; returns ``s``.
+        """Bounce carts that touch a wall, ``s`` (4, n) float64, in place; returns ``s``.
 
         Every cart of ``s`` is taken to touch the wall on the side of its ``x``; those moving
         outward bounce (the others are left alone). A horizontal impulse ``P`` on the cart
         changes the velocities by ``A^{-1} [P, 0]``; ``P`` is chosen so that the cart's velocity
         becomes ``-restitution`` times its value, and the pole responds with
         ``delta theta_dot = (1 + e) x_dot m l cos(theta) / J``. With ``e = 1`` the kinetic
-        energy is unchanged (``docs/simulator.md``).
+        energy is unchanged (``docs/simulator.md``). It runs the kernel's own :func:`_bounce`.
         """
-        v = s[1]
-        outward = v * s[0] > 0.0
-        s[3] += (1.0 + restitution) * self.p * np.cos(s[2]) * np.where(outward, v, 0.0)
-        s[1] = np.where(outward, -restitution * v, v)
+        _bounce_columns(s, float(restitution), float(self.p))
         return s
 
     def energy(self, s: np.ndarray) -> np.ndarray:
@@ -226,93 +227,125 @@ class Dynamics:
         return kinetic + self.ml * self.physics.gravity * c
 
     def integrate(self, s: np.ndarray, push: np.ndarray) -> np.ndarray:
-        """Advance states ``s`` (4, n) by one control step with walls; returns a new array."""
-        h = self.physics.integrator_dt
-        limit = self.physics.x_limit
-        for _ in range(self.steps_per_control):
-            new, k1, k23, k4 = self.rk4_stages(s, h, push)
-            if np.abs(new[0]).max() > limit:
-                # The slow path, for the few carts that crossed a wall during this step.
-                crossed = np.flatnonzero(np.abs(new[0]) > limit)
-                new[:, crossed] = self._collide(
-                    s[:, crossed],
-                    new[0, crossed],
-                    k1[:, crossed],
-                    k23[:, crossed],
-                    k4[:, crossed],
-                    push[crossed],
-                    h,
-                )
-            s = new
-        return s
+        """Advance states ``s`` (4, n) by one control step with walls; returns a new array.
 
-    def _collide(
-        self,
-        start: np.ndarray,
-        end_x: np.ndarray,
-        k1: np.ndarray,
-        k23: np.ndarray,
-        k4: np.ndarray,
-        push: np.ndarray,
-        h: float,
-    ) -> np.ndarray:
-        """Redo one RK4 step of length ``h`` for carts (columns) that crossed a wall during it.
-
-        The crossing time is the root of x(t) on the step's continuous extension
-        (:func:`crossing_fraction`), which also gives the state there without evaluating the
-        dynamics again (:func:`dense_output`). That state is put exactly on the wall and
-        bounced, and the rest of the step integrated with RK4 of the remaining length.
+        ``push`` (n,) is the scaled force of each cart (:meth:`generalized_force`). Theta is not
+        wrapped. The first call in a process compiles the kernel or loads it from the cache.
         """
-        limit = self.physics.x_limit
-        wall = np.copysign(limit, end_x)
-        fraction = crossing_fraction(start[0] - wall, h * k1[0], h * k23[0], h * k4[0])
-        hit = dense_output(start, k1, k23, k4, h, fraction)
-        hit[0] = wall
-        self.wall_impulse(hit, self.physics.restitution)
-        end = self.rk4(hit, h * (1.0 - fraction), push)
-        outside = np.abs(end[0]) > limit
-        if outside.any():
-            # Crossing again within the same step takes an inward speed below a h / 2 (a few
-            # cm/s): a cart resting against the wall while pushed into it. It is put back on
-            # the wall and bounced at the end of the step; this is also the guard that keeps
-            # every cart inside.
-            again = end[:, outside]
-            again[0] = np.copysign(limit, again[0])
-            end[:, outside] = self.wall_impulse(again, self.physics.restitution)
-        return end
+        s = np.ascontiguousarray(s, dtype=np.float64)
+        push = np.ascontiguousarray(push, dtype=np.float64)
+        if s.ndim != 2 or s.shape[0] != 4 or push.shape != (s.shape[1],):
+            raise ValueError(f"expected states (4, n) and pushes (n,), got {s.shape}, {push.shape}")
+        out = np.empty_like(s)
+        _integrate_columns(s, push, out, *self.kernel_constants)
+        return out
+
+    def step(
+        self,
+        state: np.ndarray,
+        actions: np.ndarray,
+        out_state: np.ndarray,
+        out_reward: np.ndarray,
+        up_angle: float,
+        down_angle: float,
+    ) -> bool:
+        """One control step of a batch in one compiled call (what ``SwingUpBatch.step`` runs).
+
+        ``state`` (4, n) C-contiguous float64 is advanced in place under ``actions`` (n,)
+        float64, theta wrapped to (-pi, pi] as :func:`wrap_angle` does; the new states are also
+        written to ``out_state`` (n, 4) and the rewards (+1 inside ``up_angle`` of upright, -1
+        beyond ``down_angle``, else 0) to ``out_reward`` (n,). Returns False, having changed
+        nothing, when an action is not -1, 0 or +1.
+        """
+        return _step_columns(
+            state,
+            actions,
+            out_state,
+            out_reward,
+            self.force_per_action,
+            *self.kernel_constants,
+            up_angle,
+            down_angle,
+        )
 
 
-def dense_output(
-    s: np.ndarray,
-    k1: np.ndarray,
-    k23: np.ndarray,
-    k4: np.ndarray,
-    h: float,
-    fraction: np.ndarray,
-) -> np.ndarray:
-    """The state a fraction of the way through an RK4 step (its third-order extension).
+# --- the compiled kernel: scalar functions of one cart ---------------------------------------
+#
+# A state travels as four floats (x, v, th, w) and a slope as the tuple of its four rows; the
+# constants of the derivative as the tuple ``k = (p, gp, friction, 1 / smoothing, mass ratio)``.
+# The entry points, :func:`_integrate_columns` and :func:`_step_columns`, loop over the carts
+# and run :func:`_advance` on each; nothing in a cart's computation reads another column.
+
+
+@_compiled
+def _accelerations(
+    v: float, th: float, w: float, push: float, k: tuple[float, float, float, float, float]
+) -> tuple[float, float]:
+    """``(x_ddot, theta_ddot)`` of one cart: :meth:`Dynamics.derivative`, scalar."""
+    p, gp, friction, inv_smoothing, mass_ratio = k
+    c = math.cos(th)
+    sn = math.sin(th)
+    pc = p * c
+    num = (w * w - gp * c) * sn + push
+    if friction != 0.0:
+        num = num - friction * math.tanh(v * inv_smoothing)
+    acc = num / (mass_ratio - pc * c)
+    return acc, gp * sn - pc * acc
+
+
+@_compiled
+def _rk4(x, v, th, w, h, push, k):
+    """One classical RK4 step of length ``h``: the new state and the slopes ``k1, k2 + k3, k4``.
+
+    Each slope is ``(x_dot, x_ddot, theta_dot, theta_ddot)``; the three define the step's
+    continuous extension (:func:`dense_output`).
+    """
+    half = 0.5 * h
+    a1, b1 = _accelerations(v, th, w, push, k)
+    v2, th2, w2 = v + half * a1, th + half * w, w + half * b1
+    a2, b2 = _accelerations(v2, th2, w2, push, k)
+    v3, th3, w3 = v + half * a2, th + half * w2, w + half * b2
+    a3, b3 = _accelerations(v3, th3, w3, push, k)
+    v4, th4, w4 = v + h * a3, th + h * w3, w + h * b3
+    a4, b4 = _accelerations(v4, th4, w4, push, k)
+    k1 = (v, a1, w, b1)
+    k23 = (v2 + v3, a2 + a3, w2 + w3, b2 + b3)
+    k4 = (v4, a4, w4, b4)
+    sixth = h / 6.0
+    new = (
+        x + (k23[0] + k23[0] + k1[0] + k4[0]) * sixth,
+        v + (k23[1] + k23[1] + k1[1] + k4[1]) * sixth,
+        th + (k23[2] + k23[2] + k1[2] + k4[2]) * sixth,
+        w + (k23[3] + k23[3] + k1[3] + k4[3]) * sixth,
+    )
+    return new, k1, k23, k4
+
+
+@_compiled
+def dense_output(y: float, k1: float, k23: float, k4: float, h: float, u: float) -> float:
+    """One coordinate a fraction ``u`` of the way through an RK4 step (its third-order extension).
 
     ``y(t + u h) = y + h [b1(u) k1 + b23(u) (k2 + k3) + b4(u) k4]`` with
     ``b1 = u - 3u^2/2 + 2u^3/3``, ``b23 = u^2 - 2u^3/3``, ``b4 = 2u^3/3 - u^2/2``; at ``u = 1``
-    it is the RK4 step itself. It needs no further evaluation of the dynamics.
+    it is the RK4 step itself. It needs no further evaluation of the dynamics. Takes floats
+    (the coordinate's row of each slope); callable from Python too.
     """
-    u2 = fraction * fraction
-    u3 = (2.0 / 3.0) * u2 * fraction
-    b1 = fraction - 1.5 * u2 + u3
+    u2 = u * u
+    u3 = (2.0 / 3.0) * u2 * u
+    b1 = u - 1.5 * u2 + u3
     b23 = u2 - u3
     b4 = u3 - 0.5 * u2
-    return s + h * (b1 * k1 + b23 * k23 + b4 * k4)
+    return y + h * (b1 * k1 + b23 * k23 + b4 * k4)
 
 
-def crossing_fraction(
-    x0: np.ndarray, hk1: np.ndarray, hk23: np.ndarray, hk4: np.ndarray
-) -> np.ndarray:
+@_compiled
+def crossing_fraction(x0: float, hk1: float, hk23: float, hk4: float) -> float:
     """Fraction ``u`` in [0, 1] of an RK4 step at which its extended ``x(u)`` hits the wall.
 
     ``x0`` is the start position relative to the wall and ``hk*`` the x rows of the slopes
     times the step; :func:`dense_output` gives ``x(u) - wall = x0 + a1 u + a2 u^2 + a3 u^3``.
     The root is the linear guess (x0 and x(1) lie on opposite sides of the wall) refined by
-    one Newton correction, which leaves an error far below the integrator's.
+    one Newton correction, which leaves an error far below the integrator's. Takes floats.
     """
     a2 = hk23 - 1.5 * hk1 - 0.5 * hk4
     a3 = (2.0 / 3.0) * (hk1 - hk23 + hk4)
@@ -320,8 +353,130 @@ def crossing_fraction(
     value = ((a3 * u + a2) * u + hk1) * u + x0
     slope = (3.0 * a3 * u + 2.0 * a2) * u + hk1
     # A slope of zero only occurs for a cart at rest on the wall (u = 0, value = 0).
-    u -= value / np.where(slope == 0.0, 1.0, slope)
-    return np.minimum(np.maximum(u, 0.0), 1.0)
+    if slope != 0.0:
+        u -= value / slope
+    if u < 0.0:
+        return 0.0
+    if u > 1.0:
+        return 1.0
+    return u
+
+
+@_compiled
+def _bounce(x: float, v: float, th: float, w: float, e: float, p: float) -> tuple[float, float]:
+    """The wall impulse of one cart touching the wall on the side of ``x``: new ``(v, w)``."""
+    if v * x > 0.0:  # moving outward
+        w = w + (1.0 + e) * p * math.cos(th) * v
+        v = -e * v
+    return v, w
+
+
+@_compiled
+def _collide(x, v, th, w, end_x, k1, k23, k4, h, push, limit, e, k):
+    """Redo one RK4 step of length ``h`` from ``(x, v, th, w)`` for a cart that crossed a wall.
+
+    The crossing time is the root of x(t) on the step's continuous extension
+    (:func:`crossing_fraction`), which also gives the state there without evaluating the
+    dynamics again (:func:`dense_output`). That state is put exactly on the wall and bounced,
+    and the rest of the step integrated with RK4 of the remaining length.
+    """
+    wall = math.copysign(limit, end_x)
+    u = crossing_fraction(x - wall, h * k1[0], h * k23[0], h * k4[0])
+    hit_v = dense_output(v, k1[1], k23[1], k4[1], h, u)
+    hit_th = dense_output(th, k1[2], k23[2], k4[2], h, u)
+    hit_w = dense_output(w, k1[3], k23[3], k4[3], h, u)
+    hit_v, hit_w = _bounce(wall, hit_v, hit_th, hit_w, e, k[0])
+    end = _rk4(wall, hit_v, hit_th, hit_w, h * (1.0 - u), push, k)[0]
+    if abs(end[0]) > limit:
+        # Crossing again within the same step takes an inward speed below a h / 2 (a few
+        # cm/s): a cart resting against the wall while pushed into it. It is put back on the
+        # wall and bounced at the end of the step; this is also the guard that keeps every
+        # cart inside.
+        end_x = math.copysign(limit, end[0])
+        end_v, end_w = _bounce(end_x, end[1], end[2], end[3], e, k[0])
+        end = (end_x, end_v, end[2], end_w)
+    return end
+
+
+@_compiled
+def _advance(
+    x, v, th, w, push, h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio
+):
+    """One control step of one cart: ``steps`` RK4 steps of length ``h``, walls at ``+-limit``."""
+    k = (p, gp, friction, inv_smoothing, mass_ratio)
+    for _ in range(steps):
+        new, k1, k23, k4 = _rk4(x, v, th, w, h, push, k)
+        if abs(new[0]) > limit:
+            new = _collide(x, v, th, w, new[0], k1, k23, k4, h, push, limit, e, k)
+        x, v, th, w = new
+    return x, v, th, w
+
+
+@_compiled
+def _wrap(theta: float) -> float:
+    """:func:`wrap_angle` of one float, with the same operations (so the same result)."""
+    wrapped = theta - TWO_PI * math.ceil((theta - math.pi) / TWO_PI)
+    if wrapped <= -math.pi:
+        wrapped = wrapped + TWO_PI
+    return wrapped
+
+
+@_compiled
+def _integrate_columns(
+    s, push, out, h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio
+):
+    """:meth:`Dynamics.integrate`: ``out[:, i]`` is column ``i`` of ``s`` advanced one step."""
+    for i in range(s.shape[1]):
+        x, v, th, w = s[0, i], s[1, i], s[2, i], s[3, i]
+        constants = (h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio)
+        out[0, i], out[1, i], out[2, i], out[3, i] = _advance(x, v, th, w, push[i], *constants)
+
+
+@_compiled
+def _step_columns(
+    state,
+    actions,
+    out_state,
+    out_reward,
+    force_per_action,
+    h,
+    steps,
+    limit,
+    e,
+    p,
+    gp,
+    friction,
+    inv_smoothing,
+    mass_ratio,
+    up_angle,
+    down_angle,
+):
+    """:meth:`Dynamics.step`: validate, advance, wrap, write the outputs and rewards."""
+    n = state.shape[1]
+    for i in range(n):
+        a = abs(actions[i])
+        if a != 1.0 and a != 0.0:  # nan and inf fail too
+            return False
+    for i in range(n):
+        x, v, th, w = state[0, i], state[1, i], state[2, i], state[3, i]
+        push = actions[i] * force_per_action
+        constants = (h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio)
+        x, v, th, w = _advance(x, v, th, w, push, *constants)
+        th = _wrap(th)
+        state[0, i], state[1, i], state[2, i], state[3, i] = x, v, th, w
+        out_state[i, 0], out_state[i, 1], out_state[i, 2], out_state[i, 3] = x, v, th, w
+        magnitude = abs(th)
+        out_reward[i] = (1.0 if magnitude < up_angle else 0.0) - (
+            1.0 if magnitude > down_angle else 0.0
+        )
+    return True
+
+
+@_compiled
+def _bounce_columns(s, e, p):
+    """:meth:`Dynamics.wall_impulse` on the columns of ``s``, in place."""
+    for i in range(s.shape[1]):
+        s[1, i], s[3, i] = _bounce(s[0, i], s[1, i], s[2, i], s[3, i], e, p)
 
 
 def wrap_angle(theta: np.ndarray) -> np.ndarray:

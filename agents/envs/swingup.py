@@ -1,8 +1,8 @@
 """A batch of independent cart-pole swing-up simulations stepped in lockstep.
 
 The public face speaks torch (``[n, 4]`` states, ``[n]`` actions and rewards); inside, the state
-is a float64 numpy array of shape ``(4, n)`` so that each row (x, x_dot, theta, theta_dot) is
-contiguous and one numpy call serves every cart.
+is a float64 numpy array of shape ``(4, n)``, one column per cart, that one compiled call
+(:meth:`Dynamics.step`) advances, wraps and scores in place.
 """
 
 from __future__ import annotations
@@ -116,28 +116,37 @@ class SwingUpBatch:
         """Mechanical energy of each cart (J), ``[n]``."""
         return self._as_tensor(self._dynamics.energy(self._state))
 
-    def validate_actions(self, actions: ArrayLike) -> np.ndarray:
-        """Return ``actions`` as a float64 array of shape ``[n]``, or raise ValueError."""
+    def _action_array(self, actions: ArrayLike) -> np.ndarray:
+        """``actions`` as a contiguous float64 array of shape ``[n]`` (a view where possible)."""
         values = as_array(actions)
         if values.shape != (self.n,):
             raise ValueError(f"actions must have shape [{self.n}], got {values.shape}")
-        values = values.astype(np.float64, copy=False)
+        return np.ascontiguousarray(values, dtype=np.float64)
+
+    def validate_actions(self, actions: ArrayLike) -> np.ndarray:
+        """Return ``actions`` as a float64 array of shape ``[n]``, or raise ValueError."""
+        values = self._action_array(actions)
         magnitude = np.abs(values)
-        # x^2 == |x| holds exactly for -1, 0 and +1 and for no other float (nan included).
-        if np.count_nonzero(magnitude * magnitude != magnitude):
+        if np.count_nonzero((magnitude != 1.0) & (magnitude != 0.0)):  # nan and inf fail too
             raise ValueError("actions must be -1, 0 or +1")
         return values
 
     def step(self, actions: ArrayLike) -> tuple[torch.Tensor, torch.Tensor]:
         """Advance every cart one control step under ``actions`` in {-1, 0, +1}.
 
-        Returns the new states ``[n, 4]`` and the rewards ``[n]`` of those new states.
+        Returns the new states ``[n, 4]`` and the rewards ``[n]`` of those new states, fresh
+        tensors. The actions are checked inside the compiled step, before anything changes.
         """
-        push = self._dynamics.generalized_force(self.validate_actions(actions))
-        state = self._dynamics.integrate(self._state, push)
-        state[2] = wrap_angle(state[2])
-        self._state = state
-        return self._as_tensor(state.T), self._as_tensor(reward(state[2]))
+        values = self._action_array(actions)
+        out_state = np.empty((self.n, 4))
+        out_reward = np.empty(self.n)
+        if not self._dynamics.step(
+            self._state, values, out_state, out_reward, UP_ANGLE, DOWN_ANGLE
+        ):
+            raise ValueError("actions must be -1, 0 or +1")
+        if self._numpy_dtype == np.float64:
+            return torch.from_numpy(out_state), torch.from_numpy(out_reward)
+        return self._as_tensor(out_state), self._as_tensor(out_reward)
 
     def get_state_dict(self) -> dict[str, Any]:
         """A copy of the simulator state; :meth:`set_state_dict` restores it bit for bit."""

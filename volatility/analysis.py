@@ -1,0 +1,285 @@
+"""The Figure 6 / Figure 7 numbers: per ensemble size, means over reruns of Q and volatility.
+
+:func:`analyze` streams every run's window of updates through :func:`iter_q_values` a chunk at a
+time, and measures it with the public metric functions (the same ones a notebook calls), so
+memory stays at one chunk however long the runs.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+from tqdm.auto import tqdm
+
+from volatility import __version__
+from volatility.grid import StateGrid
+from volatility.metrics import (
+    SOLVED_MIN_STEP,
+    EmptyWindowError,
+    NeverSolvedError,
+    Window,
+    decision_changes,
+    ensemble_decision,
+    first_solved_update,
+    majority_size,
+    policy_churn,
+    select_window,
+    window_spec,
+)
+from volatility.qvalues import iter_q_values
+from volatility.run import Run, RunCollection, open_runs
+
+__all__ = ["analyze", "RunVolatility", "analyze_run"]
+
+
+class RunVolatility:
+    """One run's window, measured: what :func:`analyze` averages over reruns."""
+
+    def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
+                 threads: int | None = None):
+        self.run = run
+        self.updates = index
+        self.steps = run.steps[index]
+        changes = None
+        agree = None
+        churn: list[np.ndarray] = []
+        previous = None  # the last decision of the previous chunk, to pair across chunks
+        last_q = None
+        for q in iter_q_values(run, grid, index, chunk, threads):
+            decisions = ensemble_decision(q)
+            size = majority_size(q, decisions).sum("update")
+            agree = size if agree is None else agree + size
+            if previous is not None:
+                decisions = xr.concat([previous, decisions], dim="update")
+            if decisions.sizes["update"] >= 2:
+                counted = decision_changes(decisions)
+                changes = counted if changes is None else changes + counted
+                churn.append(policy_churn(decisions).values)
+            previous = decisions.isel(update=[-1])
+            last_q = q.isel(update=-1)
+        n = len(index)
+        self.decision_changes: xr.DataArray = changes
+        self.change_fraction: xr.DataArray = changes / (n - 1)
+        self.majority_size: xr.DataArray = agree / n
+        self.churn = np.concatenate(churn)
+        self.q_final: xr.DataArray = last_q.mean("member")
+
+
+def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
+                min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
+                threads: int | None = None) -> RunVolatility:
+    """Measure one run's window (raises :class:`NeverSolvedError`/:class:`EmptyWindowError`)."""
+    grid = grid or StateGrid(state_variables=run.state_variables)
+    return RunVolatility(run, select_window(run, window, min_step), grid, chunk, threads)
+
+
+def _as_runs(runs: RunCollection | Iterable[Run] | Run | str | Path) -> list[Run]:
+    if isinstance(runs, (str, Path)):
+        return list(open_runs(runs))
+    if isinstance(runs, Run):
+        return [runs]
+    out = list(runs)
+    if not out:
+        raise ValueError("no runs to analyse")
+    return out
+
+
+def _check_comparable(runs: list[Run]) -> None:
+    """One configuration per ensemble size, one action set: else the means would mix things."""
+    configs: dict[int, set] = {}
+    for run in runs:
+        config = {k: v for k, v in run.config.items() if k not in ("seed", "ensemble_size")}
+        key = (run.algorithm, run.task, json.dumps(config, sort_keys=True, default=str))
+        configs.setdefault(run.ensemble_size, set()).add(key)
+    mixed = [size for size, keys in configs.items() if len(keys) > 1]
+    if mixed:
+        raise ValueError(f"the runs with ensemble size {mixed[0]} come from more than one "
+                         "configuration; analyse each configuration's folder separately")
+    if len({run.actions for run in runs}) > 1:
+        raise ValueError("the runs have different action sets; analyse them separately")
+
+
+def _grid_coords(grid: StateGrid) -> dict:
+    return {name: (name, values, {"units": grid.units(name), "long_name": name})
+            for name, values in grid.coords.items()}
+
+
+def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
+            grid: StateGrid | None = None, window: Window = "solved", progress: bool = True,
+            min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
+            threads: int | None = None) -> xr.Dataset:
+    """Decision-space volatility per ensemble size, averaged over reruns (Figures 6 and 7).
+
+    Args:
+        runs: a :class:`RunCollection`, runs, or a folder of runs.
+        grid: the states (default :class:`StateGrid()`).
+        window: ``"solved"`` (Figure 6d protocol), ``"all"``, ``(step_a, step_b)`` or ``"A:B"``.
+            Runs without the window (never solved, or too short) are left out and listed in
+            the ``left_out`` attribute.
+        progress: show a progress bar over runs.
+        min_step: the ``solved`` window starts at training step >= this too.
+        chunk: updates evaluated at once (default: about 128 MiB of Q-values).
+        threads: Q-evaluation worker threads (default ``torch.get_num_threads()``).
+
+    Returns:
+        A Dataset, dims ``ensemble_size``, ``action``, the grid's two axes, ``run`` and
+        ``window_update``; its variables are described in ``docs/analysis.md``.
+    """
+    all_runs = _as_runs(runs)
+    grid = grid or StateGrid(state_variables=all_runs[0].state_variables)
+    for run in all_runs:
+        grid.check(run.state_variables)
+    _check_comparable(all_runs)
+
+    measured: list[RunVolatility] = []
+    left_out: list[dict] = []
+    for run in tqdm(all_runs, desc="analyze", unit="run", disable=not progress):
+        try:
+            measured.append(analyze_run(run, grid, window, min_step, chunk, threads))
+        except (NeverSolvedError, EmptyWindowError) as error:
+            left_out.append({"run": run.name, "path": str(run.path),
+                             "ensemble_size": run.ensemble_size, "seed": run.seed,
+                             "reason": "never solved" if isinstance(error, NeverSolvedError)
+                             else "empty window", "message": str(error)})
+    if not measured:
+        reasons = " or ".join(sorted({item["reason"] for item in left_out}))
+        raise EmptyWindowError(f"none of the {len(all_runs)} runs has the window "
+                               f"{window_spec(window)!r} ({reasons}); choose another --window, "
+                               "e.g. all")
+    return _assemble(all_runs, measured, left_out, grid, window, min_step)
+
+
+def _assemble(all_runs: list[Run], measured: list[RunVolatility], left_out: list[dict],
+              grid: StateGrid, window: Window, min_step: int) -> xr.Dataset:
+    sizes = sorted({r.ensemble_size for r in all_runs})
+    cells = grid.dims
+    coords = {"ensemble_size": ("ensemble_size", np.array(sizes, dtype=np.int64)),
+              "action": ("action", measured[0].q_final["action"].values),
+              **_grid_coords(grid)}
+    n_actions = coords["action"][1].size
+    shape = grid.shape
+
+    def per_size(stack: list[np.ndarray], fill_shape: tuple[int, ...]) -> np.ndarray:
+        return np.mean(stack, axis=0) if stack else np.full(fill_shape, np.nan)
+
+    q_final, q_surface, changes, fraction, agree, churn = [], [], [], [], [], []
+    for size in sizes:
+        group = [m for m in measured if m.run.ensemble_size == size]
+        finals = [m.q_final.transpose("action", *cells).values.astype(np.float64) for m in group]
+        q_final.append(per_size(finals, (n_actions, *shape)))
+        q_surface.append(per_size([f.max(0) for f in finals], shape))
+        changes.append(per_size([m.decision_changes.transpose(*cells).values for m in group],
+                                shape))
+        fraction.append(per_size([m.change_fraction.transpose(*cells).values for m in group],
+                                 shape))
+        agree.append(per_size([m.majority_size.transpose(*cells).values for m in group], shape))
+        churn.append(float(np.mean([m.churn.mean() for m in group])) if group else np.nan)
+
+    q_final_arr = np.array(q_final)
+    data = {
+        "q_final": (("ensemble_size", "action", *cells), q_final_arr,
+                    {"long_name": "final Q per action (mean over members, then reruns)"}),
+        "q_surface": (("ensemble_size", *cells), np.array(q_surface),
+                      {"long_name": "max over actions of the final member-mean Q (mean over "
+                                    "reruns)"}),
+        "q_difference": (("ensemble_size", *cells), q_final_arr[:, 0] - q_final_arr[:, -1],
+                         {"long_name": f"Q(a={coords['action'][1][0]}) - "
+                                       f"Q(a={coords['action'][1][-1]}) (final, mean over "
+                                       "members, then reruns)"}),
+        "decision_changes": (("ensemble_size", *cells), np.array(changes),
+                             {"long_name": "decision changes in the window (mean over reruns)"}),
+        "change_fraction": (("ensemble_size", *cells), np.array(fraction),
+                            {"long_name": "fraction of the window's update pairs changing the "
+                                          "decision (mean over reruns)"}),
+        "majority_size": (("ensemble_size", *cells), np.array(agree),
+                          {"long_name": "members agreeing with the ensemble decision (mean over "
+                                        "the window's updates, then reruns)"}),
+        "churn_mean": (("ensemble_size",), np.array(churn),
+                       {"long_name": "policy churn on the grid (mean over the window's updates, "
+                                     "then reruns)"}),
+        "runs_total": (("ensemble_size",),
+                       np.array([sum(r.ensemble_size == s for r in all_runs) for s in sizes],
+                                dtype=np.int64), {"long_name": "runs found"}),
+        "runs_analyzed": (("ensemble_size",),
+                          np.array([sum(m.run.ensemble_size == s for m in measured)
+                                    for s in sizes], dtype=np.int64),
+                          {"long_name": "runs with the window, averaged here"}),
+        "runs_solved": (("ensemble_size",),
+                        np.array([sum(r.ensemble_size == s and first_solved_update(r) is not None
+                                      for r in all_runs) for s in sizes], dtype=np.int64),
+                        {"long_name": "runs with a solving evaluation"}),
+    }
+    data.update(_per_run(measured, cells))
+    run_coords = {
+        "run": ("run", np.arange(len(measured), dtype=np.int64)),
+        "run_name": ("run", np.array([m.run.name for m in measured], dtype=object)),
+        "seed": ("run", np.array([m.run.seed for m in measured], dtype=np.int64)),
+        "run_ensemble_size": ("run", np.array([m.run.ensemble_size for m in measured],
+                                              dtype=np.int64)),
+        "window_update": ("window_update",
+                          np.arange(1, max(len(m.churn) for m in measured) + 1, dtype=np.int64)),
+    }
+    notes = [r.note for r in all_runs if r.note]
+    attrs = {
+        "title": "decision-space volatility (Elliott & Anderson, Figures 6 and 7)",
+        "window": window_spec(window),
+        "min_step": int(min_step),
+        "grid": grid.spec,
+        "fixed": grid.fixed_spec,
+        "state_variables": ",".join(grid.state_variables),
+        "left_out": json.dumps(left_out),
+        "notes": json.dumps(notes),
+        "crowd_volatility_version": __version__,
+    }
+    return xr.Dataset(data, coords={**coords, **run_coords}, attrs=attrs)
+
+
+def _per_run(measured: list[RunVolatility], cells: tuple[str, ...]) -> dict:
+    width = max(len(m.churn) for m in measured)
+    churn = np.full((len(measured), width), np.nan)
+    churn_step = np.full((len(measured), width), -1, dtype=np.int64)
+    for i, m in enumerate(measured):
+        churn[i, : len(m.churn)] = m.churn
+        churn_step[i, : len(m.churn)] = m.steps[1:]
+
+    def stack(name: str) -> np.ndarray:
+        return np.stack([getattr(m, name).transpose(*cells).values for m in measured])
+
+    return {
+        "run_q_final": (("run", "action", *cells),
+                        np.stack([m.q_final.transpose("action", *cells).values
+                                  for m in measured]),
+                        {"long_name": "final Q per action (mean over members)"}),
+        "run_decision_changes": (("run", *cells), stack("decision_changes").astype(np.int64),
+                                 {"long_name": "decision changes in the window"}),
+        "run_change_fraction": (("run", *cells), stack("change_fraction"),
+                                {"long_name": "fraction of the window's update pairs changing "
+                                              "the decision"}),
+        "run_majority_size": (("run", *cells), stack("majority_size"),
+                              {"long_name": "members agreeing with the ensemble decision "
+                                            "(mean over the window)"}),
+        "run_churn": (("run", "window_update"), churn,
+                      {"long_name": "policy churn on the grid at each window update after the "
+                                    "first (NaN past the run's window)"}),
+        "run_churn_step": (("run", "window_update"), churn_step,
+                           {"long_name": "training step of each churn value (-1 past the run's "
+                                         "window)"}),
+        "run_churn_mean": (("run",), np.array([m.churn.mean() for m in measured]),
+                           {"long_name": "policy churn on the grid (mean over the window)"}),
+        "run_window_start_step": (("run",), np.array([m.steps[0] for m in measured],
+                                                     dtype=np.int64),
+                                  {"long_name": "training step of the window's first update"}),
+        "run_window_updates": (("run",), np.array([len(m.updates) for m in measured],
+                                                  dtype=np.int64),
+                               {"long_name": "updates in the window"}),
+        "run_first_solved_update": (("run",),
+                                    np.array([first_solved_update(m.run)
+                                              if first_solved_update(m.run) is not None else -1
+                                              for m in measured], dtype=np.int64),
+                                    {"long_name": "checkpoint of the first solving evaluation "
+                                                  "(-1: never)"}),
+    }

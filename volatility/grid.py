@@ -1,0 +1,204 @@
+"""Two-dimensional grids of states: two state variables vary, the others are held fixed.
+
+The paper's Figures 6 and 7 plot the pole angle against its angular velocity with the cart at
+rest in the middle of the track; that is :class:`StateGrid`'s default::
+
+    StateGrid()  # theta in [-pi, pi] x theta_dot in [-10, 10], 64 x 64, x = x_dot = 0
+
+The first axis is the horizontal axis of plots, the second the vertical one. Arrays over a grid
+have the dimensions ``(<axis 2>, <axis 1>)`` (rows, then columns), e.g. ``(theta_dot, theta)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["StateGrid", "STATE_VARIABLES", "UNITS", "DEFAULT_AXES", "DEFAULT_FIXED"]
+
+STATE_VARIABLES = ("x", "x_dot", "theta", "theta_dot")
+"""The swing-up's state variables in state order (used when a run does not name its own)."""
+UNITS = {"x": "m", "x_dot": "m/s", "theta": "rad", "theta_dot": "rad/s"}
+"""Units of the swing-up's state variables, for axis labels."""
+DEFAULT_AXES = {"theta": (-math.pi, math.pi, 64), "theta_dot": (-10.0, 10.0, 64)}
+DEFAULT_FIXED = {"x": 0.0, "x_dot": 0.0}
+
+Axis = tuple[float, float, int]
+
+
+def _number(text: str, what: str) -> float:
+    """A float from ``text``; ``pi`` and ``-pi`` are accepted for angles."""
+    token = text.strip().lower()
+    if token in ("pi", "+pi", "-pi"):
+        return -math.pi if token.startswith("-") else math.pi
+    try:
+        value = float(token)
+    except ValueError:
+        raise ValueError(f"{what}: {text.strip()!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{what}: {text.strip()!r} is not a finite number")
+    return value
+
+
+class StateGrid:
+    """A regular grid over two state variables, the others fixed.
+
+    Args:
+        axes: ``{name: (low, high, points)}`` for exactly two state variables; the first is the
+            horizontal axis, the second the vertical one. Points are spaced evenly, both ends
+            included.
+        fixed: values of the other state variables; any not given are 0 (default: x = x_dot
+            = 0, the cart at rest at the track's centre).
+        state_variables: the state variables in state order (a run's
+            ``environment.state_variables``); default the swing-up's ``x, x_dot, theta,
+            theta_dot``.
+    """
+
+    def __init__(
+        self,
+        axes: Mapping[str, Axis] | None = None,
+        fixed: Mapping[str, float] | None = None,
+        state_variables: Sequence[str] | None = None,
+    ):
+        self.state_variables = tuple(state_variables or STATE_VARIABLES)
+        axes = dict(DEFAULT_AXES if axes is None else axes)
+        fixed = dict(fixed or {})  # DEFAULT_FIXED is all zeros, like any variable not given
+        valid = ", ".join(self.state_variables)
+        if len(axes) != 2:
+            raise ValueError(f"a grid varies exactly two state variables, got {len(axes)} "
+                             f"({', '.join(axes) or 'none'}); choose two of {valid}")
+        for name in [*axes, *fixed]:
+            if name not in self.state_variables:
+                raise ValueError(f"unknown state variable {name!r}; the state variables are "
+                                 f"{valid}")
+        both = sorted(set(axes) & set(fixed))
+        if both:
+            raise ValueError(f"{', '.join(both)} cannot be both a grid axis and fixed")
+        self.axes: dict[str, Axis] = {}
+        for name, spec in axes.items():
+            try:
+                low, high, points = spec
+            except (TypeError, ValueError):
+                raise ValueError(f"axis {name!r}: give (low, high, points), got {spec!r}") from None
+            if int(points) != points or points < 2:
+                raise ValueError(f"axis {name!r}: points must be an integer >= 2, got {points!r}")
+            if not (math.isfinite(low) and math.isfinite(high) and low < high):
+                raise ValueError(f"axis {name!r}: need finite low < high, got {low} and {high}")
+            self.axes[name] = (float(low), float(high), int(points))
+        # Every variable not on an axis has a value: the ones given, else 0 (the track centre,
+        # at rest, for the swing-up's x and x_dot).
+        self.fixed = {v: float(fixed.get(v, 0.0)) for v in self.state_variables if v not in axes}
+
+    @classmethod
+    def parse(cls, grid_spec: str | None = None, fixed_spec: str | None = None,
+              state_variables: Sequence[str] | None = None) -> StateGrid:
+        """A grid from command-line strings.
+
+        ``grid_spec`` like ``theta=-3.1416:3.1416:64,theta_dot=-10:10:64`` (``pi`` is accepted);
+        ``fixed_spec`` like ``x=0,x_dot=0``. ``None`` or an empty string means the default.
+        """
+        axes = None
+        if grid_spec and grid_spec.strip():
+            axes = {}
+            for item in grid_spec.split(","):
+                name, sep, rest = item.partition("=")
+                name = name.strip()
+                parts = rest.split(":")
+                if not sep or not name or len(parts) != 3:
+                    raise ValueError(f"malformed grid axis {item.strip()!r}: write "
+                                     "NAME=LOW:HIGH:POINTS, e.g. theta=-3.1416:3.1416:64")
+                if name in axes:
+                    raise ValueError(f"grid axis {name!r} is given twice")
+                low = _number(parts[0], f"grid axis {name!r} low")
+                high = _number(parts[1], f"grid axis {name!r} high")
+                try:
+                    points = int(parts[2])
+                except ValueError:
+                    raise ValueError(f"grid axis {name!r}: points {parts[2].strip()!r} is not "
+                                     "an integer") from None
+                axes[name] = (low, high, points)
+        fixed = None
+        if fixed_spec is not None and fixed_spec.strip():
+            fixed = {}
+            for item in fixed_spec.split(","):
+                name, sep, value = item.partition("=")
+                name = name.strip()
+                if not sep or not name:
+                    raise ValueError(f"malformed fixed value {item.strip()!r}: write NAME=VALUE, "
+                                     "e.g. x=0,x_dot=0")
+                fixed[name] = _number(value, f"fixed {name!r}")
+        return cls(axes, fixed, state_variables)
+
+    # -- what the grid is ----------------------------------------------------------------------
+
+    @property
+    def names(self) -> tuple[str, str]:
+        """The varying variables: (horizontal axis, vertical axis)."""
+        first, second = self.axes
+        return first, second
+
+    @property
+    def dims(self) -> tuple[str, str]:
+        """Dimension names of arrays over the grid: (vertical axis, horizontal axis)."""
+        first, second = self.names
+        return second, first
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(points of axis 2, points of axis 1)``, the shape of arrays over the grid."""
+        return tuple(self.axes[d][2] for d in self.dims)  # type: ignore[return-value]
+
+    @property
+    def coords(self) -> dict[str, np.ndarray]:
+        """The grid values of each varying variable (1-D float64 arrays)."""
+        return {name: np.linspace(low, high, n) for name, (low, high, n) in self.axes.items()}
+
+    def units(self, name: str) -> str:
+        """Unit of a state variable ('' if unknown)."""
+        return UNITS.get(name, "")
+
+    def label(self, name: str) -> str:
+        """Axis label such as ``theta_dot (rad/s)``."""
+        unit = self.units(name)
+        return f"{name} ({unit})" if unit else name
+
+    def states(self) -> np.ndarray:
+        """Every grid state, ``[points of axis 2, points of axis 1, n_variables]``, state order."""
+        first, second = self.names
+        coords = self.coords
+        out = np.empty((*self.shape, len(self.state_variables)), dtype=np.float64)
+        for k, name in enumerate(self.state_variables):
+            if name == first:
+                out[..., k] = coords[first][None, :]
+            elif name == second:
+                out[..., k] = coords[second][:, None]
+            else:
+                out[..., k] = self.fixed[name]
+        return out
+
+    def check(self, state_variables: Sequence[str]) -> None:
+        """Raise ``ValueError`` unless this grid is over ``state_variables`` (a run's)."""
+        if tuple(state_variables) != self.state_variables:
+            raise ValueError(
+                f"the grid is over the state variables {', '.join(self.state_variables)} but the "
+                f"run's are {', '.join(state_variables)}; build the grid with "
+                "StateGrid(..., state_variables=run.state_variables)")
+
+    @property
+    def spec(self) -> str:
+        """The axes as a ``--grid`` string (``repr`` precision, so it parses back exactly)."""
+        return ",".join(f"{n}={lo!r}:{hi!r}:{p}" for n, (lo, hi, p) in self.axes.items())
+
+    @property
+    def fixed_spec(self) -> str:
+        """The fixed values as a ``--fixed`` string."""
+        return ",".join(f"{n}={v!r}" for n, v in self.fixed.items())
+
+    def __eq__(self, other: object) -> bool:
+        return (isinstance(other, StateGrid) and self.axes == other.axes
+                and self.fixed == other.fixed and self.state_variables == other.state_variables)
+
+    def __repr__(self) -> str:
+        return f"StateGrid(axes={self.axes!r}, fixed={self.fixed!r})"

@@ -1,0 +1,315 @@
+"""Decision-space metrics: pure functions on DataArrays, plus the analysis windows.
+
+Decisions are *action values* (-1, 0, +1 for the swing-up, taken from the ``action``
+coordinate), never indices, so they read the same whatever the action order. Definitions
+(``docs/analysis.md``):
+
+* greedy action: argmax_a Q(s, a) of one member (ties to the first action);
+* ensemble decision: :func:`agents.crowd.vote`, the very code that chose actions in training;
+* majority size: members whose greedy action equals the ensemble decision;
+* decision changes: consecutive pairs of updates whose decision differs at a cell;
+* change fraction: decision changes / number of pairs;
+* policy churn: per update, the fraction of cells whose decision changed since the previous one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import xarray as xr
+
+from agents.crowd import vote
+from volatility.qvalues import Updates, q_values_at_states, resolve_updates
+from volatility.run import Run
+
+__all__ = [
+    "greedy_actions",
+    "ensemble_decision",
+    "majority_size",
+    "decision_changes",
+    "change_fraction",
+    "policy_churn",
+    "policy_churn_on_states",
+    "select_window",
+    "parse_window",
+    "window_spec",
+    "first_solved_update",
+    "Window",
+    "NeverSolvedError",
+    "EmptyWindowError",
+    "SOLVED_MIN_STEP",
+]
+
+Window = str | tuple[float, float]
+SOLVED_MIN_STEP = 100_000
+"""The paper's Figure 6d counts changes only after 1e5 training steps (and after solving)."""
+_VOTE_BLOCK = 1 << 22
+"""Q-values voted on at once: bounds vote()'s temporaries (an int64 one-hot the size of q)."""
+
+
+class NeverSolvedError(ValueError):
+    """The run never solved the task, so it has no ``solved`` window; leave it out, report it."""
+
+
+class EmptyWindowError(ValueError):
+    """The window holds fewer than the two updates needed to see a decision change."""
+
+
+# --- decisions --------------------------------------------------------------------------------
+
+
+def _check_dims(q: xr.DataArray, *dims: str) -> None:
+    missing = [d for d in dims if d not in q.dims]
+    if missing:
+        raise ValueError(f"expected a DataArray with dimensions {', '.join(dims)}; it lacks "
+                         f"{', '.join(missing)} (it has {', '.join(map(str, q.dims))})")
+
+
+def _action_values(q: xr.DataArray) -> np.ndarray:
+    if "action" in q.coords:
+        return np.asarray(q["action"].values)
+    return np.arange(q.sizes["action"])
+
+
+def _without(q: xr.DataArray, *dims: str) -> xr.DataArray:
+    """``q`` with ``dims`` taken out (and the coordinates along them dropped)."""
+    return q.isel({d: 0 for d in dims}, drop=True)
+
+
+def _result(template: xr.DataArray, values: np.ndarray, name: str, long_name: str
+            ) -> xr.DataArray:
+    return xr.DataArray(values, dims=template.dims, coords=template.coords, name=name,
+                        attrs={"long_name": long_name})
+
+
+def _greedy(q: xr.DataArray) -> xr.DataArray:
+    """Each member's greedy action index (``action`` dropped); ties to the first action.
+
+    NumPy's argmax along the action axis in place (no transposed copy) picks the same index as
+    torch's argmax in :func:`agents.crowd.vote`: the first maximum.
+    """
+    index = np.argmax(q.values, axis=q.get_axis_num("action"))
+    return _result(_without(q, "action"), index, "greedy_index", "greedy action index")
+
+
+def greedy_actions(q: xr.DataArray) -> xr.DataArray:
+    """Each member's greedy action argmax_a Q, as an action value; ``action`` dimension removed.
+
+    Ties go to the first action, as in training.
+    """
+    _check_dims(q, "action")
+    index = _greedy(q)
+    return index.copy(data=_action_values(q)[index.values]).rename("greedy_action").assign_attrs(
+        long_name="greedy action")
+
+
+def _decision_index(q: xr.DataArray) -> np.ndarray:
+    """:func:`agents.crowd.vote` on ``q`` ordered ``[..., member, action]``, in blocks of cells."""
+    values = np.ascontiguousarray(q.values)
+    members, actions = values.shape[-2:]
+    flat = torch.from_numpy(values.reshape(-1, members, actions))
+    out = torch.empty(flat.shape[0], dtype=torch.int64)
+    step = max(1, _VOTE_BLOCK // (members * actions))
+    for start in range(0, flat.shape[0], step):
+        out[start:start + step] = vote(flat[start:start + step])
+    return out.numpy().reshape(values.shape[:-2])
+
+
+def ensemble_decision(q: xr.DataArray) -> xr.DataArray:
+    """The ensemble's decision per cell (and update): the training vote, as an action value.
+
+    Every member votes for its greedy action; the most votes win; a tie between actions goes to
+    the highest mean Q over members, then to the first action (:func:`agents.crowd.vote`).
+    ``member`` and ``action`` dimensions removed.
+    """
+    _check_dims(q, "member", "action")
+    ordered = q.transpose(..., "member", "action")
+    index = _decision_index(ordered)
+    return _result(_without(ordered, "member", "action"), _action_values(q)[index], "decision",
+                   "ensemble decision")
+
+
+def majority_size(q: xr.DataArray, decision: xr.DataArray | None = None) -> xr.DataArray:
+    """Members whose greedy action equals the ensemble decision, per cell (and update).
+
+    ``decision`` is :func:`ensemble_decision` of ``q`` when already at hand (saves a vote).
+    """
+    _check_dims(q, "member", "action")
+    if decision is None:
+        decision = ensemble_decision(q)
+    greedy = _greedy(q)
+    # Compare values by position, with the dimensions matched by name.
+    chosen = decision.transpose(*[d for d in greedy.dims if d != "member"]).values
+    greedy_values = _action_values(q)[np.moveaxis(greedy.values, greedy.get_axis_num("member"),
+                                                  -1)]
+    agree = (greedy_values == chosen[..., None]).sum(-1).astype(np.int64)
+    template = _without(greedy, "member")
+    return _result(template, agree, "majority_size", "members agreeing with the ensemble decision")
+
+
+# --- how decisions move -----------------------------------------------------------------------
+
+
+def _changed(decisions: xr.DataArray, dim: str) -> xr.DataArray:
+    """Whether each element differs from the previous one along ``dim`` (from the second on)."""
+    _check_dims(decisions, dim)
+    n = decisions.sizes[dim]
+    if n < 2:
+        raise ValueError(f"need at least two entries along {dim!r} to see a change, got {n}")
+    later = decisions.isel({dim: slice(1, None)})
+    earlier = decisions.isel({dim: slice(None, -1)})
+    # Compare by position: xarray would otherwise align the two by their (different) labels.
+    return later.copy(data=np.asarray(later.values != earlier.values))
+
+
+def decision_changes(decisions: xr.DataArray, dim: str = "update") -> xr.DataArray:
+    """Per cell: how many consecutive pairs along ``dim`` have different decisions."""
+    changes = _changed(decisions, dim).sum(dim).astype(np.int64)
+    changes.attrs = {"long_name": f"decision changes along {dim}"}
+    return changes.rename("decision_changes")
+
+
+def change_fraction(decisions: xr.DataArray, dim: str = "update") -> xr.DataArray:
+    """Per cell: decision changes / number of consecutive pairs along ``dim``."""
+    fraction = decision_changes(decisions, dim) / (decisions.sizes[dim] - 1)
+    fraction.attrs = {"long_name": f"fraction of consecutive {dim}s changing the decision"}
+    return fraction.rename("change_fraction")
+
+
+def policy_churn(decisions: xr.DataArray, dim: str = "update") -> xr.DataArray:
+    """Per ``dim`` entry from the second on: the fraction of cells whose decision changed.
+
+    Schaul et al. (2022)'s policy churn (CHAIN's greedy-action deviation) measured on the cells;
+    the coordinates are those of the later entry of each pair.
+    """
+    changed = _changed(decisions, dim)
+    others = [d for d in changed.dims if d != dim]
+    churn = changed.mean(others) if others else changed.astype(np.float64)
+    churn.attrs = {"long_name": f"fraction of cells whose decision changed since the previous "
+                                f"{dim}"}
+    return churn.rename("churn")
+
+
+def policy_churn_on_states(run: Run, updates: Updates = None, n_states: int = 1000,
+                           seed: int = 0, chunk: int | None = None) -> xr.DataArray:
+    """:func:`policy_churn` of the ensemble decision on states the agent visited.
+
+    ``n_states`` states are drawn without replacement (reproducibly, from ``seed``) from the
+    complete transitions of the run's replay memory (``replay.zarr`` ``state``).
+    """
+    index = resolve_updates(run, updates)
+    replay = run.replay
+    n_transitions = replay.sizes.get("transition", 0)
+    if n_transitions == 0:
+        raise ValueError(f"{run.name} has no complete transitions in its replay memory")
+    if n_states < 1:
+        raise ValueError("n_states must be >= 1")
+    picked = np.sort(np.random.default_rng(seed).choice(
+        n_transitions, size=min(n_states, n_transitions), replace=False))
+    states = np.asarray(replay["state"].isel(transition=picked).values, dtype=np.float32)
+    per_update = 4 * run.ensemble_size * len(run.actions) * len(picked)
+    size = chunk or max(1, (64 << 20) // per_update)
+    # Stream over updates; the pieces' decisions are small ([update, state]), so keep them all.
+    parts = [ensemble_decision(q_values_at_states(run, states, index[i:i + size]))
+             for i in range(0, len(index), size)]
+    decisions = xr.concat(parts, dim="update") if len(parts) > 1 else parts[0]
+    churn = policy_churn(decisions, "update")
+    churn.attrs.update({"n_states": len(picked), "seed": seed, "run": run.name,
+                        "long_name": "fraction of visited states whose ensemble decision "
+                                     "changed since the previous update"})
+    return churn
+
+
+# --- windows ----------------------------------------------------------------------------------
+
+
+def parse_window(text: str) -> Window:
+    """``solved``, ``all`` or ``A:B`` (training steps, either end may be left out) -> a window."""
+    token = str(text).strip().lower()
+    if token in ("solved", "all"):
+        return token
+    parts = token.split(":")
+    hint = "use solved, all or STEP_A:STEP_B (e.g. 1e5:3e5)"
+    if len(parts) != 2:
+        raise ValueError(f"malformed window {text!r}: {hint}")
+    try:
+        low = float(parts[0]) if parts[0].strip() else 0.0
+        high = float(parts[1]) if parts[1].strip() else math.inf
+    except ValueError:
+        raise ValueError(f"malformed window {text!r}: {hint}") from None
+    if math.isnan(low) or math.isnan(high) or low > high:
+        raise ValueError(f"window {text!r} needs STEP_A <= STEP_B")
+    return (low, high)
+
+
+def window_spec(window: Window) -> str:
+    """A window as the string :func:`parse_window` reads back."""
+    if isinstance(window, str):
+        return window
+    low, high = window
+    def show(v: float) -> str:
+        return "" if math.isinf(v) else (str(int(v)) if float(v).is_integer() else repr(v))
+    return f"{show(low)}:{show(high)}"
+
+
+def first_solved_update(run: Run) -> int | None:
+    """The checkpoint of the run's first solving evaluation (``None`` if it never solved)."""
+    ev = run.evaluations
+    hits = np.flatnonzero(ev["solved"].values)
+    if hits.size == 0:
+        return None
+    first = hits[0]
+    update = int(ev["update"].values[first])
+    if update < 0:  # a writer that does not record it: the last update made by that step
+        update = int(np.searchsorted(run.steps, ev["step"].values[first], side="right")) - 1
+    return max(update, 0)
+
+
+def select_window(run: Run, window: Window = "solved",
+                  min_step: int = SOLVED_MIN_STEP) -> np.ndarray:
+    """The update indices of a run's analysis window (int64, ascending).
+
+    * ``"solved"``: the paper's Figure 6d protocol: from the later of the first solving update
+      (the ``update`` of the first evaluation with ``solved`` true) and the first update at
+      training step >= ``min_step``, to the last complete update. A run that never solved
+      raises :class:`NeverSolvedError`.
+    * ``(step_a, step_b)``: the updates whose training step lies in ``[step_a, step_b]``.
+    * ``"all"``: every complete update. A string ``"A:B"`` is parsed by :func:`parse_window`.
+
+    A window with fewer than two updates raises :class:`EmptyWindowError`.
+    """
+    if isinstance(window, str) and window not in ("solved", "all"):
+        window = parse_window(window)
+    steps = run.steps
+    n = len(steps)
+    last = f"its last complete update is {n - 1} (step {steps[-1]})"
+    if window == "all":
+        index = np.arange(n, dtype=np.int64)
+        why = f"{run.name} has {n} complete update(s)"
+    elif window == "solved":
+        solved = first_solved_update(run)
+        if solved is None:
+            raise NeverSolvedError(
+                f"{run.name} never solved (no evaluation return >= {run.solved_threshold:g}), "
+                "so it has no 'solved' window; it is left out")
+        start = max(solved, int(np.searchsorted(steps, min_step, side="left")))
+        index = np.arange(start, n, dtype=np.int64)
+        why = (f"{run.name} first solved at update {solved}; the window starts at step "
+               f">= {min_step:g} and {last}")
+    else:
+        try:
+            low, high = window
+        except (TypeError, ValueError):
+            raise ValueError(f"unknown window {window!r}: use 'solved', 'all' or "
+                             "(step_a, step_b)") from None
+        if low > high:
+            raise ValueError(f"window ({low}, {high}) needs step_a <= step_b")
+        index = np.flatnonzero((steps >= low) & (steps <= high)).astype(np.int64)
+        why = (f"{run.name} has {index.size} update(s) with steps in [{low:g}, {high:g}]; "
+               f"{last}")
+    if index.size < 2:
+        raise EmptyWindowError(f"the window {window_spec(window)!r} is empty (fewer than two "
+                               f"updates): {why}; choose another --window or train longer")
+    return index

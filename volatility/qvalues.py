@@ -1,0 +1,304 @@
+"""Q(s, a) of every checkpoint, member and action over a grid of states, in batched torch code.
+
+The paper's swing-up network (scaled state and raw action in, one hidden layer, one output) has
+a first layer whose pre-activation over a grid is an outer sum::
+
+    pre[a, j, i] = b + (fixed inputs) @ w + a * w_action + v_j * w_axis2 + u_i * w_axis1
+
+so the fast path builds it from small vectors by broadcast adds, never a matmul over all cells,
+applies the activation in place and reduces the hidden units with one batched matvec, block by
+block in cache-sized buffers. Other networks (more hidden layers, one output per action) take a
+general, slower matmul path. Updates are read from zarr lazily, a chunk at a time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+
+import numpy as np
+import torch
+import xarray as xr
+
+from volatility.grid import StateGrid
+from volatility.run import NetworkSpec, Run, evaluate_networks
+
+__all__ = ["q_values", "iter_q_values", "q_values_at_states", "resolve_updates", "Updates",
+           "CHUNK_BYTES"]
+
+Updates = int | slice | Sequence[int] | np.ndarray | None
+CHUNK_BYTES = 128 << 20
+"""Default size of one chunk of Q-values (float32): sets how many updates are evaluated at once."""
+BLOCK_BYTES = 1 << 20
+"""Working buffer of the fast path: about an L2 cache, so the add, tanh and matvec stay there."""
+
+
+def resolve_updates(run: Run, updates: Updates = None) -> np.ndarray:
+    """Update indices (int64) from ``None`` (all complete updates), an int, a slice or a list."""
+    n = run.complete_updates
+    if updates is None:
+        return np.arange(n, dtype=np.int64)
+    if isinstance(updates, slice):
+        index = np.arange(n, dtype=np.int64)[updates]
+    else:
+        index = np.atleast_1d(np.asarray(updates))
+        if index.ndim != 1 or not np.issubdtype(index.dtype, np.integer):
+            raise ValueError("updates must be None, an int, a slice or a 1-D list of ints")
+        if index.size and (index.min() < -n or index.max() >= n):
+            raise ValueError(f"updates must lie in 0..{n - 1} ({run.name} has {n} complete "
+                             "updates)")
+        index = index.astype(np.int64) % n
+    if index.size == 0:
+        raise ValueError(f"no updates selected from {run.name}'s {n} complete updates")
+    return index
+
+
+def _action_coord(actions: Sequence[float]) -> np.ndarray:
+    values = np.asarray(actions, dtype=np.float64)
+    return values.astype(np.int64) if np.all(values == np.round(values)) else values
+
+
+def _chunk_updates(per_update_bytes: int, chunk: int | None) -> int:
+    if chunk is not None:
+        if chunk < 1:
+            raise ValueError("chunk must be >= 1 update")
+        return int(chunk)
+    return max(1, CHUNK_BYTES // max(1, per_update_bytes))
+
+
+# --- the kernels ------------------------------------------------------------------------------
+
+
+def _grid_inputs(spec: NetworkSpec, grid: StateGrid, state_variables: Sequence[str]) -> dict:
+    """The grid in network-input terms: which inputs vary, their scaled values, the fixed part."""
+    index = dict(zip(state_variables, spec.state_inputs))
+    scale = dict(zip(state_variables, spec.state_scales))
+    coords = grid.coords
+    first, second = grid.names
+    return {
+        "axis1": (index[first], torch.tensor(coords[first] / scale[first], dtype=torch.float32)),
+        "axis2": (index[second],
+                  torch.tensor(coords[second] / scale[second], dtype=torch.float32)),
+        "fixed": [(index[v], value / scale[v]) for v, value in grid.fixed.items()],
+    }
+
+
+def _q_grid_fast(spec: NetworkSpec, params: Sequence[torch.Tensor], inputs: dict,
+                 out: torch.Tensor) -> None:
+    """One-hidden-layer, action-input networks ``[N, ...]`` over the grid -> ``out [N, A, n2, n1]``.
+    """
+    w0, b0, w1, b1 = params
+    n_nets, _, hidden = w0.shape
+    i1, u = inputs["axis1"]
+    i2, v = inputs["axis2"]
+    actions = torch.tensor(spec.actions, dtype=torch.float32) / spec.action_scale
+    n_actions, n2, n1 = len(actions), len(v), len(u)
+
+    # The outer sum's small pieces: everything but the horizontal axis, per (network, action,
+    # row) "line", and the horizontal axis' part per (network, column).
+    fixed = b0.clone()
+    for k, value in inputs["fixed"]:
+        fixed += value * w0[:, k, :]
+    per_action = fixed[:, None, :] + actions[None, :, None] * w0[:, spec.action_index, None, :]
+    per_row = v[None, :, None] * w0[:, i2, None, :]
+    lines = (per_action[:, :, None, :] + per_row[:, None, :, :]).reshape(n_nets, -1, hidden)
+    columns = u[None, :, None] * w0[:, i1, None, :]  # [N, n1, H]
+    w_out = w1.contiguous()  # [N, H, 1]
+    b_out = b1.reshape(n_nets, 1, 1)
+
+    n_lines = n_actions * n2
+    lines_per_block = max(1, BLOCK_BYTES // (4 * n1 * hidden))
+    if lines_per_block >= n_lines:  # small grids: several whole networks per block
+        nets_per_block, lines_per_block = lines_per_block // n_lines, n_lines
+    else:  # large grids: part of one network per block
+        nets_per_block = 1
+    buffer = torch.empty(nets_per_block * lines_per_block * n1 * hidden, dtype=torch.float32)
+    q = out.view(n_nets, n_lines * n1)
+    for n0 in range(0, n_nets, nets_per_block):
+        n_end = min(n0 + nets_per_block, n_nets)
+        m = n_end - n0
+        for l0 in range(0, n_lines, lines_per_block):
+            l_end = min(l0 + lines_per_block, n_lines)
+            k = l_end - l0
+            pre = buffer[: m * k * n1 * hidden].view(m, k, n1, hidden)
+            torch.add(lines[n0:n_end, l0:l_end, None, :], columns[n0:n_end, None, :, :], out=pre)
+            if spec.activation == "tanh":
+                torch.tanh(pre, out=pre)
+            elif spec.activation == "relu":
+                torch.relu_(pre)
+            # The output slice is contiguous either way: whole networks, or lines of one.
+            torch.baddbmm(b_out[n0:n_end], pre.view(m, k * n1, hidden), w_out[n0:n_end],
+                          out=q[n0:n_end, l0 * n1:l_end * n1].view(m, k * n1, 1))
+
+
+def _q_states_generic(spec: NetworkSpec, params: Sequence[torch.Tensor],
+                      states: torch.Tensor) -> torch.Tensor:
+    """Any MLP ``[N, ...]`` at states ``[P, S]`` -> ``[N, A, P]``, a block of networks at a time."""
+    n_nets = params[0].shape[0]
+    widest = max(fan_out for _, fan_out in spec.layers)
+    per_net = 4 * len(spec.actions) * states.shape[0] * widest
+    step = max(1, (8 * BLOCK_BYTES) // per_net)
+    out = torch.empty(n_nets, len(spec.actions), states.shape[0], dtype=torch.float32)
+    for n0 in range(0, n_nets, step):
+        block = [p[n0:n0 + step] for p in params]
+        out[n0:n0 + step] = evaluate_networks(spec, block, states)
+    return out
+
+
+def _uses_fast_path(spec: NetworkSpec) -> bool:
+    return spec.action_input and len(spec.layers) == 2
+
+
+@contextmanager
+def _worker_pool(workers: int) -> Iterator[ThreadPoolExecutor | None]:
+    """``workers`` threads that each run torch on one intra-op thread (``None`` for one worker).
+
+    Splitting the networks between independent workers, rather than every small operation
+    between OpenMP threads, keeps a worker from waiting at each operation for another that the
+    OS has descheduled: on a machine busy with training, intra-op threads ran 10x slower.
+    """
+    if workers <= 1:
+        yield None
+        return
+    threads = torch.get_num_threads()
+    pool = ThreadPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,))
+    try:
+        yield pool
+    finally:
+        pool.shutdown()
+        torch.set_num_threads(threads)  # a worker's setting also becomes new threads' default
+
+
+def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None,
+                 threads: int | None) -> Iterator[tuple[int, int, torch.Tensor]]:
+    """``(start, stop, q)`` for consecutive pieces of ``index``; ``q`` is ``[c, M, A, n2, n1]``."""
+    grid.check(run.state_variables)
+    spec = run.network_spec
+    members, n_actions = run.ensemble_size, len(spec.actions)
+    n2, n1 = grid.shape
+    size = _chunk_updates(4 * members * n_actions * n2 * n1, chunk)
+    fast = _uses_fast_path(spec)
+    inputs = _grid_inputs(spec, grid, run.state_variables) if fast else None
+    states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
+                          dtype=torch.float32)
+    workers = torch.get_num_threads() if threads is None else int(threads)
+    if workers < 1:
+        raise ValueError("threads must be >= 1")
+    with _worker_pool(workers if fast else 1) as pool:
+        for start in range(0, len(index), size):
+            stop = min(start + size, len(index))
+            params = run.parameters(index[start:stop])
+            c = stop - start
+            flat = [p.reshape(c * p.shape[1], *p.shape[2:]) for p in params]  # [update*member]
+            if not fast:
+                q = _q_states_generic(spec, flat, states)
+            else:
+                q = torch.empty(c * members, n_actions, n2, n1, dtype=torch.float32)
+                bounds = np.linspace(0, c * members, min(workers, c * members) + 1).astype(int)
+                pieces = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+                def piece(ab: tuple[int, int], flat=flat, q=q) -> None:
+                    a, b = ab
+                    _q_grid_fast(spec, [p[a:b] for p in flat], inputs, q[a:b])
+
+                if pool is None:
+                    for ab in pieces:
+                        piece(ab)
+                else:
+                    list(pool.map(piece, pieces))
+            yield start, stop, q.view(c, members, n_actions, n2, n1)
+
+
+# --- the public functions ---------------------------------------------------------------------
+
+
+def _grid_coords(run: Run, grid: StateGrid, index: np.ndarray) -> dict:
+    coords: dict = {
+        "update": ("update", index),
+        "step": ("update", run.steps[index]),
+        "member": ("member", np.arange(run.ensemble_size)),
+        "action": ("action", _action_coord(run.actions)),
+    }
+    for name, values in grid.coords.items():
+        coords[name] = (name, values, {"units": grid.units(name), "long_name": name})
+    return coords
+
+
+def _grid_attrs(run: Run, grid: StateGrid) -> dict:
+    return {"long_name": "Q(s, a)", "run": run.name, "ensemble_size": run.ensemble_size,
+            "seed": run.seed, "grid": grid.spec, "fixed": grid.fixed_spec,
+            **{f"fixed_{k}": v for k, v in grid.fixed.items()}}
+
+
+def _dims(grid: StateGrid) -> tuple[str, ...]:
+    return ("update", "member", "action", *grid.dims)
+
+
+def iter_q_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
+                  chunk: int | None = None, threads: int | None = None
+                  ) -> Iterator[xr.DataArray]:
+    """:func:`q_values` a chunk of updates at a time (memory stays at one chunk)."""
+    grid = grid or StateGrid(state_variables=run.state_variables)
+    index = resolve_updates(run, updates)
+    coords = _grid_coords(run, grid, index)
+    attrs = _grid_attrs(run, grid)
+    for start, stop, q in _grid_chunks(run, grid, index, chunk, threads):
+        part = {**coords, "update": ("update", index[start:stop]),
+                "step": ("update", coords["step"][1][start:stop])}
+        yield xr.DataArray(q.numpy(), dims=_dims(grid), coords=part, attrs=attrs, name="q")
+
+
+def q_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
+             chunk: int | None = None, threads: int | None = None) -> xr.DataArray:
+    """Q of every update, member and action over a grid of states.
+
+    Args:
+        run: an opened run (:func:`volatility.open_run`).
+        grid: the states; default :class:`StateGrid()` (theta x theta_dot, cart at rest).
+        updates: update indices: ``None`` (all complete updates), an int, a slice or a list.
+        chunk: updates evaluated at once (default: about ``CHUNK_BYTES`` of Q-values).
+        threads: worker threads splitting the networks (default ``torch.get_num_threads()``).
+
+    Returns:
+        float32 DataArray ``(update, member, action, <axis 2>, <axis 1>)``, e.g. ``(update,
+        member, action, theta_dot, theta)``, with coordinates ``update``, ``step`` (along
+        update), ``member``, ``action`` (the action values) and the grid values. The whole
+        result is in memory (``4 * updates * members * actions * cells`` bytes); stream with
+        :func:`iter_q_values` for long runs.
+    """
+    grid = grid or StateGrid(state_variables=run.state_variables)
+    index = resolve_updates(run, updates)
+    n2, n1 = grid.shape
+    out = np.empty((len(index), run.ensemble_size, len(run.actions), n2, n1), dtype=np.float32)
+    for start, stop, q in _grid_chunks(run, grid, index, chunk, threads):
+        out[start:stop] = q.numpy()
+    return xr.DataArray(out, dims=_dims(grid), coords=_grid_coords(run, grid, index),
+                        attrs=_grid_attrs(run, grid), name="q")
+
+
+def q_values_at_states(run: Run, states: np.ndarray, updates: Updates = None,
+                       chunk: int | None = None) -> xr.DataArray:
+    """Q at arbitrary states ``[P, S]`` -> DataArray ``(update, member, action, state)``."""
+    states_t = torch.as_tensor(np.asarray(states), dtype=torch.float32)
+    if states_t.ndim != 2 or states_t.shape[1] != len(run.state_variables):
+        raise ValueError(f"states must be [n, {len(run.state_variables)}] "
+                         f"({', '.join(run.state_variables)}), got {tuple(states_t.shape)}")
+    index = resolve_updates(run, updates)
+    spec = run.network_spec
+    members, n_actions, n_states = run.ensemble_size, len(spec.actions), states_t.shape[0]
+    size = _chunk_updates(4 * members * n_actions * n_states, chunk)
+    out = np.empty((len(index), members, n_actions, n_states), dtype=np.float32)
+    for start in range(0, len(index), size):
+        stop = min(start + size, len(index))
+        params = run.parameters(index[start:stop])
+        flat = [p.reshape(-1, *p.shape[2:]) for p in params]
+        q = _q_states_generic(spec, flat, states_t)
+        out[start:stop] = q.view(stop - start, members, n_actions, n_states).numpy()
+    coords = {"update": index, "step": ("update", run.steps[index]),
+              "member": np.arange(members), "action": _action_coord(run.actions),
+              "state": np.arange(n_states)}
+    for k, name in enumerate(run.state_variables):
+        coords[name] = ("state", states_t[:, k].numpy().astype(np.float64))
+    return xr.DataArray(out, dims=("update", "member", "action", "state"), coords=coords,
+                        attrs={"long_name": "Q(s, a)", "run": run.name}, name="q")
