@@ -156,10 +156,10 @@ def vote(q: Tensor) -> Tensor:
     """
     n_actions = q.shape[-1]
     greedy = q.argmax(-1)  # argmax returns the first (lowest) index among equal maxima
-    counts = torch.nn.functional.one_hot(greedy, n_actions).sum(-2)
-    top = counts == counts.max(-1, keepdim=True).values
-    mean_q = q.mean(-2)
-    return torch.where(top, mean_q, torch.full_like(mean_q, -math.inf)).argmax(-1)
+    # Votes per action: a loop over the (three) actions, cheaper than a one-hot tensor.
+    counts = torch.stack([(greedy == a).sum(-1) for a in range(n_actions)], dim=-1)
+    top = counts == counts.amax(-1, keepdim=True)
+    return q.mean(-2).masked_fill_(~top, -math.inf).argmax(-1)
 
 
 def td_targets(params: list[Tensor], reward: Tensor, next_state: Tensor, gamma: float) -> Tensor:
