@@ -7,7 +7,11 @@ and streams every update, transition and record into one run directory per seed
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
+import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -144,12 +148,22 @@ def train_swingup(
         writer = RunGroupWriter.create(out, names, metas, param_shapes, state_dim=4, force=force)
         writer.add_update(learner.params, step=0, episode=0, replay=0)
 
+    with _graceful_stop() as stop:
+        return _train_loop(config, learner, writer, paths, flush_every, on_episode,
+                           stop_after_episodes, stop)
+
+
+def _train_loop(config, learner, writer, paths, flush_every, on_episode, stop_after_episodes,
+                stop):
+    seeds = learner.seeds
     solved = _solved_so_far(writer)
     episodes_here = 0
     snapshot = None  # resume states matching what is buffered (whole episodes only)
+    consistent = True  # False while an episode is half-way into the buffers
     try:
         while not learner.done:
             result = learner.run_episode()
+            consistent = False
             for k, params in enumerate(result.updates, start=1):
                 writer.add_update(params, step=result.step, episode=result.episode, replay=k)
             writer.add_transitions(result.transitions)
@@ -175,6 +189,7 @@ def train_swingup(
                 writer.add_evaluation(records)
             episodes_here += 1
             snapshot = [learner.resume_state(i) for i in range(len(seeds))]
+            consistent = True
             flush_seconds = None
             stopping = stop_after_episodes is not None and episodes_here >= stop_after_episodes
             if learner.done or stopping or result.episode % flush_every == 0:
@@ -186,16 +201,46 @@ def train_swingup(
                                            sum(solved), len(seeds), last, flush_seconds))
             if stopping:
                 break
+            if stop.requested:
+                raise KeyboardInterrupt("stop requested")
     except KeyboardInterrupt:
-        # Keep the whole episodes already buffered, unless the flush itself was interrupted.
-        if snapshot is not None and not writer.flushing:
+        # Keep the whole episodes buffered, unless an episode or a flush was cut half-way.
+        if snapshot is not None and consistent and not writer.flushing:
             writer.flush(snapshot)
         writer.finish("running")
         raise
     except Exception as error:
-        if snapshot is not None and not writer.flushing:
+        if snapshot is not None and consistent and not writer.flushing:
             writer.flush(snapshot)
         writer.finish("failed", error=f"{type(error).__name__}: {error}")
         raise
     writer.finish("complete" if learner.done else "running")
     return paths
+
+
+class _StopRequest:
+    """Signal handler: the first Ctrl-C or SIGTERM asks training to stop after the current
+    episode (flushed, resumable); a second one stops at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt(f"signal {signum}")
+        self.requested = True
+        print("\nstopping after this episode (again to stop now)", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _graceful_stop():
+    stop = _StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

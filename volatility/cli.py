@@ -8,10 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from volatility import __version__
-
-
-class UsageError(Exception):
-    """A problem with the user's input: reported in one line, exit status 2, no traceback."""
+from volatility.errors import UsageError  # noqa: E402  (one class, also under python -m)
 
 
 def parse_seeds(items: Sequence[str]) -> list[int]:
@@ -57,6 +54,12 @@ def _summary(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     print(format_table(groups))
     return 0
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    from volatility.analyze_cli import run_analyze
+
+    return run_analyze(args)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -125,6 +128,33 @@ def build_parser() -> argparse.ArgumentParser:
     summary.add_argument("--final-window", type=int, default=50_000,
                          help="steps at the end over which the mean return is taken (50000)")
     summary.set_defaults(handler=_summary)
+
+    analyze = sub.add_parser(
+        "analyze",
+        help="decision-space volatility of the runs below a folder: Figures 6 and 7, churn",
+        description="Evaluate argmax_a Q over a grid of states at every checkpoint of every run "
+        "in the window, and write RUNS/analysis/ (or --out): volatility.nc (the analysis "
+        "Dataset), fig6a-d.png (Q surface, Q per action, Q difference, decision changes; "
+        "N_e = 1), fig7a-b.png (majority size, decision changes; the largest ensemble) and "
+        "churn.png; then print a table per ensemble size.",
+    )
+    analyze.add_argument("runs", help="a folder of runs (or one run directory)")
+    analyze.add_argument("--out", default=None,
+                         help="output folder (default RUNS/analysis); files in it are replaced")
+    analyze.add_argument("--grid", default=None, metavar="SPEC",
+                         help="the two state variables plotted, NAME=LOW:HIGH:POINTS,... "
+                         "(default theta=-pi:pi:64,theta_dot=-10:10:64)")
+    analyze.add_argument("--fixed", default=None, metavar="SPEC",
+                         help="values of the other state variables, NAME=VALUE,... "
+                         "(default x=0,x_dot=0; any not given are 0)")
+    analyze.add_argument("--window", default="solved", metavar="solved|all|A:B",
+                         help="updates analysed: solved (from the first solve and step 1e5 to "
+                         "the end, the paper's protocol; the default), all, or training steps "
+                         "A:B such as 1e5:3e5")
+    analyze.add_argument("--threads", type=int, default=None, metavar="N",
+                         help="Q-evaluation worker threads (default: torch's thread count)")
+    analyze.add_argument("--no-progress", action="store_true", help="no progress bar")
+    analyze.set_defaults(handler=_analyze)
 
     demo = sub.add_parser(
         "demo",

@@ -11,7 +11,8 @@ from tqdm.auto import tqdm
 from agents.crowd import CrowdQConfig
 from agents.runs import RunStoreError
 from agents.training import EpisodeProgress, train_swingup
-from volatility.cli import UsageError, parse_seeds
+from volatility.cli import parse_seeds
+from volatility.errors import UsageError
 
 
 def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConfig:
@@ -73,7 +74,10 @@ def train_with_progress(config: CrowdQConfig, seeds: list[int], out, *, progress
                desc=f"N_e={config.ensemble_size} x {len(seeds)} seeds", disable=not progress)
 
     def show(p: EpisodeProgress) -> None:
-        bar.update(p.step - bar.n)  # a resumed run jumps to where it was
+        if bar.n == 0 and p.step > config.steps_per_episode:
+            # A resumed run: start the bar where it left off, so the rate counts only new steps.
+            bar.n = bar.initial = p.step - config.steps_per_episode
+        bar.update(p.step - bar.n)
         post = {"solved": f"{p.solved}/{p.seeds}"}
         if p.last_returns:
             post["eval"] = f"{min(p.last_returns):.0f}..{max(p.last_returns):.0f}"

@@ -1,0 +1,293 @@
+"""`volatility analyze`: every file from tiny real runs, bad inputs, and the plot functions."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import xarray as xr  # noqa: E402
+
+import volatility as vol  # noqa: E402
+from agents.crowd import CrowdQConfig  # noqa: E402
+from agents.training import train_swingup  # noqa: E402
+from volatility import plots  # noqa: E402
+from volatility.analyze_cli import FILES, _figures  # noqa: E402
+from volatility.cli import main  # noqa: E402
+
+GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
+QUICK = ["--window", "all", "--grid", GRID, "--no-progress", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    """Tiny real runs, N_e = 1 and 3, seeds 0 and 1; every evaluation 'solves' (7 updates)."""
+    root = tmp_path_factory.mktemp("runs")
+    for size in (1, 3):
+        config = CrowdQConfig(ensemble_size=size, total_steps=600, steps_per_episode=200,
+                              replays_per_episode=2, batch_size=32, scg_iterations=2,
+                              evaluation_steps=50, solved_threshold=-1e9)
+        train_swingup(config, [0, 1], root, threads=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def dataset(runs, tmp_path_factory) -> xr.Dataset:
+    """The analysis of ``runs``, as read back from netCDF (what the plots must work with)."""
+    grid = vol.StateGrid.parse(GRID)
+    path = tmp_path_factory.mktemp("nc") / "volatility.nc"
+    vol.analyze(runs, grid, window="all", progress=False, threads=1).to_netcdf(path)
+    with xr.open_dataset(path) as ds:
+        return ds.load()
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+def tree(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+def copy_runs(runs: Path, dest: Path, pattern: str = "*") -> Path:
+    for run in sorted(runs.glob(pattern)):
+        if (run / "run.json").is_file():
+            shutil.copytree(run, dest / run.name)
+    return dest
+
+
+def edit_meta(run: Path, **changes) -> None:
+    meta = json.loads((run / "run.json").read_text())
+    meta.update(changes)
+    (run / "run.json").write_text(json.dumps(meta))
+
+
+# --- the command on real runs -----------------------------------------------------------------
+
+
+def test_analyze_writes_every_file_and_the_dataset_reopens(runs, tmp_path, capsys):
+    out = tmp_path / "analysis"
+    assert main(["analyze", str(runs), "--out", str(out), *QUICK]) == 0
+    printed = capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == sorted(FILES)
+    assert tree(tmp_path) == sorted(["analysis", *(f"analysis/{f}" for f in FILES)])  # no temp
+    for name in FILES:
+        if name.endswith(".png"):
+            assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    header, row1, row3 = printed.out.splitlines()[2:5]
+    assert "ensemble size" in header and "max change fraction" in header
+    assert "mean churn" in header and "analysed" in header
+    assert row1.split()[:4] == ["1", "2", "2", "2"] and row3.split()[:4] == ["3", "2", "2", "2"]
+
+    with xr.open_dataset(out / "volatility.nc") as ds:
+        cells = ("theta_dot", "theta")
+        for name, dims in {"q_final": ("ensemble_size", "action", *cells),
+                           "q_surface": ("ensemble_size", *cells),
+                           "q_difference": ("ensemble_size", *cells),
+                           "decision_changes": ("ensemble_size", *cells),
+                           "change_fraction": ("ensemble_size", *cells),
+                           "majority_size": ("ensemble_size", *cells),
+                           "churn_mean": ("ensemble_size",), "runs_total": ("ensemble_size",),
+                           "runs_analyzed": ("ensemble_size",), "runs_solved": ("ensemble_size",),
+                           "run_churn": ("run", "window_update")}.items():
+            assert ds[name].dims == dims, name
+        assert ds["ensemble_size"].values.tolist() == [1, 3]
+        assert ds.sizes["theta"] == 16 and ds.sizes["theta_dot"] == 12
+        assert ds["theta_dot"].attrs["units"] == "rad/s"
+        assert ds.attrs["window"] == "all" and json.loads(ds.attrs["left_out"]) == []
+
+
+def test_analyze_replaces_its_files_and_keeps_others_in_the_default_folder(runs, tmp_path,
+                                                                          capsys):
+    root = copy_runs(runs, tmp_path / "runs", "*e3*")
+    edit_meta(root / "swingup-crowdq-e3-s1", status="running")
+    out = root / "analysis"  # the default
+    out.mkdir()
+    (out / "mine.txt").write_text("keep")
+    (out / "fig6a.png").write_text("stale")
+    assert main(["analyze", str(root), *QUICK]) == 0
+    printed = capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, "mine.txt"])
+    assert (out / "mine.txt").read_text() == "keep"
+    assert (out / "fig6a.png").read_bytes()[:4] == b"\x89PNG"
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]  # no staging folder left
+    assert "Figure 6 (fig6a-d) shows N_e = 3" in printed and "no N_e = 1 runs" in printed
+    assert "is running (still being written?)" in printed
+
+
+# --- bad input: one line, exit status 2, nothing written --------------------------------------
+
+
+def never_solved(run: Path) -> None:
+    lines = [json.loads(line) for line in (run / "evaluation.jsonl").read_text().splitlines()]
+    text = "".join(json.dumps({**line, "solved": False}) + "\n" for line in lines)
+    (run / "evaluation.jsonl").write_text(text)
+    meta = json.loads((run / "run.json").read_text())
+    meta["counts"]["evaluation_bytes"] = len(text.encode())
+    meta["config"]["solved_threshold"] = 1e9
+    (run / "run.json").write_text(json.dumps(meta))
+
+
+def make_case(case: str, runs: Path, base: Path) -> tuple[Path, list[str]]:
+    """A runs folder and the extra arguments of one bad input."""
+    folder = base / "runs"
+    if case == "missing folder":
+        return base / "nowhere", []
+    folder.mkdir()
+    if case == "no runs":
+        return folder, []
+    if case in ("corrupt run.json", "foreign run.json", "zero complete updates"):
+        copy_runs(runs, folder, "*e1-s0")
+        run = folder / "swingup-crowdq-e1-s0"
+        if case == "corrupt run.json":
+            (run / "run.json").write_text('{"format": "crowd-volatility-run", ')
+        elif case == "foreign run.json":
+            (run / "run.json").write_text(json.dumps({"format": "someone-elses", "seed": 0}))
+        else:
+            edit_meta(run, complete_updates=0)
+        return folder, []
+    copy_runs(runs, folder, "*e1*")
+    if case == "never solved":
+        for run in folder.iterdir():
+            never_solved(run)
+        return folder, ["--window", "solved"]
+    return folder, {
+        "unknown --grid variable": ["--grid", "phi=0:1:4,theta=-3:3:4"],
+        "unknown --fixed variable": ["--grid", GRID, "--fixed", "y=0"],
+        "malformed --grid": ["--grid", "theta=-3:3"],
+        "malformed --window": ["--window", "soon"],
+        "empty window": ["--window", "1e7:2e7"],
+        "solved window before step 1e5": ["--window", "solved"],
+        "zero threads": ["--threads", "0"],
+    }[case]
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing folder", "does not exist"),
+    ("no runs", "no runs below"),
+    ("corrupt run.json", "is corrupt"),
+    ("foreign run.json", "not a crowd-volatility-run file"),
+    ("zero complete updates", "zero complete updates"),
+    ("unknown --grid variable", "--grid: unknown state variable 'phi'"),
+    ("unknown --fixed variable", "--fixed: unknown state variable 'y'"),
+    ("malformed --grid", "--grid: malformed grid axis"),
+    ("malformed --window", "--window: malformed window"),
+    ("empty window", "holds fewer than two updates in every one of the 2 runs"),
+    ("solved window before step 1e5", "step >= 100000"),
+    ("never solved", "none of the 2 runs below"),
+    ("zero threads", "--threads must be at least 1"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(runs, tmp_path, capsys, case, message):
+    folder, extra = make_case(case, runs, tmp_path)
+    before = tree(tmp_path)
+    argv = ["analyze", str(folder), "--no-progress", *extra]
+    if "--grid" not in extra:
+        argv += ["--grid", GRID]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("volatility analyze: error: ") and message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert tree(tmp_path) == before  # no analysis folder, no temporary folder
+
+
+def test_an_output_path_that_is_a_file_is_refused(runs, tmp_path, capsys):
+    (tmp_path / "taken").write_text("x")
+    assert main(["analyze", str(runs), "--out", str(tmp_path / "taken"), *QUICK]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+    assert tree(tmp_path) == ["taken"]
+
+
+def test_the_console_script_exits_2_without_a_traceback(tmp_path):
+    code = "import sys; from volatility.cli import main; sys.exit(main(sys.argv[1:]))"
+    done = subprocess.run([sys.executable, "-c", code, "analyze", str(tmp_path / "nowhere")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert done.stderr.count("\n") == 1 and "does not exist" in done.stderr
+
+
+def test_help_names_every_option(capsys):
+    with pytest.raises(SystemExit):
+        main(["analyze", "--help"])
+    text = capsys.readouterr().out
+    for option in ("--out", "--grid", "--fixed", "--window", "--threads", "--no-progress"):
+        assert option in text
+
+
+# --- the plot functions -----------------------------------------------------------------------
+
+
+def labelled(ax) -> bool:
+    return bool(ax.get_xlabel()) and bool(ax.get_ylabel()) and bool(ax.get_title())
+
+
+@pytest.mark.parametrize("plot, kwargs", [
+    (plots.plot_q_surface, {}),
+    (plots.plot_q_difference, {}),
+    (plots.plot_decision_changes, {}),
+    (plots.plot_decision_changes, {"ensemble_size": 3, "vmax": 4.0}),
+    (plots.plot_majority_size, {}),
+    (plots.plot_majority_size, {"fraction": True}),
+    (plots.plot_churn, {"log": True, "smooth": 2}),
+    (plots.plot_churn, {"log": "auto"}),
+])
+def test_every_plot_returns_labelled_axes(dataset, plot, kwargs):
+    ax = plot(dataset, **kwargs)
+    assert labelled(ax)
+    if plot is not plots.plot_churn:
+        assert ax.get_xlabel() == "theta (rad)" and ax.get_ylabel() == "theta_dot (rad/s)"
+        assert "N_e = " in ax.get_title() and "window all" in ax.get_title()
+        colorbar = ax.collections[0].colorbar
+        assert colorbar is not None and colorbar.ax.get_ylabel()
+
+
+def test_q_per_action_is_one_panel_per_action_on_one_scale(dataset):
+    axes = plots.plot_q_per_action(dataset)
+    assert isinstance(axes, np.ndarray) and axes.size == 3
+    assert [ax.get_title() for ax in axes] == ["a = -1", "a = 0", "a = +1"]
+    assert all(labelled(ax) for ax in axes)
+    assert len({ax.collections[0].get_clim() for ax in axes}) == 1
+
+
+def test_q_difference_is_centred_at_zero_and_sizes_default_sensibly(dataset):
+    low, high = plots.plot_q_difference(dataset).collections[0].get_clim()
+    assert low == -high
+    assert "N_e = 1" in plots.plot_q_surface(dataset).get_title()
+    assert "N_e = 3" in plots.plot_majority_size(dataset).get_title()
+    assert plots.plot_majority_size(dataset).collections[0].get_clim() == (0.0, 3.0)
+    with pytest.raises(ValueError, match="no ensemble size 7"):
+        plots.plot_q_surface(dataset, 7)
+
+
+def test_figures_6d_and_7b_share_one_colour_scale(dataset):
+    figures = _figures(dataset, 1, 3)
+    assert sorted(figures) == sorted(f for f in FILES if f.endswith(".png"))
+    six_d = figures["fig6d.png"].axes[0].collections[0].get_clim()
+    seven_b = figures["fig7b.png"].axes[0].collections[0].get_clim()
+    expected = plots.decision_changes_limit(dataset, 1, 3)
+    assert six_d == seven_b == (0.0, expected)
+    assert expected == max(float(dataset["decision_changes"].max()), 1.0)
+
+
+def test_a_failure_while_writing_leaves_nothing_behind(runs, tmp_path, capsys, monkeypatch):
+    from matplotlib.figure import Figure
+
+    def full_disk(self, path, **kwargs):
+        if Path(path).name == "fig7a.png":
+            raise OSError(28, "No space left on device")
+        Path(path).write_bytes(b"png")
+
+    monkeypatch.setattr(Figure, "savefig", full_disk)
+    assert main(["analyze", str(runs), "--out", str(tmp_path / "analysis"), *QUICK]) == 2
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and err.count("\n") == 1
+    assert tree(tmp_path) == []
