@@ -49,7 +49,8 @@ def _summary(args: argparse.Namespace) -> int:
     from volatility.summary import format_table, summarize
 
     try:
-        groups = summarize(Path(args.runs), tuple(args.by), args.final_window)
+        seeds = parse_seeds(args.seeds) if args.seeds else None
+        groups = summarize(Path(args.runs), tuple(args.by), args.final_window, seeds, args.until)
     except RunError as error:
         raise UsageError(str(error)) from None
     print(format_table(groups))
@@ -127,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
                          help="report the fraction solved by these steps (default 170000 300000)")
     summary.add_argument("--final-window", type=int, default=50_000,
                          help="steps at the end over which the mean return is taken (50000)")
+    summary.add_argument("--seeds", nargs="+", default=None, metavar="S",
+                         help="only these seeds (a range 0-3 or a list 0,1,2)")
+    summary.add_argument("--until", type=int, default=None, metavar="STEP",
+                         help="ignore evaluations after this training step")
     summary.set_defaults(handler=_summary)
 
     analyze = sub.add_parser(

@@ -33,10 +33,14 @@ class RunSummary:
     last_step: int
 
 
-def summarize_run(run: RunInfo, final_window: int = 50_000) -> RunSummary:
-    """Solving, final return and forgetting of one run's evaluations."""
+def summarize_run(run: RunInfo, final_window: int = 50_000,
+                  until: int | None = None) -> RunSummary:
+    """Solving, final return and forgetting of one run's evaluations (up to step ``until``)."""
     ret = run.evaluation["return"].values
     step = run.evaluation["step"].values
+    if until is not None:
+        keep = step <= until
+        ret, step = ret[keep], step[keep]
     threshold = run.threshold
     solved = np.flatnonzero(ret >= threshold)
     first = int(step[solved[0]]) if solved.size else None
@@ -64,11 +68,15 @@ class GroupSummary:
 
 
 def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
-              final_window: int = 50_000) -> list[GroupSummary]:
-    """Per ensemble size, over every run below ``root``."""
+              final_window: int = 50_000, seeds: list[int] | None = None,
+              until: int | None = None) -> list[GroupSummary]:
+    """Per ensemble size, over every run below ``root`` (or only ``seeds``), up to ``until``."""
     groups: dict[int, list[RunSummary]] = defaultdict(list)
     for path in find_runs(root):
-        summary = summarize_run(evaluations(path), final_window)
+        info = evaluations(path)
+        if seeds is not None and info.seed not in seeds:
+            continue
+        summary = summarize_run(info, final_window, until)
         groups[summary.ensemble_size].append(summary)
     out = []
     for size in sorted(groups):
