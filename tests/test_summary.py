@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from volatility.cli import main
-from volatility.records import RunError, evaluations, find_runs, read_meta
+from volatility.records import RunError, evaluation_dataset, find_runs, read_meta
 from volatility.summary import format_table, summarize, summarize_run
 
 
@@ -31,7 +31,7 @@ def write_run(root: Path, ensemble_size: int, seed: int, returns: list[float],
 
 def test_solving_final_return_and_forgetting_of_one_run(tmp_path):
     run = write_run(tmp_path, 1, 0, [0, 1500, 1850, 1900, 800, 100, 1900, 1950], every=25_000)
-    summary = summarize_run(evaluations(run), final_window=50_000)
+    summary = summarize_run(evaluation_dataset(run), final_window=50_000)
     assert summary.first_solve_step == 75_000
     assert summary.forgetting_events == 2  # 800 and 100 are below 900 after solving
     assert summary.final_return == pytest.approx((1900 + 1950) / 2)  # steps 175k and 200k
@@ -40,7 +40,7 @@ def test_solving_final_return_and_forgetting_of_one_run(tmp_path):
 
 def test_a_run_that_never_solves_has_no_first_solve_and_no_forgetting(tmp_path):
     run = write_run(tmp_path, 1, 0, [0, 500, 100, 1700])
-    summary = summarize_run(evaluations(run))
+    summary = summarize_run(evaluation_dataset(run))
     assert summary.first_solve_step is None and summary.forgetting_events == 0
 
 
@@ -63,7 +63,7 @@ def test_group_table_counts_by_ensemble_size(tmp_path):
 
 def test_records_beyond_the_committed_count_are_ignored(tmp_path):
     run = write_run(tmp_path, 3, 0, [100, 200], extra_line=True)
-    assert evaluations(run).evaluation["return"].values.tolist() == [100, 200]
+    assert evaluation_dataset(run)["return"].values.tolist() == [100, 200]
 
 
 @pytest.mark.parametrize("problem", ["missing", "empty", "corrupt", "foreign", "incomplete"])

@@ -8,14 +8,15 @@ being written, or killed, reads up to its last complete flush.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import xarray as xr
 
-__all__ = ["RunError", "RunInfo", "find_runs", "read_meta", "read_records", "evaluations"]
+__all__ = ["RunError", "find_runs", "read_meta", "read_records", "evaluation_dataset",
+           "solved_threshold"]
 
 FORMAT = "crowd-volatility-run"
 SUPPORTED_VERSION = 1
@@ -83,38 +84,35 @@ def read_records(run_dir: Path, kind: str, meta: dict[str, Any] | None = None) -
         raise RunError(f"{path} has a corrupt line; the run cannot be read") from None
 
 
-@dataclass
-class RunInfo:
-    """A run's identity and its evaluation curve."""
-
-    path: Path
-    meta: dict[str, Any]
-    evaluation: xr.Dataset
-
-    @property
-    def ensemble_size(self) -> int:
-        return int(self.meta["ensemble_size"])
-
-    @property
-    def seed(self) -> int:
-        return int(self.meta["seed"])
-
-    @property
-    def threshold(self) -> float:
-        return float(self.meta["config"].get("solved_threshold", 1800.0))
+def solved_threshold(meta: dict[str, Any]) -> float:
+    """The run's solved threshold (``config.solved_threshold``; infinite if absent)."""
+    return float(meta["config"].get("solved_threshold", math.inf))
 
 
-def evaluations(run_dir: Path) -> RunInfo:
-    """A run's evaluation records as a Dataset along ``evaluation`` (coordinate ``step``)."""
-    meta = read_meta(run_dir)
+def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.Dataset:
+    """Evaluation records along ``evaluation``: ``return``, ``first_up_step``, ``solved``.
+
+    Coordinates ``step``, ``update`` (the checkpoint evaluated) and ``episode``; -1 where a
+    record lacks them. ``solved`` is recomputed from the threshold where a record lacks it.
+    """
+    meta = meta or read_meta(run_dir)
     records = read_records(run_dir, "evaluation", meta)
-    steps = np.array([r["step"] for r in records], dtype=np.int64)
-    data = {
-        "return": ("evaluation", np.array([r["return"] for r in records], dtype=np.float64)),
-        "first_up_step": ("evaluation",
-                          np.array([r.get("first_up_step", -1) for r in records], dtype=np.int64)),
-        "update": ("evaluation", np.array([r.get("update", -1) for r in records], dtype=np.int64)),
-    }
-    ds = xr.Dataset(data, coords={"step": ("evaluation", steps)},
-                    attrs={"seed": meta["seed"], "ensemble_size": meta["ensemble_size"]})
-    return RunInfo(Path(run_dir), meta, ds)
+    count = meta["counts"].get("evaluations")
+    if count is not None:
+        records = records[: int(count)]
+    threshold = solved_threshold(meta)
+
+    def ints(key: str) -> np.ndarray:
+        return np.array([r.get(key, -1) for r in records], dtype=np.int64)
+
+    returns = np.array([float(r.get("return", np.nan)) for r in records], dtype=np.float64)
+    solved = np.array([bool(r["solved"]) if "solved" in r else ret >= threshold
+                       for r, ret in zip(records, returns)], dtype=bool)
+    return xr.Dataset(
+        {"return": ("evaluation", returns), "first_up_step": ("evaluation", ints("first_up_step")),
+         "solved": ("evaluation", solved)},
+        coords={"step": ("evaluation", ints("step")), "update": ("evaluation", ints("update")),
+                "episode": ("evaluation", ints("episode"))},
+        attrs={"run": Path(run_dir).name, "solved_threshold": threshold,
+               "seed": int(meta["seed"]), "ensemble_size": int(meta["ensemble_size"])},
+    )

@@ -22,7 +22,14 @@ import torch
 import xarray as xr
 
 from volatility.grid import STATE_VARIABLES
-from volatility.records import RunError, find_runs, read_meta, read_records
+from volatility.records import (
+    RunError,
+    evaluation_dataset,
+    find_runs,
+    read_meta,
+    read_records,
+    solved_threshold,
+)
 
 __all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "open_run", "open_runs",
            "RunError"]
@@ -295,7 +302,7 @@ class Run:
 
     @property
     def solved_threshold(self) -> float:
-        return float(self.config.get("solved_threshold", math.inf))
+        return solved_threshold(self.meta)
 
     def __repr__(self) -> str:
         return (f"Run({self.name!r}, ensemble_size={self.ensemble_size}, seed={self.seed}, "
@@ -355,28 +362,11 @@ class Run:
 
     @cached_property
     def evaluations(self) -> xr.Dataset:
-        """Evaluation records along ``evaluation``: ``return``, ``first_up_step``, ``solved``.
-
-        Coordinates ``step`` and ``update`` (the checkpoint evaluated; -1 where not recorded).
-        ``solved`` is recomputed from the threshold where a record lacks it.
-        """
-        records = read_records(self.path, "evaluation", self.meta)
-        count = self.meta["counts"].get("evaluations")
-        if count is not None:
-            records = records[: int(count)]
-        returns = np.array([float(r.get("return", np.nan)) for r in records], dtype=np.float64)
-        solved = np.array([bool(r["solved"]) if "solved" in r else ret >= self.solved_threshold
-                           for r, ret in zip(records, returns)], dtype=bool)
-        return xr.Dataset(
-            {"return": ("evaluation", returns),
-             "first_up_step": ("evaluation", _as_ints([r.get("first_up_step", -1)
-                                                       for r in records])),
-             "solved": ("evaluation", solved)},
-            coords={"step": ("evaluation", _as_ints([r.get("step", -1) for r in records])),
-                    "update": ("evaluation", _as_ints([r.get("update", -1) for r in records])),
-                    "episode": ("evaluation", _as_ints([r.get("episode", -1) for r in records]))},
-            attrs={"run": self.name, "solved_threshold": self.solved_threshold},
-        )
+        """Evaluation records along ``evaluation``: ``return``, ``first_up_step``, ``solved``
+        (:func:`volatility.records.evaluation_dataset`)."""
+        ds = evaluation_dataset(self.path, self.meta)
+        ds.attrs["run"] = self.name
+        return ds
 
     @cached_property
     def training(self) -> xr.Dataset:

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import xarray as xr
 
-from volatility.records import RunInfo, evaluations, find_runs
+from volatility.records import evaluation_dataset, find_runs
 
 __all__ = ["RunSummary", "GroupSummary", "summarize_run", "summarize", "format_table"]
 
@@ -33,22 +34,24 @@ class RunSummary:
     last_step: int
 
 
-def summarize_run(run: RunInfo, final_window: int = 50_000,
+def summarize_run(evaluation: xr.Dataset, final_window: int = 50_000,
                   until: int | None = None) -> RunSummary:
-    """Solving, final return and forgetting of one run's evaluations (up to step ``until``)."""
-    ret = run.evaluation["return"].values
-    step = run.evaluation["step"].values
+    """Solving, final return and forgetting of one run's evaluations (up to step ``until``);
+    ``evaluation`` as :func:`volatility.records.evaluation_dataset` (or ``Run.evaluations``)."""
+    ret = evaluation["return"].values
+    step = evaluation["step"].values
     if until is not None:
         keep = step <= until
         ret, step = ret[keep], step[keep]
-    threshold = run.threshold
+    threshold = float(evaluation.attrs["solved_threshold"])
     solved = np.flatnonzero(ret >= threshold)
     first = int(step[solved[0]]) if solved.size else None
     forgetting = int((ret[solved[0] + 1:] < threshold / 2).sum()) if solved.size else 0
     last = int(step[-1]) if step.size else 0
     window = step > last - final_window
     final = float(ret[window].mean()) if window.any() else float("nan")
-    return RunSummary(run.seed, run.ensemble_size, first, final, forgetting, last)
+    return RunSummary(int(evaluation.attrs["seed"]), int(evaluation.attrs["ensemble_size"]),
+                      first, final, forgetting, last)
 
 
 @dataclass
@@ -73,10 +76,10 @@ def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
     """Per ensemble size, over every run below ``root`` (or only ``seeds``), up to ``until``."""
     groups: dict[int, list[RunSummary]] = defaultdict(list)
     for path in find_runs(root):
-        info = evaluations(path)
-        if seeds is not None and info.seed not in seeds:
+        evaluation = evaluation_dataset(path)
+        if seeds is not None and evaluation.attrs["seed"] not in seeds:
             continue
-        summary = summarize_run(info, final_window, until)
+        summary = summarize_run(evaluation, final_window, until)
         groups[summary.ensemble_size].append(summary)
     out = []
     for size in sorted(groups):
