@@ -83,3 +83,12 @@ def test_bad_run_folders_give_one_line_errors(tmp_path, capsys, problem):
     assert main(["summary", str(target)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_find_runs_follows_links_to_runs_gathered_elsewhere(tmp_path):
+    real = write_run(tmp_path / "sweep", 20, 3, [0, 1900])
+    gathered = tmp_path / "comparison"
+    gathered.mkdir()
+    (gathered / "a-run").symlink_to(real, target_is_directory=True)
+    (gathered / "loop").symlink_to(gathered, target_is_directory=True)  # must not hang
+    assert [p.name for p in find_runs(gathered)] == ["a-run"]

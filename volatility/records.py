@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -53,17 +54,30 @@ def read_meta(run_dir: Path) -> dict[str, Any]:
 
 
 def find_runs(root: Path) -> list[Path]:
-    """Every run directory at or below ``root`` (a folder holding ``run.json``), sorted."""
+    """Every run directory at or below ``root`` (a folder holding ``run.json``), sorted.
+
+    Symbolic links to folders are followed, so a folder of links to runs gathered from
+    elsewhere (say, the N_e = 1 and N_e = 20 runs of a sweep) reads like any other.
+    """
     root = Path(root)
     if not root.exists():
         raise RunError(f"{root} does not exist: give the folder your runs were written to")
     if (root / "run.json").is_file():
         return [root]
-    runs = sorted(p.parent for p in root.rglob("run.json"))
+    runs, seen = [], set()
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:  # a link loop, or the same folder reached twice
+            subfolders[:] = []
+            continue
+        seen.add(real)
+        if "run.json" in files:
+            runs.append(Path(folder))
+            subfolders[:] = []  # a run's own folders hold no runs
     if not runs:
         raise RunError(f"no runs below {root} (no run.json found): train some with "
                        "'volatility train' or point at the right folder")
-    return runs
+    return sorted(runs)
 
 
 def read_records(run_dir: Path, kind: str, meta: dict[str, Any] | None = None) -> list[dict]:
