@@ -162,15 +162,23 @@ def vote(q: Tensor) -> Tensor:
     return q.mean(-2).masked_fill_(~top, -math.inf).argmax(-1)
 
 
-def td_targets(params: list[Tensor], reward: Tensor, next_state: Tensor, gamma: float) -> Tensor:
+def td_targets(params: list[Tensor], reward: Tensor, next_state: Tensor, gamma: float,
+               chunk: int = 32) -> Tensor:
     """Q-learning targets ``r + gamma * max_a Q_member(s', a)``, each member by its own network.
 
     ``params`` has batch ``[R, M]``; ``reward [R, M, B]``, ``next_state [R, M, B, 4]``.
-    The task is continuing (no terminal states), so every target bootstraps.
+    The task is continuing (no terminal states), so every target bootstraps. The networks are
+    evaluated ``chunk`` at a time, so the intermediates stay in cache.
     """
+    r, m = params[0].shape[:2]
+    flat = [p.reshape(r * m, *p.shape[2:]) for p in params]
+    states = next_state.reshape(r * m, *next_state.shape[2:])
+    best = torch.empty(r * m, states.shape[1], dtype=flat[0].dtype)
     with torch.no_grad():
-        best_next = q_all_actions(params, next_state).max(-1).values
-        return reward.to(best_next.dtype) + gamma * best_next
+        for start in range(0, r * m, chunk):
+            sl = slice(start, start + chunk)
+            best[sl] = q_all_actions([p[sl] for p in flat], states[sl]).amax(-1)
+    return reward.to(best.dtype) + gamma * best.reshape(r, m, -1)
 
 
 # --- the learner ------------------------------------------------------------------------------

@@ -327,7 +327,7 @@ class SingleStateQ:
         pre = torch.baddbmm(self.bias, states.to(self.dtype).unsqueeze(1), self.w_state)
         hidden = torch.tanh(pre + self.actions * self.w_action)  # [R, A, M*H]
         q = (hidden.view(r, -1, m, h) * self.w_out).sum(-1) + self.b_out  # [R, A, M]
-        return q.transpose(1, 2)
+        return q.transpose(1, 2).contiguous()  # argmax over a strided last dim is slow
 
 
 def q_all_actions(
