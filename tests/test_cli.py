@@ -39,3 +39,5 @@ def test_demo_runs_end_to_end_on_tiny_settings(tmp_path, capsys):
     runs = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert runs == ["swingup-crowdq-e1-s0", "swingup-crowdq-e1-s1", "swingup-crowdq-e5-s0",
                     "swingup-crowdq-e5-s1"]
+    for name in ("volatility.nc", "fig6d.png", "fig7b.png"):
+        assert (tmp_path / "analysis" / name).is_file()

@@ -4,6 +4,7 @@
    scored with the evaluation protocol, and a drawing of the controller's swing-up.
 2. A short training of a single Q-learner (N_e = 1) and a crowd (N_e = 5) on two seeds each,
    written to the run store, with their evaluation returns summarised.
+3. ``volatility analyze`` of those runs: Q surfaces, decision changes, majority size, churn.
 """
 
 from __future__ import annotations
@@ -78,5 +79,13 @@ def run_demo(out: Path, carts: int = 30, steps: int = EVALUATION_STEPS,
         print(f"  N_e = {ensemble_size}: best evaluation return per seed {best}, "
               f"last {[r[-1] for r in returns]}")
     print(f"  runs (checkpoints of every update, replay, records): {out / 'runs'}")
+
+    print("\nDecision-space volatility of those runs (every update; `volatility analyze`):")
+    from volatility.analyze_cli import run_analyze
+    from volatility.cli import build_parser
+
+    run_analyze(build_parser().parse_args([
+        "analyze", str(out / "runs"), "--out", str(out / "analysis"), "--window", "all",
+        "--grid", "theta=-3.1416:3.1416:32,theta_dot=-10:10:32", "--no-progress"]))
     print(f"\nDone in {time.perf_counter() - started:.0f} s. A full reproduction: "
           "docs/reproduction.md")
