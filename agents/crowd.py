@@ -301,7 +301,7 @@ class CrowdQ:
                          value_and_grad=mse_objective(inputs, targets.unsqueeze(-1),
                                                       batch_ndim=2))            # update
             self.params = result.params
-            updates.append([p.clone() for p in self.params])
+            updates.append(self.params)  # SCG returns new tensors; nothing writes to them
             td_errors.append(result.initial_loss)
             losses.append(result.loss)
 

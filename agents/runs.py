@@ -151,14 +151,18 @@ def _consolidate(store: Path) -> None:
         zarr.consolidate_metadata(store)
 
 
+def param_name(index: int) -> str:
+    """Name of the ``index``-th tensor of ``[W0, b0, W1, b1, ...]`` in checkpoints.zarr."""
+    return f"{'wb'[index % 2]}{index // 2}"
+
+
 def _create_stores(path: Path, param_shapes: Sequence[tuple[int, ...]], state_dim: int) -> None:
     ckpt = zarr.open_group(path / "checkpoints.zarr", mode="w", zarr_format=3)
     n_layers = len(param_shapes) // 2
     for i, shape in enumerate(param_shapes):
-        layer, kind = divmod(i, 2)
-        kind = "w" if kind == 0 else "b"
+        layer, kind = i // 2, param_name(i)[0]
         ckpt.create_array(
-            f"{kind}{layer}", shape=(0, *shape), chunks=(UPDATE_CHUNK, *shape), dtype="float32",
+            param_name(i), shape=(0, *shape), chunks=(UPDATE_CHUNK, *shape), dtype="float32",
             dimension_names=_dims(n_layers, layer, kind),
             attributes={"coordinates": "step episode replay",
                         "long_name": f"layer {layer} {'weights' if kind == 'w' else 'biases'}"},
@@ -287,10 +291,9 @@ class RunGroupWriter:
 
     def last_parameters(self) -> list[torch.Tensor]:
         """The newest checkpoint of every run, stacked ``[R, M, ...]``."""
-        names = sorted((k for k in self.runs[0].checkpoints if k[0] in "wb"),
-                       key=lambda k: (int(k[1:]), k[0] != "w"))
+        n_params = sum(1 for k in self.runs[0].checkpoints if k[0] in "wb")
         out = []
-        for name in names:
+        for name in map(param_name, range(n_params)):
             out.append(torch.from_numpy(np.stack(
                 [np.asarray(r.checkpoints[name][r.meta["counts"]["updates"] - 1])
                  for r in self.runs])))
@@ -343,7 +346,7 @@ class RunGroupWriter:
             counts = dict(run.meta["counts"])
             if self._updates:
                 n_params = len(self._updates[0][0])
-                for j, name in enumerate(self._param_names(n_params)):
+                for j, name in enumerate(map(param_name, range(n_params))):
                     _append(run.checkpoints[name], np.stack([u[0][j][i] for u in self._updates]))
                 start = counts["updates"]
                 coords = {
@@ -388,9 +391,6 @@ class RunGroupWriter:
         self._training.clear()
         self._evaluation.clear()
         self.flushing = False
-
-    def _param_names(self, n_params: int) -> list[str]:
-        return [f"{'wb'[j % 2]}{j // 2}" for j in range(n_params)]
 
     def finish(self, status: str, error: str | None = None) -> None:
         """Set every run's status (``complete``, ``running`` or ``failed``)."""

@@ -81,6 +81,8 @@ def train_with_progress(config: CrowdQConfig, seeds: list[int], out, *, progress
         post = {"solved": f"{p.solved}/{p.seeds}"}
         if p.last_returns:
             post["eval"] = f"{min(p.last_returns):.0f}..{max(p.last_returns):.0f}"
+        if p.flush_seconds is not None:
+            post["flush"] = f"{p.flush_seconds:.2f}s"
         bar.set_postfix(post, refresh=False)
 
     try:
