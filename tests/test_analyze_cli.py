@@ -125,6 +125,96 @@ def test_analyze_replaces_its_files_and_keeps_others_in_the_default_folder(runs,
     assert "is running (still being written?)" in printed
 
 
+def test_analyze_writes_a_page_of_every_figure_the_table_and_the_commands(runs, tmp_path,
+                                                                           capsys):
+    import html
+    import shlex
+
+    from volatility.cli import build_parser
+    from volatility.report import referenced_files
+    from volatility.training import config_from_args
+
+    out = tmp_path / "analysis"
+    argv = ["analyze", str(runs), "--out", str(out), *QUICK]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "index.html" in printed.splitlines()[0]
+    text = (out / "index.html").read_text(encoding="utf-8")
+    shown = referenced_files(text)
+    assert sorted(shown) == sorted(f for f in FILES if f != "index.html")
+    assert all((out / name).is_file() for name in shown)
+    assert "<script" not in text and "://" not in text
+
+    summary = printed.splitlines()[2:5]
+    for row in summary[1:]:
+        for cell in row.split():
+            assert f'<td class="number">{cell}</td>' in text
+    for column in ("ensemble size", "max change fraction", "mean churn"):
+        assert f"<th>{column}</th>" in text
+    assert "Figure 6: N_e = 1" in text and "Figure 7: N_e = 3" in text
+    assert html.escape(f"volatility {shlex.join(argv)}") in text
+
+    # One train command per configuration, with the flags it has for the runs' settings.
+    commands = [html.unescape(line) for line in text.split('<pre class="commands"><code>')[2]
+                .split("</code>")[0].splitlines()]
+    trains = [c for c in commands if c.startswith("volatility train")]
+    assert len(trains) == 2 and len(commands) == 4  # and a comment on the unflagged settings
+    assert trains[0] == (f"volatility train swingup --ensemble-size 1 --seeds 0-1 --steps 600 "
+                         f"--scg-iterations 2 --steps-per-episode 200 --out {runs}")
+    assert "batch_size=32" in commands[1] and "no flag" in commands[1]
+    args = build_parser().parse_args(shlex.split(trains[1])[1:])
+    config = config_from_args(args, args.ensemble_size[0])
+    assert (config.ensemble_size, config.total_steps, config.scg_iterations) == (3, 600, 2)
+    assert args.seeds == ["0-1"] and Path(args.out) == runs
+
+
+def test_the_command_line_is_rebuilt_when_analyze_is_called_from_python(runs, tmp_path, capsys):
+    from volatility.analyze_cli import command_line, run_analyze
+    from volatility.cli import build_parser
+
+    args = build_parser().parse_args(["analyze", str(runs), "--out", str(tmp_path / "o"),
+                                      *QUICK])
+    assert command_line(args) == (f"volatility analyze {runs} --out {tmp_path / 'o'} --grid "
+                                  f"{GRID} --threads 1 --window all --no-progress")
+    assert run_analyze(args) == 0
+    capsys.readouterr()
+    assert "--threads 1 --window all --no-progress" in (tmp_path / "o" / "index.html").read_text()
+    spaced = build_parser().parse_args(["analyze", "my runs", "--fixed", "x=1"])
+    assert command_line(spaced) == "volatility analyze 'my runs' --fixed x=1"
+
+
+def test_the_page_takes_extra_figures_before_figure_6(runs, dataset, tmp_path):
+    from volatility.analyze_cli import analysis_report
+
+    report = analysis_report(tmp_path, dataset, vol.open_runs(runs), "volatility analyze x",
+                             extra_figures={"fig1.png": "Figure 1"})
+    text = report.render()
+    assert text.index("Training") < text.index("Figure 6: N_e") and "Figure 1" in text
+    assert report.files[:2] == ["volatility.nc", "fig1.png"]
+
+
+def test_train_commands_flag_what_train_can_set_and_name_the_rest(runs, tmp_path):
+    from volatility.analyze_cli import _seed_ranges, train_commands
+
+    assert _seed_ranges([8, 0, 1, 2, 5, 7]) == "0-2,5,7-8" and _seed_ranges([3]) == "3"
+    mine = copy_runs(runs, tmp_path / "runs" / "mine", "*e1*")
+    other = copy_runs(runs, tmp_path / "runs" / "other", "*e3-s1")
+    for run in mine.iterdir():
+        meta = json.loads((run / "run.json").read_text())
+        meta["config"]["physics"]["restitution"] = 1.0
+        meta["config"]["physics"]["gravity"] = 9.81
+        meta["config"]["epsilon"] = 0.05
+        (run / "run.json").write_text(json.dumps(meta))
+    edit_meta(other / "swingup-crowdq-e3-s1", algorithm="dqn")
+    lines = train_commands(vol.open_runs(tmp_path / "runs"))
+    assert lines[0] == (f"volatility train swingup --ensemble-size 1 --seeds 0-1 --steps 600 "
+                        f"--scg-iterations 2 --restitution 1.0 --epsilon 0.05 "
+                        f"--steps-per-episode 200 --out {mine}")
+    assert "physics.gravity=9.81" in lines[1] and "restitution" not in lines[1]
+    assert lines[2].startswith("# swingup-dqn-e3 (seeds 1, in ") and "another tool" in lines[2]
+    assert len(lines) == 3
+
+
 # --- bad input: one line, exit status 2, nothing written --------------------------------------
 
 

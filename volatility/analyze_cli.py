@@ -3,7 +3,8 @@
 A thin layer over :func:`volatility.analyze` and :mod:`volatility.plots`. Every input is checked
 and the whole analysis computed before anything is written; the files are then written into a
 temporary folder beside the output folder and moved into place, so a failure never leaves a
-half-written analysis.
+half-written analysis. The folder's ``index.html`` (:func:`analysis_report`, built with
+:mod:`volatility.report`) shows every figure and the table, and the commands that reproduce them.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import argparse
 import json
 import math
 import os
+import shlex
 import shutil
 import tempfile
 from pathlib import Path
@@ -21,11 +23,13 @@ import xarray as xr
 
 from volatility.errors import UsageError
 
-__all__ = ["run_analyze", "FILES", "format_summary"]
+__all__ = ["run_analyze", "FILES", "format_summary", "analysis_report", "command_line",
+           "train_commands"]
 
 FILES = ("volatility.nc", "fig6a.png", "fig6b.png", "fig6c.png", "fig6d.png", "fig7a.png",
-         "fig7b.png", "churn.png")
-"""What ``volatility analyze`` writes into its output folder."""
+         "fig7b.png", "churn.png", "index.html")
+"""What ``volatility analyze`` writes into its output folder (the page that shows them last)."""
+REPORT = "index.html"
 DPI = 120
 
 
@@ -59,7 +63,8 @@ def run_analyze(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
 
     small, large, figure_notes = _figure_sizes(ds)
-    _write(out, ds, small, large)
+    report = analysis_report(out, ds, runs, command_line(args), root=root)
+    _write(out, ds, small, large, report)
     print(f"wrote {out}: {', '.join(FILES)}")
     print(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
           f"{ds.attrs['window']}; Figure 6 from N_e = {small}, Figure 7 from N_e = {large}")
@@ -198,8 +203,13 @@ def _figures(ds: xr.Dataset, small: int, large: int) -> dict:
     return out
 
 
-def _write(out: Path, ds: xr.Dataset, small: int, large: int) -> None:
-    """Write everything into a temporary folder beside ``out``, then move it into place."""
+def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None) -> None:
+    """Write everything into a temporary folder beside ``out``, then move it into place.
+
+    ``report`` (a :class:`volatility.report.Report`) is written last into the temporary folder,
+    which checks that every file it shows is there, and moved last, so ``out/index.html`` never
+    references a file that is not (yet) in ``out``.
+    """
     figures = _figures(ds, small, large)  # drawn before anything touches the disk
     parent = out.absolute().parent
     staging = None
@@ -210,9 +220,12 @@ def _write(out: Path, ds: xr.Dataset, small: int, large: int) -> None:
         ds.to_netcdf(staging / "volatility.nc")
         for name, figure in figures.items():
             figure.savefig(staging / name, dpi=DPI)
+        if report is not None:
+            report.write(staging, REPORT)
         if out.exists():
-            for name in FILES:  # an earlier analysis (or other files) stay; ours are replaced
-                os.replace(staging / name, out / name)
+            # Other files in ``out`` stay; ours are replaced, the page last.
+            for path in sorted(staging.iterdir(), key=lambda p: p.name == REPORT):
+                os.replace(path, out / path.name)
             staging.rmdir()
         else:
             os.rename(staging, out)
@@ -247,6 +260,24 @@ def _per_size(ds: xr.Dataset, size: int) -> dict:
     return values
 
 
+SUMMARY_HEADER = ("ensemble size", "runs", "solved", "analysed", "mean change fraction",
+                  "max change fraction", "mean churn")
+
+
+def _summary_rows(ds: xr.Dataset) -> tuple[tuple[str, ...], list[tuple[str, ...]]]:
+    """The summary's header and rows as text (the printed table and the page's table)."""
+
+    def number(x: float) -> str:
+        return "-" if math.isnan(x) else f"{x:.4f}"
+
+    rows = []
+    for size in ds["ensemble_size"].values:
+        v = _per_size(ds, int(size))
+        rows.append((str(v["size"]), str(v["runs"]), str(v["solved"]), str(v["analysed"]),
+                     number(v["mean"]), number(v["max"]), number(v["churn"])))
+    return SUMMARY_HEADER, rows
+
+
 def format_summary(ds: xr.Dataset) -> str:
     """The table ``volatility analyze`` prints: one row per ensemble size.
 
@@ -254,17 +285,7 @@ def format_summary(ds: xr.Dataset) -> str:
     window's update pairs); *max change fraction*: the highest cell of any single run (the
     paper's "just over 47%"); *mean churn*: ``churn_mean``.
     """
-    header = ("ensemble size", "runs", "solved", "analysed", "mean change fraction",
-              "max change fraction", "mean churn")
-    rows = []
-    for size in ds["ensemble_size"].values:
-        v = _per_size(ds, int(size))
-
-        def number(x: float) -> str:
-            return "-" if math.isnan(x) else f"{x:.4f}"
-
-        rows.append((str(v["size"]), str(v["runs"]), str(v["solved"]), str(v["analysed"]),
-                     number(v["mean"]), number(v["max"]), number(v["churn"])))
+    header, rows = _summary_rows(ds)
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
     lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows]
@@ -281,3 +302,225 @@ def _notes(ds: xr.Dataset) -> list[str]:
             notes.append(f"{item['run']} left out: {item['message']}")
     notes += json.loads(ds.attrs.get("notes", "[]"))
     return notes
+
+
+# --- the page (index.html) ----------------------------------------------------------------------
+
+TRAIN_FLAGS = {"scg_iterations": "--scg-iterations", "scg_rule": "--scg-rule",
+               "physics.restitution": "--restitution", "sampling": "--sampling",
+               "epsilon": "--epsilon", "steps_per_episode": "--steps-per-episode"}
+"""``CrowdQConfig`` fields that ``volatility train`` sets, in its order (besides
+``--ensemble-size`` and ``--steps``)."""
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """This analysis as one shell command: ``args.argv`` (stored by :func:`volatility.cli.main`)
+    when there, else rebuilt from the parsed options (a call from Python)."""
+    argv = getattr(args, "argv", None)
+    if argv is None:
+        argv = ["analyze", str(args.runs)]
+        for flag, value in (("--out", args.out), ("--grid", args.grid),
+                            ("--fixed", args.fixed), ("--threads", args.threads)):
+            if value is not None:
+                argv += [flag, str(value)]
+        if args.window != "solved":
+            argv += ["--window", str(args.window)]
+        if args.no_progress:
+            argv.append("--no-progress")
+    return "volatility " + shlex.join(str(a) for a in argv)
+
+
+def _seed_ranges(seeds) -> str:
+    """``[0, 1, 2, 5, 7, 8]`` -> ``0-2,5,7-8`` (what ``--seeds`` reads)."""
+    values = sorted(set(int(s) for s in seeds))
+    parts: list[str] = []
+    start = previous = values[0]
+    for seed in [*values[1:], None]:
+        if seed is not None and seed == previous + 1:
+            previous = seed
+            continue
+        parts.append(str(start) if start == previous else f"{start}-{previous}")
+        if seed is not None:
+            start = previous = seed
+    return ",".join(parts)
+
+
+def train_commands(runs) -> list[str]:
+    """The ``volatility train`` command of each configuration (and folder) of ``runs``, or a
+    comment line where ``volatility train`` cannot write such runs.
+
+    A flag is given for every setting that differs from ``CrowdQConfig()`` and that
+    ``volatility train`` has a flag for; settings that differ and have none follow the command in
+    a comment (train those with :func:`agents.training.train_swingup`).
+    """
+    from agents.crowd import CrowdQConfig
+
+    defaults = CrowdQConfig().to_dict()
+    lines: list[str] = []
+    for label, members in runs.groups.items():
+        by_parent: dict[Path, list] = {}
+        for run in members:
+            by_parent.setdefault(run.path.parent, []).append(run)
+        for parent, group in by_parent.items():
+            first = group[0]
+            seeds = _seed_ranges(r.seed for r in group)
+            if first.algorithm != "crowdq" or first.task != "swingup":
+                lines.append(f"# {label} (seeds {seeds}, in {parent}): written by another tool "
+                             f"(algorithm {first.algorithm}, task {first.task}), not by "
+                             "volatility train")
+                continue
+            config = first.config
+            argv = ["volatility", "train", "swingup", "--ensemble-size",
+                    str(first.ensemble_size), "--seeds", seeds, "--steps",
+                    str(config.get("total_steps", defaults["total_steps"]))]
+            settings, default = _flatten(config), _flatten(defaults)
+            unflagged = []
+            for key, value in settings.items():
+                if key in ("seed", "ensemble_size", "total_steps") or key in TRAIN_FLAGS:
+                    continue
+                if key not in default or value != default[key]:
+                    unflagged.append(f"{key}={value!r}")
+            for key, flag in TRAIN_FLAGS.items():
+                if key in settings and settings[key] != default[key]:
+                    argv += [flag, str(settings[key])]
+            argv += ["--out", str(parent)]
+            lines.append(shlex.join(argv))
+            if unflagged:
+                lines.append(f"#   {label} also sets {', '.join(unflagged)}: volatility train "
+                             "has no flag for these (use agents.training.train_swingup)")
+    return lines
+
+
+def _flatten(config: dict) -> dict:
+    """``{"physics": {"restitution": 0.5}}`` -> ``{"physics.restitution": 0.5}``."""
+    out = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out.update({f"{key}.{k}": v for k, v in _flatten(value).items()})
+        else:
+            out[key] = value
+    return out
+
+
+_CAPTIONS = {
+    "fig6a.png": "Figure 6a. max_a Q at the window's last update: the member mean, then the "
+                 "mean over the reruns.",
+    "fig6b.png": "Figure 6b. Q per action at the window's last update, one colour scale, with "
+                 "contour lines.",
+    "fig6c.png": "Figure 6c. Q(a=-1) - Q(a=+1) (first minus last action), colours centred at 0.",
+    "fig6d.png": "Figure 6d. Decision changes: how often argmax_a Q changed in each cell over the "
+                 "window's update pairs, mean over the reruns; on Figure 7b's colour scale.",
+    "fig7a.png": "Figure 7a. Majority size: members voting for the ensemble's action, mean over "
+                 "the window's updates and the reruns (colour scale 0..N_e).",
+    "fig7b.png": "Figure 7b. Decision changes of the ensemble's vote, on Figure 6d's colour "
+                 "scale.",
+    "churn.png": "Policy churn per window update (the fraction of grid cells whose decision "
+                 "changed), every ensemble size: the mean over runs with a 25-75th percentile "
+                 "band.",
+}
+
+
+_ALT = {"fig6a.png": "max over actions of Q", "fig6b.png": "Q per action",
+        "fig6c.png": "Q difference", "fig6d.png": "decision changes",
+        "fig7a.png": "majority size", "fig7b.png": "decision changes"}
+
+
+def _alt(name: str, size: int) -> str:
+    return f"Figure {name[3:5]}, N_e = {size}: {_ALT[name]}"
+
+
+def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
+                    extra_figures: dict[str, str] | None = None, *,
+                    root: Path | str | None = None):
+    """The page ``volatility analyze`` writes as ``out/index.html``
+    (a :class:`volatility.report.Report`; nothing is written here).
+
+    ``ds`` is the analysis, ``runs`` the :class:`~volatility.run.RunCollection` it was made
+    from, ``command`` the command line shown under "Commands" (:func:`command_line`), ``root``
+    the runs folder (default: the folder holding every run). ``extra_figures`` (file ->
+    caption, files relative to ``out``) go into a "Training" section before Figure 6. Add more
+    blocks to the returned report before writing it; every file it shows must be in the folder
+    it is written into.
+    """
+    from volatility.report import Report
+
+    if root is None:
+        root = os.path.commonpath([str(r.path.parent) for r in runs])
+    small, large, figure_notes = _figure_sizes(ds)
+
+    def analysed(size: int) -> int:
+        return int(ds["runs_analyzed"].sel(ensemble_size=size))
+
+    groups = "; ".join(f"{label}: {len(members)} run{'s' * (len(members) != 1)}, seeds "
+                       f"{_seed_ranges(r.seed for r in members)}"
+                       for label, members in runs.groups.items())
+    fixed = ds.attrs.get("fixed") or "none"
+    report = Report(
+        title=f"Decision-space volatility: {root}",
+        intro=f"{len(runs)} runs below {root} ({groups}).\n\nGrid {ds.attrs['grid']} (the "
+              f"other state variables fixed: {fixed}); window {ds.attrs['window']}. Figure 6 "
+              f"shows N_e = {small}, Figure 7 N_e = {large}; every figure is a mean over the "
+              f"analysed reruns of one ensemble size. Written by volatility analyze "
+              f"into {out}.")
+    report.link("volatility.nc", description="holds every number here (the analysis Dataset; "
+                "xarray.open_dataset reads it).")
+    if extra_figures:
+        report.section("Training", text="Figures of the training runs.")
+        for name, caption in extra_figures.items():
+            report.figure(name, caption=caption)
+    report.section(f"Figure 6: N_e = {small}",
+                   text=f"Q and the decisions of N_e = {small} ({analysed(small)} runs "
+                        "analysed).")
+    for name in ("fig6a.png", "fig6b.png", "fig6c.png", "fig6d.png"):
+        report.figure(name, caption=_CAPTIONS[name], alt=_alt(name, small))
+    report.section(f"Figure 7: N_e = {large}",
+                   text=f"The majority vote of N_e = {large} ({analysed(large)} runs "
+                        "analysed).")
+    for name in ("fig7a.png", "fig7b.png"):
+        report.figure(name, caption=_CAPTIONS[name], alt=_alt(name, large))
+    report.section("Churn")
+    report.figure("churn.png", caption=_CAPTIONS["churn.png"],
+                  alt="policy churn per window update, every ensemble size")
+    header, rows = _summary_rows(ds)
+    report.section("Summary", text="One row per ensemble size, as volatility analyze printed "
+                   "it. Mean change fraction: the mean over the cells of the rerun-mean map "
+                   "(Figures 6d and 7b over the window's update pairs); max change fraction: the "
+                   "highest cell of any single run; mean churn: the mean over the window's "
+                   "updates and the reruns (the same number as the mean change fraction, counted "
+                   "per update pair).")
+    report.table(header, rows)
+    report.section("Notes")
+    notes = _notes(ds) + figure_notes
+    if notes:
+        report.bullets(notes)
+    else:
+        report.text("None: every run was complete and analysed.")
+    try:
+        where = f"paths as given, from {os.getcwd()}"
+    except OSError:  # the working folder was removed
+        where = "paths as given"
+    report.section("Commands", text=f"This analysis ({where}):")
+    report.commands([command])
+    report.text("The runs, one command per configuration (the seeds of a command train side by "
+                "side, each with its own random streams):")
+    report.commands(train_commands(runs))
+    report.text("What trained them (run.json versions and group):")
+    report.bullets(_provenance(runs))
+    return report
+
+
+def _provenance(runs) -> list[str]:
+    """Per configuration: the package version, git commit and torch threads of its runs."""
+    lines = []
+    for label, members in runs.groups.items():
+        seen: dict[str, int] = {}
+        for run in members:
+            versions = run.meta.get("versions") or {}
+            threads = (run.meta.get("group") or {}).get("threads")
+            text = (f"crowd-volatility {versions.get('crowd_volatility', '?')}, commit "
+                    f"{str(versions.get('git_commit') or '?')[:12]}, "
+                    f"{threads if threads is not None else '?'} torch thread(s)")
+            seen[text] = seen.get(text, 0) + 1
+        parts = [text if len(seen) == 1 else f"{text} ({n} runs)" for text, n in seen.items()]
+        lines.append(f"{label}: {'; '.join(parts)}")
+    return lines

@@ -140,8 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate argmax_a Q over a grid of states at every checkpoint of every run "
         "in the window, and write RUNS/analysis/ (or --out): volatility.nc (the analysis "
         "Dataset), fig6a-d.png (Q surface, Q per action, Q difference, decision changes; "
-        "N_e = 1), fig7a-b.png (majority size, decision changes; the largest ensemble) and "
-        "churn.png; then print a table per ensemble size.",
+        "N_e = 1), fig7a-b.png (majority size, decision changes; the largest ensemble), "
+        "churn.png and index.html (a page showing them all, the table and the commands that "
+        "reproduce them; it opens from disk); then print a table per ensemble size.",
     )
     analyze.add_argument("runs", help="a folder of runs (or one run directory)")
     analyze.add_argument("--out", default=None,
@@ -178,6 +179,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``volatility`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, as given
     if getattr(args, "handler", None) is None:
         parser.print_help()
         return 0
