@@ -1,0 +1,612 @@
+"""The paper's Figures 1 and 2 (and a forgetting chart) from evaluation records alone.
+
+Everything here reads ``evaluation.jsonl`` through :func:`volatility.records.evaluation_dataset`
+(or ``Run.evaluations``), never the checkpoints, so runs whose ``checkpoints.zarr`` was deleted
+still plot. ``runs`` may be a folder of runs (or one run directory), a
+:class:`volatility.run.RunCollection`, an iterable of :class:`volatility.run.Run`, or the Dataset
+of :func:`evaluation_curves` (read once, plot many times)::
+
+    from volatility import training_plots as tp
+
+    curves = tp.evaluation_curves("runs/repro")   # (run, step): every evaluation return
+    tp.plot_learning_curves(curves)               # Figure 1a
+    tp.plot_solved_fraction(curves)               # Figure 1b
+    tp.plot_runs(curves, ensemble_size=1)         # Figure 2, four runs drawn with default_rng(2019)
+    print(tp.format_forgetting(tp.forgetting_summary(curves)))
+
+Definitions (the same as :mod:`volatility.summary`, whose :func:`~volatility.summary.summarize_run`
+computes them):
+
+* a run *has solved by step S* when one of its evaluations at a training step <= S returned at
+  least the run's threshold (``config.solved_threshold``); its *first-solve step* is the step of
+  the first such evaluation (-1 here when it never solved);
+* the *post-solve evaluations* are the evaluations after the first solving one;
+* a *forgetting event* is a post-solve evaluation below half the threshold; the *forgetting
+  fraction* of an ensemble size is its forgetting events over its post-solve evaluations.
+
+Figure 1a is, per ensemble size, the mean over runs of the evaluation return at each training
+step (over the runs with an evaluation at that step), with a percentile bootstrap band: runs
+are resampled with replacement ``n_boot`` times (seeded), and the band spans the central
+``ci`` of the resampled means. Figure 1b is the fraction of a size's runs that have solved by
+each step. Figure 2 shows the evaluation returns of ``n`` runs of one size, drawn without
+replacement by ``numpy.random.default_rng(seed).choice``.
+
+Each ensemble size has one colour in every figure (:func:`size_colors`). Plot functions take an
+optional ``ax`` and return the axes; nothing here calls ``pyplot.show``, and with ``ax`` given no
+pyplot state is touched.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import math
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+from matplotlib.axes import Axes
+
+from volatility.records import RunError, evaluation_dataset, find_runs, read_meta
+from volatility.summary import summarize_run
+
+__all__ = [
+    "evaluation_curves",
+    "learning_curves",
+    "solved_fraction",
+    "choose_runs",
+    "forgetting_summary",
+    "format_forgetting",
+    "plot_learning_curves",
+    "plot_solved_fraction",
+    "plot_runs",
+    "plot_forgetting",
+    "size_colors",
+    "figure2_sizes",
+]
+
+COLORMAP = "turbo"
+"""The colour map of ensemble sizes: sizes are spread evenly over it in order (blue for the
+smallest, red for the largest), light colours darkened to read on white."""
+_COLOR_RANGE = (0.05, 0.9)  # turbo's ends are near black and dark red
+_MAX_LIGHTNESS = 0.42
+
+
+# --- reading ------------------------------------------------------------------------------------
+
+
+def _is_curves(runs: Any) -> bool:
+    return (isinstance(runs, xr.Dataset) and "return" in runs
+            and tuple(runs["return"].dims) == ("run", "step"))
+
+
+def _evaluations(runs: Any, progress: bool) -> list[tuple[xr.Dataset, str, str]]:
+    """(evaluations, identifier, status) per run, from a path or from Run objects."""
+    if isinstance(runs, (str, Path)):
+        root = Path(runs)
+        items = []
+        paths = find_runs(root)
+        for path in _progress(paths, progress):
+            meta = read_meta(path)
+            ident = str(path.relative_to(root)) if path != root else path.name
+            items.append((evaluation_dataset(path, meta), ident, str(meta["status"])))
+        return items
+    if isinstance(runs, xr.Dataset):
+        raise TypeError("a Dataset given as runs must be evaluation_curves' result (a 'return' "
+                        "variable over (run, step))")
+    try:
+        given = list(runs)
+    except TypeError:
+        raise TypeError(f"runs must be a folder, a RunCollection or Runs, not "
+                        f"{type(runs).__name__}") from None
+    items = []
+    for run in _progress(given, progress):
+        if not hasattr(run, "evaluations"):
+            raise TypeError(f"runs must be a folder, a RunCollection or Runs; got a "
+                            f"{type(run).__name__} among them")
+        status = str(getattr(run, "status", "complete"))
+        items.append((run.evaluations, str(getattr(run, "path", run.name)), status))
+    return items
+
+
+def _progress(items: list, progress: bool):
+    if not progress:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, desc="reading evaluations", unit="run", leave=False)
+
+
+def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
+    """Every run's evaluation returns on one step axis, plus each run's solving and forgetting.
+
+    Dims ``(run, step)``; ``step`` is the union of every run's evaluation steps, sorted.
+
+    * ``return`` (run, step): the evaluation return; NaN where a run has no evaluation then;
+    * per run: ``first_solve_step`` (-1 if never), ``solved_threshold``, ``evaluations``,
+      ``post_solve_evaluations``, ``forgetting_events``, ``lowest_post_solve_return`` (NaN if
+      it never solved or has no evaluation after solving) and ``last_step``;
+    * ``run`` coordinates: ``run`` (the run directory's name; the path below the folder where
+      names repeat), ``ensemble_size``, ``seed`` and ``status``;
+    * attribute ``solved_threshold`` when every run has the same one.
+
+    Runs are sorted by ensemble size, seed and name. A Dataset from this function given back
+    as ``runs`` is returned as it is. ``progress``: a tqdm bar over the runs read.
+    Raises :class:`RunError` when no run is found or no run has an evaluation yet.
+    """
+    if _is_curves(runs):
+        return runs
+    items = _evaluations(runs, progress)
+    if not items:
+        raise RunError("no runs given: pass a folder of runs, a RunCollection or a list of Runs")
+    names = [str(ev.attrs.get("run", ident)) for ev, ident, _ in items]
+    if len(set(names)) != len(names):  # runs gathered from several folders may share names
+        names = [ident for _, ident, _ in items]
+    rows = []
+    for (ev, _, status), name in zip(items, names):
+        step = np.asarray(ev["step"].values, dtype=np.int64)
+        ret = np.asarray(ev["return"].values, dtype=np.float64)
+        keep = step >= 0  # a record without a step cannot be placed
+        ev = ev.isel(evaluation=keep)
+        step, ret = step[keep], ret[keep]
+        summary = summarize_run(ev)
+        threshold = float(ev.attrs["solved_threshold"])
+        first_index = int(np.argmax(ret >= threshold)) if summary.first_solve_step is not None \
+            else None
+        after = ret[first_index + 1:] if first_index is not None else ret[:0]
+        rows.append({
+            "name": name, "status": status, "step": step, "return": ret,
+            "ensemble_size": int(ev.attrs["ensemble_size"]), "seed": int(ev.attrs["seed"]),
+            "threshold": threshold,
+            "first_solve_step": (-1 if summary.first_solve_step is None
+                                 else summary.first_solve_step),
+            "post_solve_evaluations": int(after.size),
+            "forgetting_events": summary.forgetting_events,
+            "lowest_post_solve_return": float(np.nanmin(after)) if after.size else math.nan,
+            "last_step": int(step.max()) if step.size else -1,
+        })
+    rows.sort(key=lambda r: (r["ensemble_size"], r["seed"], r["name"]))
+    steps = np.unique(np.concatenate([r["step"] for r in rows]))
+    if steps.size == 0:
+        raise RunError(f"none of the {len(rows)} runs has an evaluation record yet: wait for "
+                       "their first flush, or point at runs that have trained")
+    returns = np.full((len(rows), steps.size), np.nan)
+    for i, r in enumerate(rows):
+        # the last record wins where a step repeats
+        returns[i, np.searchsorted(steps, r["step"])] = r["return"]
+
+    def per_run(key: str, dtype: Any) -> tuple[str, np.ndarray]:
+        return ("run", np.array([r[key] for r in rows], dtype=dtype))
+
+    thresholds = np.array([r["threshold"] for r in rows])
+    ds = xr.Dataset(
+        {"return": (("run", "step"), returns),
+         "first_solve_step": per_run("first_solve_step", np.int64),
+         "solved_threshold": ("run", thresholds),
+         "evaluations": ("run", np.array([r["step"].size for r in rows], dtype=np.int64)),
+         "post_solve_evaluations": per_run("post_solve_evaluations", np.int64),
+         "forgetting_events": per_run("forgetting_events", np.int64),
+         "lowest_post_solve_return": per_run("lowest_post_solve_return", np.float64),
+         "last_step": per_run("last_step", np.int64)},
+        coords={"run": [r["name"] for r in rows], "step": steps,
+                "ensemble_size": per_run("ensemble_size", np.int64),
+                "seed": per_run("seed", np.int64),
+                "status": ("run", np.array([r["status"] for r in rows], dtype=str))},
+    )
+    if np.unique(thresholds).size == 1:
+        ds.attrs["solved_threshold"] = float(thresholds[0])
+    ds["return"].attrs["long_name"] = "evaluation return"
+    ds["step"].attrs["long_name"] = "training steps"
+    return ds
+
+
+# --- statistics ---------------------------------------------------------------------------------
+
+
+def _sizes(curves: xr.Dataset) -> list[int]:
+    return sorted({int(s) for s in curves["ensemble_size"].values})
+
+
+def _of_size(curves: xr.Dataset, size: int) -> xr.Dataset:
+    return curves.isel(run=np.flatnonzero(curves["ensemble_size"].values == size))
+
+
+def _check_size(curves: xr.Dataset, size: int) -> int:
+    sizes = _sizes(curves)
+    if int(size) not in sizes:
+        raise ValueError(f"no runs of ensemble size {size}: the runs have N_e = "
+                         f"{', '.join(map(str, sizes))}; choose one of those")
+    return int(size)
+
+
+def figure2_sizes(runs: Any) -> list[int]:
+    """Figure 2's ensemble sizes: 1 (else the smallest) and the largest (one if they agree)."""
+    sizes = _sizes(evaluation_curves(runs))
+    small = 1 if 1 in sizes else sizes[0]
+    return [small] if sizes[-1] == small else [small, sizes[-1]]
+
+
+def _bootstrap_means(values: np.ndarray, n_boot: int, rng: np.random.Generator) -> np.ndarray:
+    """``[n_boot, step]``: means over resampled runs (rows of ``values``; NaN-aware).
+
+    Each resample draws ``runs`` rows with replacement; it is applied to every step (a whole
+    curve is resampled at once), through the counts of each run in it: a matrix product, so
+    memory is ``n_boot x steps``, whatever the number of runs.
+    """
+    n = values.shape[0]
+    picks = rng.integers(0, n, size=(n_boot, n))
+    counts = np.bincount((picks + n * np.arange(n_boot)[:, None]).ravel(),
+                         minlength=n_boot * n).reshape(n_boot, n).astype(np.float64)
+    present = np.isfinite(values)
+    sums = counts @ np.where(present, values, 0.0)
+    weights = counts @ present.astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(weights > 0, sums / np.maximum(weights, 1), np.nan)
+
+
+def _rolling_mean(values: np.ndarray, width: int) -> np.ndarray:
+    """Trailing rolling mean along the last axis over ``width`` entries, ignoring NaN.
+
+    The first entries average what there is; NaN where a window holds no value or the entry
+    itself is NaN (a run is not extended past its last evaluation).
+    """
+    if width <= 1:
+        return values
+    present = np.isfinite(values)
+    sums = np.cumsum(np.where(present, values, 0.0), axis=-1)
+    counts = np.cumsum(present, axis=-1)
+    pad = np.zeros(values.shape[:-1] + (1,))
+    sums = np.concatenate([pad, sums], axis=-1)
+    counts = np.concatenate([pad, counts], axis=-1)
+    ends = np.arange(1, values.shape[-1] + 1)
+    starts = np.maximum(ends - width, 0)
+    window_sums = sums[..., ends] - sums[..., starts]
+    window_counts = counts[..., ends] - counts[..., starts]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = window_sums / window_counts
+    out[~present] = np.nan
+    return out
+
+
+def learning_curves(runs: Any, ci: float = 0.95, n_boot: int = 1000, seed: int = 0,
+                    smooth: int = 1) -> xr.Dataset:
+    """Figure 1a's numbers: per ensemble size and step, the mean return and its bootstrap band.
+
+    Dims ``(ensemble_size, step)``: ``mean`` (over the runs with an evaluation at that step),
+    ``low`` and ``high`` (the ``(1 - ci) / 2`` and ``(1 + ci) / 2`` percentiles of the means
+    of ``n_boot`` resamples of the runs with replacement, from ``default_rng(seed)``),
+    ``runs_at_step`` (runs with an evaluation there); ``runs`` (ensemble_size): runs of the size.
+    One run gives a zero-width band; NaN where a size has no evaluation at the step.
+    ``smooth``: first replace each run's returns by their trailing rolling mean over that many
+    entries of the step axis (evaluations); 1, the default, is no smoothing.
+    """
+    if not 0 < ci < 1:
+        raise ValueError(f"ci must lie strictly between 0 and 1 (e.g. 0.95), got {ci}")
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be at least 1, got {n_boot}")
+    if smooth < 1:
+        raise ValueError(f"smooth must be at least 1 (1: no smoothing), got {smooth}")
+    curves = evaluation_curves(runs)
+    sizes = _sizes(curves)
+    rng = np.random.default_rng(seed)
+    shape = (len(sizes), curves.sizes["step"])
+    mean, low, high = np.full(shape, np.nan), np.full(shape, np.nan), np.full(shape, np.nan)
+    at_step = np.zeros(shape, dtype=np.int64)
+    n_runs = np.zeros(len(sizes), dtype=np.int64)
+    quantiles = [100 * (1 - ci) / 2, 100 * (1 + ci) / 2]
+    for k, size in enumerate(sizes):
+        values = _rolling_mean(_of_size(curves, size)["return"].values, smooth)
+        n_runs[k] = values.shape[0]
+        present = np.isfinite(values)
+        at_step[k] = present.sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean[k] = np.where(at_step[k] > 0,
+                               np.where(present, values, 0.0).sum(axis=0)
+                               / np.maximum(at_step[k], 1), np.nan)
+        boot = _bootstrap_means(values, n_boot, rng)
+        with warnings.catch_warnings():  # steps no resample covers are all NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            percentile = np.nanpercentile if np.isnan(boot).any() else np.percentile
+            low[k], high[k] = percentile(boot, quantiles, axis=0)
+        low[k][at_step[k] == 0] = np.nan
+        high[k][at_step[k] == 0] = np.nan
+    dims = ("ensemble_size", "step")
+    return xr.Dataset(
+        {"mean": (dims, mean), "low": (dims, low), "high": (dims, high),
+         "runs_at_step": (dims, at_step), "runs": ("ensemble_size", n_runs)},
+        coords={"ensemble_size": sizes, "step": curves["step"].values},
+        attrs={"ci": ci, "n_boot": n_boot, "seed": seed, "smooth": smooth,
+               **({"solved_threshold": curves.attrs["solved_threshold"]}
+                  if "solved_threshold" in curves.attrs else {})},
+    )
+
+
+def solved_fraction(runs: Any) -> xr.DataArray:
+    """Figure 1b's numbers: (ensemble_size, step) fraction of a size's runs solved by the step.
+
+    A run has solved by step S when its first-solve step is not -1 and is <= S.
+    """
+    curves = evaluation_curves(runs)
+    sizes = _sizes(curves)
+    steps = curves["step"].values
+    out = np.zeros((len(sizes), steps.size))
+    for k, size in enumerate(sizes):
+        first = _of_size(curves, size)["first_solve_step"].values
+        solved = (first[:, None] >= 0) & (first[:, None] <= steps[None, :])
+        out[k] = solved.mean(axis=0)
+    return xr.DataArray(out, dims=("ensemble_size", "step"),
+                        coords={"ensemble_size": sizes, "step": steps}, name="solved_fraction",
+                        attrs={"long_name": "fraction of runs solved"})
+
+
+def choose_runs(runs: Any, ensemble_size: int, n: int = 4, seed: int = 2019) -> list[str]:
+    """Figure 2's runs: ``n`` runs of one size drawn without replacement, sorted by seed.
+
+    The size's runs are sorted by seed (then name) and ``default_rng(seed).choice(len, n,
+    replace=False)`` picks among them: the same folder and seed always give the same runs, and
+    each size is drawn afresh from ``seed``. Fewer than ``n`` runs: all of them. Returns the
+    runs' ``run`` names in :func:`evaluation_curves` (``curves.sel(run=names)`` selects them).
+    """
+    if n < 1:
+        raise ValueError(f"n (runs to draw) must be at least 1, got {n}")
+    curves = evaluation_curves(runs)
+    mine = _of_size(curves, _check_size(curves, ensemble_size))
+    order = sorted(range(mine.sizes["run"]),
+                   key=lambda i: (int(mine["seed"].values[i]), str(mine["run"].values[i])))
+    if len(order) <= n:
+        picked = order
+    else:
+        picked = [order[i] for i in sorted(np.random.default_rng(seed).choice(len(order), n,
+                                                                              replace=False))]
+    return [str(mine["run"].values[i]) for i in picked]
+
+
+def forgetting_summary(runs: Any) -> xr.Dataset:
+    """Per ensemble size (dim ``ensemble_size``): solving and catastrophic forgetting.
+
+    ``runs``; ``runs_solved``; ``median_first_solve_step`` (over the runs that solved; NaN if
+    none did); ``runs_forgot`` (runs with a forgetting event); ``forgetting_evaluations`` (the
+    forgetting events, every one counted); ``post_solve_evaluations``; ``forgetting_fraction``
+    (their ratio; NaN without post-solve evaluations) and ``lowest_post_solve_return`` (over
+    the size's runs). See the module docstring for the definitions.
+    """
+    curves = evaluation_curves(runs)
+    sizes = _sizes(curves)
+    cols: dict[str, list] = {k: [] for k in (
+        "runs", "runs_solved", "median_first_solve_step", "runs_forgot",
+        "forgetting_evaluations", "post_solve_evaluations", "forgetting_fraction",
+        "lowest_post_solve_return")}
+    for size in sizes:
+        mine = _of_size(curves, size)
+        first = mine["first_solve_step"].values
+        events = mine["forgetting_events"].values
+        post = int(mine["post_solve_evaluations"].values.sum())
+        lowest = mine["lowest_post_solve_return"].values
+        cols["runs"].append(mine.sizes["run"])
+        cols["runs_solved"].append(int((first >= 0).sum()))
+        cols["median_first_solve_step"].append(
+            float(np.median(first[first >= 0])) if (first >= 0).any() else math.nan)
+        cols["runs_forgot"].append(int((events > 0).sum()))
+        cols["forgetting_evaluations"].append(int(events.sum()))
+        cols["post_solve_evaluations"].append(post)
+        cols["forgetting_fraction"].append(events.sum() / post if post else math.nan)
+        cols["lowest_post_solve_return"].append(
+            float(np.nanmin(lowest)) if np.isfinite(lowest).any() else math.nan)
+    ints = {"runs", "runs_solved", "runs_forgot", "forgetting_evaluations",
+            "post_solve_evaluations"}
+    return xr.Dataset(
+        {k: ("ensemble_size", np.array(v, dtype=np.int64 if k in ints else np.float64))
+         for k, v in cols.items()},
+        coords={"ensemble_size": sizes}, attrs=dict(curves.attrs),
+    )
+
+
+def format_forgetting(summary: xr.Dataset) -> str:
+    """A Markdown table of :func:`forgetting_summary`'s result, one row per ensemble size."""
+    head = ["N_e", "runs", "solved", "median first solve", "runs that forgot",
+            "forgetting evals", "post-solve evals", "forgetting fraction",
+            "lowest post-solve return"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+
+    def number(x: float, text: str) -> str:
+        return "-" if math.isnan(x) else text.format(x)
+
+    for size in summary["ensemble_size"].values:
+        row = summary.sel(ensemble_size=size)
+        runs = int(row["runs"])
+        cells = [str(int(size)), str(runs), f"{int(row['runs_solved'])}/{runs}",
+                 number(float(row["median_first_solve_step"]), "{:.0f}"),
+                 f"{int(row['runs_forgot'])}/{runs}", str(int(row["forgetting_evaluations"])),
+                 str(int(row["post_solve_evaluations"])),
+                 number(100 * float(row["forgetting_fraction"]), "{:.1f}%"),
+                 number(float(row["lowest_post_solve_return"]), "{:.0f}")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# --- plots --------------------------------------------------------------------------------------
+
+
+def size_colors(sizes: Iterable[int]) -> dict[int, tuple]:
+    """One colour per ensemble size, spread evenly over :data:`COLORMAP` in size order."""
+    from matplotlib import colormaps
+
+    sizes = sorted({int(s) for s in sizes})
+    cmap = colormaps[COLORMAP]
+    low, high = _COLOR_RANGE
+    spots = np.linspace(low, high, len(sizes)) if len(sizes) > 1 else [low]
+    out = {}
+    for size, x in zip(sizes, spots):
+        r, g, b, _ = cmap(float(x))
+        hue, light, sat = colorsys.rgb_to_hls(r, g, b)
+        # turbo's greens and yellows are too light for thin lines on white: darken them
+        out[size] = (*colorsys.hls_to_rgb(hue, min(light, _MAX_LIGHTNESS), sat), 1.0)
+    return out
+
+
+def _axes(ax: Axes | None, figsize: tuple[float, float] = (7.0, 4.5)) -> Axes:
+    if ax is not None:
+        return ax
+    import matplotlib.pyplot as plt
+
+    _, ax = plt.subplots(figsize=figsize, layout="constrained")
+    return ax
+
+
+def _thresholds(curves: xr.Dataset, ax: Axes, half: bool = False) -> None:
+    """Dashed lines at the solved thresholds (and, ``half``, dotted ones at half of them)."""
+    values = np.unique(curves["solved_threshold"].values)
+    for value in values[np.isfinite(values)]:
+        ax.axhline(value, color="0.3", ls="--", lw=1, zorder=1,
+                   label=f"solved threshold ({value:g})")
+        if half:
+            ax.axhline(value / 2, color="0.5", ls=":", lw=1, zorder=1,
+                       label=f"forgetting below {value / 2:g}")
+
+
+def _runs_text(n: int) -> str:
+    return f"{n} run{'s' if n != 1 else ''}"
+
+
+def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
+                         n_boot: int = 1000, seed: int = 0, smooth: int = 1) -> Axes:
+    """Figure 1a: mean evaluation return against training steps per ensemble size.
+
+    With the percentile bootstrap band of :func:`learning_curves` (``ci``, ``n_boot``,
+    ``seed``, ``smooth``: a rolling mean over that many evaluations per run first) and the
+    solved threshold dashed.
+    """
+    curves = evaluation_curves(runs)
+    stats = learning_curves(curves, ci, n_boot, seed, smooth)
+    colors = size_colors(stats["ensemble_size"].values)
+    ax = _axes(ax)
+    steps = stats["step"].values
+    for size in stats["ensemble_size"].values:
+        row = stats.sel(ensemble_size=size)
+        has = np.isfinite(row["mean"].values)
+        color = colors[int(size)]
+        ax.fill_between(steps[has], row["low"].values[has], row["high"].values[has],
+                        color=color, alpha=0.18, lw=0)
+        ax.plot(steps[has], row["mean"].values[has], color=color, lw=1.1,
+                label=f"N_e = {int(size)} ({_runs_text(int(row['runs']))})")
+    _thresholds(curves, ax)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_xlim(0, steps.max())
+    smoothing = f"\nrolling mean over {smooth} evaluations per run" if smooth > 1 else ""
+    ax.set_title(f"Fig. 1a: mean evaluation return over runs, {100 * ci:g}% bootstrap band"
+                 f"{smoothing}", fontsize="medium")
+    ax.legend(fontsize="small", loc="lower right")
+    ax.grid(True, alpha=0.3)
+    return ax
+
+
+def plot_solved_fraction(runs: Any, ax: Axes | None = None) -> Axes:
+    """Figure 1b: the fraction of runs that have solved against training steps, per size."""
+    curves = evaluation_curves(runs)
+    fraction = solved_fraction(curves)
+    colors = size_colors(fraction["ensemble_size"].values)
+    ax = _axes(ax)
+    steps = np.concatenate([[0], fraction["step"].values])
+    n_sizes = fraction.sizes["ensemble_size"]
+    for k, size in enumerate(fraction["ensemble_size"].values):
+        n = int((curves["ensemble_size"].values == size).sum())
+        values = np.concatenate([[0.0], fraction.sel(ensemble_size=size).values])
+        # later sizes drawn thinner, so lines that coincide (at 1, say) all stay visible
+        ax.plot(steps, values, drawstyle="steps-post", color=colors[int(size)],
+                lw=1.2 + 1.6 * (n_sizes - 1 - k) / max(n_sizes - 1, 1),
+                label=f"N_e = {int(size)} ({_runs_text(n)})")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(0, steps.max())
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("fraction of runs solved")
+    threshold = curves.attrs.get("solved_threshold")
+    what = f"{threshold:g}" if threshold is not None else "the threshold"
+    ax.set_title(f"Fig. 1b: fraction of runs solved (an evaluation return >= {what}) by each "
+                 "step", fontsize="medium")
+    ax.legend(fontsize="small", loc="lower right")
+    ax.grid(True, alpha=0.3)
+    return ax
+
+
+def plot_runs(runs: Any, ensemble_size: int | None = None, n: int = 4, seed: int = 2019,
+              ax: Axes | None = None) -> Axes:
+    """Figure 2: the evaluation returns of ``n`` runs of one size drawn by :func:`choose_runs`.
+
+    One line per run, labelled by seed; the threshold dashed, half of it dotted (below it, a
+    post-solve evaluation is a forgetting event). ``ensemble_size`` defaults to 1, else the
+    smallest size. The axes get ``chosen_runs`` (names) and ``chosen_seeds`` (ints).
+    """
+    from matplotlib import colormaps
+
+    curves = evaluation_curves(runs)
+    size = figure2_sizes(curves)[0] if ensemble_size is None else _check_size(curves,
+                                                                             ensemble_size)
+    names = choose_runs(curves, size, n, seed)
+    total = int((curves["ensemble_size"].values == size).sum())
+    chosen = curves.sel(run=names)
+    ax = _axes(ax)
+    steps = chosen["step"].values
+    palette = colormaps["tab10"]
+    for i, name in enumerate(names):
+        values = chosen["return"].sel(run=name).values
+        has = np.isfinite(values)
+        ax.plot(steps[has], values[has], lw=0.9, color=palette(i % 10), alpha=0.9,
+                label=f"seed {int(chosen['seed'].sel(run=name))}")
+    _thresholds(curves, ax, half=True)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_xlim(0, curves["step"].values.max())
+    ax.set_title(f"Fig. 2: N_e = {size}, {len(names)} of {_runs_text(total)} drawn with "
+                 f"default_rng({seed})", fontsize="medium")
+    # below the axes: inside, it would hide the dips that Figure 2 is about
+    ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=3,
+              frameon=False)
+    ax.grid(True, alpha=0.3)
+    ax.chosen_runs = names
+    ax.chosen_seeds = [int(s) for s in chosen["seed"].values]
+    return ax
+
+
+def plot_forgetting(runs: Any, ax: Axes | None = None) -> Axes:
+    """Bars: per ensemble size, the fraction of post-solve evaluations below half the threshold.
+
+    Each bar is labelled with its counts (forgetting events / post-solve evaluations); a size
+    none of whose runs solved has no bar and says so. ``runs`` may also be the Dataset of
+    :func:`forgetting_summary`.
+    """
+    is_summary = isinstance(runs, xr.Dataset) and "forgetting_fraction" in runs
+    summary = runs if is_summary else forgetting_summary(runs)
+    sizes = [int(s) for s in summary["ensemble_size"].values]
+    colors = size_colors(sizes)
+    ax = _axes(ax, (6.4, 4.2))
+    x = np.arange(len(sizes))
+    fractions = summary["forgetting_fraction"].values
+    ax.bar(x, np.nan_to_num(fractions), color=[colors[s] for s in sizes], width=0.65)
+    top = float(np.nanmax(fractions)) if np.isfinite(fractions).any() else 0.0
+    top = top if top > 0 else 0.1
+    for xi, size, fraction in zip(x, sizes, fractions):
+        row = summary.sel(ensemble_size=size)
+        if np.isfinite(fraction):
+            text = (f"{100 * fraction:.1f}%\n{int(row['forgetting_evaluations'])}/"
+                    f"{int(row['post_solve_evaluations'])}")
+        else:
+            text = "never solved" if int(row["runs_solved"]) == 0 else "no evals\nafter solving"
+            fraction = 0.0
+        ax.text(xi, fraction + 0.02 * top, text, ha="center", va="bottom", fontsize="small")
+    ax.set_xticks(x, [str(s) for s in sizes])
+    ax.set_ylim(0, top * 1.25)
+    ax.set_xlabel("ensemble size N_e")
+    threshold = summary.attrs.get("solved_threshold")
+    below = f"below {threshold / 2:g}" if threshold is not None else "below half the threshold"
+    ax.set_ylabel(f"post-solve evaluations {below} (share)")
+    from matplotlib.ticker import PercentFormatter
+
+    ax.yaxis.set_major_formatter(PercentFormatter(1.0, decimals=None))
+    ax.set_title("Catastrophic forgetting: post-solve evaluations below half the threshold\n"
+                 "(forgetting events / evaluations after the first solve, all runs)",
+                 fontsize="medium")
+    ax.grid(True, axis="y", alpha=0.3)
+    return ax
