@@ -11,6 +11,8 @@ of states for every checkpoint and measures how the decision space moves. The co
     q = vol.q_values(run, vol.StateGrid(), updates=slice(-50, None))
     changes = vol.decision_changes(vol.ensemble_decision(q))
     ds = vol.analyze(runs, window="solved")  # per ensemble size; ds.to_netcdf("volatility.nc")
+    vol.plot_decision_changes(ds, 20)         # Figure 7b; vol.plot_learning_curves(runs): 1a
+    vol.movie(run, "movie.mp4")               # Figure 9: the agent's path, frame by frame
 
 ``docs/analysis.md`` defines the dimensions, windows and metrics.
 """
@@ -48,6 +50,26 @@ _EXPORTS = {
     "NeverSolvedError": "volatility.metrics",
     "EmptyWindowError": "volatility.metrics",
     "analyze": "volatility.analysis",
+    "trajectory": "volatility.movie",
+    "slice_change_fraction": "volatility.movie",
+    "movie_frames": "volatility.movie",
+    "movie": "volatility.movie",
+    "evaluation_curves": "volatility.training_plots",
+    "learning_curves": "volatility.training_plots",
+    "solved_fraction": "volatility.training_plots",
+    "choose_runs": "volatility.training_plots",
+    "forgetting_summary": "volatility.training_plots",
+    "plot_learning_curves": "volatility.training_plots",
+    "plot_solved_fraction": "volatility.training_plots",
+    "plot_runs": "volatility.training_plots",
+    "plot_forgetting": "volatility.training_plots",
+    "plot_q_surface": "volatility.plots",
+    "plot_q_per_action": "volatility.plots",
+    "plot_q_difference": "volatility.plots",
+    "plot_decision_changes": "volatility.plots",
+    "plot_majority_size": "volatility.plots",
+    "plot_churn": "volatility.plots",
+    "decision_changes_limit": "volatility.plots",
 }
 
 __all__ = ["__version__", *_EXPORTS]

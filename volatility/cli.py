@@ -162,6 +162,12 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_argument("--no-progress", action="store_true", help="no progress bar")
     analyze.set_defaults(handler=_analyze)
 
+    from volatility.movie_cli import add_parser as add_movie
+    from volatility.plot_cli import add_parser as add_plot
+
+    add_plot(sub)
+    add_movie(sub)
+
     demo = sub.add_parser(
         "demo",
         help="simulate the cart-pole swing-up under simple policies and draw it (a quick check)",

@@ -17,11 +17,12 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import xarray as xr
+from typing import TYPE_CHECKING, Any
 
 from volatility.errors import UsageError
+
+if TYPE_CHECKING:
+    import xarray as xr
 
 __all__ = ["add_parser", "run_plot", "write_training_figures", "draw_training_figures",
            "TrainingFigures", "FIGURE_NAMES", "FORMATS"]

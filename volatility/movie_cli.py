@@ -1,0 +1,161 @@
+"""``volatility movie RUN``: the agent's path through its decision space (Figures 8 and 9).
+
+A thin layer over :func:`volatility.movie`: options are checked, the runs opened and their
+windows found before anything is computed; the movie is written beside its destination and
+renamed into place.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+from volatility.errors import UsageError
+
+__all__ = ["add_parser", "run_movie"]
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``movie`` subcommand to ``subparsers`` (of :func:`volatility.cli.build_parser`)."""
+    movie = subparsers.add_parser(
+        "movie",
+        help="a movie of the agent's rollout over its decision-change map (Figures 8 and 9)",
+        description="Roll out the greedy ensemble of one checkpoint from the start state and "
+        "draw one frame per time step: the slice of state space through the agent's current "
+        "state (theta x theta_dot; x and x_dot at the agent's values) coloured by the fraction "
+        "of the window's updates at which the ensemble's decision there changed, a red dot at "
+        "the agent and a drawing of the cart-pole. With --compare, runs side by side on one "
+        "colour scale. With --decisions, the decision map over a fixed slice during training "
+        "instead, one frame per update.",
+    )
+    movie.add_argument("run", help="a run directory")
+    movie.add_argument("--compare", nargs="+", default=None, metavar="RUN",
+                       help="run directories drawn beside RUN, on the same colour scale")
+    movie.add_argument("--steps", type=int, default=120,
+                       help="frames: time steps of the rollout, the start state first "
+                       "(default 120, as in the paper)")
+    movie.add_argument("--update", default="last", metavar="last|N",
+                       help="the checkpoint that acts: last (default) or an update index "
+                       "(negative counts from the end)")
+    movie.add_argument("--window", default=None, metavar="solved|all|A:B",
+                       help="updates whose decision changes colour the map (default solved: "
+                       "from the first solve and step 1e5 to the end); with --decisions, the "
+                       "updates animated (default all)")
+    movie.add_argument("--slice", choices=["follow", "fixed"], default="follow",
+                       help="follow: each frame's slice passes through the agent's state "
+                       "(default); fixed: one slice at --fixed values (cheaper)")
+    movie.add_argument("--grid", default=None, metavar="SPEC",
+                       help="the slice's axes, NAME=LOW:HIGH:POINTS,NAME=... (default "
+                       "theta=-pi:pi:32,theta_dot=-10:10:32 when following, 64 x 64 otherwise)")
+    movie.add_argument("--fixed", default=None, metavar="SPEC",
+                       help="with --slice fixed or --decisions: the other variables, "
+                       "NAME=VALUE,... (default x=0,x_dot=0)")
+    movie.add_argument("--decisions", action="store_true",
+                       help="animate the ensemble's decision map over the training updates")
+    movie.add_argument("--every", type=int, default=1, metavar="K",
+                       help="with --decisions: one frame every K updates (default 1)")
+    movie.add_argument("--vmax", type=float, default=None,
+                       help="top of the colour scale (default: the highest change fraction "
+                       "shown)")
+    movie.add_argument("--fps", type=float, default=15.0, help="frames per second (default 15)")
+    movie.add_argument("--format", choices=["mp4", "gif"], default=None,
+                       help="mp4 (H.264, yuv420p; default) or gif; default from --out's suffix")
+    movie.add_argument("--width", type=int, default=None, metavar="PX",
+                       help="frame width in pixels, rounded to a multiple of 16 (default 560 "
+                       "per run shown + 112)")
+    movie.add_argument("--out", default=None,
+                       help="the file (default: analysis/ beside RUN, e.g. "
+                       "runs/analysis/movie-<run>[-vs-<run>].mp4)")
+    movie.add_argument("--threads", type=int, default=None, metavar="N",
+                       help="compute threads (default: torch's thread count)")
+    movie.add_argument("--no-progress", action="store_true", help="no progress bars")
+    movie.set_defaults(handler=run_movie)
+    return movie
+
+
+def _check(args: argparse.Namespace) -> None:
+    if args.steps < 1:
+        raise UsageError(f"--steps must be at least 1, got {args.steps}")
+    if args.every < 1:
+        raise UsageError(f"--every must be at least 1, got {args.every}")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise UsageError(f"--fps must be a positive number, got {args.fps}")
+    if args.vmax is not None and not (math.isfinite(args.vmax) and args.vmax > 0):
+        raise UsageError(f"--vmax must be a positive number, got {args.vmax}")
+    if args.width is not None and not 320 <= args.width <= 7680:
+        raise UsageError(f"--width must lie in 320..7680 pixels, got {args.width}")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {args.threads}")
+    if args.fixed and args.slice == "follow" and not args.decisions:
+        raise UsageError("--fixed sets the slice of --slice fixed or --decisions; a following "
+                         "slice takes the agent's values: add --slice fixed")
+    if args.update != "last":
+        try:
+            int(args.update)
+        except ValueError:
+            raise UsageError(f"--update {args.update!r}: give last or an update index such "
+                             "as 1500 or -1") from None
+
+
+def run_movie(args: argparse.Namespace) -> int:
+    """Run ``volatility movie`` (``args`` from :func:`volatility.cli.build_parser`)."""
+    from volatility.grid import StateGrid
+    from volatility.metrics import EmptyWindowError, NeverSolvedError, parse_window
+    from volatility.movie import default_output, movie
+    from volatility.records import RunError
+    from volatility.run import open_run
+
+    _check(args)
+    window = None
+    if args.window is not None:
+        try:
+            window = parse_window(args.window)
+        except ValueError as error:
+            raise UsageError(f"--window: {error}") from None
+    try:
+        runs = [open_run(p) for p in [args.run, *(args.compare or [])]]
+    except RunError as error:
+        raise UsageError(str(error)) from None
+    fmt = args.format or (Path(args.out).suffix.lstrip(".").lower() if args.out else "mp4")
+    if fmt not in ("mp4", "gif"):
+        raise UsageError(f"--out {args.out!r}: the file must end in .mp4 or .gif (or give "
+                         "--format)")
+    grid = None
+    if args.grid or args.fixed or args.decisions or args.slice == "fixed":
+        default = "theta=-pi:pi:32,theta_dot=-10:10:32" if args.slice == "follow" \
+            and not args.decisions else None
+        try:
+            grid = StateGrid.parse(args.grid or default, args.fixed, runs[0].state_variables)
+        except ValueError as error:
+            raise UsageError(f"--grid/--fixed: {error}") from None
+    out = Path(args.out) if args.out else default_output(runs[0], runs[1:], args.decisions,
+                                                         fmt)
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a folder: give a file name such as {out}/movie.mp4")
+    info: dict = {}
+    try:
+        path = movie(runs[0], out, runs[1:] or None, steps=args.steps,
+                     update=args.update if args.update == "last" else int(args.update),
+                     window=window, slice=args.slice, grid=grid, vmax=args.vmax,
+                     decisions=args.decisions, every=args.every, fps=args.fps, format=fmt,
+                     width=args.width, threads=args.threads, progress=not args.no_progress,
+                     info=info)
+    except NeverSolvedError as error:
+        raise UsageError(f"{error}: choose --window all or --window A:B") from None
+    except (RunError, EmptyWindowError, ValueError) as error:
+        raise UsageError(str(error)) from None
+    except OSError as error:
+        raise UsageError(f"cannot write {out} ({error.strerror or error}); nothing was "
+                         "written: free some space or choose another --out") from None
+    print(f"wrote {path}: {info['frames']} frames, {fmt}")
+    if args.decisions:
+        spans = ", ".join(f"{r.name} updates {a}-{b}" for r, (a, b) in zip(runs, info["updates"]))
+        print(f"decision maps of {spans} (every {args.every})")
+    else:
+        for run, ret, top in zip(runs, info["returns"], info["max_change_fraction"]):
+            print(f"  {run.name}: return over the {args.steps} steps {ret:+.0f}, highest change "
+                  f"fraction {top:.3f}")
+        print(f"colour scale 0..{info['vmax']:.3f} (window {info['window']})")
+    return 0
