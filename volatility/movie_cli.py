@@ -103,7 +103,7 @@ def run_movie(args: argparse.Namespace) -> int:
     """Run ``volatility movie`` (``args`` from :func:`volatility.cli.build_parser`)."""
     from volatility.grid import StateGrid
     from volatility.metrics import EmptyWindowError, NeverSolvedError, parse_window
-    from volatility.movie import default_output, movie
+    from volatility.movies import default_output, movie
     from volatility.records import RunError
     from volatility.run import open_run
 

@@ -552,6 +552,7 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
             else StateGrid(state_variables=runs[0].state_variables)
         # Index the windows first: a run without one fails before any rollout or kernel.
         for r in runs:
+            _resolve_update(r, update)
             select_window(r, window)
         paths = [trajectory(r, update, steps - 1) if steps > 1 else trajectory(r, update, 1)
                  for r in runs]
