@@ -329,28 +329,55 @@ def _wrap(name: str, value: float) -> float:
 
 
 class _Canvas:
-    """One figure, redrawn in place for every frame (much faster than a figure per frame)."""
+    """One figure, redrawn in place for every frame (much faster than a figure per frame).
 
-    def __init__(self, panels: int, width: int | None, colourbar_label: str):
+    Per run shown, a map (top) and a small axes beneath it (the cart-pole, or the evaluation
+    curve); with ``colourbar``, one colour bar right of the maps, shared by all of them.
+    """
+
+    def __init__(self, panels: int, width: int | None, colourbar: bool, below: str = "cart"):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
         self.width, self.height = _size(width, panels)
         self.figure = Figure(figsize=(self.width / DPI, self.height / DPI), dpi=DPI)
         FigureCanvasAgg(self.figure)
-        spec = self.figure.add_gridspec(2, panels + 1, height_ratios=[3.2, 1],
-                                        width_ratios=[1] * panels + [0.05], left=0.08,
-                                        right=0.94, top=0.86, bottom=0.04, hspace=0.28,
-                                        wspace=0.22)
-        self.maps = [self.figure.add_subplot(spec[0, p]) for p in range(panels)]
-        self.carts = [self.figure.add_subplot(spec[1, p]) for p in range(panels)]
-        self.colourbar_axes = self.figure.add_subplot(spec[0, panels])
-        self.colourbar_label = colourbar_label
-        self.title = self.figure.suptitle("", fontsize=12)
+        w, h = self.width, self.height
+        scale = w / (560 * panels + 112)
+        left, gap = 85 * scale, 95 * scale
+        right = (110 if colourbar else 30) * scale
+        panel = (w - left - right - gap * (panels - 1)) / panels
+        curve = below == "curve"
+        top = h - (115 if curve else 95) * scale
+        map_bottom = (255 if curve else 215) * scale
+        low, low_height = (55, 125) if curve else (8, 150)
+        self.maps, self.carts = [], []
+        for p in range(panels):
+            x0 = (left + p * (panel + gap)) / w
+            self.maps.append(self.figure.add_axes(
+                (x0, map_bottom / h, panel / w, (top - map_bottom) / h)))
+            self.carts.append(self.figure.add_axes(
+                (x0, low * scale / h, panel / w, low_height * scale / h)))
+        self.colourbar_axes = self.figure.add_axes(
+            ((w - right + 20 * scale) / w, map_bottom / h, 16 * scale / w,
+             (top - map_bottom) / h)) if colourbar else None
+        self.title = self.figure.suptitle("", fontsize=12, y=1 - 12 * scale / h, va="top")
+
+    def animate(self, artists: list) -> None:
+        """Draw everything but ``artists`` once; frames then redraw only those (blitting)."""
+        self.artists = [*artists, self.title]
+        for artist in self.artists:
+            artist.set_animated(True)
+        canvas = self.figure.canvas
+        canvas.draw()
+        self.background = canvas.copy_from_bbox(self.figure.bbox)
 
     def frame(self) -> np.ndarray:
-        self.figure.canvas.draw()
-        image = np.asarray(self.figure.canvas.buffer_rgba())[..., :3]
+        canvas = self.figure.canvas
+        canvas.restore_region(self.background)
+        for artist in self.artists:
+            self.figure.draw_artist(artist)
+        image = np.asarray(canvas.buffer_rgba())[..., :3]
         return np.ascontiguousarray(image[: self.height, : self.width])
 
 
@@ -364,8 +391,7 @@ class _FollowMovie:
         self.render_state = render_state
         self.runs, self.paths, self.maps, self.grid = runs, paths, maps, grid
         self.physics = [_physics(run) for run in runs]
-        self.canvas = _Canvas(len(runs), width, "fraction of updates in the window at which "
-                              "the decision changed")
+        self.canvas = _Canvas(len(runs), width, colourbar=True)
         first, second = grid.names
         lo1, hi1 = grid.coords[first][[0, -1]]
         lo2, hi2 = grid.coords[second][[0, -1]]
@@ -394,14 +420,16 @@ class _FollowMovie:
             self.cart_images.append(cart)
             self.labels.append(label)
         bar = self.canvas.figure.colorbar(self.images[0], cax=self.canvas.colourbar_axes)
-        bar.set_label(self.canvas.colourbar_label, fontsize=8)
+        bar.set_label("fraction of updates in the window at which the decision changed",
+                      fontsize=8)
         fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
         self.where = ("slice through the agent's state" if follow
                       else f"fixed slice ({fixed or 'defaults'})")
+        self.canvas.animate([*self.images, *self.dots, *self.labels, *self.cart_images])
 
     def _cart(self, k: int, t: int) -> np.ndarray:
         state = [float(self.paths[k][v].values[t]) for v in self.runs[k].state_variables]
-        return self.render_state(state, self.physics[k], width=320, height=96)
+        return self.render_state(state, self.physics[k], width=320, height=112)
 
     def __len__(self) -> int:
         return min(p.sizes["time"] for p in self.paths)
@@ -436,7 +464,7 @@ class _DecisionMovie:
 
         self.runs, self.grid, self.updates = runs, grid, updates
         self.threads, self.progress = threads, progress
-        self.canvas = _Canvas(len(runs), width, "ensemble decision (lighter: smaller majority)")
+        self.canvas = _Canvas(len(runs), width, colourbar=False, below="curve")
         self.actions = [float(a) for a in runs[0].actions]
         colours = [_ACTION_COLOURS.get(a, "#777777") for a in self.actions]
         self.cmap = ListedColormap(colours)
@@ -466,18 +494,19 @@ class _DecisionMovie:
             curve.set_ylabel("eval. return", fontsize=8)
             curve.tick_params(labelsize=7)
             self.markers.append(curve.axvline(0, color="red", lw=1))
-        from matplotlib.colors import BoundaryNorm
+        from matplotlib.patches import Patch
 
-        norm = BoundaryNorm(np.arange(len(self.actions) + 1) - 0.5, len(self.actions))
-        from matplotlib.cm import ScalarMappable
-
-        bar = self.canvas.figure.colorbar(ScalarMappable(norm, self.cmap),
-                                          cax=self.canvas.colourbar_axes,
-                                          ticks=range(len(self.actions)))
-        bar.set_ticklabels([f"push {a:+g}" if a else "no push" for a in self.actions])
+        handles = [Patch(color=c, label=f"push {a:+g}" if a else "no push")
+                   for a, c in zip(self.actions, colours)]
+        self.canvas.figure.legend(handles=handles, ncol=len(handles), loc="upper center",
+                                  bbox_to_anchor=(0.5, 1 - 40 / self.canvas.height),
+                                  fontsize=8, frameon=False,
+                                  title="ensemble decision (lighter: smaller majority)",
+                                  title_fontsize=8)
         fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
         self.where = f"slice at {fixed}" if fixed else "slice"
         self._stream = [self._decisions(run, u) for run, u in zip(runs, updates)]
+        self.canvas.animate([*self.images, *self.labels, *self.markers])
 
     def _decisions(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
         from volatility.metrics import ensemble_decision, majority_size
