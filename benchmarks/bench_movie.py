@@ -99,7 +99,8 @@ def main() -> None:
         whole = time.perf_counter() - started
         size = (Path(folder) / "movie.mp4").stat().st_size
 
-    evaluations = len(states) * len(window) * run.ensemble_size * len(run.actions) * grid.shape[0] * grid.shape[1]
+    cells = grid.shape[0] * grid.shape[1]
+    evaluations = len(states) * len(window) * run.ensemble_size * len(run.actions) * cells
     rows = [
         ("rollout (greedy ensemble, 120 steps)", rollout, None),
         ("change maps: kernel", kernel, evaluations / kernel),
@@ -116,8 +117,9 @@ def main() -> None:
     print(f"kernel vs torch batched: {torch_batched / kernel:.1f}x; vs the analysis loop: "
           f"{loop / kernel:.1f}x; identical cells: {agree_general:.4%} (torch), "
           f"{agree_loop:.4%} (loop)")
-    print(f"goal: whole movie < {GOAL_SECONDS:.0f} s -> {'met' if whole < GOAL_SECONDS else 'NOT met'}"
-          f" ({whole:.1f} s; movie {size / 1e6:.1f} MB)")
+    verdict = "met" if whole < GOAL_SECONDS else "NOT met"
+    print(f"goal: whole movie < {GOAL_SECONDS:.0f} s -> {verdict} ({whole:.1f} s; movie "
+          f"{size / 1e6:.1f} MB)")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({
         "run": run.name, "ensemble_size": run.ensemble_size, "frames": len(states),

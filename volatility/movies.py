@@ -681,9 +681,10 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
     path = Path(out) if out is not None else default_output(first, others, decisions, fmt)
     if path.suffix.lower() != f".{fmt}":
         path = path.with_name(path.name + f".{fmt}")
-    stream, count, details = _frames(first, others or None, steps=steps, update=update, window=window,
-                                     slice=slice, grid=grid, vmax=vmax, decisions=decisions,
-                                     every=every, width=width, threads=threads,
+    stream, count, details = _frames(first, others or None, steps=steps, update=update,
+                                     window=window, slice=slice, grid=grid, vmax=vmax,
+                                     decisions=decisions, every=every, width=width,
+                                     threads=threads,
                                      progress=progress)
     if info is not None:
         info.update(details, frames=count)
