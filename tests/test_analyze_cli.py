@@ -19,7 +19,7 @@ import volatility as vol  # noqa: E402
 from agents.crowd import CrowdQConfig  # noqa: E402
 from agents.training import train_swingup  # noqa: E402
 from volatility import plots  # noqa: E402
-from volatility.analyze_cli import FILES, _figures  # noqa: E402
+from volatility.analyze_cli import FILES, TRAINING_FILES, _figures  # noqa: E402
 from volatility.cli import main  # noqa: E402
 
 GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
@@ -141,7 +141,7 @@ def test_analyze_writes_a_page_of_every_figure_the_table_and_the_commands(runs, 
     assert "index.html" in printed.splitlines()[0]
     text = (out / "index.html").read_text(encoding="utf-8")
     shown = referenced_files(text)
-    assert sorted(shown) == sorted(f for f in FILES if f != "index.html")
+    assert sorted(shown) == sorted(f for f in FILES if f not in ("index.html", "forgetting.md"))
     assert all((out / name).is_file() for name in shown)
     assert "<script" not in text and "://" not in text
 
@@ -360,7 +360,8 @@ def test_q_difference_is_centred_at_zero_and_sizes_default_sensibly(dataset):
 
 def test_figures_6d_and_7b_share_one_colour_scale(dataset):
     figures = _figures(dataset, 1, 3)
-    assert sorted(figures) == sorted(f for f in FILES if f.endswith(".png"))
+    assert sorted(figures) == sorted(f for f in FILES
+                                     if f.endswith(".png") and f not in TRAINING_FILES)
     six_d = figures["fig6d.png"].axes[0].collections[0].get_clim()
     seven_b = figures["fig7b.png"].axes[0].collections[0].get_clim()
     expected = plots.decision_changes_limit(dataset, 1, 3)

@@ -26,8 +26,10 @@ from volatility.errors import UsageError
 __all__ = ["run_analyze", "FILES", "format_summary", "analysis_report", "command_line",
            "train_commands"]
 
-FILES = ("volatility.nc", "fig6a.png", "fig6b.png", "fig6c.png", "fig6d.png", "fig7a.png",
-         "fig7b.png", "churn.png", "index.html")
+TRAINING_FILES = ("fig1a.png", "fig1b.png", "fig2.png", "forgetting.png", "forgetting.md")
+"""The training figures (``volatility plot``'s files), drawn from the evaluation records."""
+FILES = ("volatility.nc", *TRAINING_FILES, "fig6a.png", "fig6b.png", "fig6c.png", "fig6d.png",
+         "fig7a.png", "fig7b.png", "churn.png", "index.html")
 """What ``volatility analyze`` writes into its output folder (the page that shows them last)."""
 REPORT = "index.html"
 DPI = 120
@@ -62,14 +64,24 @@ def run_analyze(args: argparse.Namespace) -> int:
     except (RunError, ValueError) as error:
         raise UsageError(str(error)) from None
 
+    from volatility.plot_cli import draw_training_figures
+
+    try:
+        training = draw_training_figures(runs, "png")
+    except (RunError, ValueError) as error:
+        raise UsageError(f"the training figures: {error}") from None
     small, large, figure_notes = _figure_sizes(ds)
-    report = analysis_report(out, ds, runs, command_line(args), root=root)
-    _write(out, ds, small, large, report)
+    images = {k: v for k, v in training.captions.items() if k in training.figures}
+    report = analysis_report(out, ds, runs, command_line(args), images, root=root)
+    _write(out, ds, small, large, report, training)
     print(f"wrote {out}: {', '.join(FILES)}")
     print(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
           f"{ds.attrs['window']}; Figure 6 from N_e = {small}, Figure 7 from N_e = {large}")
     print(format_summary(ds))
-    notes = _notes(ds) + figure_notes
+    for size, seeds in training.chosen.items():
+        print(f"Figure 2: N_e = {size} seeds {', '.join(map(str, seeds))} (drawn with "
+              "default_rng(2019))")
+    notes = _notes(ds) + figure_notes + list(training.notes)
     if notes:
         print("notes:")
         for note in notes:
@@ -203,7 +215,8 @@ def _figures(ds: xr.Dataset, small: int, large: int) -> dict:
     return out
 
 
-def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None) -> None:
+def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
+           training=None) -> None:
     """Write everything into a temporary folder beside ``out``, then move it into place.
 
     ``report`` (a :class:`volatility.report.Report`) is written last into the temporary folder,
@@ -220,6 +233,11 @@ def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None) -> No
         ds.to_netcdf(staging / "volatility.nc")
         for name, figure in figures.items():
             figure.savefig(staging / name, dpi=DPI)
+        if training is not None:  # volatility.plot_cli.TrainingFigures
+            for name, figure in training.figures.items():
+                figure.savefig(staging / name, dpi=DPI)
+            for name, text in training.texts.items():
+                (staging / name).write_text(text)
         if report is not None:
             report.write(staging, REPORT)
         if out.exists():
@@ -431,16 +449,17 @@ def _alt(name: str, size: int) -> str:
 
 def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
                     extra_figures: dict[str, str] | None = None, *,
-                    root: Path | str | None = None):
+                    root: Path | str | None = None, movies: dict[str, str] | None = None):
     """The page ``volatility analyze`` writes as ``out/index.html``
     (a :class:`volatility.report.Report`; nothing is written here).
 
     ``ds`` is the analysis, ``runs`` the :class:`~volatility.run.RunCollection` it was made
     from, ``command`` the command line shown under "Commands" (:func:`command_line`), ``root``
     the runs folder (default: the folder holding every run). ``extra_figures`` (file ->
-    caption, files relative to ``out``) go into a "Training" section before Figure 6. Add more
-    blocks to the returned report before writing it; every file it shows must be in the folder
-    it is written into.
+    caption, files relative to ``out``) go into a "Training" section before Figure 6;
+    ``movies`` (file -> caption; MP4 or GIF) into a "Figures 8 and 9" section after Figure 7.
+    Add more blocks to the returned report before writing it; every file it shows must be in
+    the folder it is written into.
     """
     from volatility.report import Report
 
@@ -478,6 +497,13 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
                         "analysed).")
     for name in ("fig7a.png", "fig7b.png"):
         report.figure(name, caption=_CAPTIONS[name], alt=_alt(name, large))
+    if movies:
+        report.section("Figures 8 and 9: the agent's path through its decision space",
+                       text="Each frame: the slice of state space through the agent's current "
+                       "state, coloured by the fraction of the window's updates at which the "
+                       "ensemble's decision there changed; the red dot is the agent.")
+        for name, caption in movies.items():
+            report.video(name, caption=caption)
     report.section("Churn")
     report.figure("churn.png", caption=_CAPTIONS["churn.png"],
                   alt="policy churn per window update, every ensemble size")

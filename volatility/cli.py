@@ -136,10 +136,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     analyze = sub.add_parser(
         "analyze",
-        help="decision-space volatility of the runs below a folder: Figures 6 and 7, churn",
+        help="decision-space volatility of the runs below a folder: Figures 6 and 7, churn, "
+        "the training figures and an HTML report",
         description="Evaluate argmax_a Q over a grid of states at every checkpoint of every run "
         "in the window, and write RUNS/analysis/ (or --out): volatility.nc (the analysis "
-        "Dataset), fig6a-d.png (Q surface, Q per action, Q difference, decision changes; "
+        "Dataset), the training figures of `volatility plot` (fig1a, fig1b, fig2, forgetting), "
+        "fig6a-d.png (Q surface, Q per action, Q difference, decision changes; "
         "N_e = 1), fig7a-b.png (majority size, decision changes; the largest ensemble), "
         "churn.png and index.html (a page showing them all, the table and the commands that "
         "reproduce them; it opens from disk); then print a table per ensemble size.",
