@@ -16,7 +16,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 def test_help_lists_the_subcommands_and_version_prints():
     out = run_cli("--help")
     assert out.returncode == 0
-    for command in ("train", "summary", "demo"):
+    for command in ("train", "summary", "analyze", "plot", "movie", "demo"):
         assert command in out.stdout
     version = run_cli("--version")
     assert version.returncode == 0 and __version__ in version.stdout
@@ -32,12 +32,33 @@ def test_unknown_option_is_a_usage_error():
 
 
 def test_demo_runs_end_to_end_on_tiny_settings(tmp_path, capsys):
-    run_demo(tmp_path, carts=2, steps=60, train_steps=400)
+    import imageio.v2 as imageio
+
+    from volatility.report import referenced_files
+
+    page = run_demo(tmp_path, carts=2, steps=60, train_steps=2000, seeds=(0, 1), sizes=(1, 3),
+                    movie_steps=5, window="all", grid="theta=-pi:pi:16,theta_dot=-10:10:12",
+                    progress=False)
     out = capsys.readouterr().out
-    assert "reference controller" in out and "N_e = 5" in out
+    assert "reference controller" in out and "N_e = 3" in out and str(page) in out
     assert (tmp_path / "swingup.png").is_file()
     runs = sorted(p.name for p in (tmp_path / "runs").iterdir())
-    assert runs == ["swingup-crowdq-e1-s0", "swingup-crowdq-e1-s1", "swingup-crowdq-e5-s0",
-                    "swingup-crowdq-e5-s1"]
-    for name in ("volatility.nc", "fig6d.png", "fig7b.png"):
-        assert (tmp_path / "analysis" / name).is_file()
+    assert runs == ["swingup-crowdq-e1-s0", "swingup-crowdq-e1-s1", "swingup-crowdq-e3-s0",
+                    "swingup-crowdq-e3-s1"]
+    analysis = tmp_path / "analysis"
+    for name in ("volatility.nc", "fig1a.png", "fig2.png", "fig6d.png", "fig7b.png"):
+        assert (analysis / name).is_file()
+    movie = analysis / "movie-swingup-crowdq-e1-s0-vs-swingup-crowdq-e3-s0.mp4"
+    reader = imageio.get_reader(str(movie), format="FFMPEG")
+    assert reader.count_frames() == 5
+    reader.close()
+    shown = referenced_files(page.read_text(encoding="utf-8"))
+    assert movie.name in shown and "fig1a.png" in shown
+    assert all((analysis / name).is_file() for name in shown)
+
+    # A second demo reuses the complete runs instead of training them again.
+    before = (tmp_path / "runs" / runs[0] / "run.json").read_text()
+    run_demo(tmp_path, carts=2, steps=60, train_steps=2000, seeds=(0, 1), sizes=(1, 3),
+             movie_steps=2, window="all", grid="theta=-pi:pi:16,theta_dot=-10:10:12",
+             progress=False)
+    assert (tmp_path / "runs" / runs[0] / "run.json").read_text() == before

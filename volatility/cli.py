@@ -66,7 +66,10 @@ def _analyze(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from volatility.demo import run_demo
 
-    run_demo(out=Path(args.out), carts=args.carts, steps=args.steps)
+    if args.steps < 1000:
+        raise UsageError(f"--steps must be at least 1000 (one episode), got {args.steps}")
+    run_demo(out=Path(args.out), train_steps=args.steps, seeds=parse_seeds(args.seeds),
+             fresh=args.fresh, progress=not args.no_progress)
     return 0
 
 
@@ -172,13 +175,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="simulate the cart-pole swing-up under simple policies and draw it (a quick check)",
-        description="Simulate the swing-up task under a random and an energy-pumping policy with "
-        "the evaluation protocol, print the returns and write drawings of the cart-pole.",
+        help="the whole pipeline on small real settings: train N_e = 1 vs 10, analyse, plot, "
+        "a movie and a report (about 7 minutes)",
+        description="Check the simulator, train a single Q-learner (N_e = 1) and a crowd "
+        "(N_e = 10) on three seeds for 1.5e5 steps each, then analyse them (Figures 1, 2, 6, 7), "
+        "make a side-by-side movie (Figures 8, 9) and write OUT/analysis/index.html. Complete "
+        "runs already in OUT/runs are reused and unfinished ones resumed.",
     )
     demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    demo.add_argument("--carts", type=int, default=30, help="carts simulated in lockstep")
-    demo.add_argument("--steps", type=int, default=2000, help="control steps (default 2000)")
+    demo.add_argument("--steps", type=int, default=150_000,
+                      help="training steps per run (default 150000; the 'solved' window of "
+                      "the analysis starts at 1e5)")
+    demo.add_argument("--seeds", nargs="+", default=["0-2"], metavar="S",
+                      help="seeds (default 0-2)")
+    demo.add_argument("--fresh", action="store_true",
+                      help="retrain the runs instead of reusing those in OUT/runs")
+    demo.add_argument("--no-progress", action="store_true", help="no progress bars")
     demo.set_defaults(handler=_demo)
     return parser
 

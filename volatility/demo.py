@@ -1,16 +1,21 @@
-"""``volatility demo``: a small end-to-end run of the toolkit on this machine.
+"""``volatility demo``: the whole pipeline, end to end, on small but real settings.
 
 1. The simulator under three policies (no push, random, the reference swing-up controller),
    scored with the evaluation protocol, and a drawing of the controller's swing-up.
-2. A short training of a single Q-learner (N_e = 1) and a crowd (N_e = 5) on two seeds each,
-   written to the run store, with their evaluation returns summarised.
-3. ``volatility analyze`` of those runs: Q surfaces, decision changes, majority size, churn.
+2. Training: a single Q-learner (N_e = 1) against a crowd (N_e = 10), three seeds each, 1.5e5
+   steps, every update checkpointed into ``runs/demo/runs/`` (about 6 minutes on two cores).
+   Runs already there and complete are kept; unfinished ones are resumed exactly.
+3. ``volatility analyze`` of those runs (Figures 1, 2, 6 and 7, churn, the summary table).
+4. ``volatility movie``: the two sizes' agents side by side over their decision-change maps
+   (Figures 8 and 9), on one colour scale.
+5. The report, ``runs/demo/analysis/index.html``, with all of it and the commands behind it.
 """
 
 from __future__ import annotations
 
-import json
+import shlex
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +24,12 @@ import torch
 from agents.controllers import SwingUpController
 from agents.crowd import CrowdQConfig
 from agents.envs import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
+from volatility.errors import UsageError
 from volatility.training import train_with_progress
+
+SIZES = (1, 10)
+SEEDS = (0, 1, 2)
+TRAIN_STEPS = 150_000
 
 
 def _random_policy(seed: int):
@@ -52,40 +62,128 @@ def simulate(out: Path, carts: int, steps: int) -> dict[str, float]:
     return scores
 
 
-def run_demo(out: Path, carts: int = 30, steps: int = EVALUATION_STEPS,
-             train_steps: int = 20_000, seeds: tuple[int, ...] = (0, 1)) -> None:
-    """Run the demo into ``out`` and print what it did and where the files are."""
+def _train(out: Path, sizes: Sequence[int], seeds: Sequence[int], train_steps: int,
+           evaluation_steps: int, fresh: bool, progress: bool) -> list[Path]:
+    from agents.runs import RunStoreError
+
+    paths = []
+    for size in sizes:
+        config = CrowdQConfig(ensemble_size=size, total_steps=train_steps,
+                              evaluation_steps=evaluation_steps)
+        try:
+            paths += train_with_progress(config, list(seeds), out, progress=progress,
+                                         resume=not fresh, force=fresh)
+        except RunStoreError as error:
+            raise UsageError(f"{error} (runs of an earlier demo with other settings?): run "
+                             "`volatility demo --fresh` to replace them") from None
+    return paths
+
+
+def _movie_pair(runs, sizes: Sequence[int], window: str):
+    """The N_e = small and N_e = large runs of one seed that both have the movie's window."""
+    from volatility.metrics import EmptyWindowError, NeverSolvedError, select_window
+
+    by_size = runs.by_ensemble_size
+    small, large = by_size.get(min(sizes), []), by_size.get(max(sizes), [])
+    for a in small:
+        for b in large:
+            if a.seed != b.seed:
+                continue
+            try:
+                select_window(a, window)
+                select_window(b, window)
+            except (NeverSolvedError, EmptyWindowError):
+                continue
+            return a, b
+    return None
+
+
+def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUATION_STEPS,
+             train_steps: int = TRAIN_STEPS, seeds: Sequence[int] = SEEDS,
+             sizes: Sequence[int] = SIZES, *, movie_steps: int = 120, window: str = "solved",
+             grid: str | None = None, fresh: bool = False, progress: bool = True) -> Path:
+    """Run the demo into ``out``, print what it did and where everything is; return the report.
+
+    ``steps``: evaluation length; ``train_steps``: training steps per run; ``window``: the
+    analysis and movie window (``solved`` needs runs longer than 1e5 steps); ``grid``: the
+    analysis grid (default 64 x 64); ``fresh``: retrain instead of reusing runs in ``out``.
+    """
+    from volatility.analyze_cli import analysis_report, command_line, run_analyze
+    from volatility.cli import build_parser
+    from volatility.movies import movie
+    from volatility.plot_cli import draw_training_figures
+    from volatility.run import open_runs
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     scores = simulate(out, carts, steps)
-    print(f"Swing-up simulator: {carts} carts, {steps} steps each, mean evaluation return")
+    print(f"1. Simulator: {carts} carts, {steps} steps each, mean evaluation return")
     for name, score in scores.items():
-        print(f"  {name:<22}{score:>8.0f}   (at most {steps})")
-    print(f"  drawing of the controller's swing-up: {out / 'swingup.png'}")
+        print(f"     {name:<22}{score:>8.0f}   (at most {steps})")
+    print(f"   drawing of the controller's swing-up: {out / 'swingup.png'}")
 
-    print(f"\nTraining N_e = 1 and N_e = 5 on seeds {list(seeds)}, {train_steps} steps each")
-    summary = {}
-    for ensemble_size in (1, 5):
-        config = CrowdQConfig(ensemble_size=ensemble_size, total_steps=train_steps,
-                              evaluation_steps=steps)
-        paths = train_with_progress(config, list(seeds), out / "runs", force=True)
-        returns = []
-        for path in paths:
-            lines = (path / "evaluation.jsonl").read_text().splitlines()
-            returns.append([json.loads(line)["return"] for line in lines])
-        best = [max(r) for r in returns]
-        summary[ensemble_size] = best
-        print(f"  N_e = {ensemble_size}: best evaluation return per seed {best}, "
-              f"last {[r[-1] for r in returns]}")
-    print(f"  runs (checkpoints of every update, replay, records): {out / 'runs'}")
+    runs_dir = out / "runs"
+    print(f"\n2. Training N_e = {' and N_e = '.join(map(str, sizes))} on seeds {list(seeds)}, "
+          f"{train_steps} steps each, into {runs_dir}")
+    _train(runs_dir, sizes, seeds, train_steps, steps, fresh, progress)
+    runs = open_runs(runs_dir)
+    for size, members in runs.by_ensemble_size.items():
+        returns = [r.evaluations["return"].values for r in members]
+        solved = [r for r, ret in zip(members, returns) if (ret >= r.solved_threshold).any()]
+        print(f"     N_e = {size}: {len(solved)}/{len(members)} solved; best evaluation "
+              f"return per seed {[int(r.max()) for r in returns]}")
 
-    print("\nDecision-space volatility of those runs (every update; `volatility analyze`):")
-    from volatility.analyze_cli import run_analyze
-    from volatility.cli import build_parser
+    analysis = out / "analysis"
+    print(f"\n3. Analysis (`volatility analyze`) into {analysis}")
+    argv = ["analyze", str(runs_dir), "--out", str(analysis), "--window", window]
+    if grid:
+        argv += ["--grid", grid]
+    if not progress:
+        argv.append("--no-progress")
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    run_analyze(args)
 
-    run_analyze(build_parser().parse_args([
-        "analyze", str(out / "runs"), "--out", str(out / "analysis"), "--window", "all",
-        "--grid", "theta=-3.1416:3.1416:32,theta_dot=-10:10:32", "--no-progress"]))
-    print(f"\nDone in {time.perf_counter() - started:.0f} s. A full reproduction: "
+    movies: dict[str, str] = {}
+    pair = _movie_pair(runs, sizes, window)
+    movie_command = None
+    if pair is None:
+        print(f"\n4. No movie: no seed has both N_e = {min(sizes)} and N_e = {max(sizes)} runs "
+              f"with a '{window}' window (did the runs solve?)")
+    else:
+        a, b = pair
+        path = analysis / f"movie-{a.name}-vs-{b.name}.mp4"
+        print(f"\n4. Movie (Figures 8 and 9): {a.name} beside {b.name}, {movie_steps} steps")
+        info: dict = {}
+        movie(a, path, compare=b, steps=movie_steps, window=window, progress=progress,
+              info=info)
+        movie_command = ["volatility", "movie", str(a.path), "--compare", str(b.path),
+                         "--steps", str(movie_steps), "--window", window, "--out", str(path)]
+        returns = ", ".join(f"N_e = {r.ensemble_size}: {ret:+.0f}"
+                            for r, ret in zip(pair, info["returns"]))
+        movies[path.name] = (f"N_e = {a.ensemble_size} (left) and N_e = {b.ensemble_size} "
+                             f"(right), seed {a.seed}, last update; colour scale 0 to "
+                             f"{info['vmax']:.2f}; return over the {movie_steps} steps: "
+                             f"{returns}")
+        print(f"   {path}")
+
+    import xarray as xr
+
+    with xr.open_dataset(analysis / "volatility.nc") as ds:
+        ds = ds.load()
+    drawn = draw_training_figures(runs, "png")  # for the captions analyze gave them
+    training = {name: caption for name, caption in drawn.captions.items()
+                if name in drawn.figures}
+    report = analysis_report(analysis, ds, runs, command_line(args), training,
+                             root=runs_dir, movies=movies)
+    report.section("This demo")
+    commands = ["volatility demo" + (" --fresh" if fresh else "")]
+    if movie_command:
+        commands.append(shlex.join(movie_command))
+    report.commands(commands)
+    page = report.write(analysis, "index.html")
+    print(f"\n5. Report: {page}  (open it in a browser; it needs no server)")
+    print(f"\nDone in {time.perf_counter() - started:.0f} s. A full reproduction of the paper: "
           "docs/reproduction.md")
+    return page
