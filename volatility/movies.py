@@ -340,28 +340,29 @@ class _Canvas:
         from matplotlib.figure import Figure
 
         self.width, self.height = _size(width, panels)
-        self.figure = Figure(figsize=(self.width / DPI, self.height / DPI), dpi=DPI)
+        # Lay out at the default size in "base pixels", then scale the dpi: text and lines
+        # keep their proportions at any width.
+        w, h = 560 * panels + 112, 640
+        dpi = DPI * self.width / w
+        self.figure = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)
         FigureCanvasAgg(self.figure)
-        w, h = self.width, self.height
-        scale = w / (560 * panels + 112)
-        left, gap = 85 * scale, 95 * scale
-        right = (110 if colourbar else 30) * scale
+        left, gap = 85, 95
+        right = 110 if colourbar else 30
         panel = (w - left - right - gap * (panels - 1)) / panels
         curve = below == "curve"
-        top = h - (115 if curve else 95) * scale
-        map_bottom = (255 if curve else 215) * scale
+        top = h - (115 if curve else 95)
+        map_bottom = 255 if curve else 215
         low, low_height = (55, 125) if curve else (8, 150)
         self.maps, self.carts = [], []
         for p in range(panels):
             x0 = (left + p * (panel + gap)) / w
             self.maps.append(self.figure.add_axes(
                 (x0, map_bottom / h, panel / w, (top - map_bottom) / h)))
-            self.carts.append(self.figure.add_axes(
-                (x0, low * scale / h, panel / w, low_height * scale / h)))
+            self.carts.append(self.figure.add_axes((x0, low / h, panel / w, low_height / h)))
         self.colourbar_axes = self.figure.add_axes(
-            ((w - right + 20 * scale) / w, map_bottom / h, 16 * scale / w,
-             (top - map_bottom) / h)) if colourbar else None
-        self.title = self.figure.suptitle("", fontsize=12, y=1 - 12 * scale / h, va="top")
+            ((w - right + 20) / w, map_bottom / h, 16 / w, (top - map_bottom) / h)
+        ) if colourbar else None
+        self.title = self.figure.suptitle("", fontsize=12, y=1 - 12 / h, va="top")
 
     def animate(self, artists: list) -> None:
         """Draw everything but ``artists`` once; frames then redraw only those (blitting)."""
@@ -499,7 +500,7 @@ class _DecisionMovie:
         handles = [Patch(color=c, label=f"push {a:+g}" if a else "no push")
                    for a, c in zip(self.actions, colours)]
         self.canvas.figure.legend(handles=handles, ncol=len(handles), loc="upper center",
-                                  bbox_to_anchor=(0.5, 1 - 40 / self.canvas.height),
+                                  bbox_to_anchor=(0.5, 1 - 40 / 640),
                                   fontsize=8, frameon=False,
                                   title="ensemble decision (lighter: smaller majority)",
                                   title_fontsize=8)
@@ -694,6 +695,9 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
     os.close(handle)
     try:
         (_write_mp4 if fmt == "mp4" else _write_gif)(Path(temporary), stream, fps)
+        mask = os.umask(0o022)
+        os.umask(mask)
+        os.chmod(temporary, 0o666 & ~mask)  # mkstemp's 0o600 would outlive the rename
         os.replace(temporary, path)
     finally:
         if os.path.exists(temporary):
