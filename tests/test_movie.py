@@ -205,3 +205,29 @@ def test_an_interrupted_write_leaves_no_partial_file(single, tmp_path, monkeypat
         vol.movie(single, target, steps=2, window="all", grid=GRID, threads=1)
     assert target.read_bytes() == b"an older movie"
     assert list(tmp_path.iterdir()) == [target]
+
+
+def test_frames_in_hand_are_written_as_they_are(single, tmp_path):
+    frames = vol.movie_frames(single, steps=3, window="all", grid=GRID, threads=1)
+    path = vol.write_movie(frames, tmp_path / "again.gif", fps=5)
+    with Image.open(path) as gif:
+        assert gif.n_frames == 3 and gif.size == (frames.shape[2], frames.shape[1])
+    assert (path.stat().st_mode & 0o777) == 0o666 & ~_umask()  # not mkstemp's 0o600
+    with pytest.raises(ValueError, match="multiples of 16"):
+        vol.write_movie(frames[:, :-8], tmp_path / "odd.mp4")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again.gif"]
+
+
+def test_the_solved_window_of_a_short_run_opens_with_a_lower_min_step(single):
+    with pytest.raises(vol.EmptyWindowError):
+        vol.slice_change_fraction(single, np.zeros((1, 4)), GRID, "solved")
+    maps = vol.slice_change_fraction(single, np.zeros((1, 4)), GRID, "solved", min_step=0)
+    assert maps.attrs["window_updates"] == len(vol.select_window(single, "solved", 0))
+
+
+def _umask() -> int:
+    import os
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask

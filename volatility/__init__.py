@@ -54,6 +54,8 @@ _EXPORTS = {
     "slice_change_fraction": "volatility.movies",
     "movie_frames": "volatility.movies",
     "movie": "volatility.movies",
+    "write_movie": "volatility.movies",
+    "format_forgetting": "volatility.training_plots",
     "evaluation_curves": "volatility.training_plots",
     "learning_curves": "volatility.training_plots",
     "solved_fraction": "volatility.training_plots",

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
-from tqdm.auto import tqdm
 
 from volatility import __version__
+from volatility._progress import progress_bar
 from volatility.grid import StateGrid
 from volatility.metrics import (
     SOLVED_MIN_STEP,
@@ -137,7 +137,7 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
 
     measured: list[RunVolatility] = []
     left_out: list[dict] = []
-    for run in tqdm(all_runs, desc="analyze", unit="run", disable=not progress):
+    for run in progress_bar(all_runs, enabled=progress, desc="analyze", unit="run"):
         try:
             measured.append(analyze_run(run, grid, window, min_step, chunk, threads))
         except (NeverSolvedError, EmptyWindowError) as error:

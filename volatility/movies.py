@@ -36,12 +36,13 @@ import xarray as xr
 
 from agents.crowd import vote
 from volatility.grid import StateGrid
-from volatility.metrics import Window, select_window, window_spec
+from volatility.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
 from volatility.qvalues import _uses_fast_path, iter_q_values
 from volatility.records import RunError
 from volatility.run import Run, evaluate_networks, open_run
 
-__all__ = ["trajectory", "slice_change_fraction", "movie_frames", "movie", "default_output",
+__all__ = ["trajectory", "slice_change_fraction", "movie_frames", "movie", "write_movie",
+           "default_output",
            "SLICE_GRID", "FORMATS"]
 
 SLICE_GRID = "theta=-pi:pi:32,theta_dot=-10:10:32"
@@ -182,7 +183,8 @@ def _generic_decisions(run: Run, params: list[torch.Tensor], states: torch.Tenso
 
 def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
                           grid: StateGrid | str | None = None, window: Window = "solved", *,
-                          threads: int | None = None, progress: bool = False) -> xr.DataArray:
+                          min_step: int = SOLVED_MIN_STEP, threads: int | None = None,
+                          progress: bool = False) -> xr.DataArray:
     """Per state: the change fraction over the slice of state space through that state.
 
     Args:
@@ -194,6 +196,8 @@ def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
             default :data:`SLICE_GRID`.
         window: the updates whose consecutive decisions are compared
             (:func:`volatility.select_window`).
+        min_step: the ``solved`` window starts no earlier than this training step (the
+            paper's 1e5; lower it for short runs).
         threads: compute threads (default: torch's thread count).
         progress: show a progress bar over the window's updates.
 
@@ -211,7 +215,7 @@ def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
     if states.ndim != 2 or states.shape[1] != len(run.state_variables):
         raise ValueError(f"states must be [frames, {len(run.state_variables)}] "
                          f"({', '.join(run.state_variables)}), got {states.shape}")
-    index = select_window(run, window)
+    index = select_window(run, window, min_step)
     counts = _change_counts(run, grid, states, index, threads, progress)
     fraction = counts / (len(index) - 1)
     first, second = grid.names
@@ -292,10 +296,10 @@ class _numba_threads:
 
 
 def _bar(total: int, enabled: bool, description: str):
-    from tqdm.auto import tqdm
+    from volatility._progress import progress_bar
 
-    return tqdm(total=total, disable=not enabled, desc=description, unit="update",
-                leave=False, dynamic_ncols=True)
+    return progress_bar(total=total, enabled=enabled, desc=description, unit="update",
+                        leave=False, dynamic_ncols=True)
 
 
 # --- drawing ----------------------------------------------------------------------------------
@@ -548,7 +552,8 @@ class _DecisionMovie:
 def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps: int,
             update: int | str, window: Window | None, slice: str, grid, vmax: float | None,
             decisions: bool, every: int, width: int | None, threads: int | None,
-            progress: bool) -> tuple[Iterator[np.ndarray], int, dict]:
+            progress: bool, min_step: int = SOLVED_MIN_STEP
+            ) -> tuple[Iterator[np.ndarray], int, dict]:
     runs = [_open(run)]
     if compare is not None:
         others = compare if isinstance(compare, (list, tuple)) else [compare]
@@ -566,7 +571,7 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
         grid = _slice_grid(runs[0], grid, "") if grid is not None else StateGrid(
             state_variables=runs[0].state_variables)
         window = "all" if window is None else window
-        chosen = [select_window(r, window)[::every] for r in runs]
+        chosen = [select_window(r, window, min_step)[::every] for r in runs]
         if len(runs) > 1:  # compare the same stage of training
             n = min(len(c) for c in chosen)
             chosen = [c[:n] for c in chosen]
@@ -583,7 +588,7 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
         # Index the windows first: a run without one fails before any rollout or kernel.
         for r in runs:
             _resolve_update(r, update)
-            select_window(r, window)
+            select_window(r, window, min_step)
         paths = [trajectory(r, update, steps - 1) if steps > 1 else trajectory(r, update, 1)
                  for r in runs]
         paths = [p.isel(time=slice_(0, steps)) for p in paths]
@@ -593,8 +598,8 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
                 states = np.stack([p[v].values for v in r.state_variables], axis=-1)
             else:
                 states = np.array([[grid.fixed.get(v, 0.0) for v in r.state_variables]])
-            maps.append(slice_change_fraction(r, states, grid, window, threads=threads,
-                                              progress=progress))
+            maps.append(slice_change_fraction(r, states, grid, window, min_step=min_step,
+                                              threads=threads, progress=progress))
         limit = vmax if vmax is not None else max(float(m.max()) for m in maps)
         limit = limit if limit > 0 else 1.0
         movie = _FollowMovie(runs, paths, maps, grid, limit, width, slice == "follow")
@@ -603,10 +608,10 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
                 "max_change_fraction": [float(m.max()) for m in maps]}
 
     def frames() -> Iterator[np.ndarray]:
-        from tqdm.auto import tqdm
+        from volatility._progress import progress_bar
 
-        for t in tqdm(range(len(movie)), disable=not progress, desc="drawing frames",
-                      unit="frame", leave=False, dynamic_ncols=True):
+        for t in progress_bar(range(len(movie)), enabled=progress, desc="drawing frames",
+                              unit="frame", leave=False, dynamic_ncols=True):
             yield movie.draw(t)
 
     return frames(), len(movie), info
@@ -619,17 +624,18 @@ def movie_frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None = Non
                  steps: int = 120, update: int | str = "last", window: Window | None = None,
                  slice: str = "follow", grid: StateGrid | str | None = None,
                  vmax: float | None = None, decisions: bool = False, every: int = 1,
-                 width: int | None = None, threads: int | None = None,
-                 progress: bool = False) -> np.ndarray:
+                 width: int | None = None, min_step: int = SOLVED_MIN_STEP,
+                 threads: int | None = None, progress: bool = False) -> np.ndarray:
     """The frames of :func:`movie` as one uint8 array ``[frames, height, width, 3]``.
 
     Height and width are multiples of 16. For a notebook: ``plt.imshow(frames[40])``, or
-    ``IPython.display.Video(vol.movie(...))`` for the whole movie. The arguments are
-    :func:`movie`'s.
+    ``IPython.display.Video(vol.movie(...))`` for the whole movie; :func:`write_movie` writes
+    frames you have to a file. The arguments are :func:`movie`'s.
     """
     stream, count, _ = _frames(run, compare, steps=steps, update=update, window=window,
                                slice=slice, grid=grid, vmax=vmax, decisions=decisions,
-                               every=every, width=width, threads=threads, progress=progress)
+                               every=every, width=width, threads=threads, progress=progress,
+                               min_step=min_step)
     return np.stack(list(stream)) if count else np.zeros((0, 16, 16, 3), dtype=np.uint8)
 
 
@@ -638,8 +644,9 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
           update: int | str = "last", window: Window | None = None, slice: str = "follow",
           grid: StateGrid | str | None = None, vmax: float | None = None,
           decisions: bool = False, every: int = 1, fps: float = 15.0,
-          format: str | None = None, width: int | None = None, threads: int | None = None,
-          progress: bool = False, info: dict | None = None) -> Path:
+          format: str | None = None, width: int | None = None,
+          min_step: int = SOLVED_MIN_STEP, threads: int | None = None, progress: bool = False,
+          info: dict | None = None) -> Path:
     """Write a movie of a run (and runs to compare, side by side) and return its path.
 
     Args:
@@ -665,6 +672,7 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
         fps: frames per second of the file.
         format: ``"mp4"`` (H.264, yuv420p) or ``"gif"``; default from ``out``'s suffix.
         width: frame width in pixels (rounded to a multiple of 16); the height follows.
+        min_step: the ``solved`` window starts no earlier than this training step (1e5).
         threads: compute threads (default torch's).
         progress: progress bars for the computation and the drawing.
         info: a dict that, if given, receives what was drawn (colour scale, returns, window).
@@ -685,16 +693,45 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
     stream, count, details = _frames(first, others or None, steps=steps, update=update,
                                      window=window, slice=slice, grid=grid, vmax=vmax,
                                      decisions=decisions, every=every, width=width,
-                                     threads=threads,
-                                     progress=progress)
+                                     threads=threads, progress=progress, min_step=min_step)
     if info is not None:
         info.update(details, frames=count)
+    _write_atomically(path, fmt, stream, fps)
+    return path
+
+
+def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLike,
+                fps: float = 15.0, format: str | None = None) -> Path:
+    """Write frames (uint8 ``[n, height, width, 3]``, e.g. from :func:`movie_frames`) to a file.
+
+    MP4 (H.264, yuv420p; both sides must be multiples of 16) or GIF, from ``format`` or the
+    suffix of ``path``; written beside the destination and renamed into place.
+    """
+    path = Path(path)
+    fmt = (format or path.suffix.lstrip(".").lower()) or "mp4"
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
+    frames = [np.asarray(f) for f in frames]
+    if not frames:
+        raise ValueError("no frames to write")
+    shape = frames[0].shape
+    if any(f.shape != shape or f.dtype != np.uint8 for f in frames) or len(shape) != 3 or \
+            shape[2] != 3:
+        raise ValueError("frames must all be uint8 arrays of one shape [height, width, 3]")
+    if fmt == "mp4" and (shape[0] % 16 or shape[1] % 16):
+        raise ValueError(f"an MP4's frame sides must be multiples of 16, got {shape[1]} x "
+                         f"{shape[0]}")
+    _write_atomically(path, fmt, iter(frames), fps)
+    return path
+
+
+def _write_atomically(path: Path, fmt: str, frames: Iterator[np.ndarray], fps: float) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=f".{fmt}",
                                          dir=path.parent)
     os.close(handle)
     try:
-        (_write_mp4 if fmt == "mp4" else _write_gif)(Path(temporary), stream, fps)
+        (_write_mp4 if fmt == "mp4" else _write_gif)(Path(temporary), frames, fps)
         mask = os.umask(0o022)
         os.umask(mask)
         os.chmod(temporary, 0o666 & ~mask)  # mkstemp's 0o600 would outlive the rename
@@ -702,7 +739,6 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
     finally:
         if os.path.exists(temporary):
             os.unlink(temporary)
-    return path
 
 
 def default_output(run: Run, compare: Sequence[Run] = (), decisions: bool = False,

@@ -114,9 +114,9 @@ def _evaluations(runs: Any, progress: bool) -> list[tuple[xr.Dataset, str, str]]
 def _progress(items: list, progress: bool):
     if not progress:
         return items
-    from tqdm.auto import tqdm
+    from volatility._progress import progress_bar
 
-    return tqdm(items, desc="reading evaluations", unit="run", leave=False)
+    return progress_bar(items, desc="reading evaluations", unit="run", leave=False)
 
 
 def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
