@@ -14,8 +14,6 @@ import json
 import math
 import os
 import shlex
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -223,43 +221,24 @@ def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
     which checks that every file it shows is there, and moved last, so ``out/index.html`` never
     references a file that is not (yet) in ``out``.
     """
+    from volatility._files import staged_folder
+
     figures = _figures(ds, small, large)  # drawn before anything touches the disk
-    parent = out.absolute().parent
-    staging = None
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
-        os.chmod(staging, 0o777 & ~_umask())  # mkdtemp's 0o700 would outlive the rename
-        ds.to_netcdf(staging / "volatility.nc")
-        for name, figure in figures.items():
-            figure.savefig(staging / name, dpi=DPI)
-        if training is not None:  # volatility.plot_cli.TrainingFigures
-            for name, figure in training.figures.items():
+        with staged_folder(out, last=REPORT) as staging:
+            ds.to_netcdf(staging / "volatility.nc")
+            for name, figure in figures.items():
                 figure.savefig(staging / name, dpi=DPI)
-            for name, text in training.texts.items():
-                (staging / name).write_text(text)
-        if report is not None:
-            report.write(staging, REPORT)
-        if out.exists():
-            # Other files in ``out`` stay; ours are replaced, the page last.
-            for path in sorted(staging.iterdir(), key=lambda p: p.name == REPORT):
-                os.replace(path, out / path.name)
-            staging.rmdir()
-        else:
-            os.rename(staging, out)
-        staging = None
+            if training is not None:  # volatility.plot_cli.TrainingFigures
+                for name, figure in training.figures.items():
+                    figure.savefig(staging / name, dpi=DPI)
+                for name, text in training.texts.items():
+                    (staging / name).write_text(text)
+            if report is not None:
+                report.write(staging, REPORT)
     except OSError as error:
         raise UsageError(f"cannot write the analysis into {out} ({error.strerror or error}); "
                          "nothing was written: free some space or choose another --out") from None
-    finally:
-        if staging is not None:
-            shutil.rmtree(staging, ignore_errors=True)
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 # --- the printed summary ------------------------------------------------------------------------

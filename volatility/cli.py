@@ -176,18 +176,18 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser(
         "demo",
         help="the whole pipeline on small real settings: train N_e = 1 vs 10, analyse, plot, "
-        "a movie and a report (about 7 minutes)",
+        "a movie and a report (about 6 minutes)",
         description="Check the simulator, train a single Q-learner (N_e = 1) and a crowd "
-        "(N_e = 10) on three seeds for 1.5e5 steps each, then analyse them (Figures 1, 2, 6, 7), "
+        "(N_e = 10) on four seeds for 2e5 steps each, then analyse them (Figures 1, 2, 6, 7), "
         "make a side-by-side movie (Figures 8, 9) and write OUT/analysis/index.html. Complete "
         "runs already in OUT/runs are reused and unfinished ones resumed.",
     )
     demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    demo.add_argument("--steps", type=int, default=150_000,
-                      help="training steps per run (default 150000; the 'solved' window of "
+    demo.add_argument("--steps", type=int, default=200_000,
+                      help="training steps per run (default 200000; the 'solved' window of "
                       "the analysis starts at 1e5)")
-    demo.add_argument("--seeds", nargs="+", default=["0-2"], metavar="S",
-                      help="seeds (default 0-2)")
+    demo.add_argument("--seeds", nargs="+", default=["0-3"], metavar="S",
+                      help="seeds (default 0-3)")
     demo.add_argument("--fresh", action="store_true",
                       help="retrain the runs instead of reusing those in OUT/runs")
     demo.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -2,8 +2,8 @@
 
 1. The simulator under three policies (no push, random, the reference swing-up controller),
    scored with the evaluation protocol, and a drawing of the controller's swing-up.
-2. Training: a single Q-learner (N_e = 1) against a crowd (N_e = 10), three seeds each, 1.5e5
-   steps, every update checkpointed into ``runs/demo/runs/`` (about 6 minutes on two cores).
+2. Training: a single Q-learner (N_e = 1) against a crowd (N_e = 10), four seeds each, 2e5
+   steps, every update checkpointed into ``runs/demo/runs/`` (about 5 minutes on two cores).
    Runs already there and complete are kept; unfinished ones are resumed exactly.
 3. ``volatility analyze`` of those runs (Figures 1, 2, 6 and 7, churn, the summary table).
 4. ``volatility movie``: the two sizes' agents side by side over their decision-change maps
@@ -28,8 +28,8 @@ from volatility.errors import UsageError
 from volatility.training import train_with_progress
 
 SIZES = (1, 10)
-SEEDS = (0, 1, 2)
-TRAIN_STEPS = 150_000
+SEEDS = (0, 1, 2, 3)
+TRAIN_STEPS = 200_000
 
 
 def _random_policy(seed: int):
@@ -128,11 +128,18 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
           f"{train_steps} steps each, into {runs_dir}")
     _train(runs_dir, sizes, seeds, train_steps, steps, fresh, progress)
     runs = open_runs(runs_dir)
+    from volatility.summary import summarize_run
+
     for size, members in runs.by_ensemble_size.items():
-        returns = [r.evaluations["return"].values for r in members]
-        solved = [r for r, ret in zip(members, returns) if (ret >= r.solved_threshold).any()]
-        print(f"     N_e = {size}: {len(solved)}/{len(members)} solved; best evaluation "
-              f"return per seed {[int(r.max()) for r in returns]}")
+        summaries = [summarize_run(r.evaluations) for r in members]
+        solved = [s for s in summaries if s.first_solve_step is not None]
+        after = sum(int((r.evaluations["step"].values > s.first_solve_step).sum())
+                    for r, s in zip(members, summaries) if s.first_solve_step is not None)
+        forgot = sum(s.forgetting_events for s in summaries)
+        print(f"     N_e = {size}: {len(solved)}/{len(members)} solved (first at steps "
+              f"{[s.first_solve_step for s in summaries]}); mean return over the last 5e4 "
+              f"steps {np.mean([s.final_return for s in summaries]):.0f}; {forgot} of {after} "
+              "evaluations after solving forgot (below half the threshold)")
 
     analysis = out / "analysis"
     print(f"\n3. Analysis (`volatility analyze`) into {analysis}")

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -356,7 +355,7 @@ class _Canvas:
         curve = below == "curve"
         top = h - (115 if curve else 95)
         map_bottom = 255 if curve else 215
-        low, low_height = (55, 125) if curve else (8, 150)
+        low, low_height = (55, 125) if curve else (4, 132)
         self.maps, self.carts = [], []
         for p in range(panels):
             x0 = (left + p * (panel + gap)) / w
@@ -413,12 +412,11 @@ class _FollowMovie:
             ax.set_title(f"N_e = {run.ensemble_size} ({size}), seed {run.seed}\nupdate "
                          f"{paths[k].attrs['update']}, window {change.attrs['window']} "
                          f"({change.attrs['window_updates']} updates)", fontsize=9)
-            label = ax.text(0.01, 0.99, "", transform=ax.transAxes, va="top", ha="left",
-                            fontsize=8, color="white",
-                            bbox={"facecolor": "black", "alpha": 0.45, "pad": 2,
-                                  "edgecolor": "none"})
             cart_ax = self.canvas.carts[k]
             cart_ax.set_axis_off()
+            # The state goes above the drawing, not over the map (where it hid the dot).
+            label = cart_ax.text(0.5, 1.0, "", transform=cart_ax.transAxes, va="bottom",
+                                 ha="center", fontsize=8)
             cart = cart_ax.imshow(self._cart(k, 0))
             self.images.append(image)
             self.dots.append(dot)
@@ -452,7 +450,7 @@ class _FollowMovie:
             self.dots[k].set_offsets([[min(max(x, lo1), hi1), min(max(y, lo2), hi2)]])
             state = np.array([path[v].values[t] for v in run.state_variables])
             rewards = path["reward"].values[1:t + 1]
-            self.labels[k].set_text(f"{_state_text(run, state)}\nreturn so far "
+            self.labels[k].set_text(f"{_state_text(run, state)};  return so far "
                                     f"{np.nansum(rewards):+.0f}")
             self.cart_images[k].set_data(self._cart(k, t))
         seconds = t * self.physics[0].substeps * self.physics[0].substep_duration
@@ -726,19 +724,10 @@ def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLi
 
 
 def _write_atomically(path: Path, fmt: str, frames: Iterator[np.ndarray], fps: float) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=f".{fmt}",
-                                         dir=path.parent)
-    os.close(handle)
-    try:
-        (_write_mp4 if fmt == "mp4" else _write_gif)(Path(temporary), frames, fps)
-        mask = os.umask(0o022)
-        os.umask(mask)
-        os.chmod(temporary, 0o666 & ~mask)  # mkstemp's 0o600 would outlive the rename
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
+    from volatility._files import staged_file
+
+    with staged_file(path, suffix=f".{fmt}") as temporary:  # ffmpeg needs the suffix
+        (_write_mp4 if fmt == "mp4" else _write_gif)(temporary, frames, fps)
 
 
 def default_output(run: Run, compare: Sequence[Run] = (), decisions: bool = False,

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -240,29 +238,13 @@ def _check_output(out: Path) -> None:
 
 def _write(out: Path, drawn: TrainingFigures) -> None:
     """Write into a temporary folder beside ``out``, then move each file into place."""
-    parent = out.absolute().parent
-    staging = None
+    from volatility._files import staged_folder
+
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
-        _save(drawn, staging)
-        if out.exists():
-            for name in drawn.files:  # our files are replaced, other files stay
-                os.replace(staging / name, out / name)
-            staging.rmdir()
-        else:
-            os.chmod(staging, 0o777 & ~_umask())  # mkdtemp's 0o700 would outlive the rename
-            os.rename(staging, out)
-        staging = None
+        with staged_folder(out) as staging:
+            _save(drawn, staging)
     except OSError as error:
         raise UsageError(f"cannot write the figures into {out} ({error.strerror or error}); "
                          "choose another --out or free some space") from None
-    finally:
-        if staging is not None:
-            shutil.rmtree(staging, ignore_errors=True)
 
 
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask

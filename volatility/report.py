@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import html
 import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from datetime import datetime, timezone
 from html.parser import HTMLParser
@@ -249,17 +248,11 @@ class Report:
             if not target.is_file() or not target.resolve().is_relative_to(resolved):
                 raise ValueError(f"the page references {ref}, which is not a file in {folder}: "
                                  "write the file there first or drop it from the report")
+        from volatility._files import staged_file
+
         data = self.render().encode("utf-8")
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, temporary = tempfile.mkstemp(prefix=f".{name}.", suffix=".partial", dir=folder)
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                handle.write(data)
-            os.chmod(temporary, 0o666 & ~_umask())  # mkstemp's 0o600 would outlive the rename
-            os.replace(temporary, folder / name)
-        except BaseException:
-            Path(temporary).unlink(missing_ok=True)
-            raise
+        with staged_file(folder / name) as temporary:
+            temporary.write_bytes(data)
         return folder / name
 
     def _reference(self, path: str | os.PathLike[str]) -> str:
@@ -277,12 +270,6 @@ def _figure(body: str, caption: str | None) -> str:
 def _url(ref: str) -> str:
     """A relative path as an (escaped) URL: ``fig 1#a.png`` -> ``fig%201%23a.png``."""
     return _escape(quote(ref, safe="/"))
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 class _References(HTMLParser):
