@@ -355,7 +355,7 @@ class _Canvas:
         curve = below == "curve"
         top = h - (115 if curve else 95)
         map_bottom = 255 if curve else 215
-        low, low_height = (55, 125) if curve else (4, 132)
+        low, low_height = (55, 125) if curve else (4, 120)
         self.maps, self.carts = [], []
         for p in range(panels):
             x0 = (left + p * (panel + gap)) / w
@@ -417,6 +417,7 @@ class _FollowMovie:
             # The state goes above the drawing, not over the map (where it hid the dot).
             label = cart_ax.text(0.5, 1.0, "", transform=cart_ax.transAxes, va="bottom",
                                  ha="center", fontsize=8)
+            label.set_y(1.0 + 20 / 120)  # a gap, so an upright pole does not touch it
             cart = cart_ax.imshow(self._cart(k, 0))
             self.images.append(image)
             self.dots.append(dot)
@@ -432,7 +433,7 @@ class _FollowMovie:
 
     def _cart(self, k: int, t: int) -> np.ndarray:
         state = [float(self.paths[k][v].values[t]) for v in self.runs[k].state_variables]
-        return self.render_state(state, self.physics[k], width=320, height=112)
+        return self.render_state(state, self.physics[k], width=320, height=128)
 
     def __len__(self) -> int:
         return min(p.sizes["time"] for p in self.paths)
