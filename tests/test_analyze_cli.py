@@ -10,14 +10,12 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import xarray as xr  # noqa: E402
+from conftest import train_tiny_runs, tree  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from agents.crowd import CrowdQConfig  # noqa: E402
-from agents.training import train_swingup  # noqa: E402
 from volatility import plots  # noqa: E402
 from volatility.analyze_cli import FILES, TRAINING_FILES, _figures  # noqa: E402
 from volatility.cli import main  # noqa: E402
@@ -29,13 +27,7 @@ QUICK = ["--window", "all", "--grid", GRID, "--no-progress", "--threads", "1"]
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> Path:
     """Tiny real runs, N_e = 1 and 3, seeds 0 and 1; every evaluation 'solves' (7 updates)."""
-    root = tmp_path_factory.mktemp("runs")
-    for size in (1, 3):
-        config = CrowdQConfig(ensemble_size=size, total_steps=600, steps_per_episode=200,
-                              replays_per_episode=2, batch_size=32, scg_iterations=2,
-                              evaluation_steps=50, solved_threshold=-1e9)
-        train_swingup(config, [0, 1], root, threads=1)
-    return root
+    return train_tiny_runs(tmp_path_factory.mktemp("runs"))
 
 
 @pytest.fixture(scope="module")
@@ -46,16 +38,6 @@ def dataset(runs, tmp_path_factory) -> xr.Dataset:
     vol.analyze(runs, grid, window="all", progress=False, threads=1).to_netcdf(path)
     with xr.open_dataset(path) as ds:
         return ds.load()
-
-
-@pytest.fixture(autouse=True)
-def close_figures():
-    yield
-    plt.close("all")
-
-
-def tree(root: Path) -> list[str]:
-    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
 
 
 def copy_runs(runs: Path, dest: Path, pattern: str = "*") -> Path:

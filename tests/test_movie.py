@@ -10,11 +10,10 @@ matplotlib.use("Agg")
 import imageio.v2 as imageio  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from conftest import train_tiny_runs  # noqa: E402
 from PIL import Image  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from agents.crowd import CrowdQConfig  # noqa: E402
-from agents.training import train_swingup  # noqa: E402
 from volatility import movies as movie_module  # noqa: E402
 from volatility._kernels import tanh_approx  # noqa: E402
 from volatility.cli import main  # noqa: E402
@@ -25,13 +24,9 @@ GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> Path:
     """Tiny real runs, N_e = 1 and 5, seed 0; every evaluation 'solves' (9 updates)."""
-    root = tmp_path_factory.mktemp("runs")
-    for size in (1, 5):
-        config = CrowdQConfig(ensemble_size=size, total_steps=800, steps_per_episode=200,
-                              replays_per_episode=2, batch_size=64, scg_iterations=3,
-                              evaluation_steps=60, solved_threshold=-1e9)
-        train_swingup(config, [0], root, threads=1)
-    return root
+    return train_tiny_runs(tmp_path_factory.mktemp("runs"), sizes=(1, 5), seeds=(0,),
+                           total_steps=800, batch_size=64, scg_iterations=3,
+                           evaluation_steps=60)
 
 
 @pytest.fixture(scope="module")

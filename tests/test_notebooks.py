@@ -17,8 +17,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-from agents.crowd import CrowdQConfig  # noqa: E402
-from agents.training import train_swingup  # noqa: E402
+from conftest import train_tiny_runs  # noqa: E402
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 TIMEOUT = 300  # seconds per cell; a whole notebook takes 10-20 s here
@@ -28,13 +27,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> Path:
     """Tiny real runs, N_e = 1 and 3, seeds 0 and 1; every evaluation 'solves' (7 updates)."""
-    root = tmp_path_factory.mktemp("runs")
-    for size in (1, 3):
-        config = CrowdQConfig(ensemble_size=size, total_steps=600, steps_per_episode=200,
-                              replays_per_episode=2, batch_size=32, scg_iterations=2,
-                              evaluation_steps=50, solved_threshold=-1e9)
-        train_swingup(config, [0, 1], root, threads=1)
-    return root
+    return train_tiny_runs(tmp_path_factory.mktemp("runs"))
 
 
 def execute(name: str, runs: Path) -> tuple:

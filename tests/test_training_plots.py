@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from conftest import tree  # noqa: E402
 
 from volatility import training_plots as tp  # noqa: E402
 from volatility.errors import UsageError  # noqa: E402
@@ -59,16 +60,6 @@ def runs(tmp_path) -> Path:
     for (size, seed), returns in RETURNS.items():
         write_run(root, size, seed, returns)
     return root
-
-
-@pytest.fixture(autouse=True)
-def close_figures():
-    yield
-    plt.close("all")
-
-
-def tree(root: Path) -> list[str]:
-    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
 
 
 # --- data ---------------------------------------------------------------------------------------

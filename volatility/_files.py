@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["umask", "staged_file", "staged_folder"]
+__all__ = ["umask", "staged_file", "staged_folder", "unwritable_folder"]
 
 
 def umask() -> int:
@@ -62,3 +62,13 @@ def staged_folder(out: Path, last: str | None = None) -> Iterator[Path]:
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
+
+
+def unwritable_folder(out: Path) -> str | None:
+    """Why files cannot be written into the folder ``out`` (made if missing), or ``None``."""
+    if out.exists() and not out.is_dir():
+        return f"--out {out} exists and is not a folder (give a folder path)"
+    existing = out if out.exists() else next(p for p in out.absolute().parents if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        return f"cannot write into {existing}"
+    return None

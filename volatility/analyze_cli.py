@@ -146,11 +146,11 @@ def _check_windows(runs, window, root: Path) -> None:
 
 
 def _check_output(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} exists and is not a folder: give a folder path")
-    existing = out if out.exists() else next(p for p in out.absolute().parents if p.exists())
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        raise UsageError(f"cannot write into {existing}: choose another --out")
+    from volatility._files import unwritable_folder
+
+    problem = unwritable_folder(out)
+    if problem:
+        raise UsageError(f"{problem}: choose another --out")
 
 
 # --- figures and files --------------------------------------------------------------------------

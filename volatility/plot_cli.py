@@ -12,7 +12,6 @@ into place one by one, so a failure never leaves a half-written file (other file
 from __future__ import annotations
 
 import argparse
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -229,11 +228,11 @@ def run_plot(args: argparse.Namespace) -> int:
 
 
 def _check_output(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} exists and is not a folder: give a folder path")
-    existing = out if out.exists() else next(p for p in out.absolute().parents if p.exists())
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        raise UsageError(f"cannot write into {existing}: choose another --out")
+    from volatility._files import unwritable_folder
+
+    problem = unwritable_folder(out)
+    if problem:
+        raise UsageError(f"{problem}: choose another --out")
 
 
 def _write(out: Path, drawn: TrainingFigures) -> None:
