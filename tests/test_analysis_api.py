@@ -502,3 +502,14 @@ def test_a_grid_over_other_state_variables_is_refused(tmp_path):
         vol.q_values(run, grid)
     with pytest.raises(ValueError, match="updates must lie"):
         vol.q_values(run, updates=[5])
+
+
+def test_update_at_picks_the_last_update_made_by_a_step(trained):
+    run = vol.open_run(trained / "swingup-crowdq-e2-s0")
+    steps = run.steps  # 0, then two updates at 200, two at 400, two at 600
+    assert list(steps) == [0, 200, 200, 400, 400, 600, 600]
+    assert run.update_at(0) == 0
+    assert run.update_at(399) == 2 and run.update_at(400) == 4
+    assert run.update_at(10**9) == run.complete_updates - 1
+    with pytest.raises(ValueError, match="no update at or before step -1"):
+        run.update_at(-1)

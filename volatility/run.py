@@ -388,6 +388,18 @@ class Run:
             coords={"episode": episodes}, attrs={"run": self.name},
         )
 
+    def update_at(self, step: int) -> int:
+        """The last complete update made at or before training step ``step``.
+
+        Several updates share a step (every replay of an episode is made at its end), so
+        ``checkpoints.sel(step=...)`` is ambiguous; this picks the latest of them.
+        """
+        index = int(np.searchsorted(self.steps, step, side="right")) - 1
+        if index < 0:
+            raise ValueError(f"{self.name} has no update at or before step {step} (its first "
+                             f"is at step {int(self.steps[0])})")
+        return index
+
     def parameters(self, updates: Sequence[int] | np.ndarray) -> list[torch.Tensor]:
         """The weights of ``updates`` as float32 tensors ``[len(updates), member, ...]``."""
         index = _as_ints(updates)
