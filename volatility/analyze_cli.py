@@ -14,15 +14,17 @@ import json
 import math
 import os
 import shlex
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import xarray as xr
 
 from volatility.errors import UsageError
 
-__all__ = ["run_analyze", "FILES", "format_summary", "analysis_report", "command_line",
-           "train_commands"]
+__all__ = ["run_analyze", "analyze_folder", "Analysis", "FILES", "format_summary",
+           "analysis_report", "command_line", "train_commands"]
 
 TRAINING_FILES = ("fig1a.png", "fig1b.png", "fig2.png", "forgetting.png", "forgetting.md")
 """The training figures (``volatility plot``'s files), drawn from the evaluation records."""
@@ -33,8 +35,32 @@ REPORT = "index.html"
 DPI = 120
 
 
+@dataclass
+class Analysis:
+    """What :func:`analyze_folder` wrote, for callers that add to its page (the demo)."""
+
+    out: Path
+    ds: xr.Dataset
+    runs: Any
+    """The :class:`~volatility.run.RunCollection` analysed."""
+    training_figures: dict[str, str]
+    command: str
+    root: Path
+
+    def report(self, movies: dict[str, str] | None = None):
+        """The page again (:func:`analysis_report`), with ``movies`` (file -> caption)."""
+        return analysis_report(self.out, self.ds, self.runs, self.command,
+                               self.training_figures, root=self.root, movies=movies)
+
+
 def run_analyze(args: argparse.Namespace) -> int:
     """Run ``volatility analyze`` (``args`` from :func:`volatility.cli.build_parser`)."""
+    analyze_folder(args)
+    return 0
+
+
+def analyze_folder(args: argparse.Namespace) -> Analysis:
+    """``volatility analyze``'s work: check, compute, write ``out`` and print the summary."""
     from volatility.analysis import analyze
     from volatility.metrics import parse_window
     from volatility.records import RunError
@@ -70,8 +96,8 @@ def run_analyze(args: argparse.Namespace) -> int:
         raise UsageError(f"the training figures: {error}") from None
     small, large, figure_notes = _figure_sizes(ds)
     images = {k: v for k, v in training.captions.items() if k in training.figures}
-    report = analysis_report(out, ds, runs, command_line(args), images, root=root)
-    _write(out, ds, small, large, report, training)
+    written = Analysis(out, ds, runs, images, command_line(args), root)
+    _write(out, ds, small, large, written.report(), training)
     print(f"wrote {out}: {', '.join(FILES)}")
     print(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
           f"{ds.attrs['window']}; Figure 6 from N_e = {small}, Figure 7 from N_e = {large}")
@@ -84,7 +110,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         print("notes:")
         for note in notes:
             print(f"  - {note}")
-    return 0
+    return written
 
 
 # --- checks, all before anything is computed or written ----------------------------------------

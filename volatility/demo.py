@@ -108,10 +108,9 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
     analysis and movie window (``solved`` needs runs longer than 1e5 steps); ``grid``: the
     analysis grid (default 64 x 64); ``fresh``: retrain instead of reusing runs in ``out``.
     """
-    from volatility.analyze_cli import analysis_report, command_line, run_analyze
+    from volatility.analyze_cli import analyze_folder
     from volatility.cli import build_parser
     from volatility.movies import movie
-    from volatility.plot_cli import draw_training_figures
     from volatility.run import open_runs
 
     out = Path(out)
@@ -150,7 +149,7 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
         argv.append("--no-progress")
     args = build_parser().parse_args(argv)
     args.argv = argv
-    run_analyze(args)
+    analysis_written = analyze_folder(args)
 
     movies: dict[str, str] = {}
     pair = _movie_pair(runs, sizes, window)
@@ -175,15 +174,7 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
                              f"{returns}")
         print(f"   {path}")
 
-    import xarray as xr
-
-    with xr.open_dataset(analysis / "volatility.nc") as ds:
-        ds = ds.load()
-    drawn = draw_training_figures(runs, "png")  # for the captions analyze gave them
-    training = {name: caption for name, caption in drawn.captions.items()
-                if name in drawn.figures}
-    report = analysis_report(analysis, ds, runs, command_line(args), training,
-                             root=runs_dir, movies=movies)
+    report = analysis_written.report(movies)  # analyze's page, now with the movie
     report.section("This demo")
     commands = ["volatility demo" + (" --fresh" if fresh else "")]
     if movie_command:

@@ -103,7 +103,7 @@ def run_movie(args: argparse.Namespace) -> int:
     """Run ``volatility movie`` (``args`` from :func:`volatility.cli.build_parser`)."""
     from volatility.grid import StateGrid
     from volatility.metrics import EmptyWindowError, NeverSolvedError, parse_window
-    from volatility.movies import default_output, movie
+    from volatility.movies import SLICE_GRID, default_output, movie
     from volatility.records import RunError
     from volatility.run import open_run
 
@@ -124,8 +124,8 @@ def run_movie(args: argparse.Namespace) -> int:
                          "--format)")
     grid = None
     if args.grid or args.fixed or args.decisions or args.slice == "fixed":
-        default = "theta=-pi:pi:32,theta_dot=-10:10:32" if args.slice == "follow" \
-            and not args.decisions else None
+        following = args.slice == "follow" and not args.decisions
+        default = SLICE_GRID if following else None
         try:
             grid = StateGrid.parse(args.grid or default, args.fixed, runs[0].state_variables)
         except ValueError as error:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,7 @@ import torch
 import xarray as xr
 
 from agents.crowd import vote
-from volatility.grid import StateGrid
+from volatility.grid import UNITS, StateGrid
 from volatility.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
 from volatility.qvalues import _uses_fast_path, iter_q_values
 from volatility.records import RunError
@@ -236,7 +237,6 @@ def _change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np.ndar
                    threads: int | None, progress: bool) -> np.ndarray:
     from volatility._kernels import slice_decision_changes
 
-    first, second = grid.names
     n2, n1 = grid.shape
     frames = len(states)
     members, n_actions = run.ensemble_size, len(run.actions)
@@ -249,11 +249,9 @@ def _change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np.ndar
     counts = np.zeros((frames, n2, n1), dtype=np.int32)
     previous = np.full((frames, n2, n1), -1, dtype=np.int8)
     flat_states = None
-    if not fast:
-        slices = np.repeat(states[:, None, None, :], n2, axis=1).repeat(n1, axis=2)
-        mesh2, mesh1 = np.meshgrid(grid.coords[second], grid.coords[first], indexing="ij")
-        slices[..., run.state_variables.index(first)] = mesh1
-        slices[..., run.state_variables.index(second)] = mesh2
+    if not fast:  # every frame's slice: the grid's states with the frame's fixed values
+        slices = np.repeat(grid.states()[None], frames, axis=0)
+        slices[..., fixed_cols] = states[:, None, None, fixed_cols]
         flat_states = torch.tensor(slices.reshape(-1, states.shape[1]), dtype=torch.float32)
     bar = _bar(len(index), progress, f"{run.name}: decision changes")
     workers = torch.get_num_threads() if threads is None else int(threads)
@@ -276,22 +274,17 @@ def _change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np.ndar
     return counts
 
 
-class _numba_threads:
+@contextmanager
+def _numba_threads(n: int) -> Iterator[None]:
     """Run numba's parallel loops on ``n`` threads (at most numba's pool) for a while."""
+    import numba
 
-    def __init__(self, n: int):
-        self.n = n
-
-    def __enter__(self):
-        import numba
-
-        self.before = numba.get_num_threads()
-        numba.set_num_threads(max(1, min(self.n, numba.config.NUMBA_NUM_THREADS)))
-
-    def __exit__(self, *exc):
-        import numba
-
-        numba.set_num_threads(self.before)
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def _bar(total: int, enabled: bool, description: str):
@@ -320,7 +313,7 @@ _SYMBOLS = {"x": "x", "x_dot": "ẋ", "theta": "θ", "theta_dot": "θ̇"}
 def _state_text(run: Run, state: np.ndarray) -> str:
     parts = []
     for name, value in zip(run.state_variables, state):
-        unit = {"x": "m", "x_dot": "m/s", "theta": "rad", "theta_dot": "rad/s"}.get(name, "")
+        unit = UNITS.get(name, "")
         parts.append(f"{_SYMBOLS.get(name, name)} = {value:+.2f} {unit}".rstrip())
     return ", ".join(parts)
 
@@ -415,9 +408,9 @@ class _FollowMovie:
             cart_ax = self.canvas.carts[k]
             cart_ax.set_axis_off()
             # The state goes above the drawing, not over the map (where it hid the dot).
-            label = cart_ax.text(0.5, 1.0, "", transform=cart_ax.transAxes, va="bottom",
-                                 ha="center", fontsize=8)
-            label.set_y(1.0 + 20 / 120)  # a gap, so an upright pole does not touch it
+            # (1 + 20/120: a gap, so an upright pole does not touch it)
+            label = cart_ax.text(0.5, 1 + 20 / 120, "", transform=cart_ax.transAxes,
+                                 va="bottom", ha="center", fontsize=8)
             cart = cart_ax.imshow(self._cart(k, 0))
             self.images.append(image)
             self.dots.append(dot)
@@ -566,9 +559,9 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
                 tuple(other.actions) != tuple(runs[0].actions):
             raise ValueError(f"{other.name} and {runs[0].name} differ in their state variables "
                              "or actions, so their maps cannot share axes")
+    # A following slice defaults to the coarse SLICE_GRID; the others to the analysis grid.
+    grid = _slice_grid(runs[0], grid, SLICE_GRID if slice == "follow" and not decisions else "")
     if decisions:
-        grid = _slice_grid(runs[0], grid, "") if grid is not None else StateGrid(
-            state_variables=runs[0].state_variables)
         window = "all" if window is None else window
         chosen = [select_window(r, window, min_step)[::every] for r in runs]
         if len(runs) > 1:  # compare the same stage of training
@@ -581,16 +574,13 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
         if steps < 1:
             raise ValueError(f"steps must be at least 1, got {steps}")
         window = "solved" if window is None else window
-        default = SLICE_GRID if slice == "follow" else ""
-        grid = _slice_grid(runs[0], grid, default) if grid is not None or slice == "follow" \
-            else StateGrid(state_variables=runs[0].state_variables)
         # Index the windows first: a run without one fails before any rollout or kernel.
         for r in runs:
             _resolve_update(r, update)
             select_window(r, window, min_step)
-        paths = [trajectory(r, update, steps - 1) if steps > 1 else trajectory(r, update, 1)
+        # ``steps`` frames, the start state first (a rollout has at least one step).
+        paths = [trajectory(r, update, max(1, steps - 1)).isel(time=np.arange(steps))
                  for r in runs]
-        paths = [p.isel(time=slice_(0, steps)) for p in paths]
         maps = []
         for r, p in zip(runs, paths):
             if slice == "follow":
@@ -614,9 +604,6 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
             yield movie.draw(t)
 
     return frames(), len(movie), info
-
-
-slice_ = slice  # the builtin, under a name the ``slice`` argument does not hide
 
 
 def movie_frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None = None, *,

@@ -274,17 +274,26 @@ def plot_majority_size(ds: xr.Dataset, ensemble_size: int | None = None,
 # --- churn ------------------------------------------------------------------------------------
 
 
-def _rolling(values: np.ndarray, width: int) -> np.ndarray:
-    """Rolling mean along the last axis (NaN-aware, same length, windows end at each point)."""
+def rolling_mean(values: np.ndarray, width: int, blank_missing: bool = False) -> np.ndarray:
+    """Trailing rolling mean along the last axis over ``width`` entries, ignoring NaN.
+
+    The first entries average what there is; NaN where a window holds no value, and with
+    ``blank_missing`` also where the entry itself is NaN (a run is not extended past its last
+    evaluation). Vectorised with cumulative sums.
+    """
     if width <= 1:
         return values
-    out = np.full(values.shape, np.nan)
-    for end in range(values.shape[-1]):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            out[..., end] = np.nanmean(values[..., max(0, end - width + 1): end + 1], axis=-1)
+    present = np.isfinite(values)
+    pad = np.zeros(values.shape[:-1] + (1,))
+    sums = np.concatenate([pad, np.cumsum(np.where(present, values, 0.0), axis=-1)], axis=-1)
+    counts = np.concatenate([pad, np.cumsum(present, axis=-1)], axis=-1)
+    ends = np.arange(1, values.shape[-1] + 1)
+    starts = np.maximum(ends - width, 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = (sums[..., ends] - sums[..., starts]) / (counts[..., ends] - counts[..., starts])
+    if blank_missing:
+        out[~present] = np.nan
     return out
-
 
 def plot_churn(ds: xr.Dataset, ax: Axes | None = None, log: bool | str = False,
                smooth: int = 1, band: tuple[float, float] = (25, 75)) -> Axes:
@@ -302,7 +311,7 @@ def plot_churn(ds: xr.Dataset, ax: Axes | None = None, log: bool | str = False,
     run_sizes = ds["run_ensemble_size"].values
     means: list[np.ndarray] = []
     for size in _analysed_sizes(ds):
-        values = _rolling(churn.values[run_sizes == size], smooth)
+        values = rolling_mean(churn.values[run_sizes == size], smooth)
         with warnings.catch_warnings():  # updates past every run's window are all NaN
             warnings.simplefilter("ignore", RuntimeWarning)
             mean = np.nanmean(values, axis=0)

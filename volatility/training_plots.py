@@ -49,6 +49,7 @@ import numpy as np
 import xarray as xr
 from matplotlib.axes import Axes
 
+from volatility.plots import _axes, rolling_mean
 from volatility.records import RunError, evaluation_dataset, find_runs, read_meta
 from volatility.summary import summarize_run
 
@@ -246,30 +247,6 @@ def _bootstrap_means(values: np.ndarray, n_boot: int, rng: np.random.Generator) 
         return np.where(weights > 0, sums / np.maximum(weights, 1), np.nan)
 
 
-def _rolling_mean(values: np.ndarray, width: int) -> np.ndarray:
-    """Trailing rolling mean along the last axis over ``width`` entries, ignoring NaN.
-
-    The first entries average what there is; NaN where a window holds no value or the entry
-    itself is NaN (a run is not extended past its last evaluation).
-    """
-    if width <= 1:
-        return values
-    present = np.isfinite(values)
-    sums = np.cumsum(np.where(present, values, 0.0), axis=-1)
-    counts = np.cumsum(present, axis=-1)
-    pad = np.zeros(values.shape[:-1] + (1,))
-    sums = np.concatenate([pad, sums], axis=-1)
-    counts = np.concatenate([pad, counts], axis=-1)
-    ends = np.arange(1, values.shape[-1] + 1)
-    starts = np.maximum(ends - width, 0)
-    window_sums = sums[..., ends] - sums[..., starts]
-    window_counts = counts[..., ends] - counts[..., starts]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = window_sums / window_counts
-    out[~present] = np.nan
-    return out
-
-
 def learning_curves(runs: Any, ci: float = 0.95, n_boot: int = 1000, seed: int = 0,
                     smooth: int = 1) -> xr.Dataset:
     """Figure 1a's numbers: per ensemble size and step, the mean return and its bootstrap band.
@@ -297,7 +274,8 @@ def learning_curves(runs: Any, ci: float = 0.95, n_boot: int = 1000, seed: int =
     n_runs = np.zeros(len(sizes), dtype=np.int64)
     quantiles = [100 * (1 - ci) / 2, 100 * (1 + ci) / 2]
     for k, size in enumerate(sizes):
-        values = _rolling_mean(_of_size(curves, size)["return"].values, smooth)
+        values = rolling_mean(_of_size(curves, size)["return"].values, smooth,
+                              blank_missing=True)
         n_runs[k] = values.shape[0]
         present = np.isfinite(values)
         at_step[k] = present.sum(axis=0)
@@ -446,15 +424,6 @@ def size_colors(sizes: Iterable[int]) -> dict[int, tuple]:
     return out
 
 
-def _axes(ax: Axes | None, figsize: tuple[float, float] = (7.0, 4.5)) -> Axes:
-    if ax is not None:
-        return ax
-    import matplotlib.pyplot as plt
-
-    _, ax = plt.subplots(figsize=figsize, layout="constrained")
-    return ax
-
-
 def _thresholds(curves: xr.Dataset, ax: Axes, half: bool = False) -> None:
     """Dashed lines at the solved thresholds (and, ``half``, dotted ones at half of them)."""
     values = np.unique(curves["solved_threshold"].values)
@@ -481,7 +450,7 @@ def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
     curves = evaluation_curves(runs)
     stats = learning_curves(curves, ci, n_boot, seed, smooth)
     colors = size_colors(stats["ensemble_size"].values)
-    ax = _axes(ax)
+    ax = _axes(ax, (7.0, 4.5))
     steps = stats["step"].values
     for size in stats["ensemble_size"].values:
         row = stats.sel(ensemble_size=size)
@@ -508,7 +477,7 @@ def plot_solved_fraction(runs: Any, ax: Axes | None = None) -> Axes:
     curves = evaluation_curves(runs)
     fraction = solved_fraction(curves)
     colors = size_colors(fraction["ensemble_size"].values)
-    ax = _axes(ax)
+    ax = _axes(ax, (7.0, 4.5))
     steps = np.concatenate([[0], fraction["step"].values])
     n_sizes = fraction.sizes["ensemble_size"]
     for k, size in enumerate(fraction["ensemble_size"].values):
@@ -547,7 +516,7 @@ def plot_runs(runs: Any, ensemble_size: int | None = None, n: int = 4, seed: int
     names = choose_runs(curves, size, n, seed)
     total = int((curves["ensemble_size"].values == size).sum())
     chosen = curves.sel(run=names)
-    ax = _axes(ax)
+    ax = _axes(ax, (7.0, 4.5))
     steps = chosen["step"].values
     palette = colormaps["tab10"]
     for i, name in enumerate(names):
