@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["umask", "staged_file", "staged_folder", "unwritable_folder"]
+__all__ = ["umask", "staged_file", "staged_folder", "unwritable_folder", "output_lock"]
 
 
 def umask() -> int:
@@ -72,3 +72,21 @@ def unwritable_folder(out: Path) -> str | None:
     if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         return f"cannot write into {existing}"
     return None
+
+
+
+@contextmanager
+def output_lock(out: Path) -> Iterator[None]:
+    """Hold the writer lock of the output folder ``out`` while the block runs: the file
+    ``.<name>.lock`` beside it (so it outlives the folder being replaced). Raise
+    :class:`~volatility.errors.UsageError` naming the holder if another process has it."""
+    from agents.locking import LockedError, exclusive_lock
+    from volatility.errors import UsageError
+
+    parent = out.absolute().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with exclusive_lock(parent / f".{out.name}.lock", str(out)):
+            yield
+    except LockedError as error:
+        raise UsageError(str(error)) from None

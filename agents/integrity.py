@@ -1,0 +1,187 @@
+"""Integrity of a run directory: everything ``run.json``'s counts promise exists and decodes.
+
+zarr reads a missing chunk as its fill value (zeros) without a word, and the JSON-lines records
+can be cut short or overwritten, so a damaged run would otherwise be analysed, or resumed, as if
+it were whole. :func:`check_run` finds such damage from the documented format alone (any
+writer's runs, ``docs/run-format.md``); readers run the quick form (every implied chunk file
+exists, every record file is long enough) when they open a run, and ``volatility check`` and
+``volatility train --resume`` the full form (every chunk up to the counts decodes, every counted
+record line parses).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zarr
+
+__all__ = ["Damage", "check_run", "check_store", "STORES"]
+
+STORES = (("checkpoints.zarr", "update", "updates"), ("replay.zarr", "transition", "transitions"))
+"""Each zarr store of a run: its name, the dimension ``run.json`` counts, and the count's key."""
+RECORDS = (("training.jsonl", "training_bytes", "episodes"),
+           ("evaluation.jsonl", "evaluation_bytes", "evaluations"))
+
+
+@dataclass(frozen=True)
+class Damage:
+    """One damaged part of a run: the path (file, array or chunk) and what is wrong with it."""
+
+    path: Path
+    problem: str
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.problem}"
+
+
+def _count(counts: dict[str, Any], key: str) -> int | None:
+    value = counts.get(key)
+    if isinstance(value, bool) or not isinstance(value, int):
+        return None
+    return value
+
+
+def _open_group(store: Path) -> zarr.Group:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return zarr.open_group(store, mode="r", use_consolidated=False)
+
+
+def _chunk_rows(array: zarr.Array, count: int) -> Iterator[tuple[int, int]]:
+    """``(start, stop)`` of each chunk along the first axis that holds rows below ``count``."""
+    step = array.chunks[0] if array.ndim else 1
+    for start in range(0, count, step):
+        yield start, min(start + step, count)
+
+
+def _missing_chunks(array: zarr.Array, folder: Path, count: int) -> list[str]:
+    """Chunk keys implied by the first ``count`` rows that have no file (local v3 stores)."""
+    metadata = array.metadata
+    encode = getattr(metadata, "encode_chunk_key", None)
+    if encode is None or array.ndim == 0:
+        return []
+    grid = [math.ceil(s / c) for s, c in zip(array.shape[1:], array.chunks[1:])]
+    rows = math.ceil(count / array.chunks[0])
+    missing = []
+    for coords in itertools.product(range(rows), *(range(g) for g in grid)):
+        key = encode(coords)
+        if not (folder / key).is_file():
+            missing.append(key)
+    return missing
+
+
+def check_store(store: Path, dim: str, count: int, *, decode: bool = True,
+                members: int | None = None, required: tuple[str, ...] = ()) -> list[Damage]:
+    """The damage in one zarr store of a run whose ``run.json`` counts ``count`` rows of ``dim``.
+
+    Arrays whose first dimension is ``dim`` must hold at least ``count`` rows, every chunk of
+    those rows must exist, and (with ``decode``) decode. ``members`` checks the length of any
+    ``member`` dimension against the run's ensemble size.
+    """
+    if not store.is_dir():
+        return [Damage(store, "is missing")] if count > 0 else []
+    try:
+        group = _open_group(store)
+        names = sorted(group.array_keys())
+    except Exception as error:  # zarr raises many kinds for unreadable metadata
+        return [Damage(store, f"cannot be opened ({type(error).__name__}: {error})")]
+    damage = [Damage(store / name, "is missing (run.json or the format requires it)")
+              for name in required if name not in names]
+    for name in names:
+        path = store / name
+        try:
+            array = group[name]
+            dims = list(array.metadata.dimension_names or [])
+        except Exception as error:
+            damage.append(Damage(path, f"has unreadable metadata ({type(error).__name__})"))
+            continue
+        if members is not None and "member" in dims and array.shape[dims.index("member")] != members:
+            damage.append(Damage(path, f"has {array.shape[dims.index('member')]} members but "
+                                       f"run.json says ensemble_size {members}"))
+        if not dims or dims[0] != dim or count <= 0:
+            continue
+        if array.shape[0] < count:
+            damage.append(Damage(path, f"holds {array.shape[0]} {dim}s but run.json counts "
+                                       f"{count}"))
+            continue
+        missing = _missing_chunks(array, path, count)
+        if missing:
+            more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+            damage.append(Damage(path / missing[0], f"chunk file is missing{more} (it would "
+                                                    "read as zeros)"))
+            continue
+        if decode:
+            for start, stop in _chunk_rows(array, count):
+                try:
+                    array[start:stop]
+                except Exception as error:
+                    key = array.metadata.encode_chunk_key((start // array.chunks[0],
+                                                           *[0] * (array.ndim - 1)))
+                    damage.append(Damage(path / key, f"cannot be decoded "
+                                                     f"({type(error).__name__}: {error})"))
+                    break
+    return damage
+
+
+def _check_records(run_dir: Path, counts: dict[str, Any], decode: bool) -> list[Damage]:
+    damage = []
+    for file, bytes_key, lines_key in RECORDS:
+        path = run_dir / file
+        n_bytes = _count(counts, bytes_key)
+        if not n_bytes:
+            continue
+        if not path.is_file():
+            damage.append(Damage(path, f"is missing but run.json counts {n_bytes} bytes of it"))
+            continue
+        size = path.stat().st_size
+        if size < n_bytes:
+            damage.append(Damage(path, f"holds {size} bytes but run.json counts {n_bytes}"))
+            continue
+        if not decode:
+            continue
+        with path.open("rb") as f:
+            data = f.read(n_bytes)
+        try:
+            lines = [json.loads(line) for line in data.decode().splitlines()]
+            if not data.endswith(b"\n") or not all(isinstance(x, dict) for x in lines):
+                raise ValueError("not one JSON object per line")
+        except ValueError as error:
+            damage.append(Damage(path, f"has a damaged record in its counted part ({error})"))
+            continue
+        expected = _count(counts, lines_key)
+        if expected is not None and expected != len(lines):
+            damage.append(Damage(path, f"holds {len(lines)} records but run.json counts "
+                                       f"{expected}"))
+    return damage
+
+
+def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> list[Damage]:
+    """Every damaged part of the run at ``run_dir`` whose checked ``run.json`` is ``meta``.
+
+    Empty when the run is whole up to its counts. ``decode=False`` is the quick form (files and
+    shapes only, no chunk is read).
+    """
+    run_dir = Path(run_dir)
+    counts = meta.get("counts") if isinstance(meta.get("counts"), dict) else {}
+    members = meta.get("ensemble_size")
+    members = members if isinstance(members, int) and not isinstance(members, bool) else None
+    network = meta.get("network") if isinstance(meta.get("network"), dict) else {}
+    names = network.get("parameter_names")
+    parameters = tuple(n for n in names if isinstance(n, str)) if isinstance(names, list) else ()
+    required = {"checkpoints.zarr": ("step", *parameters), "replay.zarr": ()}
+    damage: list[Damage] = []
+    for store, dim, key in STORES:
+        count = _count(counts, key)
+        if count is None:
+            continue
+        damage += check_store(run_dir / store, dim, count, decode=decode, members=members,
+                              required=required[store] if count > 0 else ())
+    damage += _check_records(run_dir, counts, decode)
+    return damage
