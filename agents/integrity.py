@@ -102,9 +102,10 @@ def check_store(store: Path, dim: str, count: int, *, decode: bool = True,
         except Exception as error:
             damage.append(Damage(path, f"has unreadable metadata ({type(error).__name__})"))
             continue
-        if members is not None and "member" in dims and array.shape[dims.index("member")] != members:
-            damage.append(Damage(path, f"has {array.shape[dims.index('member')]} members but "
-                                       f"run.json says ensemble_size {members}"))
+        held = array.shape[dims.index("member")] if "member" in dims else None
+        if members is not None and held is not None and held != members:
+            damage.append(Damage(path, f"has {held} members but run.json says ensemble_size "
+                                       f"{members}"))
         if not dims or dims[0] != dim or count <= 0:
             continue
         if array.shape[0] < count:

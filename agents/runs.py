@@ -21,6 +21,7 @@ between two seeds' ``run.json`` writes back to one common flush.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import os
@@ -35,12 +36,18 @@ from typing import Any
 import numpy as np
 import torch
 import zarr
+from zarr.codecs import ZstdCodec
+
+from agents.integrity import check_run
+from agents.locking import LOCK_NAME, LockedError, exclusive_lock
 
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "RunStoreError",
     "RunGroupWriter",
+    "lock_runs",
+    "run_contents",
     "run_name",
     "read_run_json",
     "write_json_atomic",
@@ -50,6 +57,13 @@ __all__ = [
 FORMAT = "crowd-volatility-run"
 FORMAT_VERSION = 1
 UPDATE_CHUNK = 50
+COMPRESSORS = (ZstdCodec(level=0, checksum=True),)
+"""Chunks carry a checksum, so a flipped or overwritten byte fails to decode instead of reading
+as other numbers."""
+WRITER_FILES = frozenset({LOCK_NAME, "checkpoints.zarr", "replay.zarr", "training.jsonl",
+                          "evaluation.jsonl", "run.json", ".run.json.tmp"})
+"""What a writer puts in a run directory (a folder holding only these is a run, or the start
+of one)."""
 TRANSITION_CHUNK = 10_000
 REPLAY_FIELDS = ("state", "action", "reward", "next_state")
 
@@ -76,12 +90,31 @@ def read_run_json(run_dir: Path) -> dict[str, Any]:
     if not path.is_file():
         raise RunStoreError(f"{run_dir} has no run.json: it is not a run directory")
     try:
-        meta = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise RunStoreError(f"{path} is not valid JSON ({error}); the run is corrupt") from None
+        text = path.read_bytes()
+    except OSError as error:
+        raise RunStoreError(f"cannot read {path} ({error.strerror}): fix its permissions or "
+                            "the disk, then try again") from None
+    try:
+        meta = json.loads(text)
+    except (UnicodeDecodeError, ValueError) as error:
+        raise RunStoreError(f"{path} is damaged (not valid JSON: {error}); restore it from a "
+                            "copy, or replace the run with --force") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise RunStoreError(f"{path} is not a {FORMAT} file (no 'format': '{FORMAT}')")
-    if meta.get("format_version", 0) > FORMAT_VERSION:
+    version = meta.get("format_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise RunStoreError(f"{path} has format_version {version!r}, not an integer; restore "
+                            "run.json from a copy")
+    for key in ("counts", "config", "group"):
+        if key in meta and not isinstance(meta[key], dict):
+            raise RunStoreError(f"{path} has a '{key}' that is not an object; restore run.json "
+                                "from a copy, or replace the run with --force")
+    counts = meta.get("counts", {})
+    bad = [k for k, v in counts.items() if isinstance(v, bool) or not isinstance(v, int) or v < 0]
+    if bad:
+        raise RunStoreError(f"{path} has counts.{bad[0]} = {counts[bad[0]]!r}, not a count; "
+                            "restore run.json from a copy, or replace the run with --force")
+    if version > FORMAT_VERSION:
         raise RunStoreError(
             f"{path} has format version {meta.get('format_version')}; this package reads up to "
             f"{FORMAT_VERSION}: upgrade crowd-volatility"
@@ -163,6 +196,7 @@ def _create_stores(path: Path, param_shapes: Sequence[tuple[int, ...]], state_di
         layer, kind = i // 2, param_name(i)[0]
         ckpt.create_array(
             param_name(i), shape=(0, *shape), chunks=(UPDATE_CHUNK, *shape), dtype="float32",
+            compressors=COMPRESSORS,
             dimension_names=_dims(n_layers, layer, kind),
             attributes={"coordinates": "step episode replay",
                         "long_name": f"layer {layer} {'weights' if kind == 'w' else 'biases'}"},
@@ -172,6 +206,7 @@ def _create_stores(path: Path, param_shapes: Sequence[tuple[int, ...]], state_di
                              ("episode", "int64", "episodes completed at this update"),
                              ("replay", "int64", "replay index within the episode (0 = initial)")):
         ckpt.create_array(name, shape=(0,), chunks=(UPDATE_CHUNK * 20,), dtype=dtype,
+                          compressors=COMPRESSORS,
                           dimension_names=["update"], attributes={"long_name": doc})
     replay = zarr.open_group(path / "replay.zarr", mode="w", zarr_format=3)
     for name in REPLAY_FIELDS:
@@ -179,7 +214,7 @@ def _create_stores(path: Path, param_shapes: Sequence[tuple[int, ...]], state_di
         replay.create_array(
             name, shape=(0, state_dim) if vector else (0,),
             chunks=(TRANSITION_CHUNK, state_dim) if vector else (TRANSITION_CHUNK,),
-            dtype="float32",
+            dtype="float32", compressors=COMPRESSORS,
             dimension_names=["transition", "variable"] if vector else ["transition"],
         )
     _consolidate(path / "checkpoints.zarr")
@@ -193,10 +228,82 @@ def _append(array: zarr.Array, data: np.ndarray) -> None:
 
 
 def _truncate_jsonl(path: Path, n_bytes: int) -> None:
+    if n_bytes and not path.is_file():  # the integrity check refuses this before we get here
+        raise RunStoreError(f"{path} is missing but run.json counts {n_bytes} bytes of it")
     if not path.exists():
         path.touch()
     with path.open("r+b") as f:
         f.truncate(n_bytes)
+
+
+def run_contents(path: Path) -> set[str] | None:
+    """The entries of a run directory, or ``None`` if there is none.
+
+    Raise :class:`RunStoreError` if ``path`` holds anything a writer does not write (it is
+    somebody else's folder: never replace it) or cannot be listed.
+    """
+    try:
+        names = {p.name for p in Path(path).iterdir()}
+    except FileNotFoundError:
+        return None
+    except NotADirectoryError:
+        raise RunStoreError(f"{path} exists and is not a folder: choose another --out") from None
+    except OSError as error:
+        raise RunStoreError(f"cannot read the folder {path} ({error.strerror})") from None
+    foreign = sorted(names - WRITER_FILES)
+    if foreign:
+        raise RunStoreError(f"{path} holds files that are not part of a run ({foreign[0]}"
+                            f"{' and more' if len(foreign) > 1 else ''}); it is not a run "
+                            "directory, so it is left alone: choose another --out")
+    return names
+
+
+@contextlib.contextmanager
+def lock_runs(paths: Sequence[Path]):
+    """Hold the writer lock (``RUN/.lock``) of every run directory in ``paths``, made if missing.
+
+    Raise :class:`RunStoreError` naming the other process if one holds any of them. Folders made
+    here are removed again if the block fails while they hold nothing but the lock file.
+    """
+    made: list[Path] = []
+    try:
+        with contextlib.ExitStack() as stack:
+            for path in paths:
+                path = Path(path)
+                if not path.is_dir():
+                    try:
+                        path.mkdir(parents=True)
+                    except FileExistsError:
+                        if not path.is_dir():
+                            raise RunStoreError(f"{path} exists and is not a folder: choose "
+                                                "another --out") from None
+                    except NotADirectoryError:
+                        raise RunStoreError(f"cannot make {path}: a part of that path is a "
+                                            "file, not a folder; choose another --out") from None
+                    else:
+                        made.append(path)
+                try:
+                    stack.enter_context(exclusive_lock(path / LOCK_NAME, f"the run {path}"))
+                except LockedError as error:
+                    raise RunStoreError(str(error)) from None
+            yield
+    except BaseException:
+        for path in made:
+            with contextlib.suppress(OSError):
+                if {p.name for p in path.iterdir()} <= {LOCK_NAME}:
+                    shutil.rmtree(path)
+        raise
+
+
+def _clear(path: Path) -> None:
+    """Empty a run directory, keeping its lock file (held by this process)."""
+    for entry in path.iterdir():
+        if entry.name == LOCK_NAME:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 class RunGroupWriter:
@@ -216,27 +323,29 @@ class RunGroupWriter:
     def create(cls, root: Path, names: Sequence[str], metas: Sequence[dict[str, Any]],
                param_shapes: Sequence[tuple[int, ...]], state_dim: int,
                force: bool = False) -> RunGroupWriter:
-        """Create fresh run directories (``force`` replaces existing ones)."""
+        """Create fresh run directories (``force`` replaces existing runs).
+
+        The caller holds the runs' locks (:func:`lock_runs`). A folder that holds no
+        ``run.json`` (a creation killed half-way) is started again without ``force``.
+        """
         root = Path(root)
         paths = [root / n for n in names]
         for path in paths:
-            if path.exists() and any(path.iterdir()):
-                if not force:
-                    status = "unknown"
-                    try:
-                        status = read_run_json(path).get("status", "unknown")
-                    except RunStoreError:
-                        pass
-                    hint = "--resume to continue it" if status != "complete" else "another --out"
-                    raise RunStoreError(
-                        f"{path} already exists (status {status}); use {hint}, or --force to "
-                        "replace it"
-                    )
+            if "run.json" in (run_contents(path) or ()) and not force:
+                status = "unknown"
+                try:
+                    status = read_run_json(path).get("status", "unknown")
+                except RunStoreError:
+                    pass
+                hint = "--resume to continue it" if status != "complete" else "another --out"
+                raise RunStoreError(
+                    f"{path} already exists (status {status}); use {hint}, or --force to "
+                    "replace it"
+                )
         runs = []
         for path, meta in zip(paths, metas):
-            if path.exists():
-                shutil.rmtree(path)
-            path.mkdir(parents=True)
+            path.mkdir(parents=True, exist_ok=True)
+            _clear(path)
             _create_stores(path, param_shapes, state_dim)
             (path / "training.jsonl").touch()
             (path / "evaluation.jsonl").touch()
@@ -247,8 +356,15 @@ class RunGroupWriter:
         return cls(runs)
 
     @classmethod
-    def open_for_resume(cls, paths: Sequence[Path]) -> RunGroupWriter:
-        """Open a lockstep group to continue it, rolled back to its last common flush."""
+    def open_for_resume(cls, paths: Sequence[Path],
+                        config_updates: dict[str, Any] | None = None) -> RunGroupWriter:
+        """Open a lockstep group to continue it, rolled back to its last common flush.
+
+        Every run is checked first (:func:`agents.integrity.check_run`, every chunk decoded):
+        a damaged run is refused, naming the damaged part, before anything is changed.
+        ``config_updates`` are written into each run's ``config`` (a longer ``total_steps``).
+        The caller holds the runs' locks (:func:`lock_runs`).
+        """
         metas = [read_run_json(p) for p in paths]
         flushes = [m["counts"]["flushes"] for m in metas]
         if min(flushes) == 0:
@@ -258,7 +374,6 @@ class RunGroupWriter:
         if max(flushes) - target > 1:
             raise RunStoreError("the runs of this group are more than one flush apart; "
                                 "they were not written together")
-        runs = []
         for path, meta in zip(paths, metas):
             if meta["counts"]["flushes"] != target:
                 if meta.get("previous") is None:
@@ -267,6 +382,16 @@ class RunGroupWriter:
                 meta["resume"] = meta["previous"]["resume"]
                 meta["complete_updates"] = meta["counts"]["updates"]
                 meta["previous"] = None  # the flush before that one is not kept
+        for path, meta in zip(paths, metas):
+            damage = check_run(path, meta, decode=True)
+            if damage:
+                more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
+                raise RunStoreError(f"{damage[0]}{more}: the run cannot be resumed exactly; "
+                                    "restore the file from a copy, or retrain with --force")
+        runs = []
+        for path, meta in zip(paths, metas):
+            if config_updates:
+                meta["config"] = {**meta["config"], **config_updates}
             run = _Run(path, meta)
             run_counts = meta["counts"]
             for name in run.checkpoints:

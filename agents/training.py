@@ -28,11 +28,14 @@ from agents.runs import (
     RunGroupWriter,
     RunStoreError,
     environment_versions,
+    lock_runs,
     read_run_json,
+    run_contents,
     run_name,
 )
 
-__all__ = ["train_swingup", "EpisodeProgress", "run_metadata", "TASK", "ALGORITHM"]
+__all__ = ["train_swingup", "plan_group", "Plan", "EpisodeProgress", "run_metadata", "TASK",
+           "ALGORITHM"]
 
 TASK = "swingup"
 ALGORITHM = "crowdq"
@@ -97,6 +100,97 @@ def _solved_so_far(writer: RunGroupWriter) -> list[bool]:
     return out
 
 
+def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What training a group will do with the run directories it finds (:func:`plan_group`)."""
+
+    action: str
+    """``create`` (no runs yet), ``replace`` (``--force``, or runs never flushed), ``resume``
+    (continue unfinished runs; also to a changed ``total_steps``), ``extend`` (complete runs to a
+    larger ``total_steps``) or ``complete`` (nothing to do)."""
+    existing: int = 0
+    """How many of the group's runs exist."""
+
+
+def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume: bool = False,
+               force: bool = False) -> Plan:
+    """Decide what :func:`train_swingup` would do with ``out``'s runs, changing nothing.
+
+    Raise :class:`RunStoreError` with a one-line message where it would refuse: runs that exist
+    without ``--resume`` or ``--force``; a resume with other seeds, other settings (the message
+    names the setting and its stored value), fewer steps than already trained, or a run.json
+    this version cannot read.
+    """
+    seeds = list(seeds)
+    paths = [Path(out) / n for n in _run_names(config, seeds)]
+    present = ["run.json" in (run_contents(p) or ()) for p in paths]
+    if not any(present):
+        return Plan("create")
+    if force:
+        return Plan("replace", sum(present))
+    metas = [read_run_json(p) if here else None for p, here in zip(paths, present)]
+    if not resume:
+        path, meta = next((p, m) for p, m in zip(paths, metas) if m is not None)
+        status = meta.get("status", "unknown")
+        hint = "--resume to continue it" if status != "complete" else "another --out"
+        raise RunStoreError(f"{path} already exists (status {status}); use {hint}, or --force "
+                            "to replace it")
+    never_flushed = all(m is None or m["counts"].get("flushes", 0) == 0 for m in metas)
+    if never_flushed:
+        return Plan("replace", sum(present))  # killed before its first flush: nothing to keep
+    if not all(present):
+        raise RunStoreError(f"only {sum(present)} of {len(paths)} runs of this group exist in "
+                            f"{out}; resume them with the seeds they were started with")
+    asked = _flat(config.to_dict())
+    for path, meta in zip(paths, metas):
+        group = meta.get("group")
+        if not isinstance(group, dict) or not isinstance(group.get("seeds"), list):
+            raise RunStoreError(f"{path / 'run.json'} has no 'group' with the seeds trained in "
+                                "lockstep, so it cannot be resumed exactly; retrain with --force")
+        if group["seeds"] != seeds:
+            raise RunStoreError(
+                f"{path} was trained in lockstep with seeds {group['seeds']}; resume with "
+                "exactly those seeds so the checkpoints stay bit-identical")
+        try:
+            stored = CrowdQConfig.from_dict(meta["config"])
+        except (TypeError, ValueError) as error:
+            raise RunStoreError(f"{path / 'run.json'} has a config this version cannot resume "
+                                f"({error}); retrain with --force") from None
+        kept = _flat(stored.to_dict())
+        for key in sorted(asked):
+            if key != "total_steps" and kept.get(key) != asked[key]:
+                raise RunStoreError(
+                    f"{path} was trained with {key} = {kept.get(key)!r}, not {asked[key]!r}; "
+                    "resume with the options it was started with, or retrain with --force")
+    stored = CrowdQConfig.from_dict(metas[0]["config"])
+    done = min(int((m.get("resume") or {}).get("step", 0)) for m in metas)
+    if config.total_steps < done:
+        raise RunStoreError(f"{paths[0]} has trained {done} steps already; --steps "
+                            f"{config.total_steps} would shorten it: give --steps >= {done}, or "
+                            "retrain with --force")
+    complete = all(m.get("status") == "complete" for m in metas)
+    if not complete:
+        return Plan("resume", len(paths))
+    if config.total_steps == stored.total_steps:
+        return Plan("complete", len(paths))
+    if stored.total_steps % stored.steps_per_episode or stored.episodes % stored.evaluation_every:
+        raise RunStoreError(
+            f"{paths[0]} ended with a short episode or an unscheduled evaluation (total_steps "
+            f"{stored.total_steps}), so training on would not match a run trained to "
+            f"{config.total_steps} from the start; retrain with --force")
+    return Plan("extend", len(paths))
+
+
 def train_swingup(
     config: CrowdQConfig,
     seeds: Sequence[int],
@@ -111,9 +205,12 @@ def train_swingup(
 ) -> list[Path]:
     """Train ``seeds`` of ``config`` in lockstep into ``out/<run name>/``; return the run dirs.
 
-    ``resume`` continues existing unfinished runs exactly where their last flush left them
-    (complete runs are left alone); ``force`` replaces existing runs. ``stop_after_episodes``
-    stops early (after a flush) -- for tests and for splitting long runs.
+    ``resume`` continues existing unfinished runs exactly where their last flush left them, and
+    extends complete runs to a larger ``config.total_steps`` (bit-identical to training that
+    long from the start); ``force`` replaces existing runs. Each run directory is locked while
+    training (``RUN/.lock``): a second writer is refused. ``stop_after_episodes`` stops early
+    (after a flush) -- for tests and for splitting long runs. Store faults (a damaged run, a
+    full disk) raise :class:`RunStoreError` with a one-line message; what was flushed is kept.
     """
     if threads is not None:
         torch.set_num_threads(threads)
@@ -122,35 +219,32 @@ def train_swingup(
     seeds = list(seeds)
     names = _run_names(config, seeds)
     paths = [out / n for n in names]
-    learner = CrowdQ(config, seeds)
-    param_shapes = [tuple(p.shape[1:]) for p in learner.params]
-
-    existing = [p for p in paths if (p / "run.json").exists()]
-    if resume and existing:
-        metas = [read_run_json(p) for p in existing]
-        if all(m["status"] == "complete" for m in metas) and len(existing) == len(paths):
-            return paths
-        if len(existing) != len(paths):
-            raise RunStoreError(f"only {len(existing)} of {len(paths)} runs of this group exist "
-                                f"in {out}; resume them with the seeds they were started with")
-        for m, p in zip(metas, paths):
-            if m["group"]["seeds"] != seeds:
-                raise RunStoreError(
-                    f"{p} was trained in lockstep with seeds {m['group']['seeds']}; resume with "
-                    "exactly those seeds so the checkpoints stay bit-identical")
-            if CrowdQConfig.from_dict(m["config"]) != config:
-                raise RunStoreError(f"{p} was trained with a different configuration; resume it "
-                                    "with the options it was started with, or use --force")
-        writer = RunGroupWriter.open_for_resume(paths)
-        learner.restore(writer.resume_states(), writer.last_parameters(), writer.transitions())
-    else:
-        metas = [run_metadata(config, s, seeds, threads, learner.network) for s in seeds]
-        writer = RunGroupWriter.create(out, names, metas, param_shapes, state_dim=4, force=force)
-        writer.add_update(learner.params, step=0, episode=0, replay=0)
-
-    with _graceful_stop() as stop:
-        return _train_loop(config, learner, writer, paths, flush_every, on_episode,
-                           stop_after_episodes, stop)
+    try:
+        with lock_runs(paths):
+            plan = plan_group(config, seeds, out, resume=resume, force=force)
+            if plan.action == "complete":
+                return paths
+            learner = CrowdQ(config, seeds)
+            if plan.action in ("resume", "extend"):
+                writer = RunGroupWriter.open_for_resume(
+                    paths, config_updates={"total_steps": config.total_steps})
+                learner.restore(writer.resume_states(), writer.last_parameters(),
+                                writer.transitions())
+            else:
+                param_shapes = [tuple(p.shape[1:]) for p in learner.params]
+                metas = [run_metadata(config, s, seeds, threads, learner.network) for s in seeds]
+                writer = RunGroupWriter.create(out, names, metas, param_shapes, state_dim=4,
+                                               force=True)
+                writer.add_update(learner.params, step=0, episode=0, replay=0)
+            with _graceful_stop() as stop:
+                return _train_loop(config, learner, writer, paths, flush_every, on_episode,
+                                   stop_after_episodes, stop)
+    except OSError as error:
+        where = error.filename or out
+        raise RunStoreError(
+            f"cannot write {where} ({error.strerror or error}); every run is intact up to its "
+            "last flush: fix that (free some space, permissions) and continue with --resume"
+        ) from None
 
 
 def _train_loop(config, learner, writer, paths, flush_every, on_episode, stop_after_episodes,
@@ -201,18 +295,20 @@ def _train_loop(config, learner, writer, paths, flush_every, on_episode, stop_af
                                            sum(solved), len(seeds), last, flush_seconds))
             if stopping:
                 break
-            if stop.requested:
+            if stop.requested and not learner.done:
                 raise KeyboardInterrupt("stop requested")
     except KeyboardInterrupt:
         # Keep the whole episodes buffered, unless an episode or a flush was cut half-way.
         if snapshot is not None and consistent and not writer.flushing:
             writer.flush(snapshot)
-        writer.finish("running")
+        flushed = consistent and not writer.flushing and writer.pending_updates == 0
+        writer.finish("complete" if learner.done and flushed else "running")
         raise
     except Exception as error:
-        if snapshot is not None and consistent and not writer.flushing:
-            writer.flush(snapshot)
-        writer.finish("failed", error=f"{type(error).__name__}: {error}")
+        with contextlib.suppress(OSError):  # a full disk may refuse these writes too
+            if snapshot is not None and consistent and not writer.flushing:
+                writer.flush(snapshot)
+            writer.finish("failed", error=f"{type(error).__name__}: {error}")
         raise
     writer.finish("complete" if learner.done else "running")
     return paths
