@@ -5,14 +5,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 from tqdm.auto import tqdm
 
 from agents.crowd import CrowdQConfig
 from agents.runs import RunStoreError
-from agents.training import EpisodeProgress, train_swingup
+from agents.training import EpisodeProgress, plan_group, train_swingup
 from volatility.cli import parse_seeds
 from volatility.errors import UsageError
+
+MAX_THREADS = 256
+"""The most torch threads ``--threads`` accepts (far more crashes torch's thread pool)."""
 
 
 def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConfig:
@@ -27,6 +31,10 @@ def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConf
         "steps_per_episode": args.steps_per_episode,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    if overrides.get("sampling") == "sequences":
+        # A sequence replay draws one whole stored episode: the batch is the episode.
+        overrides["batch_size"] = overrides.get("steps_per_episode",
+                                                CrowdQConfig.steps_per_episode)
     try:
         config = CrowdQConfig(**overrides)
         if args.restitution is not None:
@@ -37,13 +45,30 @@ def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConf
     return config
 
 
+def check_out(out: Path) -> None:
+    """Refuse an ``--out`` that is a file, lies inside a run directory, or cannot be written."""
+    from volatility._files import unwritable_folder
+
+    problem = unwritable_folder(out)
+    if problem:
+        raise UsageError(f"{problem}: choose another --out")
+    for folder in (out.absolute(), *out.absolute().parents):
+        if (folder / "run.json").is_file():
+            raise UsageError(f"--out {out} lies inside the run directory {folder}: give the "
+                             "folder that holds the runs (e.g. its parent)")
+
+
 def run_training(args: argparse.Namespace) -> int:
-    """Train every requested ensemble size in turn; print where the runs are."""
+    """Train every requested ensemble size in turn; print where the runs are.
+
+    Every option, and what each ensemble size would do with the runs already in ``--out``, is
+    checked before any training starts.
+    """
     if args.device != "cpu":
         raise UsageError(f"device {args.device!r} is not supported: this version trains the "
                          "swing-up on the CPU (use --device cpu)")
-    if args.threads is not None and args.threads < 1:
-        raise UsageError("--threads must be >= 1")
+    if args.threads is not None and not 1 <= args.threads <= MAX_THREADS:
+        raise UsageError(f"--threads must lie in 1..{MAX_THREADS}, got {args.threads}")
     if args.flush_every < 1:
         raise UsageError("--flush-every must be >= 1")
     if args.resume and args.force:
@@ -52,16 +77,26 @@ def run_training(args: argparse.Namespace) -> int:
     sizes = args.ensemble_size
     if min(sizes) < 1:
         raise UsageError("--ensemble-size values must be >= 1")
+    if len(set(sizes)) != len(sizes):
+        given = " ".join(map(str, sizes))
+        raise UsageError(f"an ensemble size is repeated in --ensemble-size {given}")
+    out = Path(args.out)
+    check_out(out)
     configs = [config_from_args(args, n) for n in sizes]
+    try:
+        for config in configs:  # refuse before training any size, not after the first
+            plan_group(config, seeds, out, resume=args.resume, force=args.force)
+    except RunStoreError as error:
+        raise UsageError(str(error)) from None
     for config in configs:
         started = time.perf_counter()
         try:
-            paths = train_with_progress(config, seeds, args.out, resume=args.resume,
+            paths = train_with_progress(config, seeds, out, resume=args.resume,
                                         force=args.force, flush_every=args.flush_every,
                                         threads=args.threads, progress=not args.no_progress)
         except RunStoreError as error:
             raise UsageError(str(error)) from None
-        print(f"N_e={config.ensemble_size}: {len(paths)} runs in {args.out} "
+        print(f"N_e={config.ensemble_size}: {len(paths)} runs in {out} "
               f"({time.perf_counter() - started:.0f} s)")
     return 0
 
