@@ -87,7 +87,7 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 def read_run_json(run_dir: Path) -> dict[str, Any]:
     """Read and check a run's ``run.json``; raise :class:`RunStoreError` naming the problem."""
     path = Path(run_dir) / "run.json"
-    if not path.is_file():
+    if not path.exists():
         raise RunStoreError(f"{run_dir} has no run.json: it is not a run directory")
     try:
         text = path.read_bytes()
