@@ -237,7 +237,7 @@ def test_resume_refuses_to_shorten_a_run(tmp_path):
     assert_one_line_error(volatility(*train_args(out, 200, "--resume")), "shorten", "400")
 
 
-# --- 6. kill edge cases -----------------------------------------------------------------------------
+# --- 6. kill edge cases ---------------------------------------------------------------------
 
 
 def test_a_creation_killed_before_run_json_starts_again(tmp_path, straight):
@@ -285,7 +285,7 @@ def test_a_stop_request_in_the_last_episode_leaves_the_run_complete(tmp_path):
     assert read_run_json(paths[0])["status"] == "complete"
 
 
-# --- 4, 8. bad options and faults: one line, exit 2, nothing trained or lost -----------------------
+# --- 4, 8. bad options and faults: one line, exit 2, nothing trained or lost ----------------
 
 
 def test_out_that_is_a_file_or_inside_a_run_is_refused(tmp_path, straight):
