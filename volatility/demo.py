@@ -2,13 +2,20 @@
 
 1. The simulator under three policies (no push, random, the reference swing-up controller),
    scored with the evaluation protocol, and a drawing of the controller's swing-up.
-2. Training: a single Q-learner (N_e = 1) against a crowd (N_e = 10), four seeds each, 2e5
-   steps, every update checkpointed into ``runs/demo/runs/`` (about 5 minutes on two cores).
-   Runs already there and complete are kept; unfinished ones are resumed exactly.
-3. ``volatility analyze`` of those runs (Figures 1, 2, 6 and 7, churn, the summary table).
+2. Training: a single Q-learner (N_e = 1) against a crowd (N_e = 10), four seeds each (0-3),
+   2e5 steps, every update checkpointed into ``runs/demo/runs/``. Runs already there and
+   complete are kept; unfinished ones are resumed exactly.
+3. ``volatility analyze`` of those runs (Figures 1, 2, 6 and 7, churn, the summary table), over
+   the paper's ``solved`` window (from the first solve and step 1e5 on); where no run has that
+   window (runs shorter than about 1.01e5 steps, or none solved) over all updates instead, and
+   the demo says so.
 4. ``volatility movie``: the two sizes' agents side by side over their decision-change maps
    (Figures 8 and 9), on one colour scale.
 5. The report, ``runs/demo/analysis/index.html``, with all of it and the commands behind it.
+
+The whole demo takes about 5-6 minutes on two cores (322 s measured for 4 seeds x 2e5 steps x
+N_e = 1 and 10), nearly all of it training. It holds the writer lock of its output folder, so a
+second demo into the same folder is refused in one line.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from agents.controllers import SwingUpController
 from agents.crowd import CrowdQConfig
 from agents.envs import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
 from volatility.errors import UsageError
+from volatility.metrics import SOLVED_MIN_STEP
 from volatility.training import train_with_progress
 
 SIZES = (1, 10)
@@ -79,6 +87,23 @@ def _train(out: Path, sizes: Sequence[int], seeds: Sequence[int], train_steps: i
     return paths
 
 
+def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
+    """The analysis window (``solved`` unless no run has it: then ``all``) and a note why."""
+    from volatility.metrics import EmptyWindowError, NeverSolvedError, select_window
+
+    if window is not None:
+        return window, None
+    for run in runs:
+        try:
+            select_window(run, "solved")
+            return "solved", None
+        except (NeverSolvedError, EmptyWindowError):
+            continue
+    return "all", (f"no run has a 'solved' window, at least two updates from the first solve "
+                   f"and training step {SOLVED_MIN_STEP:g} on: the analysis and the movie use "
+                   "all updates, --window all")
+
+
 def _movie_pair(runs, sizes: Sequence[int], window: str):
     """The N_e = small and N_e = large runs of one seed that both have the movie's window."""
     from volatility.metrics import EmptyWindowError, NeverSolvedError, select_window
@@ -100,20 +125,38 @@ def _movie_pair(runs, sizes: Sequence[int], window: str):
 
 def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUATION_STEPS,
              train_steps: int = TRAIN_STEPS, seeds: Sequence[int] = SEEDS,
-             sizes: Sequence[int] = SIZES, *, movie_steps: int = 120, window: str = "solved",
+             sizes: Sequence[int] = SIZES, *, movie_steps: int = 120, window: str | None = None,
              grid: str | None = None, fresh: bool = False, progress: bool = True) -> Path:
     """Run the demo into ``out``, print what it did and where everything is; return the report.
 
     ``steps``: evaluation length; ``train_steps``: training steps per run; ``window``: the
-    analysis and movie window (``solved`` needs runs longer than 1e5 steps); ``grid``: the
-    analysis grid (default 64 x 64); ``fresh``: retrain instead of reusing runs in ``out``.
+    analysis and movie window (default: ``solved`` if any run has one, else ``all``, said in
+    the output; ``solved`` needs runs longer than 1e5 steps); ``grid``: the analysis grid
+    (default 64 x 64); ``fresh``: retrain instead of reusing runs in ``out``.
+
+    Raises :class:`~volatility.errors.UsageError` before anything is trained if ``out`` cannot
+    be a folder (say, it is a file) or another process is writing it.
     """
-    from volatility.analyze_cli import analyze_folder
-    from volatility.cli import build_parser
-    from volatility.movies import movie
-    from volatility.run import open_runs
+    from volatility._files import unwritable_folder
+    from volatility.movie_cli import folder_lock
 
     out = Path(out)
+    problem = unwritable_folder(out)
+    if problem:
+        raise UsageError(f"{problem}: choose another --out")
+    with folder_lock(out):
+        return _run_demo(out, carts, steps, train_steps, seeds, sizes, movie_steps, window,
+                         grid, fresh, progress)
+
+
+def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequence[int],
+              sizes: Sequence[int], movie_steps: int, window: str | None, grid: str | None,
+              fresh: bool, progress: bool) -> Path:
+    from volatility.analyze_cli import analyze_folder
+    from volatility.cli import build_parser
+    from volatility.movie_cli import folder_lock
+    from volatility.run import open_runs
+
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     scores = simulate(out, carts, steps)
@@ -125,6 +168,9 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
     runs_dir = out / "runs"
     print(f"\n2. Training N_e = {' and N_e = '.join(map(str, sizes))} on seeds {list(seeds)}, "
           f"{train_steps} steps each, into {runs_dir}")
+    if window is None and train_steps < SOLVED_MIN_STEP + CrowdQConfig().steps_per_episode:
+        print(f"   (runs of {train_steps} steps end too early for the 'solved' window, which "
+              f"starts at step {SOLVED_MIN_STEP:g}: the analysis will use all updates)")
     _train(runs_dir, sizes, seeds, train_steps, steps, fresh, progress)
     runs = open_runs(runs_dir)
     from volatility.summary import summarize_run
@@ -141,7 +187,10 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
               "evaluations after solving forgot (below half the threshold)")
 
     analysis = out / "analysis"
-    print(f"\n3. Analysis (`volatility analyze`) into {analysis}")
+    window, note = _choose_window(runs, window)
+    print(f"\n3. Analysis (`volatility analyze`) into {analysis}, window {window}")
+    if note:
+        print(f"   ({note})")
     argv = ["analyze", str(runs_dir), "--out", str(analysis), "--window", window]
     if grid:
         argv += ["--grid", grid]
@@ -149,7 +198,16 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
         argv.append("--no-progress")
     args = build_parser().parse_args(argv)
     args.argv = argv
-    analysis_written = analyze_folder(args)
+    analysis_written = analyze_folder(args)  # holds the analysis folder's lock while it writes
+    with folder_lock(analysis):  # and the demo, while it adds the movie and the page
+        return _movie_and_report(out, analysis, analysis_written, runs, sizes, movie_steps,
+                                 window, fresh, progress, started)
+
+
+def _movie_and_report(out: Path, analysis: Path, analysis_written, runs, sizes: Sequence[int],
+                      movie_steps: int, window: str, fresh: bool, progress: bool,
+                      started: float) -> Path:
+    from volatility.movies import movie
 
     movies: dict[str, str] = {}
     pair = _movie_pair(runs, sizes, window)

@@ -2,19 +2,27 @@
 
 A thin layer over :func:`volatility.movie`: options are checked, the runs opened and their
 windows found before anything is computed; the movie is written beside its destination and
-renamed into place.
+renamed into place, while this process holds the writer lock of the destination's folder (the
+one ``analyze`` and ``plot`` hold), so a second writer of that folder is refused in one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import math
+import os
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
 from volatility.errors import UsageError
 
-__all__ = ["add_parser", "run_movie"]
+__all__ = ["add_parser", "run_movie", "folder_lock"]
+
+MAX_FRAMES = 2000
+""":data:`volatility.movies.MAX_FRAMES` (here too, so ``--help`` does not import torch)."""
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -35,7 +43,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="run directories drawn beside RUN, on the same colour scale")
     movie.add_argument("--steps", type=int, default=120,
                        help="frames: time steps of the rollout, the start state first "
-                       "(default 120, as in the paper)")
+                       f"(default 120, as in the paper; at most {MAX_FRAMES}, one evaluation "
+                       "episode). Each frame of a following slice is a slice analysis of the "
+                       "window: 120 frames of a 20-member run take about a minute on two "
+                       "cores, and the time grows with the frames")
     movie.add_argument("--update", default="last", metavar="last|N",
                        help="the checkpoint that acts: last (default) or an update index "
                        "(negative counts from the end)")
@@ -55,7 +66,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     movie.add_argument("--decisions", action="store_true",
                        help="animate the ensemble's decision map over the training updates")
     movie.add_argument("--every", type=int, default=1, metavar="K",
-                       help="with --decisions: one frame every K updates (default 1)")
+                       help="with --decisions: one frame every K updates (default 1; at most "
+                       f"{MAX_FRAMES} frames)")
     movie.add_argument("--vmax", type=float, default=None,
                        help="top of the colour scale (default: the highest change fraction "
                        "shown)")
@@ -66,7 +78,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="frame width in pixels, rounded to a multiple of 16 (default 560 "
                        "per run shown + 112)")
     movie.add_argument("--out", default=None,
-                       help="the file (default: analysis/ beside RUN, e.g. "
+                       help="the file, or an existing folder to write the default name into "
+                       "(default: analysis/ beside RUN, e.g. "
                        "runs/analysis/movie-<run>[-vs-<run>].mp4)")
     movie.add_argument("--threads", type=int, default=None, metavar="N",
                        help="compute threads (default: torch's thread count)")
@@ -78,6 +91,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def _check(args: argparse.Namespace) -> None:
     if args.steps < 1:
         raise UsageError(f"--steps must be at least 1, got {args.steps}")
+    if args.steps > MAX_FRAMES and not args.decisions:
+        raise UsageError(f"--steps {args.steps}: a movie has at most {MAX_FRAMES} frames (one "
+                         "evaluation episode); each frame of a following slice is a slice "
+                         "analysis of the window, so give fewer --steps")
     if args.every < 1:
         raise UsageError(f"--every must be at least 1, got {args.every}")
     if not (math.isfinite(args.fps) and args.fps > 0):
@@ -99,11 +116,84 @@ def _check(args: argparse.Namespace) -> None:
                              "as 1500 or -1") from None
 
 
+@contextmanager
+def folder_lock(folder: Path) -> Iterator[None]:
+    """Hold the writer lock of the output folder ``folder`` (:func:`volatility._files.output_lock`:
+    a lock file beside it) while the block runs; raise UsageError naming the other writer, or
+    saying why the lock cannot be taken.
+
+    Where the folder's parent cannot take that lock file (an existing folder in a parent that is
+    not writable, such as a home folder), the lock file goes inside the folder instead, which
+    keeps out other movies and plots but not an ``analyze`` of that folder.
+    """
+    from agents.locking import LockedError, exclusive_lock
+    from volatility._files import output_lock
+
+    folder = Path(folder)
+    with ExitStack() as stack:
+        try:
+            if folder.is_dir() and not os.access(folder.absolute().parent, os.W_OK | os.X_OK):
+                stack.enter_context(exclusive_lock(folder / ".output.lock", str(folder)))
+            else:
+                stack.enter_context(output_lock(folder))
+        except LockedError as error:
+            raise UsageError(str(error)) from None
+        except OSError as error:
+            raise UsageError(f"cannot write into {folder} ({error.strerror or error}); nothing "
+                             "was written: choose another --out") from None
+        yield
+
+
+def _destination(args: argparse.Namespace, runs: list) -> tuple[Path, str]:
+    """The movie file and its format; an existing folder as --out takes the default name."""
+    from volatility.movies import default_output
+
+    given = Path(args.out) if args.out else None
+    if given is not None and given.is_dir():
+        fmt = args.format or "mp4"
+        return given / default_output(runs[0], runs[1:], args.decisions, fmt).name, fmt
+    if given is not None and given.exists() and not given.is_file():
+        raise UsageError(f"--out {given} exists and is not a file or a folder: choose another "
+                         "--out")
+    fmt = args.format or (given.suffix.lstrip(".").lower() if given else "mp4")
+    if fmt not in ("mp4", "gif"):
+        raise UsageError(f"--out {args.out!r}: the file must end in .mp4 or .gif (or give "
+                         "--format, or give an existing folder)")
+    out = given if given is not None else default_output(runs[0], runs[1:], args.decisions,
+                                                         fmt)
+    blocker = next((p for p in [out.parent, *out.parent.parents] if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        raise UsageError(f"--out {out}: {blocker} is not a folder, so the movie cannot go there: "
+                         "choose another --out")
+    return out, fmt
+
+
+def _write_failure(out: Path, error: OSError) -> str:
+    where = error.filename or out
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        return (f"cannot write {where}: no space left on device; nothing was written: free some "
+                "space or choose another --out")
+    return (f"cannot write {where}: {error.strerror or error}; nothing was written: choose "
+            "another --out")
+
+
+def _empty_window(error: Exception, runs: list, window) -> str:
+    """The window error, with advice that can be followed."""
+    short = [r for r in runs if r.complete_updates < 2]
+    if short:
+        run = short[0]
+        fix = "train it longer" if run.status == "complete" else \
+            "wait for its next flush, or train it longer"
+        return (f"{run.name} has {run.complete_updates} complete update and a decision change "
+                f"needs two, so no --window can show one: {fix}")
+    return str(error)
+
+
 def run_movie(args: argparse.Namespace) -> int:
     """Run ``volatility movie`` (``args`` from :func:`volatility.cli.build_parser`)."""
     from volatility.grid import StateGrid
     from volatility.metrics import EmptyWindowError, NeverSolvedError, parse_window
-    from volatility.movies import SLICE_GRID, default_output, movie
+    from volatility.movies import SLICE_GRID, MovieWriteError, movie
     from volatility.records import RunError
     from volatility.run import open_run
 
@@ -118,10 +208,7 @@ def run_movie(args: argparse.Namespace) -> int:
         runs = [open_run(p) for p in [args.run, *(args.compare or [])]]
     except RunError as error:
         raise UsageError(str(error)) from None
-    fmt = args.format or (Path(args.out).suffix.lstrip(".").lower() if args.out else "mp4")
-    if fmt not in ("mp4", "gif"):
-        raise UsageError(f"--out {args.out!r}: the file must end in .mp4 or .gif (or give "
-                         "--format)")
+    out, fmt = _destination(args, runs)
     grid = None
     if args.grid or args.fixed or args.decisions or args.slice == "fixed":
         following = args.slice == "follow" and not args.decisions
@@ -130,25 +217,27 @@ def run_movie(args: argparse.Namespace) -> int:
             grid = StateGrid.parse(args.grid or default, args.fixed, runs[0].state_variables)
         except ValueError as error:
             raise UsageError(f"--grid/--fixed: {error}") from None
-    out = Path(args.out) if args.out else default_output(runs[0], runs[1:], args.decisions,
-                                                         fmt)
-    if out.is_dir():
-        raise UsageError(f"--out {out} is a folder: give a file name such as {out}/movie.mp4")
     info: dict = {}
-    try:
-        path = movie(runs[0], out, runs[1:] or None, steps=args.steps,
-                     update=args.update if args.update == "last" else int(args.update),
-                     window=window, slice=args.slice, grid=grid, vmax=args.vmax,
-                     decisions=args.decisions, every=args.every, fps=args.fps, format=fmt,
-                     width=args.width, threads=args.threads, progress=not args.no_progress,
-                     info=info)
-    except NeverSolvedError as error:
-        raise UsageError(f"{error}: choose --window all or --window A:B") from None
-    except (RunError, EmptyWindowError, ValueError) as error:
-        raise UsageError(str(error)) from None
-    except OSError as error:
-        raise UsageError(f"cannot write {out} ({error.strerror or error}); nothing was "
-                         "written: free some space or choose another --out") from None
+    with folder_lock(out.parent):
+        try:
+            path = movie(runs[0], out, runs[1:] or None, steps=args.steps,
+                         update=args.update if args.update == "last" else int(args.update),
+                         window=window, slice=args.slice, grid=grid, vmax=args.vmax,
+                         decisions=args.decisions, every=args.every, fps=args.fps, format=fmt,
+                         width=args.width, threads=args.threads,
+                         progress=not args.no_progress, info=info)
+        except NeverSolvedError as error:
+            raise UsageError(f"{error}: choose --window all or --window A:B") from None
+        except EmptyWindowError as error:
+            raise UsageError(_empty_window(error, runs, window)) from None
+        except MovieWriteError as error:  # only writing the file says "cannot write"
+            raise UsageError(_write_failure(out, error)) from None
+        except (RunError, ValueError) as error:
+            raise UsageError(str(error)) from None
+        except OSError as error:  # anything else is reading: a run's store
+            names = ", ".join(str(r.path) for r in runs)
+            raise UsageError(f"cannot read {names} ({error.strerror or error}): a read error; "
+                             "nothing was written") from None
     print(f"wrote {path}: {info['frames']} frames, {fmt}")
     if args.decisions:
         spans = ", ".join(f"{r.name} updates {a}-{b}" for r, (a, b) in zip(runs, info["updates"]))

@@ -20,10 +20,16 @@ computed together, a chunk of updates at a time, by a compiled kernel
 (:mod:`volatility._kernels`) for the swing-up's network shape and by batched torch code for
 any other network. Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF;
 every frame size is a multiple of 16.
+
+A movie has at most :data:`MAX_FRAMES` frames. Failures say which side failed: reading a run
+(a damaged or unreadable store) raises :class:`~volatility.records.RunError` naming it; writing
+the file (no space left, an unwritable folder, ffmpeg failing) raises :class:`MovieWriteError`,
+an ``OSError``, and leaves any earlier file at the destination as it was.
 """
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 from collections.abc import Iterator, Sequence
@@ -42,8 +48,8 @@ from volatility.records import RunError
 from volatility.run import Run, evaluate_networks, open_run
 
 __all__ = ["trajectory", "slice_change_fraction", "movie_frames", "movie", "write_movie",
-           "default_output",
-           "SLICE_GRID", "FORMATS"]
+           "default_output", "MovieWriteError",
+           "SLICE_GRID", "FORMATS", "MAX_FRAMES"]
 
 SLICE_GRID = "theta=-pi:pi:32,theta_dot=-10:10:32"
 """The default slice of a movie that follows the agent: every frame is a new slice, so every
@@ -51,10 +57,61 @@ frame costs a whole analysis of the window; 32 x 32 keeps a 120-frame movie of a
 near a minute on two cores (``benchmarks/bench_movie.py``). ``--slice fixed`` defaults to the
 analysis grid (64 x 64), computed once."""
 FORMATS = ("mp4", "gif")
+MAX_FRAMES = 2000
+"""The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
+2000 updates of a decisions movie. Every frame of a slice that follows the agent costs a whole
+slice analysis of the window (120 frames of a 20-member run: about a minute on two cores), so
+more would run for hours; a decisions movie of a longer run takes ``every``."""
 DPI = 100
 _CHUNK_BYTES = 64 << 20
 
 RunLike = Run | str | os.PathLike
+
+
+class MovieWriteError(OSError):
+    """The movie file could not be written (no space left, an unwritable folder, ffmpeg
+    failing): ``errno``, ``strerror`` (one line) and ``filename`` (the destination) say what;
+    nothing was written and an earlier file at the destination is unchanged."""
+
+
+_READ_FAILURES = (OSError, RuntimeError, ValueError, KeyError, EOFError)
+"""What zarr and its codecs raise on a damaged or unreadable chunk (a zstd frame that does not
+decode is a RuntimeError, a chunk of the wrong size a ValueError, an unreadable file an
+OSError)."""
+
+
+@contextmanager
+def _reading(run: Run, what: str = "checkpoints.zarr") -> Iterator[None]:
+    """Report a failure to read ``run``'s store as a read error naming the run (RunError)."""
+    try:
+        yield
+    except RunError:
+        raise
+    except _READ_FAILURES as error:
+        lines = str(error).strip().splitlines()
+        detail = f": {lines[-1].strip()}" if lines else ""
+        raise RunError(f"cannot read {run.path / what} ({type(error).__name__}{detail}): a "
+                       "read error, the run's store is damaged or unreadable") from None
+
+
+_END = object()
+
+
+def _read_stream(run: Run, items) -> Iterator:
+    """``items``, each one produced inside :func:`_reading` (lazy reads of the run's store)."""
+    iterator = iter(items)
+    while True:
+        with _reading(run):
+            item = next(iterator, _END)
+        if item is _END:
+            return
+        yield item
+
+
+def _read_steps(run: Run) -> None:
+    """Read the run's update steps now (cached), so a damaged store is a read error."""
+    with _reading(run):
+        run.steps  # noqa: B018
 
 
 def _open(run: RunLike) -> Run:
@@ -110,8 +167,10 @@ def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr
     if steps < 1:
         raise ValueError(f"steps must be at least 1, got {steps}")
     physics = _physics(run)
+    _read_steps(run)
     index = _resolve_update(run, update)
-    net = run.network(index)
+    with _reading(run):
+        net = run.network(index)
     actions_taken: list[float] = []
     values = torch.tensor(run.actions, dtype=torch.float64)
 
@@ -215,6 +274,7 @@ def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
     if states.ndim != 2 or states.shape[1] != len(run.state_variables):
         raise ValueError(f"states must be [frames, {len(run.state_variables)}] "
                          f"({', '.join(run.state_variables)}), got {states.shape}")
+    _read_steps(run)
     index = select_window(run, window, min_step)
     counts = _change_counts(run, grid, states, index, threads, progress)
     fraction = counts / (len(index) - 1)
@@ -259,7 +319,8 @@ def _change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np.ndar
         raise ValueError("threads must be >= 1")
     with _numba_threads(workers):
         for start in range(0, len(index), chunk):
-            params = run.parameters(index[start:start + chunk])
+            with _reading(run):
+                params = run.parameters(index[start:start + chunk])
             if fast:
                 parts = _fast_parts(run, params, grid, states[:, fixed_cols], fixed_names)
                 slice_decision_changes(*parts, run.network_spec.activation, previous, counts)
@@ -508,7 +569,8 @@ class _DecisionMovie:
     def _decisions(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
         from volatility.metrics import ensemble_decision, majority_size
 
-        for q in iter_q_values(run, self.grid, updates, chunk=64, threads=self.threads):
+        for q in _read_stream(run, iter_q_values(run, self.grid, updates, chunk=64,
+                                                 threads=self.threads)):
             decision = ensemble_decision(q)
             majority = majority_size(q, decision).values / run.ensemble_size
             action_index = np.searchsorted(np.asarray(self.actions), decision.values)
@@ -559,14 +621,26 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
                 tuple(other.actions) != tuple(runs[0].actions):
             raise ValueError(f"{other.name} and {runs[0].name} differ in their state variables "
                              "or actions, so their maps cannot share axes")
+    if not decisions and steps > MAX_FRAMES:
+        raise ValueError(f"steps {steps}: a movie has at most {MAX_FRAMES} frames (one "
+                         "evaluation episode); every frame of a following slice costs a slice "
+                         "analysis, so give fewer --steps")
     # A following slice defaults to the coarse SLICE_GRID; the others to the analysis grid.
     grid = _slice_grid(runs[0], grid, SLICE_GRID if slice == "follow" and not decisions else "")
+    for r in runs:
+        _read_steps(r)
     if decisions:
         window = "all" if window is None else window
         chosen = [select_window(r, window, min_step)[::every] for r in runs]
         if len(runs) > 1:  # compare the same stage of training
             n = min(len(c) for c in chosen)
             chosen = [c[:n] for c in chosen]
+        if len(chosen[0]) > MAX_FRAMES:
+            a, b = int(chosen[0][0]), int(chosen[0][-1])
+            fewer = -(-len(chosen[0]) * every // MAX_FRAMES)
+            raise ValueError(f"the decisions movie would have {len(chosen[0])} frames (updates "
+                             f"{a}-{b}, every {every}), more than the {MAX_FRAMES} a movie may "
+                             f"have: give --every {fewer} or more, or a shorter --window")
         movie = _DecisionMovie(runs, grid, chosen, width, threads, progress)
         info = {"window": window if isinstance(window, str) else window_spec(window),
                 "updates": [[int(c[0]), int(c[-1])] for c in chosen]}
@@ -712,10 +786,36 @@ def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLi
 
 
 def _write_atomically(path: Path, fmt: str, frames: Iterator[np.ndarray], fps: float) -> None:
+    """Write beside ``path`` and rename into place; a failure to write is a MovieWriteError."""
     from volatility._files import staged_file
 
-    with staged_file(path, suffix=f".{fmt}") as temporary:  # ffmpeg needs the suffix
-        (_write_mp4 if fmt == "mp4" else _write_gif)(temporary, frames, fps)
+    try:
+        with staged_file(path, suffix=f".{fmt}") as temporary:  # ffmpeg needs the suffix
+            (_write_mp4 if fmt == "mp4" else _write_gif)(temporary, _produced(frames), fps)
+    except MovieWriteError as error:
+        raise MovieWriteError(error.errno, error.strerror, str(path)) from None
+    except OSError as error:  # making the folder, the temporary file, the rename, PIL
+        raise MovieWriteError(error.errno, _one_line(error.strerror or str(error)),
+                              str(path)) from None
+
+
+def _produced(frames: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    """The frames; an OSError while producing one is a read error, not a failure to write."""
+    iterator = iter(frames)
+    while True:
+        try:
+            frame = next(iterator)
+        except StopIteration:
+            return
+        except OSError as error:
+            raise RunError(f"cannot read the runs while drawing the movie ({type(error).__name__}"
+                           f": {_one_line(str(error))}): a read error") from None
+        yield frame
+
+
+def _one_line(text: str) -> str:
+    lines = [line.strip() for line in str(text).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else "unknown error"
 
 
 def default_output(run: Run, compare: Sequence[Run] = (), decisions: bool = False,
@@ -727,16 +827,70 @@ def default_output(run: Run, compare: Sequence[Run] = (), decisions: bool = Fals
 
 
 def _write_mp4(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
-    import imageio.v2 as imageio
+    """H.264 (yuv420p, crf 10) through ffmpeg, whose messages are collected, not shown: a
+    failure (ffmpeg's exit status, a closed pipe) is one MovieWriteError."""
+    import itertools
+    import subprocess
+    import threading
+    from fractions import Fraction
 
-    writer = imageio.get_writer(str(path), format="FFMPEG", mode="I", fps=fps, codec="libx264",
-                                pixelformat="yuv420p", macro_block_size=16, quality=8,
-                                ffmpeg_log_level="error")
+    import imageio_ffmpeg
+
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
+        raise ValueError("no frames to write")
+    height, width = first.shape[:2]
+    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-f", "rawvideo", "-vcodec", "rawvideo",
+               "-s", f"{width}x{height}", "-pix_fmt", "rgb24",
+               "-r", str(Fraction(fps).limit_denominator()), "-i", "-", "-an",
+               "-vcodec", "libx264", "-pix_fmt", "yuv420p", "-crf", "10", "-v", "error",
+               str(path)]
     try:
-        for frame in frames:
-            writer.append_data(frame)
+        process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.PIPE)
+    except OSError as error:
+        raise MovieWriteError(error.errno, f"cannot start ffmpeg ({error.strerror or error})",
+                              str(path)) from None
+    messages = bytearray()
+
+    def collect() -> None:
+        for line in process.stderr:
+            if len(messages) < 1 << 16:
+                messages.extend(line)
+
+    collector = threading.Thread(target=collect, daemon=True)
+    collector.start()
+    closed = False
+    try:
+        for frame in itertools.chain([first], frames):  # reading errors propagate as they are
+            try:
+                process.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).data)
+            except OSError:  # ffmpeg quit (its messages say why)
+                closed = True
+                break
+        try:
+            process.stdin.close()
+        except OSError:
+            closed = True
+        status = process.wait()
+    except BaseException:
+        process.kill()
+        process.wait()
+        raise
     finally:
-        writer.close()
+        collector.join(timeout=10)
+    if status != 0 or closed:
+        raise _ffmpeg_failure(messages.decode(errors="replace"), status, path)
+
+
+def _ffmpeg_failure(messages: str, status: int, path: Path) -> MovieWriteError:
+    for number in (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EIO):
+        if os.strerror(number) in messages:
+            return MovieWriteError(number, os.strerror(number), str(path))
+    return MovieWriteError(errno.EIO, f"ffmpeg failed (exit status {status}: "
+                           f"{_one_line(messages) if messages.strip() else 'no message'})",
+                           str(path))
 
 
 def _write_gif(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:

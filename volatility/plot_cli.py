@@ -3,7 +3,10 @@
 A thin layer over :mod:`volatility.training_plots`. Only ``evaluation.jsonl`` and ``run.json``
 are read, so runs without checkpoints plot too. Everything is read and drawn before anything is
 written; the files are then written into a temporary folder beside the output folder and moved
-into place one by one, so a failure never leaves a half-written file (other files there stay).
+into place (:func:`volatility._files.staged_folder`), so a failure never leaves a half-written
+file (other files there stay). The command holds the output folder's writer lock (the one
+``analyze`` and ``movie`` hold) from before the runs are read until the files are in place, so
+a second writer of that folder is refused in one line.
 
 :func:`write_training_figures` draws the same files into a folder without that dance, for
 ``volatility analyze`` and the demo to put into their reports.
@@ -205,13 +208,20 @@ def run_plot(args: argparse.Namespace) -> int:
         raise UsageError(f"--smooth must be at least 1 (1: no smoothing), got {args.smooth}")
     if not root.exists():
         raise UsageError(f"{root} does not exist: give the folder your runs were written to")
+    if not root.is_dir():
+        raise UsageError(f"{root} is not a folder: give the folder your runs were written to "
+                         "(or one run directory)")
     _check_output(out)
-    try:
-        drawn = draw_training_figures(root, args.format, args.choice_seed, args.runs_per_size,
-                                      smooth=args.smooth, progress=not args.no_progress)
-    except (RunError, ValueError) as error:
-        raise UsageError(str(error)) from None
-    _write(out, drawn)
+    from volatility.movie_cli import folder_lock
+
+    with folder_lock(out):
+        try:
+            drawn = draw_training_figures(root, args.format, args.choice_seed,
+                                          args.runs_per_size, smooth=args.smooth,
+                                          progress=not args.no_progress)
+        except (RunError, ValueError) as error:
+            raise UsageError(str(error)) from None
+        _write(out, drawn)
     print(f"wrote {out}:")
     width = max(len(name) for name in drawn.files)
     for name in drawn.files:
