@@ -34,6 +34,8 @@ _EXPORTS = {
     "Run": "volatility.run",
     "RunCollection": "volatility.run",
     "RunError": "volatility.records",
+    "check_runs": "volatility.check_cli",
+    "RunCheck": "volatility.check_cli",
     "StateGrid": "volatility.grid",
     "q_values": "volatility.qvalues",
     "iter_q_values": "volatility.qvalues",

@@ -31,13 +31,21 @@ from volatility.metrics import (
     window_spec,
 )
 from volatility.qvalues import iter_q_values
+from volatility.records import printable
 from volatility.run import Run, RunCollection, open_runs
 
 __all__ = ["analyze", "RunVolatility", "analyze_run"]
 
 
 class RunVolatility:
-    """One run's window, measured: what :func:`analyze` averages over reruns."""
+    """One run's window, measured: what :func:`analyze` averages over reruns.
+
+    Updates whose Q values on the grid are not all finite (NaN or inf anywhere: diverged or
+    damaged weights) have no defined decisions: they are listed in :attr:`non_finite` and
+    :attr:`notes`, the update pairs that touch them are left out of the decision changes (the
+    change fraction divides by the pairs counted) and have NaN churn, and the updates are left
+    out of the majority size. ``q_final`` is the last update's, whatever it holds.
+    """
 
     def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
                  threads: int | None = None):
@@ -48,25 +56,86 @@ class RunVolatility:
         agree = None
         churn: list[np.ndarray] = []
         previous = None  # the last decision of the previous chunk, to pair across chunks
+        previous_ok = np.ones(0, dtype=bool)
         last_q = None
+        finite_updates = 0
+        pairs = 0
+        bad: list[np.ndarray] = []
         for q in iter_q_values(run, grid, index, chunk, threads):
+            ok = _finite_updates(q)
             decisions = ensemble_decision(q)
-            size = majority_size(q, decisions).sum("update")
+            size = majority_size(q, decisions)
+            size = size.sum("update") if ok.all() else size.isel(update=ok).sum("update")
             agree = size if agree is None else agree + size
+            finite_updates += int(ok.sum())
+            if not ok.all():
+                bad.append(q["update"].values[~ok])
             if previous is not None:
                 decisions = xr.concat([previous, decisions], dim="update")
+            ok = np.concatenate([previous_ok, ok])
             if decisions.sizes["update"] >= 2:
-                counted = decision_changes(decisions)
+                if ok.all():
+                    counted = decision_changes(decisions)
+                    churn.append(policy_churn(decisions).values)
+                    pairs += decisions.sizes["update"] - 1
+                else:
+                    counted, pair_churn, valid = _changes_between_finite(decisions, ok)
+                    churn.append(pair_churn)
+                    pairs += int(valid.sum())
                 changes = counted if changes is None else changes + counted
-                churn.append(policy_churn(decisions).values)
             previous = decisions.isel(update=[-1])
+            previous_ok = ok[-1:]
             last_q = q.isel(update=-1)
         n = len(index)
+        self.non_finite = np.concatenate(bad) if bad else np.zeros(0, dtype=np.int64)
+        """The window's updates whose Q is not finite somewhere on the grid."""
+        self.pairs = pairs
+        """The update pairs counted in :attr:`decision_changes` (``n - 1`` when all finite)."""
         self.decision_changes: xr.DataArray = changes
-        self.change_fraction: xr.DataArray = changes / (n - 1)
-        self.majority_size: xr.DataArray = agree / n
+        self.change_fraction: xr.DataArray = changes / pairs if pairs else changes * np.nan
+        self.majority_size: xr.DataArray = (agree / finite_updates if finite_updates
+                                            else agree * np.nan)
         self.churn = np.concatenate(churn)
         self.q_final: xr.DataArray = last_q.mean("member")
+        self.notes: list[str] = [self._non_finite_note(n)] if self.non_finite.size else []
+
+    def _non_finite_note(self, n: int) -> str:
+        bad = self.non_finite
+        shown = ", ".join(str(int(u)) for u in bad[:5]) + (", ..." if bad.size > 5 else "")
+        last = (" The final Q surface is the last update's, which is one of them (NaN or inf)."
+                if bad[-1] == self.updates[-1] else "")
+        return (f"{printable(self.run.name)}: Q is not finite (NaN or inf) on the grid at "
+                f"{bad.size} of the window's {n} updates (update {shown}; diverged or damaged "
+                f"weights): their decisions are undefined, so they are left out of the "
+                f"majority size, and the update pairs touching them are left out of the "
+                f"decision changes (the change fraction is over the {self.pairs} pairs left of "
+                f"{n - 1}) and have no churn.{last}")
+
+
+def _finite_updates(q: xr.DataArray) -> np.ndarray:
+    """Per update of ``q``: whether every Q value (all members, actions and cells) is finite."""
+    values = q.transpose("update", ...).values
+    return np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1)
+
+
+def _changes_between_finite(decisions: xr.DataArray, ok: np.ndarray
+                            ) -> tuple[xr.DataArray, np.ndarray, np.ndarray]:
+    """Decision changes over the consecutive pairs of finite updates only.
+
+    Returns the changes per cell (as :func:`decision_changes`), the churn per pair (NaN for a
+    pair with a non-finite update) and which pairs were counted.
+    """
+    ordered = decisions.transpose("update", ...)
+    values = ordered.values
+    valid = ok[1:] & ok[:-1]
+    changed = values[1:] != values[:-1]
+    counted = changed[valid].sum(axis=0).astype(np.int64)
+    template = ordered.isel(update=0, drop=True)
+    per_pair = changed.reshape(changed.shape[0], -1).mean(axis=1)
+    per_pair[~valid] = np.nan
+    changes = template.copy(data=counted).rename("decision_changes")
+    changes.attrs = {"long_name": "decision changes along update"}
+    return changes, per_pair, valid
 
 
 def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
@@ -77,15 +146,24 @@ def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solve
     return RunVolatility(run, select_window(run, window, min_step), grid, chunk, threads)
 
 
-def _as_runs(runs: RunCollection | Iterable[Run] | Run | str | Path) -> list[Run]:
+def _as_runs(runs: RunCollection | Iterable[Run] | Run | str | Path
+             ) -> tuple[list[Run], list[str]]:
+    """The runs, and the notes of the folders that were not read (for a folder's runs)."""
     if isinstance(runs, (str, Path)):
-        return list(open_runs(runs))
+        runs = open_runs(runs)
     if isinstance(runs, Run):
-        return [runs]
+        return [runs], []
+    skipped = runs.skipped_notes if isinstance(runs, RunCollection) else []
     out = list(runs)
     if not out:
         raise ValueError("no runs to analyse")
-    return out
+    return out, skipped
+
+
+def _mean_churn(churn: np.ndarray) -> float:
+    """The mean over the window's pairs with a churn (NaN pairs: a non-finite update)."""
+    finite = churn[~np.isnan(churn)]
+    return float(finite.mean()) if finite.size else float("nan")
 
 
 def _check_comparable(runs: list[Run]) -> None:
@@ -129,7 +207,7 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         A Dataset, dims ``ensemble_size``, ``action``, the grid's two axes, ``run`` and
         ``window_update``; its variables are described in ``docs/analysis.md``.
     """
-    all_runs = _as_runs(runs)
+    all_runs, skipped = _as_runs(runs)
     grid = grid or StateGrid(state_variables=all_runs[0].state_variables)
     for run in all_runs:
         grid.check(run.state_variables)
@@ -141,7 +219,7 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         try:
             measured.append(analyze_run(run, grid, window, min_step, chunk, threads))
         except (NeverSolvedError, EmptyWindowError) as error:
-            left_out.append({"run": run.name, "path": str(run.path),
+            left_out.append({"run": printable(run.name), "path": printable(run.path),
                              "ensemble_size": run.ensemble_size, "seed": run.seed,
                              "reason": "never solved" if isinstance(error, NeverSolvedError)
                              else "empty window", "message": str(error)})
@@ -150,11 +228,12 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         raise EmptyWindowError(f"none of the {len(all_runs)} runs has the window "
                                f"{window_spec(window)!r} ({reasons}); choose another --window, "
                                "e.g. all")
-    return _assemble(all_runs, measured, left_out, grid, window, min_step)
+    return _assemble(all_runs, measured, left_out, grid, window, min_step, skipped)
 
 
 def _assemble(all_runs: list[Run], measured: list[RunVolatility], left_out: list[dict],
-              grid: StateGrid, window: Window, min_step: int) -> xr.Dataset:
+              grid: StateGrid, window: Window, min_step: int,
+              skipped: list[str] = ()) -> xr.Dataset:
     sizes = sorted({r.ensemble_size for r in all_runs})
     cells = grid.dims
     coords = {"ensemble_size": ("ensemble_size", np.array(sizes, dtype=np.int64)),
@@ -177,7 +256,8 @@ def _assemble(all_runs: list[Run], measured: list[RunVolatility], left_out: list
         fraction.append(per_size([m.change_fraction.transpose(*cells).values for m in group],
                                  shape))
         agree.append(per_size([m.majority_size.transpose(*cells).values for m in group], shape))
-        churn.append(float(np.mean([m.churn.mean() for m in group])) if group else np.nan)
+        churn.append(float(np.mean([_mean_churn(m.churn) for m in group])) if group
+                     else np.nan)
 
     q_final_arr = np.array(q_final)
     data = {
@@ -216,14 +296,15 @@ def _assemble(all_runs: list[Run], measured: list[RunVolatility], left_out: list
     data.update(_per_run(measured, cells))
     run_coords = {
         "run": ("run", np.arange(len(measured), dtype=np.int64)),
-        "run_name": ("run", np.array([m.run.name for m in measured], dtype=object)),
+        "run_name": ("run", np.array([printable(m.run.name) for m in measured], dtype=object)),
         "seed": ("run", np.array([m.run.seed for m in measured], dtype=np.int64)),
         "run_ensemble_size": ("run", np.array([m.run.ensemble_size for m in measured],
                                               dtype=np.int64)),
         "window_update": ("window_update",
                           np.arange(1, max(len(m.churn) for m in measured) + 1, dtype=np.int64)),
     }
-    notes = [r.note for r in all_runs if r.note]
+    notes = ([printable(r.note) for r in all_runs if r.note]
+             + [note for m in measured for note in m.notes] + list(skipped))
     attrs = {
         "title": "decision-space volatility (Elliott & Anderson, Figures 6 and 7)",
         "window": window_spec(window),
@@ -264,11 +345,12 @@ def _per_run(measured: list[RunVolatility], cells: tuple[str, ...]) -> dict:
                                             "(mean over the window)"}),
         "run_churn": (("run", "window_update"), churn,
                       {"long_name": "policy churn on the grid at each window update after the "
-                                    "first (NaN past the run's window)"}),
+                                    "first (NaN past the run's window, and for "
+                                    "pairs with a non-finite update)"}),
         "run_churn_step": (("run", "window_update"), churn_step,
                            {"long_name": "training step of each churn value (-1 past the run's "
                                          "window)"}),
-        "run_churn_mean": (("run",), np.array([m.churn.mean() for m in measured]),
+        "run_churn_mean": (("run",), np.array([_mean_churn(m.churn) for m in measured]),
                            {"long_name": "policy churn on the grid (mean over the window)"}),
         "run_window_start_step": (("run",), np.array([m.steps[0] for m in measured],
                                                      dtype=np.int64),

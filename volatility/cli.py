@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import errno
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,15 +47,30 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _summary(args: argparse.Namespace) -> int:
-    from volatility.records import RunError
-    from volatility.summary import format_table, summarize
+    from volatility.records import RunError, Skipped
+    from volatility.summary import NoMatchingSeeds, format_table, summarize
 
+    if args.final_window < 1:
+        raise UsageError(f"--final-window must be at least 1 training step, got "
+                         f"{args.final_window}")
+    if args.until is not None and args.until < 0:
+        raise UsageError(f"--until must be a training step >= 0, got {args.until}")
+    if min(args.by) < 0:
+        raise UsageError(f"--by takes training steps >= 0, got {min(args.by)}")
+    seeds = parse_seeds(args.seeds) if args.seeds else None
+    skipped: list[Skipped] = []
     try:
-        seeds = parse_seeds(args.seeds) if args.seeds else None
-        groups = summarize(Path(args.runs), tuple(args.by), args.final_window, seeds, args.until)
+        groups = summarize(Path(args.runs), tuple(args.by), args.final_window, seeds, args.until,
+                           skipped)
+    except NoMatchingSeeds as error:
+        raise UsageError(f"--seeds: {error}") from None
     except RunError as error:
         raise UsageError(str(error)) from None
     print(format_table(groups))
+    if skipped:
+        print("notes:")
+        for item in skipped:
+            print(f"  - not read: {item}")
     return 0
 
 
@@ -167,11 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_argument("--no-progress", action="store_true", help="no progress bar")
     analyze.set_defaults(handler=_analyze)
 
+    from volatility.check_cli import add_parser as add_check
     from volatility.movie_cli import add_parser as add_movie
     from volatility.plot_cli import add_parser as add_plot
 
     add_plot(sub)
     add_movie(sub)
+    add_check(sub)
 
     demo = sub.add_parser(
         "demo",
@@ -195,8 +214,57 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_ONE_LINE_ERRORS = (("volatility.records", "RunError"), ("agents.locking", "LockedError"),
+                    ("agents.runs", "RunStoreError"))
+"""Errors whose message is already the one line to show (classes looked up only if imported)."""
+_FIXES = {errno.ENOSPC: "free some space, then try again",
+          errno.EDQUOT: "free some space (the disk quota is used up), then try again",
+          errno.EFBIG: "the file is too large for this file system; write elsewhere",
+          errno.EACCES: "check the permissions", errno.EPERM: "check the permissions",
+          errno.EROFS: "the file system is read-only; write elsewhere",
+          errno.ENOTDIR: "a part of the path is a file, not a folder",
+          errno.EISDIR: "give a file, not a folder"}
+
+
+def _error_line(error: BaseException) -> str | None:
+    """The one-line message of an error the command line reports without a traceback, else
+    ``None`` (a bug: let its traceback through)."""
+    from volatility.records import printable
+
+    for module, name in _ONE_LINE_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None and isinstance(error, cls):
+            return printable(" ".join(str(error).split()))
+    if isinstance(error, MemoryError):
+        return ("out of memory: ask for less at once (a smaller --grid, fewer updates or runs) "
+                "or use a machine with more memory")
+    if isinstance(error, OSError):
+        what = error.strerror or " ".join(str(error).split()) or type(error).__name__
+        names = [n for n in (error.filename, error.filename2) if n is not None]
+        where = f" ({', '.join(printable(os.fsdecode(n)) for n in names)})" if names else ""
+        fix = _FIXES.get(error.errno)
+        return printable(f"{what}{where}" + (f": {fix}" if fix else ""))
+    return None
+
+
+def _safe_streams() -> None:
+    """Let ``print`` show any text: a folder name that is not UTF-8 is written escaped instead
+    of raising UnicodeEncodeError (stderr does this already)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.reconfigure(errors="backslashreplace")
+        except (AttributeError, ValueError, OSError):  # not a text stream we may reconfigure
+            pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``volatility`` console script."""
+    """Entry point of the ``volatility`` console script.
+
+    Exit status 0 on success, 2 for bad input and for faults reported in one line (a damaged
+    or unreadable run, disk full, permission denied, out of memory, another writer holding a
+    lock), 130 when interrupted; ``volatility check`` exits 1 when it finds damage.
+    """
+    _safe_streams()
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, as given
@@ -206,16 +274,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return args.handler(args)
     except UsageError as error:
-        print(f"volatility {args.command}: error: {error}", file=sys.stderr)
+        print(f"volatility {args.command}: error: {printable_error(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # e.g. `volatility summary runs | head`
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except Exception as error:  # the safety net: faults as one line, bugs with a traceback
+        line = _error_line(error)
+        if line is None:
+            raise
+        print(f"volatility {args.command}: error: {line}", file=sys.stderr)
+        return 2
+
+
+def printable_error(error: BaseException) -> str:
+    """An error's message on one line, safe to print."""
+    from volatility.records import printable
+
+    return printable(" ".join(str(error).split()))
 
 
 if __name__ == "__main__":

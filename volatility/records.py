@@ -7,77 +7,269 @@ being written, or killed, reads up to its last complete flush.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
+import stat
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import xarray as xr
 
-__all__ = ["RunError", "find_runs", "read_meta", "read_records", "evaluation_dataset",
-           "solved_threshold"]
+__all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
+           "evaluation_dataset", "solved_threshold", "printable", "cannot_read"]
 
 FORMAT = "crowd-volatility-run"
 SUPPORTED_VERSION = 1
 REQUIRED = ("format", "format_version", "algorithm", "task", "seed", "ensemble_size", "status",
             "complete_updates", "counts", "config", "network")
+STATUSES = ("running", "complete", "failed")
+COUNT_KEYS = ("updates", "transitions", "episodes", "evaluations", "training_bytes",
+              "evaluation_bytes", "flushes")
+STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr")
+"""A folder holding one of these looks like a run, with or without its run.json."""
 
 
 class RunError(Exception):
     """A run directory that cannot be read; the message names the problem and the fix."""
 
 
-def read_meta(run_dir: Path) -> dict[str, Any]:
-    """``run.json`` of a run, checked against the format; raises :class:`RunError`."""
-    run_dir = Path(run_dir)
-    path = run_dir / "run.json"
-    if not run_dir.is_dir():
-        raise RunError(f"{run_dir} does not exist or is not a folder")
-    if not path.is_file():
-        raise RunError(f"{run_dir} has no run.json, so it is not a run (see docs/run-format.md)")
+def printable(text: Any) -> str:
+    """``text`` (a path or string) safe to print and to write as UTF-8.
+
+    Folder names that are not valid UTF-8 come from the operating system as lone surrogates
+    (``surrogateescape``), which a UTF-8 stream refuses; they are shown as ``\\xNN`` escapes.
+    """
+    text = os.fspath(text) if isinstance(text, os.PathLike) else str(text)
     try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise RunError(f"{path} is corrupt ({type(error).__name__}); restore it or remove "
-                       "the run") from None
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        return os.fsencode(text).decode("utf-8", "backslashreplace")
+
+
+def cannot_read(path: Path, error: OSError) -> str:
+    """A one-line "cannot read PATH (why): fix" for an ``OSError`` raised reading ``path``."""
+    why = error.strerror or type(error).__name__
+    if error.errno in (errno.EACCES, errno.EPERM):
+        fix = "fix its permissions"
+    elif error.errno == errno.ENOTDIR:
+        fix = "a part of the path is a file, not a folder"
+    else:
+        fix = "check the disk and the file system, then try again"
+    return f"cannot read {printable(path)} ({why}): {fix}"
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def check_meta(meta: Any, path: Path) -> dict[str, Any]:
+    """Check a parsed ``run.json`` (``path``) against the format; raise :class:`RunError`.
+
+    Every required key is present with the documented type (integers are integers, not strings
+    or floats; counts are not negative; ``counts.updates`` equals ``complete_updates``), so
+    readers can use the values without further checks.
+    """
+    where = printable(path)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise RunError(f"{path} is not a {FORMAT} file: it lacks \"format\": \"{FORMAT}\"")
+        raise RunError(f"{where} is not a {FORMAT} file: it lacks \"format\": \"{FORMAT}\"")
     missing = [k for k in REQUIRED if k not in meta]
     if missing:
-        raise RunError(f"{path} lacks {', '.join(missing)} (see docs/run-format.md)")
-    if meta["format_version"] > SUPPORTED_VERSION:
-        raise RunError(f"{path} has format version {meta['format_version']}; this version of "
+        raise RunError(f"{where} lacks {', '.join(missing)} (see docs/run-format.md)")
+
+    def bad(problem: str) -> RunError:
+        return RunError(f"{where}: {problem} (see docs/run-format.md); fix the writer, or "
+                        "restore the file from a copy of the run")
+
+    version = meta["format_version"]
+    if not _is_int(version):
+        raise bad(f"format_version must be an integer, got {version!r}")
+    if version > SUPPORTED_VERSION:
+        raise RunError(f"{where} has format version {version}; this version of "
                        f"crowd-volatility reads up to {SUPPORTED_VERSION}: upgrade it")
+    if version < 1:
+        raise bad(f"format_version must be 1 or more, got {version}")
+    for key in ("algorithm", "task", "status"):
+        if not isinstance(meta[key], str) or not meta[key]:
+            raise bad(f"{key} must be a non-empty string, got {meta[key]!r}")
+    if meta["status"] not in STATUSES:
+        raise bad(f"status {meta['status']!r} is unknown; this reader knows "
+                  f"{', '.join(STATUSES)}")
+    for key, low in (("seed", 0), ("ensemble_size", 1), ("complete_updates", 0)):
+        if not _is_int(meta[key]) or meta[key] < low:
+            raise bad(f"{key} must be an integer >= {low}, got {meta[key]!r}")
+    counts = meta["counts"]
+    if not isinstance(counts, dict):
+        raise bad(f"counts must be an object, got {counts!r}")
+    for key in COUNT_KEYS:
+        if key in counts and (not _is_int(counts[key]) or counts[key] < 0):
+            raise bad(f"counts.{key} must be an integer >= 0, got {counts[key]!r}")
+    if "updates" in counts and counts["updates"] != meta["complete_updates"]:
+        zero = "zero complete updates but " if meta["complete_updates"] == 0 else ""
+        raise bad(f"{zero}complete_updates is {meta['complete_updates']} and counts.updates "
+                  f"{counts['updates']}; they must agree")
+    for key in ("config", "network"):
+        if not isinstance(meta[key], dict):
+            raise bad(f"{key} must be an object, got {meta[key]!r}")
+    threshold = meta["config"].get("solved_threshold", math.inf)
+    if not isinstance(threshold, (int, float)) or isinstance(threshold, bool):
+        raise bad(f"config.solved_threshold must be a number, got {threshold!r}")
+    env = meta.get("environment")
+    if env is not None:
+        if not isinstance(env, dict):
+            raise bad(f"environment must be an object, got {env!r}")
+        names = env.get("state_variables")
+        if names is not None and (not isinstance(names, list) or not names
+                                  or not all(isinstance(n, str) for n in names)):
+            raise bad(f"environment.state_variables must be a list of names, got {names!r}")
     return meta
 
 
-def find_runs(root: Path) -> list[Path]:
+def _stat(path: Path) -> os.stat_result | None:
+    """``os.stat(path)``, or ``None`` if nothing is there; other ``OSError`` as RunError."""
+    try:
+        return os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except OSError as error:
+        raise RunError(cannot_read(path, error)) from None
+
+
+def read_meta(run_dir: Path) -> dict[str, Any]:
+    """``run.json`` of a run, checked against the format (:func:`check_meta`).
+
+    Raises :class:`RunError` with a one-line message: the folder is not a run, ``run.json``
+    cannot be read (permissions, I/O), is not valid JSON, or breaks the format.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "run.json"
+    found = _stat(run_dir)
+    if found is None or not stat.S_ISDIR(found.st_mode):
+        raise RunError(f"{printable(run_dir)} does not exist or is not a folder")
+    found = _stat(path)
+    if found is None or not stat.S_ISREG(found.st_mode):
+        raise RunError(f"{printable(run_dir)} has no run.json, so it is not a run (see "
+                       "docs/run-format.md)")
+    try:
+        text = path.read_bytes()
+    except OSError as error:
+        raise RunError(cannot_read(path, error)) from None
+    try:
+        meta = json.loads(text)
+    except ValueError as error:  # JSONDecodeError and UnicodeDecodeError
+        detail = error.msg if isinstance(error, json.JSONDecodeError) else "not UTF-8"
+        where = (f" at line {error.lineno} column {error.colno}"
+                 if isinstance(error, json.JSONDecodeError) else "")
+        raise RunError(f"{printable(path)} is corrupt (not valid JSON: {detail}{where}): "
+                       "restore it from a copy (a backup) of the run") from None
+    return check_meta(meta, path)
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """A folder :func:`find_runs` did not read, and why."""
+
+    path: Path
+    reason: str
+    unreadable: bool = True
+    """It may hold a run (or is one) but cannot be read; ``False``: deliberately not followed."""
+
+    def __str__(self) -> str:
+        return f"{printable(self.path)} {self.reason}"
+
+
+def _has_run_json(folder: str) -> bool:
+    try:
+        return stat.S_ISREG(os.stat(os.path.join(folder, "run.json")).st_mode)
+    except OSError:
+        return False
+
+
+def find_runs(root: Path, skipped: list[Skipped] | None = None, *,
+              empty_ok: bool = False) -> list[Path]:
     """Every run directory at or below ``root`` (a folder holding ``run.json``), sorted.
 
-    Symbolic links to folders are followed, so a folder of links to runs gathered from
-    elsewhere (say, the N_e = 1 and N_e = 20 runs of a sweep) reads like any other.
+    The walk stays inside ``root``'s tree: a symbolic link is followed only when it points
+    directly to a run folder, so a folder of links to runs gathered from elsewhere (say, the
+    N_e = 1 and N_e = 20 runs of a sweep) reads like any other, while a link to ``/`` is not
+    walked. Folders that cannot be read (permissions), folders that hold a run's stores but no
+    ``run.json``, and links not followed are appended to ``skipped`` when it is given (when it
+    is not, unreadable ones are warned about). A RunError is raised when ``root`` cannot be
+    read, and when no run can be read below it (unless ``empty_ok``: then the list is empty).
     """
     root = Path(root)
-    if not root.exists():
-        raise RunError(f"{root} does not exist: give the folder your runs were written to")
-    if (root / "run.json").is_file():
+    found = _stat(root)
+    if found is None:
+        raise RunError(f"{printable(root)} does not exist: give the folder your runs were "
+                       "written to")
+    if not stat.S_ISDIR(found.st_mode):
+        raise RunError(f"{printable(root)} is a file, not a folder: give the folder your runs "
+                       "were written to")
+    if _has_run_json(str(root)):
         return [root]
-    runs, seen = [], set()
-    for folder, subfolders, files in os.walk(root, followlinks=True):
-        real = os.path.realpath(folder)
-        if real in seen:  # a link loop, or the same folder reached twice
+    notes: list[Skipped] = []
+    runs: dict[str, tuple[bool, Path]] = {}  # real path -> (reached through a link, path)
+    root_error: list[OSError] = []
+
+    def on_error(error: OSError) -> None:
+        if os.path.abspath(error.filename or "") == os.path.abspath(root):
+            root_error.append(error)
+            return
+        notes.append(Skipped(Path(error.filename or root),
+                             f"cannot be read ({error.strerror or type(error).__name__}): runs "
+                             "in it, if any, were not read; fix its permissions"))
+
+    def add(path: str, linked: bool) -> None:
+        real = os.path.realpath(path)
+        if real not in runs or (runs[real][0] and not linked):  # prefer the path without links
+            runs[real] = (linked, Path(path))
+
+    for folder, subfolders, files in os.walk(root, onerror=on_error):
+        if "run.json" in files:
+            add(folder, False)
+            subfolders[:] = []  # a run's own folders hold no runs
+            continue
+        store = next((n for n in STORE_FOLDERS if n in subfolders), None)
+        if store:
+            notes.append(Skipped(Path(folder), f"holds {store} but no run.json, so it cannot be "
+                                 "read as a run (its creation was interrupted, or run.json was "
+                                 "lost): restore run.json from a copy, or retrain the run"))
             subfolders[:] = []
             continue
-        seen.add(real)
-        if "run.json" in files:
-            runs.append(Path(folder))
-            subfolders[:] = []  # a run's own folders hold no runs
-    if not runs:
-        raise RunError(f"no runs below {root} (no run.json found): train some with "
-                       "'volatility train' or point at the right folder")
-    return sorted(runs)
+        kept = []
+        for name in subfolders:
+            path = os.path.join(folder, name)
+            if not os.path.islink(path):
+                kept.append(name)
+            elif _has_run_json(path):
+                add(path, True)
+            else:
+                notes.append(Skipped(Path(path), "is a link to a folder that is not a run: not "
+                                     "followed (the walk stays inside the folder given; link "
+                                     "the runs themselves, or give that folder)",
+                                     unreadable=False))
+        subfolders[:] = kept
+    if root_error:
+        raise RunError(cannot_read(root, root_error[0]))
+    unreadable = [s for s in notes if s.unreadable]
+    if skipped is not None:
+        skipped.extend(notes)
+    elif unreadable:
+        warnings.warn("; ".join(map(str, unreadable)), stacklevel=2)
+    if not runs and not (empty_ok and notes):
+        if unreadable:
+            more = f" (and {len(unreadable) - 1} more)" if len(unreadable) > 1 else ""
+            raise RunError(f"no readable runs below {printable(root)}: {unreadable[0]}{more}")
+        links = [s for s in notes if not s.unreadable]
+        why = (f"; {links[0]}" if links else "")
+        raise RunError(f"no runs below {printable(root)} (no run.json found{why}): train some "
+                       "with 'volatility train' or point at the right folder")
+    return sorted(path for _, path in runs.values())
 
 
 def read_records(run_dir: Path, kind: str, meta: dict[str, Any] | None = None) -> list[dict]:
@@ -85,17 +277,29 @@ def read_records(run_dir: Path, kind: str, meta: dict[str, Any] | None = None) -
     meta = meta or read_meta(run_dir)
     path = Path(run_dir) / f"{kind}.jsonl"
     n_bytes = meta["counts"].get(f"{kind}_bytes")
-    if not path.is_file():
-        if n_bytes:
-            raise RunError(f"{path} is missing but run.json counts {n_bytes} bytes of it")
-        return []
-    data = path.read_bytes()
-    if n_bytes is not None:
-        data = data[:n_bytes]
+    where = printable(path)
     try:
-        return [json.loads(line) for line in data.decode().splitlines() if line.strip()]
+        with path.open("rb") as f:
+            data = f.read() if n_bytes is None else f.read(n_bytes)
+    except FileNotFoundError:
+        if n_bytes:
+            raise RunError(f"{where} is missing but run.json counts {n_bytes} bytes of it: the "
+                           "run is damaged; restore the file from a copy, or retrain the "
+                           "run") from None
+        return []
+    except OSError as error:
+        raise RunError(cannot_read(path, error)) from None
+    if n_bytes is not None and len(data) < n_bytes:
+        raise RunError(f"{where} holds {len(data)} bytes but run.json counts {n_bytes}: the "
+                       "file was cut short; restore it from a copy, or retrain the run")
+    try:
+        records = [json.loads(line) for line in data.decode().splitlines() if line.strip()]
     except ValueError:
-        raise RunError(f"{path} has a corrupt line; the run cannot be read") from None
+        raise RunError(f"{where} has a corrupt line; the run cannot be read (run `volatility "
+                       "check` for the full list); restore the file from a copy") from None
+    if not all(isinstance(r, dict) for r in records):
+        raise RunError(f"{where} has a line that is not a JSON object; the run cannot be read")
+    return records
 
 
 def solved_threshold(meta: dict[str, Any]) -> float:
@@ -119,14 +323,22 @@ def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.
     def ints(key: str) -> np.ndarray:
         return np.array([r.get(key, -1) for r in records], dtype=np.int64)
 
-    returns = np.array([float(r.get("return", np.nan)) for r in records], dtype=np.float64)
-    solved = np.array([bool(r["solved"]) if "solved" in r else ret >= threshold
-                       for r, ret in zip(records, returns)], dtype=bool)
+    try:
+        returns = np.array([np.nan if r.get("return") is None else float(r["return"])
+                            for r in records], dtype=np.float64)
+        solved = np.array([bool(r["solved"]) if "solved" in r else ret >= threshold
+                           for r, ret in zip(records, returns)], dtype=bool)
+        columns = {key: ints(key) for key in ("first_up_step", "step", "update", "episode")}
+    except (TypeError, ValueError, OverflowError) as error:
+        raise RunError(f"{printable(Path(run_dir) / 'evaluation.jsonl')} has a record with a "
+                       f"value of the wrong type ({error}); see docs/run-format.md") from None
     return xr.Dataset(
-        {"return": ("evaluation", returns), "first_up_step": ("evaluation", ints("first_up_step")),
+        {"return": ("evaluation", returns),
+         "first_up_step": ("evaluation", columns["first_up_step"]),
          "solved": ("evaluation", solved)},
-        coords={"step": ("evaluation", ints("step")), "update": ("evaluation", ints("update")),
-                "episode": ("evaluation", ints("episode"))},
+        coords={"step": ("evaluation", columns["step"]),
+                "update": ("evaluation", columns["update"]),
+                "episode": ("evaluation", columns["episode"])},
         attrs={"run": Path(run_dir).name, "solved_threshold": threshold,
                "seed": int(meta["seed"]), "ensemble_size": int(meta["ensemble_size"])},
     )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -20,12 +21,18 @@ from typing import Any
 import numpy as np
 import torch
 import xarray as xr
+from xarray.backends import BackendArray
+from xarray.core import indexing
 
+from agents.integrity import Damage, check_run
 from volatility.grid import STATE_VARIABLES
 from volatility.records import (
     RunError,
+    Skipped,
+    cannot_read,
     evaluation_dataset,
     find_runs,
+    printable,
     read_meta,
     read_records,
     solved_threshold,
@@ -35,6 +42,67 @@ __all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "open_run", 
            "RunError"]
 
 ACTIVATIONS = ("tanh", "relu", "identity")
+NETWORK_KINDS = ("mlp",)
+
+
+def _check_command(path: Path) -> str:
+    return f"volatility check {shlex.quote(printable(path))}"
+
+
+def damaged_message(path: Path, damage: Sequence[Damage]) -> str:
+    """The one-line refusal of a damaged run: the first damage, how many more, and the fix."""
+    more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
+    first = damage[0]
+    return (f"{printable(path)} is damaged: {printable(first.path)}: {first.problem}{more}; run "
+            f"`{_check_command(path)}` for the full list, then retrain the run or restore the "
+            "damaged files from a copy")
+
+
+def _one_line(text: str, limit: int = 160) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class _GuardedArray(BackendArray):
+    """A lazily read variable of a run's store whose reads turn any decoding error (zarr and
+    numcodecs raise many kinds for a garbage or truncated chunk) into a one-line RunError."""
+
+    def __init__(self, variable: xr.Variable, store: Path, run: Path):
+        self.variable = variable
+        self.shape = variable.shape
+        self.dtype = variable.dtype
+        self.store = store
+        self.run = run
+
+    def __getitem__(self, key: indexing.ExplicitIndexer) -> np.ndarray:
+        return indexing.explicit_indexing_adapter(key, self.shape, indexing.IndexingSupport.OUTER,
+                                                  self._read)
+
+    def _read(self, key: tuple) -> np.ndarray:
+        try:
+            return np.asarray(self.variable[key].values)
+        except (MemoryError, RunError):
+            raise
+        except OSError as error:
+            raise RunError(cannot_read(Path(error.filename or self.store), error)) from None
+        except Exception as error:  # a chunk that does not decode: zarr/numcodecs errors
+            raise RunError(f"{printable(self.store)}: a chunk cannot be decoded "
+                           f"({type(error).__name__}: {_one_line(error)}): the store is damaged;"
+                           f" run `{_check_command(self.run)}` for the full list, then retrain "
+                           "the run or restore the store from a copy") from None
+
+
+def _guarded(ds: xr.Dataset, store: Path, run: Path) -> xr.Dataset:
+    """``ds`` with every lazily read variable behind :class:`_GuardedArray`."""
+
+    def wrap(variable: xr.Variable) -> xr.Variable:
+        if isinstance(variable, xr.IndexVariable):  # already in memory (a pandas index)
+            return variable
+        lazy = indexing.LazilyIndexedArray(_GuardedArray(variable, store, run))
+        return xr.Variable(variable.dims, lazy, variable.attrs, variable.encoding)
+
+    return xr.Dataset({n: wrap(ds[n].variable) for n in ds.data_vars},
+                      coords={n: wrap(ds[n].variable) for n in ds.coords}, attrs=ds.attrs)
 
 
 def _activate(h: torch.Tensor, activation: str) -> torch.Tensor:
@@ -76,8 +144,13 @@ class NetworkSpec:
             return RunError(f"{where}: run.json 'network' {problem} (see docs/run-format.md, "
                             "'network'); fix the writer or the file")
 
-        if not isinstance(net, dict) or net.get("kind", "mlp") != "mlp":
-            raise bad("is not an MLP description (kind 'mlp')")
+        if not isinstance(net, dict):
+            raise bad("is not an object")
+        if net.get("kind", "mlp") not in NETWORK_KINDS:
+            raise RunError(f"{where}: run.json network kind {net.get('kind')!r} is unknown; this "
+                           f"reader knows {', '.join(map(repr, NETWORK_KINDS))} (see "
+                           "docs/run-format.md): upgrade crowd-volatility, or analyse the run "
+                           "with the program that wrote it")
         try:
             layers = tuple((int(a), int(b)) for a, b in net["layers"])
             actions = tuple(float(a) for a in net["actions"])
@@ -320,8 +393,10 @@ class Run:
         try:
             ds = xr.open_zarr(store, consolidated=None)
         except Exception as error:  # zarr raises many kinds; all mean the same to a reader
-            raise RunError(f"{store} cannot be opened ({type(error).__name__}: {error}); "
-                           "the store is damaged: retrain the run") from None
+            raise RunError(f"{printable(store)} cannot be opened ({type(error).__name__}: "
+                           f"{_one_line(error)}); the store is damaged: run "
+                           f"`{_check_command(self.path)}`, then retrain the run or restore "
+                           "the store from a copy") from None
         missing = [n for n in self.network_spec.parameter_names if n not in ds]
         if missing:
             raise RunError(f"{store} lacks the arrays {', '.join(missing)} named in run.json; "
@@ -332,7 +407,7 @@ class Run:
             raise RunError(f"{store} holds {held} updates but run.json counts {n}: the store "
                            "is damaged; retrain the run")
         # Readers follow the counts: anything past them is an uncommitted flush.
-        ds = ds.isel(update=slice(0, n))
+        ds = _guarded(ds.isel(update=slice(0, n)), store, self.path)
         ds = ds.set_coords([c for c in ("step", "episode", "replay") if c in ds.data_vars])
         if "update" not in ds.coords:
             ds = ds.assign_coords(update=np.arange(n))
@@ -355,10 +430,10 @@ class Run:
         try:
             ds = xr.open_zarr(store, consolidated=None)
         except Exception as error:
-            raise RunError(f"{store} cannot be opened ({type(error).__name__}); the store is "
-                           "damaged") from None
+            raise RunError(f"{printable(store)} cannot be opened ({type(error).__name__}); the "
+                           f"store is damaged: run `{_check_command(self.path)}`") from None
         n = self.meta["counts"].get("transitions", ds.sizes.get("transition", 0))
-        return ds.isel(transition=slice(0, int(n)))
+        return _guarded(ds.isel(transition=slice(0, int(n))), store, self.path)
 
     @cached_property
     def evaluations(self) -> xr.Dataset:
@@ -380,13 +455,15 @@ class Run:
             return np.array([np.nan if r.get(key) is None else float(r[key]) for r in records],
                             dtype=np.float64)
 
-        episodes = _as_ints([r.get("episode", i + 1) for i, r in enumerate(records)])
-        return xr.Dataset(
-            {"step": ("episode", _as_ints([r.get("step", -1) for r in records])),
-             "return": ("episode", floats("return")),
-             "td_error": ("episode", floats("td_error"))},
-            coords={"episode": episodes}, attrs={"run": self.name},
-        )
+        try:
+            episodes = _as_ints([r.get("episode", i + 1) for i, r in enumerate(records)])
+            data = {"step": ("episode", _as_ints([r.get("step", -1) for r in records])),
+                    "return": ("episode", floats("return")),
+                    "td_error": ("episode", floats("td_error"))}
+        except (TypeError, ValueError, OverflowError) as error:
+            raise RunError(f"{printable(self.path / 'training.jsonl')} has a record with a "
+                           f"value of the wrong type ({error}); see docs/run-format.md") from None
+        return xr.Dataset(data, coords={"episode": episodes}, attrs={"run": self.name})
 
     def update_at(self, step: int) -> int:
         """The last complete update made at or before training step ``step``.
@@ -423,20 +500,35 @@ class Run:
 
 
 def open_run(path: str | Path) -> Run:
-    """Open one run directory; raise :class:`RunError` with a one-line message if it is not one."""
+    """Open one run directory; raise :class:`RunError` with a one-line message if it is not one.
+
+    ``run.json`` is checked against the format, and the run against its counts (the quick
+    :func:`agents.integrity.check_run`: every chunk and record the counts imply is on disk, the
+    arrays are long enough and hold ``ensemble_size`` members), so a damaged run is refused
+    here rather than read as zeros. A chunk that is on disk but does not decode raises a
+    RunError when it is read.
+    """
     path = Path(path)
-    if not path.exists():
-        raise RunError(f"{path} does not exist: give the path of a run directory (a folder "
-                       "holding run.json)")
-    meta = read_meta(path)
     try:
-        complete = int(meta["complete_updates"])
-    except (TypeError, ValueError):
-        raise RunError(f"{path / 'run.json'} has a complete_updates that is not an integer; "
-                       "the file is corrupt") from None
-    if complete < 1:
-        raise RunError(f"{path} has zero complete updates (nothing flushed yet): wait for its "
-                       "first flush, or resume/retrain it")
+        exists = path.exists()
+    except OSError as error:
+        raise RunError(cannot_read(path, error)) from None
+    if not exists:
+        raise RunError(f"{printable(path)} does not exist: give the path of a run directory (a "
+                       "folder holding run.json)")
+    meta = read_meta(path)
+    if meta["complete_updates"] < 1:
+        raise RunError(f"{printable(path)} has zero complete updates (nothing flushed yet): wait "
+                       "for its first flush, or resume/retrain it")
+    if not (path / "checkpoints.zarr").is_dir():
+        raise RunError(f"{printable(path)} has no checkpoints.zarr, so its networks cannot be "
+                       "read; retrain the run or copy the store back")
+    try:
+        damage = check_run(path, meta, decode=False)
+    except OSError as error:
+        raise RunError(cannot_read(Path(error.filename or path), error)) from None
+    if damage:
+        raise RunError(damaged_message(path, damage))
     return Run(path, meta)
 
 
@@ -448,7 +540,9 @@ class RunCollection:
     ensemble size to its runs.
     """
 
-    def __init__(self, runs: Sequence[Run]):
+    def __init__(self, runs: Sequence[Run], skipped: Sequence[Skipped] = ()):
+        self.skipped: list[Skipped] = list(skipped)
+        """Folders below the root that were not read (:func:`volatility.records.find_runs`)."""
         self.runs = sorted(runs, key=lambda r: (r.group_key[:3], r.group_key, r.seed))
         keyed: dict[tuple, list[Run]] = {}
         for run in self.runs:
@@ -466,8 +560,13 @@ class RunCollection:
 
     @property
     def notes(self) -> list[str]:
-        """The notes of runs that are not complete."""
-        return [r.note for r in self.runs if r.note]
+        """The notes of runs that are not complete, then of the folders that were not read."""
+        return [r.note for r in self.runs if r.note] + self.skipped_notes
+
+    @property
+    def skipped_notes(self) -> list[str]:
+        """One note per folder that was not read (unreadable, or a link not followed)."""
+        return [f"not read: {s}" for s in self.skipped]
 
     def __iter__(self) -> Iterator[Run]:
         return iter(self.runs)
@@ -498,5 +597,12 @@ def _group_label(key: tuple, keyed: dict[tuple, list[Run]]) -> str:
 
 
 def open_runs(root: str | Path) -> RunCollection:
-    """Every run at or below ``root``, grouped by configuration except the seed."""
-    return RunCollection([open_run(p) for p in find_runs(Path(root))])
+    """Every run at or below ``root``, grouped by configuration except the seed.
+
+    Folders that cannot be read, or that hold a run's stores without a ``run.json``, are listed
+    in :attr:`RunCollection.skipped` (and its :attr:`~RunCollection.notes`); a RunError is
+    raised when no run can be read, or when a run found is damaged.
+    """
+    skipped: list[Skipped] = []
+    paths = find_runs(Path(root), skipped)
+    return RunCollection([open_run(p) for p in paths], skipped)

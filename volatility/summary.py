@@ -17,9 +17,14 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from volatility.records import evaluation_dataset, find_runs
+from volatility.records import Skipped, evaluation_dataset, find_runs, printable
 
-__all__ = ["RunSummary", "GroupSummary", "summarize_run", "summarize", "format_table"]
+__all__ = ["RunSummary", "GroupSummary", "summarize_run", "summarize", "format_table",
+           "check_options", "NoMatchingSeeds"]
+
+
+class NoMatchingSeeds(ValueError):
+    """``summarize(seeds=...)`` found runs, but none with those seeds."""
 
 
 @dataclass
@@ -68,19 +73,46 @@ class GroupSummary:
     forgetting_runs: int
     forgetting_events: int
     last_step: int
+    final_window: int = 50_000
+    """The training steps at the end over which ``final_return`` is taken."""
+
+
+def check_options(checkpoints: tuple[int, ...] = (170_000, 300_000), final_window: int = 50_000,
+                  until: int | None = None) -> None:
+    """Refuse settings that would give NaN or an empty table (``ValueError``, one line)."""
+    if final_window < 1:
+        raise ValueError(f"the final window must be at least 1 training step, got {final_window}")
+    if until is not None and until < 0:
+        raise ValueError(f"until must be a training step >= 0, got {until}")
+    bad = [c for c in checkpoints if c < 0]
+    if bad:
+        raise ValueError(f"the steps to report solving by must be >= 0, got {bad[0]}")
 
 
 def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
               final_window: int = 50_000, seeds: list[int] | None = None,
-              until: int | None = None) -> list[GroupSummary]:
-    """Per ensemble size, over every run below ``root`` (or only ``seeds``), up to ``until``."""
+              until: int | None = None, skipped: list[Skipped] | None = None
+              ) -> list[GroupSummary]:
+    """Per ensemble size, over every run below ``root`` (or only ``seeds``), up to ``until``.
+
+    Raises ``ValueError`` for a negative or zero ``final_window``, a negative ``until`` or
+    checkpoint, and ``seeds`` that match no run (naming the seeds there are). Folders that
+    could not be read are appended to ``skipped`` (see :func:`volatility.records.find_runs`).
+    """
+    check_options(checkpoints, final_window, until)
     groups: dict[int, list[RunSummary]] = defaultdict(list)
-    for path in find_runs(root):
+    found: set[int] = set()
+    for path in find_runs(root, skipped):
         evaluation = evaluation_dataset(path)
+        found.add(int(evaluation.attrs["seed"]))
         if seeds is not None and evaluation.attrs["seed"] not in seeds:
             continue
         summary = summarize_run(evaluation, final_window, until)
         groups[summary.ensemble_size].append(summary)
+    if seeds is not None and not groups:
+        raise NoMatchingSeeds(f"no run below {printable(root)} has the seed(s) "
+                              f"{_seed_list(seeds)}; the runs there have the seeds "
+                              f"{_seed_list(sorted(found))}")
     out = []
     for size in sorted(groups):
         runs = groups[size]
@@ -96,15 +128,37 @@ def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
             forgetting_runs=sum(r.forgetting_events > 0 for r in runs),
             forgetting_events=sum(r.forgetting_events for r in runs),
             last_step=min(r.last_step for r in runs),
+            final_window=final_window,
         ))
     return out
+
+
+def _seed_list(seeds: list[int]) -> str:
+    """``0-3, 7`` for ``[0, 1, 2, 3, 7]``."""
+    seeds = sorted(set(seeds))
+    parts, start = [], None
+    for i, seed in enumerate(seeds):
+        if start is None:
+            start = seed
+        if i + 1 == len(seeds) or seeds[i + 1] != seed + 1:
+            parts.append(str(seed) if seed == start else f"{start}-{seed}")
+            start = None
+    return ", ".join(parts)
+
+
+def _steps(value: int) -> str:
+    """A step count as written in the paper: ``5e4`` for 50000, else the plain number."""
+    text = f"{value:.0e}".replace("e+0", "e").replace("e+", "e")
+    return text if value >= 1000 and float(text) == value else str(value)
 
 
 def format_table(groups: list[GroupSummary]) -> str:
     """A Markdown table of :func:`summarize`'s result."""
     checkpoints = list(groups[0].solved_by) if groups else []
+    window = _steps(groups[0].final_window) if groups else _steps(50_000)
     head = ["N_e", "runs"] + [f"solved by {c:.2g}" for c in checkpoints] + [
-        "median first solve", "mean return, last 5e4", "runs that forgot", "forgetting evals"]
+        "median first solve", f"mean return, last {window}", "runs that forgot",
+        "forgetting evals"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for g in groups:
         median = f"{g.median_first_solve:.0f}" if g.median_first_solve is not None else "-"
