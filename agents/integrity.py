@@ -176,7 +176,8 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
     network = meta.get("network") if isinstance(meta.get("network"), dict) else {}
     names = network.get("parameter_names")
     parameters = tuple(n for n in names if isinstance(n, str)) if isinstance(names, list) else ()
-    required = {"checkpoints.zarr": ("step", *parameters), "replay.zarr": ()}
+    required = {"checkpoints.zarr": ("step", *parameters),
+                "replay.zarr": ("state", "action", "reward", "next_state")}
     damage: list[Damage] = []
     for store, dim, key in STORES:
         count = _count(counts, key)

@@ -60,6 +60,9 @@ UPDATE_CHUNK = 50
 COMPRESSORS = (ZstdCodec(level=0, checksum=True),)
 """Chunks carry a checksum, so a flipped or overwritten byte fails to decode instead of reading
 as other numbers."""
+WRITE_CONFIG = {"write_empty_chunks": True}
+"""zarr skips chunks that hold only the fill value unless told otherwise; the format wants every
+chunk on disk, so that a missing one means damage (``docs/run-format.md``, Integrity)."""
 WRITER_FILES = frozenset({LOCK_NAME, "checkpoints.zarr", "replay.zarr", "training.jsonl",
                           "evaluation.jsonl", "run.json", ".run.json.tmp"})
 """What a writer puts in a run directory (a folder holding only these is a run, or the start
@@ -174,7 +177,7 @@ class _Run:
 
 def _open_arrays(store: Path) -> dict[str, zarr.Array]:
     group = zarr.open_group(store, mode="r+", use_consolidated=False)
-    return {name: group[name] for name in group.array_keys()}
+    return {name: group[name].with_config(WRITE_CONFIG) for name in group.array_keys()}
 
 
 def _consolidate(store: Path) -> None:
@@ -196,7 +199,7 @@ def _create_stores(path: Path, param_shapes: Sequence[tuple[int, ...]], state_di
         layer, kind = i // 2, param_name(i)[0]
         ckpt.create_array(
             param_name(i), shape=(0, *shape), chunks=(UPDATE_CHUNK, *shape), dtype="float32",
-            compressors=COMPRESSORS,
+            compressors=COMPRESSORS, config=WRITE_CONFIG,
             dimension_names=_dims(n_layers, layer, kind),
             attributes={"coordinates": "step episode replay",
                         "long_name": f"layer {layer} {'weights' if kind == 'w' else 'biases'}"},
@@ -206,7 +209,7 @@ def _create_stores(path: Path, param_shapes: Sequence[tuple[int, ...]], state_di
                              ("episode", "int64", "episodes completed at this update"),
                              ("replay", "int64", "replay index within the episode (0 = initial)")):
         ckpt.create_array(name, shape=(0,), chunks=(UPDATE_CHUNK * 20,), dtype=dtype,
-                          compressors=COMPRESSORS,
+                          compressors=COMPRESSORS, config=WRITE_CONFIG,
                           dimension_names=["update"], attributes={"long_name": doc})
     replay = zarr.open_group(path / "replay.zarr", mode="w", zarr_format=3)
     for name in REPLAY_FIELDS:
@@ -214,7 +217,7 @@ def _create_stores(path: Path, param_shapes: Sequence[tuple[int, ...]], state_di
         replay.create_array(
             name, shape=(0, state_dim) if vector else (0,),
             chunks=(TRANSITION_CHUNK, state_dim) if vector else (TRANSITION_CHUNK,),
-            dtype="float32", compressors=COMPRESSORS,
+            dtype="float32", compressors=COMPRESSORS, config=WRITE_CONFIG,
             dimension_names=["transition", "variable"] if vector else ["transition"],
         )
     _consolidate(path / "checkpoints.zarr")

@@ -48,12 +48,14 @@ def write_run(root: Path, name: str, *, steps, evaluations=(), members=2, layers
         for kind, shape, dims in (("w", (fan_in, fan_out), [fan, unit]), ("b", (fan_out,), [unit])):
             values = rng.normal(size=(n_held, members, *shape)).astype(np.float32)
             group.create_array(f"{kind}{i}", data=values, chunks=(50, members, *shape),
+                               config={"write_empty_chunks": True},
                                dimension_names=["update", "member", *dims],
                                attributes={"coordinates": "step episode replay"})
     all_steps = np.concatenate([steps, steps[-1] + 100 * np.arange(1, extra_updates + 1)])
     for coord, values in (("update", np.arange(n_held)), ("step", all_steps),
                           ("episode", all_steps // 100), ("replay", np.zeros(n_held))):
-        group.create_array(coord, data=values.astype(np.int64), dimension_names=["update"])
+        group.create_array(coord, data=values.astype(np.int64), dimension_names=["update"],
+                           config={"write_empty_chunks": True})
     with warnings.catch_warnings():  # zarr 3: consolidated metadata is not in its v3 spec yet
         warnings.simplefilter("ignore", UserWarning)
         zarr.consolidate_metadata(run / "checkpoints.zarr")
