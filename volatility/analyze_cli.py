@@ -1,10 +1,14 @@
 """``volatility analyze RUNS``: Figures 6 and 7 and the volatility table from a folder of runs.
 
 A thin layer over :func:`volatility.analyze` and :mod:`volatility.plots`. Every input is checked
-and the whole analysis computed before anything is written; the files are then written into a
-temporary folder beside the output folder and moved into place, so a failure never leaves a
-half-written analysis. The folder's ``index.html`` (:func:`analysis_report`, built with
-:mod:`volatility.report`) shows every figure and the table, and the commands that reproduce them.
+(the grid against the memory budget too, :func:`volatility.qvalues.check_grid_budget`) before
+anything is computed; then, holding the output folder's writer lock
+(:func:`volatility._files.output_lock`), the whole analysis is computed, written into a
+temporary folder beside the output folder and swapped into place as a whole
+(:func:`volatility._files.staged_folder`), so a failure or a kill never leaves a half-written or
+mixed analysis. The folder's ``index.html`` (:func:`analysis_report`, built with
+:mod:`volatility.report`) shows every figure and the table, and the commands that reproduce them
+(every value quoted for the shell; one holding a control character is withheld).
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import argparse
 import json
 import math
 import os
-import shlex
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -80,24 +84,36 @@ def analyze_folder(args: argparse.Namespace) -> Analysis:
     except RunError as error:
         raise UsageError(str(error)) from None
     grid = _grid(args.grid, args.fixed, runs)
+    estimate = _check_memory(grid, runs)
     _check_windows(runs, window, root)
-    _check_output(out)
+    _check_output(out, root, runs)
 
-    try:
-        ds = analyze(runs, grid, window, progress=not args.no_progress, threads=args.threads)
-    except (RunError, ValueError) as error:
-        raise UsageError(str(error)) from None
+    from volatility._files import output_lock
 
-    from volatility.plot_cli import draw_training_figures
+    with output_lock(out):  # one writer per output folder, from the computing on
+        try:
+            ds = analyze(runs, grid, window, progress=not args.no_progress,
+                         threads=args.threads)
+        except (RunError, ValueError) as error:
+            raise UsageError(str(error)) from None
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
 
-    try:
-        training = draw_training_figures(runs, "png")
-    except (RunError, ValueError) as error:
-        raise UsageError(f"the training figures: {error}") from None
-    small, large, figure_notes = _figure_sizes(ds)
-    images = {k: v for k, v in training.captions.items() if k in training.figures}
-    written = Analysis(out, ds, runs, images, command_line(args), root)
-    _write(out, ds, small, large, written.report(), training)
+        from volatility.plot_cli import draw_training_figures
+
+        try:
+            training = draw_training_figures(runs, "png")
+        except (RunError, ValueError) as error:
+            raise UsageError(f"the training figures: {error}") from None
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
+        small, large, figure_notes = _figure_sizes(ds)
+        images = {k: v for k, v in training.captions.items() if k in training.figures}
+        written = Analysis(out, ds, runs, images, command_line(args), root)
+        try:
+            _write(out, ds, small, large, written.report(), training)
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
     print(f"wrote {out}: {', '.join(FILES)}")
     print(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
           f"{ds.attrs['window']}; Figure 6 from N_e = {small}, Figure 7 from N_e = {large}")
@@ -107,9 +123,11 @@ def analyze_folder(args: argparse.Namespace) -> Analysis:
               "default_rng(2019))")
     notes = _notes(ds) + figure_notes + list(training.notes)
     if notes:
+        from volatility.report import shell_comment
+
         print("notes:")
-        for note in notes:
-            print(f"  - {note}")
+        for note in notes:  # run.json's strings, with control characters shown escaped
+            print(f"  - {shell_comment(note)[2:]}")
     return written
 
 
@@ -171,10 +189,62 @@ def _check_windows(runs, window, root: Path) -> None:
                      f"runs{left}: {why}; choose another --window, e.g. all")
 
 
-def _check_output(out: Path) -> None:
-    from volatility._files import unwritable_folder
+def _check_memory(grid, runs) -> int:
+    """Refuse a grid whose working set exceeds the memory budget; return the estimate."""
+    from volatility.qvalues import check_grid_budget
+
+    members = max(run.ensemble_size for run in runs)
+    actions = max(len(run.actions) for run in runs)
+    hidden = _hidden(runs)
+    try:
+        return check_grid_budget(grid, members, actions, runs=len(runs), hidden=hidden,
+                                 sizes=len({run.ensemble_size for run in runs}),
+                                 updates=max(run.complete_updates for run in runs))
+    except ValueError as error:
+        raise UsageError(f"--grid: {error}") from None
+
+
+def _hidden(runs) -> int:
+    """The widest hidden layer of the runs that take the general (matmul) Q path, else 0."""
+    from volatility.qvalues import _uses_fast_path
+
+    widths = [max(run.network_spec.hidden, default=1) for run in runs
+              if not _uses_fast_path(run.network_spec)]
+    return max(widths, default=0)
+
+
+def _out_of_memory(estimate: int) -> str:
+    from volatility.qvalues import MEMORY_ENV, format_bytes, memory_budget_bytes
+
+    return (f"ran out of memory (the estimate was {format_bytes(estimate)}, the budget "
+            f"{format_bytes(memory_budget_bytes())}): use a smaller --grid, or lower "
+            f"{MEMORY_ENV} to what this machine has free")
+
+
+def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
+    """Refuse an output folder that cannot be written, that is or lies inside a run directory,
+    that holds the runs, or that cannot be replaced as a whole."""
+    from volatility._files import _real, unpublishable_folder, unwritable_folder
 
     problem = unwritable_folder(out)
+    if problem:
+        raise UsageError(f"{problem}: choose another --out")
+    real = _real(out)
+    default = _real(root) / "analysis" if root is not None else None
+    for folder in [real, *real.parents]:
+        if (folder / "run.json").is_file():
+            if folder == real:
+                raise UsageError(f"--out {out} is a run directory: write the analysis outside "
+                                 "the run (choose another --out)")
+            if real == default and folder == _real(root):
+                break  # one run directory analysed: RUN/analysis is its default output
+            raise UsageError(f"--out {out} lies inside the run directory {folder}: write the "
+                             "analysis outside the run (choose another --out)")
+    for run in runs or ():
+        if _real(run.path).is_relative_to(real):
+            raise UsageError(f"--out {out} holds the run {run.path}, which the analysis folder "
+                             "would replace: choose another --out")
+    problem = unpublishable_folder(out)
     if problem:
         raise UsageError(f"{problem}: choose another --out")
 
@@ -241,18 +311,19 @@ def _figures(ds: xr.Dataset, small: int, large: int) -> dict:
 
 def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
            training=None) -> None:
-    """Write everything into a temporary folder beside ``out``, then move it into place.
+    """Write everything into a temporary folder beside ``out``, then swap it into place.
 
     ``report`` (a :class:`volatility.report.Report`) is written last into the temporary folder,
-    which checks that every file it shows is there, and moved last, so ``out/index.html`` never
-    references a file that is not (yet) in ``out``.
+    which checks that every file it shows is there; the folder replaces ``out`` as a whole
+    (:func:`volatility._files.staged_folder`), so ``out/index.html`` never references a file
+    that is not in ``out``, and ``out`` never mixes old and new files.
     """
     from volatility._files import staged_folder
 
     figures = _figures(ds, small, large)  # drawn before anything touches the disk
     try:
-        with staged_folder(out, last=REPORT) as staging:
-            ds.to_netcdf(staging / "volatility.nc")
+        with staged_folder(out) as staging:
+            _write_netcdf(ds, staging / "volatility.nc", out)
             for name, figure in figures.items():
                 figure.savefig(staging / name, dpi=DPI)
             if training is not None:  # volatility.plot_cli.TrainingFigures
@@ -264,6 +335,29 @@ def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
                 report.write(staging, REPORT)
     except OSError as error:
         raise UsageError(f"cannot write the analysis into {out} ({error.strerror or error}); "
+                         "nothing was written: free some space or choose another --out") from None
+
+
+def _write_netcdf(ds: xr.Dataset, path: Path, out: Path) -> None:
+    """``ds.to_netcdf(path)``, its failures as one line: the netCDF library reports a full disk
+    as "NetCDF: HDF error" (a RuntimeError) or even as "Permission denied", so the free space
+    is looked at and named."""
+    try:
+        ds.to_netcdf(path)
+    except (RuntimeError, OSError) as error:
+        reason = (error.strerror if isinstance(error, OSError) and error.strerror
+                  else " ".join(str(error).split()) or type(error).__name__)
+        try:
+            free = shutil.disk_usage(path.parent).free
+        except OSError:
+            free = None
+        need = int(ds.nbytes) + (1 << 20)
+        if free is not None and free < need:
+            reason = (f"the disk is full: {free / 2**20:.1f} MiB free, about "
+                      f"{need / 2**20:.1f} MiB needed; netCDF said: {reason}")
+        elif isinstance(error, OSError):
+            raise
+        raise UsageError(f"cannot write the analysis into {out} (volatility.nc: {reason}); "
                          "nothing was written: free some space or choose another --out") from None
 
 
@@ -338,7 +432,11 @@ TRAIN_FLAGS = {"scg_iterations": "--scg-iterations", "scg_rule": "--scg-rule",
 
 def command_line(args: argparse.Namespace) -> str:
     """This analysis as one shell command: ``args.argv`` (stored by :func:`volatility.cli.main`)
-    when there, else rebuilt from the parsed options (a call from Python)."""
+    when there, else rebuilt from the parsed options (a call from Python). Every word is quoted
+    for the shell; if one holds a control character (a newline...), a comment line saying the
+    command was withheld comes back instead."""
+    from volatility.report import shell_comment, shell_join
+
     argv = getattr(args, "argv", None)
     if argv is None:
         argv = ["analyze", str(args.runs)]
@@ -350,7 +448,11 @@ def command_line(args: argparse.Namespace) -> str:
             argv += ["--window", str(args.window)]
         if args.no_progress:
             argv.append("--no-progress")
-    return "volatility " + shlex.join(str(a) for a in argv)
+    try:
+        return "volatility " + shell_join(str(a) for a in argv)
+    except ValueError as error:
+        return shell_comment(f"this analysis's command line is withheld: an argument ({error}) "
+                             "would not paste as one line")
 
 
 def _seed_ranges(seeds) -> str:
@@ -375,8 +477,13 @@ def train_commands(runs) -> list[str]:
     A flag is given for every setting that differs from ``CrowdQConfig()`` and that
     ``volatility train`` has a flag for; settings that differ and have none follow the command in
     a comment (train those with :func:`agents.training.train_swingup`).
+
+    The lines are safe to paste into a shell: every value from run.json or a path is quoted
+    (:func:`volatility.report.shell_join`); a command with a value holding a control character
+    is withheld (a comment says so), and comments show such characters escaped.
     """
     from agents.crowd import CrowdQConfig
+    from volatility.report import shell_comment, shell_join
 
     defaults = CrowdQConfig().to_dict()
     lines: list[str] = []
@@ -387,10 +494,11 @@ def train_commands(runs) -> list[str]:
         for parent, group in by_parent.items():
             first = group[0]
             seeds = _seed_ranges(r.seed for r in group)
+            where = f"{label} (seeds {seeds}, in {parent})"
             if first.algorithm != "crowdq" or first.task != "swingup":
-                lines.append(f"# {label} (seeds {seeds}, in {parent}): written by another tool "
-                             f"(algorithm {first.algorithm}, task {first.task}), not by "
-                             "volatility train")
+                lines.append(shell_comment(f"{where}: written by another tool (algorithm "
+                                           f"{first.algorithm}, task {first.task}), not by "
+                                           "volatility train"))
                 continue
             config = first.config
             argv = ["volatility", "train", "swingup", "--ensemble-size",
@@ -405,13 +513,27 @@ def train_commands(runs) -> list[str]:
                     unflagged.append(f"{key}={value!r}")
             for key, flag in TRAIN_FLAGS.items():
                 if key in settings and settings[key] != default[key]:
-                    argv += [flag, str(settings[key])]
-            argv += ["--out", str(parent)]
-            lines.append(shlex.join(argv))
+                    argv += _option(flag, settings[key])
+            argv += _option("--out", parent)
+            try:
+                lines.append(shell_join(argv))
+            except ValueError as error:
+                lines.append(shell_comment(f"{where}: the volatility train command is withheld: "
+                                           f"a value from run.json or a path ({error}) would "
+                                           "not paste as one line"))
+                continue
             if unflagged:
-                lines.append(f"#   {label} also sets {', '.join(unflagged)}: volatility train "
-                             "has no flag for these (use agents.training.train_swingup)")
+                lines.append(shell_comment(f"  {label} also sets {', '.join(unflagged)}: "
+                                           "volatility train has no flag for these (use "
+                                           "agents.training.train_swingup)"))
     return lines
+
+
+def _option(flag: str, value: object) -> list[str]:
+    """``[flag, value]``, or ``[flag=value]`` for a value that starts with '-' (which argparse
+    would otherwise read as an option)."""
+    text = str(value)
+    return [f"{flag}={text}"] if text.startswith("-") else [flag, text]
 
 
 def _flatten(config: dict) -> dict:

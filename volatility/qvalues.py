@@ -13,6 +13,8 @@ general, slower matmul path. Updates are read from zarr lazily, a chunk at a tim
 
 from __future__ import annotations
 
+import math
+import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -25,13 +27,130 @@ from volatility.grid import StateGrid
 from volatility.run import NetworkSpec, Run, evaluate_networks
 
 __all__ = ["q_values", "iter_q_values", "q_values_at_states", "resolve_updates", "Updates",
-           "CHUNK_BYTES"]
+           "CHUNK_BYTES", "grid_working_set_bytes", "check_grid_budget", "memory_budget_bytes",
+           "MEMORY_BUDGET_GIB", "MEMORY_ENV"]
 
 Updates = int | slice | Sequence[int] | np.ndarray | None
 CHUNK_BYTES = 128 << 20
 """Default size of one chunk of Q-values (float32): sets how many updates are evaluated at once."""
 BLOCK_BYTES = 1 << 20
 """Working buffer of the fast path: about an L2 cache, so the add, tanh and matvec stay there."""
+
+
+MEMORY_BUDGET_GIB = 4.0
+"""The default memory budget of an analysis (GiB): grids whose working set
+(:func:`grid_working_set_bytes`) exceeds it are refused up front (:func:`check_grid_budget`)."""
+MEMORY_ENV = "VOLATILITY_MEMORY_GIB"
+"""The environment variable that sets the memory budget in GiB instead (e.g. ``16``)."""
+
+
+# --- memory -----------------------------------------------------------------------------------
+
+
+def memory_budget_bytes() -> int:
+    """The memory budget: ``$VOLATILITY_MEMORY_GIB`` GiB if set, else :data:`MEMORY_BUDGET_GIB`.
+
+    Raises ValueError (one line) if the variable is not a positive number.
+    """
+    text = os.environ.get(MEMORY_ENV, "").strip()
+    if not text:
+        return int(MEMORY_BUDGET_GIB * 2**30)
+    try:
+        gib = float(text)
+    except ValueError:
+        gib = math.nan
+    if not (math.isfinite(gib) and gib > 0):
+        raise ValueError(f"{MEMORY_ENV}={text!r} is not a positive number of GiB (e.g. "
+                         f"{MEMORY_ENV}=16)")
+    return int(gib * 2**30)
+
+
+def grid_working_set_bytes(cells: int, members: int, actions: int, runs: int = 1, *,
+                           sizes: int = 1, updates: int | None = None, hidden: int = 0,
+                           state_variables: int = 4, chunk: int | None = None,
+                           figures: bool = True) -> int:
+    """An upper estimate of the memory (bytes) an analysis over a grid of ``cells`` states needs.
+
+    Args:
+        cells: grid cells (``points of axis 1 * points of axis 2``).
+        members: the largest ensemble size analysed.
+        actions: the number of actions.
+        runs: runs analysed (each keeps its per-cell maps until the Dataset is assembled).
+        sizes: ensemble sizes analysed (the Dataset holds per-size maps).
+        updates: the most updates evaluated from one run (a chunk holds no more); default
+            unbounded.
+        hidden: the widest hidden layer for networks on the general (matmul) path; 0 for the
+            fast path of one-hidden-layer, action-input networks (the swing-up's).
+        state_variables: the length of a state.
+        chunk: updates evaluated at once (default: as :func:`iter_q_values` chooses, about
+            :data:`CHUNK_BYTES` of Q-values, at least one update).
+        figures: include the figures of ``volatility analyze`` (their meshes hold every cell).
+
+    The parts, bytes per cell: one chunk of Q (float32, ``4 M A`` per update) and its vote
+    (a contiguous copy, the greedy actions and their comparison: ``4 M A + 17 M + 32`` per
+    update); the grid's states (``12 S``); on the general path its activations (``12 A H``
+    per network); per run the maps kept, assembled and stacked into the Dataset
+    (``16 A + 80``); per ensemble size the Dataset's maps (``8 A + 40``); the figures' meshes
+    and renderings (``40 (6 + A) + 48``). Measured on the swing-up (N_e 1 and 3, 4 runs, up to
+    1600 x 1600 cells), the peak memory stayed 30-50% under this estimate. The chunk is
+    bounded by ``max(one update, CHUNK_BYTES)`` rather than rounded down to whole updates, so
+    the estimate never falls as the grid grows.
+    """
+    cells, members, actions = int(cells), max(1, int(members)), max(1, int(actions))
+    if chunk is not None:
+        chunk_cells = _chunk_updates(1, chunk) * cells
+    else:
+        chunk_cells = max(cells, CHUNK_BYTES // (4 * members * actions))
+    if updates is not None:
+        chunk_cells = min(chunk_cells, max(1, int(updates)) * cells)
+    total = chunk_cells * (8 * members * actions + 17 * members + 32)
+    total += 12 * state_variables * cells
+    if hidden:
+        total += 12 * actions * cells * int(hidden)
+    total += max(1, int(runs)) * cells * (16 * actions + 80)
+    total += max(1, int(sizes)) * cells * (8 * actions + 40)
+    if figures:
+        total += cells * (40 * (6 + actions) + 48)
+    return int(total)
+
+
+def check_grid_budget(grid: StateGrid, members: int, actions: int, runs: int = 1, *,
+                      budget: int | None = None, **kwargs) -> int:
+    """The estimate of :func:`grid_working_set_bytes` for ``grid`` (``kwargs`` go there), or
+    ValueError with a one-line message: the estimate, the budget (``budget`` bytes, default
+    :func:`memory_budget_bytes`) and the largest grid of the same proportions that fits."""
+    budget = memory_budget_bytes() if budget is None else int(budget)
+    n2, n1 = grid.shape
+
+    def need(a: int, b: int) -> int:
+        return grid_working_set_bytes(a * b, members, actions, runs, **kwargs)
+
+    estimate = need(n1, n2)
+    if estimate <= budget:
+        return estimate
+    low, high = 0.0, 1.0  # the largest scale of both axes that fits
+    for _ in range(60):
+        middle = (low + high) / 2
+        if need(max(2, int(n1 * middle)), max(2, int(n2 * middle))) <= budget:
+            low = middle
+        else:
+            high = middle
+    fit1, fit2 = max(2, int(n1 * low)), max(2, int(n2 * low))
+    if need(fit1, fit2) <= budget:
+        first, second = grid.names
+        (lo1, hi1, _), (lo2, hi2, _) = grid.axes[first], grid.axes[second]
+        largest = (f"the largest grid of these proportions that fits is "
+                   f"{first}={lo1:g}:{hi1:g}:{fit1},{second}={lo2:g}:{hi2:g}:{fit2}")
+    else:
+        largest = "no grid fits it"
+    raise ValueError(f"{n1} x {n2} = {n1 * n2:,} cells need about {format_bytes(estimate)} "
+                     f"of memory, over the budget of {format_bytes(budget)}; {largest} (or set "
+                     f"{MEMORY_ENV} to the GiB this machine can spare)")
+
+
+def format_bytes(n: float) -> str:
+    """``4.0 GiB``, ``12.5 MiB``: memory sizes in messages."""
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
 def resolve_updates(run: Run, updates: Updates = None) -> np.ndarray:

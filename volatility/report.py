@@ -22,13 +22,16 @@ from __future__ import annotations
 
 import html
 import os
+import shlex
+import unicodedata
 from collections.abc import Iterable, Sequence
 from datetime import datetime, timezone
 from html.parser import HTMLParser
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from urllib.parse import quote, unquote
 
-__all__ = ["Report", "referenced_files", "VIDEO_TYPES"]
+__all__ = ["Report", "referenced_files", "VIDEO_TYPES", "shell_quote", "shell_join",
+           "shell_comment", "unsafe_in_shell"]
 
 VIDEO_TYPES = {".mp4": "video/mp4", ".webm": "video/webm"}
 """Suffixes :meth:`Report.video` shows in a ``<video>`` element (``.gif`` is an image)."""
@@ -54,6 +57,60 @@ code { font-family: ui-monospace, "SFMono-Regular", Menlo, Consolas, monospace; 
 footer { margin-top: 3em; border-top: 1px solid #ccc; padding-top: 0.5em; font-size: 0.85em;
          color: #666; }
 """
+
+
+# --- command lines safe to paste ---------------------------------------------------------------
+
+_UNSAFE_CATEGORIES = ("Cc", "Cf", "Cs", "Zl", "Zp")
+"""Control and format characters (newline, CR, NUL, ESC, bidirectional overrides...), surrogates
+(a file name that is not UTF-8) and line or paragraph separators: any of them in a pasted line
+can end a command or a comment early, drive the terminal, or hide what the line does."""
+
+
+def unsafe_in_shell(text: object) -> str | None:
+    """The first character of ``text`` that must not reach a pasted command line (as ``\\n``,
+    ``\\x1b``, ``\\u202e``...), or ``None`` when there is none."""
+    for char in str(text):
+        if unicodedata.category(char) in _UNSAFE_CATEGORIES:
+            return _escaped(char)
+    return None
+
+
+def _escaped(char: str) -> str:
+    code = ord(char)
+    named = {"\n": "\\n", "\r": "\\r", "\t": "\\t", "\0": "\\0"}
+    if char in named:
+        return named[char]
+    if 0xDC80 <= code <= 0xDCFF:  # a byte that is not UTF-8, kept by surrogateescape
+        return f"\\x{code - 0xDC00:02x}"
+    return f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}"
+
+
+def shell_quote(value: object) -> str:
+    """``value`` as one shell word (:func:`shlex.quote`); ValueError if it holds a character that
+    :func:`unsafe_in_shell` finds (quoting would keep it, but a pasted line must be one line)."""
+    text = str(value)
+    char = unsafe_in_shell(text)
+    if char:
+        raise ValueError(f"{_shown(text)} holds the control character {char}")
+    return shlex.quote(text)
+
+
+def shell_join(argv: Iterable[object]) -> str:
+    """A command line from its words, each quoted with :func:`shell_quote` (ValueError if one
+    holds a control character)."""
+    return " ".join(shell_quote(word) for word in argv)
+
+
+def shell_comment(text: object) -> str:
+    """``# text`` as one comment line: every character :func:`unsafe_in_shell` finds is written
+    as an escape (``\\n``...), so the comment cannot end early and start a command."""
+    return "# " + _shown(text)
+
+
+def _shown(text: object) -> str:
+    return "".join(_escaped(c) if unicodedata.category(c) in _UNSAFE_CATEGORIES else c
+                   for c in str(text))
 
 
 def _escape(text: object) -> str:
@@ -199,8 +256,19 @@ class Report:
         return self
 
     def commands(self, lines: Iterable[str]) -> Report:
-        """Command lines in a code block, one per line, ready to copy into a shell."""
-        text = "\n".join(str(line) for line in lines)
+        """Command lines in a code block, one per line, ready to copy into a shell.
+
+        Build each line with :func:`shell_join` and comments with :func:`shell_comment`. A line
+        that holds a control character (a newline would start another command when pasted; see
+        :func:`unsafe_in_shell`) is shown as a comment saying it was withheld.
+        """
+        shown = []
+        for line in lines:
+            char = unsafe_in_shell(line)
+            shown.append(str(line) if char is None else shell_comment(
+                f"a line was withheld here: it holds the control character {char}, so it is not "
+                "safe to paste into a shell"))
+        text = "\n".join(shown)
         self._blocks.append(f'<pre class="commands"><code>{_escape(text)}</code></pre>')
         return self
 
