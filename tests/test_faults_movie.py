@@ -100,6 +100,30 @@ def test_demo_refuses_a_second_writer_before_training(tmp_path):
     assert time.perf_counter() - started < 60 and not (out / "runs").exists()
 
 
+def test_a_killed_movie_leaves_a_temporary_that_the_next_movie_removes(runs, tmp_path):
+    folder = tmp_path / "movies"
+    folder.mkdir()
+    target = folder / "m.mp4"
+    target.write_bytes(b"the previous movie")
+    command = [sys.executable, "-m", "volatility", *map(str, movie_args(runs, target,
+                                                                         "--steps", "2000"))]
+    writer = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env=dict(os.environ, MPLBACKEND="Agg"))
+    try:
+        deadline = time.monotonic() + 100
+        while not [p for p in folder.iterdir() if p.name.startswith(".m.mp4.")]:
+            assert writer.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(0.5)
+    finally:
+        writer.kill()  # SIGKILL: no cleanup of its own
+        writer.wait()
+    assert len(list(folder.iterdir())) == 2  # the movie and the killed writer's temporary
+    assert target.read_bytes() == b"the previous movie"
+    assert volatility(*movie_args(runs, folder / "other.mp4", "--steps", "2")).returncode == 0
+    assert sorted(p.name for p in folder.iterdir()) == ["m.mp4", "other.mp4"]
+
+
 # --- item 8: bounded movies; the demo's window --------------------------------------------------
 
 
@@ -121,6 +145,18 @@ def test_a_decisions_movie_with_too_many_frames_names_the_every_that_fits(runs, 
         vol.movie_frames(runs / RUN, decisions=True, grid=GRID, threads=1)
     frames = vol.movie_frames(runs / RUN, decisions=True, every=3, grid=GRID, threads=1)
     assert len(frames) == 3
+
+
+@pytest.mark.parametrize("extra", [["--steps", "3"], ["--decisions"],
+                                   ["--slice", "fixed", "--steps", "3"]])
+def test_a_grid_over_the_memory_budget_is_refused_up_front(runs, tmp_path, extra):
+    huge = "theta=-3:3:20000,theta_dot=-10:10:20000"
+    args = movie_args(runs, tmp_path / "m.mp4", *extra)
+    args[args.index("--grid") + 1] = huge
+    line = one_line_error(volatility(*args, timeout=60))
+    assert "20000 x 20000 points" in line and "over the budget of 4 GiB" in line
+    assert "--grid" in line and "VOLATILITY_MEMORY_GIB" in line
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_demo_of_short_runs_analyses_all_updates_and_says_so(tmp_path, capsys):

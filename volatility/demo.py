@@ -137,14 +137,13 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
     Raises :class:`~volatility.errors.UsageError` before anything is trained if ``out`` cannot
     be a folder (say, it is a file) or another process is writing it.
     """
-    from volatility._files import unwritable_folder
-    from volatility.movie_cli import folder_lock
+    from volatility._files import output_lock, unwritable_folder
 
     out = Path(out)
     problem = unwritable_folder(out)
     if problem:
         raise UsageError(f"{problem}: choose another --out")
-    with folder_lock(out):
+    with output_lock(out):
         return _run_demo(out, carts, steps, train_steps, seeds, sizes, movie_steps, window,
                          grid, fresh, progress)
 
@@ -152,9 +151,9 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
 def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequence[int],
               sizes: Sequence[int], movie_steps: int, window: str | None, grid: str | None,
               fresh: bool, progress: bool) -> Path:
+    from volatility._files import output_lock
     from volatility.analyze_cli import analyze_folder
     from volatility.cli import build_parser
-    from volatility.movie_cli import folder_lock
     from volatility.run import open_runs
 
     out.mkdir(parents=True, exist_ok=True)
@@ -199,7 +198,7 @@ def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequen
     args = build_parser().parse_args(argv)
     args.argv = argv
     analysis_written = analyze_folder(args)  # holds the analysis folder's lock while it writes
-    with folder_lock(analysis):  # and the demo, while it adds the movie and the page
+    with output_lock(analysis):  # and the demo, while it adds the movie and the page
         return _movie_and_report(out, analysis, analysis_written, runs, sizes, movie_steps,
                                  window, fresh, progress, started)
 

@@ -11,15 +11,12 @@ from __future__ import annotations
 import argparse
 import errno
 import math
-import os
-from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
 from volatility.errors import UsageError
 
-__all__ = ["add_parser", "run_movie", "folder_lock"]
+__all__ = ["add_parser", "run_movie"]
 
 MAX_FRAMES = 2000
 """:data:`volatility.movies.MAX_FRAMES` (here too, so ``--help`` does not import torch)."""
@@ -59,7 +56,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                        "(default); fixed: one slice at --fixed values (cheaper)")
     movie.add_argument("--grid", default=None, metavar="SPEC",
                        help="the slice's axes, NAME=LOW:HIGH:POINTS,NAME=... (default "
-                       "theta=-pi:pi:32,theta_dot=-10:10:32 when following, 64 x 64 otherwise)")
+                       "theta=-pi:pi:32,theta_dot=-10:10:32 when following, 64 x 64 otherwise); "
+                       "a grid whose working set exceeds the analysis memory budget "
+                       "(VOLATILITY_MEMORY_GIB, default 4) is refused before computing")
     movie.add_argument("--fixed", default=None, metavar="SPEC",
                        help="with --slice fixed or --decisions: the other variables, "
                        "NAME=VALUE,... (default x=0,x_dot=0)")
@@ -116,34 +115,6 @@ def _check(args: argparse.Namespace) -> None:
                              "as 1500 or -1") from None
 
 
-@contextmanager
-def folder_lock(folder: Path) -> Iterator[None]:
-    """Hold the writer lock of the output folder ``folder`` (:func:`volatility._files.output_lock`:
-    a lock file beside it) while the block runs; raise UsageError naming the other writer, or
-    saying why the lock cannot be taken.
-
-    Where the folder's parent cannot take that lock file (an existing folder in a parent that is
-    not writable, such as a home folder), the lock file goes inside the folder instead, which
-    keeps out other movies and plots but not an ``analyze`` of that folder.
-    """
-    from agents.locking import LockedError, exclusive_lock
-    from volatility._files import output_lock
-
-    folder = Path(folder)
-    with ExitStack() as stack:
-        try:
-            if folder.is_dir() and not os.access(folder.absolute().parent, os.W_OK | os.X_OK):
-                stack.enter_context(exclusive_lock(folder / ".output.lock", str(folder)))
-            else:
-                stack.enter_context(output_lock(folder))
-        except LockedError as error:
-            raise UsageError(str(error)) from None
-        except OSError as error:
-            raise UsageError(f"cannot write into {folder} ({error.strerror or error}); nothing "
-                             "was written: choose another --out") from None
-        yield
-
-
 def _destination(args: argparse.Namespace, runs: list) -> tuple[Path, str]:
     """The movie file and its format; an existing folder as --out takes the default name."""
     from volatility.movies import default_output
@@ -191,6 +162,7 @@ def _empty_window(error: Exception, runs: list, window) -> str:
 
 def run_movie(args: argparse.Namespace) -> int:
     """Run ``volatility movie`` (``args`` from :func:`volatility.cli.build_parser`)."""
+    from volatility._files import clean_stale, output_lock
     from volatility.grid import StateGrid
     from volatility.metrics import EmptyWindowError, NeverSolvedError, parse_window
     from volatility.movies import SLICE_GRID, MovieWriteError, movie
@@ -218,7 +190,8 @@ def run_movie(args: argparse.Namespace) -> int:
         except ValueError as error:
             raise UsageError(f"--grid/--fixed: {error}") from None
     info: dict = {}
-    with folder_lock(out.parent):
+    with output_lock(out.parent):  # the folder's lock, as analyze and plot hold it
+        clean_stale(out.parent)  # what killed writers left there (a movie's temporary file)
         try:
             path = movie(runs[0], out, runs[1:] or None, steps=args.steps,
                          update=args.update if args.update == "last" else int(args.update),

@@ -569,7 +569,7 @@ class _DecisionMovie:
     def _decisions(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
         from volatility.metrics import ensemble_decision, majority_size
 
-        for q in _read_stream(run, iter_q_values(run, self.grid, updates, chunk=64,
+        for q in _read_stream(run, iter_q_values(run, self.grid, updates,
                                                  threads=self.threads)):
             decision = ensemble_decision(q)
             majority = majority_size(q, decision).values / run.ensemble_size
@@ -603,6 +603,38 @@ class _DecisionMovie:
 # --- the public functions ---------------------------------------------------------------------
 
 
+def _memory_bytes(runs: list[Run], grid: StateGrid, frames: int, decisions: bool) -> int:
+    """An upper estimate of a movie's memory: the maps of the frames computed (``frames``
+    slices of ``grid``) or, for a decisions movie, one chunk of Q per run as in an analysis."""
+    from volatility.qvalues import grid_working_set_bytes
+
+    cells = int(np.prod(grid.shape))
+    if decisions:
+        return sum(grid_working_set_bytes(cells, r.ensemble_size, len(r.actions),
+                                          state_variables=len(r.state_variables),
+                                          figures=False) for r in runs)
+    per_cell = 4 + 1 + 8 + 8 * len(runs)  # counts, previous decisions, a fraction; maps kept
+    if not all(_uses_fast_path(r.network_spec) for r in runs):  # every frame's slice states
+        per_cell += 12 * len(runs[0].state_variables) + 4 * max(r.ensemble_size for r in runs)
+    return frames * cells * per_cell + cells * 40  # and the drawing's image per panel
+
+
+def _check_memory(runs: list[Run], grid: StateGrid, frames: int, decisions: bool) -> None:
+    """ValueError (one line) if the movie's working set exceeds the memory budget of the
+    analysis (:func:`volatility.qvalues.memory_budget_bytes`)."""
+    from volatility.qvalues import MEMORY_ENV, memory_budget_bytes
+
+    need, budget = _memory_bytes(runs, grid, frames, decisions), memory_budget_bytes()
+    if need > budget:
+        n2, n1 = grid.shape
+        what = f"{n1} x {n2} points" + (f" over {frames} frames" if frames > 1 else "")
+        fewer = ", or fewer --steps" if frames > 1 else ""
+        raise ValueError(f"a movie slice of {what} needs about {need / 2**30:.1f} GiB of "
+                         f"memory, over the budget of {budget / 2**30:g} GiB: give a coarser "
+                         f"--grid{fewer} (or set {MEMORY_ENV} to the GiB this machine can "
+                         "spare)")
+
+
 def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps: int,
             update: int | str, window: Window | None, slice: str, grid, vmax: float | None,
             decisions: bool, every: int, width: int | None, threads: int | None,
@@ -627,6 +659,7 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
                          "analysis, so give fewer --steps")
     # A following slice defaults to the coarse SLICE_GRID; the others to the analysis grid.
     grid = _slice_grid(runs[0], grid, SLICE_GRID if slice == "follow" and not decisions else "")
+    _check_memory(runs, grid, 1 if decisions or slice == "fixed" else steps, decisions)
     for r in runs:
         _read_steps(r)
     if decisions:

@@ -212,9 +212,9 @@ def run_plot(args: argparse.Namespace) -> int:
         raise UsageError(f"{root} is not a folder: give the folder your runs were written to "
                          "(or one run directory)")
     _check_output(out)
-    from volatility.movie_cli import folder_lock
+    from volatility._files import output_lock
 
-    with folder_lock(out):
+    with output_lock(out):
         try:
             drawn = draw_training_figures(root, args.format, args.choice_seed,
                                           args.runs_per_size, smooth=args.smooth,
