@@ -286,7 +286,8 @@ def lock_runs(paths: Sequence[Path]):
                     else:
                         made.append(path)
                 try:
-                    stack.enter_context(exclusive_lock(path / LOCK_NAME, f"the run {path}"))
+                    stack.enter_context(exclusive_lock(path / LOCK_NAME, f"the run {path}",
+                                                       remove=True))
                 except LockedError as error:
                     raise RunStoreError(str(error)) from None
             yield

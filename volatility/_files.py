@@ -32,7 +32,7 @@ import stat
 import sys
 import tempfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 __all__ = ["umask", "staged_file", "staged_folder", "unwritable_folder", "unpublishable_folder",
@@ -219,6 +219,13 @@ def unpublishable_folder(out: Path) -> str | None:
         return f"--out {out} is the filesystem root"
     if not out.is_dir() or _in_place(out):
         return None  # a new folder, or one written in place (see the module)
+    try:
+        here = _real(Path.cwd())
+    except OSError:  # the working folder was removed
+        here = None
+    if here is not None and (here == out or out in here.parents):
+        return (f"--out {out} holds the current folder, which replacing it as a whole would "
+                "pull out from under the shell: give a folder of its own, e.g. analysis")
     if os.path.ismount(out):
         return (f"--out {out} is a mount point, which cannot be replaced as a whole: give a "
                 "folder inside it")
@@ -384,48 +391,26 @@ def output_lock(out: Path) -> Iterator[None]:
     Folders made for it are removed again if they are still empty. For an existing folder whose
     parent is not writable the lock file is ``.output.lock`` inside it.
     """
-    from agents.locking import _holder
+    from agents.locking import LockedError, exclusive_lock
     from volatility.errors import UsageError
 
     out = _real(out)
     made = [p for p in [out.parent, *out.parent.parents] if not p.exists()]
     path = out / ".output.lock" if _in_place(out) else out.parent / f".{out.name}.lock"
+    held = ExitStack()
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        while True:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-            if not _try_lock(fd):
-                holder = _holder(path)
-                os.close(fd)
-                raise UsageError(f"{out} is being written by {holder}; wait for it to finish "
-                                 "or stop it, then try again")
-            try:
-                mine = os.fstat(fd)
-                now = os.stat(path)
-                if (mine.st_dev, mine.st_ino) == (now.st_dev, now.st_ino):
-                    break
-            except FileNotFoundError:
-                pass
-            os.close(fd)  # removed by the holder we waited on: take the new file
-    except OSError as error:
-        raise UsageError(f"cannot write into {out.parent} ({error.strerror or error}): choose "
-                         "another --out") from None
-    try:
-        command = " ".join(["volatility", *sys.argv[1:]]) if sys.argv else ""
-        command = "".join(c if c.isprintable() else "?" for c in command[:300])
-        try:  # who holds it, for a refusal; the lock holds without (e.g. on a full disk)
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()} {command}\n".encode(errors="replace"), 0)
-        except OSError:
-            pass
-        yield
-    finally:
         try:
-            os.unlink(path)
-        except OSError:
-            pass
-        os.close(fd)
-        for folder in made:  # innermost first
+            out.parent.mkdir(parents=True, exist_ok=True)
+            held.enter_context(exclusive_lock(path, str(out), remove=True))
+        except LockedError as error:
+            raise UsageError(str(error)) from None
+        except OSError as error:
+            raise UsageError(f"cannot write into {out.parent} ({error.strerror or error}): "
+                             "choose another --out") from None
+        with held:
+            yield
+    finally:
+        for folder in made:  # innermost first, once the lock file is gone
             try:
                 folder.rmdir()
             except OSError:

@@ -225,9 +225,11 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
                              else "empty window", "message": str(error)})
     if not measured:
         reasons = " or ".join(sorted({item["reason"] for item in left_out}))
+        fix = ("choose another --window, e.g. all"
+               if max(run.complete_updates for run in all_runs) >= 2 else
+               "they hold fewer than two complete updates, so train them longer")
         raise EmptyWindowError(f"none of the {len(all_runs)} runs has the window "
-                               f"{window_spec(window)!r} ({reasons}); choose another --window, "
-                               "e.g. all")
+                               f"{window_spec(window)!r} ({reasons}); {fix}")
     return _assemble(all_runs, measured, left_out, grid, window, min_step, skipped)
 
 

@@ -175,6 +175,11 @@ def _check_windows(runs, window, root: Path) -> None:
             empty += 1
     spec = window_spec(window)
     n = len(runs)
+    most = max(run.complete_updates for run in runs)
+    if most < 2:
+        raise UsageError(f"the {n} run(s) below {root} hold at most {most} complete update(s), "
+                         "and a decision change needs two: no --window can show one; train "
+                         "them longer (or wait for their next flush)")
     if never == n:
         raise UsageError(f"none of the {n} runs below {root} ever solved, so the 'solved' "
                          "window is empty: use --window all or --window A:B (training steps)")

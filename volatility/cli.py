@@ -194,17 +194,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="the whole pipeline on small real settings: train N_e = 1 vs 10, analyse, plot, "
-        "a movie and a report (about 6 minutes)",
+        help="the whole pipeline on small real settings: train N_e = 1 vs 10 on seeds 0-3 for "
+        "2e5 steps, analyse, plot, a movie and a report (about 5-6 minutes on 2 cores)",
         description="Check the simulator, train a single Q-learner (N_e = 1) and a crowd "
-        "(N_e = 10) on four seeds for 2e5 steps each, then analyse them (Figures 1, 2, 6, 7), "
-        "make a side-by-side movie (Figures 8, 9) and write OUT/analysis/index.html. Complete "
-        "runs already in OUT/runs are reused and unfinished ones resumed.",
+        "(N_e = 10) on four seeds (0-3) for 2e5 steps each (about 5-6 minutes on two cores), "
+        "then analyse them (Figures 1, 2, 6, 7), make a side-by-side movie (Figures 8, 9) and "
+        "write OUT/analysis/index.html. Complete runs already in OUT/runs are reused and "
+        "unfinished ones resumed. Runs too short for the 'solved' window (fewer than about "
+        "1.01e5 steps, or none solved) are analysed over all their updates, and the demo says "
+        "so.",
     )
     demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     demo.add_argument("--steps", type=int, default=200_000,
                       help="training steps per run (default 200000; the 'solved' window of "
-                      "the analysis starts at 1e5)")
+                      "the analysis starts at step 1e5, so shorter runs are analysed over all "
+                      "their updates)")
     demo.add_argument("--seeds", nargs="+", default=["0-3"], metavar="S",
                       help="seeds (default 0-3)")
     demo.add_argument("--fresh", action="store_true",

@@ -15,6 +15,7 @@ a second writer of that folder is refused in one line.
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -157,7 +158,7 @@ def _table_file(table: str, curves: xr.Dataset) -> str:
 
 
 def _notes(curves: xr.Dataset, sizes: list[int]) -> list[str]:
-    notes = []
+    notes = list(json.loads(curves.attrs.get("skipped", "[]")))
     status = curves["status"].values
     unfinished = [str(r) for r, s in zip(curves["run"].values, status) if s != "complete"]
     if unfinished:

@@ -39,6 +39,7 @@ pyplot state is touched.
 from __future__ import annotations
 
 import colorsys
+import json
 import math
 import warnings
 from collections.abc import Iterable
@@ -83,12 +84,14 @@ def _is_curves(runs: Any) -> bool:
             and tuple(runs["return"].dims) == ("run", "step"))
 
 
-def _evaluations(runs: Any, progress: bool) -> list[tuple[xr.Dataset, str, str]]:
-    """(evaluations, identifier, status) per run, from a path or from Run objects."""
+def _evaluations(runs: Any, progress: bool,
+                 skipped: list | None = None) -> list[tuple[xr.Dataset, str, str]]:
+    """(evaluations, identifier, status) per run, from a path or from Run objects; folders a
+    path holds that could not be read go to ``skipped``."""
     if isinstance(runs, (str, Path)):
         root = Path(runs)
         items = []
-        paths = find_runs(root)
+        paths = find_runs(root, skipped)
         for path in _progress(paths, progress):
             meta = read_meta(path)
             ident = str(path.relative_to(root)) if path != root else path.name
@@ -139,7 +142,8 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
     """
     if _is_curves(runs):
         return runs
-    items = _evaluations(runs, progress)
+    skipped: list = []  # a RunCollection reports its own (RunCollection.notes)
+    items = _evaluations(runs, progress, skipped)
     if not items:
         raise RunError("no runs given: pass a folder of runs, a RunCollection or a list of Runs")
     names = [str(ev.attrs.get("run", ident)) for ev, ident, _ in items]
@@ -198,6 +202,8 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
     )
     if np.unique(thresholds).size == 1:
         ds.attrs["solved_threshold"] = float(thresholds[0])
+    if skipped:  # folders below the root that could not be read (JSON list of notes)
+        ds.attrs["skipped"] = json.dumps([f"not read: {s}" for s in skipped])
     ds["return"].attrs["long_name"] = "evaluation return"
     ds["step"].attrs["long_name"] = "training steps"
     return ds
