@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 from volatility import __version__
 from volatility.demo import run_demo
@@ -62,3 +63,21 @@ def test_demo_runs_end_to_end_on_tiny_settings(tmp_path, capsys):
              movie_steps=2, window="all", grid="theta=-pi:pi:16,theta_dot=-10:10:12",
              progress=False)
     assert (tmp_path / "runs" / runs[0] / "run.json").read_text() == before
+
+
+def test_the_demo_is_described_the_same_everywhere():
+    """README, ``demo --help`` and the demo's own defaults state one truth (seeds, sizes, steps)."""
+    from volatility import demo
+    from volatility.cli import build_parser
+
+    assert list(demo.SEEDS) == [0, 1, 2, 3] and demo.TRAIN_STEPS == 200_000
+    assert tuple(demo.SIZES) == (1, 10)
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices["demo"]
+    assert sub.get_default("steps") == demo.TRAIN_STEPS and sub.get_default("seeds") == ["0-3"]
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    intro = readme[: readme.index("Run the tests")]
+    for text in (intro, sub.description, demo.__doc__):
+        flat = " ".join(text.split())
+        assert "2e5" in flat and "0-3" in flat and "N_e = 10" in flat, flat[:300]
+        assert "5-6 minutes" in flat, flat[:300]

@@ -597,3 +597,13 @@ def test_the_estimate_bounds_the_memory_an_analysis_takes(runs, tmp_path):
     assert measured["code"] == 0
     estimate = grid_working_set_bytes(points * points, 3, 3, 4, sizes=2, updates=7)
     assert measured["kib"] * 1024 <= estimate
+
+
+def test_an_output_folder_holding_the_working_folder_is_refused(runs, tmp_path):
+    here = tmp_path / "here"
+    (here / "inside").mkdir(parents=True)
+    done = subprocess.run([sys.executable, "-m", "volatility", "analyze", str(runs), "--window",
+                           "all", "--out", str(here), "--no-progress"], capture_output=True,
+                          text=True, timeout=180, cwd=here / "inside", env=environment())
+    one_line_error(done, "current folder")
+    assert (here / "inside").is_dir() and os.listdir(here) == ["inside"]

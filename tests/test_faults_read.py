@@ -395,3 +395,18 @@ def test_interrupts_and_bugs_keep_their_behaviour():
     out = subprocess.run([sys.executable, "-c", code, "bug"], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 1 and "Traceback" in out.stderr  # a bug is not hidden
+
+
+def test_plot_notes_the_folders_it_could_not_read(runs):
+    (runs / "junk" / "checkpoints.zarr").mkdir(parents=True)  # a run's store, no run.json
+    out = cli("plot", runs, "--out", runs.parent / "plots")
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    assert "Warning" not in out.stderr, out.stderr
+    assert "not read: " in out.stdout and "junk" in out.stdout, out.stdout
+
+
+def test_analyze_of_runs_with_one_update_says_train_longer_not_another_window(tmp_path):
+    root = train_tiny_runs(tmp_path / "short", sizes=(1,), seeds=(0,), total_steps=200,
+                           replays_per_episode=0)
+    error = one_line_error(analyze(root), "train them longer")
+    assert "e.g. all" not in error
