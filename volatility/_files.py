@@ -36,7 +36,8 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 __all__ = ["umask", "staged_file", "staged_folder", "unwritable_folder", "unpublishable_folder",
-           "output_lock", "clean_stale", "remove_stale_temporaries", "MAX_KEPT_FILES"]
+           "output_lock", "clean_stale", "remove_stale_temporaries", "enclosing_runs",
+           "MAX_KEPT_FILES"]
 
 MAX_KEPT_FILES = 10_000
 """At most this many files of an existing output folder are carried over into its new version
@@ -364,6 +365,13 @@ def staged_folder(out: Path, last: str | None = None) -> Iterator[Path]:
                 shutil.rmtree(staging, ignore_errors=True)
         finally:
             os.close(handle)
+
+
+def enclosing_runs(path: Path) -> list[Path]:
+    """The run directories (folders holding ``run.json``) that are ``path`` or hold it,
+    innermost first."""
+    real = _real(path)
+    return [folder for folder in [real, *real.parents] if (folder / "run.json").is_file()]
 
 
 def unwritable_folder(out: Path) -> str | None:

@@ -229,22 +229,21 @@ def _out_of_memory(estimate: int) -> str:
 def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
     """Refuse an output folder that cannot be written, that is or lies inside a run directory,
     that holds the runs, or that cannot be replaced as a whole."""
-    from volatility._files import _real, unpublishable_folder, unwritable_folder
+    from volatility._files import _real, enclosing_runs, unpublishable_folder, unwritable_folder
 
     problem = unwritable_folder(out)
     if problem:
         raise UsageError(f"{problem}: choose another --out")
     real = _real(out)
     default = _real(root) / "analysis" if root is not None else None
-    for folder in [real, *real.parents]:
-        if (folder / "run.json").is_file():
-            if folder == real:
-                raise UsageError(f"--out {out} is a run directory: write the analysis outside "
-                                 "the run (choose another --out)")
-            if real == default and folder == _real(root):
-                break  # one run directory analysed: RUN/analysis is its default output
-            raise UsageError(f"--out {out} lies inside the run directory {folder}: write the "
-                             "analysis outside the run (choose another --out)")
+    for folder in enclosing_runs(out):
+        if folder == real:
+            raise UsageError(f"--out {out} is a run directory: write the analysis outside "
+                             "the run (choose another --out)")
+        if real == default and folder == _real(root):
+            break  # one run directory analysed: RUN/analysis is its default output
+        raise UsageError(f"--out {out} lies inside the run directory {folder}: write the "
+                         "analysis outside the run (choose another --out)")
     for run in runs or ():
         if _real(run.path).is_relative_to(real):
             raise UsageError(f"--out {out} holds the run {run.path}, which the analysis folder "

@@ -47,15 +47,15 @@ def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConf
 
 def check_out(out: Path) -> None:
     """Refuse an ``--out`` that is a file, lies inside a run directory, or cannot be written."""
-    from volatility._files import unwritable_folder
+    from volatility._files import enclosing_runs, unwritable_folder
 
     problem = unwritable_folder(out)
     if problem:
         raise UsageError(f"{problem}: choose another --out")
-    for folder in (out.absolute(), *out.absolute().parents):
-        if (folder / "run.json").is_file():
-            raise UsageError(f"--out {out} lies inside the run directory {folder}: give the "
-                             "folder that holds the runs (e.g. its parent)")
+    inside = enclosing_runs(out)
+    if inside:
+        raise UsageError(f"--out {out} lies inside the run directory {inside[-1]}: give the "
+                         "folder that holds the runs (e.g. its parent)")
 
 
 def run_training(args: argparse.Namespace) -> int:
