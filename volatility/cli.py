@@ -195,9 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser(
         "demo",
         help="the whole pipeline on small real settings: train N_e = 1 vs 10 on seeds 0-3 for "
-        "2e5 steps, analyse, plot, a movie and a report (about 5-6 minutes on 2 cores)",
+        "2e5 steps, analyse, plot, a movie and a report (about 5 minutes on 2 cores)",
         description="Check the simulator, train a single Q-learner (N_e = 1) and a crowd "
-        "(N_e = 10) on four seeds (0-3) for 2e5 steps each (about 5-6 minutes on two cores), "
+        "(N_e = 10) on four seeds (0-3) for 2e5 steps each (about 5 minutes on two cores), "
         "then analyse them (Figures 1, 2, 6, 7), make a side-by-side movie (Figures 8, 9) and "
         "write OUT/analysis/index.html. Complete runs already in OUT/runs are reused and "
         "unfinished ones resumed. Runs too short for the 'solved' window (fewer than about "

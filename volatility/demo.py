@@ -13,7 +13,7 @@
    (Figures 8 and 9), on one colour scale.
 5. The report, ``runs/demo/analysis/index.html``, with all of it and the commands behind it.
 
-The whole demo takes about 5-6 minutes on two cores (322 s measured for 4 seeds x 2e5 steps x
+The whole demo takes about 5 minutes on two cores (274 s measured for 4 seeds x 2e5 steps x
 N_e = 1 and 10), nearly all of it training. It holds the writer lock of its output folder, so a
 second demo into the same folder is refused in one line.
 """
