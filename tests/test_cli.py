@@ -80,4 +80,4 @@ def test_the_demo_is_described_the_same_everywhere():
     for text in (intro, sub.description, demo.__doc__):
         flat = " ".join(text.split())
         assert "2e5" in flat and "0-3" in flat and "N_e = 10" in flat, flat[:300]
-        assert "5-6 minutes" in flat, flat[:300]
+        assert "about 5 minutes" in flat, flat[:300]
