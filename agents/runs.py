@@ -47,6 +47,7 @@ __all__ = [
     "RunStoreError",
     "RunGroupWriter",
     "lock_runs",
+    "exists_error",
     "run_contents",
     "run_name",
     "read_run_json",
@@ -239,6 +240,13 @@ def _truncate_jsonl(path: Path, n_bytes: int) -> None:
         f.truncate(n_bytes)
 
 
+def exists_error(path: Path, status: str) -> RunStoreError:
+    """The refusal to start a run where one exists (its ``status`` decides the advice)."""
+    hint = "--resume to continue it" if status != "complete" else "another --out"
+    return RunStoreError(f"{path} already exists (status {status}); use {hint}, or --force to "
+                         "replace it")
+
+
 def run_contents(path: Path) -> set[str] | None:
     """The entries of a run directory, or ``None`` if there is none.
 
@@ -341,11 +349,7 @@ class RunGroupWriter:
                     status = read_run_json(path).get("status", "unknown")
                 except RunStoreError:
                     pass
-                hint = "--resume to continue it" if status != "complete" else "another --out"
-                raise RunStoreError(
-                    f"{path} already exists (status {status}); use {hint}, or --force to "
-                    "replace it"
-                )
+                raise exists_error(path, status)
         runs = []
         for path, meta in zip(paths, metas):
             path.mkdir(parents=True, exist_ok=True)

@@ -28,6 +28,7 @@ from agents.runs import (
     RunGroupWriter,
     RunStoreError,
     environment_versions,
+    exists_error,
     lock_runs,
     read_run_json,
     run_contents,
@@ -141,10 +142,7 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume:
     metas = [read_run_json(p) if here else None for p, here in zip(paths, present)]
     if not resume:
         path, meta = next((p, m) for p, m in zip(paths, metas) if m is not None)
-        status = meta.get("status", "unknown")
-        hint = "--resume to continue it" if status != "complete" else "another --out"
-        raise RunStoreError(f"{path} already exists (status {status}); use {hint}, or --force "
-                            "to replace it")
+        raise exists_error(path, meta.get("status", "unknown"))
     never_flushed = all(m is None or m["counts"].get("flushes", 0) == 0 for m in metas)
     if never_flushed:
         return Plan("replace", sum(present))  # killed before its first flush: nothing to keep

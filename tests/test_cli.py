@@ -81,3 +81,13 @@ def test_the_demo_is_described_the_same_everywhere():
         flat = " ".join(text.split())
         assert "2e5" in flat and "0-3" in flat and "N_e = 10" in flat, flat[:300]
         assert "about 5 minutes" in flat, flat[:300]
+
+
+def test_a_malformed_command_line_is_one_line():
+    for argv in (["movie", "RUN", "--steps", "1e8"], ["train", "swingup", "--bogus"],
+                 ["nosuch"], ["analyze"]):
+        done = subprocess.run([sys.executable, "-m", "volatility", *argv], capture_output=True,
+                              text=True, timeout=60)
+        err = done.stderr.strip()
+        assert done.returncode == 2 and len(err.splitlines()) == 1, (argv, err)
+        assert "error:" in err and "--help" in err and "usage:" not in err, err

@@ -90,9 +90,17 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a malformed command line reported in one line (exit 2) instead of the
+    usage block and the error."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand (``volatility --help`` lists them)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="volatility",
         description="Train crowd ensembles of Q-functions and analyse the volatility of their "
         "decision spaces (Elliott & Anderson, 'The Wisdom of the Crowd').",
