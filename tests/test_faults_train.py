@@ -93,7 +93,13 @@ def wait_for_flushes(run: Path, n: int, proc: subprocess.Popen, timeout: float =
 @pytest.mark.parametrize("second", [["--force"], ["--resume"]])
 def test_a_second_writer_is_refused_and_the_first_finishes_cleanly(tmp_path, straight, second):
     out = tmp_path / "runs"
-    first = subprocess.Popen([sys.executable, "-m", "volatility",
+    # The first writer pauses after each flush (same bits), so it is surely still writing when
+    # the second starts, however fast the machine.
+    slow = ("import sys, time; import agents.runs as r; flush = r.RunGroupWriter.flush\n"
+            "def slow(self, *a): flush(self, *a); time.sleep(0.5)\n"
+            "r.RunGroupWriter.flush = slow\n"
+            "from volatility.cli import main; sys.exit(main(sys.argv[1:]))")
+    first = subprocess.Popen([sys.executable, "-c", slow,
                               *train_args(out, 800, "--steps-per-episode", "100")],
                              stderr=subprocess.PIPE, text=True)
     try:
