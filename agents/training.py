@@ -35,8 +35,8 @@ from agents.runs import (
     run_name,
 )
 
-__all__ = ["train_swingup", "plan_group", "Plan", "EpisodeProgress", "run_metadata", "TASK",
-           "ALGORITHM"]
+__all__ = ["train_swingup", "plan_group", "Plan", "flat_settings", "EpisodeProgress",
+           "run_metadata", "TASK", "ALGORITHM"]
 
 TASK = "swingup"
 ALGORITHM = "crowdq"
@@ -101,11 +101,13 @@ def _solved_so_far(writer: RunGroupWriter) -> list[bool]:
     return out
 
 
-def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flat_settings(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"physics": {"restitution": 0.5}}`` -> ``{"physics.restitution": 0.5}`` (a saved
+    config's settings by dotted name, as refusals and the report name them)."""
     out: dict[str, Any] = {}
     for key, value in config.items():
         if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
+            out.update(flat_settings(value, f"{prefix}{key}."))
         else:
             out[f"{prefix}{key}"] = value
     return out
@@ -149,7 +151,7 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume:
     if not all(present):
         raise RunStoreError(f"only {sum(present)} of {len(paths)} runs of this group exist in "
                             f"{out}; resume them with the seeds they were started with")
-    asked = _flat(config.to_dict())
+    asked = flat_settings(config.to_dict())
     for path, meta in zip(paths, metas):
         group = meta.get("group")
         if not isinstance(group, dict) or not isinstance(group.get("seeds"), list):
@@ -164,7 +166,7 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume:
         except (TypeError, ValueError) as error:
             raise RunStoreError(f"{path / 'run.json'} has a config this version cannot resume "
                                 f"({error}); retrain with --force") from None
-        kept = _flat(stored.to_dict())
+        kept = flat_settings(stored.to_dict())
         for key in sorted(asked):
             if key != "total_steps" and kept.get(key) != asked[key]:
                 raise RunStoreError(

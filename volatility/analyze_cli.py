@@ -487,6 +487,7 @@ def train_commands(runs) -> list[str]:
     is withheld (a comment says so), and comments show such characters escaped.
     """
     from agents.crowd import CrowdQConfig
+    from agents.training import flat_settings
     from volatility.report import shell_comment, shell_join
 
     defaults = CrowdQConfig().to_dict()
@@ -508,7 +509,7 @@ def train_commands(runs) -> list[str]:
             argv = ["volatility", "train", "swingup", "--ensemble-size",
                     str(first.ensemble_size), "--seeds", seeds, "--steps",
                     str(config.get("total_steps", defaults["total_steps"]))]
-            settings, default = _flatten(config), _flatten(defaults)
+            settings, default = flat_settings(config), flat_settings(defaults)
             unflagged = []
             for key, value in settings.items():
                 if key in ("seed", "ensemble_size", "total_steps") or key in TRAIN_FLAGS:
@@ -538,17 +539,6 @@ def _option(flag: str, value: object) -> list[str]:
     would otherwise read as an option)."""
     text = str(value)
     return [f"{flag}={text}"] if text.startswith("-") else [flag, text]
-
-
-def _flatten(config: dict) -> dict:
-    """``{"physics": {"restitution": 0.5}}`` -> ``{"physics.restitution": 0.5}``."""
-    out = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            out.update({f"{key}.{k}": v for k, v in _flatten(value).items()})
-        else:
-            out[key] = value
-    return out
 
 
 _CAPTIONS = {
