@@ -38,7 +38,7 @@ import torch
 import zarr
 from zarr.codecs import ZstdCodec
 
-from agents.integrity import check_run
+from agents.integrity import FORMAT, FORMAT_VERSION, MetaError, check_meta, check_run
 from agents.locking import LOCK_NAME, LockedError, exclusive_lock
 
 __all__ = [
@@ -55,8 +55,6 @@ __all__ = [
     "environment_versions",
 ]
 
-FORMAT = "crowd-volatility-run"
-FORMAT_VERSION = 1
 UPDATE_CHUNK = 50
 COMPRESSORS = (ZstdCodec(level=0, checksum=True),)
 """Chunks carry a checksum, so a flipped or overwritten byte fails to decode instead of reading
@@ -103,27 +101,10 @@ def read_run_json(run_dir: Path) -> dict[str, Any]:
     except (UnicodeDecodeError, ValueError) as error:
         raise RunStoreError(f"{path} is damaged (not valid JSON: {error}); restore it from a "
                             "copy, or replace the run with --force") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise RunStoreError(f"{path} is not a {FORMAT} file (no 'format': '{FORMAT}')")
-    version = meta.get("format_version", 0)
-    if isinstance(version, bool) or not isinstance(version, int):
-        raise RunStoreError(f"{path} has format_version {version!r}, not an integer; restore "
-                            "run.json from a copy")
-    for key in ("counts", "config", "group"):
-        if key in meta and not isinstance(meta[key], dict):
-            raise RunStoreError(f"{path} has a '{key}' that is not an object; restore run.json "
-                                "from a copy, or replace the run with --force")
-    counts = meta.get("counts", {})
-    bad = [k for k, v in counts.items() if isinstance(v, bool) or not isinstance(v, int) or v < 0]
-    if bad:
-        raise RunStoreError(f"{path} has counts.{bad[0]} = {counts[bad[0]]!r}, not a count; "
-                            "restore run.json from a copy, or replace the run with --force")
-    if version > FORMAT_VERSION:
-        raise RunStoreError(
-            f"{path} has format version {meta.get('format_version')}; this package reads up to "
-            f"{FORMAT_VERSION}: upgrade crowd-volatility"
-        )
-    return meta
+    try:
+        return check_meta(meta, str(path))
+    except MetaError as error:
+        raise RunStoreError(str(error)) from None
 
 
 def _git_commit() -> str | None:

@@ -20,16 +20,12 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from agents.integrity import MetaError
+from agents.integrity import check_meta as _check_meta
+
 __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
            "evaluation_dataset", "solved_threshold", "printable", "cannot_read"]
 
-FORMAT = "crowd-volatility-run"
-SUPPORTED_VERSION = 1
-REQUIRED = ("format", "format_version", "algorithm", "task", "seed", "ensemble_size", "status",
-            "complete_updates", "counts", "config", "network")
-STATUSES = ("running", "complete", "failed")
-COUNT_KEYS = ("updates", "transitions", "episodes", "evaluations", "training_bytes",
-              "evaluation_bytes", "flushes")
 STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr")
 """A folder holding one of these looks like a run, with or without its run.json."""
 
@@ -64,70 +60,13 @@ def cannot_read(path: Path, error: OSError) -> str:
     return f"cannot read {printable(path)} ({why}): {fix}"
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
 def check_meta(meta: Any, path: Path) -> dict[str, Any]:
-    """Check a parsed ``run.json`` (``path``) against the format; raise :class:`RunError`.
-
-    Every required key is present with the documented type (integers are integers, not strings
-    or floats; counts are not negative; ``counts.updates`` equals ``complete_updates``), so
-    readers can use the values without further checks.
-    """
-    where = printable(path)
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise RunError(f"{where} is not a {FORMAT} file: it lacks \"format\": \"{FORMAT}\"")
-    missing = [k for k in REQUIRED if k not in meta]
-    if missing:
-        raise RunError(f"{where} lacks {', '.join(missing)} (see docs/run-format.md)")
-
-    def bad(problem: str) -> RunError:
-        return RunError(f"{where}: {problem} (see docs/run-format.md); fix the writer, or "
-                        "restore the file from a copy of the run")
-
-    version = meta["format_version"]
-    if not _is_int(version):
-        raise bad(f"format_version must be an integer, got {version!r}")
-    if version > SUPPORTED_VERSION:
-        raise RunError(f"{where} has format version {version}; this version of "
-                       f"crowd-volatility reads up to {SUPPORTED_VERSION}: upgrade it")
-    if version < 1:
-        raise bad(f"format_version must be 1 or more, got {version}")
-    for key in ("algorithm", "task", "status"):
-        if not isinstance(meta[key], str) or not meta[key]:
-            raise bad(f"{key} must be a non-empty string, got {meta[key]!r}")
-    if meta["status"] not in STATUSES:
-        raise bad(f"status {meta['status']!r} is unknown; this reader knows "
-                  f"{', '.join(STATUSES)}")
-    for key, low in (("seed", 0), ("ensemble_size", 1), ("complete_updates", 0)):
-        if not _is_int(meta[key]) or meta[key] < low:
-            raise bad(f"{key} must be an integer >= {low}, got {meta[key]!r}")
-    counts = meta["counts"]
-    if not isinstance(counts, dict):
-        raise bad(f"counts must be an object, got {counts!r}")
-    for key in COUNT_KEYS:
-        if key in counts and (not _is_int(counts[key]) or counts[key] < 0):
-            raise bad(f"counts.{key} must be an integer >= 0, got {counts[key]!r}")
-    if "updates" in counts and counts["updates"] != meta["complete_updates"]:
-        zero = "zero complete updates but " if meta["complete_updates"] == 0 else ""
-        raise bad(f"{zero}complete_updates is {meta['complete_updates']} and counts.updates "
-                  f"{counts['updates']}; they must agree")
-    for key in ("config", "network"):
-        if not isinstance(meta[key], dict):
-            raise bad(f"{key} must be an object, got {meta[key]!r}")
-    threshold = meta["config"].get("solved_threshold", math.inf)
-    if not isinstance(threshold, (int, float)) or isinstance(threshold, bool):
-        raise bad(f"config.solved_threshold must be a number, got {threshold!r}")
-    env = meta.get("environment")
-    if env is not None:
-        if not isinstance(env, dict):
-            raise bad(f"environment must be an object, got {env!r}")
-        names = env.get("state_variables")
-        if names is not None and (not isinstance(names, list) or not names
-                                  or not all(isinstance(n, str) for n in names)):
-            raise bad(f"environment.state_variables must be a list of names, got {names!r}")
-    return meta
+    """Check a parsed ``run.json`` (``path``) against the format
+    (:func:`agents.integrity.check_meta`); raise :class:`RunError`."""
+    try:
+        return _check_meta(meta, printable(path))
+    except MetaError as error:
+        raise RunError(str(error)) from None
 
 
 def _stat(path: Path) -> os.stat_result | None:
