@@ -27,7 +27,7 @@ import numba
 import numpy as np
 import torch
 
-from agents.envs import SwingUpBatch, SwingUpPhysics
+from agents.tasks.swingup import SwingUpBatch, SwingUpPhysics
 
 GOAL_CARTS = 30
 GOAL_US = 250.0

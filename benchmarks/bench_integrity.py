@@ -2,7 +2,7 @@
 
 Measured side by side in one process, on runs of the reproduction's shapes (10 seeds x N_e in
 {1, 5, 10, 20, 50}, 3e5 steps: 1501 checkpoints of a 5-20-1 network per member, 3e5
-transitions, 30 flushes of 10 episodes), written through :class:`agents.runs.RunGroupWriter`
+transitions, 30 flushes of 10 episodes), written through :class:`agents.core.store.RunGroupWriter`
 with random-walk weights (they compress no better than trained ones):
 
 * the quick check (``check_run(decode=False)``: every implied chunk file and record exists; run
@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import agents.runs as runs
-from agents.integrity import check_run
-from agents.locking import exclusive_lock
-from agents.runs import RunGroupWriter, read_run_json
+import agents.core.store as runs
+from agents.core.integrity import check_run
+from agents.core.locking import exclusive_lock
+from agents.core.store import RunGroupWriter, read_run_json
 
 SIZES = (1, 5, 10, 20, 50)
 EPISODES, REPLAYS, STEPS = 300, 5, 1000

@@ -3,7 +3,7 @@
 Compares, in one process and side by side:
 
 * ``batched``: :func:`agents.optim.scg` over all 1500 networks at once with the hand-written,
-  chunked gradient (:func:`agents.nets.mse_value_and_grad`) -- what training uses;
+  chunked gradient (:func:`agents.core.nets.mse_value_and_grad`) -- what training uses;
 * ``batched-autograd``: the same batched SCG with autograd gradients;
 * ``loop``: the same SCG and gradient code on one network at a time (a sample, scaled to 1500);
 * ``floor``: three forward passes of the 1500 networks written as tightly as torch allows
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from agents.nets import mlp_forward, mse_objective, swingup_q_network
+from agents.core.nets import mlp_forward, mse_objective, swingup_q_network
 from agents.optim import scg
 
 SEEDS, MEMBERS, SAMPLES, HIDDEN = 30, 50, 1000, 20

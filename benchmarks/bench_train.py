@@ -25,8 +25,8 @@ from pathlib import Path
 import torch
 from bench_scg import floor_three_forwards
 
-from agents.crowd import CrowdQ, CrowdQConfig
-from agents.envs import SwingUpBatch
+from agents.algorithms.crowdq import CrowdQ, CrowdQConfig
+from agents.tasks.swingup import SwingUpBatch
 
 SIZES = (1, 5, 10, 20, 50)
 SWEEP_SEEDS = 30
@@ -48,7 +48,7 @@ def episode_seconds(ensemble_size: int, seeds: int, iterations: int, episodes: i
 
 def scg_floor_seconds(ensemble_size: int, seeds: int, repeats: int = 3) -> float:
     """Floor of one SCG iteration for ``seeds x ensemble_size`` networks on 1000 samples."""
-    from agents.nets import swingup_q_network
+    from agents.core.nets import swingup_q_network
 
     params = swingup_q_network((seeds, ensemble_size)).parameters_list()
     x = torch.rand(seeds, ensemble_size, 1000, 5)
@@ -76,8 +76,8 @@ def flush_seconds(ensemble_size: int, seeds: int, episodes: int, root: Path) -> 
     """Wall time of one flush of ``episodes`` buffered episodes for ``seeds`` runs."""
     import shutil
 
-    from agents.runs import RunGroupWriter
-    from agents.training import run_metadata
+    from agents.core.store import RunGroupWriter
+    from agents.core.driver import run_metadata
 
     config = CrowdQConfig(ensemble_size=ensemble_size)
     learner = CrowdQ(config, list(range(seeds)))

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from agents.crowd import CrowdQConfig
-from agents.training import train_swingup
+from agents.algorithms.crowdq import CrowdQConfig
+from agents.core.driver import train_swingup
 
 
 def train_tiny_runs(root: Path, sizes=(1, 3), seeds=(0, 1), **config) -> Path:

@@ -12,8 +12,8 @@ import xarray as xr
 import zarr
 
 import volatility as vol
-from agents.crowd import CrowdQConfig, vote
-from agents.training import train_swingup
+from agents.algorithms.crowdq import CrowdQConfig, vote
+from agents.core.driver import train_swingup
 from volatility.metrics import EmptyWindowError, NeverSolvedError, parse_window
 
 SCALES = [2.2, 6.0, math.pi, 14.0, 1.0]

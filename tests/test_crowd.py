@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from agents.controllers import SwingUpController
-from agents.crowd import ACTION_VALUES, CrowdQ, CrowdQConfig, td_targets, vote
-from agents.envs import SwingUpBatch, SwingUpPhysics, evaluate
-from agents.nets import q_all_actions
-from agents.replay import ReplayMemory, sample_indices
+from agents.tasks.swingup.controllers import SwingUpController
+from agents.algorithms.crowdq import ACTION_VALUES, CrowdQ, CrowdQConfig, td_targets, vote
+from agents.tasks.swingup import SwingUpBatch, SwingUpPhysics, evaluate
+from agents.core.nets import q_all_actions
+from agents.core.replay import ReplayMemory, sample_indices
 
 
 def small_config(**changes) -> CrowdQConfig:
@@ -216,8 +216,8 @@ def test_q_values_used_for_acting_match_the_network():
 
 def test_default_solved_threshold_follows_the_reference_controller():
     # docs/reproduction.md: 1800 if the controller reaches 1900, else its return minus 100.
-    from agents.controllers import evaluate_controller
-    from agents.crowd import DEFAULT_SOLVED
+    from agents.tasks.swingup.controllers import evaluate_controller
+    from agents.algorithms.crowdq import DEFAULT_SOLVED
 
     achievable = evaluate_controller()["return"]
     expected = 1800.0 if achievable >= 1900 else achievable - 100

@@ -14,7 +14,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 import agents  # noqa: F401  (registers the env)
-from agents.envs import (
+from agents.tasks.swingup import (
     EVALUATION_STEPS,
     START_STATE,
     CartPoleSwingUp,
@@ -24,7 +24,7 @@ from agents.envs import (
     render_state,
     reward,
 )
-from agents.envs.physics import Dynamics, _wrap, crossing_fraction, dense_output, wrap_angle
+from agents.tasks.swingup.physics import Dynamics, _wrap, crossing_fraction, dense_output, wrap_angle
 
 PHYSICS = SwingUpPhysics()
 LIMIT = PHYSICS.x_limit
@@ -457,7 +457,7 @@ def test_env_reset_options_and_invalid_actions():
 
 
 def test_registration_is_idempotent():
-    from agents.envs import register_envs
+    from agents.tasks.swingup import register_envs
 
     register_envs()
     register_envs()

@@ -359,10 +359,10 @@ def fail(args):
     if kind == "memory":
         raise MemoryError()
     if kind == "locked":
-        from agents.locking import LockedError
+        from agents.core.locking import LockedError
         raise LockedError("runs/x is being written by process 1; wait for it")
     if kind == "store":
-        from agents.runs import RunStoreError
+        from agents.core.store import RunStoreError
         raise RunStoreError("cannot write runs/x: disk full")
     if kind == "interrupt":
         raise KeyboardInterrupt

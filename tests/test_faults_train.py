@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import zarr
 
-from agents.crowd import CrowdQConfig
-from agents.integrity import check_run
-from agents.runs import RunStoreError, read_run_json
-from agents.training import train_swingup
+from agents.algorithms.crowdq import CrowdQConfig
+from agents.core.integrity import check_run
+from agents.core.store import RunStoreError, read_run_json
+from agents.core.driver import train_swingup
 
 TINY = ["--steps-per-episode", "200", "--scg-iterations", "1", "--flush-every", "1",
         "--threads", "1", "--no-progress"]
@@ -95,7 +95,7 @@ def test_a_second_writer_is_refused_and_the_first_finishes_cleanly(tmp_path, str
     out = tmp_path / "runs"
     # The first writer pauses after each flush (same bits), so it is surely still writing when
     # the second starts, however fast the machine.
-    slow = ("import sys, time; import agents.runs as r; flush = r.RunGroupWriter.flush\n"
+    slow = ("import sys, time; import agents.core.store as r; flush = r.RunGroupWriter.flush\n"
             "def slow(self, *a): flush(self, *a); time.sleep(0.5)\n"
             "r.RunGroupWriter.flush = slow\n"
             "from volatility.cli import main; sys.exit(main(sys.argv[1:]))")

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from agents.nets import (
+from agents.core.nets import (
     SWINGUP_ACTIONS,
     EnsembleMLP,
     mlp_forward,

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from agents.crowd import CrowdQConfig
-from agents.runs import RunGroupWriter, RunStoreError, read_run_json
-from agents.training import train_swingup
+from agents.algorithms.crowdq import CrowdQConfig
+from agents.core.store import RunGroupWriter, RunStoreError, read_run_json
+from agents.core.driver import train_swingup
 from volatility.cli import main
 
 CONFIG = CrowdQConfig(ensemble_size=2, total_steps=1200, steps_per_episode=200,
@@ -111,7 +111,7 @@ def test_interrupted_flush_leaves_earlier_updates_readable(tmp_path, monkeypatch
     saved = open_checkpoints(run).load()
 
     # Kill the next flush half-way: after the first parameter array is appended.
-    import agents.runs as runs
+    import agents.core.store as runs
 
     calls = {"n": 0}
     real_append = runs._append

@@ -399,7 +399,7 @@ def output_lock(out: Path) -> Iterator[None]:
     Folders made for it are removed again if they are still empty. For an existing folder whose
     parent is not writable the lock file is ``.output.lock`` inside it.
     """
-    from agents.locking import LockedError, exclusive_lock
+    from agents.core.locking import LockedError, exclusive_lock
     from volatility.errors import UsageError
 
     out = _real(out)

@@ -6,7 +6,7 @@ a Q-network (about 1e10 for 120 frames of a 20-member run over its 1000-update `
 window). This kernel evaluates the one-hidden-layer, action-input networks of the swing-up
 (:func:`volatility.qvalues` calls them the fast path) over all of them in one fused pass: the
 first layer as an outer sum of per-row, per-column, per-action and per-frame vectors, the
-hidden units, each member's greedy action, the ensemble vote of :func:`agents.crowd.vote` and
+hidden units, each member's greedy action, the ensemble vote of :func:`agents.algorithms.crowdq.vote` and
 the comparison with the previous update, without materialising any Q-value array.
 
 ``tanh`` is a rational approximation that the compiler can vectorise (numba's ``math.tanh`` is
@@ -15,7 +15,7 @@ Lawson iterations) for this module. In float32 its largest error is 3.5e-7 again
 ``torch.tanh``; decisions can differ from the torch path only where two actions' Q-values lie
 within about 1e-5 of each other (tests/test_movie.py measures the agreement).
 
-The machine code is cached beside this file like the simulator's (``agents.envs.physics``).
+The machine code is cached beside this file like the simulator's (``agents.tasks.swingup.physics``).
 """
 
 from __future__ import annotations

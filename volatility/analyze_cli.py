@@ -480,14 +480,14 @@ def train_commands(runs) -> list[str]:
 
     A flag is given for every setting that differs from ``CrowdQConfig()`` and that
     ``volatility train`` has a flag for; settings that differ and have none follow the command in
-    a comment (train those with :func:`agents.training.train_swingup`).
+    a comment (train those with :func:`agents.core.driver.train_swingup`).
 
     The lines are safe to paste into a shell: every value from run.json or a path is quoted
     (:func:`volatility.report.shell_join`); a command with a value holding a control character
     is withheld (a comment says so), and comments show such characters escaped.
     """
-    from agents.crowd import CrowdQConfig
-    from agents.training import flat_settings
+    from agents.algorithms.crowdq import CrowdQConfig
+    from agents.core.driver import flat_settings
     from volatility.report import shell_comment, shell_join
 
     defaults = CrowdQConfig().to_dict()
@@ -530,7 +530,7 @@ def train_commands(runs) -> list[str]:
             if unflagged:
                 lines.append(shell_comment(f"  {label} also sets {', '.join(unflagged)}: "
                                            "volatility train has no flag for these (use "
-                                           "agents.training.train_swingup)"))
+                                           "agents.core.driver.train_swingup)"))
     return lines
 
 

@@ -5,7 +5,7 @@ train --resume`` continues it), *damaged* (what and where: a chunk or array that
 counts imply is missing or does not decode, a record file cut short, an array whose member
 count is not the ensemble size) or *unreadable* (why: run.json cannot be read or breaks the
 format, a folder that cannot be listed, a run's stores without a run.json). The check is
-:func:`agents.integrity.check_run` in its full form: every chunk up to the counts is decoded and
+:func:`agents.core.integrity.check_run` in its full form: every chunk up to the counts is decoded and
 every counted record parsed, so it reads the whole run.
 """
 
@@ -39,7 +39,7 @@ class RunCheck:
     """One of :data:`STATES`."""
     detail: str
     damage: list[Any] = field(default_factory=list)
-    """The :class:`agents.integrity.Damage` items of a damaged run."""
+    """The :class:`agents.core.integrity.Damage` items of a damaged run."""
 
     @property
     def ok(self) -> bool:
@@ -73,7 +73,7 @@ def _plural(n: int, word: str) -> str:
 
 def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
     """The full check of one run directory (never raises for a damaged or unreadable run)."""
-    from agents.integrity import check_run
+    from agents.core.integrity import check_run
     from volatility.records import RunError, cannot_read, printable, read_meta
     from volatility.run import NetworkSpec
 

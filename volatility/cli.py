@@ -226,8 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_ONE_LINE_ERRORS = (("volatility.records", "RunError"), ("agents.locking", "LockedError"),
-                    ("agents.runs", "RunStoreError"))
+_ONE_LINE_ERRORS = (("volatility.records", "RunError"), ("agents.core.locking", "LockedError"),
+                    ("agents.core.store", "RunStoreError"))
 """Errors whose message is already the one line to show (classes looked up only if imported)."""
 _FIXES = {errno.ENOSPC: "free some space, then try again",
           errno.EDQUOT: "free some space (the disk quota is used up), then try again",

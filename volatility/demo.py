@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents.controllers import SwingUpController
-from agents.crowd import CrowdQConfig
-from agents.envs import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
+from agents.tasks.swingup.controllers import SwingUpController
+from agents.algorithms.crowdq import CrowdQConfig
+from agents.tasks.swingup import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
 from volatility.errors import UsageError
 from volatility.metrics import SOLVED_MIN_STEP
 from volatility.training import train_with_progress
@@ -72,7 +72,7 @@ def simulate(out: Path, carts: int, steps: int) -> dict[str, float]:
 
 def _train(out: Path, sizes: Sequence[int], seeds: Sequence[int], train_steps: int,
            evaluation_steps: int, fresh: bool, progress: bool) -> list[Path]:
-    from agents.runs import RunStoreError
+    from agents.core.store import RunStoreError
 
     paths = []
     for size in sizes:

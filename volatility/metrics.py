@@ -5,7 +5,7 @@ coordinate), never indices, so they read the same whatever the action order. Def
 (``docs/analysis.md``):
 
 * greedy action: argmax_a Q(s, a) of one member (ties to the first action);
-* ensemble decision: :func:`agents.crowd.vote`, the very code that chose actions in training;
+* ensemble decision: :func:`agents.algorithms.crowdq.vote`, the very code that chose actions in training;
 * majority size: members whose greedy action equals the ensemble decision;
 * decision changes: consecutive pairs of updates whose decision differs at a cell;
 * change fraction: decision changes / number of pairs;
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import xarray as xr
 
-from agents.crowd import vote
+from agents.algorithms.crowdq import vote
 from volatility.qvalues import Updates, q_values_at_states, resolve_updates
 from volatility.run import Run
 
@@ -88,7 +88,7 @@ def _greedy(q: xr.DataArray) -> xr.DataArray:
     """Each member's greedy action index (``action`` dropped); ties to the first action.
 
     NumPy's argmax along the action axis in place (no transposed copy) picks the same index as
-    torch's argmax in :func:`agents.crowd.vote`: the first maximum.
+    torch's argmax in :func:`agents.algorithms.crowdq.vote`: the first maximum.
     """
     index = np.argmax(q.values, axis=q.get_axis_num("action"))
     return _result(_without(q, "action"), index, "greedy_index", "greedy action index")
@@ -106,7 +106,7 @@ def greedy_actions(q: xr.DataArray) -> xr.DataArray:
 
 
 def _decision_index(q: xr.DataArray) -> np.ndarray:
-    """:func:`agents.crowd.vote` on ``q`` ordered ``[..., member, action]``, in blocks of cells."""
+    """:func:`agents.algorithms.crowdq.vote` on ``q`` ordered ``[..., member, action]``, in blocks of cells."""
     values = np.ascontiguousarray(q.values)
     members, actions = values.shape[-2:]
     flat = torch.from_numpy(values.reshape(-1, members, actions))
@@ -121,7 +121,7 @@ def ensemble_decision(q: xr.DataArray) -> xr.DataArray:
     """The ensemble's decision per cell (and update): the training vote, as an action value.
 
     Every member votes for its greedy action; the most votes win; a tie between actions goes to
-    the highest mean Q over members, then to the first action (:func:`agents.crowd.vote`).
+    the highest mean Q over members, then to the first action (:func:`agents.algorithms.crowdq.vote`).
     ``member`` and ``action`` dimensions removed.
     """
     _check_dims(q, "member", "action")

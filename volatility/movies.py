@@ -40,7 +40,7 @@ import numpy as np
 import torch
 import xarray as xr
 
-from agents.crowd import vote
+from agents.algorithms.crowdq import vote
 from volatility.grid import UNITS, StateGrid
 from volatility.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
 from volatility.qvalues import _uses_fast_path, iter_q_values
@@ -119,7 +119,7 @@ def _open(run: RunLike) -> Run:
 
 
 def _physics(run: Run):
-    from agents.envs.physics import SwingUpPhysics
+    from agents.tasks.swingup.physics import SwingUpPhysics
 
     if run.task != "swingup" or tuple(run.state_variables) != ("x", "x_dot", "theta",
                                                                "theta_dot"):
@@ -155,13 +155,13 @@ def _resolve_update(run: Run, update: int | str) -> int:
 def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr.Dataset:
     """The greedy ensemble of checkpoint ``update`` driven from the start state for ``steps``.
 
-    The evaluation protocol of training (:func:`agents.envs.evaluation.evaluate`, the run's
+    The evaluation protocol of training (:func:`agents.tasks.swingup.evaluation.evaluate`, the run's
     physics, the training vote over members). Returns a Dataset along ``time`` (0 = the start
     state, ``steps + 1`` entries) with one variable per state variable, ``action`` (the action
     taken at that time; NaN at the last) and ``reward`` (received on arriving; NaN at 0);
     attrs ``run``, ``update``, ``step`` and ``return`` (the sum of the rewards).
     """
-    from agents.envs.evaluation import evaluate
+    from agents.tasks.swingup.evaluation import evaluate
 
     run = _open(run)
     if steps < 1:
@@ -193,7 +193,7 @@ def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr
 
 
 def _rewards(theta: np.ndarray) -> np.ndarray:
-    from agents.envs.swingup import reward
+    from agents.tasks.swingup.batch import reward
 
     return np.asarray(reward(np.asarray(theta)), dtype=np.float64)
 
@@ -444,7 +444,7 @@ class _FollowMovie:
 
     def __init__(self, runs: list[Run], paths: list[xr.Dataset], maps: list[xr.DataArray],
                  grid: StateGrid, vmax: float, width: int | None, follow: bool):
-        from agents.envs.gym_env import render_state
+        from agents.tasks.swingup.gym_env import render_state
 
         self.render_state = render_state
         self.runs, self.paths, self.maps, self.grid = runs, paths, maps, grid

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from agents.integrity import MetaError
-from agents.integrity import check_meta as _check_meta
+from agents.core.integrity import MetaError
+from agents.core.integrity import check_meta as _check_meta
 
 __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
            "evaluation_dataset", "solved_threshold", "printable", "cannot_read"]
@@ -62,7 +62,7 @@ def cannot_read(path: Path, error: OSError) -> str:
 
 def check_meta(meta: Any, path: Path) -> dict[str, Any]:
     """Check a parsed ``run.json`` (``path``) against the format
-    (:func:`agents.integrity.check_meta`); raise :class:`RunError`."""
+    (:func:`agents.core.integrity.check_meta`); raise :class:`RunError`."""
     try:
         return _check_meta(meta, printable(path))
     except MetaError as error:

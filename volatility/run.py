@@ -24,7 +24,7 @@ import xarray as xr
 from xarray.backends import BackendArray
 from xarray.core import indexing
 
-from agents.integrity import Damage, check_run
+from agents.core.integrity import Damage, check_run
 from volatility.grid import STATE_VARIABLES
 from volatility.records import (
     RunError,
@@ -503,7 +503,7 @@ def open_run(path: str | Path) -> Run:
     """Open one run directory; raise :class:`RunError` with a one-line message if it is not one.
 
     ``run.json`` is checked against the format, and the run against its counts (the quick
-    :func:`agents.integrity.check_run`: every chunk and record the counts imply is on disk, the
+    :func:`agents.core.integrity.check_run`: every chunk and record the counts imply is on disk, the
     arrays are long enough and hold ``ensemble_size`` members), so a damaged run is refused
     here rather than read as zeros. A chunk that is on disk but does not decode raises a
     RunError when it is read.

@@ -9,9 +9,9 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from agents.crowd import CrowdQConfig
-from agents.runs import RunStoreError
-from agents.training import EpisodeProgress, plan_group, train_swingup
+from agents.algorithms.crowdq import CrowdQConfig
+from agents.core.store import RunStoreError
+from agents.core.driver import EpisodeProgress, plan_group, train_swingup
 from volatility.cli import parse_seeds
 from volatility.errors import UsageError
 
@@ -103,7 +103,7 @@ def run_training(args: argparse.Namespace) -> int:
 
 def train_with_progress(config: CrowdQConfig, seeds: list[int], out, *, progress: bool = True,
                         **options) -> list:
-    """:func:`agents.training.train_swingup` with a progress bar (steps, steps/s, solved seeds,
+    """:func:`agents.core.driver.train_swingup` with a progress bar (steps, steps/s, solved seeds,
     the range of the latest evaluation returns)."""
     bar = tqdm(total=config.total_steps, unit="step", unit_scale=True, dynamic_ncols=True,
                desc=f"N_e={config.ensemble_size} x {len(seeds)} seeds", disable=not progress)

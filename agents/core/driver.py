@@ -1,8 +1,8 @@
 """Train crowd-ensemble Q-learners and write them to the run store, with exact resume.
 
-:func:`train_swingup` runs one configuration's seeds in lockstep (:class:`agents.crowd.CrowdQ`)
+:func:`train_swingup` runs one configuration's seeds in lockstep (:class:`agents.algorithms.crowdq.CrowdQ`)
 and streams every update, transition and record into one run directory per seed
-(:mod:`agents.runs`), flushing every ``flush_every`` episodes and at the end.
+(:mod:`agents.core.store`), flushing every ``flush_every`` episodes and at the end.
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ from typing import Any
 
 import torch
 
-from agents.crowd import CrowdQ, CrowdQConfig
-from agents.nets import SWINGUP_ACTIONS, SWINGUP_INPUT_NAMES, SWINGUP_INPUT_SCALES
-from agents.runs import (
+from agents.algorithms.crowdq import CrowdQ, CrowdQConfig
+from agents.core.nets import SWINGUP_ACTIONS, SWINGUP_INPUT_NAMES, SWINGUP_INPUT_SCALES
+from agents.core.store import (
     FORMAT,
     FORMAT_VERSION,
     RunGroupWriter,

@@ -27,8 +27,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.envs import EVALUATION_STEPS, SwingUpBatch, SwingUpPhysics, evaluate
-from agents.nets import (
+from agents.tasks.swingup import EVALUATION_STEPS, SwingUpBatch, SwingUpPhysics, evaluate
+from agents.core.nets import (
     SWINGUP_ACTIONS,
     SingleStateQ,
     mse_objective,
@@ -37,7 +37,7 @@ from agents.nets import (
     swingup_q_network,
 )
 from agents.optim import scg
-from agents.replay import SAMPLING_MODES, ReplayMemory, sample_indices
+from agents.core.replay import SAMPLING_MODES, ReplayMemory, sample_indices
 
 __all__ = ["CrowdQConfig", "CrowdQ", "vote", "td_targets", "EpisodeResult", "DEFAULT_SOLVED"]
 

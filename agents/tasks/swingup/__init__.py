@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import gymnasium
 
-from agents.envs.evaluation import EVALUATION_STEPS, EvaluationResult, evaluate
-from agents.envs.gym_env import CartPoleSwingUp, render_state
-from agents.envs.physics import SwingUpPhysics
-from agents.envs.swingup import START_STATE, SwingUpBatch, reward
+from agents.tasks.swingup.evaluation import EVALUATION_STEPS, EvaluationResult, evaluate
+from agents.tasks.swingup.gym_env import CartPoleSwingUp, render_state
+from agents.tasks.swingup.physics import SwingUpPhysics
+from agents.tasks.swingup.batch import START_STATE, SwingUpBatch, reward
 
 ENV_ID = "CartPoleSwingUp-v0"
 
@@ -22,7 +22,7 @@ def register_envs() -> None:
         return
     gymnasium.register(
         id=ENV_ID,
-        entry_point="agents.envs.gym_env:CartPoleSwingUp",
+        entry_point="agents.tasks.swingup.gym_env:CartPoleSwingUp",
         max_episode_steps=EVALUATION_STEPS,
     )
 

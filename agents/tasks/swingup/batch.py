@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.envs.physics import Dynamics, SwingUpPhysics, wrap_angle
+from agents.tasks.swingup.physics import Dynamics, SwingUpPhysics, wrap_angle
 
 #: The start state (x, x_dot, theta, theta_dot): cart at the centre, at rest, pole hanging down.
 START_STATE: tuple[float, float, float, float] = (0.0, 0.0, math.pi, 0.0)

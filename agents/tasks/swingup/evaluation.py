@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import torch
 
-from agents.envs.physics import SwingUpPhysics
-from agents.envs.swingup import SwingUpBatch
+from agents.tasks.swingup.physics import SwingUpPhysics
+from agents.tasks.swingup.batch import SwingUpBatch
 
 #: Control steps of one evaluation (also the gymnasium episode length).
 EVALUATION_STEPS = 2000

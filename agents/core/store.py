@@ -38,8 +38,8 @@ import torch
 import zarr
 from zarr.codecs import ZstdCodec
 
-from agents.integrity import FORMAT, FORMAT_VERSION, MetaError, check_meta, check_run
-from agents.locking import LOCK_NAME, LockedError, exclusive_lock
+from agents.core.integrity import FORMAT, FORMAT_VERSION, MetaError, check_meta, check_run
+from agents.core.locking import LOCK_NAME, LockedError, exclusive_lock
 
 __all__ = [
     "FORMAT",
@@ -349,7 +349,7 @@ class RunGroupWriter:
                         config_updates: dict[str, Any] | None = None) -> RunGroupWriter:
         """Open a lockstep group to continue it, rolled back to its last common flush.
 
-        Every run is checked first (:func:`agents.integrity.check_run`, every chunk decoded):
+        Every run is checked first (:func:`agents.core.integrity.check_run`, every chunk decoded):
         a damaged run is refused, naming the damaged part, before anything is changed.
         ``config_updates`` are written into each run's ``config`` (a longer ``total_steps``).
         The caller holds the runs' locks (:func:`lock_runs`).

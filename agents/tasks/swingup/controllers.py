@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from agents.envs import SwingUpPhysics
+from agents.tasks.swingup import SwingUpPhysics
 
 __all__ = ["SwingUpController", "linearised_model", "discrete_lqr"]
 
@@ -90,7 +90,7 @@ class SwingUpController:
 
 def evaluate_controller(physics: SwingUpPhysics | None = None, steps: int = 2000) -> dict:
     """The controller's evaluation return and first upright step under the standard protocol."""
-    from agents.envs import evaluate
+    from agents.tasks.swingup import evaluate
 
     physics = physics or SwingUpPhysics()
     result = evaluate(SwingUpController(physics), 1, steps, physics)
@@ -98,5 +98,5 @@ def evaluate_controller(physics: SwingUpPhysics | None = None, steps: int = 2000
             "steps": steps, "max_return": float(steps)}
 
 
-if __name__ == "__main__":  # python -m agents.controllers
+if __name__ == "__main__":  # python -m agents.tasks.swingup.controllers
     print(evaluate_controller())

@@ -1,0 +1,1 @@
+"""Learning algorithms, one module each (``crowdq``: crowd-ensemble Q-learning with SCG)."""

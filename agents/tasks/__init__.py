@@ -1,0 +1,1 @@
+"""Tasks: one package each (``swingup``: the cart-pole swing-up)."""
