@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import volatility as vol
-from volatility import movies
+from volatility.plots import movies
 
 GOAL_SECONDS = 60.0
 DEFAULT_RUN = Path("runs/repro/swingup-crowdq-e20-s3")

@@ -16,9 +16,9 @@ import xarray as xr  # noqa: E402
 from conftest import train_tiny_runs, tree  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from volatility import plots  # noqa: E402
-from volatility.analyze_cli import FILES, TRAINING_FILES, _figures  # noqa: E402
-from volatility.cli import main  # noqa: E402
+from volatility.plots import maps as plots  # noqa: E402
+from volatility.cli.analyze import FILES, TRAINING_FILES, _figures  # noqa: E402
+from volatility.cli.main import main  # noqa: E402
 
 GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
 QUICK = ["--window", "all", "--grid", GRID, "--no-progress", "--threads", "1"]
@@ -112,9 +112,9 @@ def test_analyze_writes_a_page_of_every_figure_the_table_and_the_commands(runs, 
     import html
     import shlex
 
-    from volatility.cli import build_parser
-    from volatility.report import referenced_files
-    from volatility.training import config_from_args
+    from volatility.cli.main import build_parser
+    from volatility.report.page import referenced_files
+    from volatility.cli.train import config_from_args
 
     out = tmp_path / "analysis"
     argv = ["analyze", str(runs), "--out", str(out), *QUICK]
@@ -151,8 +151,8 @@ def test_analyze_writes_a_page_of_every_figure_the_table_and_the_commands(runs, 
 
 
 def test_the_command_line_is_rebuilt_when_analyze_is_called_from_python(runs, tmp_path, capsys):
-    from volatility.analyze_cli import command_line, run_analyze
-    from volatility.cli import build_parser
+    from volatility.cli.analyze import command_line, run_analyze
+    from volatility.cli.main import build_parser
 
     args = build_parser().parse_args(["analyze", str(runs), "--out", str(tmp_path / "o"),
                                       *QUICK])
@@ -166,7 +166,7 @@ def test_the_command_line_is_rebuilt_when_analyze_is_called_from_python(runs, tm
 
 
 def test_the_page_takes_extra_figures_before_figure_6(runs, dataset, tmp_path):
-    from volatility.analyze_cli import analysis_report
+    from volatility.cli.analyze import analysis_report
 
     report = analysis_report(tmp_path, dataset, vol.open_runs(runs), "volatility analyze x",
                              extra_figures={"fig1.png": "Figure 1"})
@@ -176,7 +176,7 @@ def test_the_page_takes_extra_figures_before_figure_6(runs, dataset, tmp_path):
 
 
 def test_train_commands_flag_what_train_can_set_and_name_the_rest(runs, tmp_path):
-    from volatility.analyze_cli import _seed_ranges, train_commands
+    from volatility.cli.analyze import _seed_ranges, train_commands
 
     assert _seed_ranges([8, 0, 1, 2, 5, 7]) == "0-2,5,7-8" and _seed_ranges([3]) == "3"
     mine = copy_runs(runs, tmp_path / "runs" / "mine", "*e1*")
@@ -280,7 +280,7 @@ def test_an_output_path_that_is_a_file_is_refused(runs, tmp_path, capsys):
 
 
 def test_the_console_script_exits_2_without_a_traceback(tmp_path):
-    code = "import sys; from volatility.cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from volatility.cli.main import main; sys.exit(main(sys.argv[1:]))"
     done = subprocess.run([sys.executable, "-c", code, "analyze", str(tmp_path / "nowhere")],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "Traceback" not in done.stderr

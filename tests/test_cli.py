@@ -5,11 +5,11 @@ import sys
 from pathlib import Path
 
 from volatility import __version__
-from volatility.demo import run_demo
+from volatility.cli.demo import run_demo
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    code = "import sys; from volatility.cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from volatility.cli.main import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
                           timeout=120)
 
@@ -35,7 +35,7 @@ def test_unknown_option_is_a_usage_error():
 def test_demo_runs_end_to_end_on_tiny_settings(tmp_path, capsys):
     import imageio.v2 as imageio
 
-    from volatility.report import referenced_files
+    from volatility.report.page import referenced_files
 
     page = run_demo(tmp_path, carts=2, steps=60, train_steps=2000, seeds=(0, 1), sizes=(1, 3),
                     movie_steps=5, window="all", grid="theta=-pi:pi:16,theta_dot=-10:10:12",
@@ -67,8 +67,8 @@ def test_demo_runs_end_to_end_on_tiny_settings(tmp_path, capsys):
 
 def test_the_demo_is_described_the_same_everywhere():
     """README, ``demo --help`` and the demo's own defaults state one truth (seeds, sizes, steps)."""
-    from volatility import demo
-    from volatility.cli import build_parser
+    from volatility.cli import demo
+    from volatility.cli.main import build_parser
 
     assert list(demo.SEEDS) == [0, 1, 2, 3] and demo.TRAIN_STEPS == 200_000
     assert tuple(demo.SIZES) == (1, 10)

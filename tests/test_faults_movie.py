@@ -22,8 +22,8 @@ import xarray as xr  # noqa: E402
 from conftest import train_tiny_runs  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from volatility import movies as movie_module  # noqa: E402
-from volatility._files import output_lock  # noqa: E402
+from volatility.plots import movies as movie_module  # noqa: E402
+from volatility.data.outputs import output_lock  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 RUN = "swingup-crowdq-e1-s0"
@@ -43,7 +43,7 @@ def volatility(*args, code: str = "", timeout: float = 120) -> subprocess.Comple
     """``python -m volatility ARGS`` (or, with ``code``, that Python run first in the process)."""
     env = dict(os.environ, MPLBACKEND="Agg")
     if code:
-        script = (f"import sys\n{code}\nfrom volatility.cli import main\n"
+        script = (f"import sys\n{code}\nfrom volatility.cli.main import main\n"
                   "sys.exit(main(sys.argv[1:]))")
         command = [sys.executable, "-c", script, *map(str, args)]
     else:
@@ -160,7 +160,7 @@ def test_a_grid_over_the_memory_budget_is_refused_up_front(runs, tmp_path, extra
 
 
 def test_a_demo_of_short_runs_analyses_all_updates_and_says_so(tmp_path, capsys):
-    from volatility.demo import run_demo
+    from volatility.cli.demo import run_demo
 
     run_demo(tmp_path, carts=2, steps=60, train_steps=2000, seeds=(0,), sizes=(1, 3),
              movie_steps=2, grid="theta=-pi:pi:16,theta_dot=-10:10:12", progress=False)
@@ -189,7 +189,7 @@ def test_demo_into_an_existing_file_is_refused_before_training(tmp_path):
 def test_a_failed_read_is_a_read_error_naming_the_run(runs, tmp_path, raised):
     # The chunk read fails after the run was opened and checked (a disk error, a chunk damaged
     # meanwhile): reading the weights raises what zarr or the OS raises.
-    code = ("import volatility.run as r\n"
+    code = ("import volatility.data.runs as r\n"
             "def fail(self, updates):\n"
             f"    raise {raised}\n"
             "r.Run.parameters = fail")

@@ -19,9 +19,9 @@ import pytest
 from conftest import train_tiny_runs, tree
 
 import volatility as vol
-from volatility import _files
-from volatility.analyze_cli import FILES, command_line, train_commands
-from volatility.cli import main
+from volatility.data import outputs as _files
+from volatility.cli.analyze import FILES, command_line, train_commands
+from volatility.cli.main import main
 
 GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
 QUICK = ["--window", "all", "--no-progress", "--threads", "1"]
@@ -76,7 +76,7 @@ def leftovers(parent: Path, name: str = "analysis") -> list[str]:
 HOLDER = r"""
 import sys, time
 from pathlib import Path
-from volatility._files import output_lock
+from volatility.data.outputs import output_lock
 with output_lock(Path(sys.argv[1])):
     print("locked", flush=True)
     time.sleep(60)
@@ -107,8 +107,8 @@ def test_a_second_writer_is_refused_naming_the_holder_and_a_killed_holder_frees_
 PAUSED = r"""
 import os, sys, time
 from pathlib import Path
-import volatility.analyze_cli as cli_module
-from volatility.cli import main
+import volatility.cli.analyze as cli_module
+from volatility.cli.main import main
 write = cli_module._write
 def paused(*args, **kwargs):
     Path(os.environ["READY"]).touch()
@@ -153,8 +153,8 @@ def test_two_analyses_of_one_folder_one_computes_and_writes_the_other_is_refused
 HOOKED = r"""
 import os, sys, time
 from pathlib import Path
-import volatility._files as files
-from volatility.cli import main
+import volatility.data.outputs as files
+from volatility.cli.main import main
 marks, pause = Path(os.environ["MARKS"]), float(os.environ["PAUSE"])
 def mark(name):
     (marks / name).touch()
@@ -322,7 +322,7 @@ def test_stale_temporaries_are_removed_but_a_live_writers_stay(tmp_path):
 KILLED_FILE = r"""
 import sys, time
 from pathlib import Path
-from volatility._files import staged_file
+from volatility.data.outputs import staged_file
 with staged_file(Path(sys.argv[1]), suffix=".mp4") as temporary:
     temporary.write_bytes(b"half")
     print("writing", flush=True)
@@ -426,7 +426,7 @@ def test_the_page_of_evil_runs_pastes_safely_into_bash(runs, tmp_path):
 def test_a_command_line_with_a_control_character_is_withheld():
     from argparse import Namespace
 
-    from volatility.report import Report, shell_comment, shell_join, unsafe_in_shell
+    from volatility.report.page import Report, shell_comment, shell_join, unsafe_in_shell
 
     args = Namespace(argv=["analyze", "runs\ntouch x"])
     line = command_line(args)
@@ -546,7 +546,7 @@ def test_an_over_budget_grid_is_refused_up_front_with_the_largest_that_fits(runs
 
 
 def test_the_estimate_grows_with_the_grid_and_the_suggestion_fits(monkeypatch):
-    from volatility.qvalues import (
+    from volatility.stats.qvalues import (
         MEMORY_BUDGET_GIB,
         check_grid_budget,
         grid_working_set_bytes,
@@ -574,9 +574,9 @@ def test_the_estimate_grows_with_the_grid_and_the_suggestion_fits(monkeypatch):
 
 MEASURE = r"""
 import json, resource, sys
-import volatility.analyze_cli, volatility.plot_cli, volatility.qvalues, netCDF4, matplotlib
+import volatility.cli.analyze, volatility.cli.plot, volatility.stats.qvalues, netCDF4, matplotlib
 matplotlib.use("Agg")
-from volatility.cli import main
+from volatility.cli.main import main
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 code = main(sys.argv[1:])
 after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -585,7 +585,7 @@ print(json.dumps({"code": code, "kib": after - before}))
 
 
 def test_the_estimate_bounds_the_memory_an_analysis_takes(runs, tmp_path):
-    from volatility.qvalues import grid_working_set_bytes
+    from volatility.stats.qvalues import grid_working_set_bytes
 
     points = 200
     argv = ["analyze", str(runs), "--out", str(tmp_path / "a"), "--grid",

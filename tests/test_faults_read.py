@@ -19,7 +19,7 @@ import zarr
 from conftest import train_tiny_runs
 
 import volatility as vol
-from volatility.records import RunError, Skipped, find_runs, read_meta
+from volatility.data.records import RunError, Skipped, find_runs, read_meta
 
 RUN = "swingup-crowdq-e1-s0"
 GRID = "theta=-3:3:6,theta_dot=-5:5:4"
@@ -54,7 +54,7 @@ def cli(*args, patch: str = "", env: dict | None = None) -> subprocess.Completed
     """``volatility ARGS`` in a child process (``patch``: Python run first, e.g. :data:`DENY`)."""
     command = [sys.executable, "-m", "volatility", *map(str, args)]
     if patch:
-        code = patch + "\nfrom volatility.cli import main\nsys.exit(main(sys.argv[1:]))"
+        code = patch + "\nfrom volatility.cli.main import main\nsys.exit(main(sys.argv[1:]))"
         command = [sys.executable, "-c", code, *map(str, args)]
     full_env = {**os.environ, "MPLBACKEND": "Agg", **(env or {})}
     return subprocess.run(command, capture_output=True, text=True, timeout=300, env=full_env)
@@ -347,7 +347,7 @@ def test_the_summary_header_names_the_final_window(runs):
 
 SAFETY = """
 import errno, sys
-import volatility.cli as cli
+import volatility.cli.main as cli
 kind = sys.argv.pop()
 def fail(args):
     if kind == "enospc":
@@ -381,14 +381,14 @@ cli._summary = fail
     ("store", "volatility summary: error: cannot write runs/x: disk full"),
 ])
 def test_faults_escape_main_as_one_line(kind, expected):
-    code = SAFETY + "\nfrom volatility.cli import main\nsys.exit(main(['summary', 'r']))"
+    code = SAFETY + "\nfrom volatility.cli.main import main\nsys.exit(main(['summary', 'r']))"
     out = subprocess.run([sys.executable, "-c", code, kind], capture_output=True, text=True,
                          timeout=120)
     one_line_error(out, expected)
 
 
 def test_interrupts_and_bugs_keep_their_behaviour():
-    code = SAFETY + "\nfrom volatility.cli import main\nsys.exit(main(['summary', 'r']))"
+    code = SAFETY + "\nfrom volatility.cli.main import main\nsys.exit(main(['summary', 'r']))"
     out = subprocess.run([sys.executable, "-c", code, "interrupt"], capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 130 and out.stderr.strip() == "interrupted"

@@ -98,7 +98,7 @@ def test_a_second_writer_is_refused_and_the_first_finishes_cleanly(tmp_path, str
     slow = ("import sys, time; import agents.core.store as r; flush = r.RunGroupWriter.flush\n"
             "def slow(self, *a): flush(self, *a); time.sleep(0.5)\n"
             "r.RunGroupWriter.flush = slow\n"
-            "from volatility.cli import main; sys.exit(main(sys.argv[1:]))")
+            "from volatility.cli.main import main; sys.exit(main(sys.argv[1:]))")
     first = subprocess.Popen([sys.executable, "-c", slow,
                               *train_args(out, 800, "--steps-per-episode", "100")],
                              stderr=subprocess.PIPE, text=True)

@@ -14,9 +14,9 @@ from conftest import train_tiny_runs  # noqa: E402
 from PIL import Image  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from volatility import movies as movie_module  # noqa: E402
-from volatility._kernels import tanh_approx  # noqa: E402
-from volatility.cli import main  # noqa: E402
+from volatility.plots import movies as movie_module  # noqa: E402
+from volatility.data.models.mlp_kernel import tanh_approx  # noqa: E402
+from volatility.cli.main import main  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 

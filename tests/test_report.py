@@ -1,4 +1,4 @@
-"""volatility.report: a static page that escapes its text and shows only files beside it."""
+"""volatility.report.page: a static page that escapes its text and shows only files beside it."""
 
 import os
 from datetime import datetime, timezone
@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 import volatility
-from volatility.report import Report, referenced_files
+from volatility.report.page import Report, referenced_files
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

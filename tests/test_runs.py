@@ -15,7 +15,7 @@ import xarray as xr
 from agents.algorithms.crowdq import CrowdQConfig
 from agents.core.store import RunGroupWriter, RunStoreError, read_run_json
 from agents.core.driver import train_swingup
-from volatility.cli import main
+from volatility.cli.main import main
 
 CONFIG = CrowdQConfig(ensemble_size=2, total_steps=1200, steps_per_episode=200,
                       replays_per_episode=2, batch_size=64, scg_iterations=3, evaluation_steps=60)
@@ -165,7 +165,7 @@ CLI_ARGS = ["train", "swingup", "--ensemble-size", "2", "--seeds", "0-1", "--ste
 def test_kill_9_mid_run_then_resume_is_bit_identical(tmp_path):
     """A real SIGKILL of a training subprocess, then `volatility train --resume`."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    code = ("import sys; from volatility.cli import main; sys.exit(main(sys.argv[1:]))")
+    code = ("import sys; from volatility.cli.main import main; sys.exit(main(sys.argv[1:]))")
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-c", code, *CLI_ARGS, "--out", str(out)], env=env)
     run = out / "swingup-crowdq-e2-s0"

@@ -5,9 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from volatility.cli import main
-from volatility.records import RunError, evaluation_dataset, find_runs, read_meta
-from volatility.summary import format_table, summarize, summarize_run
+from volatility.cli.main import main
+from volatility.data.records import RunError, evaluation_dataset, find_runs, read_meta
+from volatility.stats.summary import format_table, summarize, summarize_run
 
 
 def write_run(root: Path, ensemble_size: int, seed: int, returns: list[float],

@@ -14,10 +14,10 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from conftest import tree  # noqa: E402
 
-from volatility import training_plots as tp  # noqa: E402
+from volatility.plots import training as tp  # noqa: E402
 from volatility.errors import UsageError  # noqa: E402
-from volatility.plot_cli import add_parser, run_plot, write_training_figures  # noqa: E402
-from volatility.records import RunError  # noqa: E402
+from volatility.cli.plot import add_parser, run_plot, write_training_figures  # noqa: E402
+from volatility.data.records import RunError  # noqa: E402
 
 EVERY = 10_000
 THRESHOLD = 1800.0
@@ -85,7 +85,7 @@ def test_evaluation_curves_put_every_run_on_the_union_of_steps(runs):
 
 
 def test_run_objects_and_collections_read_the_same(runs):
-    from volatility.records import evaluation_dataset, find_runs
+    from volatility.data.records import evaluation_dataset, find_runs
 
     class FakeRun:  # a Run without checkpoints: only evaluations are needed
         def __init__(self, path):

@@ -2,6 +2,6 @@
 
 import sys
 
-from volatility.cli import main
+from volatility.cli.main import main
 
 sys.exit(main())

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from volatility.records import Skipped, evaluation_dataset, find_runs, printable
+from volatility.data.records import Skipped, evaluation_dataset, find_runs, printable
 
 __all__ = ["RunSummary", "GroupSummary", "summarize_run", "summarize", "format_table",
            "check_options", "NoMatchingSeeds"]
@@ -42,7 +42,7 @@ class RunSummary:
 def summarize_run(evaluation: xr.Dataset, final_window: int = 50_000,
                   until: int | None = None) -> RunSummary:
     """Solving, final return and forgetting of one run's evaluations (up to step ``until``);
-    ``evaluation`` as :func:`volatility.records.evaluation_dataset` (or ``Run.evaluations``)."""
+    ``evaluation`` as :func:`volatility.data.records.evaluation_dataset` (or ``Run.evaluations``)."""
     ret = evaluation["return"].values
     step = evaluation["step"].values
     if until is not None:
@@ -97,7 +97,7 @@ def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
 
     Raises ``ValueError`` for a negative or zero ``final_window``, a negative ``until`` or
     checkpoint, and ``seeds`` that match no run (naming the seeds there are). Folders that
-    could not be read are appended to ``skipped`` (see :func:`volatility.records.find_runs`).
+    could not be read are appended to ``skipped`` (see :func:`volatility.data.records.find_runs`).
     """
     check_options(checkpoints, final_window, until)
     groups: dict[int, list[RunSummary]] = defaultdict(list)

@@ -17,12 +17,12 @@ changed, with a red dot at the agent and a drawing of the cart-pole beneath::
 ``decisions=True`` animates instead how the decision map over a fixed slice evolves during
 training (one frame per update, or every ``every``-th). The change maps of all frames are
 computed together, a chunk of updates at a time, by a compiled kernel
-(:mod:`volatility._kernels`) for the swing-up's network shape and by batched torch code for
+(:mod:`volatility.data.models.mlp_kernel`) for the swing-up's network shape and by batched torch code for
 any other network. Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF;
 every frame size is a multiple of 16.
 
 A movie has at most :data:`MAX_FRAMES` frames. Failures say which side failed: reading a run
-(a damaged or unreadable store) raises :class:`~volatility.records.RunError` naming it; writing
+(a damaged or unreadable store) raises :class:`~volatility.data.records.RunError` naming it; writing
 the file (no space left, an unwritable folder, ffmpeg failing) raises :class:`MovieWriteError`,
 an ``OSError``, and leaves any earlier file at the destination as it was.
 """
@@ -41,11 +41,11 @@ import torch
 import xarray as xr
 
 from agents.algorithms.crowdq import vote
-from volatility.grid import UNITS, StateGrid
-from volatility.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
-from volatility.qvalues import _uses_fast_path, iter_q_values
-from volatility.records import RunError
-from volatility.run import Run, evaluate_networks, open_run
+from volatility.data.grid import UNITS, StateGrid
+from volatility.stats.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
+from volatility.stats.qvalues import _uses_fast_path, iter_q_values
+from volatility.data.records import RunError
+from volatility.data.runs import Run, evaluate_networks, open_run
 
 __all__ = ["trajectory", "slice_change_fraction", "movie_frames", "movie", "write_movie",
            "default_output", "MovieWriteError",
@@ -210,7 +210,7 @@ def _slice_grid(run: Run, grid: StateGrid | str | None, default: str) -> StateGr
 
 def _fast_parts(run: Run, params: list[torch.Tensor], grid: StateGrid, fixed: np.ndarray,
                 fixed_names: Sequence[str]) -> list[np.ndarray]:
-    """The kernel's outer-sum pieces (:func:`volatility._kernels.slice_decision_changes`)."""
+    """The kernel's outer-sum pieces (:func:`volatility.data.models.mlp_kernel.slice_decision_changes`)."""
     spec = run.network_spec
     w0, b0, w1, b1 = (p.numpy() for p in params)  # [c, M, in, H], [c, M, H], [c, M, H, 1], ...
     index = dict(zip(run.state_variables, spec.state_inputs))
@@ -295,7 +295,7 @@ def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
 
 def _change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np.ndarray,
                    threads: int | None, progress: bool) -> np.ndarray:
-    from volatility._kernels import slice_decision_changes
+    from volatility.data.models.mlp_kernel import slice_decision_changes
 
     n2, n1 = grid.shape
     frames = len(states)
@@ -349,7 +349,7 @@ def _numba_threads(n: int) -> Iterator[None]:
 
 
 def _bar(total: int, enabled: bool, description: str):
-    from volatility._progress import progress_bar
+    from volatility.progress import progress_bar
 
     return progress_bar(total=total, enabled=enabled, desc=description, unit="update",
                         leave=False, dynamic_ncols=True)
@@ -567,7 +567,7 @@ class _DecisionMovie:
         self.canvas.animate([*self.images, *self.labels, *self.markers])
 
     def _decisions(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
-        from volatility.metrics import ensemble_decision, majority_size
+        from volatility.stats.metrics import ensemble_decision, majority_size
 
         for q in _read_stream(run, iter_q_values(run, self.grid, updates,
                                                  threads=self.threads)):
@@ -606,7 +606,7 @@ class _DecisionMovie:
 def _memory_bytes(runs: list[Run], grid: StateGrid, frames: int, decisions: bool) -> int:
     """An upper estimate of a movie's memory: the maps of the frames computed (``frames``
     slices of ``grid``) or, for a decisions movie, one chunk of Q per run as in an analysis."""
-    from volatility.qvalues import grid_working_set_bytes
+    from volatility.stats.qvalues import grid_working_set_bytes
 
     cells = int(np.prod(grid.shape))
     if decisions:
@@ -621,8 +621,8 @@ def _memory_bytes(runs: list[Run], grid: StateGrid, frames: int, decisions: bool
 
 def _check_memory(runs: list[Run], grid: StateGrid, frames: int, decisions: bool) -> None:
     """ValueError (one line) if the movie's working set exceeds the memory budget of the
-    analysis (:func:`volatility.qvalues.memory_budget_bytes`)."""
-    from volatility.qvalues import MEMORY_ENV, memory_budget_bytes
+    analysis (:func:`volatility.stats.qvalues.memory_budget_bytes`)."""
+    from volatility.stats.qvalues import MEMORY_ENV, memory_budget_bytes
 
     need, budget = _memory_bytes(runs, grid, frames, decisions), memory_budget_bytes()
     if need > budget:
@@ -704,7 +704,7 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
                 "max_change_fraction": [float(m.max()) for m in maps]}
 
     def frames() -> Iterator[np.ndarray]:
-        from volatility._progress import progress_bar
+        from volatility.progress import progress_bar
 
         for t in progress_bar(range(len(movie)), enabled=progress, desc="drawing frames",
                               unit="frame", leave=False, dynamic_ncols=True):
@@ -820,7 +820,7 @@ def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLi
 
 def _write_atomically(path: Path, fmt: str, frames: Iterator[np.ndarray], fps: float) -> None:
     """Write beside ``path`` and rename into place; a failure to write is a MovieWriteError."""
-    from volatility._files import staged_file
+    from volatility.data.outputs import staged_file
 
     try:
         with staged_file(path, suffix=f".{fmt}") as temporary:  # ffmpeg needs the suffix

@@ -25,8 +25,8 @@ from xarray.backends import BackendArray
 from xarray.core import indexing
 
 from agents.core.integrity import Damage, check_run
-from volatility.grid import STATE_VARIABLES
-from volatility.records import (
+from volatility.data.grid import STATE_VARIABLES
+from volatility.data.records import (
     RunError,
     Skipped,
     cannot_read,
@@ -438,7 +438,7 @@ class Run:
     @cached_property
     def evaluations(self) -> xr.Dataset:
         """Evaluation records along ``evaluation``: ``return``, ``first_up_step``, ``solved``
-        (:func:`volatility.records.evaluation_dataset`)."""
+        (:func:`volatility.data.records.evaluation_dataset`)."""
         ds = evaluation_dataset(self.path, self.meta)
         ds.attrs["run"] = self.name
         return ds
@@ -542,7 +542,7 @@ class RunCollection:
 
     def __init__(self, runs: Sequence[Run], skipped: Sequence[Skipped] = ()):
         self.skipped: list[Skipped] = list(skipped)
-        """Folders below the root that were not read (:func:`volatility.records.find_runs`)."""
+        """Folders below the root that were not read (:func:`volatility.data.records.find_runs`)."""
         self.runs = sorted(runs, key=lambda r: (r.group_key[:3], r.group_key, r.seed))
         keyed: dict[tuple, list[Run]] = {}
         for run in self.runs:

@@ -15,9 +15,9 @@ import numpy as np
 import xarray as xr
 
 from volatility import __version__
-from volatility._progress import progress_bar
-from volatility.grid import StateGrid
-from volatility.metrics import (
+from volatility.progress import progress_bar
+from volatility.data.grid import StateGrid
+from volatility.stats.metrics import (
     SOLVED_MIN_STEP,
     EmptyWindowError,
     NeverSolvedError,
@@ -30,9 +30,9 @@ from volatility.metrics import (
     select_window,
     window_spec,
 )
-from volatility.qvalues import iter_q_values
-from volatility.records import printable
-from volatility.run import Run, RunCollection, open_runs
+from volatility.stats.qvalues import iter_q_values
+from volatility.data.records import printable
+from volatility.data.runs import Run, RunCollection, open_runs
 
 __all__ = ["analyze", "RunVolatility", "analyze_run"]
 

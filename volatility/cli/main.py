@@ -41,14 +41,14 @@ def parse_seeds(items: Sequence[str]) -> list[int]:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from volatility.training import run_training
+    from volatility.cli.train import run_training
 
     return run_training(args)
 
 
 def _summary(args: argparse.Namespace) -> int:
-    from volatility.records import RunError, Skipped
-    from volatility.summary import NoMatchingSeeds, format_table, summarize
+    from volatility.data.records import RunError, Skipped
+    from volatility.stats.summary import NoMatchingSeeds, format_table, summarize
 
     if args.final_window < 1:
         raise UsageError(f"--final-window must be at least 1 training step, got "
@@ -75,13 +75,13 @@ def _summary(args: argparse.Namespace) -> int:
 
 
 def _analyze(args: argparse.Namespace) -> int:
-    from volatility.analyze_cli import run_analyze
+    from volatility.cli.analyze import run_analyze
 
     return run_analyze(args)
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from volatility.demo import run_demo
+    from volatility.cli.demo import run_demo
 
     if args.steps < 1000:
         raise UsageError(f"--steps must be at least 1000 (one episode), got {args.steps}")
@@ -192,9 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_argument("--no-progress", action="store_true", help="no progress bar")
     analyze.set_defaults(handler=_analyze)
 
-    from volatility.check_cli import add_parser as add_check
-    from volatility.movie_cli import add_parser as add_movie
-    from volatility.plot_cli import add_parser as add_plot
+    from volatility.cli.check import add_parser as add_check
+    from volatility.cli.movie import add_parser as add_movie
+    from volatility.cli.plot import add_parser as add_plot
 
     add_plot(sub)
     add_movie(sub)
@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_ONE_LINE_ERRORS = (("volatility.records", "RunError"), ("agents.core.locking", "LockedError"),
+_ONE_LINE_ERRORS = (("volatility.data.records", "RunError"), ("agents.core.locking", "LockedError"),
                     ("agents.core.store", "RunStoreError"))
 """Errors whose message is already the one line to show (classes looked up only if imported)."""
 _FIXES = {errno.ENOSPC: "free some space, then try again",
@@ -241,7 +241,7 @@ _FIXES = {errno.ENOSPC: "free some space, then try again",
 def _error_line(error: BaseException) -> str | None:
     """The one-line message of an error the command line reports without a traceback, else
     ``None`` (a bug: let its traceback through)."""
-    from volatility.records import printable
+    from volatility.data.records import printable
 
     for module, name in _ONE_LINE_ERRORS:
         cls = getattr(sys.modules.get(module), name, None)
@@ -304,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def printable_error(error: BaseException) -> str:
     """An error's message on one line, safe to print."""
-    from volatility.records import printable
+    from volatility.data.records import printable
 
     return printable(" ".join(str(error).split()))
 

@@ -21,8 +21,8 @@ import torch
 import xarray as xr
 
 from agents.algorithms.crowdq import vote
-from volatility.qvalues import Updates, q_values_at_states, resolve_updates
-from volatility.run import Run
+from volatility.stats.qvalues import Updates, q_values_at_states, resolve_updates
+from volatility.data.runs import Run
 
 __all__ = [
     "greedy_actions",

@@ -5,7 +5,7 @@ is no JavaScript, and every image or video is a file *beside the page*, referenc
 path. :meth:`Report.write` refuses to write a page that references a file missing from its
 folder, and writes it atomically::
 
-    from volatility.report import Report
+    from volatility.report.page import Report
 
     report = Report(title="Swing-up volatility", intro="Twenty runs, N_e = 1 and 20.")
     report.section("Figure 6: N_e = 1", text="Q and the decision changes of single networks.")
@@ -316,7 +316,7 @@ class Report:
             if not target.is_file() or not target.resolve().is_relative_to(resolved):
                 raise ValueError(f"the page references {ref}, which is not a file in {folder}: "
                                  "write the file there first or drop it from the report")
-        from volatility._files import staged_file
+        from volatility.data.outputs import staged_file
 
         data = self.render().encode("utf-8")
         with staged_file(folder / name) as temporary:

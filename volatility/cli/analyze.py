@@ -1,13 +1,13 @@
 """``volatility analyze RUNS``: Figures 6 and 7 and the volatility table from a folder of runs.
 
-A thin layer over :func:`volatility.analyze` and :mod:`volatility.plots`. Every input is checked
-(the grid against the memory budget too, :func:`volatility.qvalues.check_grid_budget`) before
+A thin layer over :func:`volatility.analyze` and :mod:`volatility.plots.maps`. Every input is checked
+(the grid against the memory budget too, :func:`volatility.stats.qvalues.check_grid_budget`) before
 anything is computed; then, holding the output folder's writer lock
-(:func:`volatility._files.output_lock`), the whole analysis is computed, written into a
+(:func:`volatility.data.outputs.output_lock`), the whole analysis is computed, written into a
 temporary folder beside the output folder and swapped into place as a whole
-(:func:`volatility._files.staged_folder`), so a failure or a kill never leaves a half-written or
+(:func:`volatility.data.outputs.staged_folder`), so a failure or a kill never leaves a half-written or
 mixed analysis. The folder's ``index.html`` (:func:`analysis_report`, built with
-:mod:`volatility.report`) shows every figure and the table, and the commands that reproduce them
+:mod:`volatility.report.page`) shows every figure and the table, and the commands that reproduce them
 (every value quoted for the shell; one holding a control character is withheld).
 """
 
@@ -46,7 +46,7 @@ class Analysis:
     out: Path
     ds: xr.Dataset
     runs: Any
-    """The :class:`~volatility.run.RunCollection` analysed."""
+    """The :class:`~volatility.data.runs.RunCollection` analysed."""
     training_figures: dict[str, str]
     command: str
     root: Path
@@ -58,17 +58,17 @@ class Analysis:
 
 
 def run_analyze(args: argparse.Namespace) -> int:
-    """Run ``volatility analyze`` (``args`` from :func:`volatility.cli.build_parser`)."""
+    """Run ``volatility analyze`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
     analyze_folder(args)
     return 0
 
 
 def analyze_folder(args: argparse.Namespace) -> Analysis:
     """``volatility analyze``'s work: check, compute, write ``out`` and print the summary."""
-    from volatility.analysis import analyze
-    from volatility.metrics import parse_window
-    from volatility.records import RunError
-    from volatility.run import open_runs
+    from volatility.stats.analysis import analyze
+    from volatility.stats.metrics import parse_window
+    from volatility.data.records import RunError
+    from volatility.data.runs import open_runs
 
     root = Path(args.runs)
     out = Path(args.out) if args.out else root / "analysis"
@@ -88,7 +88,7 @@ def analyze_folder(args: argparse.Namespace) -> Analysis:
     _check_windows(runs, window, root)
     _check_output(out, root, runs)
 
-    from volatility._files import output_lock
+    from volatility.data.outputs import output_lock
 
     with output_lock(out):  # one writer per output folder, from the computing on
         try:
@@ -99,7 +99,7 @@ def analyze_folder(args: argparse.Namespace) -> Analysis:
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
 
-        from volatility.plot_cli import draw_training_figures
+        from volatility.cli.plot import draw_training_figures
 
         try:
             training = draw_training_figures(runs, "png")
@@ -123,7 +123,7 @@ def analyze_folder(args: argparse.Namespace) -> Analysis:
               "default_rng(2019))")
     notes = _notes(ds) + figure_notes + list(training.notes)
     if notes:
-        from volatility.report import shell_comment
+        from volatility.report.page import shell_comment
 
         print("notes:")
         for note in notes:  # run.json's strings, with control characters shown escaped
@@ -135,7 +135,7 @@ def analyze_folder(args: argparse.Namespace) -> Analysis:
 
 
 def _grid(grid_spec: str | None, fixed_spec: str | None, runs):
-    from volatility.grid import StateGrid
+    from volatility.data.grid import StateGrid
 
     state_variables = runs.runs[0].state_variables
     try:
@@ -156,7 +156,7 @@ def _grid(grid_spec: str | None, fixed_spec: str | None, runs):
 
 def _check_windows(runs, window, root: Path) -> None:
     """Refuse a window that leaves no run (``analyze`` would find that only after computing)."""
-    from volatility.metrics import (
+    from volatility.stats.metrics import (
         SOLVED_MIN_STEP,
         EmptyWindowError,
         NeverSolvedError,
@@ -196,7 +196,7 @@ def _check_windows(runs, window, root: Path) -> None:
 
 def _check_memory(grid, runs) -> int:
     """Refuse a grid whose working set exceeds the memory budget; return the estimate."""
-    from volatility.qvalues import check_grid_budget
+    from volatility.stats.qvalues import check_grid_budget
 
     members = max(run.ensemble_size for run in runs)
     actions = max(len(run.actions) for run in runs)
@@ -211,7 +211,7 @@ def _check_memory(grid, runs) -> int:
 
 def _hidden(runs) -> int:
     """The widest hidden layer of the runs that take the general (matmul) Q path, else 0."""
-    from volatility.qvalues import _uses_fast_path
+    from volatility.stats.qvalues import _uses_fast_path
 
     widths = [max(run.network_spec.hidden, default=1) for run in runs
               if not _uses_fast_path(run.network_spec)]
@@ -219,7 +219,7 @@ def _hidden(runs) -> int:
 
 
 def _out_of_memory(estimate: int) -> str:
-    from volatility.qvalues import MEMORY_ENV, format_bytes, memory_budget_bytes
+    from volatility.stats.qvalues import MEMORY_ENV, format_bytes, memory_budget_bytes
 
     return (f"ran out of memory (the estimate was {format_bytes(estimate)}, the budget "
             f"{format_bytes(memory_budget_bytes())}): use a smaller --grid, or lower "
@@ -229,7 +229,7 @@ def _out_of_memory(estimate: int) -> str:
 def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
     """Refuse an output folder that cannot be written, that is or lies inside a run directory,
     that holds the runs, or that cannot be replaced as a whole."""
-    from volatility._files import _real, enclosing_runs, unpublishable_folder, unwritable_folder
+    from volatility.data.outputs import _real, enclosing_runs, unpublishable_folder, unwritable_folder
 
     problem = unwritable_folder(out)
     if problem:
@@ -258,7 +258,7 @@ def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
 
 def _figure_sizes(ds: xr.Dataset) -> tuple[int, int, list[str]]:
     """Figure 6's ensemble size (1, else the smallest analysed) and Figure 7's (the largest)."""
-    from volatility.plots import default_ensemble_size
+    from volatility.plots.maps import default_ensemble_size
 
     small = default_ensemble_size(ds)
     large = default_ensemble_size(ds, largest=True)
@@ -278,7 +278,7 @@ def _figures(ds: xr.Dataset, small: int, large: int) -> dict:
     """The figures by file name (matplotlib Figures, no pyplot: safe on any backend)."""
     from matplotlib.figure import Figure
 
-    from volatility import plots
+    from volatility.plots import maps as plots
 
     def new(size: tuple[float, float] = (6.4, 4.8)) -> tuple[Figure, object]:
         figure = Figure(figsize=size, layout="constrained")
@@ -317,12 +317,12 @@ def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
            training=None) -> None:
     """Write everything into a temporary folder beside ``out``, then swap it into place.
 
-    ``report`` (a :class:`volatility.report.Report`) is written last into the temporary folder,
+    ``report`` (a :class:`volatility.report.page.Report`) is written last into the temporary folder,
     which checks that every file it shows is there; the folder replaces ``out`` as a whole
-    (:func:`volatility._files.staged_folder`), so ``out/index.html`` never references a file
+    (:func:`volatility.data.outputs.staged_folder`), so ``out/index.html`` never references a file
     that is not in ``out``, and ``out`` never mixes old and new files.
     """
-    from volatility._files import staged_folder
+    from volatility.data.outputs import staged_folder
 
     figures = _figures(ds, small, large)  # drawn before anything touches the disk
     try:
@@ -330,7 +330,7 @@ def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
             _write_netcdf(ds, staging / "volatility.nc", out)
             for name, figure in figures.items():
                 figure.savefig(staging / name, dpi=DPI)
-            if training is not None:  # volatility.plot_cli.TrainingFigures
+            if training is not None:  # volatility.cli.plot.TrainingFigures
                 for name, figure in training.figures.items():
                     figure.savefig(staging / name, dpi=DPI)
                 for name, text in training.texts.items():
@@ -435,11 +435,11 @@ TRAIN_FLAGS = {"scg_iterations": "--scg-iterations", "scg_rule": "--scg-rule",
 
 
 def command_line(args: argparse.Namespace) -> str:
-    """This analysis as one shell command: ``args.argv`` (stored by :func:`volatility.cli.main`)
+    """This analysis as one shell command: ``args.argv`` (stored by :func:`volatility.cli.main.main`)
     when there, else rebuilt from the parsed options (a call from Python). Every word is quoted
     for the shell; if one holds a control character (a newline...), a comment line saying the
     command was withheld comes back instead."""
-    from volatility.report import shell_comment, shell_join
+    from volatility.report.page import shell_comment, shell_join
 
     argv = getattr(args, "argv", None)
     if argv is None:
@@ -483,12 +483,12 @@ def train_commands(runs) -> list[str]:
     a comment (train those with :func:`agents.core.driver.train_swingup`).
 
     The lines are safe to paste into a shell: every value from run.json or a path is quoted
-    (:func:`volatility.report.shell_join`); a command with a value holding a control character
+    (:func:`volatility.report.page.shell_join`); a command with a value holding a control character
     is withheld (a comment says so), and comments show such characters escaped.
     """
     from agents.algorithms.crowdq import CrowdQConfig
     from agents.core.driver import flat_settings
-    from volatility.report import shell_comment, shell_join
+    from volatility.report.page import shell_comment, shell_join
 
     defaults = CrowdQConfig().to_dict()
     lines: list[str] = []
@@ -572,9 +572,9 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
                     extra_figures: dict[str, str] | None = None, *,
                     root: Path | str | None = None, movies: dict[str, str] | None = None):
     """The page ``volatility analyze`` writes as ``out/index.html``
-    (a :class:`volatility.report.Report`; nothing is written here).
+    (a :class:`volatility.report.page.Report`; nothing is written here).
 
-    ``ds`` is the analysis, ``runs`` the :class:`~volatility.run.RunCollection` it was made
+    ``ds`` is the analysis, ``runs`` the :class:`~volatility.data.runs.RunCollection` it was made
     from, ``command`` the command line shown under "Commands" (:func:`command_line`), ``root``
     the runs folder (default: the folder holding every run). ``extra_figures`` (file ->
     caption, files relative to ``out``) go into a "Training" section before Figure 6;
@@ -582,7 +582,7 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
     Add more blocks to the returned report before writing it; every file it shows must be in
     the folder it is written into.
     """
-    from volatility.report import Report
+    from volatility.report.page import Report
 
     if root is None:
         root = os.path.commonpath([str(r.path.parent) for r in runs])

@@ -56,7 +56,7 @@ class RunCheck:
 
 
 def _damage_text(run: Path, damage: Any) -> str:
-    from volatility.records import printable
+    from volatility.data.records import printable
 
     try:
         where = os.path.relpath(damage.path, run)
@@ -74,8 +74,8 @@ def _plural(n: int, word: str) -> str:
 def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
     """The full check of one run directory (never raises for a damaged or unreadable run)."""
     from agents.core.integrity import check_run
-    from volatility.records import RunError, cannot_read, printable, read_meta
-    from volatility.run import NetworkSpec
+    from volatility.data.records import RunError, cannot_read, printable, read_meta
+    from volatility.data.runs import NetworkSpec
 
     path = Path(path)
     name = printable(path.name if name is None else name)
@@ -118,7 +118,7 @@ def check_runs(root: str | Path, progress: bool = False,
     ``on_result`` is called with each result as it comes (the command line prints it). Raises
     :class:`volatility.RunError` when ``root`` does not exist or cannot be read, or holds no run.
     """
-    from volatility.records import Skipped, find_runs
+    from volatility.data.records import Skipped, find_runs
 
     root = Path(root)
     skipped: list[Skipped] = []
@@ -128,8 +128,8 @@ def check_runs(root: str | Path, progress: bool = False,
 
 def _check_found(root: Path, paths: list[Path], skipped: list[Any], progress: bool,
                  on_result: Callable[[RunCheck], None] | None) -> list[RunCheck]:
-    from volatility._progress import progress_bar
-    from volatility.records import printable
+    from volatility.progress import progress_bar
+    from volatility.data.records import printable
 
     items: list[tuple[Path, Any]] = [(p, None) for p in paths]
     items += [(s.path, s) for s in skipped if s.unreadable]
@@ -149,7 +149,7 @@ def _check_found(root: Path, paths: list[Path], skipped: list[Any], progress: bo
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``check`` subcommand to ``subparsers`` (of :func:`volatility.cli.build_parser`)."""
+    """Add the ``check`` subcommand to ``subparsers`` (of :func:`volatility.cli.main.build_parser`)."""
     check = subparsers.add_parser(
         "check",
         help="check every run below a folder in full: complete, resumable, damaged (what and "
@@ -174,10 +174,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    """Run ``volatility check`` (``args`` from :func:`volatility.cli.build_parser`)."""
+    """Run ``volatility check`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
     from tqdm import tqdm
 
-    from volatility.records import RunError, Skipped, find_runs
+    from volatility.data.records import RunError, Skipped, find_runs
 
     root = Path(args.runs)
     skipped: list[Skipped] = []

@@ -1,9 +1,9 @@
 """``volatility plot RUNS``: the paper's Figures 1 and 2 and a forgetting table from evaluations.
 
-A thin layer over :mod:`volatility.training_plots`. Only ``evaluation.jsonl`` and ``run.json``
+A thin layer over :mod:`volatility.plots.training`. Only ``evaluation.jsonl`` and ``run.json``
 are read, so runs without checkpoints plot too. Everything is read and drawn before anything is
 written; the files are then written into a temporary folder beside the output folder and moved
-into place (:func:`volatility._files.staged_folder`), so a failure never leaves a half-written
+into place (:func:`volatility.data.outputs.staged_folder`), so a failure never leaves a half-written
 file (other files there stay). The command holds the output folder's writer lock (the one
 ``analyze`` and ``movie`` hold) from before the runs are read until the files are in place, so
 a second writer of that folder is refused in one line.
@@ -38,7 +38,7 @@ SMOOTH = 10
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``plot`` subcommand to ``subparsers`` (of :func:`volatility.cli.build_parser`)."""
+    """Add the ``plot`` subcommand to ``subparsers`` (of :func:`volatility.cli.main.build_parser`)."""
     plot = subparsers.add_parser(
         "plot",
         help="the training figures of the runs below a folder: Figures 1a, 1b and 2, forgetting",
@@ -93,11 +93,11 @@ def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, 
                           *, smooth: int = SMOOTH, progress: bool = False) -> TrainingFigures:
     """Read the runs once and draw every training figure (no pyplot; safe on any backend).
 
-    Raises :class:`volatility.records.RunError` or ``ValueError`` on bad input.
+    Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
     """
     from matplotlib.figure import Figure
 
-    from volatility import training_plots as tp
+    from volatility.plots import training as tp
 
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
@@ -190,7 +190,7 @@ def write_training_figures(runs: Any, folder: str | Path, fmt: str = "png",
     Writes ``fig1a``, ``fig1b``, ``fig2`` and ``forgetting`` as ``.<fmt>`` and
     ``forgetting.md``, directly (the caller makes that atomic if it needs to). Returns file
     name -> one-line caption. ``smooth``: Figure 1a's rolling mean, in evaluations.
-    Raises :class:`volatility.records.RunError` or ``ValueError``.
+    Raises :class:`volatility.data.records.RunError` or ``ValueError``.
     """
     drawn = draw_training_figures(runs, fmt, choice_seed, n, smooth=smooth)
     _save(drawn, Path(folder))
@@ -199,7 +199,7 @@ def write_training_figures(runs: Any, folder: str | Path, fmt: str = "png",
 
 def run_plot(args: argparse.Namespace) -> int:
     """Run ``volatility plot`` (``args`` from a parser built with :func:`add_parser`)."""
-    from volatility.records import RunError
+    from volatility.data.records import RunError
 
     root = Path(args.runs)
     out = Path(args.out) if args.out else root / "analysis"
@@ -213,7 +213,7 @@ def run_plot(args: argparse.Namespace) -> int:
         raise UsageError(f"{root} is not a folder: give the folder your runs were written to "
                          "(or one run directory)")
     _check_output(out)
-    from volatility._files import output_lock
+    from volatility.data.outputs import output_lock
 
     with output_lock(out):
         try:
@@ -239,7 +239,7 @@ def run_plot(args: argparse.Namespace) -> int:
 
 
 def _check_output(out: Path) -> None:
-    from volatility._files import unwritable_folder
+    from volatility.data.outputs import unwritable_folder
 
     problem = unwritable_folder(out)
     if problem:
@@ -248,7 +248,7 @@ def _check_output(out: Path) -> None:
 
 def _write(out: Path, drawn: TrainingFigures) -> None:
     """Write into a temporary folder beside ``out``, then move each file into place."""
-    from volatility._files import staged_folder
+    from volatility.data.outputs import staged_folder
 
     try:
         with staged_folder(out) as staging:

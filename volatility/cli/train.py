@@ -12,7 +12,7 @@ from tqdm.auto import tqdm
 from agents.algorithms.crowdq import CrowdQConfig
 from agents.core.store import RunStoreError
 from agents.core.driver import EpisodeProgress, plan_group, train_swingup
-from volatility.cli import parse_seeds
+from volatility.cli.main import parse_seeds
 from volatility.errors import UsageError
 
 MAX_THREADS = 256
@@ -47,7 +47,7 @@ def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConf
 
 def check_out(out: Path) -> None:
     """Refuse an ``--out`` that is a file, lies inside a run directory, or cannot be written."""
-    from volatility._files import enclosing_runs, unwritable_folder
+    from volatility.data.outputs import enclosing_runs, unwritable_folder
 
     problem = unwritable_folder(out)
     if problem:

@@ -32,8 +32,8 @@ from agents.tasks.swingup.controllers import SwingUpController
 from agents.algorithms.crowdq import CrowdQConfig
 from agents.tasks.swingup import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
 from volatility.errors import UsageError
-from volatility.metrics import SOLVED_MIN_STEP
-from volatility.training import train_with_progress
+from volatility.stats.metrics import SOLVED_MIN_STEP
+from volatility.cli.train import train_with_progress
 
 SIZES = (1, 10)
 SEEDS = (0, 1, 2, 3)
@@ -89,7 +89,7 @@ def _train(out: Path, sizes: Sequence[int], seeds: Sequence[int], train_steps: i
 
 def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
     """The analysis window (``solved`` unless no run has it: then ``all``) and a note why."""
-    from volatility.metrics import EmptyWindowError, NeverSolvedError, select_window
+    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, select_window
 
     if window is not None:
         return window, None
@@ -106,7 +106,7 @@ def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
 
 def _movie_pair(runs, sizes: Sequence[int], window: str):
     """The N_e = small and N_e = large runs of one seed that both have the movie's window."""
-    from volatility.metrics import EmptyWindowError, NeverSolvedError, select_window
+    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, select_window
 
     by_size = runs.by_ensemble_size
     small, large = by_size.get(min(sizes), []), by_size.get(max(sizes), [])
@@ -137,7 +137,7 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
     Raises :class:`~volatility.errors.UsageError` before anything is trained if ``out`` cannot
     be a folder (say, it is a file) or another process is writing it.
     """
-    from volatility._files import output_lock, unwritable_folder
+    from volatility.data.outputs import output_lock, unwritable_folder
 
     out = Path(out)
     problem = unwritable_folder(out)
@@ -151,10 +151,10 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
 def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequence[int],
               sizes: Sequence[int], movie_steps: int, window: str | None, grid: str | None,
               fresh: bool, progress: bool) -> Path:
-    from volatility._files import output_lock
-    from volatility.analyze_cli import analyze_folder
-    from volatility.cli import build_parser
-    from volatility.run import open_runs
+    from volatility.data.outputs import output_lock
+    from volatility.cli.analyze import analyze_folder
+    from volatility.cli.main import build_parser
+    from volatility.data.runs import open_runs
 
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -172,7 +172,7 @@ def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequen
               f"starts at step {SOLVED_MIN_STEP:g}: the analysis will use all updates)")
     _train(runs_dir, sizes, seeds, train_steps, steps, fresh, progress)
     runs = open_runs(runs_dir)
-    from volatility.summary import summarize_run
+    from volatility.stats.summary import summarize_run
 
     for size, members in runs.by_ensemble_size.items():
         summaries = [summarize_run(r.evaluations) for r in members]
@@ -206,7 +206,7 @@ def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequen
 def _movie_and_report(out: Path, analysis: Path, analysis_written, runs, sizes: Sequence[int],
                       movie_steps: int, window: str, fresh: bool, progress: bool,
                       started: float) -> Path:
-    from volatility.movies import movie
+    from volatility.plots.movies import movie
 
     movies: dict[str, str] = {}
     pair = _movie_pair(runs, sizes, window)

@@ -4,7 +4,7 @@ A movie that follows the agent needs, for every frame, the decision-change count
 through the agent's current state: frames x updates x members x actions x cells evaluations of
 a Q-network (about 1e10 for 120 frames of a 20-member run over its 1000-update ``solved``
 window). This kernel evaluates the one-hidden-layer, action-input networks of the swing-up
-(:func:`volatility.qvalues` calls them the fast path) over all of them in one fused pass: the
+(:func:`volatility.stats.qvalues` calls them the fast path) over all of them in one fused pass: the
 first layer as an outer sum of per-row, per-column, per-action and per-frame vectors, the
 hidden units, each member's greedy action, the ensemble vote of :func:`agents.algorithms.crowdq.vote` and
 the comparison with the previous update, without materialising any Q-value array.

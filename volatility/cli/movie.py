@@ -19,11 +19,11 @@ from volatility.errors import UsageError
 __all__ = ["add_parser", "run_movie"]
 
 MAX_FRAMES = 2000
-""":data:`volatility.movies.MAX_FRAMES` (here too, so ``--help`` does not import torch)."""
+""":data:`volatility.plots.movies.MAX_FRAMES` (here too, so ``--help`` does not import torch)."""
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``movie`` subcommand to ``subparsers`` (of :func:`volatility.cli.build_parser`)."""
+    """Add the ``movie`` subcommand to ``subparsers`` (of :func:`volatility.cli.main.build_parser`)."""
     movie = subparsers.add_parser(
         "movie",
         help="a movie of the agent's rollout over its decision-change map (Figures 8 and 9)",
@@ -117,7 +117,7 @@ def _check(args: argparse.Namespace) -> None:
 
 def _destination(args: argparse.Namespace, runs: list) -> tuple[Path, str]:
     """The movie file and its format; an existing folder as --out takes the default name."""
-    from volatility.movies import default_output
+    from volatility.plots.movies import default_output
 
     given = Path(args.out) if args.out else None
     if given is not None and given.is_dir():
@@ -161,13 +161,13 @@ def _empty_window(error: Exception, runs: list, window) -> str:
 
 
 def run_movie(args: argparse.Namespace) -> int:
-    """Run ``volatility movie`` (``args`` from :func:`volatility.cli.build_parser`)."""
-    from volatility._files import clean_stale, output_lock
-    from volatility.grid import StateGrid
-    from volatility.metrics import EmptyWindowError, NeverSolvedError, parse_window
-    from volatility.movies import SLICE_GRID, MovieWriteError, movie
-    from volatility.records import RunError
-    from volatility.run import open_run
+    """Run ``volatility movie`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
+    from volatility.data.outputs import clean_stale, output_lock
+    from volatility.data.grid import StateGrid
+    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, parse_window
+    from volatility.plots.movies import SLICE_GRID, MovieWriteError, movie
+    from volatility.data.records import RunError
+    from volatility.data.runs import open_run
 
     _check(args)
     window = None

@@ -1,12 +1,12 @@
 """The paper's Figures 1 and 2 (and a forgetting chart) from evaluation records alone.
 
-Everything here reads ``evaluation.jsonl`` through :func:`volatility.records.evaluation_dataset`
+Everything here reads ``evaluation.jsonl`` through :func:`volatility.data.records.evaluation_dataset`
 (or ``Run.evaluations``), never the checkpoints, so runs whose ``checkpoints.zarr`` was deleted
 still plot. ``runs`` may be a folder of runs (or one run directory), a
-:class:`volatility.run.RunCollection`, an iterable of :class:`volatility.run.Run`, or the Dataset
+:class:`volatility.data.runs.RunCollection`, an iterable of :class:`volatility.data.runs.Run`, or the Dataset
 of :func:`evaluation_curves` (read once, plot many times)::
 
-    from volatility import training_plots as tp
+    from volatility.plots import training as tp
 
     curves = tp.evaluation_curves("runs/repro")   # (run, step): every evaluation return
     tp.plot_learning_curves(curves)               # Figure 1a
@@ -14,7 +14,7 @@ of :func:`evaluation_curves` (read once, plot many times)::
     tp.plot_runs(curves, ensemble_size=1)         # Figure 2, four runs drawn with default_rng(2019)
     print(tp.format_forgetting(tp.forgetting_summary(curves)))
 
-Definitions (the same as :mod:`volatility.summary`, whose :func:`~volatility.summary.summarize_run`
+Definitions (the same as :mod:`volatility.stats.summary`, whose :func:`~volatility.stats.summary.summarize_run`
 computes them):
 
 * a run *has solved by step S* when one of its evaluations at a training step <= S returned at
@@ -50,9 +50,9 @@ import numpy as np
 import xarray as xr
 from matplotlib.axes import Axes
 
-from volatility.plots import _axes, rolling_mean
-from volatility.records import RunError, evaluation_dataset, find_runs, read_meta
-from volatility.summary import summarize_run
+from volatility.plots.maps import _axes, rolling_mean
+from volatility.data.records import RunError, evaluation_dataset, find_runs, read_meta
+from volatility.stats.summary import summarize_run
 
 __all__ = [
     "evaluation_curves",
@@ -118,7 +118,7 @@ def _evaluations(runs: Any, progress: bool,
 def _progress(items: list, progress: bool):
     if not progress:
         return items
-    from volatility._progress import progress_bar
+    from volatility.progress import progress_bar
 
     return progress_bar(items, desc="reading evaluations", unit="run", leave=False)
 

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 import xarray as xr
 
-from volatility.grid import StateGrid
-from volatility.run import NetworkSpec, Run, evaluate_networks
+from volatility.data.grid import StateGrid
+from volatility.data.runs import NetworkSpec, Run, evaluate_networks
 
 __all__ = ["q_values", "iter_q_values", "q_values_at_states", "resolve_updates", "Updates",
            "CHUNK_BYTES", "grid_working_set_bytes", "check_grid_budget", "memory_budget_bytes",

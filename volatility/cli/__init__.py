@@ -1,0 +1,1 @@
+"""The command line: one module per subcommand, a thin layer over the library."""

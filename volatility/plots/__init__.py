@@ -1,0 +1,1 @@
+"""Figures (``plot_*`` returning axes) and movies."""
