@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from volatility.cli.flags import TRAIN_FLAGS
 from volatility.errors import UsageError
 
 __all__ = ["run_analyze", "analyze_folder", "Analysis", "FILES", "format_summary",
@@ -65,10 +66,10 @@ def run_analyze(args: argparse.Namespace) -> int:
 
 def analyze_folder(args: argparse.Namespace) -> Analysis:
     """``volatility analyze``'s work: check, compute, write ``out`` and print the summary."""
-    from volatility.stats.analysis import analyze
-    from volatility.stats.metrics import parse_window
     from volatility.data.records import RunError
     from volatility.data.runs import open_runs
+    from volatility.stats.analysis import analyze
+    from volatility.stats.metrics import parse_window
 
     root = Path(args.runs)
     out = Path(args.out) if args.out else root / "analysis"
@@ -229,7 +230,12 @@ def _out_of_memory(estimate: int) -> str:
 def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
     """Refuse an output folder that cannot be written, that is or lies inside a run directory,
     that holds the runs, or that cannot be replaced as a whole."""
-    from volatility.data.outputs import _real, enclosing_runs, unpublishable_folder, unwritable_folder
+    from volatility.data.outputs import (
+        _real,
+        enclosing_runs,
+        unpublishable_folder,
+        unwritable_folder,
+    )
 
     problem = unwritable_folder(out)
     if problem:
@@ -426,13 +432,6 @@ def _notes(ds: xr.Dataset) -> list[str]:
 
 
 # --- the page (index.html) ----------------------------------------------------------------------
-
-TRAIN_FLAGS = {"scg_iterations": "--scg-iterations", "scg_rule": "--scg-rule",
-               "physics.restitution": "--restitution", "sampling": "--sampling",
-               "epsilon": "--epsilon", "steps_per_episode": "--steps-per-episode"}
-"""``CrowdQConfig`` fields that ``volatility train`` sets, in its order (besides
-``--ensemble-size`` and ``--steps``)."""
-
 
 def command_line(args: argparse.Namespace) -> str:
     """This analysis as one shell command: ``args.argv`` (stored by :func:`volatility.cli.main.main`)

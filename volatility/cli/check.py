@@ -128,8 +128,8 @@ def check_runs(root: str | Path, progress: bool = False,
 
 def _check_found(root: Path, paths: list[Path], skipped: list[Any], progress: bool,
                  on_result: Callable[[RunCheck], None] | None) -> list[RunCheck]:
-    from volatility.progress import progress_bar
     from volatility.data.records import printable
+    from volatility.progress import progress_bar
 
     items: list[tuple[Path, Any]] = [(p, None) for p in paths]
     items += [(s.path, s) for s in skipped if s.unreadable]

@@ -28,12 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents.tasks.swingup.controllers import SwingUpController
 from agents.algorithms.crowdq import CrowdQConfig
 from agents.tasks.swingup import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
+from agents.tasks.swingup.controllers import SwingUpController
+from volatility.cli.train import train_with_progress
 from volatility.errors import UsageError
 from volatility.stats.metrics import SOLVED_MIN_STEP
-from volatility.cli.train import train_with_progress
 
 SIZES = (1, 10)
 SEEDS = (0, 1, 2, 3)
@@ -151,9 +151,9 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
 def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequence[int],
               sizes: Sequence[int], movie_steps: int, window: str | None, grid: str | None,
               fresh: bool, progress: bool) -> Path:
-    from volatility.data.outputs import output_lock
     from volatility.cli.analyze import analyze_folder
     from volatility.cli.main import build_parser
+    from volatility.data.outputs import output_lock
     from volatility.data.runs import open_runs
 
     out.mkdir(parents=True, exist_ok=True)

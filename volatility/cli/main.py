@@ -13,39 +13,6 @@ from volatility import __version__
 from volatility.errors import UsageError  # noqa: E402  (one class, also under python -m)
 
 
-def parse_seeds(items: Sequence[str]) -> list[int]:
-    """Seeds from ``["0-29"]``, ``["0,3,5"]`` or ``["1", "2"]``; raise UsageError if malformed."""
-    seeds: list[int] = []
-    for item in items:
-        for part in str(item).split(","):
-            part = part.strip()
-            if not part:
-                continue
-            try:
-                if "-" in part:
-                    lo, hi = part.split("-", 1)
-                    a, b = int(lo), int(hi)
-                    if b < a:
-                        raise ValueError
-                    seeds.extend(range(a, b + 1))
-                else:
-                    seeds.append(int(part))
-            except ValueError:
-                raise UsageError(f"malformed seed {part!r}: give a list (0,1,2) or a range "
-                                 "(0-29) of non-negative integers") from None
-    if not seeds or min(seeds) < 0:
-        raise UsageError("give at least one non-negative seed, e.g. --seeds 0-9")
-    if len(set(seeds)) != len(seeds):
-        raise UsageError("a seed is repeated in --seeds")
-    return seeds
-
-
-def _train(args: argparse.Namespace) -> int:
-    from volatility.cli.train import run_training
-
-    return run_training(args)
-
-
 def _summary(args: argparse.Namespace) -> int:
     from volatility.data.records import RunError, Skipped
     from volatility.stats.summary import NoMatchingSeeds, format_table, summarize
@@ -57,6 +24,8 @@ def _summary(args: argparse.Namespace) -> int:
         raise UsageError(f"--until must be a training step >= 0, got {args.until}")
     if min(args.by) < 0:
         raise UsageError(f"--by takes training steps >= 0, got {min(args.by)}")
+    from volatility.cli.flags import parse_seeds
+
     seeds = parse_seeds(args.seeds) if args.seeds else None
     skipped: list[Skipped] = []
     try:
@@ -82,6 +51,7 @@ def _analyze(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     from volatility.cli.demo import run_demo
+    from volatility.cli.flags import parse_seeds
 
     if args.steps < 1000:
         raise UsageError(f"--steps must be at least 1000 (one episode), got {args.steps}")
@@ -108,41 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    train = sub.add_parser(
-        "train",
-        help="train crowd ensembles of Q-learners (one run directory per ensemble size and seed)",
-        description="Train crowd-ensemble Q-learning on the swing-up task: every ensemble size in "
-        "turn, all seeds of a size in lockstep, every SCG update checkpointed into OUT.",
-    )
-    train.add_argument("task", choices=["swingup"], help="the task (swingup: low-dimensional)")
-    train.add_argument("--ensemble-size", type=int, nargs="+", default=[10], metavar="N",
-                       help="ensemble sizes N_e, trained one after another (default 10)")
-    train.add_argument("--seeds", nargs="+", default=["0"], metavar="S",
-                       help="seeds: a range 0-29, a list 0,1,2 or several values (default 0)")
-    train.add_argument("--steps", type=int, default=300_000,
-                       help="training steps per run (default 300000)")
-    train.add_argument("--out", default="runs", help="folder of run directories (default runs)")
-    train.add_argument("--resume", action="store_true",
-                       help="continue unfinished runs from their last flush (bit-identical)")
-    train.add_argument("--force", action="store_true", help="replace existing runs")
-    train.add_argument("--scg-iterations", type=int, default=None,
-                       help="SCG iterations per replay (default: CrowdQConfig's)")
-    train.add_argument("--scg-rule", choices=["nabney", "moller"], default=None,
-                       help="SCG scale update (default nabney)")
-    train.add_argument("--restitution", type=float, default=None,
-                       help="wall restitution, 0..1 (default 0.5; 1 is elastic)")
-    train.add_argument("--sampling", choices=["transitions", "sequences"], default=None,
-                       help="replay sampling (default transitions)")
-    train.add_argument("--epsilon", type=float, default=None, help="exploration rate (0.1)")
-    train.add_argument("--steps-per-episode", type=int, default=None,
-                       help="steps between replay rounds (default 1000)")
-    train.add_argument("--flush-every", type=int, default=10,
-                       help="episodes between flushes to disk (default 10)")
-    train.add_argument("--threads", type=int, default=None,
-                       help="torch threads (default: torch's choice, usually the core count)")
-    train.add_argument("--device", default="cpu", help="torch device (only cpu in this version)")
-    train.add_argument("--no-progress", action="store_true", help="no progress bar")
-    train.set_defaults(handler=_train)
+    from volatility.cli.train import add_parser as add_train
+
+    add_train(sub)
 
     summary = sub.add_parser(
         "summary",

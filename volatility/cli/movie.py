@@ -162,12 +162,12 @@ def _empty_window(error: Exception, runs: list, window) -> str:
 
 def run_movie(args: argparse.Namespace) -> int:
     """Run ``volatility movie`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
-    from volatility.data.outputs import clean_stale, output_lock
     from volatility.data.grid import StateGrid
-    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, parse_window
-    from volatility.plots.movies import SLICE_GRID, MovieWriteError, movie
+    from volatility.data.outputs import clean_stale, output_lock
     from volatility.data.records import RunError
     from volatility.data.runs import open_run
+    from volatility.plots.movies import SLICE_GRID, MovieWriteError, movie
+    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, parse_window
 
     _check(args)
     window = None

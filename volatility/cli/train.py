@@ -10,13 +10,43 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from agents.algorithms.crowdq import CrowdQConfig
-from agents.core.store import RunStoreError
 from agents.core.driver import EpisodeProgress, plan_group, train_swingup
-from volatility.cli.main import parse_seeds
+from agents.core.store import RunStoreError
+from volatility.cli.flags import add_training_options, parse_seeds
 from volatility.errors import UsageError
 
 MAX_THREADS = 256
 """The most torch threads ``--threads`` accepts (far more crashes torch's thread pool)."""
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``train`` subcommand to ``subparsers`` (of :func:`volatility.cli.main.build_parser`)."""
+    train = subparsers.add_parser(
+        "train",
+        help="train crowd ensembles of Q-learners (one run directory per ensemble size and seed)",
+        description="Train crowd-ensemble Q-learning on the swing-up task: every ensemble size in "
+        "turn, all seeds of a size in lockstep, every SCG update checkpointed into OUT.",
+    )
+    train.add_argument("task", choices=["swingup"], help="the task (swingup: low-dimensional)")
+    train.add_argument("--ensemble-size", type=int, nargs="+", default=[10], metavar="N",
+                       help="ensemble sizes N_e, trained one after another (default 10)")
+    train.add_argument("--seeds", nargs="+", default=["0"], metavar="S",
+                       help="seeds: a range 0-29, a list 0,1,2 or several values (default 0)")
+    train.add_argument("--steps", type=int, default=300_000,
+                       help="training steps per run (default 300000)")
+    train.add_argument("--out", default="runs", help="folder of run directories (default runs)")
+    train.add_argument("--resume", action="store_true",
+                       help="continue unfinished runs from their last flush (bit-identical)")
+    train.add_argument("--force", action="store_true", help="replace existing runs")
+    add_training_options(train)
+    train.add_argument("--flush-every", type=int, default=10,
+                       help="episodes between flushes to disk (default 10)")
+    train.add_argument("--threads", type=int, default=None,
+                       help="torch threads (default: torch's choice, usually the core count)")
+    train.add_argument("--device", default="cpu", help="torch device (only cpu in this version)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(handler=run_training)
+    return train
 
 
 def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConfig:
