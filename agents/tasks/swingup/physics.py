@@ -14,6 +14,12 @@ compiled, it costs microseconds, and each cart's result depends on its own colum
 kernels live in this file on purpose: numba's on-disk cache is invalidated when the file of the
 cached function changes, not when a function it calls from another file does. The numpy
 :meth:`Dynamics.derivative` is the readable reference that the tests compare the kernel with.
+
+Two wall models (:attr:`SwingUpPhysics.version`): version 1 (:func:`_advance`) treats walls as
+impacts only, so a cart pushed against a wall chatters on it; version 2 (:func:`_advance_v2`,
+the default) holds such a cart exactly on the wall while the pole swings about a fixed pivot,
+and releases it when the contact force would turn negative (``docs/simulator.md``, "Resting
+contact").
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TypeVar
 
 import numba
@@ -29,6 +35,18 @@ import numpy as np
 
 #: Velocity scale (m/s) of the smooth sign ``tanh(v / FRICTION_SMOOTHING)`` in Coulomb friction.
 FRICTION_SMOOTHING = 0.01
+
+#: Physics versions :class:`SwingUpPhysics` accepts; :data:`PHYSICS_VERSION` is the default.
+PHYSICS_VERSIONS = (1, 2)
+PHYSICS_VERSION = 2
+
+#: Version 2: a wall impact whose rebound speed ``restitution * |x_dot|`` would be at most this
+#: (m/s) is plastic instead: the cart stops on the wall and, if pressed into it, rests there.
+CONTACT_SETTLE_SPEED = 1e-3
+
+#: Version 2: the most events (impacts, releases) resolved within one internal RK4 step; a cart
+#: still crossing after that is put on the wall with a plastic impact at the end of the step.
+MAX_CONTACT_EVENTS = 16
 
 TWO_PI = 2.0 * math.pi
 
@@ -90,8 +108,52 @@ class SwingUpPhysics:
     energy drift of an elastic, frictionless, unforced run with wall hits below 1e-3 of the
     swing-up energy 2 m g l over 2000 control steps (measured 7e-5; one step gives 2.4e-3).
     See ``tests/test_envs.py`` and ``docs/simulator.md``."""
+    version: int = PHYSICS_VERSION
+    """Which wall-contact model the integrator runs (``docs/simulator.md``, "Resting contact").
+
+    - ``1``: walls are impacts only. A cart pushed against a wall bounces ever lower and then
+      chatters on it (re-crossing within every internal step, put back and bounced by a guard):
+      first order in the step, with ``x_dot`` a few cm/s outward while it should be 0. Kept bit
+      for bit, for runs saved before versioning (:meth:`from_dict` of a dict without
+      ``version`` gives 1).
+    - ``2`` (default): exact resting contact. A cart on a wall (``x = +-x_limit``,
+      ``x_dot = 0``) whose free acceleration would point into the wall (push, friction and the
+      pole's reaction, i.e. the constrained equations give a compressive contact force) is
+      held there exactly while the pole swings about a fixed pivot (``theta_ddot = g p
+      sin(theta)``); it is released, within the step, when the contact force would turn
+      negative. Impacts still bounce with ``restitution``; one whose rebound speed would be at
+      most :data:`CONTACT_SETTLE_SPEED` is plastic (the cart stops on the wall) instead of
+      chattering.
+    """
+
+    @classmethod
+    def from_dict(cls, values: dict) -> SwingUpPhysics:
+        """Build from a saved dict (``dataclasses.asdict`` of one); a missing ``version`` is 1.
+
+        Runs saved before versioning simulated version 1, so they resume with it. Missing other
+        fields take their defaults; unknown keys are a ``ValueError`` naming them.
+        """
+        values = dict(values)
+        known = {field.name for field in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown SwingUpPhysics fields: {unknown}")
+        values.setdefault("version", 1)
+        return cls(**values)
+
+    def __setstate__(self, state: dict) -> None:
+        """Unpickle; an object pickled before versioning (no ``version``) is version 1."""
+        state = dict(state)
+        state.setdefault("version", 1)
+        self.__dict__.update(state)
 
     def __post_init__(self) -> None:
+        if not (
+            isinstance(self.version, (int, np.integer))
+            and not isinstance(self.version, bool)
+            and self.version in PHYSICS_VERSIONS
+        ):
+            raise ValueError(f"SwingUpPhysics.version must be 1 or 2, got {self.version!r}")
         positive = {
             "gravity": self.gravity,
             "cart_mass": self.cart_mass,
@@ -182,6 +244,8 @@ class Dynamics:
             float(self.friction),
             1.0 / FRICTION_SMOOTHING,
             float(self.mass_ratio),
+            int(physics.version),
+            float(CONTACT_SETTLE_SPEED),
         )
 
     def generalized_force(self, actions: np.ndarray) -> np.ndarray:
@@ -218,6 +282,23 @@ class Dynamics:
         """
         _bounce_columns(s, float(restitution), float(self.p))
         return s
+
+    def contact_push(self, s: np.ndarray, push: np.ndarray) -> np.ndarray:
+        """How hard carts at rest would press outward, ``(w^2 - g p c) s + push`` (scaled).
+
+        For a cart at rest (``x_dot = 0``) it is the numerator ``num`` of its free acceleration
+        ``x_ddot = num / ((M + m) / (m l) - p c^2)``: positive pushes it right, negative left.
+        The wall's contact force on a held cart is ``-m l num``; version 2 holds a cart on the
+        wall on the side of ``x`` while it presses (``x * num > 0``). The smoothed friction
+        vanishes at rest.
+        """
+        th, w = s[2], s[3]
+        return (w * w - self.gp * np.cos(th)) * np.sin(th) + push
+
+    def pinned(self, s: np.ndarray, push: np.ndarray) -> np.ndarray:
+        """Which carts version 2 holds on a wall: ``|x| = x_limit``, ``x_dot = 0``, pressing."""
+        on_wall = (np.abs(s[0]) == self.physics.x_limit) & (s[1] == 0.0)
+        return on_wall & (s[0] * self.contact_push(s, push) > 0.0)
 
     def energy(self, s: np.ndarray) -> np.ndarray:
         """Mechanical energy ``1/2 qdot^T A qdot + m g l cos(theta)`` of states ``s`` (4, n)."""
@@ -412,6 +493,258 @@ def _advance(
     return x, v, th, w
 
 
+# --- version 2: resting contact ---------------------------------------------------------------
+#
+# A cart is in contact when it sits exactly on a wall at rest (|x| == limit, v == 0.0) and
+# presses into it. Contact needs no extra state: version 2 writes x = +-limit and v = 0.0
+# exactly, and every internal step starts by checking them.
+
+
+@_compiled
+def _contact_push(th: float, w: float, push: float, gp: float) -> float:
+    """``num`` of a cart at rest: ``(w^2 - g p c) s + push``; it presses right when positive.
+
+    The wall holds the cart with the force ``-m l num`` (x_ddot = 0 in the constrained
+    equations, the pole on a fixed pivot); the smoothed friction ``tanh(0)`` is zero at rest.
+    """
+    return (w * w - gp * math.cos(th)) * math.sin(th) + push
+
+
+@_compiled
+def _rk4_pinned(th, w, h, gp):
+    """One RK4 step of the pole about a fixed pivot, ``theta_ddot = g p sin(theta)``.
+
+    Returns the new ``(theta, theta_dot)`` and the slopes ``k1, k2 + k3, k4`` (each
+    ``(theta_dot, theta_ddot)``) for :func:`dense_output`. No pole friction is modelled.
+    """
+    half = 0.5 * h
+    b1 = gp * math.sin(th)
+    th2, w2 = th + half * w, w + half * b1
+    b2 = gp * math.sin(th2)
+    th3, w3 = th + half * w2, w + half * b2
+    b3 = gp * math.sin(th3)
+    th4, w4 = th + h * w3, w + h * b3
+    b4 = gp * math.sin(th4)
+    k1 = (w, b1)
+    k23 = (w2 + w3, b2 + b3)
+    k4 = (w4, b4)
+    sixth = h / 6.0
+    new = (
+        th + (k23[0] + k23[0] + k1[0] + k4[0]) * sixth,
+        w + (k23[1] + k23[1] + k1[1] + k4[1]) * sixth,
+    )
+    return new, k1, k23, k4
+
+
+@_compiled
+def release_fraction(side, th, w, k1, k23, k4, h, push, gp):
+    """Fraction ``u`` of a pinned RK4 step at which the contact force reaches zero.
+
+    ``side * _contact_push`` is positive at ``u = 0`` and not positive at ``u = 1``; it is
+    evaluated on the step's dense output and its root bracketed by four Illinois (regula falsi)
+    iterations. Returns the bracket's end where the cart no longer presses, so the free
+    motion from there starts moving away from the wall.
+    """
+    lo, hi = 0.0, 1.0
+    g_lo = side * _contact_push(th, w, push, gp)
+    th1 = dense_output(th, k1[0], k23[0], k4[0], h, 1.0)
+    w1 = dense_output(w, k1[1], k23[1], k4[1], h, 1.0)
+    g_hi = side * _contact_push(th1, w1, push, gp)
+    last = 0
+    for _ in range(4):
+        if g_lo - g_hi <= 0.0:
+            break
+        u = lo + (hi - lo) * g_lo / (g_lo - g_hi)
+        if not lo < u < hi:
+            u = 0.5 * (lo + hi)
+        thu = dense_output(th, k1[0], k23[0], k4[0], h, u)
+        wu = dense_output(w, k1[1], k23[1], k4[1], h, u)
+        g = side * _contact_push(thu, wu, push, gp)
+        if g > 0.0:
+            lo, g_lo = u, g
+            if last == 1:
+                g_hi *= 0.5
+            last = 1
+        else:
+            hi, g_hi = u, g
+            if last == -1:
+                g_lo *= 0.5
+            last = -1
+    return hi
+
+
+@_compiled
+def _cubic_root(c0, c1, c2, c3, lo, hi):
+    """A root in ``[lo, hi]`` of ``c0 + c1 u + c2 u^2 + c3 u^3``, negative at lo, positive at hi.
+
+    Newton's method from the linear guess, kept inside the bracket (bisection when a Newton
+    step leaves it), to a step below 1e-13.
+    """
+    f_lo = ((c3 * lo + c2) * lo + c1) * lo + c0
+    f_hi = ((c3 * hi + c2) * hi + c1) * hi + c0
+    u = lo + (hi - lo) * f_lo / (f_lo - f_hi)
+    for _ in range(30):
+        value = ((c3 * u + c2) * u + c1) * u + c0
+        if value > 0.0:
+            hi = u
+        elif value < 0.0:
+            lo = u
+        else:
+            return u
+        slope = (3.0 * c3 * u + 2.0 * c2) * u + c1
+        step = value / slope if slope != 0.0 else 0.0
+        new = u - step
+        if not lo < new < hi:
+            new = 0.5 * (lo + hi)
+            step = u - new
+        u = new
+        if abs(step) < 1e-13 or hi - lo < 1e-13:
+            break
+    return u
+
+
+@_compiled
+def wall_fraction(x0: float, hk1: float, hk23: float, hk4: float) -> float:
+    """Fraction ``u`` in [0, 1] at which an RK4 step that ends beyond the wall first reaches it.
+
+    The version-2 :func:`crossing_fraction`: ``x(u) - wall = x0 + a1 u + a2 u^2 + a3 u^3`` on
+    the step's dense output, with ``x0`` (<= 0 inside, relative to the wall, signed so that
+    outward is the sign of ``x(1) - wall``) and ``hk*`` the x rows of the slopes times the step.
+    The root is found to rounding by a bracketed Newton iteration (:func:`_cubic_root`); one
+    Newton correction of the linear guess, enough for a cart running into the wall, is far off
+    for one that turns round near it (moving away, pushed back: a bounce on a pushed cart). A
+    step that starts on the wall (``x0 == 0``) has the root ``u = 0``; the crossing is then
+    the root of ``a1 + a2 u + a3 u^2`` (of ``a2 + a3 u`` when ``a1 = h x_dot = 0``).
+    """
+    a1 = hk1
+    a2 = hk23 - 1.5 * hk1 - 0.5 * hk4
+    a3 = (2.0 / 3.0) * (hk1 - hk23 + hk4)
+    end = x0 + a1 + a2 + a3
+    side = 1.0 if end > 0.0 else -1.0
+    c0, c1, c2, c3 = side * x0, side * a1, side * a2, side * a3
+    if c0 == 0.0:  # on the wall: divide x(u) - wall by u (twice, starting at rest)
+        c0, c1, c2, c3 = c1, c2, c3, 0.0
+        if c0 == 0.0:
+            c0, c1, c2 = c1, c2, 0.0
+    if c0 >= 0.0:  # already outward: it crosses at once
+        return 0.0
+    if not c0 + c1 + c2 + c3 > 0.0:  # rounding: no crossing within the step's extension
+        return 1.0
+    return _cubic_root(c0, c1, c2, c3, 0.0, 1.0)
+
+
+@_compiled
+def peak_crossing(side: float, x0: float, hk1: float, hk23: float, hk4: float) -> float:
+    """For an RK4 step that ends inside but turned round: where it touched the wall, or -1.
+
+    A cart moving towards the wall on ``side`` (+1 right, -1 left) at the start of the step
+    and away from it at the end may have reached the wall in between without either end
+    being beyond it (a pushed cart that just bounced, or one pulled back from near the wall).
+    The peak of the dense output ``x(u)`` is the root of its derivative; if ``x`` there is
+    beyond the wall, the first crossing (bracketed in ``[0, peak]``) is returned.
+    """
+    c0 = side * x0
+    c1 = side * hk1
+    c2 = side * (hk23 - 1.5 * hk1 - 0.5 * hk4)
+    c3 = side * (2.0 / 3.0) * (hk1 - hk23 + hk4)
+    if not (c1 > 0.0 and c1 + 2.0 * c2 + 3.0 * c3 < 0.0 and c0 < 0.0):
+        return -1.0
+    peak = _cubic_root(-c1, -2.0 * c2, -3.0 * c3, 0.0, 0.0, 1.0)
+    if not ((c3 * peak + c2) * peak + c1) * peak + c0 > 0.0:
+        return -1.0
+    return _cubic_root(c0, c1, c2, c3, 0.0, peak)
+
+
+@_compiled
+def _impact(wall, v, th, w, e, p, settle):
+    """Version 2 wall impact at the wall ``wall``: new ``(v, w)``.
+
+    Moving outward, the cart bounces (``x_dot -> -e x_dot``) unless the rebound would be at
+    most ``settle``; then the impact is plastic (``x_dot -> 0``, the pole's response that of
+    ``e = 0``) and the cart stays on the wall. Moving inward (or at rest) nothing changes.
+    """
+    if v * wall > 0.0:
+        if e * abs(v) > settle:
+            w = w + (1.0 + e) * p * math.cos(th) * v
+            v = -e * v
+        else:
+            w = w + p * math.cos(th) * v
+            v = 0.0
+    return v, w
+
+
+@_compiled
+def _substep_v2(x, v, th, w, h, push, limit, e, k, settle):
+    """One internal step of length ``h`` of one cart with resting contact (version 2).
+
+    The step is a chain of segments, each ending at an event or at the end of the step:
+
+    - pinned (on the wall at rest and pressing): RK4 of the pole about a fixed pivot; if it no
+      longer presses at the end, the release time is found (:func:`release_fraction`) and the
+      rest of the step is free;
+    - free: the usual RK4; if it ends beyond a wall (or turned round near one and touched it
+      in between, :func:`peak_crossing`), the crossing time is found on the dense output
+      (:func:`wall_fraction`), the cart is put on the wall and given the impulse of
+      :func:`_impact` (bounce, or plastic and at rest), and the rest of the step continues.
+
+    After :data:`MAX_CONTACT_EVENTS` events the last free segment ends with v1's guard, made
+    plastic: a cart beyond the wall is put on it at rest.
+    """
+    p = k[0]
+    gp = k[1]
+    left = h
+    for _ in range(MAX_CONTACT_EVENTS):
+        if v == 0.0 and abs(x) == limit and x * _contact_push(th, w, push, gp) > 0.0:
+            pole, k1, k23, k4 = _rk4_pinned(th, w, left, gp)
+            if x * _contact_push(pole[0], pole[1], push, gp) > 0.0:
+                return x, 0.0, pole[0], pole[1]
+            u = release_fraction(x, th, w, k1, k23, k4, left, push, gp)
+            th = dense_output(th, k1[0], k23[0], k4[0], left, u)
+            w = dense_output(w, k1[1], k23[1], k4[1], left, u)
+            left = left * (1.0 - u)
+            if not left > 0.0:
+                return x, 0.0, th, w
+            continue
+        new, k1, k23, k4 = _rk4(x, v, th, w, left, push, k)
+        wall = math.copysign(limit, new[0])
+        if abs(new[0]) <= limit:
+            if not (v * new[0] > 0.0 and new[1] * new[0] < 0.0):
+                return new
+            # Turned round within the step: it may have touched the wall in between.
+            side = math.copysign(1.0, new[0])
+            u = peak_crossing(side, x - wall, left * k1[0], left * k23[0], left * k4[0])
+            if u < 0.0:
+                return new
+        else:
+            u = wall_fraction(x - wall, left * k1[0], left * k23[0], left * k4[0])
+        v = dense_output(v, k1[1], k23[1], k4[1], left, u)
+        th = dense_output(th, k1[2], k23[2], k4[2], left, u)
+        w = dense_output(w, k1[3], k23[3], k4[3], left, u)
+        x = wall
+        v, w = _impact(wall, v, th, w, e, p, settle)
+        left = left * (1.0 - u)
+        if not left > 0.0:
+            return x, v, th, w
+    # Out of events (only for many tiny bounces within one step, e.g. restitution near 1):
+    new = _rk4(x, v, th, w, left, push, k)[0]
+    if abs(new[0]) <= limit:
+        return new
+    wall = math.copysign(limit, new[0])
+    end_v, end_w = _impact(wall, new[1], new[2], new[3], 0.0, p, settle)
+    return wall, end_v, new[2], end_w
+
+
+@_compiled
+def _advance_v2(
+    x, v, th, w, push, h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio, settle
+):
+    """:func:`_advance` with resting contact (version 2): ``steps`` calls of :func:`_substep_v2`."""
+    k = (p, gp, friction, inv_smoothing, mass_ratio)
+    for _ in range(steps):
+        x, v, th, w = _substep_v2(x, v, th, w, h, push, limit, e, k, settle)
+    return x, v, th, w
+
+
 @_compiled
 def _wrap(theta: float) -> float:
     """:func:`wrap_angle` of one float, with the same operations (so the same result)."""
@@ -423,13 +756,17 @@ def _wrap(theta: float) -> float:
 
 @_compiled
 def _integrate_columns(
-    s, push, out, h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio
+    s, push, out, h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio, version, settle
 ):
     """:meth:`Dynamics.integrate`: ``out[:, i]`` is column ``i`` of ``s`` advanced one step."""
     for i in range(s.shape[1]):
         x, v, th, w = s[0, i], s[1, i], s[2, i], s[3, i]
         constants = (h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio)
-        out[0, i], out[1, i], out[2, i], out[3, i] = _advance(x, v, th, w, push[i], *constants)
+        if version == 1:
+            x, v, th, w = _advance(x, v, th, w, push[i], *constants)
+        else:
+            x, v, th, w = _advance_v2(x, v, th, w, push[i], *constants, settle)
+        out[0, i], out[1, i], out[2, i], out[3, i] = x, v, th, w
 
 
 @_compiled
@@ -448,6 +785,8 @@ def _step_columns(
     friction,
     inv_smoothing,
     mass_ratio,
+    version,
+    settle,
     up_angle,
     down_angle,
 ):
@@ -461,7 +800,10 @@ def _step_columns(
         x, v, th, w = state[0, i], state[1, i], state[2, i], state[3, i]
         push = actions[i] * force_per_action
         constants = (h, steps, limit, e, p, gp, friction, inv_smoothing, mass_ratio)
-        x, v, th, w = _advance(x, v, th, w, push, *constants)
+        if version == 1:
+            x, v, th, w = _advance(x, v, th, w, push, *constants)
+        else:
+            x, v, th, w = _advance_v2(x, v, th, w, push, *constants, settle)
         th = _wrap(th)
         state[0, i], state[1, i], state[2, i], state[3, i] = x, v, th, w
         out_state[i, 0], out_state[i, 1], out_state[i, 2], out_state[i, 3] = x, v, th, w
