@@ -3,7 +3,8 @@
 Measured side by side in one process, on runs of the reproduction's shapes (10 seeds x N_e in
 {1, 5, 10, 20, 50}, 3e5 steps: 1501 checkpoints of a 5-20-1 network per member, 3e5
 transitions, 30 flushes of 10 episodes), written through :class:`agents.core.store.RunGroupWriter`
-with random-walk weights (they compress no better than trained ones):
+(format 2, the stores declared as the swing-up learner declares them) with random-walk weights
+(they compress no better than trained ones):
 
 * the quick check (``check_run(decode=False)``: every implied chunk file and record exists; run
   by every reader when it opens a run) and the full check (every chunk decoded and its checksum
@@ -26,16 +27,28 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from zarr.codecs import ZstdCodec
 
-import agents.core.store as runs
+import agents.core.layout as layout
 from agents.core.integrity import check_run
+from agents.core.layout import CHECKPOINT_CHUNK, ArraySpec, StoreSpec, replay_spec
 from agents.core.locking import exclusive_lock
-from agents.core.store import RunGroupWriter, read_run_json
+from agents.core.store import FORMAT, WRITTEN_VERSION, RunGroupWriter, read_run_json
+from agents.tasks.swingup import SwingUpTask
 
 SIZES = (1, 5, 10, 20, 50)
 EPISODES, REPLAYS, STEPS = 300, 5, 1000
 FLUSH_EVERY = 10
-SHAPES = [(5, 20), (20,), (20, 1), (1,)]
+SHAPES = {"w0": (5, 20), "b0": (20,), "w1": (20, 1), "b1": (1,)}
+DIMS = {"w0": ("input", "hidden0"), "b0": ("hidden0",), "w1": ("hidden0", "output"),
+        "b1": ("output",)}
+
+
+def swingup_stores(size: int) -> dict[str, StoreSpec]:
+    """The stores of a 5-20-1 ensemble of ``size`` members, as the swing-up learner declares."""
+    arrays = {n: ArraySpec(("update", "member", *DIMS[n]), (size, *s)) for n, s in SHAPES.items()}
+    return {"checkpoints.zarr": StoreSpec("checkpoints", arrays, CHECKPOINT_CHUNK),
+            "replay.zarr": replay_spec(4)}
 
 
 def write_group(root: Path, size: int, seeds: int, episodes: int = EPISODES,
@@ -43,22 +56,23 @@ def write_group(root: Path, size: int, seeds: int, episodes: int = EPISODES,
     """A group of ``seeds`` runs of N_e = ``size`` in the reproduction's shapes; flush times."""
     rng = rng or np.random.default_rng(0)
     names = [f"swingup-crowdq-e{size}-s{s}" for s in range(seeds)]
-    meta = {"format": runs.FORMAT, "format_version": runs.FORMAT_VERSION,
-            "algorithm": "crowdq", "task": "swingup", "ensemble_size": size,
+    task = SwingUpTask()
+    meta = {"format": FORMAT, "format_version": WRITTEN_VERSION, "algorithm": "crowdq",
+            "task": task.to_meta(), "action_space": task.action_space, "ensemble_size": size,
             "config": {"total_steps": episodes * STEPS}, "group": {"seeds": list(range(seeds))},
-            "network": {"kind": "mlp", "parameter_names": ["w0", "b0", "w1", "b1"]}}
+            "decision_model": {"kind": "mlp", "parameters": list(SHAPES)}}
     metas = [{**meta, "seed": s} for s in range(seeds)]
-    writer = RunGroupWriter.create(root, names, metas, [(size, *s) for s in SHAPES],
-                                   state_dim=4, force=True)
-    params = [torch.from_numpy(rng.standard_normal((seeds, size, *s), dtype=np.float32))
-              for s in SHAPES]
-    writer.add_update(params, 0, 0, 0)
+    writer = RunGroupWriter.create(root, names, metas, swingup_stores(size), force=True)
+    params = {n: torch.from_numpy(rng.standard_normal((seeds, size, *s), dtype=np.float32))
+              for n, s in SHAPES.items()}
+    writer.add_update(params, step=0, episode=0, replay=0)
     flushes = []
     for episode in range(1, episodes + 1):
         for replay in range(1, REPLAYS + 1):
-            params = [p + 0.01 * torch.from_numpy(rng.standard_normal(p.shape, dtype=np.float32))
-                      for p in params]
-            writer.add_update(params, episode * STEPS, episode, replay)
+            params = {n: p + 0.01 * torch.from_numpy(rng.standard_normal(p.shape,
+                                                                         dtype=np.float32))
+                      for n, p in params.items()}
+            writer.add_update(params, step=episode * STEPS, episode=episode, replay=replay)
         state = torch.from_numpy(rng.standard_normal((seeds, STEPS, 4), dtype=np.float32))
         writer.add_transitions({"state": state, "action": state[..., 0].sign(),
                                 "reward": state[..., 1].sign(), "next_state": state})
@@ -82,8 +96,8 @@ def check_seconds(paths: list[Path], decode: bool) -> float:
 
 def flush_seconds(root: Path, checksum: bool, repeats: int) -> float:
     """Median time of one flush (10 episodes) of 10 runs of N_e = 20."""
-    saved = runs.COMPRESSORS
-    runs.COMPRESSORS = (runs.ZstdCodec(level=0, checksum=checksum),)
+    saved = layout.COMPRESSORS
+    layout.COMPRESSORS = (ZstdCodec(level=0, checksum=checksum),)
     try:
         times = []
         for r in range(repeats):
@@ -91,7 +105,7 @@ def flush_seconds(root: Path, checksum: bool, repeats: int) -> float:
             times += flushes
         return float(np.median(times))
     finally:
-        runs.COMPRESSORS = saved
+        layout.COMPRESSORS = saved
 
 
 def main() -> None:

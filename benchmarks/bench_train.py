@@ -12,7 +12,10 @@ Measured side by side in one process:
 Goals: lockstep >= 10x the per-seed throughput of R = 1; the sweep within 2x of its floor, and
 under 60 minutes with 5 SCG iterations per replay.
 
-    python benchmarks/bench_train.py [--threads 1] [--episodes 2] [--json PATH]
+    python benchmarks/bench_train.py [--threads 1] [--episodes 2] [--device cpu] [--json PATH]
+
+``--device cuda`` puts the networks, the replay and the updates on the GPU (the simulator stays
+on the CPU); ``--quick`` measures only the lockstep episode time (for ``benchmarks/device.sh``).
 """
 
 from __future__ import annotations
@@ -25,10 +28,12 @@ from pathlib import Path
 import torch
 from bench_scg import floor_three_forwards
 
-from agents.algorithms.crowdq import CrowdQ, CrowdQConfig
-from agents.tasks.swingup import SwingUpBatch
+from agents.algorithms.crowdq import CrowdQConfig, crowdq_for
+from agents.tasks.swingup import SwingUpBatch, SwingUpTask
 
 SIZES = (1, 5, 10, 20, 50)
+DEVICE = "cpu"
+"""The torch device of the learners (``--device``)."""
 SWEEP_SEEDS = 30
 SWEEP_STEPS = 300_000
 
@@ -36,7 +41,7 @@ SWEEP_STEPS = 300_000
 def episode_seconds(ensemble_size: int, seeds: int, iterations: int, episodes: int) -> float:
     """Best wall time of one training episode (with its evaluation), after one warm-up."""
     config = CrowdQConfig(ensemble_size=ensemble_size, scg_iterations=iterations)
-    learner = CrowdQ(config, list(range(seeds)))
+    learner = crowdq_for(SwingUpTask(), config, list(range(seeds)), DEVICE)
     learner.run_episode()
     times = []
     for _ in range(episodes):
@@ -76,21 +81,22 @@ def flush_seconds(ensemble_size: int, seeds: int, episodes: int, root: Path) -> 
     """Wall time of one flush of ``episodes`` buffered episodes for ``seeds`` runs."""
     import shutil
 
-    from agents.core.store import RunGroupWriter
     from agents.core.driver import run_metadata
+    from agents.core.store import RunGroupWriter
 
     config = CrowdQConfig(ensemble_size=ensemble_size)
-    learner = CrowdQ(config, list(range(seeds)))
-    shapes = [tuple(p.shape[1:]) for p in learner.params]
+    task = SwingUpTask()
+    learner = crowdq_for(task, config, list(range(seeds)))
     names = [f"bench-s{s}" for s in range(seeds)]
-    metas = [run_metadata(config, s, list(range(seeds)), 1, learner.network)
+    metas = [run_metadata(learner, task, s, list(range(seeds)), 1, "crowdq")
              for s in range(seeds)]
     shutil.rmtree(root, ignore_errors=True)
-    writer = RunGroupWriter.create(root, names, metas, shapes, state_dim=4)
+    writer = RunGroupWriter.create(root, names, metas, learner.stores())
     t = config.steps_per_episode
     for episode in range(episodes):
         for replay in range(config.replays_per_episode):
-            writer.add_update(learner.params, (episode + 1) * t, episode + 1, replay + 1)
+            writer.add_update(learner.checkpoint(), step=(episode + 1) * t, episode=episode + 1,
+                              replay=replay + 1)
         writer.add_transitions({k: torch.zeros(seeds, t, 4 if "state" in k else 1).squeeze(-1)
                                 for k in ("state", "action", "reward", "next_state")})
         writer.add_training([{"episode": episode, "scg_loss": [[0.0] * ensemble_size] * 5}
@@ -108,8 +114,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--episodes", type=int, default=2, help="timed episodes (best of)")
-    parser.add_argument("--json", type=Path, default=Path("benchmarks/results/bench_train.json"))
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument("--quick", action="store_true",
+                        help="only the N_e = 20 episode times (R = 30 and R = 1)")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="result file (default benchmarks/results/bench_train[-DEVICE].json)")
     args = parser.parse_args()
+    global DEVICE
+    DEVICE = args.device
+    if args.json is None:
+        suffix = "" if args.device == "cpu" else f"-{args.device.replace(':', '')}"
+        args.json = Path(f"benchmarks/results/bench_train{suffix}.json")
     torch.set_num_threads(args.threads)
     config = CrowdQConfig()
     steps_per_episode = config.steps_per_episode
@@ -117,7 +132,7 @@ def main() -> None:
     # Simulator calls per episode: training steps plus a fresh evaluation.
     sim_calls = steps_per_episode + config.evaluation_steps
 
-    print(f"crowd Q-learning training, torch threads = {args.threads}")
+    print(f"crowd Q-learning training, torch threads = {args.threads}, device = {DEVICE}")
     lock = episode_seconds(20, 30, 5, args.episodes)
     alone = episode_seconds(20, 1, 5, args.episodes)
     per_seed_lock = 30 * steps_per_episode / lock
@@ -125,6 +140,16 @@ def main() -> None:
     print(f"N_e = 20, 5 SCG iterations: R = 30 lockstep {per_seed_lock:.0f} agent-steps/s, "
           f"R = 1 {per_seed_alone:.0f} agent-steps/s: {per_seed_lock / per_seed_alone:.1f}x "
           "(goal >= 10x)")
+    if args.quick:
+        result = {"benchmark": "bench_train", "quick": True, "device": DEVICE,
+                  "threads": args.threads, "episode_seconds_e20_r30": lock,
+                  "episode_seconds_e20_r1": alone,
+                  "lockstep_agent_steps_per_s": per_seed_lock,
+                  "single_seed_agent_steps_per_s": per_seed_alone}
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+        return
 
     flush = flush_seconds(20, 30, 10, Path("benchmarks/results/flush-tmp"))
     print(f"one flush of 10 episodes (50 updates, 10k transitions) for 30 runs of N_e = 20: "
@@ -154,6 +179,7 @@ def main() -> None:
               f"floor {s['floor_minutes']:.0f} min, {s['ratio']:.2f}x floor (goal <= 2x)")
     result = {
         "benchmark": "bench_train",
+        "device": DEVICE,
         "threads": args.threads,
         "lockstep_agent_steps_per_s": per_seed_lock,
         "single_seed_agent_steps_per_s": per_seed_alone,

@@ -6,11 +6,23 @@ import numpy as np
 import pytest
 import torch
 
-from agents.tasks.swingup.controllers import SwingUpController
-from agents.algorithms.crowdq import ACTION_VALUES, CrowdQ, CrowdQConfig, td_targets, vote
-from agents.tasks.swingup import SwingUpBatch, SwingUpPhysics, evaluate
-from agents.core.nets import q_all_actions
+from agents.algorithms.crowdq import (
+    CrowdQ,
+    CrowdQConfig,
+    crowdq_for,
+    crowdq_network,
+    split_v1_config,
+    td_targets,
+    vote,
+)
+from agents.core.nets import q_all_actions, swingup_q_network
 from agents.core.replay import ReplayMemory, sample_indices
+from agents.optim import SCG
+from agents.tasks.swingup import SwingUpBatch, SwingUpPhysics, SwingUpTask, evaluate
+from agents.tasks.swingup.controllers import SwingUpController
+
+TASK = SwingUpTask()
+ACTION_VALUES = torch.tensor(TASK.action_values, dtype=torch.float64)
 
 
 def small_config(**changes) -> CrowdQConfig:
@@ -18,6 +30,10 @@ def small_config(**changes) -> CrowdQConfig:
                 batch_size=64, scg_iterations=3, evaluation_steps=50)
     base.update(changes)
     return CrowdQConfig(**base)
+
+
+def learner(config: CrowdQConfig, seeds: list[int], **options) -> CrowdQ:
+    return crowdq_for(TASK, config, seeds, **options)
 
 
 # --- vote ---------------------------------------------------------------------------------------
@@ -128,8 +144,8 @@ def test_replay_gather_returns_the_stored_transitions():
 
 def test_a_seed_alone_and_in_a_batch_starts_identically_and_acts_identically():
     config = small_config(epsilon=0.3)
-    together = CrowdQ(config, [4, 7, 9])
-    alone = CrowdQ(config, [7])
+    together = learner(config, [4, 7, 9])
+    alone = learner(config, [7])
     for a, b in zip(together.params, alone.params):
         assert torch.equal(a[1], b[0])
     both = together.run_episode()
@@ -143,47 +159,55 @@ def test_a_seed_alone_and_in_a_batch_starts_identically_and_acts_identically():
 
 def test_same_seed_gives_bit_identical_training():
     config = small_config()
-    a, b = CrowdQ(config, [0, 1]), CrowdQ(config, [0, 1])
+    a, b = learner(config, [0, 1]), learner(config, [0, 1])
     for _ in range(2):
         ra, rb = a.run_episode(), b.run_episode()
     for pa, pb in zip(a.params, b.params):
         assert torch.equal(pa, pb)
-    assert torch.equal(ra.evaluation["return"], rb.evaluation["return"])
+    assert torch.equal(ra.evaluated["return"], rb.evaluated["return"])
+    assert ra.evaluation == rb.evaluation and ra.training[0]["scg_loss"] == rb.training[0][
+        "scg_loss"]
 
 
 def test_an_episode_makes_the_configured_updates_and_records():
     config = small_config(replays_per_episode=3)
-    learner = CrowdQ(config, [0, 1])
-    result = learner.run_episode()
+    crowd = learner(config, [0, 1])
+    result = crowd.run_episode()
     assert len(result.updates) == 3
+    assert set(result.updates[0]) == {"w0", "b0", "w1", "b1"}
     assert result.scg_loss.shape == (3, 2, 3)
     assert result.transitions["state"].shape == (2, 200, 4)
-    assert learner.replay.size == 200 and learner.step == 200
-    assert result.evaluation is not None and result.evaluation["return"].shape == (2,)
+    assert crowd.replay.size == 200 and crowd.step == 200
+    assert result.evaluated is not None and result.evaluated["return"].shape == (2,)
+    assert [r["return"] for r in result.evaluation] == result.evaluated["return"].tolist()
+    assert [r["solved"] for r in result.evaluation] == [False, False]
+    assert result.evaluation[0]["update"] == 3 and result.decisions is None
+    assert result.training[1]["scg_loss"] == result.scg_loss[:, 1].tolist()
     # SCG only accepts steps that lower the loss: every member ends no worse on its sample.
     assert (result.scg_loss <= result.td_error).all()
     assert (result.scg_loss < result.td_error).any()
     assert torch.isfinite(result.scg_loss).all()
-    assert not torch.equal(result.updates[0][0], result.updates[1][0])
+    assert not torch.equal(result.updates[0]["w0"], result.updates[1]["w0"])
 
 
 def test_exploration_rate_is_respected():
     config = small_config(epsilon=1.0, steps_per_episode=400, total_steps=400,
                           replays_per_episode=0)
-    learner = CrowdQ(config, [3])
-    actions = learner.run_episode().transitions["action"][0]
+    crowd = learner(config, [3])
+    actions = crowd.run_episode().transitions["action"][0]
     counts = torch.stack([(actions == v).sum() for v in ACTION_VALUES.float()])
     assert (counts > 90).all(), "epsilon = 1 acts uniformly at random"
     config = small_config(epsilon=0.0, replays_per_episode=0)
-    learner = CrowdQ(config, [3])
-    state = learner.env.state
-    greedy = learner.greedy_actions(state)
-    assert learner.run_episode().transitions["action"][0, 0] == greedy[0].float()
+    crowd = learner(config, [3])
+    state = crowd.env.state
+    greedy = crowd.greedy_actions(state)
+    assert crowd.run_episode().transitions["action"][0, 0] == greedy[0].float()
 
 
 def test_config_round_trips_and_rejects_bad_values():
-    config = small_config(physics=dataclasses.replace(SwingUpPhysics(), restitution=1.0))
+    config = small_config(gamma=0.8, hidden=(7, 5))
     assert CrowdQConfig.from_dict(config.to_dict()) == config
+    assert "physics" not in config.to_dict()
     with pytest.raises(ValueError, match="gamma"):
         small_config(gamma=1.5)
     with pytest.raises(ValueError, match="sampling"):
@@ -207,18 +231,95 @@ def test_reference_controller_swings_up_and_balances():
 
 
 def test_q_values_used_for_acting_match_the_network():
-    learner = CrowdQ(small_config(), [0, 1])
+    crowd = learner(small_config(), [0, 1])
     states = SwingUpBatch(2).reset(torch.tensor([[0.1, 0.2, 0.3, 0.4], [0.0, 0.0, 3.0, 0.0]]))
-    q = learner.q_values(states)
-    expected = q_all_actions(learner.params, states[:, None, None, :].float())[:, :, 0]
+    q = crowd.q_values(states)
+    expected = q_all_actions(crowd.params, states[:, None, None, :].float())[:, :, 0]
     torch.testing.assert_close(q, expected)
 
 
 def test_default_solved_threshold_follows_the_reference_controller():
     # docs/reproduction.md: 1800 if the controller reaches 1900, else its return minus 100.
-    from agents.tasks.swingup.controllers import evaluate_controller
     from agents.algorithms.crowdq import DEFAULT_SOLVED
+    from agents.tasks.swingup.controllers import evaluate_controller
 
     achievable = evaluate_controller()["return"]
     expected = 1800.0 if achievable >= 1900 else achievable - 100
     assert DEFAULT_SOLVED == expected == CrowdQConfig().solved_threshold
+
+
+# --- the learner's parts, its stores and its decision records ------------------------------------
+
+
+def test_a_stored_v1_config_with_physics_loads_and_gives_up_its_physics():
+    physics = {**dataclasses.asdict(SwingUpPhysics()), "restitution": 1.0}
+    physics.pop("version")
+    stored = {**small_config().to_dict(), "physics": physics}
+    assert CrowdQConfig.from_dict(stored) == small_config()
+    config, moved = split_v1_config(stored)
+    assert moved == physics and "physics" not in config and "physics" in stored
+    assert SwingUpPhysics.from_dict(moved).version == 1
+    assert split_v1_config(small_config().to_dict())[1] is None
+
+
+def test_the_learner_uses_the_network_optimiser_and_task_it_is_given():
+    config = small_config(replays_per_episode=1)
+    default = learner(config, [0, 1])
+    # The same network and optimiser passed in explicitly: the same training.
+    given = CrowdQ(config, [0, 1], task=TASK, network=crowdq_network(config, [0, 1]),
+                   optimiser=SCG(iterations=3, batch_ndim=2))
+    a, b = default.run_episode(), given.run_episode()
+    assert all(torch.equal(a.updates[0][k], b.updates[0][k]) for k in a.updates[0])
+    # No SCG iterations: the weights do not move.
+    frozen = CrowdQ(config, [0, 1], task=TASK, optimiser=SCG(iterations=0, batch_ndim=2))
+    before = {k: v.clone() for k, v in frozen.checkpoint().items()}
+    update = frozen.run_episode().updates[0]
+    assert all(torch.equal(before[k], update[k]) for k in before)
+    # The task's physics is the simulator's.
+    elastic = SwingUpTask(SwingUpPhysics(restitution=1.0, version=1))
+    assert crowdq_for(elastic, config, [0]).env.physics == elastic.physics
+    with pytest.raises(ValueError, match="batch shape"):
+        CrowdQ(config, [0, 1], task=TASK, network=swingup_q_network((1, 3)))
+
+
+def test_stores_declare_every_array_with_todays_dims():
+    crowd = learner(small_config(hidden=(6,)), [0, 1])
+    stores = crowd.stores()
+    assert set(stores) == {"checkpoints.zarr", "replay.zarr"}
+    ckpt = stores["checkpoints.zarr"]
+    assert ckpt.rows == "checkpoints" and ckpt.chunk_rows == 50
+    assert ckpt.arrays["w0"].dims == ("update", "member", "input", "hidden0")
+    assert ckpt.arrays["w0"].shape == (3, 5, 6)
+    assert ckpt.arrays["b0"].dims == ("update", "member", "hidden0")
+    assert ckpt.arrays["w1"].dims == ("update", "member", "hidden0", "output")
+    assert ckpt.arrays["b1"].shape == (3, 1)
+    replay = stores["replay.zarr"]
+    assert replay.rows == "transitions" and replay.chunk_rows == 10_000
+    assert replay.arrays["state"].dims == ("transition", "variable")
+    assert replay.arrays["reward"].shape == ()
+    model = crowd.decision_model()
+    assert model["layers"] == [[5, 6], [6, 1]] and model["parameters"] == ["w0", "b0", "w1", "b1"]
+    assert [i["name"] for i in model["inputs"]] == ["x", "x_dot", "theta", "theta_dot", "action"]
+    assert model["action_input"] is True and model["output"] == "q"
+
+
+def test_probe_states_record_each_members_greedy_action_after_every_update():
+    probe = np.array([[0.0, 0.0, np.pi, 0.0], [0.0, 0.0, 0.1, 1.0], [1.0, -1.0, 2.0, -3.0]])
+    crowd = learner(small_config(replays_per_episode=2), [0, 1], probe_states=probe,
+                    record_q=True)
+    stores = crowd.stores()
+    spec = stores["decisions.zarr"]
+    assert spec.rows == "decisions" and spec.arrays["greedy"].dtype == "int8"
+    assert spec.arrays["q"].dims == ("update", "member", "action", "probe")
+    np.testing.assert_array_equal(spec.fixed["probe_state"], probe.astype(np.float32))
+    result = crowd.run_episode()
+    assert len(result.decisions) == 2
+    last = result.decisions[-1]
+    assert last["greedy"].dtype == torch.int8 and last["greedy"].shape == (2, 3, 3)
+    assert last["q"].dtype == torch.float16 and last["q"].shape == (2, 3, 3, 3)
+    states = torch.tensor(probe, dtype=torch.float32)
+    q = q_all_actions(crowd.params, states.expand(2, 3, 3, 4))  # [R, M, P, A]
+    assert torch.equal(last["greedy"].long(), q.argmax(-1))
+    torch.testing.assert_close(last["q"].float(), q.transpose(-1, -2), atol=1e-2, rtol=1e-3)
+    with pytest.raises(ValueError, match="probe_states"):
+        learner(small_config(), [0], probe_states=np.zeros((2, 3)))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import warnings
 
@@ -24,7 +25,13 @@ from agents.tasks.swingup import (
     render_state,
     reward,
 )
-from agents.tasks.swingup.physics import Dynamics, _wrap, crossing_fraction, dense_output, wrap_angle
+from agents.tasks.swingup.physics import (
+    Dynamics,
+    _wrap,
+    crossing_fraction,
+    dense_output,
+    wrap_angle,
+)
 
 PHYSICS = SwingUpPhysics()
 LIMIT = PHYSICS.x_limit
@@ -516,3 +523,56 @@ def test_evaluation_records_states_and_the_first_up_step():
         assert k > 0, "the energy pump gets the pole up within 300 steps"
         assert result.states[k, i, 2].abs() < 0.25 * math.pi
         assert (result.states[1:k, i, 2].abs() >= 0.25 * math.pi).all()
+
+
+# --- the task description ------------------------------------------------------------------------
+
+
+def test_the_swingup_task_describes_itself_for_run_json():
+    from agents.tasks import StateVariable, get
+    from agents.tasks.swingup import SwingUpTask
+
+    task = SwingUpTask(dataclasses.replace(PHYSICS, restitution=0.9))
+    meta = task.to_meta()
+    assert meta["id"] == "swingup" and meta["env_id"] == "agents:CartPoleSwingUp-v0"
+    assert meta["settings"] == dataclasses.asdict(task.physics)
+    assert meta["settings"]["restitution"] == 0.9 and "version" in meta["settings"]
+    assert [v["name"] for v in meta["state"]] == ["x", "x_dot", "theta", "theta_dot"]
+    assert [v["units"] for v in meta["state"]] == ["m", "m/s", "rad", "rad/s"]
+    assert meta["state"][2]["wrap"] == [-math.pi, math.pi] and meta["state"][0]["wrap"] is None
+    assert meta["grid"] == {"theta": [-math.pi, math.pi, 64], "theta_dot": [-10.0, 10.0, 64]}
+    assert meta["fixed"] == {"x": 0.0, "x_dot": 0.0} and meta["reference_state"] is None
+    assert meta["start_state"] == [0.0, 0.0, math.pi, 0.0]
+    assert meta["evaluation"] == {"steps": 2000, "solved_threshold": 1800.0}
+    assert task.action_values == (-1.0, 0.0, 1.0) and task.state_dim == 4
+    assert task.state[2] == StateVariable("theta", "rad", (-math.pi, math.pi))
+    assert json.loads(json.dumps(meta)) == meta
+    # The registry rebuilds the same task from its settings; a dict without a version is 1.
+    again = get("swingup", meta["settings"])
+    assert again.physics == task.physics and get("swingup").physics == SwingUpPhysics()
+    old = {k: v for k, v in meta["settings"].items() if k != "version"}
+    assert get("swingup", old).physics.version == 1
+
+
+def test_an_unknown_task_is_refused_in_one_line():
+    from agents.tasks import get
+
+    with pytest.raises(ValueError, match=r"^unknown task 'pixels'; known tasks: swingup$"):
+        get("pixels")
+
+
+def test_the_task_simulates_evaluates_and_renders():
+    from agents.tasks.swingup import SwingUpTask
+
+    task = SwingUpTask(PHYSICS, evaluation_steps=30)
+    batch = task.batch(3)
+    assert batch.n == 3 and batch.physics == PHYSICS
+    torch.testing.assert_close(batch.state[0], torch.tensor(START_STATE, dtype=torch.float64))
+    result = task.evaluate(lambda s: torch.zeros(len(s)), 2)
+    assert result.returns.tolist() == [-30.0, -30.0]
+    assert task.evaluate(lambda s: torch.zeros(len(s)), 1, steps=5).returns.item() == -5.0
+    states = np.array([START_STATE, [1.0, 0.0, 0.0, 0.0]])
+    frames = task.render(states, width=160, height=80)
+    assert frames.shape == (2, 80, 160, 3) and frames.dtype == np.uint8
+    np.testing.assert_array_equal(frames[1], render_state(states[1], PHYSICS, 160, 80))
+    assert not np.array_equal(frames[0], frames[1])

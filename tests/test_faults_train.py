@@ -19,9 +19,9 @@ import pytest
 import zarr
 
 from agents.algorithms.crowdq import CrowdQConfig
+from agents.core.driver import train_swingup
 from agents.core.integrity import check_run
 from agents.core.store import RunStoreError, read_run_json
-from agents.core.driver import train_swingup
 
 TINY = ["--steps-per-episode", "200", "--scg-iterations", "1", "--flush-every", "1",
         "--threads", "1", "--no-progress"]
@@ -50,10 +50,13 @@ def assert_one_line_error(result: subprocess.CompletedProcess, *words: str) -> s
 
 def stores_equal(a: Path, b: Path) -> None:
     """Every array of both zarr stores and every record (bar wall times) is identical."""
-    for store in ("checkpoints.zarr", "replay.zarr"):
+    meta_a, meta_b = read_run_json(a), read_run_json(b)
+    assert meta_a["stores"] == meta_b["stores"]
+    assert {"checkpoints.zarr", "replay.zarr"} <= set(meta_a["stores"])
+    for store, declared in meta_a["stores"].items():
         ga, gb = zarr.open_group(a / store, mode="r"), zarr.open_group(b / store, mode="r")
-        na, nb = read_run_json(a)["counts"], read_run_json(b)["counts"]
-        key = "updates" if store.startswith("check") else "transitions"
+        na, nb = meta_a["counts"], meta_b["counts"]
+        key = declared["rows"]
         assert na[key] == nb[key], (store, na[key], nb[key])
         assert sorted(ga.array_keys()) == sorted(gb.array_keys())
         for name in ga.array_keys():
@@ -229,7 +232,7 @@ def test_complete_runs_extend_to_more_steps_bit_identically(tmp_path, straight):
 
 @pytest.mark.parametrize(("flag", "value", "words"), [
     ("--scg-iterations", "3", ["scg_iterations = 1", "not 3"]),
-    ("--restitution", "1.0", ["physics.restitution = 0.5", "not 1.0"]),
+    ("--restitution", "1.0", ["task.restitution = 0.5", "not 1.0"]),
     ("--epsilon", "0.2", ["epsilon = 0.1"]),
 ])
 def test_resume_with_another_setting_names_it_and_its_stored_value(tmp_path, flag, value, words):

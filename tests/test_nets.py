@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from agents.core.nets import (
+    ACTIVATIONS,
     SWINGUP_ACTIONS,
     EnsembleMLP,
     mlp_forward,
@@ -113,3 +114,46 @@ def test_scg_with_hand_written_gradient_fits_a_regression():
     result = scg(None, net.parameters_list(), iterations=60, batch_ndim=2,
                  value_and_grad=mse_objective(x, y, batch_ndim=2))
     assert (result.loss < 0.2 * start_loss).all()
+
+
+def test_one_activation_table_serves_forward_and_gradient():
+    assert set(ACTIVATIONS) == {"tanh", "relu", "identity"}
+    x = torch.tensor([-2.0, -0.0, 0.0, 0.5, 3.0])
+    torch.testing.assert_close(ACTIVATIONS["tanh"](x), torch.tanh(x), rtol=0, atol=0)
+    torch.testing.assert_close(ACTIVATIONS["relu"](x), torch.relu(x), rtol=0, atol=0)
+    assert ACTIVATIONS["identity"](x) is x
+    # In place (as the hand-written gradient uses them): the same values, into the input.
+    for name, function in ACTIVATIONS.items():
+        y = x.clone()
+        assert function(y, out=y) is y
+        assert torch.equal(y, function(x)), name
+
+
+def test_mlp_forward_takes_any_leading_batch_dims():
+    net = EnsembleMLP((2, 3, 4), 5, (6,), 2, "relu", generators=torch.Generator().manual_seed(5))
+    params = net.parameters_list()
+    x = torch.randn(2, 3, 4, 7, 5)
+    out = mlp_forward(params, x, "relu")
+    assert out.shape == (2, 3, 4, 7, 2)
+    single = [p[1, 2, 3] for p in params]  # one network, no batch dims
+    torch.testing.assert_close(mlp_forward(single, x[1, 2, 3], "relu"), out[1, 2, 3])
+    with pytest.raises(ValueError, match="unknown activation 'soft'.*tanh, relu, identity"):
+        mlp_forward(params, x, "soft")
+
+
+@pytest.mark.parametrize(("hidden", "activation", "seed", "pinned"), [
+    ((20,), "tanh", None, (2.536236524581909, 85.57272634535911)),
+    ((6, 4), "relu", 8, (0.7655541896820068, 5.771884990714625)),
+])
+def test_the_hand_written_gradient_is_unchanged_bit_for_bit(hidden, activation, seed, pinned):
+    # Sums pinned from the implementation before the activation table (float32): SCG's
+    # gradients, and so every checkpoint, must not move by a bit.
+    g = torch.Generator().manual_seed(7)
+    tanh_params = swingup_q_network((2, 3), generators=g).parameters_list()
+    params = tanh_params if seed is None else EnsembleMLP(
+        (2, 3), 5, hidden, 1, activation, generators=torch.Generator().manual_seed(seed)
+    ).parameters_list()
+    x = torch.rand(2, 3, 50, 5, generator=g)
+    y = torch.rand(2, 3, 50, 1, generator=g)
+    loss, grads = mse_value_and_grad(params, x, y, batch_ndim=2, activation=activation)
+    assert (float(loss.sum()), float(sum(d.double().abs().sum() for d in grads))) == pinned

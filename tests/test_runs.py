@@ -13,8 +13,8 @@ import pytest
 import xarray as xr
 
 from agents.algorithms.crowdq import CrowdQConfig
-from agents.core.store import RunGroupWriter, RunStoreError, read_run_json
 from agents.core.driver import train_swingup
+from agents.core.store import RunGroupWriter, RunStoreError, read_run_json
 from volatility.cli.main import main
 
 CONFIG = CrowdQConfig(ensemble_size=2, total_steps=1200, steps_per_episode=200,
@@ -61,7 +61,9 @@ def test_runs_open_with_xarray_with_every_update(reference):
         meta = read_run_json(run)
         assert meta["status"] == "complete" and meta["complete_updates"] == UPDATES
         assert meta["seed"] == seed and meta["config"]["ensemble_size"] == 2
-        assert meta["network"]["layers"] == [[5, 20], [20, 1]]
+        assert meta["format_version"] == 2 and meta["checkpoint_every"] == 1
+        assert meta["decision_model"]["layers"] == [[5, 20], [20, 1]]
+        assert meta["counts"]["checkpoints"] == meta["counts"]["updates"] == UPDATES
         evaluations = [json.loads(x) for x in (run / "evaluation.jsonl").read_text().splitlines()]
         assert len(evaluations) == CONFIG.episodes
         assert {"step", "return", "first_up_step", "update"} <= set(evaluations[0])
@@ -111,7 +113,7 @@ def test_interrupted_flush_leaves_earlier_updates_readable(tmp_path, monkeypatch
     saved = open_checkpoints(run).load()
 
     # Kill the next flush half-way: after the first parameter array is appended.
-    import agents.core.store as runs
+    import agents.core.groupwriter as runs
 
     calls = {"n": 0}
     real_append = runs._append

@@ -146,3 +146,27 @@ def test_zero_iterations_returns_start_and_its_loss():
     result = scg(rosenbrock, [start], iterations=0)
     assert torch.equal(result.params[0], start)
     assert result.loss.item() == pytest.approx(rosenbrock(start).item())
+
+
+def test_the_scg_optimiser_object_is_scg_with_its_settings():
+    from agents.optim import SCG
+
+    g = torch.Generator().manual_seed(3)
+    target = torch.randn(4, 6, generator=g, dtype=torch.float64)
+
+    def loss(w):
+        return ((w - target) ** 4).sum(-1)
+
+    from agents.optim import autograd_value_and_grad
+
+    start = [torch.zeros(4, 6, dtype=torch.float64)]
+    for rule in ("nabney", "moller"):
+        direct = scg(loss, start, iterations=7, batch_ndim=1, rule=rule)
+        optimiser = SCG(iterations=7, rule=rule, batch_ndim=1)
+        result = optimiser(start, autograd_value_and_grad(loss))
+        assert torch.equal(result.params[0], direct.params[0])
+        assert torch.equal(result.loss, direct.loss)
+    with pytest.raises(ValueError, match="rule"):
+        SCG(iterations=3, rule="fletcher")
+    with pytest.raises(ValueError, match="iterations"):
+        SCG(iterations=-1)

@@ -1,14 +1,20 @@
-"""Train crowd-ensemble Q-learners and write them to the run store, with exact resume.
+"""Train learners and write them to the run store, with exact resume: one driver for all.
 
-:func:`train_swingup` runs one configuration's seeds in lockstep (:class:`agents.algorithms.crowdq.CrowdQ`)
-and streams every update, transition and record into one run directory per seed
-(:mod:`agents.core.store`), flushing every ``flush_every`` episodes and at the end.
+:func:`train` runs any :class:`agents.core.learner.Learner` (a lockstep group of seeds) on its
+task and streams every update, transition and record into one run directory per seed
+(:mod:`agents.core.store`), flushing every ``flush_every`` episodes and at the end; it locks the
+runs, decides what to do with runs already there (:func:`plan_runs`: create, replace, resume,
+extend, or nothing), stops gracefully on Ctrl-C / SIGTERM and resumes bit-identically.
+:func:`train_swingup` is the crowd-ensemble Q-learner (:class:`agents.algorithms.crowdq.CrowdQ`)
+on the swing-up through it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import json
+import math
 import signal
 import sys
 import threading
@@ -20,11 +26,12 @@ from typing import Any
 
 import torch
 
-from agents.algorithms.crowdq import CrowdQ, CrowdQConfig
-from agents.core.nets import SWINGUP_ACTIONS, SWINGUP_INPUT_NAMES, SWINGUP_INPUT_SCALES
+from agents.algorithms.crowdq import CrowdQConfig, crowdq_for
+from agents.core.format import upgrade_meta
+from agents.core.learner import Learner
 from agents.core.store import (
     FORMAT,
-    FORMAT_VERSION,
+    WRITTEN_VERSION,
     RunGroupWriter,
     RunStoreError,
     environment_versions,
@@ -34,9 +41,13 @@ from agents.core.store import (
     run_contents,
     run_name,
 )
+from agents.tasks import TaskSpec
+from agents.tasks import get as get_task
+from agents.tasks.swingup import SwingUpPhysics, SwingUpTask
 
-__all__ = ["train_swingup", "plan_group", "Plan", "flat_settings", "EpisodeProgress",
-           "run_metadata", "TASK", "ALGORITHM"]
+__all__ = ["train", "train_swingup", "plan_runs", "plan_group", "Plan", "flat_settings",
+           "run_settings", "EpisodeProgress", "run_metadata", "check_device", "swingup_task",
+           "TASK", "ALGORITHM"]
 
 TASK = "swingup"
 ALGORITHM = "crowdq"
@@ -57,38 +68,45 @@ class EpisodeProgress:
     """Duration of the flush that ended with this episode, if one did."""
 
 
-def run_metadata(config: CrowdQConfig, seed: int, group: Sequence[int], threads: int,
-                 network: dict[str, Any]) -> dict[str, Any]:
-    """The fixed part of a run's ``run.json``."""
-    import datetime as dt
+def check_device(device: str | torch.device) -> torch.device:
+    """``device`` as a torch device; a one-line ``ValueError`` naming the available devices if
+    torch cannot use it (``cuda`` without a GPU, a malformed name)."""
+    available = ["cpu", *(f"cuda:{i}" for i in range(torch.cuda.device_count()))]
+    try:
+        chosen = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown device {device!r}; available: {', '.join(available)}") from None
+    if chosen.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} is not available: torch sees no GPU "
+                             f"(available: {', '.join(available)})")
+        if chosen.index is not None and chosen.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r} does not exist (available: "
+                             f"{', '.join(available)})")
+    elif chosen.type != "cpu":
+        raise ValueError(f"device {device!r} is not supported; available: "
+                         f"{', '.join(available)}")
+    return chosen
 
+
+def run_metadata(learner: Learner, task: TaskSpec, seed: int, group: Sequence[int],
+                 threads: int, algorithm: str) -> dict[str, Any]:
+    """The fixed part of a run's ``run.json`` (format 2; the writer adds ``stores``,
+    ``checkpoint_every``, ``decision_records``, status and counts)."""
     return {
         "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "algorithm": ALGORITHM,
-        "task": TASK,
+        "format_version": WRITTEN_VERSION,
+        "algorithm": algorithm,
+        "task": task.to_meta(),
+        "action_space": dict(task.action_space),
+        "decision_model": learner.decision_model(),
         "seed": seed,
-        "ensemble_size": config.ensemble_size,
-        "config": config.to_dict(),
-        "environment": {"id": "CartPoleSwingUp-v0", "physics": config.to_dict()["physics"],
-                        "state_variables": list(SWINGUP_INPUT_NAMES[:4]),
-                        "state_units": ["m", "m/s", "rad", "rad/s"]},
-        "network": {
-            **{k: v for k, v in network.items() if k != "batch_shape"},
-            "inputs": [{"name": n, "scale": s} for n, s in zip(SWINGUP_INPUT_NAMES,
-                                                                SWINGUP_INPUT_SCALES)],
-            "action_input": True,
-            "actions": list(SWINGUP_ACTIONS),
-            "output": "q",
-        },
+        "ensemble_size": int(getattr(learner.config, "ensemble_size", 1)),
+        "config": learner.config.to_dict(),
         "group": {"seeds": list(group), "threads": threads},
         "versions": environment_versions(),
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
-
-
-def _run_names(config: CrowdQConfig, seeds: Sequence[int]) -> list[str]:
-    return [run_name(TASK, ALGORITHM, config.ensemble_size, s) for s in seeds]
 
 
 def _solved_so_far(writer: RunGroupWriter) -> list[bool]:
@@ -113,9 +131,15 @@ def flat_settings(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def run_settings(config: dict[str, Any], task_settings: dict[str, Any]) -> dict[str, Any]:
+    """Every setting of a run by dotted name: the learner's ``config`` keys, and the task's
+    settings as ``task.<name>`` (``task.restitution``, ``task.version``)."""
+    return {**flat_settings(config), **flat_settings(task_settings, "task.")}
+
+
 @dataclass(frozen=True)
 class Plan:
-    """What training a group will do with the run directories it finds (:func:`plan_group`)."""
+    """What training a group will do with the run directories it finds (:func:`plan_runs`)."""
 
     action: str
     """``create`` (no runs yet), ``replace`` (``--force``, or runs never flushed), ``resume``
@@ -125,17 +149,30 @@ class Plan:
     """How many of the group's runs exist."""
 
 
-def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume: bool = False,
-               force: bool = False) -> Plan:
-    """Decide what :func:`train_swingup` would do with ``out``'s runs, changing nothing.
+def _stored(path: Path, meta: dict[str, Any], config_class: type) -> tuple[Any, dict[str, Any]]:
+    """A stored run's learner config and its task (id and full settings, defaults filled in)."""
+    try:
+        meta = upgrade_meta(meta)
+        stored = config_class.from_dict(meta["config"])
+        task = meta["task"]
+        settings = get_task(task["id"], task.get("settings") or {}).settings()
+    except (TypeError, ValueError, KeyError) as error:
+        raise RunStoreError(f"{path / 'run.json'} has a config this version cannot resume "
+                            f"({error}); retrain with --force") from None
+    return stored, {"id": task["id"], "settings": settings}
 
+
+def plan_runs(config: Any, task: TaskSpec, seeds: Sequence[int], paths: Sequence[Path], *,
+              resume: bool = False, force: bool = False) -> Plan:
+    """Decide what :func:`train` would do with the run directories ``paths``, changing nothing.
+
+    ``config`` is the learner's config (its class's ``from_dict`` reads the stored ones).
     Raise :class:`RunStoreError` with a one-line message where it would refuse: runs that exist
-    without ``--resume`` or ``--force``; a resume with other seeds, other settings (the message
-    names the setting and its stored value), fewer steps than already trained, or a run.json
-    this version cannot read.
+    without ``resume`` or ``force``; a resume with other seeds, another task, other settings
+    (the message names the setting by dotted name, task settings as ``task.<name>``, and its
+    stored value), fewer steps than already trained, or a run.json this version cannot read.
     """
-    seeds = list(seeds)
-    paths = [Path(out) / n for n in _run_names(config, seeds)]
+    seeds, paths = list(seeds), [Path(p) for p in paths]
     present = ["run.json" in (run_contents(p) or ()) for p in paths]
     if not any(present):
         return Plan("create")
@@ -150,8 +187,10 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume:
         return Plan("replace", sum(present))  # killed before its first flush: nothing to keep
     if not all(present):
         raise RunStoreError(f"only {sum(present)} of {len(paths)} runs of this group exist in "
-                            f"{out}; resume them with the seeds they were started with")
-    asked = flat_settings(config.to_dict())
+                            f"{paths[0].parent}; resume them with the seeds they were started "
+                            "with")
+    asked = run_settings(config.to_dict(), task.settings())
+    stored_configs = []
     for path, meta in zip(paths, metas):
         group = meta.get("group")
         if not isinstance(group, dict) or not isinstance(group.get("seeds"), list):
@@ -161,18 +200,18 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume:
             raise RunStoreError(
                 f"{path} was trained in lockstep with seeds {group['seeds']}; resume with "
                 "exactly those seeds so the checkpoints stay bit-identical")
-        try:
-            stored = CrowdQConfig.from_dict(meta["config"])
-        except (TypeError, ValueError) as error:
-            raise RunStoreError(f"{path / 'run.json'} has a config this version cannot resume "
-                                f"({error}); retrain with --force") from None
-        kept = flat_settings(stored.to_dict())
+        stored, stored_task = _stored(path, meta, type(config))
+        if stored_task["id"] != task.id:
+            raise RunStoreError(f"{path} was trained on the task {stored_task['id']!r}, not "
+                                f"{task.id!r}; resume it on its task, or retrain with --force")
+        kept = run_settings(stored.to_dict(), stored_task["settings"])
         for key in sorted(asked):
             if key != "total_steps" and kept.get(key) != asked[key]:
                 raise RunStoreError(
                     f"{path} was trained with {key} = {kept.get(key)!r}, not {asked[key]!r}; "
                     "resume with the options it was started with, or retrain with --force")
-    stored = CrowdQConfig.from_dict(metas[0]["config"])
+        stored_configs.append(stored)
+    stored = stored_configs[0]
     done = min(int((m.get("resume") or {}).get("step", 0)) for m in metas)
     if config.total_steps < done:
         raise RunStoreError(f"{paths[0]} has trained {done} steps already; --steps "
@@ -183,7 +222,9 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume:
         return Plan("resume", len(paths))
     if config.total_steps == stored.total_steps:
         return Plan("complete", len(paths))
-    if stored.total_steps % stored.steps_per_episode or stored.episodes % stored.evaluation_every:
+    episodes = math.ceil(stored.total_steps / stored.steps_per_episode)
+    if (stored.total_steps % stored.steps_per_episode
+            or episodes % getattr(stored, "evaluation_every", 1)):
         raise RunStoreError(
             f"{paths[0]} ended with a short episode or an unscheduled evaluation (total_steps "
             f"{stored.total_steps}), so training on would not match a run trained to "
@@ -191,11 +232,35 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *, resume:
     return Plan("extend", len(paths))
 
 
+def _run_names(config: CrowdQConfig, seeds: Sequence[int]) -> list[str]:
+    return [run_name(TASK, ALGORITHM, config.ensemble_size, s) for s in seeds]
+
+
+def swingup_task(config: CrowdQConfig, physics: SwingUpPhysics | None = None) -> SwingUpTask:
+    """The swing-up under ``physics`` (default: :class:`SwingUpPhysics`'s), evaluated as
+    ``config`` says (its ``evaluation_steps`` and ``solved_threshold``)."""
+    return SwingUpTask(physics, evaluation_steps=config.evaluation_steps,
+                       solved_threshold=config.solved_threshold)
+
+
+def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *,
+               physics: SwingUpPhysics | None = None, resume: bool = False,
+               force: bool = False) -> Plan:
+    """:func:`plan_runs` for :func:`train_swingup`'s runs of ``config`` in ``out``."""
+    paths = [Path(out) / n for n in _run_names(config, seeds)]
+    return plan_runs(config, swingup_task(config, physics), seeds, paths, resume=resume,
+                     force=force)
+
+
 def train_swingup(
     config: CrowdQConfig,
     seeds: Sequence[int],
     out: Path,
     *,
+    physics: SwingUpPhysics | None = None,
+    probe_states: Any = None,
+    record_q: bool = False,
+    device: str | torch.device = "cpu",
     resume: bool = False,
     force: bool = False,
     flush_every: int = 10,
@@ -203,7 +268,38 @@ def train_swingup(
     on_episode: Callable[[EpisodeProgress], None] | None = None,
     stop_after_episodes: int | None = None,
 ) -> list[Path]:
-    """Train ``seeds`` of ``config`` in lockstep into ``out/<run name>/``; return the run dirs.
+    """Train ``seeds`` of ``config`` in lockstep on the swing-up under ``physics`` (default
+    :class:`SwingUpPhysics`'s) into ``out/<run name>/``; return the run dirs.
+
+    ``probe_states [P, 4]`` keeps decision records (each member's greedy action there after
+    every update; with ``record_q`` its Q of every action too). ``device`` runs the networks
+    and updates on a torch device (the simulator stays on the CPU). The rest is :func:`train`.
+    """
+    device = check_device(device)
+    task = swingup_task(config, physics)
+    learner = crowdq_for(task, config, list(seeds), device,
+                         probe_states=probe_states, record_q=record_q)
+    return train(learner, task, out, _run_names(config, seeds), algorithm=ALGORITHM,
+                 resume=resume, force=force, flush_every=flush_every, threads=threads,
+                 on_episode=on_episode, stop_after_episodes=stop_after_episodes)
+
+
+def train(
+    learner: Learner,
+    task: TaskSpec,
+    out: Path,
+    names: Sequence[str],
+    *,
+    algorithm: str,
+    resume: bool = False,
+    force: bool = False,
+    flush_every: int = 10,
+    threads: int | None = None,
+    on_episode: Callable[[EpisodeProgress], None] | None = None,
+    stop_after_episodes: int | None = None,
+) -> list[Path]:
+    """Train ``learner`` (a lockstep group, one run per seed) on ``task`` into ``out/<name>``
+    for each of ``names`` (one per seed); return the run directories.
 
     ``resume`` continues existing unfinished runs exactly where their last flush left them, and
     extends complete runs to a larger ``config.total_steps`` (bit-identical to training that
@@ -211,33 +307,37 @@ def train_swingup(
     training (``RUN/.lock``): a second writer is refused. ``stop_after_episodes`` stops early
     (after a flush) -- for tests and for splitting long runs. Store faults (a damaged run, a
     full disk) raise :class:`RunStoreError` with a one-line message; what was flushed is kept.
+    ``learner`` must be fresh (step 0): a resume restores it from the runs.
     """
+    if len(names) != len(learner.seeds):
+        raise ValueError(f"give one run name per seed: {len(names)} names, "
+                         f"{len(learner.seeds)} seeds")
     if threads is not None:
         torch.set_num_threads(threads)
     threads = torch.get_num_threads()
     out = Path(out)
-    seeds = list(seeds)
-    names = _run_names(config, seeds)
+    seeds = list(learner.seeds)
     paths = [out / n for n in names]
+    config = learner.config
     try:
         with lock_runs(paths):
-            plan = plan_group(config, seeds, out, resume=resume, force=force)
+            plan = plan_runs(config, task, seeds, paths, resume=resume, force=force)
             if plan.action == "complete":
                 return paths
-            learner = CrowdQ(config, seeds)
             if plan.action in ("resume", "extend"):
                 writer = RunGroupWriter.open_for_resume(
                     paths, config_updates={"total_steps": config.total_steps})
-                learner.restore(writer.resume_states(), writer.last_parameters(),
+                learner.restore(writer.resume_states(), writer.last_checkpoint(),
                                 writer.transitions())
             else:
-                param_shapes = [tuple(p.shape[1:]) for p in learner.params]
-                metas = [run_metadata(config, s, seeds, threads, learner.network) for s in seeds]
-                writer = RunGroupWriter.create(out, names, metas, param_shapes, state_dim=4,
-                                               force=True)
-                writer.add_update(learner.params, step=0, episode=0, replay=0)
+                metas = [run_metadata(learner, task, s, seeds, threads, algorithm)
+                         for s in seeds]
+                writer = RunGroupWriter.create(out, names, metas, learner.stores(), force=True,
+                                               checkpoint_every=learner.checkpoint_every)
+                writer.add_update(learner.checkpoint(), step=learner.step, episode=0, replay=0,
+                                  decisions=learner.decision_record())
             with _graceful_stop() as stop:
-                return _train_loop(config, learner, writer, paths, flush_every, on_episode,
+                return _train_loop(learner, writer, paths, flush_every, on_episode,
                                    stop_after_episodes, stop)
     except OSError as error:
         where = error.filename or out
@@ -247,8 +347,19 @@ def train_swingup(
         ) from None
 
 
-def _train_loop(config, learner, writer, paths, flush_every, on_episode, stop_after_episodes,
-                stop):
+def _write_episode(writer: RunGroupWriter, result) -> None:
+    """Buffer one episode: its updates (and decision records), transitions and records."""
+    decisions = result.decisions or [None] * len(result.updates)
+    for k, (arrays, record) in enumerate(zip(result.updates, decisions), start=1):
+        writer.add_update(arrays, step=result.step, episode=result.episode, replay=k,
+                          decisions=record)
+    writer.add_transitions(result.transitions)
+    writer.add_training(result.training)
+    if result.evaluation is not None:
+        writer.add_evaluation(result.evaluation)
+
+
+def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_episodes, stop):
     seeds = learner.seeds
     solved = _solved_so_far(writer)
     episodes_here = 0
@@ -258,29 +369,11 @@ def _train_loop(config, learner, writer, paths, flush_every, on_episode, stop_af
         while not learner.done:
             result = learner.run_episode()
             consistent = False
-            for k, params in enumerate(result.updates, start=1):
-                writer.add_update(params, step=result.step, episode=result.episode, replay=k)
-            writer.add_transitions(result.transitions)
-            writer.add_training([
-                {"episode": result.episode, "step": result.step,
-                 "return": float(result.training_return[i]),
-                 "td_error": float(result.td_error[:, i].mean()) if len(result.td_error) else None,
-                 "scg_loss": result.scg_loss[:, i].tolist(),
-                 "wall_time": result.wall_time}
-                for i in range(len(seeds))
-            ])
+            _write_episode(writer, result)
             last = None
             if result.evaluation is not None:
-                last = result.evaluation["return"].tolist()
-                first_up = result.evaluation["first_up_step"].tolist()
-                records = []
-                for i, ret in enumerate(last):
-                    solved[i] = solved[i] or ret >= config.solved_threshold
-                    records.append({"episode": result.episode, "step": result.step,
-                                    "update": result.episode * config.replays_per_episode,
-                                    "return": ret, "first_up_step": int(first_up[i]),
-                                    "solved": ret >= config.solved_threshold})
-                writer.add_evaluation(records)
+                last = [float(r["return"]) for r in result.evaluation]
+                solved = [s or bool(r["solved"]) for s, r in zip(solved, result.evaluation)]
             episodes_here += 1
             snapshot = [learner.resume_state(i) for i in range(len(seeds))]
             consistent = True
@@ -291,8 +384,9 @@ def _train_loop(config, learner, writer, paths, flush_every, on_episode, stop_af
                 writer.flush(snapshot)
                 flush_seconds = time.perf_counter() - t0
             if on_episode is not None:
-                on_episode(EpisodeProgress(result.step, config.total_steps, result.episode,
-                                           sum(solved), len(seeds), last, flush_seconds))
+                on_episode(EpisodeProgress(result.step, learner.config.total_steps,
+                                           result.episode, sum(solved), len(seeds), last,
+                                           flush_seconds))
             if stopping:
                 break
             if stop.requested and not learner.done:

@@ -23,13 +23,14 @@ from typing import Any
 
 import zarr
 
-from agents.core.format import FORMAT, FORMAT_VERSION, MetaError, check_meta
+from agents.core.format import FORMAT, FORMAT_VERSION, MetaError, check_meta, upgrade_meta
+from agents.core.layout import fixed_names, row_dim
 
 __all__ = ["Damage", "check_run", "check_store", "check_meta", "MetaError", "FORMAT",
-           "FORMAT_VERSION", "STORES"]
+           "FORMAT_VERSION", "REPLAY_ARRAYS"]
 
-STORES = (("checkpoints.zarr", "update", "updates"), ("replay.zarr", "transition", "transitions"))
-"""Each zarr store of a run: its name, the dimension ``run.json`` counts, and the count's key."""
+REPLAY_ARRAYS = ("state", "action", "reward", "next_state")
+"""The arrays every replay.zarr holds."""
 RECORDS = (("training.jsonl", "training_bytes", "episodes"),
            ("evaluation.jsonl", "evaluation_bytes", "evaluations"))
 
@@ -82,22 +83,25 @@ def _missing_chunks(array: zarr.Array, folder: Path, count: int) -> list[str]:
 
 
 def check_store(store: Path, dim: str, count: int, *, decode: bool = True,
-                members: int | None = None, required: tuple[str, ...] = ()) -> list[Damage]:
+                members: int | None = None, required: tuple[str, ...] = (),
+                fixed: tuple[str, ...] = ()) -> list[Damage]:
     """The damage in one zarr store of a run whose ``run.json`` counts ``count`` rows of ``dim``.
 
     Arrays whose first dimension is ``dim`` must hold at least ``count`` rows, every chunk of
-    those rows must exist, and (with ``decode``) decode. ``members`` checks the length of any
-    ``member`` dimension against the run's ensemble size.
+    those rows must exist, and (with ``decode``) decode. The ``fixed`` arrays (written whole at
+    creation, not along ``dim``) must exist with every chunk. ``members`` checks the length of
+    any ``member`` dimension against the run's ensemble size.
     """
     if not store.is_dir():
-        return [Damage(store, "is missing")] if count > 0 else []
+        return [Damage(store, "is missing")] if count > 0 or fixed else []
     try:
         group = _open_group(store)
         names = sorted(group.array_keys())
     except Exception as error:  # zarr raises many kinds for unreadable metadata
         return [Damage(store, f"cannot be opened ({type(error).__name__}: {error})")]
     damage = [Damage(store / name, "is missing (run.json or the format requires it)")
-              for name in required if name not in names]
+              for name in (*required, *(f for f in fixed if f not in required))
+              if name not in names]
     for name in names:
         path = store / name
         try:
@@ -110,20 +114,23 @@ def check_store(store: Path, dim: str, count: int, *, decode: bool = True,
         if members is not None and held is not None and held != members:
             damage.append(Damage(path, f"has {held} members but run.json says ensemble_size "
                                        f"{members}"))
-        if not dims or dims[0] != dim or count <= 0:
+        rows = count
+        if name in fixed and array.ndim:
+            rows = array.shape[0]  # a fixed array is whole from its creation
+        elif not dims or dims[0] != dim or count <= 0:
             continue
-        if array.shape[0] < count:
+        if array.shape[0] < rows:
             damage.append(Damage(path, f"holds {array.shape[0]} {dim}s but run.json counts "
                                        f"{count}"))
             continue
-        missing = _missing_chunks(array, path, count)
+        missing = _missing_chunks(array, path, rows)
         if missing:
             more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
             damage.append(Damage(path / missing[0], f"chunk file is missing{more} (it would "
                                                     "read as zeros)"))
             continue
         if decode:
-            for start, stop in _chunk_rows(array, count):
+            for start, stop in _chunk_rows(array, rows):
                 try:
                     array[start:stop]
                 except Exception as error:
@@ -167,27 +174,63 @@ def _check_records(run_dir: Path, counts: dict[str, Any], decode: bool) -> list[
     return damage
 
 
+def _layout(meta: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(stores, counts)`` of a checked run.json: format 2's own, format 1's through
+    :func:`agents.core.format.upgrade_meta` (the v1 layout as v2 describes it)."""
+    if meta.get("format_version") == 1:
+        meta = upgrade_meta(meta)
+    stores = meta.get("stores") if isinstance(meta.get("stores"), dict) else {}
+    counts = meta.get("counts") if isinstance(meta.get("counts"), dict) else {}
+    return stores, counts
+
+
+def _required(meta: dict[str, Any], stores: dict[str, Any]) -> dict[str, tuple[str, ...]]:
+    """The arrays each store must hold when it counts rows (fixed arrays: always)."""
+    model = meta.get("decision_model") if meta.get("format_version", 1) >= 2 else \
+        {"parameters": (meta.get("network") or {}).get("parameter_names")}
+    names = model.get("parameters") if isinstance(model, dict) else None
+    parameters = tuple(n for n in names if isinstance(n, str)) if isinstance(names, list) else ()
+    required = {"checkpoints.zarr": ("step", *parameters), "replay.zarr": REPLAY_ARRAYS}
+    records = meta.get("decision_records")
+    if isinstance(records, dict) and isinstance(records.get("store"), str):
+        required[records["store"]] = ("update", "greedy")
+    if meta.get("format_version", 1) >= 2:  # the run declares its arrays: all are required
+        for name, store in stores.items():
+            arrays = store.get("arrays") if isinstance(store, dict) else None
+            if isinstance(arrays, dict):
+                declared = tuple(a for a in arrays if a not in fixed_names(store))
+                required[name] = (*required.get(name, ()),
+                                  *(a for a in declared if a not in required.get(name, ())))
+    return required
+
+
 def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> list[Damage]:
     """Every damaged part of the run at ``run_dir`` whose checked ``run.json`` is ``meta``.
 
+    Generic over ``meta["stores"]`` (a format-1 run: its v1 layout): each store's arrays along
+    its row dim hold the rows ``counts[rows]`` counts, with a chunk file for each chunk of them;
+    the fixed arrays (``probe_state``) exist whole; the parameters of ``decision_model``, the
+    four replay arrays, ``step`` and (with decision records) ``update`` and ``greedy`` exist.
     Empty when the run is whole up to its counts. ``decode=False`` is the quick form (files and
     shapes only, no chunk is read).
     """
     run_dir = Path(run_dir)
-    counts = meta.get("counts") if isinstance(meta.get("counts"), dict) else {}
     members = meta.get("ensemble_size")
     members = members if isinstance(members, int) and not isinstance(members, bool) else None
-    network = meta.get("network") if isinstance(meta.get("network"), dict) else {}
-    names = network.get("parameter_names")
-    parameters = tuple(n for n in names if isinstance(n, str)) if isinstance(names, list) else ()
-    required = {"checkpoints.zarr": ("step", *parameters),
-                "replay.zarr": ("state", "action", "reward", "next_state")}
+    stores, counts = _layout(meta)
+    required = _required(meta, stores)
     damage: list[Damage] = []
-    for store, dim, key in STORES:
-        count = _count(counts, key)
-        if count is None:
+    for name, store in stores.items():
+        if not isinstance(store, dict):
             continue
-        damage += check_store(run_dir / store, dim, count, decode=decode, members=members,
-                              required=required[store] if count > 0 else ())
+        rows = store.get("rows")
+        count = _count(counts, rows) if isinstance(rows, str) else None
+        dim = row_dim(store)
+        if count is None or dim is None:
+            continue
+        fixed = tuple(fixed_names(store))
+        damage += check_store(run_dir / name, dim, count, decode=decode, members=members,
+                              required=required.get(name, ()) if count > 0 else (),
+                              fixed=fixed)
     damage += _check_records(run_dir, counts, decode)
     return damage

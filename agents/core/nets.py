@@ -8,6 +8,10 @@ over the networks in cache-sized chunks (what SCG needs, at a fraction of autogr
 
 The swing-up Q-network of the paper (scaled state and raw action in, 20 tanh units, Q(s, a) out)
 is built by :func:`swingup_q_network`; :func:`q_all_actions` evaluates it for every action.
+
+This module holds the project's only activation table (:data:`ACTIVATIONS`) and its only
+general MLP forward pass (:func:`mlp_forward`); ``volatility`` evaluates stored decision models
+(run.json ``decision_model`` of kind ``"mlp"``) with them.
 """
 
 from __future__ import annotations
@@ -33,39 +37,55 @@ __all__ = [
     "SingleStateQ",
 ]
 
-ACTIVATIONS = ("tanh", "relu", "identity")
+def _relu(x: Tensor, out: Tensor | None = None) -> Tensor:
+    """max(x, 0) (torch's relu is this clamp), optionally into ``out``."""
+    return torch.clamp_min(x, 0, out=out) if out is not None else torch.relu(x)
+
+
+def _identity(x: Tensor, out: Tensor | None = None) -> Tensor:
+    """x itself, or copied into ``out``."""
+    if out is None or out is x:
+        return x
+    return out.copy_(x)
+
+
+ACTIVATIONS: dict[str, Callable[..., Tensor]] = {
+    "tanh": torch.tanh,
+    "relu": _relu,
+    "identity": _identity,
+}
+"""Hidden-layer activations by name (run.json ``decision_model.activation``): each is
+``f(x, out=None) -> Tensor``, elementwise; ``out=x`` works in place."""
 
 Generators = torch.Generator | Sequence[torch.Generator] | None
 
 
-def _activate(x: Tensor, activation: str) -> Tensor:
-    if activation == "tanh":
-        return torch.tanh_(x)
-    if activation == "relu":
-        return torch.relu_(x)
-    return x
-
-
-def _check_activation(activation: str) -> None:
+def _check_activation(activation: str) -> Callable[..., Tensor]:
     if activation not in ACTIVATIONS:
-        raise ValueError(f"unknown activation {activation!r}; choose one of {ACTIVATIONS}")
+        raise ValueError(f"unknown activation {activation!r}; choose one of "
+                         f"{', '.join(ACTIVATIONS)}")
+    return ACTIVATIONS[activation]
 
 
 def mlp_forward(params: Sequence[Tensor], x: Tensor, activation: str = "tanh") -> Tensor:
     """Evaluate stacked MLPs: ``params = [W0, b0, W1, b1, ...]``, hidden layers activated.
 
-    ``x`` is ``[*batch, N, in]`` or anything that broadcasts against the weights' batch
-    dimensions (``[N, in]`` feeds the same inputs to every network); the result is
-    ``[*batch, N, out]``. Autograd-friendly.
+    Layer ``i`` computes ``h @ W_i + b_i`` with ``W_i [*batch, in_i, out_i]`` and
+    ``b_i [*batch, out_i]``; every hidden layer is followed by ``ACTIVATIONS[activation]``, the
+    output layer is linear. ``batch`` is any number of leading dimensions (none for a single
+    network; ``(seed, member)`` for the checkpoints of a crowd). ``x`` is ``[*batch, N, in]``, or
+    anything that broadcasts against the weights' batch dimensions (``[N, in]`` feeds the same
+    inputs to every network); the result is ``[*batch, N, out]``. Autograd-friendly; works on
+    any device and dtype the parameters share.
     """
-    _check_activation(activation)
+    act = _check_activation(activation)
     n_layers = len(params) // 2
     h = x
     for i in range(n_layers):
         w, b = params[2 * i], params[2 * i + 1]
         h = torch.matmul(h, w) + b.unsqueeze(-2)
         if i < n_layers - 1:
-            h = torch.tanh(h) if activation == "tanh" else _activate(h.clone(), activation)
+            h = act(h)
     return h
 
 
@@ -97,7 +117,7 @@ def mse_value_and_grad(
         ``(loss, grads)``: ``loss[*batch] = mean_n sum_out (f(x) - y)^2`` and the gradients of
         every network's own loss, shaped like ``params``.
     """
-    _check_activation(activation)
+    act = _check_activation(activation)
     batch_shape = params[0].shape[:batch_ndim]
     n_networks = math.prod(batch_shape)
     n_layers = len(params) // 2
@@ -127,7 +147,7 @@ def mse_value_and_grad(
             w, b = flat[2 * i][start:stop], flat[2 * i + 1][start:stop]
             torch.baddbmm(b.unsqueeze(-2), layer_inputs[-1], w, out=h)
             if i < n_layers - 1:
-                _activate(h, activation)
+                act(h, out=h)
             layer_inputs.append(h)
         err = layer_inputs.pop()
         err.sub_(ys[start:stop])
@@ -175,7 +195,8 @@ class EnsembleMLP(nn.Module):
     the scale of Anderson's neural-network code the paper's authors used). ``generators`` makes it
     reproducible: one generator for the whole ensemble, or a sequence with one generator per
     index of the first batch dimension (per seed), so that a seed's networks are the same whether
-    it is initialised alone or beside other seeds.
+    it is initialised alone or beside other seeds. The weights are drawn on the CPU and then
+    moved to ``device``, so they are the same on every device.
     """
 
     def __init__(
@@ -188,6 +209,7 @@ class EnsembleMLP(nn.Module):
         *,
         generators: Generators = None,
         dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
     ):
         super().__init__()
         _check_activation(activation)
@@ -198,7 +220,9 @@ class EnsembleMLP(nn.Module):
         self.activation = activation
         sizes = [self.in_features, *self.hidden, self.out_features]
         self.layer_shapes = list(zip(sizes[:-1], sizes[1:]))
-        params = self._initial_parameters(generators, dtype)
+        # Drawn on the CPU (the generators are CPU generators), then moved: the same initial
+        # weights on every device.
+        params = [p.to(device) for p in self._initial_parameters(generators, dtype)]
         self.params = nn.ParameterList([nn.Parameter(p) for p in params])
 
     def _initial_parameters(self, generators: Generators, dtype: torch.dtype) -> list[Tensor]:
@@ -253,7 +277,8 @@ class EnsembleMLP(nn.Module):
             batch_ndim = w0.ndim - 2
         batch_shape = w0.shape[:batch_ndim]
         sizes = [w0.shape[-2]] + [params[2 * i].shape[-1] for i in range(len(params) // 2)]
-        net = cls(batch_shape, sizes[0], sizes[1:-1], sizes[-1], activation, dtype=w0.dtype)
+        net = cls(batch_shape, sizes[0], sizes[1:-1], sizes[-1], activation, dtype=w0.dtype,
+                  device=w0.device)
         net.set_parameters(params)
         return net
 
@@ -287,9 +312,12 @@ def swingup_q_network(
     *,
     generators: Generators = None,
     dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
 ) -> EnsembleMLP:
-    """The paper's swing-up Q-network ensemble: 5 inputs, ``hidden`` tanh units, Q(s, a) out."""
-    return EnsembleMLP(batch_shape, 5, hidden, 1, "tanh", generators=generators, dtype=dtype)
+    """The paper's swing-up Q-network ensemble: 5 inputs (the scaled state and the raw action),
+    ``hidden`` tanh units, Q(s, a) out; ``batch_shape`` is ``(seeds, members)`` for a crowd."""
+    return EnsembleMLP(batch_shape, 5, hidden, 1, "tanh", generators=generators, dtype=dtype,
+                       device=device)
 
 
 def swingup_q_inputs(states: Tensor, actions: Tensor) -> Tensor:
@@ -313,18 +341,19 @@ class SingleStateQ:
         r, m, _, h = w0.shape
         self.shape = (r, m, h)
         self.dtype = w0.dtype
-        scales = torch.tensor(SWINGUP_INPUT_SCALES[:4], dtype=w0.dtype)
+        scales = torch.tensor(SWINGUP_INPUT_SCALES[:4], dtype=w0.dtype, device=w0.device)
         # State weights as [R, 4, M*H], pre-divided by the input scales.
         self.w_state = (w0[:, :, :4, :] / scales[:, None]).permute(0, 2, 1, 3).reshape(r, 4, m * h)
         self.bias = b0.reshape(r, 1, m * h)
         self.w_action = w0[:, :, 4, :].reshape(r, 1, m * h)
-        self.actions = torch.tensor(actions, dtype=w0.dtype).reshape(1, -1, 1)
+        self.actions = torch.tensor(actions, dtype=w0.dtype, device=w0.device).reshape(1, -1, 1)
         self.w_out = w1[..., 0].reshape(r, 1, m, h)
         self.b_out = b1[..., 0].reshape(r, 1, m)
 
     def __call__(self, states: Tensor) -> Tensor:
         r, m, h = self.shape
-        pre = torch.baddbmm(self.bias, states.to(self.dtype).unsqueeze(1), self.w_state)
+        pre = torch.baddbmm(self.bias, states.to(self.w_state.device, self.dtype).unsqueeze(1),
+                            self.w_state)
         hidden = torch.tanh(pre + self.actions * self.w_action)  # [R, A, M*H]
         q = (hidden.view(r, -1, m, h) * self.w_out).sum(-1) + self.b_out  # [R, A, M]
         return q.transpose(1, 2).contiguous()  # argmax over a strided last dim is slow
@@ -344,7 +373,7 @@ def q_all_actions(
     w0, b0 = params[0], params[1]
     dtype = w0.dtype
     scales = torch.tensor(SWINGUP_INPUT_SCALES[:4], dtype=dtype, device=w0.device)
-    s = (states.to(dtype) / scales)
+    s = (states.to(w0.device, dtype) / scales)
     base = torch.matmul(s, w0[..., :4, :]) + b0.unsqueeze(-2)  # [*batch, N, H]
     action_row = w0[..., 4:5, :]  # [*batch, 1, H]
     out = []

@@ -19,13 +19,18 @@ SAMPLING_MODES = ("transitions", "sequences")
 
 
 class ReplayMemory:
-    """Transitions of ``n_seeds`` seeds: ``state``, ``action`` value, ``reward``, ``next_state``."""
+    """Transitions of ``n_seeds`` seeds: ``state``, ``action`` value, ``reward``, ``next_state``.
+
+    The memory lives on ``device``; transitions given from another device are copied to it, and
+    :meth:`gather` takes indices from any device.
+    """
 
     def __init__(self, n_seeds: int, state_dim: int, capacity: int = 1024,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"):
         self.n_seeds = n_seeds
         self.state_dim = state_dim
         self.dtype = dtype
+        self.device = torch.device(device)
         self.size = 0
         self._alloc(max(1, capacity))
 
@@ -38,7 +43,7 @@ class ReplayMemory:
             "_reward": (self.n_seeds, capacity),
         }
         for name, shape in fields.items():
-            new = torch.empty(shape, dtype=self.dtype)
+            new = torch.empty(shape, dtype=self.dtype, device=self.device)
             if old is not None:
                 new[:, : self.size] = getattr(self, name)[:, : self.size]
             setattr(self, name, new)
@@ -80,7 +85,7 @@ class ReplayMemory:
     def gather(self, indices: Tensor) -> dict[str, Tensor]:
         """Transitions at ``indices [R, M, B]`` (per seed) as ``[R, M, B, ...]`` tensors."""
         r, m, b = indices.shape
-        flat = indices.reshape(r, m * b)
+        flat = indices.to(self.device).reshape(r, m * b)
         idx_state = flat.unsqueeze(-1).expand(r, m * b, self.state_dim)
         view = slice(0, self.size)
         return {

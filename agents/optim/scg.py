@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["SCGResult", "scg", "autograd_value_and_grad", "default_sigma0"]
+__all__ = ["SCG", "SCGResult", "scg", "autograd_value_and_grad", "default_sigma0"]
 
 ValueAndGrad = Callable[..., tuple[Tensor, list[Tensor]]]
 
@@ -252,3 +252,32 @@ def scg(
         iterations=ran,
         converged=done,
     )
+
+
+@dataclass(frozen=True)
+class SCG:
+    """An SCG optimiser with fixed settings: ``SCG(iterations=20)(params, value_and_grad)``.
+
+    Each call is a fresh minimisation from ``params`` (no state is kept between calls), as a
+    learner's replay wants; it is :func:`scg` with these settings.
+    """
+
+    iterations: int
+    """SCG iterations per call."""
+    rule: str = "nabney"
+    """Scale-update rule, ``"nabney"`` or ``"moller"``."""
+    batch_ndim: int = 0
+    """Leading dimensions of the parameters that index independent problems."""
+    sigma0: float | None = None
+    """Finite-difference step (``None``: :func:`default_sigma0` of the dtype)."""
+
+    def __post_init__(self) -> None:
+        if self.rule not in _RULES:
+            raise ValueError(f"unknown SCG rule {self.rule!r}; choose one of {', '.join(_RULES)}")
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+
+    def __call__(self, params: Sequence[Tensor], value_and_grad: ValueAndGrad) -> SCGResult:
+        """Minimise from ``params``; ``value_and_grad(*params) -> (loss, grads)``."""
+        return scg(None, params, iterations=self.iterations, batch_ndim=self.batch_ndim,
+                   rule=self.rule, sigma0=self.sigma0, value_and_grad=value_and_grad)

@@ -51,10 +51,11 @@ class TrainingOption:
 
     flag: str
     setting: str
-    """Its dotted name among a run's settings (``config`` keys; ``task.`` for the task's)."""
+    """Its dotted name among a run's settings (``config`` keys; ``task.`` for the task's
+    settings, run.json ``task.settings``)."""
     type: Any
     help: str
-    choices: tuple[str, ...] | None = None
+    choices: tuple[Any, ...] | None = None
 
     @property
     def dest(self) -> str:
@@ -66,8 +67,11 @@ TRAINING_OPTIONS: tuple[TrainingOption, ...] = (
                    "SCG iterations per replay (default: CrowdQConfig's)"),
     TrainingOption("--scg-rule", "scg_rule", str, "SCG scale update (default nabney)",
                    ("nabney", "moller")),
-    TrainingOption("--restitution", "physics.restitution", float,
+    TrainingOption("--restitution", "task.restitution", float,
                    "wall restitution, 0..1 (default 0.5; 1 is elastic)"),
+    TrainingOption("--physics-version", "task.version", int,
+                   "simulator version: 1 (wall impacts only, as runs made before versions) or 2 "
+                   "(exact resting contact on a wall; the default)", (1, 2)),
     TrainingOption("--sampling", "sampling", str, "replay sampling (default transitions)",
                    ("transitions", "sequences")),
     TrainingOption("--epsilon", "epsilon", float, "exploration rate (0.1)"),

@@ -10,8 +10,9 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from agents.algorithms.crowdq import CrowdQConfig
-from agents.core.driver import EpisodeProgress, plan_group, train_swingup
+from agents.core.driver import EpisodeProgress, check_device, plan_group, train_swingup
 from agents.core.store import RunStoreError
+from agents.tasks.swingup import SwingUpPhysics
 from volatility.cli.flags import add_training_options, parse_seeds
 from volatility.errors import UsageError
 
@@ -20,7 +21,8 @@ MAX_THREADS = 256
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the ``train`` subcommand to ``subparsers`` (of :func:`volatility.cli.main.build_parser`)."""
+    """Add the ``train`` subcommand to ``subparsers`` (of
+    :func:`volatility.cli.main.build_parser`)."""
     train = subparsers.add_parser(
         "train",
         help="train crowd ensembles of Q-learners (one run directory per ensemble size and seed)",
@@ -43,7 +45,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                        help="episodes between flushes to disk (default 10)")
     train.add_argument("--threads", type=int, default=None,
                        help="torch threads (default: torch's choice, usually the core count)")
-    train.add_argument("--device", default="cpu", help="torch device (only cpu in this version)")
+    train.add_argument("--device", default="cpu",
+                       help="torch device of the networks and updates: cpu (default) or cuda "
+                       "(the simulator runs on the CPU)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(handler=run_training)
     return train
@@ -66,13 +70,20 @@ def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConf
         overrides["batch_size"] = overrides.get("steps_per_episode",
                                                 CrowdQConfig.steps_per_episode)
     try:
-        config = CrowdQConfig(**overrides)
-        if args.restitution is not None:
-            config = dataclasses.replace(
-                config, physics=dataclasses.replace(config.physics, restitution=args.restitution))
+        return CrowdQConfig(**overrides)
     except ValueError as error:
         raise UsageError(f"invalid option: {error}") from None
-    return config
+
+
+def physics_from_args(args: argparse.Namespace) -> SwingUpPhysics:
+    """The swing-up's :class:`SwingUpPhysics` (the task's settings) with the command line's
+    ``--restitution`` and ``--physics-version``; UsageError if invalid."""
+    overrides = {"restitution": args.restitution, "version": args.physics_version}
+    try:
+        return dataclasses.replace(SwingUpPhysics(),
+                                   **{k: v for k, v in overrides.items() if v is not None})
+    except ValueError as error:
+        raise UsageError(f"invalid option: {error}") from None
 
 
 def check_out(out: Path) -> None:
@@ -94,9 +105,10 @@ def run_training(args: argparse.Namespace) -> int:
     Every option, and what each ensemble size would do with the runs already in ``--out``, is
     checked before any training starts.
     """
-    if args.device != "cpu":
-        raise UsageError(f"device {args.device!r} is not supported: this version trains the "
-                         "swing-up on the CPU (use --device cpu)")
+    try:
+        device = check_device(args.device)
+    except ValueError as error:
+        raise UsageError(f"--device: {error}") from None
     if args.threads is not None and not 1 <= args.threads <= MAX_THREADS:
         raise UsageError(f"--threads must lie in 1..{MAX_THREADS}, got {args.threads}")
     if args.flush_every < 1:
@@ -113,15 +125,17 @@ def run_training(args: argparse.Namespace) -> int:
     out = Path(args.out)
     check_out(out)
     configs = [config_from_args(args, n) for n in sizes]
+    physics = physics_from_args(args)
     try:
         for config in configs:  # refuse before training any size, not after the first
-            plan_group(config, seeds, out, resume=args.resume, force=args.force)
+            plan_group(config, seeds, out, physics=physics, resume=args.resume, force=args.force)
     except RunStoreError as error:
         raise UsageError(str(error)) from None
     for config in configs:
         started = time.perf_counter()
         try:
-            paths = train_with_progress(config, seeds, out, resume=args.resume,
+            paths = train_with_progress(config, seeds, out, physics=physics, device=device,
+                                        resume=args.resume,
                                         force=args.force, flush_every=args.flush_every,
                                         threads=args.threads, progress=not args.no_progress)
         except RunStoreError as error:

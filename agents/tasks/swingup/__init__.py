@@ -1,13 +1,20 @@
-"""The cart-pole swing-up task: physics, a batched simulator, a gymnasium env, evaluation."""
+"""The cart-pole swing-up task: physics, a batched simulator, a gymnasium env, evaluation, and
+the task description (:class:`SwingUpTask`, registry id ``swingup``)."""
 
 from __future__ import annotations
 
 import gymnasium
 
-from agents.tasks.swingup.evaluation import EVALUATION_STEPS, EvaluationResult, evaluate
+from agents.tasks.swingup.batch import START_STATE, SwingUpBatch, reward
+from agents.tasks.swingup.evaluation import (
+    EVALUATION_STEPS,
+    SOLVED_THRESHOLD,
+    EvaluationResult,
+    evaluate,
+)
 from agents.tasks.swingup.gym_env import CartPoleSwingUp, render_state
 from agents.tasks.swingup.physics import SwingUpPhysics
-from agents.tasks.swingup.batch import START_STATE, SwingUpBatch, reward
+from agents.tasks.swingup.task import SwingUpTask
 
 ENV_ID = "CartPoleSwingUp-v0"
 
@@ -30,11 +37,13 @@ def register_envs() -> None:
 __all__ = [
     "ENV_ID",
     "EVALUATION_STEPS",
+    "SOLVED_THRESHOLD",
     "START_STATE",
     "CartPoleSwingUp",
     "EvaluationResult",
     "SwingUpBatch",
     "SwingUpPhysics",
+    "SwingUpTask",
     "evaluate",
     "register_envs",
     "render_state",

@@ -14,11 +14,15 @@ from dataclasses import dataclass
 
 import torch
 
-from agents.tasks.swingup.physics import SwingUpPhysics
 from agents.tasks.swingup.batch import SwingUpBatch
+from agents.tasks.swingup.physics import SwingUpPhysics
 
 #: Control steps of one evaluation (also the gymnasium episode length).
 EVALUATION_STEPS = 2000
+
+#: An evaluation return at or above this counts as solved; how it was chosen from the reference
+#: controller is in ``docs/reproduction.md``.
+SOLVED_THRESHOLD = 1800.0
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
 

@@ -8,8 +8,8 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from agents.tasks.swingup.physics import SwingUpPhysics
 from agents.tasks.swingup.batch import START_STATE, ArrayLike, SwingUpBatch, as_array
+from agents.tasks.swingup.physics import SwingUpPhysics
 
 # Colours (RGB) of the drawing.
 _BACKGROUND = (255, 255, 255)

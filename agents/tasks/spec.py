@@ -1,0 +1,112 @@
+"""What a task is to the learners, the training driver and the run format.
+
+A :class:`TaskSpec` describes a task's state variables, its actions, the default analysis grid
+over its states, its start state and evaluation protocol, and gives a batched simulator
+(:meth:`TaskSpec.batch`), the evaluation (:meth:`TaskSpec.evaluate`) and a renderer
+(:meth:`TaskSpec.render`). :meth:`TaskSpec.to_meta` is run.json's ``task`` object (format 2,
+``docs/run-format.md``). Tasks are found by id with :func:`agents.tasks.get`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["StateVariable", "TaskSpec"]
+
+
+@dataclass(frozen=True)
+class StateVariable:
+    """One variable of a task's state vector."""
+
+    name: str
+    units: str
+    wrap: tuple[float, float] | None = None
+    """``(low, high)`` if the variable is an angle wrapped into that interval, else ``None``."""
+
+    def to_meta(self) -> dict[str, Any]:
+        """run.json's description of the variable: ``{"name", "units", "wrap"}``."""
+        return {"name": self.name, "units": self.units,
+                "wrap": None if self.wrap is None else [float(w) for w in self.wrap]}
+
+
+class TaskSpec:
+    """A task: subclasses set the class attributes and implement :meth:`settings`,
+    :meth:`batch` and :meth:`evaluate` (and :meth:`render` where frames can be drawn)."""
+
+    id: str = ""
+    """The registry id (:func:`agents.tasks.get`), also the first part of run names."""
+    env_id: str | None = None
+    """The gymnasium id of the same task, if registered."""
+    state: tuple[StateVariable, ...] = ()
+    """The state variables, in the order of the state vector."""
+    action_space: dict[str, Any] = {}
+    """run.json ``action_space``: ``{"kind": "discrete", "values": [...], ...}`` or
+    ``{"kind": "box", "low": [...], "high": [...], "names": [...]}``."""
+    grid: dict[str, tuple[float, float, int]] = {}
+    """Default analysis grid: variable name -> ``(low, high, points)``."""
+    fixed: dict[str, float] | str = {}
+    """Values of the variables off the grid, or ``"reference"`` (use :attr:`reference_state`)."""
+    reference_state: tuple[float, ...] | None = None
+    """A visited state, for ``fixed = "reference"``."""
+    start_state: tuple[float, ...] = ()
+    """Where training and evaluation start."""
+    evaluation_steps: int = 0
+    """Steps of one evaluation."""
+    solved_threshold: float = 0.0
+    """An evaluation return at or above this counts as solved."""
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """The state variables' names."""
+        return tuple(v.name for v in self.state)
+
+    @property
+    def state_dim(self) -> int:
+        """Length of the state vector."""
+        return len(self.state)
+
+    @property
+    def action_values(self) -> tuple[float, ...]:
+        """The values of a discrete action space (``ValueError`` for a box)."""
+        if self.action_space.get("kind") != "discrete":
+            raise ValueError(f"task {self.id!r} has no discrete actions")
+        return tuple(float(v) for v in self.action_space["values"])
+
+    def settings(self) -> dict[str, Any]:
+        """The task's own configuration (run.json ``task.settings``)."""
+        raise NotImplementedError
+
+    def to_meta(self) -> dict[str, Any]:
+        """run.json's ``task`` object (format 2)."""
+        return {
+            "id": self.id,
+            "env_id": self.env_id,
+            "settings": self.settings(),
+            "state": [v.to_meta() for v in self.state],
+            "grid": {k: [float(lo), float(hi), int(n)] for k, (lo, hi, n) in self.grid.items()},
+            "fixed": (self.fixed if isinstance(self.fixed, str)
+                      else {k: float(v) for k, v in self.fixed.items()}),
+            "reference_state": (None if self.reference_state is None
+                                else [float(v) for v in self.reference_state]),
+            "start_state": [float(v) for v in self.start_state],
+            "evaluation": {"steps": int(self.evaluation_steps),
+                           "solved_threshold": float(self.solved_threshold)},
+        }
+
+    def batch(self, n: int):
+        """A batched simulator of ``n`` independent copies of the task."""
+        raise NotImplementedError
+
+    def evaluate(self, policy: Callable, n: int, steps: int | None = None):
+        """The evaluation protocol: ``n`` fresh copies under ``policy`` for ``steps`` steps
+        (default :attr:`evaluation_steps`)."""
+        raise NotImplementedError
+
+    def render(self, states: np.ndarray) -> np.ndarray | None:
+        """Frames ``[N, H, W, 3]`` uint8 of states ``[N, state_dim]``; ``None`` if the task
+        cannot draw itself."""
+        return None
