@@ -125,8 +125,9 @@ def naive_seconds(run_dir: Path, grid_points: int, sample: list[int]) -> float:
     return time.perf_counter() - t0
 
 
-def child(run_dir: Path, grid_points: int, threads: int) -> None:
-    """Evaluate the whole run with ``iter_q_values``; print seconds and peak memory as JSON."""
+def child(run_dir: Path, grid_points: int, threads: int, device: str) -> None:
+    """Evaluate the whole run with ``iter_q_values`` on ``device``; print seconds and peak
+    memory as JSON."""
     torch.set_num_threads(threads)
     import volatility as vol
 
@@ -136,7 +137,7 @@ def child(run_dir: Path, grid_points: int, threads: int) -> None:
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     evaluations = 0
-    for q in vol.iter_q_values(run, grid):
+    for q in vol.iter_q_values(run, grid, device=device):
         evaluations += q.size
     seconds = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
@@ -153,10 +154,12 @@ def main() -> None:
     parser.add_argument("--naive-updates", type=int, default=4,
                         help="updates the naive loop is timed on, then scaled (default 4)")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of q_values (default cpu; cuda on a GPU)")
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.child, args.grid, args.threads)
+        child(args.child, args.grid, args.threads, args.device)
         return
 
     torch.set_num_threads(args.threads)
@@ -176,12 +179,13 @@ def main() -> None:
         naive_rate = len(sample) * args.members * len(ACTIONS) * cells / naive_sample
         out = subprocess.run(
             [sys.executable, __file__, "--child", str(run_dir), "--grid", str(args.grid),
-             "--threads", str(args.threads)], capture_output=True, text=True, check=True)
+             "--threads", str(args.threads), "--device", args.device], capture_output=True,
+            text=True, check=True)
         measured = json.loads(out.stdout.strip().splitlines()[-1])
     fast_rate = measured["evaluations"] / measured["seconds"]
     speedup = fast_rate / naive_rate
     result = {
-        "threads": args.threads, "updates": args.updates, "members": args.members,
+        "threads": args.threads, "device": args.device, "updates": args.updates, "members": args.members,
         "grid": args.grid, "evaluations": total,
         "tanh_per_second": rate, "floor_evaluations_per_second": floor,
         "naive_sample_updates": len(sample), "naive_evaluations_per_second": naive_rate,

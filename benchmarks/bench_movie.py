@@ -32,7 +32,6 @@ import numpy as np
 import torch
 
 import volatility as vol
-from volatility.plots import movies
 
 GOAL_SECONDS = 60.0
 DEFAULT_RUN = Path("runs/repro/swingup-crowdq-e20-s3")
@@ -68,14 +67,10 @@ def main() -> None:
     maps = vol.slice_change_fraction(run, states, grid, "solved", threads=args.threads)
     kernel = time.perf_counter() - started
 
-    real = movies._uses_fast_path
-    movies._uses_fast_path = lambda spec: False
-    try:
-        started = time.perf_counter()
-        general = vol.slice_change_fraction(run, sample, grid, "solved", threads=args.threads)
-        torch_batched = (time.perf_counter() - started) * len(states) / len(sample)
-    finally:
-        movies._uses_fast_path = real
+    started = time.perf_counter()
+    general = vol.slice_change_fraction(run, sample, grid, "solved", threads=args.threads,
+                                        fast=False)
+    torch_batched = (time.perf_counter() - started) * len(states) / len(sample)
 
     started = time.perf_counter()
     loop_maps = []

@@ -16,9 +16,10 @@ import xarray as xr  # noqa: E402
 from conftest import train_tiny_runs, tree  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from volatility.plots import maps as plots  # noqa: E402
-from volatility.cli.analyze import FILES, TRAINING_FILES, _figures  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
+from volatility.plots import maps as plots  # noqa: E402
+from volatility.report.analysis import FILES, TRAINING_FILES  # noqa: E402
+from volatility.report.figures import analysis_figures  # noqa: E402
 
 GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
 QUICK = ["--window", "all", "--grid", GRID, "--no-progress", "--threads", "1"]
@@ -113,8 +114,8 @@ def test_analyze_writes_a_page_of_every_figure_the_table_and_the_commands(runs, 
     import shlex
 
     from volatility.cli.main import build_parser
-    from volatility.report.page import referenced_files
     from volatility.cli.train import config_from_args
+    from volatility.report.page import referenced_files
 
     out = tmp_path / "analysis"
     argv = ["analyze", str(runs), "--out", str(out), *QUICK]
@@ -166,7 +167,7 @@ def test_the_command_line_is_rebuilt_when_analyze_is_called_from_python(runs, tm
 
 
 def test_the_page_takes_extra_figures_before_figure_6(runs, dataset, tmp_path):
-    from volatility.cli.analyze import analysis_report
+    from volatility.report.analysis_page import analysis_report
 
     report = analysis_report(tmp_path, dataset, vol.open_runs(runs), "volatility analyze x",
                              extra_figures={"fig1.png": "Figure 1"})
@@ -176,15 +177,15 @@ def test_the_page_takes_extra_figures_before_figure_6(runs, dataset, tmp_path):
 
 
 def test_train_commands_flag_what_train_can_set_and_name_the_rest(runs, tmp_path):
-    from volatility.cli.analyze import _seed_ranges, train_commands
+    from volatility.report.provenance import seed_ranges, train_commands
 
-    assert _seed_ranges([8, 0, 1, 2, 5, 7]) == "0-2,5,7-8" and _seed_ranges([3]) == "3"
+    assert seed_ranges([8, 0, 1, 2, 5, 7]) == "0-2,5,7-8" and seed_ranges([3]) == "3"
     mine = copy_runs(runs, tmp_path / "runs" / "mine", "*e1*")
     other = copy_runs(runs, tmp_path / "runs" / "other", "*e3-s1")
     for run in mine.iterdir():
         meta = json.loads((run / "run.json").read_text())
-        meta["config"]["physics"]["restitution"] = 1.0
-        meta["config"]["physics"]["gravity"] = 9.81
+        meta["task"]["settings"]["restitution"] = 1.0
+        meta["task"]["settings"]["gravity"] = 9.81
         meta["config"]["epsilon"] = 0.05
         (run / "run.json").write_text(json.dumps(meta))
     edit_meta(other / "swingup-crowdq-e3-s1", algorithm="dqn")
@@ -192,7 +193,7 @@ def test_train_commands_flag_what_train_can_set_and_name_the_rest(runs, tmp_path
     assert lines[0] == (f"volatility train swingup --ensemble-size 1 --seeds 0-1 --steps 600 "
                         f"--scg-iterations 2 --restitution 1.0 --epsilon 0.05 "
                         f"--steps-per-episode 200 --out {mine}")
-    assert "physics.gravity=9.81" in lines[1] and "restitution" not in lines[1]
+    assert "task.gravity=9.81" in lines[1] and "restitution" not in lines[1]
     assert lines[2].startswith("# swingup-dqn-e3 (seeds 1, in ") and "another tool" in lines[2]
     assert len(lines) == 3
 
@@ -341,7 +342,7 @@ def test_q_difference_is_centred_at_zero_and_sizes_default_sensibly(dataset):
 
 
 def test_figures_6d_and_7b_share_one_colour_scale(dataset):
-    figures = _figures(dataset, 1, 3)
+    figures = analysis_figures(dataset, 1, 3)
     assert sorted(figures) == sorted(f for f in FILES
                                      if f.endswith(".png") and f not in TRAINING_FILES)
     six_d = figures["fig6d.png"].axes[0].collections[0].get_clim()

@@ -22,8 +22,8 @@ import xarray as xr  # noqa: E402
 from conftest import train_tiny_runs  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from volatility.plots import movies as movie_module  # noqa: E402
 from volatility.data.outputs import output_lock  # noqa: E402
+from volatility.plots import movies as movie_module  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 RUN = "swingup-crowdq-e1-s0"
@@ -222,7 +222,7 @@ def test_a_one_update_run_is_told_to_train_longer_not_to_choose_all(runs, tmp_pa
     shutil.copytree(runs / RUN, run)
     meta = json.loads((run / "run.json").read_text())
     meta["complete_updates"] = 1  # as after the first flush: the start weights only
-    meta["counts"]["updates"] = 1
+    meta["counts"]["updates"] = meta["counts"]["checkpoints"] = 1
     (run / "run.json").write_text(json.dumps(meta))
     for extra in (["--steps", "2"], ["--decisions"]):
         args = ["movie", run, "--window", "all", "--grid", GRID, "--threads", "1",

@@ -19,9 +19,11 @@ import pytest
 from conftest import train_tiny_runs, tree
 
 import volatility as vol
-from volatility.data import outputs as _files
-from volatility.cli.analyze import FILES, command_line, train_commands
+from volatility.cli.analyze import command_line
 from volatility.cli.main import main
+from volatility.data import outputs as _files
+from volatility.report.analysis import FILES
+from volatility.report.provenance import train_commands
 
 GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
 QUICK = ["--window", "all", "--no-progress", "--threads", "1"]
@@ -107,15 +109,15 @@ def test_a_second_writer_is_refused_naming_the_holder_and_a_killed_holder_frees_
 PAUSED = r"""
 import os, sys, time
 from pathlib import Path
-import volatility.cli.analyze as cli_module
+import volatility.report.analysis as library
 from volatility.cli.main import main
-write = cli_module._write
+write = library._write
 def paused(*args, **kwargs):
     Path(os.environ["READY"]).touch()
     while not Path(os.environ["GO"]).exists():
         time.sleep(0.05)
     return write(*args, **kwargs)
-cli_module._write = paused
+library._write = paused
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -365,7 +367,9 @@ def evil_runs(runs: Path, base: Path) -> Path:
         shutil.copytree(runs / name, place)
         meta = json.loads((place / "run.json").read_text())
         for key, value in changes.items():
-            if key in ("task", "algorithm"):
+            if key == "task":  # format 2: the task is an object; its id is the string
+                meta["task"]["id"] = value
+            elif key == "algorithm":
                 meta[key] = value
             else:
                 meta["config"][key] = value
@@ -575,6 +579,7 @@ def test_the_estimate_grows_with_the_grid_and_the_suggestion_fits(monkeypatch):
 MEASURE = r"""
 import json, resource, sys
 import volatility.cli.analyze, volatility.cli.plot, volatility.stats.qvalues, netCDF4, matplotlib
+import volatility.report.analysis  # numpy and xarray, loaded here before (by cli.analyze) too
 matplotlib.use("Agg")
 from volatility.cli.main import main
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -187,7 +187,8 @@ def test_check_exits_0_for_whole_runs_and_documents_its_exit_status(runs):
 
 @pytest.mark.parametrize("changes, message", [
     ({"format_version": "1"}, "format_version must be an integer, got '1'"),
-    ({"format_version": 2}, "reads up to 1: upgrade it"),
+    ({"format_version": 3}, "format version 3; this version of crowd-volatility reads "
+                            "versions 1, 2: upgrade crowd-volatility"),
     ({"counts": "x"}, "counts must be an object"),
     ({"config": None}, "config must be an object, got None"),
     ({"seed": "0"}, "seed must be an integer >= 0, got '0'"),
@@ -197,7 +198,7 @@ def test_check_exits_0_for_whole_runs_and_documents_its_exit_status(runs):
     ({"complete_updates": 5}, "complete_updates is 5 and counts.updates 7"),
     ({"counts.transitions": -3}, "counts.transitions must be an integer >= 0"),
     ({"status": "paused"}, "status 'paused' is unknown; this reader knows running"),
-    ({"network.kind": "cnn"}, "network kind 'cnn' is unknown; this reader knows 'mlp'"),
+    ({"decision_model.kind": "cnn"}, "decision_model kind 'cnn' is unknown; this reader knows"),
 ])
 def test_malformed_run_json_is_one_line(runs, changes, message):
     edit_meta(runs / RUN, **changes)

@@ -14,9 +14,9 @@ from conftest import train_tiny_runs  # noqa: E402
 from PIL import Image  # noqa: E402
 
 import volatility as vol  # noqa: E402
-from volatility.plots import movies as movie_module  # noqa: E402
-from volatility.data.models.mlp_kernel import tanh_approx  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
+from volatility.data.models.mlp_kernel import tanh_approx  # noqa: E402
+from volatility.plots import movies as movie_module  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 
@@ -70,11 +70,10 @@ def test_change_maps_over_moving_slices_equal_the_analysis_slice_by_slice(crowd,
         assert len({maps.values[k].tobytes() for k in range(len(states))}) > 1
 
 
-def test_the_general_network_path_gives_the_same_maps(crowd, monkeypatch):
+def test_the_general_network_path_gives_the_same_maps(crowd):
     states = np.array([[0.3, -0.5, 2.0, 1.0], [-1.0, 1.0, 0.0, 0.0]])
     fast = vol.slice_change_fraction(crowd, states, GRID, "all", threads=1)
-    monkeypatch.setattr(movie_module, "_uses_fast_path", lambda spec: False)
-    general = vol.slice_change_fraction(crowd, states, GRID, "all", threads=1)
+    general = vol.slice_change_fraction(crowd, states, GRID, "all", threads=1, fast=False)
     np.testing.assert_array_equal(fast.values, general.values)
 
 

@@ -14,10 +14,12 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from conftest import tree  # noqa: E402
 
-from volatility.plots import training as tp  # noqa: E402
-from volatility.errors import UsageError  # noqa: E402
-from volatility.cli.plot import add_parser, run_plot, write_training_figures  # noqa: E402
+from volatility.cli.plot import add_parser, run_plot  # noqa: E402
 from volatility.data.records import RunError  # noqa: E402
+from volatility.errors import UsageError  # noqa: E402
+from volatility.plots import training as tp  # noqa: E402
+from volatility.report.figures import write_training_figures  # noqa: E402
+from volatility.stats import curves as tc  # noqa: E402
 
 EVERY = 10_000
 THRESHOLD = 1800.0
@@ -66,7 +68,7 @@ def runs(tmp_path) -> Path:
 
 
 def test_evaluation_curves_put_every_run_on_the_union_of_steps(runs):
-    curves = tp.evaluation_curves(runs)
+    curves = tc.evaluation_curves(runs)
     assert curves["return"].dims == ("run", "step")
     assert curves["step"].values.tolist() == [10_000, 20_000, 30_000, 40_000, 50_000]
     assert curves["ensemble_size"].values.tolist() == [1, 1, 1, 3, 3]
@@ -81,7 +83,7 @@ def test_evaluation_curves_put_every_run_on_the_union_of_steps(runs):
     assert (curves["solved_threshold"].values == THRESHOLD).all()
     assert curves["lowest_post_solve_return"].values[0] == 100
     assert np.isnan(curves["lowest_post_solve_return"].values[2])
-    assert tp.evaluation_curves(curves) is curves  # read once, plot many times
+    assert tc.evaluation_curves(curves) is curves  # read once, plot many times
 
 
 def test_run_objects_and_collections_read_the_same(runs):
@@ -92,14 +94,14 @@ def test_run_objects_and_collections_read_the_same(runs):
             self.path, self.name, self.status = path, path.name, "complete"
             self.evaluations = evaluation_dataset(path)
 
-    from_objects = tp.evaluation_curves([FakeRun(p) for p in find_runs(runs)])
-    from_path = tp.evaluation_curves(runs)
+    from_objects = tc.evaluation_curves([FakeRun(p) for p in find_runs(runs)])
+    from_path = tc.evaluation_curves(runs)
     np.testing.assert_array_equal(from_objects["return"].values, from_path["return"].values)
     assert from_objects["run"].values.tolist() == from_path["run"].values.tolist()
 
 
 def test_mean_curve_is_the_hand_computed_mean(runs):
-    stats = tp.learning_curves(runs, n_boot=200, seed=1)
+    stats = tc.learning_curves(runs, n_boot=200, seed=1)
     single = stats["mean"].sel(ensemble_size=1).values
     expected = np.mean([RETURNS[(1, s)] for s in range(3)], axis=0)
     np.testing.assert_allclose(single, expected)
@@ -117,24 +119,24 @@ def test_mean_curve_is_the_hand_computed_mean(runs):
 def test_band_is_seeded_and_zero_width_for_identical_runs(tmp_path):
     for seed in range(4):
         write_run(tmp_path, 5, seed, [0, 1000, 1900, 1300])
-    stats = tp.learning_curves(tmp_path, n_boot=50)
+    stats = tc.learning_curves(tmp_path, n_boot=50)
     np.testing.assert_array_equal(stats["low"].values, stats["mean"].values)
     np.testing.assert_array_equal(stats["high"].values, stats["mean"].values)
     np.testing.assert_array_equal(stats["mean"].values[0], [0, 1000, 1900, 1300])
 
 
 def test_bootstrap_is_reproducible_and_its_width_follows_ci(runs):
-    a = tp.learning_curves(runs, seed=3)
-    b = tp.learning_curves(runs, seed=3)
+    a = tc.learning_curves(runs, seed=3)
+    b = tc.learning_curves(runs, seed=3)
     np.testing.assert_array_equal(a["low"].values, b["low"].values)
-    narrow = tp.learning_curves(runs, ci=0.5, seed=3)
+    narrow = tc.learning_curves(runs, ci=0.5, seed=3)
     assert ((narrow["high"] - narrow["low"]) <= (a["high"] - a["low"]) + 1e-9).all()
     with pytest.raises(ValueError, match="ci"):
-        tp.learning_curves(runs, ci=95)
+        tc.learning_curves(runs, ci=95)
 
 
 def test_smoothing_is_a_trailing_rolling_mean(runs):
-    stats = tp.learning_curves(runs, smooth=2, n_boot=10)
+    stats = tc.learning_curves(runs, smooth=2, n_boot=10)
     run = np.array(RETURNS[(1, 0)], dtype=float)
     smoothed = [run[0], *((run[1:] + run[:-1]) / 2)]
     others = [np.array(RETURNS[(1, s)], dtype=float) for s in (1, 2)]
@@ -143,7 +145,7 @@ def test_smoothing_is_a_trailing_rolling_mean(runs):
 
 
 def test_solved_fraction_is_the_step_function_of_first_solves(runs):
-    fraction = tp.solved_fraction(runs)
+    fraction = tc.solved_fraction(runs)
     np.testing.assert_allclose(fraction.sel(ensemble_size=1).values,
                                [0, 1 / 3, 1 / 3, 2 / 3, 2 / 3])
     np.testing.assert_allclose(fraction.sel(ensemble_size=3).values, [0.5, 0.5, 1, 1, 1])
@@ -152,20 +154,20 @@ def test_solved_fraction_is_the_step_function_of_first_solves(runs):
 def test_choose_runs_is_deterministic_seed_dependent_and_sorted(tmp_path):
     for seed in range(10):
         write_run(tmp_path, 1, seed, [0, 1900])
-    first = tp.choose_runs(tmp_path, 1, n=4, seed=2019)
-    assert first == tp.choose_runs(tmp_path, 1, n=4, seed=2019)
+    first = tc.choose_runs(tmp_path, 1, n=4, seed=2019)
+    assert first == tc.choose_runs(tmp_path, 1, n=4, seed=2019)
     seeds = [int(name.rsplit("-s", 1)[1]) for name in first]
     picked = sorted(np.random.default_rng(2019).choice(10, 4, replace=False).tolist())
     assert seeds == picked == sorted(seeds)
-    draws = {tuple(tp.choose_runs(tmp_path, 1, n=4, seed=s)) for s in range(6)}
+    draws = {tuple(tc.choose_runs(tmp_path, 1, n=4, seed=s)) for s in range(6)}
     assert len(draws) > 1
-    assert len(tp.choose_runs(tmp_path, 1, n=20)) == 10  # fewer exist: all of them
+    assert len(tc.choose_runs(tmp_path, 1, n=20)) == 10  # fewer exist: all of them
     with pytest.raises(ValueError, match="ensemble size 7"):
-        tp.choose_runs(tmp_path, 7)
+        tc.choose_runs(tmp_path, 7)
 
 
 def test_forgetting_numbers_match_hand_counts(runs):
-    summary = tp.forgetting_summary(runs)
+    summary = tc.forgetting_summary(runs)
     assert summary["ensemble_size"].values.tolist() == [1, 3]
     assert summary["runs"].values.tolist() == [3, 2]
     assert summary["runs_solved"].values.tolist() == [2, 2]
@@ -175,16 +177,16 @@ def test_forgetting_numbers_match_hand_counts(runs):
     assert summary["post_solve_evaluations"].values.tolist() == [4, 5]
     np.testing.assert_allclose(summary["forgetting_fraction"].values, [2 / 4, 1 / 5])
     assert summary["lowest_post_solve_return"].values.tolist() == [100, -500]
-    table = tp.format_forgetting(summary)
+    table = tc.format_forgetting(summary)
     assert table.splitlines()[2] == "| 1 | 3 | 2/3 | 30000 | 1/3 | 2 | 4 | 50.0% | 100 |"
     assert table.splitlines()[3] == "| 3 | 2 | 2/2 | 20000 | 1/2 | 1 | 5 | 20.0% | -500 |"
 
 
 def test_a_size_that_never_solved_reads_as_dashes(tmp_path):
     write_run(tmp_path, 2, 0, [0, 10, 20])
-    summary = tp.forgetting_summary(tmp_path)
+    summary = tc.forgetting_summary(tmp_path)
     assert np.isnan(summary["forgetting_fraction"].values[0])
-    row = tp.format_forgetting(summary).splitlines()[2]
+    row = tc.format_forgetting(summary).splitlines()[2]
     assert row == "| 2 | 1 | 0/1 | - | 0/1 | 0 | 0 | - | - |"
     ax = tp.plot_forgetting(summary)
     assert any("never solved" in t.get_text() for t in ax.texts)
@@ -217,21 +219,21 @@ def test_plots_draw_into_a_given_axes_with_one_colour_per_size(runs):
 
 def test_plot_runs_shows_the_chosen_runs(runs):
     ax = tp.plot_runs(runs, ensemble_size=1, n=2, seed=0)
-    names = tp.choose_runs(runs, 1, n=2, seed=0)
+    names = tc.choose_runs(runs, 1, n=2, seed=0)
     assert ax.chosen_runs == names
     assert [f"seed {s}" for s in ax.chosen_seeds] == [line.get_label() for line in ax.lines[:2]]
     assert "N_e = 1" in ax.get_title() and "default_rng(0)" in ax.get_title()
-    assert tp.plot_runs(runs).chosen_runs == tp.choose_runs(runs, 1)  # default: N_e = 1
+    assert tp.plot_runs(runs).chosen_runs == tc.choose_runs(runs, 1)  # default: N_e = 1
     with pytest.raises(ValueError, match="ensemble size 50"):
         tp.plot_runs(runs, ensemble_size=50)
 
 
 def test_runs_without_checkpoints_or_evaluations(tmp_path):
     with pytest.raises(RunError, match="no runs below"):
-        tp.evaluation_curves(tmp_path)
+        tc.evaluation_curves(tmp_path)
     write_run(tmp_path, 1, 0, [])
     with pytest.raises(RunError, match="evaluation record"):
-        tp.evaluation_curves(tmp_path)
+        tc.evaluation_curves(tmp_path)
 
 
 # --- the command line ---------------------------------------------------------------------------
@@ -261,7 +263,7 @@ def test_cli_writes_every_file_and_leaves_others(runs, tmp_path, capsys, fmt):
     assert (out / f"fig1a.{fmt}").read_bytes().startswith(magic)
     assert not [p for p in tmp_path.iterdir() if "partial" in p.name]
     printed = capsys.readouterr().out
-    seeds = [int(n.rsplit("-s", 1)[1]) for n in tp.choose_runs(runs, 1, n=2, seed=7)]
+    seeds = [int(n.rsplit("-s", 1)[1]) for n in tc.choose_runs(runs, 1, n=2, seed=7)]
     assert (f"Figure 2: N_e = 1 seeds {', '.join(map(str, seeds))} (drawn with default_rng(7))"
             in printed)
     assert "Figure 2: N_e = 3 seeds 0, 1" in printed
@@ -273,7 +275,7 @@ def test_cli_default_output_is_runs_analysis(runs, capsys):
     assert run_plot(plot_args(str(runs), "--no-progress")) == 0
     assert tree(runs / "analysis") == sorted([f"{n}.png" for n in FILES] + ["forgetting.md"])
     # and the runs still read (the analysis folder holds no run)
-    assert tp.evaluation_curves(runs).sizes["run"] == 5
+    assert tc.evaluation_curves(runs).sizes["run"] == 5
 
 
 @pytest.mark.parametrize("problem", ["missing", "empty", "runs-per-size", "not-a-folder"])
@@ -313,6 +315,6 @@ def test_runs_with_deleted_checkpoints_still_plot(tmp_path):
     copy.mkdir(parents=True)
     for name in ("run.json", "evaluation.jsonl"):
         shutil.copy(real / name, copy / name)
-    curves = tp.evaluation_curves(tmp_path / "runs")
+    curves = tc.evaluation_curves(tmp_path / "runs")
     assert curves.sizes["run"] == 1 and curves.sizes["step"] > 0
     tp.plot_learning_curves(curves)

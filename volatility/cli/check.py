@@ -1,155 +1,27 @@
 """``volatility check RUNS``: the state of every run below a folder, checked in full.
 
-For each run: *complete*, *resumable* (running or failed, with its complete updates: ``volatility
-train --resume`` continues it), *damaged* (what and where: a chunk or array that run.json's
-counts imply is missing or does not decode, a record file cut short, an array whose member
-count is not the ensemble size) or *unreadable* (why: run.json cannot be read or breaks the
-format, a folder that cannot be listed, a run's stores without a run.json). The check is
-:func:`agents.core.integrity.check_run` in its full form: every chunk up to the counts is decoded and
-every counted record parsed, so it reads the whole run.
+A thin layer over :mod:`volatility.data.check`: one line per run as it is checked (complete,
+resumable, damaged with what and where, or unreadable with why), then the counts.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from volatility.errors import UsageError
 
-__all__ = ["RunCheck", "check_run_folder", "check_runs", "add_parser", "run_check", "STATES"]
+__all__ = ["add_parser", "run_check", "PROGRESS_FROM"]
 
-STATES = ("complete", "resumable", "damaged", "unreadable")
 PROGRESS_FROM = 5
 """Runs from which ``volatility check`` shows a progress bar (a full check reads every chunk)."""
 
 
-@dataclass
-class RunCheck:
-    """One folder's result: its state, a one-line detail and, when damaged, every damage."""
-
-    path: Path
-    name: str
-    """The folder below the root (its name when the root is the run)."""
-    state: str
-    """One of :data:`STATES`."""
-    detail: str
-    damage: list[Any] = field(default_factory=list)
-    """The :class:`agents.core.integrity.Damage` items of a damaged run."""
-
-    @property
-    def ok(self) -> bool:
-        """Whether the run can be read whole (``complete`` or ``resumable``)."""
-        return self.state in ("complete", "resumable")
-
-    def __str__(self) -> str:
-        return f"{self.name}: {self.state}" + (f": {self.detail}" if self.state in (
-            "damaged", "unreadable") else f" ({self.detail})")
-
-    def lines(self) -> list[str]:
-        """The result line, then one indented line per further damage."""
-        return [str(self)] + [f"    also {_damage_text(self.path, d)}" for d in self.damage[1:]]
-
-
-def _damage_text(run: Path, damage: Any) -> str:
-    from volatility.data.records import printable
-
-    try:
-        where = os.path.relpath(damage.path, run)
-    except ValueError:
-        where = str(damage.path)
-    if where.startswith(".."):
-        where = str(damage.path)
-    return f"{printable(where)}: {damage.problem}"
-
-
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}{'' if n == 1 else 's'}"
-
-
-def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
-    """The full check of one run directory (never raises for a damaged or unreadable run)."""
-    from agents.core.integrity import check_run
-    from volatility.data.records import RunError, cannot_read, printable, read_meta
-    from volatility.data.runs import NetworkSpec
-
-    path = Path(path)
-    name = printable(path.name if name is None else name)
-    try:
-        meta = read_meta(path)
-        NetworkSpec.from_meta(meta, path)
-    except RunError as error:
-        return RunCheck(path, name, "unreadable", str(error))
-    try:
-        damage = check_run(path, meta, decode=True)
-    except OSError as error:
-        return RunCheck(path, name, "unreadable",
-                        cannot_read(Path(error.filename or path), error))
-    except MemoryError:
-        raise
-    except Exception as error:  # a store so broken the check itself fails: say so, go on
-        return RunCheck(path, name, "unreadable", f"the check could not finish "
-                        f"({type(error).__name__}: {' '.join(str(error).split())})")
-    if damage:
-        more = f" (and {len(damage) - 1} more, below)" if len(damage) > 1 else ""
-        return RunCheck(path, name, "damaged", _damage_text(path, damage[0]) + more, damage)
-    counts = meta["counts"]
-    updates = meta["complete_updates"]
-    held = ", ".join(_plural(counts[k], k[:-1]) for k in ("transitions", "episodes",
-                                                          "evaluations") if k in counts)
-    held = _plural(updates, "update") + (f", {held}" if held else "")
-    if meta["status"] == "complete":
-        return RunCheck(path, name, "complete", held)
-    why = ""
-    if meta["status"] == "failed":
-        why = f": {' '.join(str(meta.get('error') or 'no reason recorded').split())}"
-    return RunCheck(path, name, "resumable", f"{meta['status']}{why}; {held}")
-
-
-def check_runs(root: str | Path, progress: bool = False,
-               on_result: Callable[[RunCheck], None] | None = None) -> list[RunCheck]:
-    """The full check of every run below ``root``, and of every folder that looks like a run but
-    cannot be read (:class:`RunCheck` each, sorted by path).
-
-    ``on_result`` is called with each result as it comes (the command line prints it). Raises
-    :class:`volatility.RunError` when ``root`` does not exist or cannot be read, or holds no run.
-    """
-    from volatility.data.records import Skipped, find_runs
-
-    root = Path(root)
-    skipped: list[Skipped] = []
-    paths = find_runs(root, skipped, empty_ok=True)
-    return _check_found(root, paths, skipped, progress, on_result)
-
-
-def _check_found(root: Path, paths: list[Path], skipped: list[Any], progress: bool,
-                 on_result: Callable[[RunCheck], None] | None) -> list[RunCheck]:
-    from volatility.data.records import printable
-    from volatility.progress import progress_bar
-
-    items: list[tuple[Path, Any]] = [(p, None) for p in paths]
-    items += [(s.path, s) for s in skipped if s.unreadable]
-    items.sort(key=lambda item: item[0])
-    results = []
-    bar = progress_bar(items, enabled=progress, desc="check", unit="run", leave=False)
-    for path, skip in bar:
-        name = printable(path.name if path == root else os.path.relpath(path, root))
-        if skip is not None:
-            result = RunCheck(path, name, "unreadable", skip.reason)
-        else:
-            result = check_run_folder(path, name)
-        results.append(result)
-        if on_result is not None:
-            on_result(result)
-    return results
-
-
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``check`` subcommand to ``subparsers`` (of :func:`volatility.cli.main.build_parser`)."""
+    """Add the ``check`` subcommand to ``subparsers`` (of
+    :func:`volatility.cli.main.build_parser`)."""
     check = subparsers.add_parser(
         "check",
         help="check every run below a folder in full: complete, resumable, damaged (what and "
@@ -177,6 +49,7 @@ def run_check(args: argparse.Namespace) -> int:
     """Run ``volatility check`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
     from tqdm import tqdm
 
+    from volatility.data.check import RunCheck, check_paths, count_line
     from volatility.data.records import RunError, Skipped, find_runs
 
     root = Path(args.runs)
@@ -191,10 +64,9 @@ def run_check(args: argparse.Namespace) -> int:
         for line in result.lines():
             tqdm.write(line, file=sys.stdout)
 
-    results = _check_found(root, paths, skipped, many and not args.no_progress, show)
+    results = check_paths(root, paths, skipped, many and not args.no_progress, show)
     for item in skipped:
         if not item.unreadable:
             print(f"note: not followed: {item}")
-    counts = {state: sum(r.state == state for r in results) for state in STATES}
-    print(f"{_plural(len(results), 'run')}: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    print(count_line(results))
     return 0 if all(r.ok for r in results) else 1

@@ -151,10 +151,11 @@ def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUA
 def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequence[int],
               sizes: Sequence[int], movie_steps: int, window: str | None, grid: str | None,
               fresh: bool, progress: bool) -> Path:
-    from volatility.cli.analyze import analyze_folder
-    from volatility.cli.main import build_parser
+    from volatility.cli.analyze import print_analysis
     from volatility.data.outputs import output_lock
     from volatility.data.runs import open_runs
+    from volatility.report.analysis import analyze_folder
+    from volatility.report.provenance import quoted_command
 
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -195,9 +196,10 @@ def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequen
         argv += ["--grid", grid]
     if not progress:
         argv.append("--no-progress")
-    args = build_parser().parse_args(argv)
-    args.argv = argv
-    analysis_written = analyze_folder(args)  # holds the analysis folder's lock while it writes
+    # holds the analysis folder's lock while it writes; the page shows the command as above
+    analysis_written = analyze_folder(runs_dir, out=analysis, grid=grid or None, window=window,
+                                      progress=progress, command=quoted_command(argv))
+    print_analysis(analysis_written)
     with output_lock(analysis):  # and the demo, while it adds the movie and the page
         return _movie_and_report(out, analysis, analysis_written, runs, sizes, movie_steps,
                                  window, fresh, progress, started)

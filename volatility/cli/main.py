@@ -43,12 +43,6 @@ def _summary(args: argparse.Namespace) -> int:
     return 0
 
 
-def _analyze(args: argparse.Namespace) -> int:
-    from volatility.cli.analyze import run_analyze
-
-    return run_analyze(args)
-
-
 def _demo(args: argparse.Namespace) -> int:
     from volatility.cli.demo import run_demo
     from volatility.cli.flags import parse_seeds
@@ -100,43 +94,19 @@ def build_parser() -> argparse.ArgumentParser:
                          help="ignore evaluations after this training step")
     summary.set_defaults(handler=_summary)
 
-    analyze = sub.add_parser(
-        "analyze",
-        help="decision-space volatility of the runs below a folder: Figures 6 and 7, churn, "
-        "the training figures and an HTML report",
-        description="Evaluate argmax_a Q over a grid of states at every checkpoint of every run "
-        "in the window, and write RUNS/analysis/ (or --out): volatility.nc (the analysis "
-        "Dataset), the training figures of `volatility plot` (fig1a, fig1b, fig2, forgetting), "
-        "fig6a-d.png (Q surface, Q per action, Q difference, decision changes; "
-        "N_e = 1), fig7a-b.png (majority size, decision changes; the largest ensemble), "
-        "churn.png and index.html (a page showing them all, the table and the commands that "
-        "reproduce them; it opens from disk); then print a table per ensemble size.",
-    )
-    analyze.add_argument("runs", help="a folder of runs (or one run directory)")
-    analyze.add_argument("--out", default=None,
-                         help="output folder (default RUNS/analysis); files in it are replaced")
-    analyze.add_argument("--grid", default=None, metavar="SPEC",
-                         help="the two state variables plotted, NAME=LOW:HIGH:POINTS,... "
-                         "(default theta=-pi:pi:64,theta_dot=-10:10:64)")
-    analyze.add_argument("--fixed", default=None, metavar="SPEC",
-                         help="values of the other state variables, NAME=VALUE,... "
-                         "(default x=0,x_dot=0; any not given are 0)")
-    analyze.add_argument("--window", default="solved", metavar="solved|all|A:B",
-                         help="updates analysed: solved (from the first solve and step 1e5 to "
-                         "the end, the paper's protocol; the default), all, or training steps "
-                         "A:B such as 1e5:3e5")
-    analyze.add_argument("--threads", type=int, default=None, metavar="N",
-                         help="Q-evaluation worker threads (default: torch's thread count)")
-    analyze.add_argument("--no-progress", action="store_true", help="no progress bar")
-    analyze.set_defaults(handler=_analyze)
+    from volatility.cli.analyze import add_parser as add_analyze
+
+    add_analyze(sub)
 
     from volatility.cli.check import add_parser as add_check
+    from volatility.cli.migrate import add_parser as add_migrate
     from volatility.cli.movie import add_parser as add_movie
     from volatility.cli.plot import add_parser as add_plot
 
     add_plot(sub)
     add_movie(sub)
     add_check(sub)
+    add_migrate(sub)
 
     demo = sub.add_parser(
         "demo",

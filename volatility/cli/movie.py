@@ -23,7 +23,8 @@ MAX_FRAMES = 2000
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``movie`` subcommand to ``subparsers`` (of :func:`volatility.cli.main.build_parser`)."""
+    """Add the ``movie`` subcommand to ``subparsers`` (of
+    :func:`volatility.cli.main.build_parser`)."""
     movie = subparsers.add_parser(
         "movie",
         help="a movie of the agent's rollout over its decision-change map (Figures 8 and 9)",

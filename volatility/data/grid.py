@@ -1,9 +1,14 @@
 """Two-dimensional grids of states: two state variables vary, the others are held fixed.
 
-The paper's Figures 6 and 7 plot the pole angle against its angular velocity with the cart at
-rest in the middle of the track; that is :class:`StateGrid`'s default::
+A grid's defaults come from the run's task (``run.json`` ``task.grid`` and ``task.fixed``, the
+:class:`~volatility.data.runs.TaskView` that ``run.state_variables`` carries). The swing-up's
+are the paper's Figures 6 and 7, the pole angle against its angular velocity with the cart at
+rest in the middle of the track::
 
-    StateGrid()  # theta in [-pi, pi] x theta_dot in [-10, 10], 64 x 64, x = x_dot = 0
+    StateGrid(state_variables=run.state_variables)  # theta in [-pi, pi] x theta_dot in
+                                                    # [-10, 10], 64 x 64, x = x_dot = 0
+
+and a grid built without a run (``StateGrid()``) takes the same swing-up defaults.
 
 The first axis is the horizontal axis of plots, the second the vertical one. Arrays over a grid
 have the dimensions ``(<axis 2>, <axis 1>)`` (rows, then columns), e.g. ``(theta_dot, theta)``.
@@ -23,6 +28,7 @@ STATE_VARIABLES = ("x", "x_dot", "theta", "theta_dot")
 UNITS = {"x": "m", "x_dot": "m/s", "theta": "rad", "theta_dot": "rad/s"}
 """Units of the swing-up's state variables, for axis labels."""
 DEFAULT_AXES = {"theta": (-math.pi, math.pi, 64), "theta_dot": (-10.0, 10.0, 64)}
+"""The swing-up's default axes (used when no run's task gives them)."""
 DEFAULT_FIXED = {"x": 0.0, "x_dot": 0.0}
 
 Axis = tuple[float, float, int]
@@ -49,11 +55,14 @@ class StateGrid:
         axes: ``{name: (low, high, points)}`` for exactly two state variables; the first is the
             horizontal axis, the second the vertical one. Points are spaced evenly, both ends
             included.
-        fixed: values of the other state variables; any not given are 0 (default: x = x_dot
+            Default: the task's ``grid`` (the swing-up's theta x theta_dot, 64 x 64).
+        fixed: values of the other state variables; any not given take the task's ``fixed``
+            value (its reference state's, for ``"reference"``), else 0 (the swing-up: x = x_dot
             = 0, the cart at rest at the track's centre).
-        state_variables: the state variables in state order (a run's
-            ``environment.state_variables``); default the swing-up's ``x, x_dot, theta,
-            theta_dot``.
+        state_variables: the state variables in state order (``run.state_variables``, which
+            carries the run's task); default the swing-up's ``x, x_dot, theta, theta_dot``.
+        task: the task whose defaults apply (a :class:`~volatility.data.runs.TaskView`);
+            default the one ``state_variables`` carries, if any.
     """
 
     def __init__(
@@ -61,11 +70,28 @@ class StateGrid:
         axes: Mapping[str, Axis] | None = None,
         fixed: Mapping[str, float] | None = None,
         state_variables: Sequence[str] | None = None,
+        *,
+        task=None,
     ):
+        # A run's state variables carry its task (volatility.data.runs.StateVariables).
+        task = task if task is not None else getattr(state_variables, "task", None)
+        self.task = task
+        if state_variables is None and task is not None:
+            state_variables = task.state_variables
         self.state_variables = tuple(state_variables or STATE_VARIABLES)
-        axes = dict(DEFAULT_AXES if axes is None else axes)
-        fixed = dict(fixed or {})  # DEFAULT_FIXED is all zeros, like any variable not given
         valid = ", ".join(self.state_variables)
+        if axes is None:
+            if task is not None and len(task.grid) == 2:
+                axes = dict(task.grid)
+            elif task is None and all(v in self.state_variables for v in DEFAULT_AXES):
+                axes = dict(DEFAULT_AXES)
+            else:
+                raise ValueError(f"the run's task has no default grid: give two axes, e.g. "
+                                 f"--grid NAME=LOW:HIGH:POINTS,NAME=LOW:HIGH:POINTS, of {valid}")
+        axes = dict(axes)
+        # The task's fixed values of the variables off the axes, then the ones given.
+        defaults = dict(task.fixed) if task is not None else {}
+        fixed = {**{k: v for k, v in defaults.items() if k not in axes}, **dict(fixed or {})}
         if len(axes) != 2:
             raise ValueError(f"a grid varies exactly two state variables, got {len(axes)} "
                              f"({', '.join(axes) or 'none'}); choose two of {valid}")
@@ -93,7 +119,7 @@ class StateGrid:
 
     @classmethod
     def parse(cls, grid_spec: str | None = None, fixed_spec: str | None = None,
-              state_variables: Sequence[str] | None = None) -> StateGrid:
+              state_variables: Sequence[str] | None = None, *, task=None) -> StateGrid:
         """A grid from command-line strings.
 
         ``grid_spec`` like ``theta=-3.1416:3.1416:64,theta_dot=-10:10:64`` (``pi`` is accepted);
@@ -129,9 +155,15 @@ class StateGrid:
                     raise ValueError(f"malformed fixed value {item.strip()!r}: write NAME=VALUE, "
                                      "e.g. x=0,x_dot=0")
                 fixed[name] = _number(value, f"fixed {name!r}")
-        return cls(axes, fixed, state_variables)
+        return cls(axes, fixed, state_variables, task=task)
 
     # -- what the grid is ----------------------------------------------------------------------
+
+    @classmethod
+    def for_run(cls, run, axes: Mapping[str, Axis] | None = None,
+                fixed: Mapping[str, float] | None = None) -> StateGrid:
+        """A grid over ``run``'s state variables, with its task's defaults."""
+        return cls(axes, fixed, run.state_variables, task=run.task_spec)
 
     @property
     def names(self) -> tuple[str, str]:
@@ -156,7 +188,9 @@ class StateGrid:
         return {name: np.linspace(low, high, n) for name, (low, high, n) in self.axes.items()}
 
     def units(self, name: str) -> str:
-        """Unit of a state variable ('' if unknown)."""
+        """Unit of a state variable (the task's; '' if unknown)."""
+        if self.task is not None and name in self.task.units:
+            return self.task.units[name]
         return UNITS.get(name, "")
 
     def label(self, name: str) -> str:

@@ -36,7 +36,7 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 __all__ = ["umask", "staged_file", "staged_folder", "unwritable_folder", "unpublishable_folder",
-           "output_lock", "clean_stale", "remove_stale_temporaries", "enclosing_runs",
+           "output_lock", "clean_stale", "remove_stale_temporaries", "enclosing_runs", "real_path",
            "MAX_KEPT_FILES"]
 
 MAX_KEPT_FILES = 10_000
@@ -55,7 +55,7 @@ def umask() -> int:
     return mask
 
 
-def _real(path: Path) -> Path:
+def real_path(path: Path) -> Path:
     """``path`` absolute, with symbolic links resolved (a link to the output folder is kept:
     the folder it points to is the one replaced)."""
     return Path(os.path.realpath(os.path.abspath(path)))
@@ -179,7 +179,7 @@ def clean_stale(out: Path) -> list[Path]:
 
     Anything a live process still holds stays. Returns the paths removed or restored.
     """
-    out = _real(out)
+    out = real_path(out)
     done: list[Path] = []
     partials, olds = _stale_entries(out)
     for old in olds:
@@ -215,13 +215,13 @@ def unpublishable_folder(out: Path) -> str | None:
     """Why ``out`` cannot be replaced as a whole by :func:`staged_folder`, or ``None``: it is a
     mount point or the filesystem root, or it holds a mount point, a run (``run.json``) or more
     than :data:`MAX_KEPT_FILES` files (then it is no output folder of ours)."""
-    out = _real(out)
+    out = real_path(out)
     if out.parent == out:
         return f"--out {out} is the filesystem root"
     if not out.is_dir() or _in_place(out):
         return None  # a new folder, or one written in place (see the module)
     try:
-        here = _real(Path.cwd())
+        here = real_path(Path.cwd())
     except OSError:  # the working folder was removed
         here = None
     if here is not None and (here == out or out in here.parents):
@@ -339,7 +339,7 @@ def staged_folder(out: Path, last: str | None = None) -> Iterator[Path]:
     """
     from volatility.errors import UsageError
 
-    out = _real(out)
+    out = real_path(out)
     in_place = _in_place(out)
     problem = unpublishable_folder(out)
     if problem:
@@ -370,7 +370,7 @@ def staged_folder(out: Path, last: str | None = None) -> Iterator[Path]:
 def enclosing_runs(path: Path) -> list[Path]:
     """The run directories (folders holding ``run.json``) that are ``path`` or hold it,
     innermost first."""
-    real = _real(path)
+    real = real_path(path)
     return [folder for folder in [real, *real.parents] if (folder / "run.json").is_file()]
 
 
@@ -402,7 +402,7 @@ def output_lock(out: Path) -> Iterator[None]:
     from agents.core.locking import LockedError, exclusive_lock
     from volatility.errors import UsageError
 
-    out = _real(out)
+    out = real_path(out)
     made = [p for p in [out.parent, *out.parent.parents] if not p.exists()]
     path = out / ".output.lock" if _in_place(out) else out.parent / f".{out.name}.lock"
     held = ExitStack()

@@ -11,22 +11,27 @@ import errno
 import json
 import math
 import os
+import shlex
 import stat
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import xarray as xr
+from xarray.backends import BackendArray
+from xarray.core import indexing
 
-from agents.core.integrity import MetaError
+from agents.core.integrity import Damage, MetaError
 from agents.core.integrity import check_meta as _check_meta
 
 __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
-           "evaluation_dataset", "solved_threshold", "printable", "cannot_read"]
+           "evaluation_dataset", "solved_threshold", "printable", "cannot_read",
+           "damaged_message", "check_command", "one_line", "GuardedArray", "guarded"]
 
-STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr")
+STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 """A folder holding one of these looks like a run, with or without its run.json."""
 
 
@@ -281,3 +286,68 @@ def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.
         attrs={"run": Path(run_dir).name, "solved_threshold": threshold,
                "seed": int(meta["seed"]), "ensemble_size": int(meta["ensemble_size"])},
     )
+
+
+# --- guarded reads of a run's stores ---------------------------------------------------------
+
+
+def check_command(path: Path) -> str:
+    """The ``volatility check`` command line for a run (shell-quoted)."""
+    return f"volatility check {shlex.quote(printable(path))}"
+
+
+def damaged_message(path: Path, damage: Sequence[Damage]) -> str:
+    """The one-line refusal of a damaged run: the first damage, how many more, and the fix."""
+    more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
+    first = damage[0]
+    return (f"{printable(path)} is damaged: {printable(first.path)}: {first.problem}{more}; run "
+            f"`{check_command(path)}` for the full list, then retrain the run or restore the "
+            "damaged files from a copy")
+
+
+def one_line(text: str, limit: int = 160) -> str:
+    """``text`` on one line, cut to ``limit`` characters."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class GuardedArray(BackendArray):
+    """A lazily read variable of a run's store whose reads turn any decoding error (zarr and
+    numcodecs raise many kinds for a garbage or truncated chunk) into a one-line RunError."""
+
+    def __init__(self, variable: xr.Variable, store: Path, run: Path):
+        self.variable = variable
+        self.shape = variable.shape
+        self.dtype = variable.dtype
+        self.store = store
+        self.run = run
+
+    def __getitem__(self, key: indexing.ExplicitIndexer) -> np.ndarray:
+        return indexing.explicit_indexing_adapter(key, self.shape, indexing.IndexingSupport.OUTER,
+                                                  self._read)
+
+    def _read(self, key: tuple) -> np.ndarray:
+        try:
+            return np.asarray(self.variable[key].values)
+        except (MemoryError, RunError):
+            raise
+        except OSError as error:
+            raise RunError(cannot_read(Path(error.filename or self.store), error)) from None
+        except Exception as error:  # a chunk that does not decode: zarr/numcodecs errors
+            raise RunError(f"{printable(self.store)}: a chunk cannot be decoded "
+                           f"({type(error).__name__}: {one_line(error)}): the store is damaged;"
+                           f" run `{check_command(self.run)}` for the full list, then retrain "
+                           "the run or restore the store from a copy") from None
+
+
+def guarded(ds: xr.Dataset, store: Path, run: Path) -> xr.Dataset:
+    """``ds`` with every lazily read variable behind :class:`GuardedArray`."""
+
+    def wrap(variable: xr.Variable) -> xr.Variable:
+        if isinstance(variable, xr.IndexVariable):  # already in memory (a pandas index)
+            return variable
+        lazy = indexing.LazilyIndexedArray(GuardedArray(variable, store, run))
+        return xr.Variable(variable.dims, lazy, variable.attrs, variable.encoding)
+
+    return xr.Dataset({n: wrap(ds[n].variable) for n in ds.data_vars},
+                      coords={n: wrap(ds[n].variable) for n in ds.coords}, attrs=ds.attrs)

@@ -10,279 +10,107 @@ in ``run.json``, so a run still being written reads up to its last complete flus
 from __future__ import annotations
 
 import json
-import math
-import shlex
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 import torch
 import xarray as xr
-from xarray.backends import BackendArray
-from xarray.core import indexing
 
-from agents.core.integrity import Damage, check_run
-from volatility.data.grid import STATE_VARIABLES
+from agents.core.format import upgrade_meta
+from agents.core.integrity import check_run
+from volatility.data.models import DecisionModel, model_from_meta
+from volatility.data.models.mlp import MemberNetworks, NetworkSpec
 from volatility.data.records import (
     RunError,
     Skipped,
     cannot_read,
+    check_command,
+    damaged_message,
     evaluation_dataset,
     find_runs,
+    guarded,
+    one_line,
     printable,
     read_meta,
     read_records,
     solved_threshold,
 )
 
-__all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "open_run", "open_runs",
-           "RunError"]
-
-ACTIVATIONS = ("tanh", "relu", "identity")
-NETWORK_KINDS = ("mlp",)
-
-
-def _check_command(path: Path) -> str:
-    return f"volatility check {shlex.quote(printable(path))}"
-
-
-def damaged_message(path: Path, damage: Sequence[Damage]) -> str:
-    """The one-line refusal of a damaged run: the first damage, how many more, and the fix."""
-    more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
-    first = damage[0]
-    return (f"{printable(path)} is damaged: {printable(first.path)}: {first.problem}{more}; run "
-            f"`{_check_command(path)}` for the full list, then retrain the run or restore the "
-            "damaged files from a copy")
-
-
-def _one_line(text: str, limit: int = 160) -> str:
-    text = " ".join(str(text).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-class _GuardedArray(BackendArray):
-    """A lazily read variable of a run's store whose reads turn any decoding error (zarr and
-    numcodecs raise many kinds for a garbage or truncated chunk) into a one-line RunError."""
-
-    def __init__(self, variable: xr.Variable, store: Path, run: Path):
-        self.variable = variable
-        self.shape = variable.shape
-        self.dtype = variable.dtype
-        self.store = store
-        self.run = run
-
-    def __getitem__(self, key: indexing.ExplicitIndexer) -> np.ndarray:
-        return indexing.explicit_indexing_adapter(key, self.shape, indexing.IndexingSupport.OUTER,
-                                                  self._read)
-
-    def _read(self, key: tuple) -> np.ndarray:
-        try:
-            return np.asarray(self.variable[key].values)
-        except (MemoryError, RunError):
-            raise
-        except OSError as error:
-            raise RunError(cannot_read(Path(error.filename or self.store), error)) from None
-        except Exception as error:  # a chunk that does not decode: zarr/numcodecs errors
-            raise RunError(f"{printable(self.store)}: a chunk cannot be decoded "
-                           f"({type(error).__name__}: {_one_line(error)}): the store is damaged;"
-                           f" run `{_check_command(self.run)}` for the full list, then retrain "
-                           "the run or restore the store from a copy") from None
-
-
-def _guarded(ds: xr.Dataset, store: Path, run: Path) -> xr.Dataset:
-    """``ds`` with every lazily read variable behind :class:`_GuardedArray`."""
-
-    def wrap(variable: xr.Variable) -> xr.Variable:
-        if isinstance(variable, xr.IndexVariable):  # already in memory (a pandas index)
-            return variable
-        lazy = indexing.LazilyIndexedArray(_GuardedArray(variable, store, run))
-        return xr.Variable(variable.dims, lazy, variable.attrs, variable.encoding)
-
-    return xr.Dataset({n: wrap(ds[n].variable) for n in ds.data_vars},
-                      coords={n: wrap(ds[n].variable) for n in ds.coords}, attrs=ds.attrs)
-
-
-def _activate(h: torch.Tensor, activation: str) -> torch.Tensor:
-    if activation == "tanh":
-        return torch.tanh_(h)
-    if activation == "relu":
-        return torch.relu_(h)
-    return h
-
-
-@dataclass(frozen=True)
-class NetworkSpec:
-    """A run's network description (``run.json`` ``network``), checked and ready to evaluate."""
-
-    layers: tuple[tuple[int, int], ...]
-    activation: str
-    parameter_names: tuple[str, ...]
-    state_inputs: tuple[int, ...]
-    """The input index of each state variable, in state order."""
-    state_scales: tuple[float, ...]
-    """The network sees ``state / scale``, per state variable in state order."""
-    action_input: bool
-    action_index: int | None
-    action_scale: float
-    actions: tuple[float, ...]
-
-    @property
-    def hidden(self) -> tuple[int, ...]:
-        """Hidden layer widths."""
-        return tuple(fan_out for _, fan_out in self.layers[:-1])
-
-    @classmethod
-    def from_meta(cls, meta: dict[str, Any], where: Path) -> NetworkSpec:
-        """Parse and check ``meta["network"]``; raise :class:`RunError` naming the problem."""
-        net = meta.get("network")
-        state_variables = _state_variables(meta)
-
-        def bad(problem: str) -> RunError:
-            return RunError(f"{where}: run.json 'network' {problem} (see docs/run-format.md, "
-                            "'network'); fix the writer or the file")
-
-        if not isinstance(net, dict):
-            raise bad("is not an object")
-        if net.get("kind", "mlp") not in NETWORK_KINDS:
-            raise RunError(f"{where}: run.json network kind {net.get('kind')!r} is unknown; this "
-                           f"reader knows {', '.join(map(repr, NETWORK_KINDS))} (see "
-                           "docs/run-format.md): upgrade crowd-volatility, or analyse the run "
-                           "with the program that wrote it")
-        try:
-            layers = tuple((int(a), int(b)) for a, b in net["layers"])
-            actions = tuple(float(a) for a in net["actions"])
-            action_input = bool(net.get("action_input", True))
-            inputs = list(net["inputs"])
-        except (KeyError, TypeError, ValueError) as error:
-            raise bad(f"lacks or mangles {error}") from None
-        if not layers or any(a < 1 or b < 1 for a, b in layers):
-            raise bad("has no layers or an empty one")
-        if any(layers[i][1] != layers[i + 1][0] for i in range(len(layers) - 1)):
-            raise bad(f"has layers that do not chain: {list(layers)}")
-        activation = net.get("activation", "tanh")
-        if activation not in ACTIVATIONS:
-            raise bad(f"has activation {activation!r}; this reader knows {', '.join(ACTIVATIONS)}")
-        names = tuple(net.get("parameter_names")
-                      or [f"{k}{i}" for i in range(len(layers)) for k in "wb"])
-        if len(names) != 2 * len(layers):
-            raise bad("has parameter_names that do not match its layers")
-        if not actions:
-            raise bad("has no actions")
-        n_in, n_out = layers[0][0], layers[-1][1]
-        n_state = len(state_variables)
-        if len(inputs) != n_in:
-            raise bad(f"lists {len(inputs)} inputs for a first layer of {n_in}")
-        if n_in != n_state + int(action_input):
-            raise bad(f"has {n_in} inputs for {n_state} state variables"
-                      f"{' and the action' if action_input else ''}")
-        if n_out != (1 if action_input else len(actions)):
-            raise bad(f"has {n_out} outputs; expected {1 if action_input else len(actions)}")
-        try:
-            scales = [float(i.get("scale", 1.0)) for i in inputs]
-        except (AttributeError, TypeError, ValueError):
-            raise bad("has inputs that are not {name, scale} objects") from None
-        if any(s == 0 or not math.isfinite(s) for s in scales):
-            raise bad("has an input scale of zero or not finite")
-        # State inputs by name when the inputs are named after the state variables, else in
-        # state order; the action, when an input, is the last one (the format says so).
-        input_names = [i.get("name") for i in inputs[:n_state]]
-        if sorted(input_names) == sorted(state_variables):
-            state_inputs = tuple(input_names.index(v) for v in state_variables)
-        else:
-            state_inputs = tuple(range(n_state))
-        return cls(
-            layers=layers, activation=activation, parameter_names=names,
-            state_inputs=state_inputs,
-            state_scales=tuple(scales[i] for i in state_inputs),
-            action_input=action_input,
-            action_index=n_in - 1 if action_input else None,
-            action_scale=scales[-1] if action_input else 1.0,
-            actions=actions,
-        )
-
-
-class MemberNetworks:
-    """One checkpoint's networks (all members): ``net(states [..., S]) -> Q [member, ..., action]``.
-
-    ``params`` are ``[w0, b0, w1, b1, ...]`` with a leading ``member`` dimension (float32).
-    NumPy states give a NumPy result, tensors a tensor. This is the plain, general evaluation;
-    :func:`volatility.q_values` is the fast one over grids.
-    """
-
-    def __init__(self, spec: NetworkSpec, params: Sequence[torch.Tensor], update: int = -1,
-                 step: int = -1):
-        self.spec = spec
-        self.params = [torch.as_tensor(p, dtype=torch.float32) for p in params]
-        self.update = update
-        self.step = step
-
-    @property
-    def members(self) -> int:
-        return int(self.params[0].shape[0])
-
-    def __call__(self, states: Any) -> Any:
-        as_numpy = not isinstance(states, torch.Tensor)
-        s = torch.as_tensor(np.asarray(states) if as_numpy else states, dtype=torch.float32)
-        if s.ndim < 1 or s.shape[-1] != len(self.spec.state_scales):
-            raise ValueError(f"states must be [..., {len(self.spec.state_scales)}] (one value per "
-                             f"state variable), got {tuple(s.shape)}")
-        batch = s.shape[:-1]
-        q = evaluate_networks(self.spec, self.params, s.reshape(-1, s.shape[-1]))
-        q = q.movedim(-2, -1).reshape(*q.shape[:-2], *batch, q.shape[-2])  # [member, ..., A]
-        return q.numpy() if as_numpy else q
-
-    def __repr__(self) -> str:
-        return (f"MemberNetworks(update={self.update}, step={self.step}, members={self.members}, "
-                f"layers={list(self.spec.layers)})")
-
-
-def network_inputs(spec: NetworkSpec, states: torch.Tensor) -> torch.Tensor:
-    """Scaled network inputs ``[A, P, n_in]`` (``[P, n_in]`` without an action input)."""
-    n_in = spec.layers[0][0]
-    scaled = torch.zeros(*states.shape[:-1], n_in, dtype=states.dtype)
-    scales = torch.tensor(spec.state_scales, dtype=states.dtype)
-    scaled[..., list(spec.state_inputs)] = states / scales
-    if not spec.action_input:
-        return scaled
-    out = scaled.expand(len(spec.actions), *scaled.shape).clone()
-    out[..., spec.action_index] = (torch.tensor(spec.actions, dtype=states.dtype)
-                                   / spec.action_scale).view(-1, *[1] * (states.ndim - 1))
-    return out
-
-
-def evaluate_networks(spec: NetworkSpec, params: Sequence[torch.Tensor],
-                      states: torch.Tensor) -> torch.Tensor:
-    """Q of stacked networks (any leading batch dims ``B``) at states ``[P, S]`` -> ``[*B, A, P]``.
-
-    The general path: any depth, activation and either network kind, by batched matmuls.
-    """
-    h = network_inputs(spec, states.to(torch.float32))
-    n_layers = len(params) // 2
-    for i in range(n_layers):
-        w, b = params[2 * i], params[2 * i + 1]
-        if spec.action_input:  # inputs carry an action dimension: [A, P, n] against [*B, n, m]
-            w, b = w.unsqueeze(-3), b[..., None, None, :]
-        else:
-            b = b[..., None, :]
-        h = torch.matmul(h, w) + b
-        if i < n_layers - 1:
-            h = _activate(h, spec.activation)
-    if spec.action_input:
-        return h[..., 0]  # [*B, A, P]
-    return h.movedim(-1, -2)  # [*B, P, A] -> [*B, A, P]
-
-
-def _state_variables(meta: dict[str, Any]) -> tuple[str, ...]:
-    env = meta.get("environment") or {}
-    names = env.get("state_variables") if isinstance(env, dict) else None
-    return tuple(names) if names else STATE_VARIABLES
+__all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "TaskView", "StateVariables",
+           "open_run", "open_runs", "RunError"]
 
 
 def _as_ints(values: Sequence[Any] | np.ndarray) -> np.ndarray:
     return np.asarray(values, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class TaskView:
+    """A read-only view of a run's task (``run.json`` ``task``, format version 2).
+
+    ``grid`` and ``fixed`` are the task's default analysis grid (``{name: (low, high,
+    points)}``) and the values of the other state variables (``"reference"`` already resolved
+    to the reference state's values).
+    """
+
+    id: str
+    state_variables: tuple[str, ...]
+    units: Mapping[str, str]
+    wrap: Mapping[str, tuple[float, float] | None]
+    grid: Mapping[str, tuple[float, float, int]]
+    fixed: Mapping[str, float]
+    start_state: tuple[float, ...] | None
+    reference_state: tuple[float, ...] | None
+    env_id: str | None
+    settings: Mapping[str, Any]
+    evaluation: Mapping[str, Any]
+
+    @classmethod
+    def from_meta(cls, meta: dict[str, Any]) -> TaskView:
+        """The view of a version-2 ``run.json``'s ``task`` (checked by ``check_meta``)."""
+        task = meta["task"]
+        state = task["state"]
+        names = tuple(v["name"] for v in state)
+        reference = task.get("reference_state")
+        reference = tuple(float(v) for v in reference) if reference is not None else None
+        fixed = task.get("fixed") or {}
+        if fixed == "reference":
+            fixed = dict(zip(names, reference or ()))
+        grid = {k: (float(a), float(b), int(n)) for k, (a, b, n) in (task.get("grid") or
+                                                                     {}).items()}
+        fixed = {k: float(v) for k, v in fixed.items() if k not in grid}
+        start = task.get("start_state")
+        return cls(
+            id=str(task["id"]), state_variables=names,
+            units=MappingProxyType({v["name"]: str(v.get("units") or "") for v in state}),
+            wrap=MappingProxyType({v["name"]: (tuple(v["wrap"]) if v.get("wrap") else None)
+                                   for v in state}),
+            grid=MappingProxyType(grid), fixed=MappingProxyType(fixed),
+            start_state=tuple(float(v) for v in start) if start is not None else None,
+            reference_state=reference, env_id=task.get("env_id"),
+            settings=MappingProxyType(dict(task.get("settings") or {})),
+            evaluation=MappingProxyType(dict(task.get("evaluation") or {})))
+
+
+class StateVariables(tuple):
+    """A run's state variables in state order: a tuple of names that also carries the run's
+    task (:class:`TaskView`), so a :class:`~volatility.data.grid.StateGrid` built over them
+    takes the task's default grid, fixed values and units."""
+
+    task: TaskView | None
+
+    def __new__(cls, names: Sequence[str], task: TaskView | None = None) -> StateVariables:
+        out = super().__new__(cls, names)
+        out.task = task
+        return out
+
+    def __reduce__(self):
+        return (StateVariables, (tuple(self), self.task))
 
 
 class Run:
@@ -293,15 +121,27 @@ class Run:
 
     def __init__(self, path: Path, meta: dict[str, Any]):
         self.path = Path(path)
-        self.meta = meta
-        self.network_spec = NetworkSpec.from_meta(meta, self.path)
+        self.format_version = int(meta["format_version"])
+        """The format version of ``run.json`` on disk (:attr:`meta` is always version 2)."""
+        self.meta = upgrade_meta(meta)
+        """``run.json`` in the version-2 shape (:func:`agents.core.format.upgrade_meta`)."""
+        self.decision_model: DecisionModel = model_from_meta(self.meta, self.path)
+        """The run's decision model (:mod:`volatility.data.models`, by ``decision_model.kind``)."""
+        self.task_spec = TaskView.from_meta(self.meta)
+        """The run's task: state variables, units, wrap, default grid and fixed values."""
         self.checkpoints  # noqa: B018 -- open now, so a damaged store fails at open_run
+
+    @property
+    def network_spec(self) -> DecisionModel:
+        """The decision model (its former name; an :class:`NetworkSpec` for ``mlp`` runs)."""
+        return self.decision_model
 
     # -- identity ------------------------------------------------------------------------------
 
     @property
     def config(self) -> dict[str, Any]:
-        """Every hyper-parameter of the run (``run.json`` ``config``)."""
+        """The learner's hyper-parameters (``run.json`` ``config``; from format version 2 the
+        task's settings, such as the swing-up's physics, are :attr:`task_spec` ``.settings``)."""
         return dict(self.meta["config"])
 
     @property
@@ -310,7 +150,19 @@ class Run:
 
     @property
     def task(self) -> str:
-        return str(self.meta["task"])
+        """The task's id, e.g. ``swingup`` (``run.json`` ``task.id``)."""
+        return self.task_spec.id
+
+    @property
+    def action_space(self) -> dict[str, Any]:
+        """``run.json`` ``action_space`` (a copy), e.g. ``{"kind": "discrete", "values":
+        [-1.0, 0.0, 1.0], ...}``."""
+        return json.loads(json.dumps(self.meta["action_space"]))
+
+    @property
+    def checkpoint_every(self) -> int:
+        """Full weights are kept for updates 0, k, 2k, ... (and the last of each flush)."""
+        return int(self.meta["checkpoint_every"])
 
     @property
     def ensemble_size(self) -> int:
@@ -360,18 +212,20 @@ class Run:
     def group_key(self) -> tuple[str, str, int, str]:
         """What reruns share: algorithm, task, ensemble size and the configuration minus seed."""
         config = {k: v for k, v in self.config.items() if k != "seed"}
+        if self.task_spec.settings:  # the task's own settings (the swing-up's physics) count too
+            config.setdefault("physics", dict(self.task_spec.settings))
         return (self.algorithm, self.task, self.ensemble_size,
                 json.dumps(config, sort_keys=True, default=str))
 
     @property
-    def state_variables(self) -> tuple[str, ...]:
-        """The state variables in state order (``environment.state_variables``)."""
-        return _state_variables(self.meta)
+    def state_variables(self) -> StateVariables:
+        """The state variables in state order (``task.state``), carrying the task's defaults."""
+        return StateVariables(self.task_spec.state_variables, self.task_spec)
 
     @property
     def actions(self) -> tuple[float, ...]:
-        """The action values (``network.actions``)."""
-        return self.network_spec.actions
+        """The discrete action values (``action_space.values``)."""
+        return tuple(float(a) for a in self.meta["action_space"].get("values", ()))
 
     @property
     def solved_threshold(self) -> float:
@@ -383,42 +237,91 @@ class Run:
 
     # -- data ----------------------------------------------------------------------------------
 
-    @cached_property
-    def checkpoints(self) -> xr.Dataset:
-        """Every complete checkpoint, lazily: ``w<i>``/``b<i>`` over ``(update, member, ...)``."""
-        store = self.path / "checkpoints.zarr"
-        if not store.is_dir():
-            raise RunError(f"{self.path} has no checkpoints.zarr, so its networks cannot be "
-                           "read; retrain the run or copy the store back")
+    def _open_store(self, name: str, rows: int) -> xr.Dataset:
+        """A store of the run sliced to ``rows`` along ``update``, its reads guarded."""
+        store = self.path / name
         try:
             ds = xr.open_zarr(store, consolidated=None)
         except Exception as error:  # zarr raises many kinds; all mean the same to a reader
             raise RunError(f"{printable(store)} cannot be opened ({type(error).__name__}: "
-                           f"{_one_line(error)}); the store is damaged: run "
-                           f"`{_check_command(self.path)}`, then retrain the run or restore "
+                           f"{one_line(error)}); the store is damaged: run "
+                           f"`{check_command(self.path)}`, then retrain the run or restore "
                            "the store from a copy") from None
-        missing = [n for n in self.network_spec.parameter_names if n not in ds]
-        if missing:
-            raise RunError(f"{store} lacks the arrays {', '.join(missing)} named in run.json; "
-                           "the store does not belong to this run.json")
-        n = self.complete_updates
         held = ds.sizes.get("update", 0)
-        if held < n:
-            raise RunError(f"{store} holds {held} updates but run.json counts {n}: the store "
+        if held < rows:
+            raise RunError(f"{store} holds {held} rows but run.json counts {rows}: the store "
                            "is damaged; retrain the run")
         # Readers follow the counts: anything past them is an uncommitted flush.
-        ds = _guarded(ds.isel(update=slice(0, n)), store, self.path)
+        ds = guarded(ds.isel(update=slice(0, rows)), store, self.path)
         ds = ds.set_coords([c for c in ("step", "episode", "replay") if c in ds.data_vars])
         if "update" not in ds.coords:
-            ds = ds.assign_coords(update=np.arange(n))
+            ds = ds.assign_coords(update=np.arange(rows))
         if "step" not in ds.coords:
             raise RunError(f"{store} has no 'step' array (see docs/run-format.md)")
         return ds
 
     @cached_property
+    def checkpoints(self) -> xr.Dataset:
+        """Every complete checkpoint, lazily: ``w<i>``/``b<i>`` over ``(update, member, ...)``.
+
+        With ``checkpoint_every`` k > 1 the rows are updates 0, k, 2k, ... (and the last of
+        each flush): the ``update`` coordinate gives each row's optimiser-update index.
+        """
+        store = self.path / "checkpoints.zarr"
+        if not store.is_dir():
+            raise RunError(f"{self.path} has no checkpoints.zarr, so its networks cannot be "
+                           "read; retrain the run or copy the store back")
+        ds = self._open_store("checkpoints.zarr", int(self.meta["counts"]["checkpoints"]))
+        missing = [n for n in self.decision_model.parameters if n not in ds]
+        if missing:
+            raise RunError(f"{store} lacks the arrays {', '.join(missing)} named in run.json; "
+                           "the store does not belong to this run.json")
+        return ds
+
+    @cached_property
+    def weight_updates(self) -> np.ndarray:
+        """The updates whose full weights are kept (int64, ascending): every complete update
+        when ``checkpoint_every`` is 1."""
+        if self.checkpoint_every == 1:
+            return np.arange(self.complete_updates, dtype=np.int64)
+        return _as_ints(self.checkpoints["update"].values)
+
+    @cached_property
+    def decision_records(self) -> xr.Dataset | None:
+        """The decision records (``decisions.zarr``), lazily, or ``None`` when the run keeps
+        none: ``greedy (update, member, probe)`` int8 (each member's greedy action index),
+        ``q (update, member, action, probe)`` float16 where recorded, and ``probe_state
+        (probe, variable)``; coordinates ``update`` and ``step``."""
+        spec = self.meta.get("decision_records")
+        if not spec:
+            return None
+        name = spec.get("store", "decisions.zarr")
+        if not (self.path / name).is_dir():
+            raise RunError(f"{self.path} has no {name} but run.json declares decision records; "
+                           "restore the store from a copy, or retrain the run")
+        ds = self._open_store(name, int(self.meta["counts"]["decisions"]))
+        probe = spec.get("probe", "probe_state")
+        for array in ("greedy", probe):
+            if array not in ds:
+                raise RunError(f"{printable(self.path / name)} lacks {array!r} (see "
+                               "docs/run-format.md, decision records)")
+        if probe != "probe_state":
+            ds = ds.rename({probe: "probe_state"})
+        return ds
+
+    @cached_property
     def steps(self) -> np.ndarray:
         """The training step of each complete update (int64)."""
-        return _as_ints(self.checkpoints["step"].values)
+        if self.checkpoint_every == 1:
+            return _as_ints(self.checkpoints["step"].values)
+        records = self.decision_records
+        n = self.complete_updates
+        if records is not None and records.sizes.get("update", 0) >= n and np.array_equal(
+                _as_ints(records["update"].values[:n]), np.arange(n)):
+            return _as_ints(records["step"].values[:n])
+        raise RunError(f"{self.name} keeps weights every {self.checkpoint_every} updates and no "
+                       "decision record of every update, so the training steps of the other "
+                       "updates are unknown; analyse its checkpoints by update index")
 
     @cached_property
     def replay(self) -> xr.Dataset:
@@ -431,9 +334,9 @@ class Run:
             ds = xr.open_zarr(store, consolidated=None)
         except Exception as error:
             raise RunError(f"{printable(store)} cannot be opened ({type(error).__name__}); the "
-                           f"store is damaged: run `{_check_command(self.path)}`") from None
+                           f"store is damaged: run `{check_command(self.path)}`") from None
         n = self.meta["counts"].get("transitions", ds.sizes.get("transition", 0))
-        return _guarded(ds.isel(transition=slice(0, int(n))), store, self.path)
+        return guarded(ds.isel(transition=slice(0, int(n))), store, self.path)
 
     @cached_property
     def evaluations(self) -> xr.Dataset:
@@ -477,26 +380,56 @@ class Run:
                              f"is at step {int(self.steps[0])})")
         return index
 
+    def has_weights(self, updates: Sequence[int] | np.ndarray) -> bool:
+        """Whether every one of ``updates`` has its full weights in ``checkpoints.zarr``."""
+        index = _as_ints(updates)
+        if self.checkpoint_every == 1:
+            return bool(index.size == 0 or (index.min() >= 0
+                                            and index.max() < self.complete_updates))
+        return bool(np.isin(index, self.weight_updates).all())
+
     def parameters(self, updates: Sequence[int] | np.ndarray) -> list[torch.Tensor]:
         """The weights of ``updates`` as float32 tensors ``[len(updates), member, ...]``."""
         index = _as_ints(updates)
         if index.size and (index.min() < 0 or index.max() >= self.complete_updates):
             raise IndexError(f"updates must lie in 0..{self.complete_updates - 1}")
-        selection: slice | np.ndarray = index
-        if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
-            selection = slice(int(index[0]), int(index[0]) + index.size)  # a plain zarr slice
-        part = self.checkpoints[list(self.network_spec.parameter_names)].isel(update=selection)
+        rows = index
+        if self.checkpoint_every != 1:
+            kept = self.weight_updates
+            rows = np.searchsorted(kept, index)
+            absent = (rows >= len(kept)) | (kept[np.minimum(rows, len(kept) - 1)] != index)
+            if absent.any():
+                first = int(index[absent][0])
+                raise RunError(f"{self.name} keeps weights every {self.checkpoint_every} "
+                               f"updates; update {first} has none (its greedy actions are in "
+                               "the decision records): choose updates from run.weight_updates")
+        selection: slice | np.ndarray = rows
+        if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+            selection = slice(int(rows[0]), int(rows[0]) + rows.size)  # a plain zarr slice
+        names = list(self.decision_model.parameters)
+        part = self.checkpoints[names].isel(update=selection)
         return [torch.from_numpy(np.ascontiguousarray(part[n].values, dtype=np.float32))
-                for n in self.network_spec.parameter_names]
+                for n in names]
 
     def network(self, update: int = -1) -> MemberNetworks:
-        """The networks of every member at checkpoint ``update`` (negative counts from the end)."""
+        """The networks of every member at checkpoint ``update`` (negative counts from the end;
+        ``mlp`` runs)."""
+        if not isinstance(self.decision_model, NetworkSpec):
+            raise RunError(f"{self.name}'s decision model is {self.decision_model.kind!r}, not "
+                           "an mlp: evaluate it with volatility.q_values_at_states")
         n = self.complete_updates
         if not -n <= update < n:
             raise IndexError(f"update {update} is outside 0..{n - 1}")
         update = update % n
+        if update == n - 1 and not self.has_weights([update]):
+            update = int(self.weight_updates[-1])
         params = [p[0] for p in self.parameters([update])]
-        return MemberNetworks(self.network_spec, params, update, int(self.steps[update]))
+        if self.checkpoint_every == 1:
+            step = int(self.steps[update])
+        else:
+            row = int(np.searchsorted(self.weight_updates, update))
+            step = int(self.checkpoints["step"].values[row])
+        return MemberNetworks(self.decision_model, params, update, step)
 
 
 def open_run(path: str | Path) -> Run:

@@ -23,6 +23,9 @@ import xarray as xr
 from matplotlib.axes import Axes
 from matplotlib.colors import Normalize
 
+from volatility.plots.axes import axes_or_new
+from volatility.stats.curves import rolling_mean
+
 __all__ = [
     "plot_q_surface",
     "plot_q_per_action",
@@ -79,15 +82,6 @@ def _label(ds: xr.Dataset, name: str) -> str:
     return f"{name} ({units})" if units else name
 
 
-def _axes(ax: Axes | None, figsize: tuple[float, float] = (6.4, 4.8)) -> Axes:
-    if ax is not None:
-        return ax
-    import matplotlib.pyplot as plt
-
-    _, ax = plt.subplots(figsize=figsize, layout="constrained")
-    return ax
-
-
 def _runs_of(ds: xr.Dataset, size: int) -> int:
     return int(ds["runs_analyzed"].sel(ensemble_size=size)) if "runs_analyzed" in ds else 0
 
@@ -138,7 +132,7 @@ def plot_q_surface(ds: xr.Dataset, ensemble_size: int | None = None, ax: Axes | 
     ``ensemble_size`` defaults to 1 (else the smallest analysed size).
     """
     size = _size(ds, ensemble_size)
-    ax = _axes(ax)
+    ax = axes_or_new(ax)
     _heatmap(ds, ds["q_surface"].sel(ensemble_size=size), ax, cmap=cmap, colorbar=colorbar,
              cbar_label="max_a Q(s, a)",
              title=f"Fig. 6a: Q surface max_a Q, final update\n{_context(ds, size)}")
@@ -195,7 +189,7 @@ def plot_q_difference(ds: xr.Dataset, ensemble_size: int | None = None, ax: Axes
     more, blue where pushing right is.
     """
     size = _size(ds, ensemble_size)
-    ax = _axes(ax)
+    ax = axes_or_new(ax)
     values = ds["q_difference"].sel(ensemble_size=size)
     limit = _finite_max(np.abs(values.values), 1.0) or 1.0
     actions = ds["action"].values
@@ -225,7 +219,7 @@ def plot_decision_changes(ds: xr.Dataset, ensemble_size: int | None = None,
     figure name (default ``6d`` for N_e = 1, else ``7b``).
     """
     size = _size(ds, ensemble_size)
-    ax = _axes(ax)
+    ax = axes_or_new(ax)
     values = ds["decision_changes"].sel(ensemble_size=size)
     top = vmax if vmax is not None else max(_finite_max(values.values, 1.0), 1.0)
     figure = figure or ("6d" if size == 1 else "7b")
@@ -259,7 +253,7 @@ def plot_majority_size(ds: xr.Dataset, ensemble_size: int | None = None,
     divided by N_e, 0..1). ``ensemble_size`` defaults to the largest analysed size.
     """
     size = _size(ds, ensemble_size, largest=True)
-    ax = _axes(ax)
+    ax = axes_or_new(ax)
     values = ds["majority_size"].sel(ensemble_size=size)
     if fraction:
         values = values / size
@@ -274,27 +268,6 @@ def plot_majority_size(ds: xr.Dataset, ensemble_size: int | None = None,
 # --- churn ------------------------------------------------------------------------------------
 
 
-def rolling_mean(values: np.ndarray, width: int, blank_missing: bool = False) -> np.ndarray:
-    """Trailing rolling mean along the last axis over ``width`` entries, ignoring NaN.
-
-    The first entries average what there is; NaN where a window holds no value, and with
-    ``blank_missing`` also where the entry itself is NaN (a run is not extended past its last
-    evaluation). Vectorised with cumulative sums.
-    """
-    if width <= 1:
-        return values
-    present = np.isfinite(values)
-    pad = np.zeros(values.shape[:-1] + (1,))
-    sums = np.concatenate([pad, np.cumsum(np.where(present, values, 0.0), axis=-1)], axis=-1)
-    counts = np.concatenate([pad, np.cumsum(present, axis=-1)], axis=-1)
-    ends = np.arange(1, values.shape[-1] + 1)
-    starts = np.maximum(ends - width, 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = (sums[..., ends] - sums[..., starts]) / (counts[..., ends] - counts[..., starts])
-    if blank_missing:
-        out[~present] = np.nan
-    return out
-
 def plot_churn(ds: xr.Dataset, ax: Axes | None = None, log: bool | str = False,
                smooth: int = 1, band: tuple[float, float] = (25, 75)) -> Axes:
     """Policy churn on the grid per window update, for every ensemble size (Schaul et al. 2022).
@@ -305,7 +278,7 @@ def plot_churn(ds: xr.Dataset, ax: Axes | None = None, log: bool | str = False,
     percentiles over runs. ``smooth``: a rolling mean over that many updates first. ``log``:
     a logarithmic y axis (``"auto"``: when no mean is 0 and they span over a decade).
     """
-    ax = _axes(ax, (7.0, 4.2))
+    ax = axes_or_new(ax, (7.0, 4.2))
     churn = ds["run_churn"]
     x = ds["window_update"].values
     run_sizes = ds["run_ensemble_size"].values

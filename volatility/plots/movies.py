@@ -16,9 +16,10 @@ changed, with a red dot at the agent and a drawing of the cart-pole beneath::
 
 ``decisions=True`` animates instead how the decision map over a fixed slice evolves during
 training (one frame per update, or every ``every``-th). The change maps of all frames are
-computed together, a chunk of updates at a time, by a compiled kernel
-(:mod:`volatility.data.models.mlp_kernel`) for the swing-up's network shape and by batched torch code for
-any other network. Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF;
+computed together, a chunk of updates at a time, by :mod:`volatility.stats.slices` (a compiled
+kernel for the swing-up's network shape, the decision model's general evaluation for any
+other). ``--slice fixed`` defaults to the run's analysis grid (64 x 64), computed once.
+Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF;
 every frame size is a multiple of 16.
 
 A movie has at most :data:`MAX_FRAMES` frames. Failures say which side failed: reading a run
@@ -33,7 +34,6 @@ import errno
 import math
 import os
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -41,21 +41,18 @@ import torch
 import xarray as xr
 
 from agents.algorithms.crowdq import vote
-from volatility.data.grid import UNITS, StateGrid
-from volatility.stats.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
-from volatility.stats.qvalues import _uses_fast_path, iter_q_values
+from volatility.data.grid import StateGrid
 from volatility.data.records import RunError
-from volatility.data.runs import Run, evaluate_networks, open_run
+from volatility.data.runs import Run, open_run
+from volatility.stats.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
+from volatility.stats.qvalues import iter_q_values
+from volatility.stats.slices import SLICE_GRID, read_steps, reading, slice_change_fraction
+from volatility.stats.slices import slice_grid as _slice_grid
 
 __all__ = ["trajectory", "slice_change_fraction", "movie_frames", "movie", "write_movie",
            "default_output", "MovieWriteError",
            "SLICE_GRID", "FORMATS", "MAX_FRAMES"]
 
-SLICE_GRID = "theta=-pi:pi:32,theta_dot=-10:10:32"
-"""The default slice of a movie that follows the agent: every frame is a new slice, so every
-frame costs a whole analysis of the window; 32 x 32 keeps a 120-frame movie of a 20-member run
-near a minute on two cores (``benchmarks/bench_movie.py``). ``--slice fixed`` defaults to the
-analysis grid (64 x 64), computed once."""
 FORMATS = ("mp4", "gif")
 MAX_FRAMES = 2000
 """The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
@@ -63,7 +60,6 @@ MAX_FRAMES = 2000
 slice analysis of the window (120 frames of a 20-member run: about a minute on two cores), so
 more would run for hours; a decisions movie of a longer run takes ``every``."""
 DPI = 100
-_CHUNK_BYTES = 64 << 20
 
 RunLike = Run | str | os.PathLike
 
@@ -74,44 +70,19 @@ class MovieWriteError(OSError):
     nothing was written and an earlier file at the destination is unchanged."""
 
 
-_READ_FAILURES = (OSError, RuntimeError, ValueError, KeyError, EOFError)
-"""What zarr and its codecs raise on a damaged or unreadable chunk (a zstd frame that does not
-decode is a RuntimeError, a chunk of the wrong size a ValueError, an unreadable file an
-OSError)."""
-
-
-@contextmanager
-def _reading(run: Run, what: str = "checkpoints.zarr") -> Iterator[None]:
-    """Report a failure to read ``run``'s store as a read error naming the run (RunError)."""
-    try:
-        yield
-    except RunError:
-        raise
-    except _READ_FAILURES as error:
-        lines = str(error).strip().splitlines()
-        detail = f": {lines[-1].strip()}" if lines else ""
-        raise RunError(f"cannot read {run.path / what} ({type(error).__name__}{detail}): a "
-                       "read error, the run's store is damaged or unreadable") from None
-
-
 _END = object()
 
 
 def _read_stream(run: Run, items) -> Iterator:
-    """``items``, each one produced inside :func:`_reading` (lazy reads of the run's store)."""
+    """``items``, each one produced inside :func:`~volatility.stats.slices.reading` (lazy reads
+    of the run's store)."""
     iterator = iter(items)
     while True:
-        with _reading(run):
+        with reading(run):
             item = next(iterator, _END)
         if item is _END:
             return
         yield item
-
-
-def _read_steps(run: Run) -> None:
-    """Read the run's update steps now (cached), so a damaged store is a read error."""
-    with _reading(run):
-        run.steps  # noqa: B018
 
 
 def _open(run: RunLike) -> Run:
@@ -125,11 +96,10 @@ def _physics(run: Run):
                                                                "theta_dot"):
         raise RunError(f"{run.name} is a {run.task!r} run: movies roll the agent out in the "
                        "cart-pole swing-up simulator, so they need a swingup run")
-    env = run.meta.get("environment") or {}
-    values = env.get("physics") or run.config.get("physics") or {}
+    values = dict(run.task_spec.settings)  # the physics, "version" included (format 2)
     try:
-        return SwingUpPhysics(**values)
-    except TypeError as error:
+        return SwingUpPhysics.from_dict(values)
+    except (TypeError, ValueError) as error:
         raise RunError(f"{run.path / 'run.json'}: physics {values} is not understood "
                        f"({error}); the file is corrupt or from a newer version") from None
 
@@ -167,9 +137,9 @@ def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr
     if steps < 1:
         raise ValueError(f"steps must be at least 1, got {steps}")
     physics = _physics(run)
-    _read_steps(run)
+    read_steps(run)
     index = _resolve_update(run, update)
-    with _reading(run):
+    with reading(run):
         net = run.network(index)
     actions_taken: list[float] = []
     values = torch.tensor(run.actions, dtype=torch.float64)
@@ -201,160 +171,6 @@ def _rewards(theta: np.ndarray) -> np.ndarray:
 # --- change maps over many slices -------------------------------------------------------------
 
 
-def _slice_grid(run: Run, grid: StateGrid | str | None, default: str) -> StateGrid:
-    if isinstance(grid, StateGrid):
-        grid.check(run.state_variables)
-        return grid
-    return StateGrid.parse(grid or default, None, run.state_variables)
-
-
-def _fast_parts(run: Run, params: list[torch.Tensor], grid: StateGrid, fixed: np.ndarray,
-                fixed_names: Sequence[str]) -> list[np.ndarray]:
-    """The kernel's outer-sum pieces (:func:`volatility.data.models.mlp_kernel.slice_decision_changes`)."""
-    spec = run.network_spec
-    w0, b0, w1, b1 = (p.numpy() for p in params)  # [c, M, in, H], [c, M, H], [c, M, H, 1], ...
-    index = dict(zip(run.state_variables, spec.state_inputs))
-    scale = dict(zip(run.state_variables, spec.state_scales))
-    first, second = grid.names
-    frame_part = np.broadcast_to(b0[:, :, None, :], (*b0.shape[:2], len(fixed), b0.shape[2]))
-    frame_part = frame_part.copy()
-    for k, name in enumerate(fixed_names):
-        frame_part += (fixed[:, k] / scale[name])[None, None, :, None] * w0[:, :, None,
-                                                                             index[name], :]
-    rows = grid.coords[second] / scale[second]
-    row_part = rows[None, None, :, None] * w0[:, :, None, index[second], :]
-    actions = np.asarray(spec.actions) / spec.action_scale
-    action_part = actions[None, None, :, None] * w0[:, :, None, spec.action_index, :]
-    columns = grid.coords[first] / scale[first]
-    column_part = w0[:, :, index[first], :, None] * columns[None, None, None, :]
-    return [frame_part, row_part, action_part, column_part, w1[..., 0], b1[..., 0]]
-
-
-def _generic_decisions(run: Run, params: list[torch.Tensor], states: torch.Tensor
-                       ) -> np.ndarray:
-    """Ensemble decision indices ``[c, P]`` of a chunk of updates at states ``[P, S]``."""
-    c, members = params[0].shape[:2]
-    flat = [p.reshape(c * members, *p.shape[2:]) for p in params]
-    q = evaluate_networks(run.network_spec, flat, states)  # [c*M, A, P]
-    q = q.view(c, members, q.shape[-2], q.shape[-1]).permute(0, 3, 1, 2)  # [c, P, M, A]
-    return vote(q).numpy()
-
-
-def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
-                          grid: StateGrid | str | None = None, window: Window = "solved", *,
-                          min_step: int = SOLVED_MIN_STEP, threads: int | None = None,
-                          progress: bool = False) -> xr.DataArray:
-    """Per state: the change fraction over the slice of state space through that state.
-
-    Args:
-        run: a run (or its path).
-        states: ``[frames, S]`` states (or a :func:`trajectory` Dataset); the grid's two axes
-            vary over the slice, every other variable takes the state's value.
-        grid: the slice's two axes, a :class:`StateGrid` or a spec such as
-            ``theta=-pi:pi:32,theta_dot=-10:10:32`` (its fixed values are ignored);
-            default :data:`SLICE_GRID`.
-        window: the updates whose consecutive decisions are compared
-            (:func:`volatility.select_window`).
-        min_step: the ``solved`` window starts no earlier than this training step (the
-            paper's 1e5; lower it for short runs).
-        threads: compute threads (default: torch's thread count).
-        progress: show a progress bar over the window's updates.
-
-    Returns:
-        float DataArray ``(frame, <axis 2>, <axis 1>)``: the fraction of the window's
-        consecutive update pairs at which the ensemble decision differed, the same quantity as
-        :func:`volatility.change_fraction` per slice. Attributes name the run, window and grid;
-        ``frame`` has the states as coordinates.
-    """
-    run = _open(run)
-    grid = _slice_grid(run, grid, SLICE_GRID)
-    if isinstance(states, xr.Dataset):
-        states = np.stack([states[v].values for v in run.state_variables], axis=-1)
-    states = np.atleast_2d(np.asarray(states, dtype=np.float64))
-    if states.ndim != 2 or states.shape[1] != len(run.state_variables):
-        raise ValueError(f"states must be [frames, {len(run.state_variables)}] "
-                         f"({', '.join(run.state_variables)}), got {states.shape}")
-    _read_steps(run)
-    index = select_window(run, window, min_step)
-    counts = _change_counts(run, grid, states, index, threads, progress)
-    fraction = counts / (len(index) - 1)
-    first, second = grid.names
-    coords: dict = {"frame": np.arange(len(states))}
-    for k, name in enumerate(run.state_variables):
-        coords[f"state_{name}"] = ("frame", states[:, k])
-    for name, values in grid.coords.items():
-        coords[name] = (name, values, {"units": grid.units(name)})
-    return xr.DataArray(
-        fraction, dims=("frame", second, first), coords=coords, name="change_fraction",
-        attrs={"long_name": "fraction of updates at which the decision changed",
-               "run": run.name, "ensemble_size": run.ensemble_size, "seed": run.seed,
-               "window": window_spec(window) if not isinstance(window, str) else window,
-               "window_updates": len(index), "first_update": int(index[0]),
-               "last_update": int(index[-1]), "grid": grid.spec})
-
-
-def _change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np.ndarray,
-                   threads: int | None, progress: bool) -> np.ndarray:
-    from volatility.data.models.mlp_kernel import slice_decision_changes
-
-    n2, n1 = grid.shape
-    frames = len(states)
-    members, n_actions = run.ensemble_size, len(run.actions)
-    fixed_names = [v for v in run.state_variables if v not in grid.names]
-    fixed_cols = [run.state_variables.index(v) for v in fixed_names]
-    fast = _uses_fast_path(run.network_spec)
-    hidden = run.network_spec.layers[0][1]
-    per_update = 4 * members * max(frames * hidden, n_actions * frames * n2 * n1 * (not fast))
-    chunk = max(1, min(50, _CHUNK_BYTES // max(1, per_update)))
-    counts = np.zeros((frames, n2, n1), dtype=np.int32)
-    previous = np.full((frames, n2, n1), -1, dtype=np.int8)
-    flat_states = None
-    if not fast:  # every frame's slice: the grid's states with the frame's fixed values
-        slices = np.repeat(grid.states()[None], frames, axis=0)
-        slices[..., fixed_cols] = states[:, None, None, fixed_cols]
-        flat_states = torch.tensor(slices.reshape(-1, states.shape[1]), dtype=torch.float32)
-    bar = _bar(len(index), progress, f"{run.name}: decision changes")
-    workers = torch.get_num_threads() if threads is None else int(threads)
-    if workers < 1:
-        raise ValueError("threads must be >= 1")
-    with _numba_threads(workers):
-        for start in range(0, len(index), chunk):
-            with _reading(run):
-                params = run.parameters(index[start:start + chunk])
-            if fast:
-                parts = _fast_parts(run, params, grid, states[:, fixed_cols], fixed_names)
-                slice_decision_changes(*parts, run.network_spec.activation, previous, counts)
-            else:
-                decisions = _generic_decisions(run, params, flat_states).reshape(
-                    -1, frames, n2, n1).astype(np.int8)
-                for d in decisions:
-                    counts += (previous >= 0) & (previous != d)
-                    previous[:] = d
-            bar.update(len(params[0]))
-    bar.close()
-    return counts
-
-
-@contextmanager
-def _numba_threads(n: int) -> Iterator[None]:
-    """Run numba's parallel loops on ``n`` threads (at most numba's pool) for a while."""
-    import numba
-
-    before = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(before)
-
-
-def _bar(total: int, enabled: bool, description: str):
-    from volatility.progress import progress_bar
-
-    return progress_bar(total=total, enabled=enabled, desc=description, unit="update",
-                        leave=False, dynamic_ncols=True)
-
-
 # --- drawing ----------------------------------------------------------------------------------
 
 
@@ -374,7 +190,7 @@ _SYMBOLS = {"x": "x", "x_dot": "ẋ", "theta": "θ", "theta_dot": "θ̇"}
 def _state_text(run: Run, state: np.ndarray) -> str:
     parts = []
     for name, value in zip(run.state_variables, state):
-        unit = UNITS.get(name, "")
+        unit = run.task_spec.units.get(name, "")
         parts.append(f"{_SYMBOLS.get(name, name)} = {value:+.2f} {unit}".rstrip())
     return ", ".join(parts)
 
@@ -614,7 +430,7 @@ def _memory_bytes(runs: list[Run], grid: StateGrid, frames: int, decisions: bool
                                           state_variables=len(r.state_variables),
                                           figures=False) for r in runs)
     per_cell = 4 + 1 + 8 + 8 * len(runs)  # counts, previous decisions, a fraction; maps kept
-    if not all(_uses_fast_path(r.network_spec) for r in runs):  # every frame's slice states
+    if not all(r.decision_model.fast_slices for r in runs):  # every frame's slice states
         per_cell += 12 * len(runs[0].state_variables) + 4 * max(r.ensemble_size for r in runs)
     return frames * cells * per_cell + cells * 40  # and the drawing's image per panel
 
@@ -661,7 +477,7 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
     grid = _slice_grid(runs[0], grid, SLICE_GRID if slice == "follow" and not decisions else "")
     _check_memory(runs, grid, 1 if decisions or slice == "fixed" else steps, decisions)
     for r in runs:
-        _read_steps(r)
+        read_steps(r)
     if decisions:
         window = "all" if window is None else window
         chosen = [select_window(r, window, min_step)[::every] for r in runs]

@@ -15,8 +15,10 @@ import numpy as np
 import xarray as xr
 
 from volatility import __version__
-from volatility.progress import progress_bar
 from volatility.data.grid import StateGrid
+from volatility.data.records import printable
+from volatility.data.runs import Run, RunCollection, open_runs
+from volatility.progress import progress_bar
 from volatility.stats.metrics import (
     SOLVED_MIN_STEP,
     EmptyWindowError,
@@ -31,8 +33,6 @@ from volatility.stats.metrics import (
     window_spec,
 )
 from volatility.stats.qvalues import iter_q_values
-from volatility.data.records import printable
-from volatility.data.runs import Run, RunCollection, open_runs
 
 __all__ = ["analyze", "RunVolatility", "analyze_run"]
 
@@ -48,7 +48,7 @@ class RunVolatility:
     """
 
     def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
-                 threads: int | None = None):
+                 threads: int | None = None, device: str | None = None):
         self.run = run
         self.updates = index
         self.steps = run.steps[index]
@@ -61,7 +61,7 @@ class RunVolatility:
         finite_updates = 0
         pairs = 0
         bad: list[np.ndarray] = []
-        for q in iter_q_values(run, grid, index, chunk, threads):
+        for q in iter_q_values(run, grid, index, chunk, threads, device):
             ok = _finite_updates(q)
             decisions = ensemble_decision(q)
             size = majority_size(q, decisions)
@@ -140,10 +140,11 @@ def _changes_between_finite(decisions: xr.DataArray, ok: np.ndarray
 
 def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
                 min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
-                threads: int | None = None) -> RunVolatility:
+                threads: int | None = None, device: str | None = None) -> RunVolatility:
     """Measure one run's window (raises :class:`NeverSolvedError`/:class:`EmptyWindowError`)."""
     grid = grid or StateGrid(state_variables=run.state_variables)
-    return RunVolatility(run, select_window(run, window, min_step), grid, chunk, threads)
+    return RunVolatility(run, select_window(run, window, min_step), grid, chunk, threads,
+                         device)
 
 
 def _as_runs(runs: RunCollection | Iterable[Run] | Run | str | Path
@@ -189,7 +190,7 @@ def _grid_coords(grid: StateGrid) -> dict:
 def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
             grid: StateGrid | None = None, window: Window = "solved", progress: bool = True,
             min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
-            threads: int | None = None) -> xr.Dataset:
+            threads: int | None = None, device: str | None = None) -> xr.Dataset:
     """Decision-space volatility per ensemble size, averaged over reruns (Figures 6 and 7).
 
     Args:
@@ -202,6 +203,7 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         min_step: the ``solved`` window starts at training step >= this too.
         chunk: updates evaluated at once (default: about 128 MiB of Q-values).
         threads: Q-evaluation worker threads (default ``torch.get_num_threads()``).
+        device: the torch device Q is evaluated on (default the CPU; ``"cuda"`` on a GPU).
 
     Returns:
         A Dataset, dims ``ensemble_size``, ``action``, the grid's two axes, ``run`` and
@@ -217,7 +219,7 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
     left_out: list[dict] = []
     for run in progress_bar(all_runs, enabled=progress, desc="analyze", unit="run"):
         try:
-            measured.append(analyze_run(run, grid, window, min_step, chunk, threads))
+            measured.append(analyze_run(run, grid, window, min_step, chunk, threads, device))
         except (NeverSolvedError, EmptyWindowError) as error:
             left_out.append({"run": printable(run.name), "path": printable(run.path),
                              "ensemble_size": run.ensemble_size, "seed": run.seed,

@@ -5,7 +5,8 @@ coordinate), never indices, so they read the same whatever the action order. Def
 (``docs/analysis.md``):
 
 * greedy action: argmax_a Q(s, a) of one member (ties to the first action);
-* ensemble decision: :func:`agents.algorithms.crowdq.vote`, the very code that chose actions in training;
+* ensemble decision: :func:`agents.algorithms.crowdq.vote`, the very code that chose actions in
+  training;
 * majority size: members whose greedy action equals the ensemble decision;
 * decision changes: consecutive pairs of updates whose decision differs at a cell;
 * change fraction: decision changes / number of pairs;
@@ -21,11 +22,14 @@ import torch
 import xarray as xr
 
 from agents.algorithms.crowdq import vote
-from volatility.stats.qvalues import Updates, q_values_at_states, resolve_updates
 from volatility.data.runs import Run
+from volatility.stats.qvalues import Updates, q_values_at_states, resolve_updates
 
 __all__ = [
     "greedy_actions",
+    "probe_decisions",
+    "vote_greedy",
+    "SOURCES",
     "ensemble_decision",
     "majority_size",
     "decision_changes",
@@ -94,19 +98,136 @@ def _greedy(q: xr.DataArray) -> xr.DataArray:
     return _result(_without(q, "action"), index, "greedy_index", "greedy action index")
 
 
-def greedy_actions(q: xr.DataArray) -> xr.DataArray:
+def greedy_actions(q: xr.DataArray | Run, states: np.ndarray | None = None,
+                   updates: Updates = None, *, source: str = "auto") -> xr.DataArray:
     """Each member's greedy action argmax_a Q, as an action value; ``action`` dimension removed.
 
-    Ties go to the first action, as in training.
+    Ties go to the first action, as in training. Given Q-values (a DataArray with an
+    ``action`` dimension), their greedy actions. Given a run, its members' greedy actions
+    ``(update, member, state)`` at ``states`` (evaluated from the weights), or, with
+    ``states=None``, on the run's probe set (``probe_state`` of its decision records), read
+    from the records or the weights as ``source`` says (:func:`probe_decisions`).
     """
+    if isinstance(q, Run):
+        run = q
+        if states is None:
+            return probe_decisions(run, updates, source=source)["greedy_action"]
+        values = q_values_at_states(run, states, updates)
+        return greedy_actions(values)
     _check_dims(q, "action")
     index = _greedy(q)
     return index.copy(data=_action_values(q)[index.values]).rename("greedy_action").assign_attrs(
         long_name="greedy action")
 
 
+SOURCES = ("auto", "weights", "records")
+"""Where :func:`probe_decisions` reads members' greedy actions: ``weights`` (evaluating the
+decision model), ``records`` (``decisions.zarr``), or ``auto`` (the weights where every update
+asked for has them, else the records)."""
+
+
+def vote_greedy(greedy: np.ndarray, n_actions: int, q_mean: np.ndarray | None = None
+                ) -> np.ndarray:
+    """The ensemble decision index from greedy action indices ``[..., member]``.
+
+    The training vote (:func:`agents.algorithms.crowdq.vote`) from the votes alone: the most
+    votes win; a tie goes to the tied action with the highest ``q_mean [..., action]`` (the mean
+    Q over members, where known), then to the lowest index.
+    """
+    greedy = np.asarray(greedy)
+    counts = np.stack([(greedy == a).sum(-1) for a in range(n_actions)], axis=-1)
+    top = counts == counts.max(-1, keepdims=True)
+    if q_mean is None:
+        return np.argmax(top, axis=-1)
+    return np.argmax(np.where(top, np.asarray(q_mean, dtype=np.float32), -np.inf), axis=-1)
+
+
+def _probe_coords(run: Run, index: np.ndarray, steps: np.ndarray, probe: np.ndarray) -> dict:
+    coords: dict = {"update": index, "step": ("update", steps),
+                    "member": np.arange(run.ensemble_size), "state": np.arange(len(probe))}
+    for k, name in enumerate(run.state_variables):
+        coords[name] = ("state", probe[:, k].astype(np.float64))
+    return coords
+
+
+def _from_records(run: Run, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    records = run.decision_records
+    kept = np.asarray(records["update"].values, dtype=np.int64)
+    rows = np.searchsorted(kept, index)
+    absent = (rows >= len(kept)) | (kept[np.minimum(rows, len(kept) - 1)] != index)
+    if absent.any():
+        raise ValueError(f"update {int(index[absent][0])} of {run.name} has no decision record "
+                         "(records are kept every "
+                         f"{run.meta['decision_records'].get('every', 1)} updates)")
+    greedy = np.asarray(records["greedy"].isel(update=rows).values, dtype=np.int64)
+    q_mean = None
+    if "q" in records:  # (update, member, action, probe) -> mean over members (update, probe, A)
+        q = np.asarray(records["q"].isel(update=rows).values, dtype=np.float32)
+        q_mean = np.moveaxis(q.mean(1), 1, -1)
+    return greedy, np.asarray(records["step"].isel(update=rows).values, dtype=np.int64), q_mean
+
+
+def probe_decisions(run: Run, updates: Updates = None, *, source: str = "auto",
+                    chunk: int | None = None) -> xr.Dataset:
+    """Members' greedy actions, the ensemble decision and its majority on the run's probe set.
+
+    The probe set is the ``probe_state`` of the run's decision records (``decisions.zarr``).
+    With ``source="weights"`` the decision model is evaluated there (the decision is the
+    training vote on the Q-values); with ``"records"`` the recorded greedy actions are read
+    (the decision is :func:`vote_greedy` of them, ties broken by the recorded ``q`` where it
+    is kept); ``"auto"`` reads the weights when every update asked for has them, so a run
+    that keeps weights only every k > 1 updates is read from its records. ``updates`` default:
+    every recorded update.
+
+    Returns a Dataset over ``(update, member, state)``: ``greedy_action``, ``decision`` and
+    ``majority_size`` (as :func:`greedy_actions`, :func:`ensemble_decision` and
+    :func:`majority_size`), coordinates ``update``, ``step`` and the probe states' values;
+    attrs ``source`` (what was read) and ``run``. :func:`decision_changes`,
+    :func:`change_fraction` and :func:`policy_churn` take its ``decision``.
+    """
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}: use one of {', '.join(SOURCES)}")
+    records = run.decision_records
+    if records is None:
+        raise ValueError(f"{run.name} keeps no decision records, so it has no probe set; give "
+                         "states (volatility.greedy_actions(run, states=...))")
+    probe = np.asarray(records["probe_state"].values, dtype=np.float32)
+    if updates is None:
+        index = np.asarray(records["update"].values, dtype=np.int64)
+    else:
+        index = resolve_updates(run, updates)
+    if source == "auto":
+        source = "weights" if run.has_weights(index) else "records"
+    actions = np.asarray(run.actions, dtype=np.float64)
+    if np.all(actions == np.round(actions)):  # as the action coordinate of q_values
+        actions = actions.astype(np.int64)
+    if source == "weights":
+        q = q_values_at_states(run, probe, index, chunk)
+        decision = ensemble_decision(q)
+        greedy = greedy_actions(q)
+        steps = np.asarray(q["step"].values, dtype=np.int64)
+        majority = majority_size(q, decision)
+        greedy_values, decision_values = greedy.values, decision.values
+        majority_values = majority.values
+    else:
+        greedy_index, steps, q_mean = _from_records(run, index)  # [U, M, P]
+        chosen = vote_greedy(np.moveaxis(greedy_index, 1, -1), len(actions), q_mean)  # [U, P]
+        greedy_values = actions[greedy_index]
+        decision_values = actions[chosen]
+        majority_values = (greedy_index == chosen[:, None, :]).sum(1).astype(np.int64)
+    coords = _probe_coords(run, index, steps, probe)
+    return xr.Dataset(
+        {"greedy_action": (("update", "member", "state"), greedy_values,
+                           {"long_name": "greedy action"}),
+         "decision": (("update", "state"), decision_values, {"long_name": "ensemble decision"}),
+         "majority_size": (("update", "state"), majority_values,
+                           {"long_name": "members agreeing with the ensemble decision"})},
+        coords=coords, attrs={"source": source, "run": run.name})
+
+
 def _decision_index(q: xr.DataArray) -> np.ndarray:
-    """:func:`agents.algorithms.crowdq.vote` on ``q`` ordered ``[..., member, action]``, in blocks of cells."""
+    """:func:`agents.algorithms.crowdq.vote` on ``q`` ordered ``[..., member, action]``, in
+    blocks of cells."""
     values = np.ascontiguousarray(q.values)
     members, actions = values.shape[-2:]
     flat = torch.from_numpy(values.reshape(-1, members, actions))
@@ -121,7 +242,8 @@ def ensemble_decision(q: xr.DataArray) -> xr.DataArray:
     """The ensemble's decision per cell (and update): the training vote, as an action value.
 
     Every member votes for its greedy action; the most votes win; a tie between actions goes to
-    the highest mean Q over members, then to the first action (:func:`agents.algorithms.crowdq.vote`).
+    the highest mean Q over members, then to the first action
+    (:func:`agents.algorithms.crowdq.vote`).
     ``member`` and ``action`` dimensions removed.
     """
     _check_dims(q, "member", "action")

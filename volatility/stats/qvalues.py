@@ -1,14 +1,10 @@
-"""Q(s, a) of every checkpoint, member and action over a grid of states, in batched torch code.
+"""Q(s, a) of every checkpoint, member and action over a grid of states, for any decision model.
 
-The paper's swing-up network (scaled state and raw action in, one hidden layer, one output) has
-a first layer whose pre-activation over a grid is an outer sum::
-
-    pre[a, j, i] = b + (fixed inputs) @ w + a * w_action + v_j * w_axis2 + u_i * w_axis1
-
-so the fast path builds it from small vectors by broadcast adds, never a matmul over all cells,
-applies the activation in place and reduces the hidden units with one batched matvec, block by
-block in cache-sized buffers. Other networks (more hidden layers, one output per action) take a
-general, slower matmul path. Updates are read from zarr lazily, a chunk at a time.
+The values come from the run's decision model (:attr:`volatility.data.runs.Run.decision_model`,
+:mod:`volatility.data.models`): its general evaluation at states, or the fast grid path a model
+may offer (the swing-up MLP's outer sum, :mod:`volatility.data.models.mlp`), split between
+worker threads. Updates are read from zarr lazily, a chunk at a time, so memory stays at one
+chunk; this module also estimates an analysis' memory and refuses grids over the budget.
 """
 
 from __future__ import annotations
@@ -24,19 +20,15 @@ import torch
 import xarray as xr
 
 from volatility.data.grid import StateGrid
-from volatility.data.runs import NetworkSpec, Run, evaluate_networks
+from volatility.data.runs import Run
 
 __all__ = ["q_values", "iter_q_values", "q_values_at_states", "resolve_updates", "Updates",
-           "CHUNK_BYTES", "grid_working_set_bytes", "check_grid_budget", "memory_budget_bytes",
-           "MEMORY_BUDGET_GIB", "MEMORY_ENV"]
+           "CHUNK_BYTES", "uses_fast_grid", "grid_working_set_bytes", "check_grid_budget",
+           "memory_budget_bytes", "MEMORY_BUDGET_GIB", "MEMORY_ENV"]
 
 Updates = int | slice | Sequence[int] | np.ndarray | None
 CHUNK_BYTES = 128 << 20
 """Default size of one chunk of Q-values (float32): sets how many updates are evaluated at once."""
-BLOCK_BYTES = 1 << 20
-"""Working buffer of the fast path: about an L2 cache, so the add, tanh and matvec stay there."""
-
-
 MEMORY_BUDGET_GIB = 4.0
 """The default memory budget of an analysis (GiB): grids whose working set
 (:func:`grid_working_set_bytes`) exceeds it are refused up front (:func:`check_grid_budget`)."""
@@ -154,9 +146,12 @@ def format_bytes(n: float) -> str:
 
 
 def resolve_updates(run: Run, updates: Updates = None) -> np.ndarray:
-    """Update indices (int64) from ``None`` (all complete updates), an int, a slice or a list."""
+    """Update indices (int64) from ``None`` (all complete updates; those with weights when the
+    run keeps them every k > 1 updates), an int, a slice or a list."""
     n = run.complete_updates
     if updates is None:
+        if run.checkpoint_every != 1:  # the updates whose weights are kept
+            return np.array(run.weight_updates, dtype=np.int64)
         return np.arange(n, dtype=np.int64)
     if isinstance(updates, slice):
         index = np.arange(n, dtype=np.int64)[updates]
@@ -189,84 +184,10 @@ def _chunk_updates(per_update_bytes: int, chunk: int | None) -> int:
 # --- the kernels ------------------------------------------------------------------------------
 
 
-def _grid_inputs(spec: NetworkSpec, grid: StateGrid, state_variables: Sequence[str]) -> dict:
-    """The grid in network-input terms: which inputs vary, their scaled values, the fixed part."""
-    index = dict(zip(state_variables, spec.state_inputs))
-    scale = dict(zip(state_variables, spec.state_scales))
-    coords = grid.coords
-    first, second = grid.names
-    return {
-        "axis1": (index[first], torch.tensor(coords[first] / scale[first], dtype=torch.float32)),
-        "axis2": (index[second],
-                  torch.tensor(coords[second] / scale[second], dtype=torch.float32)),
-        "fixed": [(index[v], value / scale[v]) for v, value in grid.fixed.items()],
-    }
-
-
-def _q_grid_fast(spec: NetworkSpec, params: Sequence[torch.Tensor], inputs: dict,
-                 out: torch.Tensor) -> None:
-    """One-hidden-layer, action-input networks ``[N, ...]`` over the grid -> ``out [N, A, n2, n1]``.
-    """
-    w0, b0, w1, b1 = params
-    n_nets, _, hidden = w0.shape
-    i1, u = inputs["axis1"]
-    i2, v = inputs["axis2"]
-    actions = torch.tensor(spec.actions, dtype=torch.float32) / spec.action_scale
-    n_actions, n2, n1 = len(actions), len(v), len(u)
-
-    # The outer sum's small pieces: everything but the horizontal axis, per (network, action,
-    # row) "line", and the horizontal axis' part per (network, column).
-    fixed = b0.clone()
-    for k, value in inputs["fixed"]:
-        fixed += value * w0[:, k, :]
-    per_action = fixed[:, None, :] + actions[None, :, None] * w0[:, spec.action_index, None, :]
-    per_row = v[None, :, None] * w0[:, i2, None, :]
-    lines = (per_action[:, :, None, :] + per_row[:, None, :, :]).reshape(n_nets, -1, hidden)
-    columns = u[None, :, None] * w0[:, i1, None, :]  # [N, n1, H]
-    w_out = w1.contiguous()  # [N, H, 1]
-    b_out = b1.reshape(n_nets, 1, 1)
-
-    n_lines = n_actions * n2
-    lines_per_block = max(1, BLOCK_BYTES // (4 * n1 * hidden))
-    if lines_per_block >= n_lines:  # small grids: several whole networks per block
-        nets_per_block, lines_per_block = lines_per_block // n_lines, n_lines
-    else:  # large grids: part of one network per block
-        nets_per_block = 1
-    buffer = torch.empty(nets_per_block * lines_per_block * n1 * hidden, dtype=torch.float32)
-    q = out.view(n_nets, n_lines * n1)
-    for n0 in range(0, n_nets, nets_per_block):
-        n_end = min(n0 + nets_per_block, n_nets)
-        m = n_end - n0
-        for l0 in range(0, n_lines, lines_per_block):
-            l_end = min(l0 + lines_per_block, n_lines)
-            k = l_end - l0
-            pre = buffer[: m * k * n1 * hidden].view(m, k, n1, hidden)
-            torch.add(lines[n0:n_end, l0:l_end, None, :], columns[n0:n_end, None, :, :], out=pre)
-            if spec.activation == "tanh":
-                torch.tanh(pre, out=pre)
-            elif spec.activation == "relu":
-                torch.relu_(pre)
-            # The output slice is contiguous either way: whole networks, or lines of one.
-            torch.baddbmm(b_out[n0:n_end], pre.view(m, k * n1, hidden), w_out[n0:n_end],
-                          out=q[n0:n_end, l0 * n1:l_end * n1].view(m, k * n1, 1))
-
-
-def _q_states_generic(spec: NetworkSpec, params: Sequence[torch.Tensor],
-                      states: torch.Tensor) -> torch.Tensor:
-    """Any MLP ``[N, ...]`` at states ``[P, S]`` -> ``[N, A, P]``, a block of networks at a time."""
-    n_nets = params[0].shape[0]
-    widest = max(fan_out for _, fan_out in spec.layers)
-    per_net = 4 * len(spec.actions) * states.shape[0] * widest
-    step = max(1, (8 * BLOCK_BYTES) // per_net)
-    out = torch.empty(n_nets, len(spec.actions), states.shape[0], dtype=torch.float32)
-    for n0 in range(0, n_nets, step):
-        block = [p[n0:n0 + step] for p in params]
-        out[n0:n0 + step] = evaluate_networks(spec, block, states)
-    return out
-
-
-def _uses_fast_path(spec: NetworkSpec) -> bool:
-    return spec.action_input and len(spec.layers) == 2
+def uses_fast_grid(run: Run) -> bool:
+    """Whether the run's decision model offers the fast path over grids (the swing-up MLP's
+    outer sum, :meth:`volatility.data.models.mlp.NetworkSpec.grid_values`)."""
+    return bool(run.decision_model.fast_grid)
 
 
 @contextmanager
@@ -289,18 +210,37 @@ def _worker_pool(workers: int) -> Iterator[ThreadPoolExecutor | None]:
         torch.set_num_threads(threads)  # a worker's setting also becomes new threads' default
 
 
+def analysis_device(device: str | torch.device | None) -> torch.device:
+    """The torch device Q is evaluated on (default the CPU); ValueError naming the devices
+    torch sees when ``device`` is not one of them."""
+    if device is None:
+        return torch.device("cpu")
+    try:
+        chosen = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device {device!r} is not a torch device (give cpu or cuda)") from None
+    if chosen.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(device)!r} is not available: torch sees no GPU "
+                         "(available: cpu)")
+    if chosen.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {str(device)!r} is not supported (give cpu or cuda)")
+    return chosen
+
+
 def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None,
-                 threads: int | None) -> Iterator[tuple[int, int, torch.Tensor]]:
-    """``(start, stop, q)`` for consecutive pieces of ``index``; ``q`` is ``[c, M, A, n2, n1]``."""
+                 threads: int | None, device: str | torch.device | None = None
+                 ) -> Iterator[tuple[int, int, torch.Tensor]]:
+    """``(start, stop, q)`` for consecutive pieces of ``index``; ``q`` is ``[c, M, A, n2, n1]``
+    (on the CPU). On a GPU every chunk goes through the decision model's general path."""
+    device = analysis_device(device)
     grid.check(run.state_variables)
-    spec = run.network_spec
-    members, n_actions = run.ensemble_size, len(spec.actions)
+    model = run.decision_model
+    members, n_actions = run.ensemble_size, len(run.actions)
     n2, n1 = grid.shape
     size = _chunk_updates(4 * members * n_actions * n2 * n1, chunk)
-    fast = _uses_fast_path(spec)
-    inputs = _grid_inputs(spec, grid, run.state_variables) if fast else None
+    fast = uses_fast_grid(run) and device.type == "cpu"
     states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
-                          dtype=torch.float32)
+                          dtype=torch.float32, device=device)
     workers = torch.get_num_threads() if threads is None else int(threads)
     if workers < 1:
         raise ValueError("threads must be >= 1")
@@ -309,9 +249,10 @@ def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None
             stop = min(start + size, len(index))
             params = run.parameters(index[start:stop])
             c = stop - start
-            flat = [p.reshape(c * p.shape[1], *p.shape[2:]) for p in params]  # [update*member]
+            flat = [p.reshape(c * p.shape[1], *p.shape[2:]).to(device)
+                    for p in params]  # [update*member]
             if not fast:
-                q = _q_states_generic(spec, flat, states)
+                q = model.values(flat, states).cpu()
             else:
                 q = torch.empty(c * members, n_actions, n2, n1, dtype=torch.float32)
                 bounds = np.linspace(0, c * members, min(workers, c * members) + 1).astype(int)
@@ -319,7 +260,7 @@ def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None
 
                 def piece(ab: tuple[int, int], flat=flat, q=q) -> None:
                     a, b = ab
-                    _q_grid_fast(spec, [p[a:b] for p in flat], inputs, q[a:b])
+                    model.grid_values([p[a:b] for p in flat], grid, q[a:b])
 
                 if pool is None:
                     for ab in pieces:
@@ -355,21 +296,22 @@ def _dims(grid: StateGrid) -> tuple[str, ...]:
 
 
 def iter_q_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
-                  chunk: int | None = None, threads: int | None = None
-                  ) -> Iterator[xr.DataArray]:
+                  chunk: int | None = None, threads: int | None = None,
+                  device: str | torch.device | None = None) -> Iterator[xr.DataArray]:
     """:func:`q_values` a chunk of updates at a time (memory stays at one chunk)."""
     grid = grid or StateGrid(state_variables=run.state_variables)
     index = resolve_updates(run, updates)
     coords = _grid_coords(run, grid, index)
     attrs = _grid_attrs(run, grid)
-    for start, stop, q in _grid_chunks(run, grid, index, chunk, threads):
+    for start, stop, q in _grid_chunks(run, grid, index, chunk, threads, device):
         part = {**coords, "update": ("update", index[start:stop]),
                 "step": ("update", coords["step"][1][start:stop])}
         yield xr.DataArray(q.numpy(), dims=_dims(grid), coords=part, attrs=attrs, name="q")
 
 
 def q_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
-             chunk: int | None = None, threads: int | None = None) -> xr.DataArray:
+             chunk: int | None = None, threads: int | None = None,
+             device: str | torch.device | None = None) -> xr.DataArray:
     """Q of every update, member and action over a grid of states.
 
     Args:
@@ -378,6 +320,8 @@ def q_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
         updates: update indices: ``None`` (all complete updates), an int, a slice or a list.
         chunk: updates evaluated at once (default: about ``CHUNK_BYTES`` of Q-values).
         threads: worker threads splitting the networks (default ``torch.get_num_threads()``).
+        device: the torch device Q is evaluated on (default the CPU; ``"cuda"`` where torch
+            sees a GPU). The result is on the CPU either way.
 
     Returns:
         float32 DataArray ``(update, member, action, <axis 2>, <axis 1>)``, e.g. ``(update,
@@ -390,7 +334,7 @@ def q_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
     index = resolve_updates(run, updates)
     n2, n1 = grid.shape
     out = np.empty((len(index), run.ensemble_size, len(run.actions), n2, n1), dtype=np.float32)
-    for start, stop, q in _grid_chunks(run, grid, index, chunk, threads):
+    for start, stop, q in _grid_chunks(run, grid, index, chunk, threads, device):
         out[start:stop] = q.numpy()
     return xr.DataArray(out, dims=_dims(grid), coords=_grid_coords(run, grid, index),
                         attrs=_grid_attrs(run, grid), name="q")
@@ -404,15 +348,15 @@ def q_values_at_states(run: Run, states: np.ndarray, updates: Updates = None,
         raise ValueError(f"states must be [n, {len(run.state_variables)}] "
                          f"({', '.join(run.state_variables)}), got {tuple(states_t.shape)}")
     index = resolve_updates(run, updates)
-    spec = run.network_spec
-    members, n_actions, n_states = run.ensemble_size, len(spec.actions), states_t.shape[0]
+    model = run.decision_model
+    members, n_actions, n_states = run.ensemble_size, len(run.actions), states_t.shape[0]
     size = _chunk_updates(4 * members * n_actions * n_states, chunk)
     out = np.empty((len(index), members, n_actions, n_states), dtype=np.float32)
     for start in range(0, len(index), size):
         stop = min(start + size, len(index))
         params = run.parameters(index[start:stop])
         flat = [p.reshape(-1, *p.shape[2:]) for p in params]
-        q = _q_states_generic(spec, flat, states_t)
+        q = model.values(flat, states_t)
         out[start:stop] = q.view(stop - start, members, n_actions, n_states).numpy()
     coords = {"update": index, "step": ("update", run.steps[index]),
               "member": np.arange(members), "action": _action_coord(run.actions),

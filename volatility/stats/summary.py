@@ -42,7 +42,8 @@ class RunSummary:
 def summarize_run(evaluation: xr.Dataset, final_window: int = 50_000,
                   until: int | None = None) -> RunSummary:
     """Solving, final return and forgetting of one run's evaluations (up to step ``until``);
-    ``evaluation`` as :func:`volatility.data.records.evaluation_dataset` (or ``Run.evaluations``)."""
+    ``evaluation`` as :func:`volatility.data.records.evaluation_dataset` returns it (or
+    ``Run.evaluations``)."""
     ret = evaluation["return"].values
     step = evaluation["step"].values
     if until is not None:

@@ -1,1 +1,108 @@
-"""Decision models: turn a run's stored weights into values over states, one module per kind."""
+"""Decision models: turn a run's stored weights into values over states, one module per kind.
+
+A run's ``run.json`` names its model in ``decision_model.kind`` (``docs/run-format.md``). Each
+kind is a class registered with :func:`register`, built from a run's (version-2) metadata by
+its ``from_meta(meta, where)``, and evaluated through the interface of :class:`DecisionModel`;
+:func:`model_for` gives a run's model. The built-in kind ``mlp`` (:mod:`.mlp`) is the swing-up
+Q-network of the paper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from importlib import import_module
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from volatility.data.records import RunError
+
+__all__ = ["DecisionModel", "register", "model_for", "model_from_meta", "known_kinds"]
+
+_REGISTRY: dict[str, Any] = {}
+_BUILTIN = {"mlp": "volatility.data.models.mlp"}
+"""Built-in kinds, imported when first asked for."""
+
+
+class DecisionModel:
+    """What every decision model offers (a base class; kinds override what they support).
+
+    ``values`` is the general evaluation every kind has; ``grid_values`` and ``slice_changes``
+    are fast paths a kind may offer (``fast_grid``, ``fast_slices`` say whether it does).
+    Parameters are the run's checkpoint arrays :attr:`parameters` as float32 tensors with one
+    leading *network* dimension (updates x members flattened).
+    """
+
+    kind: str = ""
+    parameters: tuple[str, ...] = ()
+    """The checkpoint arrays (``checkpoints.zarr``) the model reads, in its order."""
+    actions: tuple[float, ...] = ()
+    """The discrete action values (``action_space.values``)."""
+    state_variables: tuple[str, ...] = ()
+    fast_grid: bool = False
+    """Whether :meth:`grid_values` is offered (a fast path over regular 2-D grids)."""
+    fast_slices: bool = False
+    """Whether :meth:`slice_changes` is offered (fused decision changes over many slices)."""
+
+    def values(self, params: Sequence[torch.Tensor], states: torch.Tensor) -> torch.Tensor:
+        """Values of networks ``[N, ...]`` at states ``[P, S]`` -> ``[N, action, P]`` float32."""
+        raise NotImplementedError(f"decision model {self.kind!r} does not evaluate states")
+
+    def grid_values(self, params: Sequence[torch.Tensor], grid: Any, out: torch.Tensor) -> None:
+        """Values over a :class:`~volatility.data.grid.StateGrid` into ``out [N, A, n2, n1]``
+        (only where :attr:`fast_grid`)."""
+        raise NotImplementedError(f"decision model {self.kind!r} has no fast grid path")
+
+    def slice_changes(self, params: Sequence[torch.Tensor], grid: Any, fixed: Any,
+                      fixed_names: Sequence[str], previous: Any, counts: Any) -> None:
+        """Add a chunk of updates' ensemble-decision changes over slices to ``counts``
+        (only where :attr:`fast_slices`)."""
+        raise NotImplementedError(f"decision model {self.kind!r} has no fast slice path")
+
+    def hidden_width(self) -> int:
+        """The widest intermediate of the general path per state and action (for memory
+        estimates; 0 where the fast grid path is taken)."""
+        return 0
+
+
+def register(kind: str) -> Callable[[type], type]:
+    """A class decorator: the class is the decision model of ``kind`` (it has ``from_meta``)."""
+
+    def add(cls: type) -> type:
+        _REGISTRY[kind] = cls
+        cls.kind = kind
+        return cls
+
+    return add
+
+
+def known_kinds() -> tuple[str, ...]:
+    """Every decision-model kind this reader knows (built-in and registered)."""
+    return tuple(sorted(set(_BUILTIN) | set(_REGISTRY)))
+
+
+def _model_class(kind: str) -> Any:
+    if kind not in _REGISTRY and kind in _BUILTIN:
+        import_module(_BUILTIN[kind])
+    return _REGISTRY.get(kind)
+
+
+def model_from_meta(meta: dict[str, Any], where: Path | str) -> DecisionModel:
+    """The decision model of a version-2 ``run.json`` (``where`` names it in messages).
+
+    An unknown kind is a one-line :class:`RunError` naming the kind and the kinds known.
+    """
+    model = meta.get("decision_model") if isinstance(meta, dict) else None
+    kind = model.get("kind") if isinstance(model, dict) else None
+    cls = _model_class(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise RunError(f"{where}: run.json decision_model kind {kind!r} is unknown; this "
+                       f"reader knows {', '.join(map(repr, known_kinds()))}: upgrade "
+                       "crowd-volatility, or analyse the run with the program that wrote it")
+    return cls.from_meta(meta, where)
+
+
+def model_for(run: Any) -> DecisionModel:
+    """The decision model of an opened run (:attr:`volatility.data.runs.Run.decision_model`)."""
+    return run.decision_model

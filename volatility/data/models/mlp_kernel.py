@@ -4,10 +4,11 @@ A movie that follows the agent needs, for every frame, the decision-change count
 through the agent's current state: frames x updates x members x actions x cells evaluations of
 a Q-network (about 1e10 for 120 frames of a 20-member run over its 1000-update ``solved``
 window). This kernel evaluates the one-hidden-layer, action-input networks of the swing-up
-(:func:`volatility.stats.qvalues` calls them the fast path) over all of them in one fused pass: the
-first layer as an outer sum of per-row, per-column, per-action and per-frame vectors, the
-hidden units, each member's greedy action, the ensemble vote of :func:`agents.algorithms.crowdq.vote` and
-the comparison with the previous update, without materialising any Q-value array.
+(the fast path of the ``mlp`` decision model, :mod:`volatility.data.models.mlp`) over all of
+them in one fused pass: the first layer as an outer sum of per-row, per-column, per-action and
+per-frame vectors, the hidden units, each member's greedy action, the ensemble vote of
+:func:`agents.algorithms.crowdq.vote` and the comparison with the previous update, without
+materialising any Q-value array.
 
 ``tanh`` is a rational approximation that the compiler can vectorise (numba's ``math.tanh`` is
 a scalar library call): ``x P(x^2) / Q(x^2)`` with ``x`` clipped to [-9, 9], fitted (minimax,
@@ -25,9 +26,15 @@ import warnings
 import numba
 import numpy as np
 
+from agents.core.nets import ACTIVATIONS as _ACTIVATION_TABLE
+
 __all__ = ["slice_decision_changes", "ACTIVATIONS", "tanh_approx"]
 
-ACTIVATIONS = {"identity": 0, "tanh": 1, "relu": 2}
+_BRANCHES = {"identity": 0, "tanh": 1, "relu": 2}
+"""The kernel's activation branches (integer codes inside the compiled loop)."""
+ACTIVATIONS = {name: _BRANCHES[name] for name in _ACTIVATION_TABLE if name in _BRANCHES}
+"""Activation name -> kernel code, for the names of :data:`agents.core.nets.ACTIVATIONS` (the
+one activation table) that the kernel has; other activations take the general path."""
 
 # tanh(x) ~ x * P(x^2) / Q(x^2) on |x| <= 9 (beyond 9, tanh rounds to +-1 in float32).
 _P0, _P1, _P2, _P3 = 1.0, 0.1385316401720047, 0.00409075990319252, 3.292720430181362e-05
@@ -163,4 +170,7 @@ def slice_decision_changes(frame_part: np.ndarray, row_part: np.ndarray, action_
         raise TypeError("previous must be int8 and counts int32")
     if not (previous.flags.c_contiguous and counts.flags.c_contiguous):
         raise ValueError("previous and counts must be C-contiguous (they are updated in place)")
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"the kernel has no activation {activation!r}; it has "
+                         f"{', '.join(ACTIVATIONS)}")
     _changes(*f32, ACTIVATIONS[activation], previous, counts)

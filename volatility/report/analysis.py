@@ -1,0 +1,349 @@
+"""A folder's whole analysis, checked, computed and written: what ``volatility analyze`` does.
+
+:func:`analyze_folder` checks every input (the grid against the memory budget too,
+:func:`volatility.stats.qvalues.check_grid_budget`) before anything is computed; then, holding
+the output folder's writer lock (:func:`volatility.data.outputs.output_lock`), it computes the
+analysis (:func:`volatility.stats.analysis.analyze`), draws every figure
+(:mod:`volatility.report.figures`), writes them into a temporary folder beside the output folder
+and swaps that into place as a whole (:func:`volatility.data.outputs.staged_folder`), so a
+failure or a kill never leaves a half-written or mixed analysis. The folder's ``index.html``
+(:func:`volatility.report.analysis_page.analysis_report`) shows every figure and the table, and
+the commands that reproduce them. Bad input and faults raise
+:class:`volatility.errors.UsageError` with the one line the command line prints.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import xarray as xr
+
+from volatility.errors import UsageError
+from volatility.report.figures import DPI
+
+__all__ = ["analyze_folder", "Analysis", "FILES", "TRAINING_FILES", "REPORT"]
+
+TRAINING_FILES = ("fig1a.png", "fig1b.png", "fig2.png", "forgetting.png", "forgetting.md")
+"""The training figures (``volatility plot``'s files), drawn from the evaluation records."""
+FILES = ("volatility.nc", *TRAINING_FILES, "fig6a.png", "fig6b.png", "fig6c.png", "fig6d.png",
+         "fig7a.png", "fig7b.png", "churn.png", "index.html")
+"""What ``volatility analyze`` writes into its output folder (the page that shows them last)."""
+REPORT = "index.html"
+"""The page's file name."""
+
+
+@dataclass
+class Analysis:
+    """What :func:`analyze_folder` wrote, for callers that print it or add to its page."""
+
+    out: Path
+    """The output folder."""
+    ds: xr.Dataset
+    """The analysis Dataset (what ``out/volatility.nc`` holds)."""
+    runs: Any
+    """The :class:`~volatility.data.runs.RunCollection` analysed."""
+    training_figures: dict[str, str]
+    """The training figures on the page: file -> caption."""
+    command: str
+    """The command line shown on the page."""
+    root: Path
+    """The runs folder."""
+    small: int = 1
+    """Figure 6's ensemble size."""
+    large: int = 1
+    """Figure 7's ensemble size."""
+    chosen: dict[int, list[int]] = field(default_factory=dict)
+    """Figure 2: ensemble size -> the seeds drawn (with ``default_rng(2019)``)."""
+    notes: list[str] = field(default_factory=list)
+    """Runs left out, the figures' and the training figures' notes (run.json's strings)."""
+    files: list[str] = field(default_factory=lambda: list(FILES))
+    """The files written into ``out`` (the training figures only where runs have evaluations)."""
+
+    def report(self, movies: dict[str, str] | None = None):
+        """The page again (:func:`~volatility.report.analysis_page.analysis_report`), with
+        ``movies`` (file -> caption)."""
+        from volatility.report.analysis_page import analysis_report
+
+        return analysis_report(self.out, self.ds, self.runs, self.command,
+                               self.training_figures, root=self.root, movies=movies)
+
+
+def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str | None = None,
+                   fixed: str | None = None, window: Any = "solved", threads: int | None = None,
+                   progress: bool = True, command: str | None = None,
+                   device: str | None = None) -> Analysis:
+    """Analyse the runs below ``root`` and write the folder ``out`` (default ROOT/analysis).
+
+    ``grid`` and ``fixed``: the grid's specs (``NAME=LOW:HIGH:POINTS,...`` and
+    ``NAME=VALUE,...``; default theta x theta_dot, 64 x 64, the others 0); ``window``:
+    ``solved``, ``all`` or training steps ``A:B`` (or a window of
+    :func:`volatility.stats.metrics.parse_window`); ``threads``: Q-evaluation worker threads;
+    ``device``: the torch device Q is evaluated on (default cpu; ``cuda`` on a GPU);
+    ``progress``: a progress bar; ``command``: the command line the page shows (default:
+    :func:`volatility.report.provenance.analysis_command` of these options). Writes
+    :data:`FILES` into ``out``, replacing the folder as a whole; prints nothing. Raises
+    :class:`~volatility.errors.UsageError` (one line naming the problem and the fix) on bad
+    input and when the analysis cannot be computed or written; nothing is written then.
+    """
+    from volatility.data.records import RunError
+    from volatility.data.runs import open_runs
+    from volatility.report.figures import draw_training_figures, figure_sizes
+    from volatility.report.provenance import analysis_command
+    from volatility.stats.analysis import analyze
+    from volatility.stats.metrics import parse_window, window_spec
+
+    given_root, given = root, out
+    root = Path(root)
+    out = Path(out) if out else root / "analysis"
+    if threads is not None and threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {threads}")
+    from volatility.stats.qvalues import analysis_device
+
+    try:
+        analysis_device(device)
+    except ValueError as error:
+        raise UsageError(f"--device: {error}") from None
+    try:
+        parsed = parse_window(window if isinstance(window, str) else window_spec(window))
+    except ValueError as error:
+        fix = "; give the smaller step first" if "needs" in str(error) else ""
+        raise UsageError(f"--window: {error}{fix}") from None
+    if command is None:
+        command = analysis_command(given_root, out=given, grid=grid, fixed=fixed, window=window,
+                                   threads=threads, progress=progress, device=device)
+    try:
+        runs = open_runs(root)
+    except RunError as error:
+        raise UsageError(str(error)) from None
+    state_grid = _grid(grid, fixed, runs)
+    estimate = _check_memory(state_grid, runs)
+    _check_windows(runs, parsed, root)
+    _check_output(out, root, runs)
+
+    from volatility.data.outputs import output_lock
+
+    with output_lock(out):  # one writer per output folder, from the computing on
+        try:
+            ds = analyze(runs, state_grid, parsed, progress=progress, threads=threads,
+                         device=device)
+        except (RunError, ValueError) as error:
+            raise UsageError(str(error)) from None
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
+
+        try:
+            training = (draw_training_figures(runs, "png") if _any_evaluations(runs)
+                        else _no_training_figures(len(runs)))
+        except (RunError, ValueError) as error:
+            raise UsageError(f"the training figures: {error}") from None
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
+        small, large, figure_notes = figure_sizes(ds)
+        images = {k: v for k, v in training.captions.items() if k in training.figures}
+        from volatility.report.analysis_page import analysis_notes
+
+        notes = analysis_notes(ds) + figure_notes + list(training.notes)
+        files = [f for f in FILES if f not in TRAINING_FILES or f in training.files]
+        written = Analysis(out, ds, runs, images, command, root, small, large,
+                           dict(training.chosen), notes, files)
+        try:
+            _write(out, ds, small, large, written.report(), training)
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
+    return written
+
+
+def _any_evaluations(runs) -> bool:
+    return any(int(run.meta["counts"].get("evaluations", 0)) > 0 for run in runs)
+
+
+def _no_training_figures(n_runs: int):
+    """Runs without evaluation records (an agent that records none, such as a user's own):
+    the training figures are left out, and the page says so."""
+    from volatility.report.figures import TrainingFigures
+
+    note = (f"none of the {n_runs} runs has evaluation records, so the training figures "
+            "(Figures 1 and 2, forgetting) are left out")
+    return TrainingFigures({}, {}, {}, {}, "", [note])
+
+
+# --- checks, all before anything is computed or written ----------------------------------------
+
+
+def _grid(grid_spec: str | None, fixed_spec: str | None, runs):
+    from volatility.data.grid import StateGrid
+
+    state_variables = runs.runs[0].state_variables
+    try:
+        StateGrid.parse(grid_spec, None, state_variables)
+    except ValueError as error:
+        raise UsageError(f"--grid: {error}") from None
+    try:
+        grid = StateGrid.parse(grid_spec, fixed_spec, state_variables)
+    except ValueError as error:
+        raise UsageError(f"--fixed: {error}") from None
+    for run in runs:
+        if tuple(run.state_variables) != grid.state_variables:
+            raise UsageError(f"{run.name} has the state variables "
+                             f"{', '.join(run.state_variables)}, {runs.runs[0].name} has "
+                             f"{', '.join(grid.state_variables)}: analyse them separately")
+    return grid
+
+
+def _check_windows(runs, window, root: Path) -> None:
+    """Refuse a window that leaves no run (``analyze`` would find that only after computing)."""
+    from volatility.stats.metrics import (
+        SOLVED_MIN_STEP,
+        EmptyWindowError,
+        NeverSolvedError,
+        select_window,
+        window_spec,
+    )
+
+    never, empty = 0, 0
+    for run in runs:
+        try:
+            select_window(run, window)
+            return
+        except NeverSolvedError:
+            never += 1
+        except EmptyWindowError:
+            empty += 1
+    spec = window_spec(window)
+    n = len(runs)
+    most = max(run.complete_updates for run in runs)
+    if most < 2:
+        raise UsageError(f"the {n} run(s) below {root} hold at most {most} complete update(s), "
+                         "and a decision change needs two: no --window can show one; train "
+                         "them longer (or wait for their next flush)")
+    if never == n:
+        raise UsageError(f"none of the {n} runs below {root} ever solved, so the 'solved' "
+                         "window is empty: use --window all or --window A:B (training steps)")
+    last = max(int(run.steps[-1]) for run in runs)
+    if window == "solved":
+        why = (f"from the first solving update and training step >= {SOLVED_MIN_STEP:g} on, but "
+               f"the runs end by step {last}")
+    else:
+        why = f"the runs' updates lie between steps 0 and {last}"
+    left = f" ({never} never solved)" if never else ""
+    raise UsageError(f"the window {spec!r} holds fewer than two updates in every one of the {n} "
+                     f"runs{left}: {why}; choose another --window, e.g. all")
+
+
+def _check_memory(grid, runs) -> int:
+    """Refuse a grid whose working set exceeds the memory budget; return the estimate."""
+    from volatility.stats.qvalues import check_grid_budget
+
+    members = max(run.ensemble_size for run in runs)
+    actions = max(len(run.actions) for run in runs)
+    hidden = _hidden(runs)
+    try:
+        return check_grid_budget(grid, members, actions, runs=len(runs), hidden=hidden,
+                                 sizes=len({run.ensemble_size for run in runs}),
+                                 updates=max(run.complete_updates for run in runs))
+    except ValueError as error:
+        raise UsageError(f"--grid: {error}") from None
+
+
+def _hidden(runs) -> int:
+    """The widest hidden layer of the runs that take the general (matmul) Q path, else 0."""
+    return max((run.decision_model.hidden_width() for run in runs), default=0)
+
+
+def _out_of_memory(estimate: int) -> str:
+    from volatility.stats.qvalues import MEMORY_ENV, format_bytes, memory_budget_bytes
+
+    return (f"ran out of memory (the estimate was {format_bytes(estimate)}, the budget "
+            f"{format_bytes(memory_budget_bytes())}): use a smaller --grid, or lower "
+            f"{MEMORY_ENV} to what this machine has free")
+
+
+def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
+    """Refuse an output folder that cannot be written, that is or lies inside a run directory,
+    that holds the runs, or that cannot be replaced as a whole."""
+    from volatility.data.outputs import (
+        enclosing_runs,
+        real_path,
+        unpublishable_folder,
+        unwritable_folder,
+    )
+
+    problem = unwritable_folder(out)
+    if problem:
+        raise UsageError(f"{problem}: choose another --out")
+    real = real_path(out)
+    default = real_path(root) / "analysis" if root is not None else None
+    for folder in enclosing_runs(out):
+        if folder == real:
+            raise UsageError(f"--out {out} is a run directory: write the analysis outside "
+                             "the run (choose another --out)")
+        if real == default and folder == real_path(root):
+            break  # one run directory analysed: RUN/analysis is its default output
+        raise UsageError(f"--out {out} lies inside the run directory {folder}: write the "
+                         "analysis outside the run (choose another --out)")
+    for run in runs or ():
+        if real_path(run.path).is_relative_to(real):
+            raise UsageError(f"--out {out} holds the run {run.path}, which the analysis folder "
+                             "would replace: choose another --out")
+    problem = unpublishable_folder(out)
+    if problem:
+        raise UsageError(f"{problem}: choose another --out")
+
+
+# --- the files ---------------------------------------------------------------------------------
+
+
+def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
+           training=None) -> None:
+    """Write everything into a temporary folder beside ``out``, then swap it into place.
+
+    ``report`` (a :class:`volatility.report.page.Report`) is written last into the temporary folder,
+    which checks that every file it shows is there; the folder replaces ``out`` as a whole
+    (:func:`volatility.data.outputs.staged_folder`), so ``out/index.html`` never references a file
+    that is not in ``out``, and ``out`` never mixes old and new files.
+    """
+    from volatility.data.outputs import staged_folder
+    from volatility.report.figures import analysis_figures
+
+    figures = analysis_figures(ds, small, large)  # drawn before anything touches the disk
+    try:
+        with staged_folder(out) as staging:
+            _write_netcdf(ds, staging / "volatility.nc", out)
+            for name, figure in figures.items():
+                figure.savefig(staging / name, dpi=DPI)
+            if training is not None:  # volatility.report.figures.TrainingFigures
+                for name, figure in training.figures.items():
+                    figure.savefig(staging / name, dpi=DPI)
+                for name, text in training.texts.items():
+                    (staging / name).write_text(text)
+            if report is not None:
+                report.write(staging, REPORT)
+    except OSError as error:
+        raise UsageError(f"cannot write the analysis into {out} ({error.strerror or error}); "
+                         "nothing was written: free some space or choose another --out") from None
+
+
+def _write_netcdf(ds: xr.Dataset, path: Path, out: Path) -> None:
+    """``ds.to_netcdf(path)``, its failures as one line: the netCDF library reports a full disk
+    as "NetCDF: HDF error" (a RuntimeError) or even as "Permission denied", so the free space
+    is looked at and named."""
+    try:
+        ds.to_netcdf(path)
+    except (RuntimeError, OSError) as error:
+        reason = (error.strerror if isinstance(error, OSError) and error.strerror
+                  else " ".join(str(error).split()) or type(error).__name__)
+        try:
+            free = shutil.disk_usage(path.parent).free
+        except OSError:
+            free = None
+        need = int(ds.nbytes) + (1 << 20)
+        if free is not None and free < need:
+            reason = (f"the disk is full: {free / 2**20:.1f} MiB free, about "
+                      f"{need / 2**20:.1f} MiB needed; netCDF said: {reason}")
+        elif isinstance(error, OSError):
+            raise
+        raise UsageError(f"cannot write the analysis into {out} (volatility.nc: {reason}); "
+                         "nothing was written: free some space or choose another --out") from None

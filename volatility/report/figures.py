@@ -1,0 +1,231 @@
+"""The figure files of an output folder, drawn (matplotlib Figures, no pyplot) before writing.
+
+* The training figures (``volatility plot``'s files, also in ``volatility analyze``'s folder):
+  :func:`draw_training_figures` reads the evaluation records once and draws Figures 1a, 1b, 2
+  and the forgetting chart with :mod:`volatility.plots.training`, and the forgetting table
+  (``forgetting.md``) with :mod:`volatility.stats.curves`; :func:`write_training_figures`
+  writes them into a folder.
+* The analysis figures (``volatility analyze``'s fig6a-d, fig7a-b and churn):
+  :func:`analysis_figures` draws them from the analysis Dataset with :mod:`volatility.plots.maps`;
+  :func:`figure_sizes` says which ensemble sizes Figures 6 and 7 show.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import xarray as xr
+
+__all__ = ["TrainingFigures", "draw_training_figures", "write_training_figures", "save_figures",
+           "analysis_figures", "figure_sizes", "FORMATS", "FIGURE_NAMES", "TABLE", "DPI",
+           "SMOOTH"]
+
+FORMATS = ("png", "pdf", "svg")
+FIGURE_NAMES = ("fig1a", "fig1b", "fig2", "forgetting")
+"""The training figures, each written as ``<name>.<format>``; ``forgetting.md`` comes with them."""
+TABLE = "forgetting.md"
+DPI = 120
+"""The resolution every figure file is saved at."""
+SMOOTH = 10
+"""Figure 1a's default rolling mean, in evaluations: single evaluations are too noisy to read."""
+
+
+# --- the training figures (from the evaluation records) ----------------------------------------
+
+
+@dataclass
+class TrainingFigures:
+    """The drawn figures and the text that goes with them, before anything is written."""
+
+    figures: dict[str, Any]
+    """File name -> matplotlib Figure."""
+    texts: dict[str, str]
+    """File name -> text (``forgetting.md``)."""
+    captions: dict[str, str]
+    """File name -> one-line caption, for every file."""
+    chosen: dict[int, list[int]]
+    """Figure 2: ensemble size -> the seeds drawn."""
+    table: str
+    """The forgetting table (Markdown)."""
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def files(self) -> list[str]:
+        """Every file name, in the order written (the captions' order)."""
+        return list(self.captions)
+
+
+def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4,
+                          *, smooth: int = SMOOTH, progress: bool = False) -> TrainingFigures:
+    """Read the runs once and draw every training figure (no pyplot; safe on any backend).
+
+    Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
+    """
+    from matplotlib.figure import Figure
+
+    from volatility.plots import training as tp
+    from volatility.stats import curves as tc
+
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
+    if n < 1:
+        raise ValueError(f"the runs drawn per size for Figure 2 must be at least 1, got {n}")
+    curves = tc.evaluation_curves(runs, progress=progress)
+    sizes = sorted({int(s) for s in curves["ensemble_size"].values})
+    figures, captions = {}, {}
+
+    figure = Figure(figsize=(7.5, 4.6), layout="constrained")
+    tp.plot_learning_curves(curves, ax=figure.add_subplot(), smooth=smooth)
+    figures[f"fig1a.{fmt}"] = figure
+    smoothing = f" (rolling mean over {smooth} evaluations)" if smooth > 1 else ""
+    captions[f"fig1a.{fmt}"] = ("Figure 1a: mean evaluation return per ensemble size, 95% "
+                                f"bootstrap band over runs{smoothing}")
+
+    figure = Figure(figsize=(7.5, 4.6), layout="constrained")
+    tp.plot_solved_fraction(curves, ax=figure.add_subplot())
+    figures[f"fig1b.{fmt}"] = figure
+    captions[f"fig1b.{fmt}"] = "Figure 1b: fraction of runs solved against training steps"
+
+    panels = tc.figure2_sizes(curves)
+    figure = Figure(figsize=(6.2 * len(panels), 4.6), layout="constrained")
+    axes = figure.subplots(1, len(panels), sharey=True, squeeze=False)[0]
+    chosen = {}
+    for ax, size in zip(axes, panels):
+        tp.plot_runs(curves, size, n, choice_seed, ax=ax)
+        chosen[size] = ax.chosen_seeds
+    for ax in axes[1:]:
+        ax.set_ylabel("")
+        ax.tick_params(labelleft=True)
+    figures[f"fig2.{fmt}"] = figure
+    captions[f"fig2.{fmt}"] = ("Figure 2: evaluation returns of runs drawn at random, "
+                               + " and ".join(f"N_e = {s}" for s in panels))
+
+    summary = tc.forgetting_summary(curves)
+    figure = Figure(figsize=(6.6, 4.4), layout="constrained")
+    tp.plot_forgetting(summary, ax=figure.add_subplot())
+    figures[f"forgetting.{fmt}"] = figure
+    captions[f"forgetting.{fmt}"] = ("forgetting: fraction of post-solve evaluations below "
+                                     "half the threshold per ensemble size")
+
+    table = tc.format_forgetting(summary)
+    texts = {TABLE: _table_file(table, curves)}
+    captions[TABLE] = "forgetting table (Markdown): solving and forgetting per ensemble size"
+    return TrainingFigures(figures, texts, captions, chosen, table, _training_notes(curves, sizes))
+
+
+def _table_file(table: str, curves: xr.Dataset) -> str:
+    threshold = curves.attrs.get("solved_threshold")
+    half = f"{threshold / 2:g}" if threshold is not None else "half the threshold"
+    solved = f"{threshold:g}" if threshold is not None else "the run's threshold"
+    return (f"# Solving and catastrophic forgetting ({curves.sizes['run']} runs)\n\n{table}\n\n"
+            f"A run solves at its first evaluation return >= {solved}. Post-solve evaluations "
+            f"are those after the first solving one; a forgetting event is a post-solve "
+            f"evaluation below {half}, and every one counts. The forgetting fraction is the "
+            "forgetting events over the post-solve evaluations of all runs of the size.\n")
+
+
+def _training_notes(curves: xr.Dataset, sizes: list[int]) -> list[str]:
+    notes = list(json.loads(curves.attrs.get("skipped", "[]")))
+    status = curves["status"].values
+    unfinished = [str(r) for r, s in zip(curves["run"].values, status) if s != "complete"]
+    if unfinished:
+        notes.append(f"{len(unfinished)} run(s) not complete ({', '.join(unfinished[:3])}"
+                     f"{', ...' if len(unfinished) > 3 else ''}): plotted up to their last flush")
+    if 1 not in sizes:
+        notes.append(f"there are no N_e = 1 runs: Figure 2's first panel shows N_e = {sizes[0]}")
+    if len(sizes) == 1:
+        notes.append(f"only N_e = {sizes[0]} was found, so Figure 2 has one panel")
+    last = curves["last_step"].values
+    if last.min() != last.max():
+        notes.append(f"runs end at different steps ({last.min()} to {last.max()}): the mean "
+                     "curves are over the runs with an evaluation at each step")
+    return notes
+
+
+def save_figures(drawn: TrainingFigures, folder: Path) -> None:
+    """Write the drawn figures and texts into the existing ``folder`` (directly)."""
+    for name, figure in drawn.figures.items():
+        figure.savefig(folder / name, dpi=DPI)
+    for name, text in drawn.texts.items():
+        (folder / name).write_text(text)
+
+
+def write_training_figures(runs: Any, folder: str | Path, fmt: str = "png",
+                           choice_seed: int = 2019, n: int = 4, *,
+                           smooth: int = SMOOTH) -> dict[str, str]:
+    """Draw the training figures and write them into the existing ``folder``.
+
+    Writes ``fig1a``, ``fig1b``, ``fig2`` and ``forgetting`` as ``.<fmt>`` and
+    ``forgetting.md``, directly (the caller makes that atomic if it needs to). Returns file
+    name -> one-line caption. ``smooth``: Figure 1a's rolling mean, in evaluations.
+    Raises :class:`volatility.data.records.RunError` or ``ValueError``.
+    """
+    drawn = draw_training_figures(runs, fmt, choice_seed, n, smooth=smooth)
+    save_figures(drawn, Path(folder))
+    return dict(drawn.captions)
+
+
+# --- the analysis figures (from the analysis Dataset) ------------------------------------------
+
+
+def figure_sizes(ds: xr.Dataset) -> tuple[int, int, list[str]]:
+    """Figure 6's ensemble size (1, else the smallest analysed), Figure 7's (the largest) and
+    the notes that say why, where that is not N_e = 1 and another size."""
+    from volatility.plots.maps import default_ensemble_size
+
+    small = default_ensemble_size(ds)
+    large = default_ensemble_size(ds, largest=True)
+    notes = []
+    if small != 1:
+        sizes = [int(s) for s in ds["ensemble_size"].values]
+        why = ("there are no N_e = 1 runs" if 1 not in sizes
+               else "every N_e = 1 run was left out")
+        notes.append(f"Figure 6 (fig6a-d) shows N_e = {small}, the smallest ensemble size "
+                     f"analysed: {why}")
+    if large == small:
+        notes.append(f"only N_e = {small} was analysed, so Figures 6 and 7 show the same runs")
+    return small, large, notes
+
+
+def analysis_figures(ds: xr.Dataset, small: int, large: int) -> dict:
+    """Figures 6a-d (N_e = ``small``), 7a-b (N_e = ``large``; 6d and 7b on one colour scale) and
+    the churn plot by file name (matplotlib Figures, no pyplot: safe on any backend)."""
+    from matplotlib.figure import Figure
+
+    from volatility.plots import maps as plots
+
+    def new(size: tuple[float, float] = (6.4, 4.8)) -> tuple[Figure, object]:
+        figure = Figure(figsize=size, layout="constrained")
+        return figure, figure.add_subplot()
+
+    out = {}
+    figure, ax = new()
+    plots.plot_q_surface(ds, small, ax=ax)
+    out["fig6a.png"] = figure
+    actions = ds.sizes["action"]
+    figure = Figure(figsize=(4.2 * actions + 1.2, 4.4), layout="constrained")
+    axes = figure.subplots(1, actions, sharex=True, sharey=True, squeeze=False)[0]
+    plots.plot_q_per_action(ds, small, axes=axes)
+    out["fig6b.png"] = figure
+    figure, ax = new()
+    plots.plot_q_difference(ds, small, ax=ax)
+    out["fig6c.png"] = figure
+    vmax = plots.decision_changes_limit(ds, small, large)
+    figure, ax = new()
+    plots.plot_decision_changes(ds, small, ax=ax, vmax=vmax, figure="6d")
+    out["fig6d.png"] = figure
+    figure, ax = new()
+    plots.plot_majority_size(ds, large, ax=ax)
+    out["fig7a.png"] = figure
+    figure, ax = new()
+    plots.plot_decision_changes(ds, large, ax=ax, vmax=vmax, figure="7b")
+    out["fig7b.png"] = figure
+    figure, ax = new((7.0, 4.2))
+    updates = ds.sizes["window_update"]
+    plots.plot_churn(ds, ax=ax, log="auto", smooth=max(1, updates // 100))
+    out["churn.png"] = figure
+    return out

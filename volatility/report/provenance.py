@@ -1,0 +1,161 @@
+"""Where an analysis came from, as text for its page: the commands that reproduce it and what
+trained its runs.
+
+* :func:`analysis_command`: ``volatility analyze`` with given options, as one shell line;
+* :func:`train_commands`: the ``volatility train`` command of each configuration of runs;
+* :func:`training_provenance`: the package version, git commit and torch threads of the runs.
+
+Every line is safe to paste into a shell: each word is quoted
+(:func:`volatility.report.page.shell_join`), and a command holding a control character is
+withheld (a comment line says so).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+from volatility.cli.flags import TRAIN_FLAGS
+
+__all__ = ["analysis_command", "quoted_command", "train_commands", "training_provenance",
+           "seed_ranges"]
+
+
+def quoted_command(argv: Iterable[object], what: str = "this analysis's command line") -> str:
+    """``volatility`` and ``argv`` as one shell line, every word quoted; if a word holds a
+    control character (a newline...), a comment line saying ``what`` was withheld instead."""
+    from volatility.report.page import shell_comment, shell_join
+
+    try:
+        return "volatility " + shell_join(str(a) for a in argv)
+    except ValueError as error:
+        return shell_comment(f"{what} is withheld: an argument ({error}) would not paste as "
+                             "one line")
+
+
+def analysis_command(root: str | Path, *, out: str | Path | None = None,
+                     grid: str | None = None, fixed: str | None = None,
+                     window: object = "solved", threads: int | None = None,
+                     progress: bool = True, device: str | None = None) -> str:
+    """The ``volatility analyze`` command with these options (those of
+    :func:`volatility.report.analysis.analyze_folder`), as :func:`quoted_command` gives it:
+    ``volatility analyze ROOT [--out OUT] [--grid G] [--fixed F] [--threads N] [--device D]
+    [--window W] [--no-progress]``, each option only where it is not the default."""
+    from volatility.stats.metrics import window_spec
+
+    argv = ["analyze", str(root)]
+    for flag, value in (("--out", out), ("--grid", grid), ("--fixed", fixed),
+                        ("--threads", threads), ("--device", device)):
+        if value is not None:
+            argv += [flag, str(value)]
+    spec = window if isinstance(window, str) else window_spec(window)
+    if spec != "solved":
+        argv += ["--window", str(spec)]
+    if not progress:
+        argv.append("--no-progress")
+    return quoted_command(argv)
+
+
+def seed_ranges(seeds) -> str:
+    """``[0, 1, 2, 5, 7, 8]`` -> ``0-2,5,7-8`` (what ``--seeds`` reads)."""
+    values = sorted(set(int(s) for s in seeds))
+    parts: list[str] = []
+    start = previous = values[0]
+    for seed in [*values[1:], None]:
+        if seed is not None and seed == previous + 1:
+            previous = seed
+            continue
+        parts.append(str(start) if start == previous else f"{start}-{previous}")
+        if seed is not None:
+            start = previous = seed
+    return ",".join(parts)
+
+
+def train_commands(runs) -> list[str]:
+    """The ``volatility train`` command of each configuration (and folder) of ``runs``, or a
+    comment line where ``volatility train`` cannot write such runs.
+
+    A flag is given for every setting (the learner's ``config`` and the task's settings, as
+    :func:`agents.core.driver.run_settings` names them) that differs from ``CrowdQConfig()`` and
+    the default :class:`~agents.tasks.swingup.SwingUpPhysics` and that ``volatility train`` has a
+    flag for; settings that differ and have none follow the command in
+    a comment (train those with :func:`agents.core.driver.train_swingup`).
+
+    The lines are safe to paste into a shell: every value from run.json or a path is quoted
+    (:func:`volatility.report.page.shell_join`); a command with a value holding a control character
+    is withheld (a comment says so), and comments show such characters escaped.
+    """
+    import dataclasses
+
+    from agents.algorithms.crowdq import CrowdQConfig
+    from agents.core.driver import run_settings
+    from agents.tasks.swingup import SwingUpPhysics
+    from volatility.report.page import shell_comment, shell_join
+
+    defaults = CrowdQConfig().to_dict()
+    default = run_settings(defaults, dataclasses.asdict(SwingUpPhysics()))
+    lines: list[str] = []
+    for label, members in runs.groups.items():
+        by_parent: dict[Path, list] = {}
+        for run in members:
+            by_parent.setdefault(run.path.parent, []).append(run)
+        for parent, group in by_parent.items():
+            first = group[0]
+            seeds = seed_ranges(r.seed for r in group)
+            where = f"{label} (seeds {seeds}, in {parent})"
+            if first.algorithm != "crowdq" or first.task != "swingup":
+                lines.append(shell_comment(f"{where}: written by another tool (algorithm "
+                                           f"{first.algorithm}, task {first.task}), not by "
+                                           "volatility train"))
+                continue
+            config = first.config
+            argv = ["volatility", "train", "swingup", "--ensemble-size",
+                    str(first.ensemble_size), "--seeds", seeds, "--steps",
+                    str(config.get("total_steps", defaults["total_steps"]))]
+            settings = run_settings(config, dict(first.task_spec.settings))
+            unflagged = []
+            for key, value in settings.items():
+                if key in ("seed", "ensemble_size", "total_steps") or key in TRAIN_FLAGS:
+                    continue
+                if key not in default or value != default[key]:
+                    unflagged.append(f"{key}={value!r}")
+            for key, flag in TRAIN_FLAGS.items():
+                if key in settings and settings[key] != default[key]:
+                    argv += _option(flag, settings[key])
+            argv += _option("--out", parent)
+            try:
+                lines.append(shell_join(argv))
+            except ValueError as error:
+                lines.append(shell_comment(f"{where}: the volatility train command is withheld: "
+                                           f"a value from run.json or a path ({error}) would "
+                                           "not paste as one line"))
+                continue
+            if unflagged:
+                lines.append(shell_comment(f"  {label} also sets {', '.join(unflagged)}: "
+                                           "volatility train has no flag for these (use "
+                                           "agents.core.driver.train_swingup)"))
+    return lines
+
+
+def _option(flag: str, value: object) -> list[str]:
+    """``[flag, value]``, or ``[flag=value]`` for a value that starts with '-' (which argparse
+    would otherwise read as an option)."""
+    text = str(value)
+    return [f"{flag}={text}"] if text.startswith("-") else [flag, text]
+
+
+def training_provenance(runs) -> list[str]:
+    """Per configuration: the package version, git commit and torch threads of its runs."""
+    lines = []
+    for label, members in runs.groups.items():
+        seen: dict[str, int] = {}
+        for run in members:
+            versions = run.meta.get("versions") or {}
+            threads = (run.meta.get("group") or {}).get("threads")
+            text = (f"crowd-volatility {versions.get('crowd_volatility', '?')}, commit "
+                    f"{str(versions.get('git_commit') or '?')[:12]}, "
+                    f"{threads if threads is not None else '?'} torch thread(s)")
+            seen[text] = seen.get(text, 0) + 1
+        parts = [text if len(seen) == 1 else f"{text} ({n} runs)" for text, n in seen.items()]
+        lines.append(f"{label}: {'; '.join(parts)}")
+    return lines
