@@ -26,8 +26,8 @@ MAX_LINES = 600
 
 OVERSIZED = {
     # Modules over MAX_LINES today; split them, then remove them here.
-    "agents/tasks/swingup/physics.py": "physics version 2 is being added beside version 1",
-    "volatility/plots/movies.py": "rollouts and the frame drawing in one module",
+    "agents/tasks/swingup/physics.py": "every numba kernel in one file on purpose: numba's "
+                                       "on-disk cache is invalidated per file (see its docstring)",
 }
 
 PRIVATE_IMPORTS: dict[tuple[str, str], str] = {

@@ -17,6 +17,7 @@ import volatility as vol  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
 from volatility.data.models.mlp_kernel import tanh_approx  # noqa: E402
 from volatility.plots import movies as movie_module  # noqa: E402
+from volatility.plots import video as video_module  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 
@@ -194,7 +195,7 @@ def test_an_interrupted_write_leaves_no_partial_file(single, tmp_path, monkeypat
         path.write_bytes(b"half")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(movie_module, "_write_mp4", fail)
+    monkeypatch.setattr(video_module, "_write_mp4", fail)
     with pytest.raises(KeyboardInterrupt):
         vol.movie(single, target, steps=2, window="all", grid=GRID, threads=1)
     assert target.read_bytes() == b"an older movie"

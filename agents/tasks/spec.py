@@ -106,6 +106,15 @@ class TaskSpec:
         (default :attr:`evaluation_steps`)."""
         raise NotImplementedError
 
+    @property
+    def control_dt(self) -> float:
+        """Seconds of simulated time per control step (what a movie's clock shows)."""
+        raise NotImplementedError
+
+    def rewards(self, states: np.ndarray) -> np.ndarray:
+        """The reward of arriving in each of ``states [N, state_dim]`` -> ``[N]`` float64."""
+        raise NotImplementedError
+
     def render(self, states: np.ndarray) -> np.ndarray | None:
         """Frames ``[N, H, W, 3]`` uint8 of states ``[N, state_dim]``; ``None`` if the task
         cannot draw itself."""

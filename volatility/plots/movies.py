@@ -30,30 +30,24 @@ an ``OSError``, and leaves any earlier file at the destination as it was.
 
 from __future__ import annotations
 
-import errno
-import math
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 import xarray as xr
 
-from agents.algorithms.crowdq import vote
 from volatility.data.grid import StateGrid
-from volatility.data.records import RunError
 from volatility.data.runs import Run, open_run
+from volatility.plots.video import FORMATS, write_atomically
 from volatility.stats.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
 from volatility.stats.qvalues import iter_q_values
 from volatility.stats.slices import SLICE_GRID, read_steps, reading, slice_change_fraction
 from volatility.stats.slices import slice_grid as _slice_grid
+from volatility.stats.trajectory import resolve_update, task_of, trajectory
 
-__all__ = ["trajectory", "slice_change_fraction", "movie_frames", "movie", "write_movie",
-           "default_output", "MovieWriteError",
-           "SLICE_GRID", "FORMATS", "MAX_FRAMES"]
+__all__ = ["movie_frames", "movie", "default_output", "MAX_FRAMES"]
 
-FORMATS = ("mp4", "gif")
 MAX_FRAMES = 2000
 """The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
 2000 updates of a decisions movie. Every frame of a slice that follows the agent costs a whole
@@ -62,12 +56,6 @@ more would run for hours; a decisions movie of a longer run takes ``every``."""
 DPI = 100
 
 RunLike = Run | str | os.PathLike
-
-
-class MovieWriteError(OSError):
-    """The movie file could not be written (no space left, an unwritable folder, ffmpeg
-    failing): ``errno``, ``strerror`` (one line) and ``filename`` (the destination) say what;
-    nothing was written and an earlier file at the destination is unchanged."""
 
 
 _END = object()
@@ -87,85 +75,6 @@ def _read_stream(run: Run, items) -> Iterator:
 
 def _open(run: RunLike) -> Run:
     return run if isinstance(run, Run) else open_run(run)
-
-
-def _physics(run: Run):
-    from agents.tasks.swingup.physics import SwingUpPhysics
-
-    if run.task != "swingup" or tuple(run.state_variables) != ("x", "x_dot", "theta",
-                                                               "theta_dot"):
-        raise RunError(f"{run.name} is a {run.task!r} run: movies roll the agent out in the "
-                       "cart-pole swing-up simulator, so they need a swingup run")
-    values = dict(run.task_spec.settings)  # the physics, "version" included (format 2)
-    try:
-        return SwingUpPhysics.from_dict(values)
-    except (TypeError, ValueError) as error:
-        raise RunError(f"{run.path / 'run.json'}: physics {values} is not understood "
-                       f"({error}); the file is corrupt or from a newer version") from None
-
-
-def _resolve_update(run: Run, update: int | str) -> int:
-    n = run.complete_updates
-    if update in ("last", None):
-        return n - 1
-    try:
-        value = int(update)
-    except (TypeError, ValueError):
-        raise ValueError(f"update {update!r}: give 'last' or an update index "
-                         f"(0..{n - 1}, negative counts from the end)") from None
-    if not -n <= value < n:
-        raise ValueError(f"update {value} is outside 0..{n - 1} ({run.name} has {n} complete "
-                         "updates)")
-    return value % n
-
-
-# --- the rollout ------------------------------------------------------------------------------
-
-
-def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr.Dataset:
-    """The greedy ensemble of checkpoint ``update`` driven from the start state for ``steps``.
-
-    The evaluation protocol of training (:func:`agents.tasks.swingup.evaluation.evaluate`, the run's
-    physics, the training vote over members). Returns a Dataset along ``time`` (0 = the start
-    state, ``steps + 1`` entries) with one variable per state variable, ``action`` (the action
-    taken at that time; NaN at the last) and ``reward`` (received on arriving; NaN at 0);
-    attrs ``run``, ``update``, ``step`` and ``return`` (the sum of the rewards).
-    """
-    from agents.tasks.swingup.evaluation import evaluate
-
-    run = _open(run)
-    if steps < 1:
-        raise ValueError(f"steps must be at least 1, got {steps}")
-    physics = _physics(run)
-    read_steps(run)
-    index = _resolve_update(run, update)
-    with reading(run):
-        net = run.network(index)
-    actions_taken: list[float] = []
-    values = torch.tensor(run.actions, dtype=torch.float64)
-
-    def policy(states: torch.Tensor) -> torch.Tensor:
-        q = net(states.to(torch.float32))  # [member, n, action]
-        chosen = values[vote(q.movedim(0, -2))]
-        actions_taken.append(float(chosen[0]))
-        return chosen
-
-    result = evaluate(policy, 1, steps, physics, record_states=True)
-    states = result.states[:, 0].numpy()
-    rewards = _rewards(states[1:, run.state_variables.index("theta")])
-    data = {name: ("time", states[:, k]) for k, name in enumerate(run.state_variables)}
-    data["action"] = ("time", np.append(actions_taken, np.nan))
-    data["reward"] = ("time", np.concatenate([[np.nan], rewards]))
-    return xr.Dataset(data, coords={"time": np.arange(steps + 1)},
-                      attrs={"run": run.name, "update": index, "step": int(run.steps[index]),
-                             "return": float(result.returns[0]), "ensemble_size":
-                             run.ensemble_size, "seed": run.seed})
-
-
-def _rewards(theta: np.ndarray) -> np.ndarray:
-    from agents.tasks.swingup.batch import reward
-
-    return np.asarray(reward(np.asarray(theta)), dtype=np.float64)
 
 
 # --- change maps over many slices -------------------------------------------------------------
@@ -195,10 +104,14 @@ def _state_text(run: Run, state: np.ndarray) -> str:
     return ", ".join(parts)
 
 
-def _wrap(name: str, value: float) -> float:
-    if name == "theta":
-        return (value + math.pi) % (2 * math.pi) - math.pi
-    return value
+def wrapped(run: Run, name: str, value: float) -> float:
+    """``value`` of state variable ``name`` wrapped into its range, where the task wraps it
+    (the swing-up's theta into [-pi, pi))."""
+    bounds = run.task_spec.wrap.get(name)
+    if not bounds:
+        return value
+    low, high = bounds
+    return (value - low) % (high - low) + low
 
 
 class _Canvas:
@@ -260,11 +173,8 @@ class _FollowMovie:
 
     def __init__(self, runs: list[Run], paths: list[xr.Dataset], maps: list[xr.DataArray],
                  grid: StateGrid, vmax: float, width: int | None, follow: bool):
-        from agents.tasks.swingup.gym_env import render_state
-
-        self.render_state = render_state
         self.runs, self.paths, self.maps, self.grid = runs, paths, maps, grid
-        self.physics = [_physics(run) for run in runs]
+        self.tasks = [task_of(run) for run in runs]
         self.canvas = _Canvas(len(runs), width, colourbar=True)
         first, second = grid.names
         lo1, hi1 = grid.coords[first][[0, -1]]
@@ -303,7 +213,7 @@ class _FollowMovie:
 
     def _cart(self, k: int, t: int) -> np.ndarray:
         state = [float(self.paths[k][v].values[t]) for v in self.runs[k].state_variables]
-        return self.render_state(state, self.physics[k], width=320, height=128)
+        return self.tasks[k].render(np.asarray(state), width=320, height=128)[0]
 
     def __len__(self) -> int:
         return min(p.sizes["time"] for p in self.paths)
@@ -314,8 +224,8 @@ class _FollowMovie:
             path = self.paths[k]
             change = self.maps[k]
             self.images[k].set_data(change.values[min(t, change.sizes["frame"] - 1)])
-            x = _wrap(first, float(path[first].values[t]))
-            y = _wrap(second, float(path[second].values[t]))
+            x = wrapped(run, first, float(path[first].values[t]))
+            y = wrapped(run, second, float(path[second].values[t]))
             lo1, hi1 = self.grid.coords[first][[0, -1]]
             lo2, hi2 = self.grid.coords[second][[0, -1]]
             self.dots[k].set_offsets([[min(max(x, lo1), hi1), min(max(y, lo2), hi2)]])
@@ -324,7 +234,7 @@ class _FollowMovie:
             self.labels[k].set_text(f"{_state_text(run, state)};  return so far "
                                     f"{np.nansum(rewards):+.0f}")
             self.cart_images[k].set_data(self._cart(k, t))
-        seconds = t * self.physics[0].substeps * self.physics[0].substep_duration
+        seconds = t * self.tasks[0].control_dt
         self.canvas.title.set_text(f"time step {t} ({seconds:.2f} s) — {self.where}")
         return self.canvas.frame()
 
@@ -499,7 +409,7 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
         window = "solved" if window is None else window
         # Index the windows first: a run without one fails before any rollout or kernel.
         for r in runs:
-            _resolve_update(r, update)
+            resolve_update(r, update)
             select_window(r, window, min_step)
         # ``steps`` frames, the start state first (a rollout has at least one step).
         paths = [trajectory(r, update, max(1, steps - 1)).isel(time=np.arange(steps))
@@ -605,66 +515,8 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
                                      threads=threads, progress=progress, min_step=min_step)
     if info is not None:
         info.update(details, frames=count)
-    _write_atomically(path, fmt, stream, fps)
+    write_atomically(path, fmt, stream, fps)
     return path
-
-
-def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLike,
-                fps: float = 15.0, format: str | None = None) -> Path:
-    """Write frames (uint8 ``[n, height, width, 3]``, e.g. from :func:`movie_frames`) to a file.
-
-    MP4 (H.264, yuv420p; both sides must be multiples of 16) or GIF, from ``format`` or the
-    suffix of ``path``; written beside the destination and renamed into place.
-    """
-    path = Path(path)
-    fmt = (format or path.suffix.lstrip(".").lower()) or "mp4"
-    if fmt not in FORMATS:
-        raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
-    frames = [np.asarray(f) for f in frames]
-    if not frames:
-        raise ValueError("no frames to write")
-    shape = frames[0].shape
-    if any(f.shape != shape or f.dtype != np.uint8 for f in frames) or len(shape) != 3 or \
-            shape[2] != 3:
-        raise ValueError("frames must all be uint8 arrays of one shape [height, width, 3]")
-    if fmt == "mp4" and (shape[0] % 16 or shape[1] % 16):
-        raise ValueError(f"an MP4's frame sides must be multiples of 16, got {shape[1]} x "
-                         f"{shape[0]}")
-    _write_atomically(path, fmt, iter(frames), fps)
-    return path
-
-
-def _write_atomically(path: Path, fmt: str, frames: Iterator[np.ndarray], fps: float) -> None:
-    """Write beside ``path`` and rename into place; a failure to write is a MovieWriteError."""
-    from volatility.data.outputs import staged_file
-
-    try:
-        with staged_file(path, suffix=f".{fmt}") as temporary:  # ffmpeg needs the suffix
-            (_write_mp4 if fmt == "mp4" else _write_gif)(temporary, _produced(frames), fps)
-    except MovieWriteError as error:
-        raise MovieWriteError(error.errno, error.strerror, str(path)) from None
-    except OSError as error:  # making the folder, the temporary file, the rename, PIL
-        raise MovieWriteError(error.errno, _one_line(error.strerror or str(error)),
-                              str(path)) from None
-
-
-def _produced(frames: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
-    """The frames; an OSError while producing one is a read error, not a failure to write."""
-    iterator = iter(frames)
-    while True:
-        try:
-            frame = next(iterator)
-        except StopIteration:
-            return
-        except OSError as error:
-            raise RunError(f"cannot read the runs while drawing the movie ({type(error).__name__}"
-                           f": {_one_line(str(error))}): a read error") from None
-        yield frame
-
-
-def _one_line(text: str) -> str:
-    lines = [line.strip() for line in str(text).strip().splitlines() if line.strip()]
-    return lines[-1] if lines else "unknown error"
 
 
 def default_output(run: Run, compare: Sequence[Run] = (), decisions: bool = False,
@@ -673,81 +525,3 @@ def default_output(run: Run, compare: Sequence[Run] = (), decisions: bool = Fals
     name = "-vs-".join(r.name for r in [run, *compare])
     kind = "decisions" if decisions else "movie"
     return run.path.absolute().parent / "analysis" / f"{kind}-{name}.{fmt}"
-
-
-def _write_mp4(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
-    """H.264 (yuv420p, crf 10) through ffmpeg, whose messages are collected, not shown: a
-    failure (ffmpeg's exit status, a closed pipe) is one MovieWriteError."""
-    import itertools
-    import subprocess
-    import threading
-    from fractions import Fraction
-
-    import imageio_ffmpeg
-
-    frames = iter(frames)
-    first = next(frames, None)
-    if first is None:
-        raise ValueError("no frames to write")
-    height, width = first.shape[:2]
-    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-f", "rawvideo", "-vcodec", "rawvideo",
-               "-s", f"{width}x{height}", "-pix_fmt", "rgb24",
-               "-r", str(Fraction(fps).limit_denominator()), "-i", "-", "-an",
-               "-vcodec", "libx264", "-pix_fmt", "yuv420p", "-crf", "10", "-v", "error",
-               str(path)]
-    try:
-        process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                   stderr=subprocess.PIPE)
-    except OSError as error:
-        raise MovieWriteError(error.errno, f"cannot start ffmpeg ({error.strerror or error})",
-                              str(path)) from None
-    messages = bytearray()
-
-    def collect() -> None:
-        for line in process.stderr:
-            if len(messages) < 1 << 16:
-                messages.extend(line)
-
-    collector = threading.Thread(target=collect, daemon=True)
-    collector.start()
-    closed = False
-    try:
-        for frame in itertools.chain([first], frames):  # reading errors propagate as they are
-            try:
-                process.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).data)
-            except OSError:  # ffmpeg quit (its messages say why)
-                closed = True
-                break
-        try:
-            process.stdin.close()
-        except OSError:
-            closed = True
-        status = process.wait()
-    except BaseException:
-        process.kill()
-        process.wait()
-        raise
-    finally:
-        collector.join(timeout=10)
-    if status != 0 or closed:
-        raise _ffmpeg_failure(messages.decode(errors="replace"), status, path)
-
-
-def _ffmpeg_failure(messages: str, status: int, path: Path) -> MovieWriteError:
-    for number in (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EIO):
-        if os.strerror(number) in messages:
-            return MovieWriteError(number, os.strerror(number), str(path))
-    return MovieWriteError(errno.EIO, f"ffmpeg failed (exit status {status}: "
-                           f"{_one_line(messages) if messages.strip() else 'no message'})",
-                           str(path))
-
-
-def _write_gif(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
-    from PIL import Image
-
-    images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
-              for f in frames]
-    if not images:
-        raise ValueError("no frames to write")
-    images[0].save(path, format="GIF", save_all=True, append_images=images[1:],
-                   duration=max(20, int(round(1000 / fps))), loop=0, disposal=1)

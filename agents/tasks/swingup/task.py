@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from agents.tasks.spec import StateVariable, TaskSpec
-from agents.tasks.swingup.batch import START_STATE, SwingUpBatch
+from agents.tasks.swingup.batch import START_STATE, SwingUpBatch, reward
 from agents.tasks.swingup.evaluation import (
     EVALUATION_STEPS,
     SOLVED_THRESHOLD,
@@ -84,6 +84,16 @@ class SwingUpTask(TaskSpec):
         :attr:`evaluation_steps`)."""
         return evaluate(policy, n, self.evaluation_steps if steps is None else steps,
                         self.physics, record_states=record_states, dtype=dtype)
+
+    @property
+    def control_dt(self) -> float:
+        """Seconds per control step (the physics' sub-steps together)."""
+        return self.physics.control_dt
+
+    def rewards(self, states: np.ndarray) -> np.ndarray:
+        """:func:`agents.tasks.swingup.reward` of each state's pole angle."""
+        values = np.asarray(states, dtype=np.float64).reshape(-1, 4)
+        return np.asarray(reward(values[:, 2]), dtype=np.float64)
 
     def render(self, states: np.ndarray, width: int = 480, height: int = 240) -> np.ndarray:
         """Frames ``[N, height, width, 3]`` uint8 of states ``[N, 4]`` (or one state ``[4]``:

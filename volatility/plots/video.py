@@ -1,0 +1,167 @@
+"""Writing movie files: H.264 MP4 through imageio's ffmpeg binary, or GIF through pillow.
+
+Every file is written beside its destination and renamed into place, so an interrupted or
+failed write leaves any earlier file as it was. A failure to write (no space left, an unwritable
+folder, ffmpeg failing) is a :class:`MovieWriteError`, an ``OSError`` naming what failed; an
+error while the frames are produced (reading a run) is a
+:class:`~volatility.data.records.RunError`. MP4 frames need sides that are multiples of 16.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from volatility.data.records import RunError
+
+__all__ = ["FORMATS", "MovieWriteError", "write_movie", "write_atomically"]
+
+FORMATS = ("mp4", "gif")
+
+
+class MovieWriteError(OSError):
+    """The movie file could not be written (no space left, an unwritable folder, ffmpeg
+    failing): ``errno``, ``strerror`` (one line) and ``filename`` (the destination) say what;
+    nothing was written and an earlier file at the destination is unchanged."""
+
+
+
+
+def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLike,
+                fps: float = 15.0, format: str | None = None) -> Path:
+    """Write frames (uint8 ``[n, height, width, 3]``, e.g. from :func:`movie_frames`) to a file.
+
+    MP4 (H.264, yuv420p; both sides must be multiples of 16) or GIF, from ``format`` or the
+    suffix of ``path``; written beside the destination and renamed into place.
+    """
+    path = Path(path)
+    fmt = (format or path.suffix.lstrip(".").lower()) or "mp4"
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
+    frames = [np.asarray(f) for f in frames]
+    if not frames:
+        raise ValueError("no frames to write")
+    shape = frames[0].shape
+    if any(f.shape != shape or f.dtype != np.uint8 for f in frames) or len(shape) != 3 or \
+            shape[2] != 3:
+        raise ValueError("frames must all be uint8 arrays of one shape [height, width, 3]")
+    if fmt == "mp4" and (shape[0] % 16 or shape[1] % 16):
+        raise ValueError(f"an MP4's frame sides must be multiples of 16, got {shape[1]} x "
+                         f"{shape[0]}")
+    write_atomically(path, fmt, iter(frames), fps)
+    return path
+
+
+def write_atomically(path: Path, fmt: str, frames: Iterator[np.ndarray], fps: float) -> None:
+    """Write beside ``path`` and rename into place; a failure to write is a MovieWriteError."""
+    from volatility.data.outputs import staged_file
+
+    try:
+        with staged_file(path, suffix=f".{fmt}") as temporary:  # ffmpeg needs the suffix
+            (_write_mp4 if fmt == "mp4" else _write_gif)(temporary, _produced(frames), fps)
+    except MovieWriteError as error:
+        raise MovieWriteError(error.errno, error.strerror, str(path)) from None
+    except OSError as error:  # making the folder, the temporary file, the rename, PIL
+        raise MovieWriteError(error.errno, _one_line(error.strerror or str(error)),
+                              str(path)) from None
+
+
+def _produced(frames: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    """The frames; an OSError while producing one is a read error, not a failure to write."""
+    iterator = iter(frames)
+    while True:
+        try:
+            frame = next(iterator)
+        except StopIteration:
+            return
+        except OSError as error:
+            raise RunError(f"cannot read the runs while drawing the movie ({type(error).__name__}"
+                           f": {_one_line(str(error))}): a read error") from None
+        yield frame
+
+
+def _one_line(text: str) -> str:
+    lines = [line.strip() for line in str(text).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else "unknown error"
+
+
+def _write_mp4(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
+    """H.264 (yuv420p, crf 10) through ffmpeg, whose messages are collected, not shown: a
+    failure (ffmpeg's exit status, a closed pipe) is one MovieWriteError."""
+    import itertools
+    import subprocess
+    import threading
+    from fractions import Fraction
+
+    import imageio_ffmpeg
+
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
+        raise ValueError("no frames to write")
+    height, width = first.shape[:2]
+    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-f", "rawvideo", "-vcodec", "rawvideo",
+               "-s", f"{width}x{height}", "-pix_fmt", "rgb24",
+               "-r", str(Fraction(fps).limit_denominator()), "-i", "-", "-an",
+               "-vcodec", "libx264", "-pix_fmt", "yuv420p", "-crf", "10", "-v", "error",
+               str(path)]
+    try:
+        process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.PIPE)
+    except OSError as error:
+        raise MovieWriteError(error.errno, f"cannot start ffmpeg ({error.strerror or error})",
+                              str(path)) from None
+    messages = bytearray()
+
+    def collect() -> None:
+        for line in process.stderr:
+            if len(messages) < 1 << 16:
+                messages.extend(line)
+
+    collector = threading.Thread(target=collect, daemon=True)
+    collector.start()
+    closed = False
+    try:
+        for frame in itertools.chain([first], frames):  # reading errors propagate as they are
+            try:
+                process.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).data)
+            except OSError:  # ffmpeg quit (its messages say why)
+                closed = True
+                break
+        try:
+            process.stdin.close()
+        except OSError:
+            closed = True
+        status = process.wait()
+    except BaseException:
+        process.kill()
+        process.wait()
+        raise
+    finally:
+        collector.join(timeout=10)
+    if status != 0 or closed:
+        raise _ffmpeg_failure(messages.decode(errors="replace"), status, path)
+
+
+def _ffmpeg_failure(messages: str, status: int, path: Path) -> MovieWriteError:
+    for number in (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EIO):
+        if os.strerror(number) in messages:
+            return MovieWriteError(number, os.strerror(number), str(path))
+    return MovieWriteError(errno.EIO, f"ffmpeg failed (exit status {status}: "
+                           f"{_one_line(messages) if messages.strip() else 'no message'})",
+                           str(path))
+
+
+def _write_gif(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
+    from PIL import Image
+
+    images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+              for f in frames]
+    if not images:
+        raise ValueError("no frames to write")
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:],
+                   duration=max(20, int(round(1000 / fps))), loop=0, disposal=1)
