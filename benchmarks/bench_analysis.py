@@ -185,7 +185,8 @@ def main() -> None:
     fast_rate = measured["evaluations"] / measured["seconds"]
     speedup = fast_rate / naive_rate
     result = {
-        "threads": args.threads, "device": args.device, "updates": args.updates, "members": args.members,
+        "threads": args.threads, "device": args.device, "updates": args.updates,
+        "members": args.members,
         "grid": args.grid, "evaluations": total,
         "tanh_per_second": rate, "floor_evaluations_per_second": floor,
         "naive_sample_updates": len(sample), "naive_evaluations_per_second": naive_rate,
