@@ -76,6 +76,11 @@ BENCHMARKS: dict[str, tuple[list[str], list[Metric]]] = {
 }
 
 
+NEW_ONLY = {"env": ["--physics-version", "1"], "train": ["--physics-version", "1"]}
+"""Options only the new tree knows, to measure the same work on both sides: the simulator and
+training with physics version 1 (the old tree's; bench_contact.py compares the versions)."""
+
+
 def run_once(tree: Path, args: list[str], extra: list[str]) -> tuple[dict | None, str]:
     """One benchmark process in ``tree``; its JSON result (None on failure) and stderr tail."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -112,7 +117,8 @@ def main() -> int:
         extra = ["--run", str(args.movie_run.resolve())] if name == "movie" else []
         for _ in range(args.rounds):
             for side, tree in trees.items():
-                result, why = run_once(tree, script, extra)
+                more = NEW_ONLY.get(name, []) if side == "new" else []
+                result, why = run_once(tree, script, extra + more)
                 if result is None:
                     failures[(name, side)] = why
                     continue

@@ -35,6 +35,9 @@ CONTACT_WARMUP = 200
 DEFAULT_JSON = Path(__file__).parent / "results" / "bench_env.json"
 
 
+PHYSICS = SwingUpPhysics()
+"""The simulated physics (``--physics-version``)."""
+
 def random_starts(n: int, seed: int) -> np.ndarray:
     """States ``[n, 4]`` anywhere on the track, moving at up to 2 m/s and 3 rad/s."""
     rng = np.random.default_rng(seed)
@@ -53,7 +56,7 @@ def time_steps(
     scenario: str, n: int, steps: int, repeats: int, seed: int = 0
 ) -> dict[str, float | int | str]:
     """Best-of-``repeats`` microseconds per step of ``n`` carts over ``steps`` steps."""
-    simulation = SwingUpBatch(n)
+    simulation = SwingUpBatch(n, PHYSICS)
     if scenario == "random":
         generator = torch.Generator().manual_seed(seed)
         actions = torch.randint(-1, 2, (steps, n), generator=generator).to(torch.float64)
@@ -96,7 +99,7 @@ def time_steps(
 
 def first_call_ms() -> float:
     """Milliseconds of the first step in this process: compiling, or loading numba's cache."""
-    simulation = SwingUpBatch(1)
+    simulation = SwingUpBatch(1, PHYSICS)
     start = time.perf_counter()
     simulation.step([0.0])
     return (time.perf_counter() - start) * 1e3
@@ -108,13 +111,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
     parser.add_argument("--steps", type=int, default=2000, help="control steps per repeat")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the best is kept")
+    parser.add_argument("--physics-version", type=int, choices=(1, 2), default=None,
+                        help="SwingUpPhysics.version (default: SwingUpPhysics's, 2)")
     args = parser.parse_args()
 
     # The simulator's arithmetic is a single-threaded numba kernel; torch only wraps inputs and
     # outputs. One thread keeps the measurement honest for runs that give each seed its core.
     torch.set_num_threads(args.threads)
     print(f"torch threads: {torch.get_num_threads()}")
-    physics = SwingUpPhysics()
+    global PHYSICS
+    if args.physics_version is not None:
+        PHYSICS = SwingUpPhysics(version=args.physics_version)
+    physics = PHYSICS
+    print(f"physics version {physics.version}")
     print(
         f"integrator: RK4, {physics.integrator_steps} step(s) per sub-step "
         f"(h = {physics.integrator_dt:.5f} s), {physics.substeps} sub-steps per control step; "

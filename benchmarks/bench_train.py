@@ -29,11 +29,13 @@ import torch
 from bench_scg import floor_three_forwards
 
 from agents.algorithms.crowdq import CrowdQConfig, crowdq_for
-from agents.tasks.swingup import SwingUpBatch, SwingUpTask
+from agents.tasks.swingup import SwingUpBatch, SwingUpPhysics, SwingUpTask
 
 SIZES = (1, 5, 10, 20, 50)
 DEVICE = "cpu"
 """The torch device of the learners (``--device``)."""
+TASK = SwingUpTask()
+"""The task trained (``--physics-version``)."""
 SWEEP_SEEDS = 30
 SWEEP_STEPS = 300_000
 
@@ -41,7 +43,7 @@ SWEEP_STEPS = 300_000
 def episode_seconds(ensemble_size: int, seeds: int, iterations: int, episodes: int) -> float:
     """Best wall time of one training episode (with its evaluation), after one warm-up."""
     config = CrowdQConfig(ensemble_size=ensemble_size, scg_iterations=iterations)
-    learner = crowdq_for(SwingUpTask(), config, list(range(seeds)), DEVICE)
+    learner = crowdq_for(TASK, config, list(range(seeds)), DEVICE)
     learner.run_episode()
     times = []
     for _ in range(episodes):
@@ -67,7 +69,7 @@ def scg_floor_seconds(ensemble_size: int, seeds: int, repeats: int = 3) -> float
 
 def simulator_step_seconds(n: int, steps: int = 2000) -> float:
     """Seconds per control step of ``n`` carts under random actions."""
-    sim = SwingUpBatch(n)
+    sim = SwingUpBatch(n, TASK.physics)
     actions = torch.randint(-1, 2, (steps, n)).double()
     for a in actions[:100]:
         sim.step(a)
@@ -85,7 +87,7 @@ def flush_seconds(ensemble_size: int, seeds: int, episodes: int, root: Path) -> 
     from agents.core.store import RunGroupWriter
 
     config = CrowdQConfig(ensemble_size=ensemble_size)
-    task = SwingUpTask()
+    task = TASK
     learner = crowdq_for(task, config, list(range(seeds)))
     names = [f"bench-s{s}" for s in range(seeds)]
     metas = [run_metadata(learner, task, s, list(range(seeds)), 1, "crowdq")
@@ -115,13 +117,17 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--episodes", type=int, default=2, help="timed episodes (best of)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument("--physics-version", type=int, choices=(1, 2), default=None,
+                        help="SwingUpPhysics.version (default: SwingUpPhysics's, 2)")
     parser.add_argument("--quick", action="store_true",
                         help="only the N_e = 20 episode times (R = 30 and R = 1)")
     parser.add_argument("--json", type=Path, default=None,
                         help="result file (default benchmarks/results/bench_train[-DEVICE].json)")
     args = parser.parse_args()
-    global DEVICE
+    global DEVICE, TASK
     DEVICE = args.device
+    if args.physics_version is not None:
+        TASK = SwingUpTask(SwingUpPhysics(version=args.physics_version))
     if args.json is None:
         suffix = "" if args.device == "cpu" else f"-{args.device.replace(':', '')}"
         args.json = Path(f"benchmarks/results/bench_train{suffix}.json")
