@@ -69,7 +69,8 @@ BENCHMARKS: dict[str, tuple[list[str], list[Metric]]] = {
         Metric("q_values peak memory", "MiB", False, lambda r: r["peak_mib"]),
     ]),
     "movie": (["bench_movie.py", "--threads", "2", "--frames", "40", "--sample-frames", "1"], [
-        Metric("slice kernel, 40 frames", "s", False, lambda r: r["seconds"]["kernel"]),
+        Metric("slice kernel, 40 frames", "s", False,
+               lambda r: next(v for k, v in r["seconds"].items() if k.endswith("kernel"))),
         Metric("whole movie, 40 frames", "s", False,
                lambda r: next(v for k, v in r["seconds"].items() if k.startswith("whole"))),
     ]),
@@ -124,7 +125,11 @@ def main() -> int:
                     continue
                 for metric in metrics:
                     key = (name, metric.name, side)
-                    value = metric.read(result)
+                    try:
+                        value = metric.read(result)
+                    except (KeyError, StopIteration, TypeError) as error:
+                        failures[(name, side)] = f"no {metric.name!r} in its JSON ({error!r})"
+                        continue
                     keep = max if metric.higher_is_better else min
                     best[key] = keep(best.get(key, value), value)
         print(f"  {name}: done ({time.perf_counter() - started:.0f} s)", file=sys.stderr)

@@ -14,7 +14,7 @@ import zarr
 import volatility as vol
 from agents.algorithms.crowdq import CrowdQConfig, vote
 from agents.core.driver import train_swingup
-from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, parse_window
+from volatility.data.windows import EmptyWindowError, NeverSolvedError, parse_window
 
 SCALES = [2.2, 6.0, math.pi, 14.0, 1.0]
 ACTIONS = [-1.0, 0.0, 1.0]

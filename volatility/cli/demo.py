@@ -32,8 +32,8 @@ from agents.algorithms.crowdq import CrowdQConfig
 from agents.tasks.swingup import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
 from agents.tasks.swingup.controllers import SwingUpController
 from volatility.cli.train import train_with_progress
+from volatility.data.windows import SOLVED_MIN_STEP
 from volatility.errors import UsageError
-from volatility.stats.metrics import SOLVED_MIN_STEP
 
 SIZES = (1, 10)
 SEEDS = (0, 1, 2, 3)
@@ -89,7 +89,7 @@ def _train(out: Path, sizes: Sequence[int], seeds: Sequence[int], train_steps: i
 
 def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
     """The analysis window (``solved`` unless no run has it: then ``all``) and a note why."""
-    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, select_window
+    from volatility.data.windows import EmptyWindowError, NeverSolvedError, select_window
 
     if window is not None:
         return window, None
@@ -106,7 +106,7 @@ def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
 
 def _movie_pair(runs, sizes: Sequence[int], window: str):
     """The N_e = small and N_e = large runs of one seed that both have the movie's window."""
-    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, select_window
+    from volatility.data.windows import EmptyWindowError, NeverSolvedError, select_window
 
     by_size = runs.by_ensemble_size
     small, large = by_size.get(min(sizes), []), by_size.get(max(sizes), [])

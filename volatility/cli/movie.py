@@ -167,9 +167,9 @@ def run_movie(args: argparse.Namespace) -> int:
     from volatility.data.outputs import clean_stale, output_lock
     from volatility.data.records import RunError
     from volatility.data.runs import open_run
+    from volatility.data.windows import EmptyWindowError, NeverSolvedError, parse_window
     from volatility.plots.movies import movie
     from volatility.plots.video import MovieWriteError
-    from volatility.stats.metrics import EmptyWindowError, NeverSolvedError, parse_window
     from volatility.stats.slices import SLICE_GRID
 
     _check(args)

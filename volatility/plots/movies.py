@@ -39,8 +39,8 @@ import xarray as xr
 
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run, open_run
+from volatility.data.windows import SOLVED_MIN_STEP, Window, select_window, window_spec
 from volatility.plots.video import FORMATS, write_atomically
-from volatility.stats.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
 from volatility.stats.qvalues import iter_q_values
 from volatility.stats.slices import SLICE_GRID, read_steps, reading, slice_change_fraction
 from volatility.stats.slices import slice_grid as _slice_grid

@@ -80,7 +80,7 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     ``grid`` and ``fixed``: the grid's specs (``NAME=LOW:HIGH:POINTS,...`` and
     ``NAME=VALUE,...``; default theta x theta_dot, 64 x 64, the others 0); ``window``:
     ``solved``, ``all`` or training steps ``A:B`` (or a window of
-    :func:`volatility.stats.metrics.parse_window`); ``threads``: Q-evaluation worker threads;
+    :func:`volatility.data.windows.parse_window`); ``threads``: Q-evaluation worker threads;
     ``device``: the torch device Q is evaluated on (default cpu; ``cuda`` on a GPU);
     ``progress``: a progress bar; ``command``: the command line the page shows (default:
     :func:`volatility.report.provenance.analysis_command` of these options). Writes
@@ -90,10 +90,10 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     """
     from volatility.data.records import RunError
     from volatility.data.runs import open_runs
+    from volatility.data.windows import parse_window, window_spec
     from volatility.report.figures import draw_training_figures, figure_sizes
     from volatility.report.provenance import analysis_command
     from volatility.stats.analysis import analyze
-    from volatility.stats.metrics import parse_window, window_spec
 
     given_root, given = root, out
     root = Path(root)
@@ -195,7 +195,7 @@ def _grid(grid_spec: str | None, fixed_spec: str | None, runs):
 
 def _check_windows(runs, window, root: Path) -> None:
     """Refuse a window that leaves no run (``analyze`` would find that only after computing)."""
-    from volatility.stats.metrics import (
+    from volatility.data.windows import (
         SOLVED_MIN_STEP,
         EmptyWindowError,
         NeverSolvedError,

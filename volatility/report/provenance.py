@@ -41,7 +41,7 @@ def analysis_command(root: str | Path, *, out: str | Path | None = None,
     :func:`volatility.report.analysis.analyze_folder`), as :func:`quoted_command` gives it:
     ``volatility analyze ROOT [--out OUT] [--grid G] [--fixed F] [--threads N] [--device D]
     [--window W] [--no-progress]``, each option only where it is not the default."""
-    from volatility.stats.metrics import window_spec
+    from volatility.data.windows import window_spec
 
     argv = ["analyze", str(root)]
     for flag, value in (("--out", out), ("--grid", grid), ("--fixed", fixed),

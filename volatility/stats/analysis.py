@@ -18,19 +18,21 @@ from volatility import __version__
 from volatility.data.grid import StateGrid
 from volatility.data.records import printable
 from volatility.data.runs import Run, RunCollection, open_runs
-from volatility.progress import progress_bar
-from volatility.stats.metrics import (
+from volatility.data.windows import (
     SOLVED_MIN_STEP,
     EmptyWindowError,
     NeverSolvedError,
     Window,
-    decision_changes,
-    ensemble_decision,
     first_solved_update,
-    majority_size,
-    policy_churn,
     select_window,
     window_spec,
+)
+from volatility.progress import progress_bar
+from volatility.stats.metrics import (
+    decision_changes,
+    ensemble_decision,
+    majority_size,
+    policy_churn,
 )
 from volatility.stats.qvalues import iter_q_values
 

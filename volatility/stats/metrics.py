@@ -1,4 +1,5 @@
-"""Decision-space metrics: pure functions on DataArrays, plus the analysis windows.
+"""Decision-space metrics: pure functions on DataArrays (the windows of updates they are taken
+over are :mod:`volatility.data.windows`).
 
 Decisions are *action values* (-1, 0, +1 for the swing-up, taken from the ``action``
 coordinate), never indices, so they read the same whatever the action order. Definitions
@@ -14,8 +15,6 @@ coordinate), never indices, so they read the same whatever the action order. Def
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import torch
@@ -36,29 +35,10 @@ __all__ = [
     "change_fraction",
     "policy_churn",
     "policy_churn_on_states",
-    "select_window",
-    "parse_window",
-    "window_spec",
-    "first_solved_update",
-    "Window",
-    "NeverSolvedError",
-    "EmptyWindowError",
-    "SOLVED_MIN_STEP",
 ]
 
-Window = str | tuple[float, float]
-SOLVED_MIN_STEP = 100_000
-"""The paper's Figure 6d counts changes only after 1e5 training steps (and after solving)."""
 _VOTE_BLOCK = 1 << 22
 """Q-values voted on at once: bounds vote()'s temporaries (an int64 one-hot the size of q)."""
-
-
-class NeverSolvedError(ValueError):
-    """The run never solved the task, so it has no ``solved`` window; leave it out, report it."""
-
-
-class EmptyWindowError(ValueError):
-    """The window holds fewer than the two updates needed to see a decision change."""
 
 
 # --- decisions --------------------------------------------------------------------------------
@@ -342,96 +322,3 @@ def policy_churn_on_states(run: Run, updates: Updates = None, n_states: int = 10
                         "long_name": "fraction of visited states whose ensemble decision "
                                      "changed since the previous update"})
     return churn
-
-
-# --- windows ----------------------------------------------------------------------------------
-
-
-def parse_window(text: str) -> Window:
-    """``solved``, ``all`` or ``A:B`` (training steps, either end may be left out) -> a window."""
-    token = str(text).strip().lower()
-    if token in ("solved", "all"):
-        return token
-    parts = token.split(":")
-    hint = "use solved, all or STEP_A:STEP_B (e.g. 1e5:3e5)"
-    if len(parts) != 2:
-        raise ValueError(f"malformed window {text!r}: {hint}")
-    try:
-        low = float(parts[0]) if parts[0].strip() else 0.0
-        high = float(parts[1]) if parts[1].strip() else math.inf
-    except ValueError:
-        raise ValueError(f"malformed window {text!r}: {hint}") from None
-    if math.isnan(low) or math.isnan(high) or low > high:
-        raise ValueError(f"window {text!r} needs STEP_A <= STEP_B")
-    return (low, high)
-
-
-def window_spec(window: Window) -> str:
-    """A window as the string :func:`parse_window` reads back."""
-    if isinstance(window, str):
-        return window
-    low, high = window
-    def show(v: float) -> str:
-        return "" if math.isinf(v) else (str(int(v)) if float(v).is_integer() else repr(v))
-    return f"{show(low)}:{show(high)}"
-
-
-def first_solved_update(run: Run) -> int | None:
-    """The checkpoint of the run's first solving evaluation (``None`` if it never solved)."""
-    ev = run.evaluations
-    hits = np.flatnonzero(ev["solved"].values)
-    if hits.size == 0:
-        return None
-    first = hits[0]
-    update = int(ev["update"].values[first])
-    if update < 0:  # a writer that does not record it: the last update made by that step
-        update = int(np.searchsorted(run.steps, ev["step"].values[first], side="right")) - 1
-    return max(update, 0)
-
-
-def select_window(run: Run, window: Window = "solved",
-                  min_step: int = SOLVED_MIN_STEP) -> np.ndarray:
-    """The update indices of a run's analysis window (int64, ascending).
-
-    * ``"solved"``: the paper's Figure 6d protocol: from the later of the first solving update
-      (the ``update`` of the first evaluation with ``solved`` true) and the first update at
-      training step >= ``min_step``, to the last complete update. A run that never solved
-      raises :class:`NeverSolvedError`.
-    * ``(step_a, step_b)``: the updates whose training step lies in ``[step_a, step_b]``.
-    * ``"all"``: every complete update. A string ``"A:B"`` is parsed by :func:`parse_window`.
-
-    A window with fewer than two updates raises :class:`EmptyWindowError`.
-    """
-    if isinstance(window, str) and window not in ("solved", "all"):
-        window = parse_window(window)
-    steps = run.steps
-    n = len(steps)
-    last = f"its last complete update is {n - 1} (step {steps[-1]})"
-    if window == "all":
-        index = np.arange(n, dtype=np.int64)
-        why = f"{run.name} has {n} complete update(s)"
-    elif window == "solved":
-        solved = first_solved_update(run)
-        if solved is None:
-            raise NeverSolvedError(
-                f"{run.name} never solved (no evaluation return >= {run.solved_threshold:g}), "
-                "so it has no 'solved' window; it is left out")
-        start = max(solved, int(np.searchsorted(steps, min_step, side="left")))
-        index = np.arange(start, n, dtype=np.int64)
-        why = (f"{run.name} first solved at update {solved}; the window starts at step "
-               f">= {min_step:g} and {last}")
-    else:
-        try:
-            low, high = window
-        except (TypeError, ValueError):
-            raise ValueError(f"unknown window {window!r}: use 'solved', 'all' or "
-                             "(step_a, step_b)") from None
-        if low > high:
-            raise ValueError(f"window ({low}, {high}) needs step_a <= step_b")
-        index = np.flatnonzero((steps >= low) & (steps <= high)).astype(np.int64)
-        why = (f"{run.name} has {index.size} update(s) with steps in [{low:g}, {high:g}]; "
-               f"{last}")
-    if index.size < 2:
-        raise EmptyWindowError(f"the window {window_spec(window)!r} is empty (fewer than two "
-                               f"updates): {why}; choose another --window or train longer")
-    return index

@@ -24,7 +24,7 @@ from agents.algorithms.crowdq import vote
 from volatility.data.grid import StateGrid
 from volatility.data.records import RunError
 from volatility.data.runs import Run, open_run
-from volatility.stats.metrics import SOLVED_MIN_STEP, Window, select_window, window_spec
+from volatility.data.windows import SOLVED_MIN_STEP, Window, select_window, window_spec
 
 __all__ = ["slice_change_fraction", "slice_change_counts", "ensemble_decisions_at", "slice_grid",
            "reading", "read_steps", "numba_threads", "SLICE_GRID", "READ_FAILURES"]
