@@ -86,7 +86,7 @@ class NetworkSpec(DecisionModel):
     @property
     def fast_slices(self) -> bool:  # type: ignore[override]
         """The fast grid shape with an activation the compiled kernel has."""
-        from volatility.data.models.mlp_kernel import ACTIVATIONS as KERNEL
+        from volatility.data.models.mlp_kernel import KERNEL_CODES as KERNEL
 
         return self.fast_grid and self.activation in KERNEL
 

@@ -28,11 +28,11 @@ import numpy as np
 
 from agents.core.nets import ACTIVATIONS as _ACTIVATION_TABLE
 
-__all__ = ["slice_decision_changes", "ACTIVATIONS", "tanh_approx"]
+__all__ = ["slice_decision_changes", "KERNEL_CODES", "tanh_approx"]
 
 _BRANCHES = {"identity": 0, "tanh": 1, "relu": 2}
 """The kernel's activation branches (integer codes inside the compiled loop)."""
-ACTIVATIONS = {name: _BRANCHES[name] for name in _ACTIVATION_TABLE if name in _BRANCHES}
+KERNEL_CODES = {name: _BRANCHES[name] for name in _ACTIVATION_TABLE if name in _BRANCHES}
 """Activation name -> kernel code, for the names of :data:`agents.core.nets.ACTIVATIONS` (the
 one activation table) that the kernel has; other activations take the general path."""
 
@@ -170,7 +170,7 @@ def slice_decision_changes(frame_part: np.ndarray, row_part: np.ndarray, action_
         raise TypeError("previous must be int8 and counts int32")
     if not (previous.flags.c_contiguous and counts.flags.c_contiguous):
         raise ValueError("previous and counts must be C-contiguous (they are updated in place)")
-    if activation not in ACTIVATIONS:
+    if activation not in KERNEL_CODES:
         raise ValueError(f"the kernel has no activation {activation!r}; it has "
-                         f"{', '.join(ACTIVATIONS)}")
-    _changes(*f32, ACTIVATIONS[activation], previous, counts)
+                         f"{', '.join(KERNEL_CODES)}")
+    _changes(*f32, KERNEL_CODES[activation], previous, counts)
