@@ -153,3 +153,27 @@ def test_slices_come_from_the_decision_model(tmp_path):
     # the kernel's tanh is an approximation: decisions may differ only at near ties
     assert float(np.abs(fast - general).max()) <= 1 / 19
     assert json.loads(json.dumps(fast.attrs["grid"])) == fast.attrs["grid"]
+
+
+def test_analyze_measures_a_sparse_run_on_its_kept_weights_and_its_records(tmp_path):
+    grid, probe = probe_grid()
+    two = (-1.0, 1.0)  # three members, two actions: no vote ties
+    full = vol.open_run(write_run(tmp_path / "full", updates=21, probe=probe, actions=two))
+    sparse = vol.open_run(write_run(tmp_path / "sparse", updates=21, probe=probe, actions=two,
+                                    checkpoint_every=5))
+    measured = vol.analyze([sparse], grid, window="all", progress=False)
+    kept_only = vol.stats.analysis.RunVolatility(full, np.array([0, 5, 10, 15, 20]), grid)
+    np.testing.assert_array_equal(measured["change_fraction"].values[0],
+                                  kept_only.change_fraction.values)
+    assert int(measured["run_window_updates"].values[0]) == 5
+    notes = json.loads(measured.attrs["notes"])
+    records = vol.change_fraction(vol.probe_decisions(full)["decision"]).mean()
+    assert any("keeps weights every 5 updates" in n and "5 of the window's 21 updates" in n
+               and f"{float(records):.4f} over all 21 updates" in n for n in notes), notes
+    # A movie's slice maps of the sparse run come from its kept weights too.
+    state = np.array([[0.0, 0.0, 0.5, 1.0]])
+    through = vol.StateGrid(GRID, fixed={"x": 0.0, "x_dot": 0.0})
+    decisions = vol.ensemble_decision(vol.q_values(full, through, updates=[0, 5, 10, 15, 20]))
+    np.testing.assert_allclose(
+        vol.slice_change_fraction(sparse, state, through, "all", threads=1).values[0],
+        vol.change_fraction(decisions).values)

@@ -14,8 +14,9 @@ import numpy as np
 
 from volatility.data.runs import Run
 
-__all__ = ["select_window", "parse_window", "window_spec", "first_solved_update", "Window",
-           "NeverSolvedError", "EmptyWindowError", "SOLVED_MIN_STEP"]
+__all__ = ["select_window", "with_weights", "parse_window", "window_spec",
+           "first_solved_update", "Window", "NeverSolvedError", "EmptyWindowError",
+           "SOLVED_MIN_STEP"]
 
 Window = str | tuple[float, float]
 SOLVED_MIN_STEP = 100_000
@@ -118,3 +119,19 @@ def select_window(run: Run, window: Window = "solved",
         raise EmptyWindowError(f"the window {window_spec(window)!r} is empty (fewer than two "
                                f"updates): {why}; choose another --window or train longer")
     return index
+
+
+def with_weights(run: Run, index: np.ndarray, window: Window = "solved") -> np.ndarray:
+    """The updates of ``index`` (a window of ``run``) whose full weights are kept: all of them
+    unless the run keeps weights only every ``checkpoint_every`` > 1 updates (its decision
+    records hold the others). Raises :class:`EmptyWindowError` when fewer than two are left."""
+    if run.has_weights(index):
+        return index
+    kept = index[np.isin(index, run.weight_updates)]
+    if kept.size < 2:
+        raise EmptyWindowError(
+            f"{run.name} keeps weights every {run.checkpoint_every} updates and the window "
+            f"{window_spec(window)!r} holds {kept.size} of them (of its {index.size} updates), "
+            "fewer than the two a decision change needs: choose a longer --window")
+    return kept
+

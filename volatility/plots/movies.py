@@ -39,7 +39,13 @@ import xarray as xr
 
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run, open_run
-from volatility.data.windows import SOLVED_MIN_STEP, Window, select_window, window_spec
+from volatility.data.windows import (
+    SOLVED_MIN_STEP,
+    Window,
+    select_window,
+    window_spec,
+    with_weights,
+)
 from volatility.plots.video import FORMATS, write_atomically
 from volatility.stats.qvalues import iter_q_values
 from volatility.stats.slices import SLICE_GRID, read_steps, reading, slice_change_fraction
@@ -390,7 +396,8 @@ def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps:
         read_steps(r)
     if decisions:
         window = "all" if window is None else window
-        chosen = [select_window(r, window, min_step)[::every] for r in runs]
+        chosen = [with_weights(r, select_window(r, window, min_step), window)[::every]
+                  for r in runs]
         if len(runs) > 1:  # compare the same stage of training
             n = min(len(c) for c in chosen)
             chosen = [c[:n] for c in chosen]

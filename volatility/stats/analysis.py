@@ -26,6 +26,7 @@ from volatility.data.windows import (
     first_solved_update,
     select_window,
     window_spec,
+    with_weights,
 )
 from volatility.progress import progress_bar
 from volatility.stats.metrics import (
@@ -143,10 +144,35 @@ def _changes_between_finite(decisions: xr.DataArray, ok: np.ndarray
 def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
                 min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
                 threads: int | None = None, device: str | None = None) -> RunVolatility:
-    """Measure one run's window (raises :class:`NeverSolvedError`/:class:`EmptyWindowError`)."""
+    """Measure one run's window (raises :class:`NeverSolvedError`/:class:`EmptyWindowError`).
+
+    A run that keeps its weights only every ``checkpoint_every`` > 1 updates is measured on the
+    grid at the window's updates that have weights; its decision records, where it keeps them,
+    give the change fraction on its probe states over every update of the window (a note)."""
     grid = grid or StateGrid(state_variables=run.state_variables)
-    return RunVolatility(run, select_window(run, window, min_step), grid, chunk, threads,
-                         device)
+    index = select_window(run, window, min_step)
+    kept = with_weights(run, index, window)
+    if kept is index:
+        return RunVolatility(run, index, grid, chunk, threads, device)
+    measured = RunVolatility(run, kept, grid, chunk, threads, device)
+    measured.notes.append(_sparse_weights_note(run, index, kept))
+    return measured
+
+
+def _sparse_weights_note(run: Run, index: np.ndarray, kept: np.ndarray) -> str:
+    """What the grid maps of a run with sparse weights are, and what its records say."""
+    from volatility.stats.metrics import change_fraction, probe_decisions
+
+    note = (f"{printable(run.name)} keeps weights every {run.checkpoint_every} updates: its grid "
+            f"maps use the {kept.size} of the window's {index.size} updates that have them "
+            f"(decisions {run.checkpoint_every} updates apart)")
+    if run.decision_records is None:
+        return note + "; it keeps no decision records"
+    probe = probe_decisions(run, index, source="records")
+    fraction = float(change_fraction(probe["decision"]).mean())
+    return (note + f"; on its {probe.sizes['state']} probe states its decision records give a "
+            f"mean change fraction of {fraction:.4f} over all {index.size} updates "
+            "(vol.probe_decisions)")
 
 
 def _as_runs(runs: RunCollection | Iterable[Run] | Run | str | Path

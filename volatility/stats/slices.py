@@ -24,7 +24,13 @@ from agents.algorithms.crowdq import vote
 from volatility.data.grid import StateGrid
 from volatility.data.records import RunError
 from volatility.data.runs import Run, open_run
-from volatility.data.windows import SOLVED_MIN_STEP, Window, select_window, window_spec
+from volatility.data.windows import (
+    SOLVED_MIN_STEP,
+    Window,
+    select_window,
+    window_spec,
+    with_weights,
+)
 
 __all__ = ["slice_change_fraction", "slice_change_counts", "ensemble_decisions_at", "slice_grid",
            "reading", "read_steps", "numba_threads", "SLICE_GRID", "READ_FAILURES"]
@@ -122,7 +128,7 @@ def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
         raise ValueError(f"states must be [frames, {len(run.state_variables)}] "
                          f"({', '.join(run.state_variables)}), got {states.shape}")
     read_steps(run)
-    index = select_window(run, window, min_step)
+    index = with_weights(run, select_window(run, window, min_step), window)
     counts = slice_change_counts(run, grid, states, index, threads=threads, progress=progress,
                                  fast=fast)
     fraction = counts / (len(index) - 1)
