@@ -315,6 +315,7 @@ class CrowdQ:
 
     @params.setter
     def params(self, values: list[Tensor]) -> None:
+        """Replace the weights (and the fast single-state evaluator built from them)."""
         self._params = values
         self._acting_q = SingleStateQ(values, self.task.action_values) if len(values) == 4 \
             else None

@@ -39,6 +39,8 @@ def task_of(run: Run):
 
 
 def resolve_update(run: Run, update: int | str) -> int:
+    """``"last"`` or an update index (negative from the end) -> the update index; ValueError
+    naming the run's range otherwise."""
     n = run.complete_updates
     if update in ("last", None):
         return n - 1

@@ -155,18 +155,22 @@ class CartPoleSwingUp(gymnasium.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Back to the start state (pole down, cart at rest), or to ``options["state"]``."""
         super().reset(seed=seed)
         state = (options or {}).get("state", START_STATE)
         self._simulation.reset(state)
         return self._observation(), {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Push with ``action - 1`` (0, 1, 2 -> -1, 0, +1 units of force) for one control step;
+        the task never terminates (gymnasium's TimeLimit truncates after 2000 steps)."""
         if not self.action_space.contains(action):
             raise ValueError(f"action must be 0, 1 or 2, got {action!r}")
         state, reward = self._simulation.step(np.array([int(action) - 1.0]))
         return state[0].numpy().astype(np.float32), float(reward[0]), False, False, {}
 
     def render(self) -> np.ndarray | None:
+        """The current state drawn as an RGB array (``render_mode="rgb_array"``)."""
         if self.render_mode is None:
             gymnasium.logger.warn(
                 "render() called without a render mode; make the env with render_mode='rgb_array'"
