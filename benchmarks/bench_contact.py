@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import CONTACT_WARMUP, random_starts  # noqa: E402
+from bench_env import scenario  # noqa: E402
 
 from agents.tasks.swingup import SwingUpBatch, SwingUpPhysics  # noqa: E402
 from agents.tasks.swingup.batch import START_STATE  # noqa: E402
@@ -165,49 +165,17 @@ def free_flight(version: int, friction: float, steps: int = 300, seed: int = 0) 
 
 def timing(steps: int, repeats: int) -> list[dict]:
     """bench_env's ``random`` and ``contact`` scenarios for 30 carts, v1 and v2 interleaved."""
-    cases = []
-    for scenario in ("random", "contact"):
-        for version in (1, 2):
-            simulation = SwingUpBatch(CARTS, SwingUpPhysics(version=version))
-            if scenario == "random":
-                generator = torch.Generator().manual_seed(0)
-                actions = torch.randint(-1, 2, (steps, CARTS), generator=generator).double()
-                warmup = actions[:100]
-            else:
-                actions = torch.ones(steps, CARTS, dtype=torch.float64)
-                warmup = torch.ones(CONTACT_WARMUP, CARTS, dtype=torch.float64)
-                simulation.reset(random_starts(CARTS, 0))
-            for a in warmup:
-                simulation.step(a)
-            cases.append((scenario, version, simulation, actions, simulation.get_state_dict()))
-    times: dict[tuple[str, int], list[float]] = {(c[0], c[1]): [] for c in cases}
+    cases = [(name, version, scenario(name, CARTS, steps, SwingUpPhysics(version=version)))
+             for name in ("random", "contact") for version in (1, 2)]
+    times: dict[tuple[str, int], list[float]] = {(n, v): [] for n, v, _ in cases}
     for _ in range(repeats):
-        for scenario, version, simulation, actions, saved in cases:
-            if scenario == "random":
-                simulation.reset()
-            else:
-                simulation.set_state_dict(saved)
-            start = time.perf_counter()
-            for a in actions:
-                simulation.step(a)
-            times[(scenario, version)].append((time.perf_counter() - start) / len(actions))
-    rows = []
-    for scenario, version, simulation, _, _ in cases:
-        t = times[(scenario, version)]
-        limit = simulation.physics.x_limit
-        rows.append(
-            {
-                "scenario": scenario,
-                "version": version,
-                "n": CARTS,
-                "us_per_step": min(t) * 1e6,
-                "median_us_per_step": float(np.median(t)) * 1e6,
-                "carts_on_a_wall_at_the_end": int(
-                    (simulation.state[:, 0].abs() > limit - 1e-3).sum()
-                ),
-            }
-        )
-    return rows
+        for name, version, case in cases:
+            times[(name, version)].append(case.seconds_per_step())
+    return [{"scenario": name, "version": version, "n": CARTS,
+             "us_per_step": min(times[(name, version)]) * 1e6,
+             "median_us_per_step": float(np.median(times[(name, version)])) * 1e6,
+             "carts_on_a_wall_at_the_end": case.carts_on_a_wall()}
+            for name, version, case in cases]
 
 
 def print_departures(label: str, result: dict) -> None:

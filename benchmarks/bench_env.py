@@ -21,6 +21,7 @@ import argparse
 import json
 import platform
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numba
@@ -34,9 +35,6 @@ GOAL_US = 250.0
 CONTACT_WARMUP = 200
 DEFAULT_JSON = Path(__file__).parent / "results" / "bench_env.json"
 
-
-PHYSICS = SwingUpPhysics()
-"""The simulated physics (``--physics-version``)."""
 
 def random_starts(n: int, seed: int) -> np.ndarray:
     """States ``[n, 4]`` anywhere on the track, moving at up to 2 m/s and 3 rad/s."""
@@ -52,54 +50,79 @@ def random_starts(n: int, seed: int) -> np.ndarray:
     )
 
 
-def time_steps(
-    scenario: str, n: int, steps: int, repeats: int, seed: int = 0
-) -> dict[str, float | int | str]:
-    """Best-of-``repeats`` microseconds per step of ``n`` carts over ``steps`` steps."""
-    simulation = SwingUpBatch(n, PHYSICS)
-    if scenario == "random":
+@dataclass
+class Scenario:
+    """A simulation warmed up for one scenario, and the actions each timed pass replays."""
+
+    name: str
+    simulation: SwingUpBatch
+    actions: torch.Tensor
+    saved: dict
+
+    def restart(self) -> None:
+        """Back to where every timed pass starts (the start state, or the state after the
+        contact warm-up)."""
+        if self.name == "random":
+            self.simulation.reset()
+        else:
+            self.simulation.set_state_dict(self.saved)
+
+    def seconds_per_step(self) -> float:
+        """One timed pass over the actions, from the restart point."""
+        self.restart()
+        start = time.perf_counter()
+        for a in self.actions:
+            self.simulation.step(a)
+        return (time.perf_counter() - start) / len(self.actions)
+
+    def carts_on_a_wall(self) -> int:
+        """Carts within 1 mm of a wall now (all of them after a contact pass)."""
+        limit = self.simulation.physics.x_limit
+        return int((self.simulation.state[:, 0].abs() > limit - 1e-3).sum())
+
+
+def scenario(name: str, n: int, steps: int, physics: SwingUpPhysics, seed: int = 0) -> Scenario:
+    """``n`` carts under ``physics``: ``random`` actions from the start state, or ``contact``
+    (pushed right from random states, warmed up until they rest on the wall)."""
+    simulation = SwingUpBatch(n, physics)
+    if name == "random":
         generator = torch.Generator().manual_seed(seed)
         actions = torch.randint(-1, 2, (steps, n), generator=generator).to(torch.float64)
         warmup = actions[: min(steps, 100)]
-    elif scenario == "contact":
+    elif name == "contact":
         actions = torch.ones(steps, n, dtype=torch.float64)
         warmup = torch.ones(CONTACT_WARMUP, n, dtype=torch.float64)
         simulation.reset(random_starts(n, seed))
     else:
-        raise ValueError(f"unknown scenario {scenario!r}")
+        raise ValueError(f"unknown scenario {name!r}")
     for a in warmup:
         simulation.step(a)
-    saved = simulation.get_state_dict()
-    limit = simulation.physics.x_limit
-    times = []
-    on_wall = 0
-    for _ in range(repeats):
-        if scenario == "random":
-            simulation.reset()
-        else:
-            simulation.set_state_dict(saved)
-        start = time.perf_counter()
-        for a in actions:
-            simulation.step(a)
-        times.append((time.perf_counter() - start) / steps)
-        # Carts within 1 mm of a wall at the end: all of them in the contact scenario.
-        on_wall = int((simulation.state[:, 0].abs() > limit - 1e-3).sum())
+    return Scenario(name, simulation, actions, simulation.get_state_dict())
+
+
+def time_steps(
+    name: str, n: int, steps: int, repeats: int, seed: int = 0,
+    physics: SwingUpPhysics | None = None,
+) -> dict[str, float | int | str]:
+    """Best-of-``repeats`` microseconds per step of ``n`` carts over ``steps`` steps."""
+    case = scenario(name, n, steps, physics or SwingUpPhysics(), seed)
+    times = [case.seconds_per_step() for _ in range(repeats)]
     best = min(times)
     return {
-        "scenario": scenario,
+        "scenario": name,
         "n": n,
         "us_per_step": best * 1e6,
         "median_us_per_step": float(np.median(times)) * 1e6,
         "cart_steps_per_s": n / best,
-        "carts_on_a_wall_at_the_end": on_wall,
+        "carts_on_a_wall_at_the_end": case.carts_on_a_wall(),
         "steps": steps,
         "repeats": repeats,
     }
 
 
-def first_call_ms() -> float:
+def first_call_ms(physics: SwingUpPhysics) -> float:
     """Milliseconds of the first step in this process: compiling, or loading numba's cache."""
-    simulation = SwingUpBatch(1, PHYSICS)
+    simulation = SwingUpBatch(1, physics)
     start = time.perf_counter()
     simulation.step([0.0])
     return (time.perf_counter() - start) * 1e3
@@ -119,21 +142,19 @@ def main() -> None:
     # outputs. One thread keeps the measurement honest for runs that give each seed its core.
     torch.set_num_threads(args.threads)
     print(f"torch threads: {torch.get_num_threads()}")
-    global PHYSICS
-    if args.physics_version is not None:
-        PHYSICS = SwingUpPhysics(version=args.physics_version)
-    physics = PHYSICS
+    physics = (SwingUpPhysics() if args.physics_version is None
+               else SwingUpPhysics(version=args.physics_version))
     print(f"physics version {physics.version}")
     print(
         f"integrator: RK4, {physics.integrator_steps} step(s) per sub-step "
         f"(h = {physics.integrator_dt:.5f} s), {physics.substeps} sub-steps per control step; "
         f"compiled with numba {numba.__version__}"
     )
-    first = first_call_ms()
+    first = first_call_ms(physics)
     print(f"first step in this process (compile or cache load): {first:.0f} ms")
 
     cases = [("random", 1), ("random", GOAL_CARTS), ("random", 1000), ("contact", GOAL_CARTS)]
-    rows = [time_steps(scenario, n, args.steps, args.repeats) for scenario, n in cases]
+    rows = [time_steps(name, n, args.steps, args.repeats, physics=physics) for name, n in cases]
     print(
         f"{'scenario':>8} {'n':>6} {'us/step':>10} {'median':>10} {'cart-steps/s':>14} "
         f"{'on wall':>8}  goal"
