@@ -310,6 +310,21 @@ def test_an_unknown_decision_model_kind_is_one_line(tmp_path):
         assert "'mlp'" in message.partition("this reader knows")[2]
 
 
+def test_analyze_and_movie_refuse_an_unknown_kind_in_one_line_exit_2_writing_nothing(tmp_path):
+    import subprocess
+    import sys
+
+    path = write_run(tmp_path / "runs" / "run", kind="transformer")
+    for args in (["analyze", str(path.parent), "--window", "all", "--out", str(tmp_path / "a")],
+                 ["movie", str(path), "--window", "all", "--out", str(tmp_path / "m.mp4")]):
+        done = subprocess.run([sys.executable, "-m", "volatility", *args], capture_output=True,
+                              text=True)
+        assert done.returncode == 2, done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and "decision_model kind 'transformer' is unknown" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]
+
+
 def test_an_unknown_format_version_on_disk_is_a_run_error_and_exit_status_2(tmp_path, capsys):
     from volatility.cli.main import main
 
