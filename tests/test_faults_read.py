@@ -198,7 +198,8 @@ def test_check_exits_0_for_whole_runs_and_documents_its_exit_status(runs):
     ({"complete_updates": 5}, "complete_updates is 5 and counts.updates 7"),
     ({"counts.transitions": -3}, "counts.transitions must be an integer >= 0"),
     ({"status": "paused"}, "status 'paused' is unknown; this reader knows running"),
-    ({"decision_model.kind": "cnn"}, "decision_model kind 'cnn' is unknown; this reader knows"),
+    ({"decision_model.kind": "transformer"},
+     "decision_model kind 'transformer' is unknown; this reader knows"),
 ])
 def test_malformed_run_json_is_one_line(runs, changes, message):
     edit_meta(runs / RUN, **changes)

@@ -62,6 +62,7 @@ _EXPORTS = {
     "movie_frames": "volatility.plots.movies",
     "movie": "volatility.plots.movies",
     "write_movie": "volatility.plots.video",
+    "plot_features": "volatility.plots.features",
     "format_forgetting": "volatility.stats.curves",
     "evaluation_curves": "volatility.stats.curves",
     "learning_curves": "volatility.stats.curves",

@@ -47,7 +47,8 @@ from agents.tasks.swingup import SwingUpPhysics, SwingUpTask
 
 __all__ = ["train", "train_swingup", "plan_runs", "plan_group", "Plan", "flat_settings",
            "run_settings", "EpisodeProgress", "run_metadata", "check_device", "swingup_task",
-           "TASK", "ALGORITHM"]
+           "TASK", "ALGORITHM", "train_pixels", "plan_pixel_group", "pixels_task",
+           "PIXELS_TASK", "PIXELS_ALGORITHM"]
 
 TASK = "swingup"
 ALGORITHM = "crowdq"
@@ -93,7 +94,7 @@ def run_metadata(learner: Learner, task: TaskSpec, seed: int, group: Sequence[in
                  threads: int, algorithm: str) -> dict[str, Any]:
     """The fixed part of a run's ``run.json`` (format 2; the writer adds ``stores``,
     ``checkpoint_every``, ``decision_records``, status and counts)."""
-    return {
+    meta = {
         "format": FORMAT,
         "format_version": WRITTEN_VERSION,
         "algorithm": algorithm,
@@ -107,6 +108,12 @@ def run_metadata(learner: Learner, task: TaskSpec, seed: int, group: Sequence[in
         "versions": environment_versions(),
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    grid = getattr(learner, "decision_records_grid", None)
+    if grid is not None:  # the probe states are a regular grid: say which
+        spec = learner.stores()["decisions.zarr"]
+        meta["decision_records"] = {"store": "decisions.zarr", "probe": "probe_state",
+                                    "every": 1, "records": list(spec.arrays), "grid": grid()}
+    return meta
 
 
 def _solved_so_far(writer: RunGroupWriter) -> list[bool]:
@@ -434,3 +441,61 @@ def _graceful_stop():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+# --- the pixel crowd DQN ------------------------------------------------------------------------
+
+PIXELS_TASK = "swingup-pixels"
+PIXELS_ALGORITHM = "crowddqn"
+
+
+def pixels_task(config: Any, settings: dict[str, Any] | None = None) -> TaskSpec:
+    """The swing-up from pixels with ``settings`` (run.json ``task.settings``: the physics and
+    the screen; ``None``: the task's defaults), evaluated as ``config`` says."""
+    task = get_task(PIXELS_TASK, settings)
+    task.evaluation_steps = int(config.evaluation_steps)
+    task.solved_threshold = float(config.solved_threshold)
+    return task
+
+
+def _pixel_names(config: Any, seeds: Sequence[int]) -> list[str]:
+    return [run_name(PIXELS_TASK, PIXELS_ALGORITHM, config.ensemble_size, s) for s in seeds]
+
+
+def plan_pixel_group(config: Any, seeds: Sequence[int], out: Path, *,
+                     settings: dict[str, Any] | None = None, resume: bool = False,
+                     force: bool = False) -> Plan:
+    """:func:`plan_runs` for :func:`train_pixels`'s runs of ``config`` in ``out``."""
+    paths = [Path(out) / n for n in _pixel_names(config, seeds)]
+    return plan_runs(config, pixels_task(config, settings), seeds, paths, resume=resume,
+                     force=force)
+
+
+def train_pixels(
+    config: Any,
+    seeds: Sequence[int],
+    out: Path,
+    *,
+    settings: dict[str, Any] | None = None,
+    device: str | torch.device = "cpu",
+    resume: bool = False,
+    force: bool = False,
+    flush_every: int = 10,
+    threads: int | None = None,
+    on_episode: Callable[[EpisodeProgress], None] | None = None,
+    stop_after_episodes: int | None = None,
+) -> list[Path]:
+    """Train ``seeds`` of a :class:`agents.algorithms.crowddqn.CrowdDQNConfig` in lockstep on
+    the swing-up from pixels (task ``settings``: physics and screen) into ``out/<run name>/``;
+    return the run dirs. ``device`` runs the renderer, the networks and the updates (the
+    simulator stays on the CPU). The rest is :func:`train`."""
+    from agents.algorithms.crowddqn import crowddqn_for
+
+    device = check_device(device)
+    if threads is not None:  # before the learner is built: it renders its probe grid
+        torch.set_num_threads(threads)
+    task = pixels_task(config, settings)
+    learner = crowddqn_for(task, config, list(seeds), device)
+    return train(learner, task, out, _pixel_names(config, seeds), algorithm=PIXELS_ALGORITHM,
+                 resume=resume, force=force, flush_every=flush_every, threads=threads,
+                 on_episode=on_episode, stop_after_episodes=stop_after_episodes)

@@ -278,8 +278,18 @@ def _check_v2(meta: dict[str, Any], bad) -> None:
         raise bad(f"decision_records.every must be an integer >= 1, got {records.get('every')!r}")
     kinds = records.get("records", ["greedy"])
     if not _is_names(kinds) or "greedy" not in kinds:
-        raise bad(f"decision_records.records must list \"greedy\" (and optionally \"q\"), got "
-                  f"{kinds!r}")
+        raise bad(f"decision_records.records must list \"greedy\" (and optionally \"decision\", "
+                  f"\"q\"), got {kinds!r}")
+    grid = records.get("grid")
+    axes = grid.get("axes") if isinstance(grid, dict) else None
+    if grid is not None and not (
+            isinstance(axes, dict) and len(axes) == 2
+            and all(isinstance(v, list) and len(v) == 3 and all(map(_is_number, v))
+                    for v in axes.values())
+            and isinstance(grid.get("fixed", {}), dict)
+            and all(map(_is_number, grid.get("fixed", {}).values()))):
+        raise bad("decision_records.grid must be null or {\"axes\": {name: [low, high, points], "
+                  f"name: [...]}}, \"fixed\": {{name: value, ...}}}}, got {grid!r}")
     if "decisions" not in counts:
         raise bad("decision_records are declared but counts lacks decisions")
 

@@ -11,6 +11,7 @@ __all__ = ["StateVariable", "TaskSpec", "get", "known_tasks"]
 
 _REGISTRY: dict[str, str] = {
     "swingup": "agents.tasks.swingup.task:SwingUpTask",
+    "swingup-pixels": "agents.tasks.swingup.pixel_task:SwingUpPixelsTask",
 }
 """Task id -> ``module:class``; the class has ``from_settings(settings | None)``. Imported only
 when asked for, so listing tasks imports no simulator."""

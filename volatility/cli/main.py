@@ -99,12 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_analyze(sub)
 
     from volatility.cli.check import add_parser as add_check
+    from volatility.cli.features import add_parser as add_features
     from volatility.cli.migrate import add_parser as add_migrate
     from volatility.cli.movie import add_parser as add_movie
     from volatility.cli.plot import add_parser as add_plot
 
     add_plot(sub)
     add_movie(sub)
+    add_features(sub)
     add_check(sub)
     add_migrate(sub)
 

@@ -32,9 +32,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "draw one frame per time step: the slice of state space through the agent's current "
         "state (theta x theta_dot; x and x_dot at the agent's values) coloured by the fraction "
         "of the window's updates at which the ensemble's decision there changed, a red dot at "
-        "the agent and a drawing of the cart-pole. With --compare, runs side by side on one "
-        "colour scale. With --decisions, the decision map over a fixed slice during training "
-        "instead, one frame per update.",
+        "the agent and a drawing of the cart-pole; for a pixel run (swingup-pixels), also the "
+        "two grey frames the agent saw at that step, enlarged. With --compare, runs side by "
+        "side on one colour scale. With --decisions, the decision map over a fixed slice "
+        "during training instead, one frame per update.",
     )
     movie.add_argument("run", help="a run directory")
     movie.add_argument("--compare", nargs="+", default=None, metavar="RUN",

@@ -1,5 +1,8 @@
 """``volatility plot RUNS``: the paper's Figures 1 and 2 and a forgetting table from evaluations.
 
+Pixel runs (task ``swingup-pixels``) give Figures 3 and 4b instead of 1a and 1b
+(:func:`volatility.report.figures.paper_names`); runs of several tasks in one folder are refused.
+
 A thin layer over :func:`volatility.report.figures.draw_training_figures`. Only
 ``evaluation.jsonl`` and ``run.json`` are read, so runs without checkpoints plot too. Everything
 is read and drawn before anything is written; the files are then written into a temporary folder
@@ -29,13 +32,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     :func:`volatility.cli.main.build_parser`)."""
     plot = subparsers.add_parser(
         "plot",
-        help="the training figures of the runs below a folder: Figures 1a, 1b and 2, forgetting",
+        help="the training figures of the runs below a folder: Figures 1a, 1b and 2 (pixel "
+        "runs: 3 and 4b), forgetting",
         description="From the evaluation records alone (no checkpoints needed), write into "
         "RUNS/analysis/ (or --out): fig1a (mean evaluation return per ensemble size with a 95% "
         "bootstrap band), fig1b (fraction of runs solved against training steps), fig2 (a few "
         "runs drawn at random of N_e = 1, or the smallest size, and of the largest), "
         "forgetting (the fraction of post-solve evaluations below half the threshold) and "
-        "forgetting.md (the table printed at the end).",
+        "forgetting.md (the table printed at the end). Runs of the pixel swing-up "
+        "(swingup-pixels) give fig3 and fig4b (the paper's Figures 3 and 4b) in place of "
+        "fig1a and fig1b, and runs (the runs drawn) in place of fig2.",
     )
     plot.add_argument("runs", help="a folder of runs (or one run directory)")
     plot.add_argument("--out", default=None,
@@ -60,6 +66,7 @@ def run_plot(args: argparse.Namespace) -> int:
     """Run ``volatility plot`` (``args`` from a parser built with :func:`add_parser`)."""
     from volatility.data.records import RunError
     from volatility.report.figures import draw_training_figures
+    from volatility.stats.curves import curves_task, evaluation_curves
 
     root = Path(args.runs)
     out = Path(args.out) if args.out else root / "analysis"
@@ -77,9 +84,10 @@ def run_plot(args: argparse.Namespace) -> int:
 
     with output_lock(out):
         try:
-            drawn = draw_training_figures(root, args.format, args.choice_seed,
-                                          args.runs_per_size, smooth=args.smooth,
-                                          progress=not args.no_progress)
+            curves = evaluation_curves(root, progress=not args.no_progress)
+            curves_task(curves)  # one task per folder: refuses a mix in one line
+            drawn = draw_training_figures(curves, args.format, args.choice_seed,
+                                          args.runs_per_size, smooth=args.smooth)
         except (RunError, ValueError) as error:
             raise UsageError(str(error)) from None
         _write(out, drawn)
@@ -87,8 +95,9 @@ def run_plot(args: argparse.Namespace) -> int:
     width = max(len(name) for name in drawn.files)
     for name in drawn.files:
         print(f"  {name.ljust(width)}  {drawn.captions[name]}")
+    runs_figure = "Figure 2" if "fig2" in " ".join(drawn.files) else "runs drawn"
     for size, seeds in drawn.chosen.items():
-        print(f"Figure 2: N_e = {size} seeds {', '.join(map(str, seeds))} "
+        print(f"{runs_figure}: N_e = {size} seeds {', '.join(map(str, seeds))} "
               f"(drawn with default_rng({args.choice_seed}))")
     print(drawn.table)
     if drawn.notes:

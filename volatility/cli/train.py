@@ -9,12 +9,23 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from agents.algorithms.crowddqn import CrowdDQNConfig
 from agents.algorithms.crowdq import CrowdQConfig
-from agents.core.driver import EpisodeProgress, check_device, plan_group, train_swingup
+from agents.core.driver import (
+    EpisodeProgress,
+    check_device,
+    plan_group,
+    plan_pixel_group,
+    train_pixels,
+    train_swingup,
+)
 from agents.core.store import RunStoreError
 from agents.tasks.swingup import SwingUpPhysics
-from volatility.cli.flags import add_training_options, parse_seeds
+from volatility.cli.flags import TRAINING_OPTIONS, add_training_options, parse_seeds
 from volatility.errors import UsageError
+
+CONFIGS = {"swingup": CrowdQConfig, "swingup-pixels": CrowdDQNConfig}
+"""Each task's learner configuration (crowd Q-learning by SCG; the crowd DQN from pixels)."""
 
 MAX_THREADS = 256
 """The most torch threads ``--threads`` accepts (far more crashes torch's thread pool)."""
@@ -26,21 +37,29 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     train = subparsers.add_parser(
         "train",
         help="train crowd ensembles of Q-learners (one run directory per ensemble size and seed)",
-        description="Train crowd-ensemble Q-learning on the swing-up task: every ensemble size in "
-        "turn, all seeds of a size in lockstep, every SCG update checkpointed into OUT.",
+        description="Train crowd ensembles on the swing-up task: every ensemble size in turn, all "
+        "seeds of a size in lockstep, every optimiser update checkpointed into OUT. swingup: "
+        "the low-dimensional crowd Q-learner (SCG); swingup-pixels: the crowd DQN from two grey "
+        "frames (shared convolutional trunk, Adam; decisions on a probe grid after every "
+        "update, full weights every --checkpoint-every updates).",
     )
-    train.add_argument("task", choices=["swingup"], help="the task (swingup: low-dimensional)")
+    train.add_argument("task", choices=list(CONFIGS),
+                       help="the task: swingup (low-dimensional) or swingup-pixels (from frames)")
     train.add_argument("--ensemble-size", type=int, nargs="+", default=[10], metavar="N",
                        help="ensemble sizes N_e, trained one after another (default 10)")
     train.add_argument("--seeds", nargs="+", default=["0"], metavar="S",
                        help="seeds: a range 0-29, a list 0,1,2 or several values (default 0)")
-    train.add_argument("--steps", type=int, default=300_000,
-                       help="training steps per run (default 300000)")
+    train.add_argument("--steps", type=int, default=None,
+                       help="training steps per run (default: swingup 300000, swingup-pixels "
+                       "1500000, the paper's budgets)")
     train.add_argument("--out", default="runs", help="folder of run directories (default runs)")
     train.add_argument("--resume", action="store_true",
                        help="continue unfinished runs from their last flush (bit-identical)")
     train.add_argument("--force", action="store_true", help="replace existing runs")
     add_training_options(train)
+    train.add_argument("--record-q", action="store_true",
+                       help="swingup-pixels: record every member's Q of every action on the "
+                       "probe grid after every update too (float16), not only the greedy actions")
     train.add_argument("--flush-every", type=int, default=10,
                        help="episodes between flushes to disk (default 10)")
     train.add_argument("--threads", type=int, default=None,
@@ -53,18 +72,37 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return train
 
 
-def config_from_args(args: argparse.Namespace, ensemble_size: int) -> CrowdQConfig:
-    """A :class:`CrowdQConfig` with the command line's overrides; UsageError if invalid."""
-    overrides = {
-        "ensemble_size": ensemble_size,
-        "total_steps": args.steps,
-        "scg_iterations": args.scg_iterations,
-        "scg_rule": args.scg_rule,
-        "sampling": args.sampling,
-        "epsilon": args.epsilon,
-        "steps_per_episode": args.steps_per_episode,
-    }
+def _check_task_options(args: argparse.Namespace) -> None:
+    """Refuse options of another task's learner (``--scg-iterations`` for swingup-pixels...)."""
+    task = getattr(args, "task", "swingup")
+    for option in TRAINING_OPTIONS:
+        if task not in option.tasks and getattr(args, option.dest, None) is not None:
+            raise UsageError(f"{option.flag} does not apply to {task} (it is a setting of "
+                             f"{' and '.join(option.tasks)})")
+    if task != "swingup-pixels" and getattr(args, "record_q", False):
+        raise UsageError(f"--record-q does not apply to {task} (its runs keep every update's "
+                         "weights)")
+
+
+def config_from_args(args: argparse.Namespace, ensemble_size: int):
+    """The task's learner config (:class:`CrowdQConfig` for swingup, :class:`CrowdDQNConfig` for
+    swingup-pixels) with the command line's overrides; UsageError if invalid."""
+    task = getattr(args, "task", "swingup")
+    _check_task_options(args)
+    overrides = {"ensemble_size": ensemble_size,
+                 "total_steps": args.steps if args.steps is not None
+                 else (300_000 if task == "swingup" else None)}
+    for option in TRAINING_OPTIONS:
+        if task in option.tasks and not option.setting.startswith("task."):
+            overrides[option.setting] = getattr(args, option.dest, None)
+    if getattr(args, "record_q", False):
+        overrides["record_q"] = True
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    if task != "swingup":
+        try:
+            return CONFIGS[task](**overrides)
+        except ValueError as error:
+            raise UsageError(f"invalid option: {error}") from None
     if overrides.get("sampling") == "sequences":
         # A sequence replay draws one whole stored episode: the batch is the episode.
         overrides["batch_size"] = overrides.get("steps_per_episode",
@@ -83,6 +121,25 @@ def physics_from_args(args: argparse.Namespace) -> SwingUpPhysics:
         return dataclasses.replace(SwingUpPhysics(),
                                    **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as error:
+        raise UsageError(f"invalid option: {error}") from None
+
+
+def pixel_settings(args: argparse.Namespace) -> dict:
+    """The swing-up-from-pixels task's settings (physics and screen) with the command line's
+    ``--push-force``, ``--restitution``, ``--physics-version`` and ``--screen``; UsageError if
+    invalid."""
+    import agents.tasks
+
+    settings = agents.tasks.get("swingup-pixels").settings()
+    for key, value in (("force", args.push_force), ("restitution", args.restitution),
+                       ("version", args.physics_version)):
+        if value is not None:
+            settings[key] = value
+    if args.screen is not None:
+        settings["screen"] = dict(args.screen)  # the window fitted to this size
+    try:
+        return agents.tasks.get("swingup-pixels", settings).settings()
+    except (TypeError, ValueError) as error:
         raise UsageError(f"invalid option: {error}") from None
 
 
@@ -125,29 +182,38 @@ def run_training(args: argparse.Namespace) -> int:
     out = Path(args.out)
     check_out(out)
     configs = [config_from_args(args, n) for n in sizes]
-    physics = physics_from_args(args)
+    pixels = args.task == "swingup-pixels"
+    if pixels:
+        task_options = {"settings": pixel_settings(args)}
+        plan, trainer = plan_pixel_group, train_pixels
+    else:
+        task_options = {"physics": physics_from_args(args)}
+        plan, trainer = plan_group, train_swingup
     try:
         for config in configs:  # refuse before training any size, not after the first
-            plan_group(config, seeds, out, physics=physics, resume=args.resume, force=args.force)
+            plan(config, seeds, out, resume=args.resume, force=args.force, **task_options)
     except RunStoreError as error:
         raise UsageError(str(error)) from None
     for config in configs:
         started = time.perf_counter()
         try:
-            paths = train_with_progress(config, seeds, out, physics=physics, device=device,
-                                        resume=args.resume,
+            paths = train_with_progress(config, seeds, out, device=device, resume=args.resume,
                                         force=args.force, flush_every=args.flush_every,
-                                        threads=args.threads, progress=not args.no_progress)
+                                        threads=args.threads, progress=not args.no_progress,
+                                        trainer=trainer, **task_options)
         except RunStoreError as error:
             raise UsageError(str(error)) from None
+        except ValueError as error:  # a screen too small for the network, ...
+            raise UsageError(f"invalid option: {error}") from None
         print(f"N_e={config.ensemble_size}: {len(paths)} runs in {out} "
               f"({time.perf_counter() - started:.0f} s)")
     return 0
 
 
-def train_with_progress(config: CrowdQConfig, seeds: list[int], out, *, progress: bool = True,
-                        **options) -> list:
-    """:func:`agents.core.driver.train_swingup` with a progress bar (steps, steps/s, solved seeds,
+def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
+                        trainer=train_swingup, **options) -> list:
+    """``trainer`` (:func:`agents.core.driver.train_swingup` or
+    :func:`agents.core.driver.train_pixels`) with a progress bar (steps, steps/s, solved seeds,
     the range of the latest evaluation returns)."""
     bar = tqdm(total=config.total_steps, unit="step", unit_scale=True, dynamic_ncols=True,
                desc=f"N_e={config.ensemble_size} x {len(seeds)} seeds", disable=not progress)
@@ -165,6 +231,6 @@ def train_with_progress(config: CrowdQConfig, seeds: list[int], out, *, progress
         bar.set_postfix(post, refresh=False)
 
     try:
-        return train_swingup(config, seeds, out, on_episode=show, **options)
+        return trainer(config, seeds, out, on_episode=show, **options)
     finally:
         bar.close()

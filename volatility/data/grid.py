@@ -157,6 +157,30 @@ class StateGrid:
                 fixed[name] = _number(value, f"fixed {name!r}")
         return cls(axes, fixed, state_variables, task=task)
 
+    @classmethod
+    def of_records(cls, run) -> StateGrid | None:
+        """The grid a run's decision records were made on (run.json ``decision_records.grid``:
+        its probe states are this grid's states, ``index = i2 * n1 + i1``), or ``None`` when
+        the run declares none. A declaration that is not a grid over the run's state variables
+        is a ``ValueError`` naming it."""
+        records = run.meta.get("decision_records") or {}
+        spec = records.get("grid")
+        if not spec:
+            return None
+        try:
+            axes = {str(k): (float(a), float(b), int(n)) for k, (a, b, n) in spec["axes"].items()}
+            fixed = {str(k): float(v) for k, v in (spec.get("fixed") or {}).items()}
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise ValueError(f"{run.name}: run.json decision_records.grid must be {{\"axes\": "
+                             "{name: [low, high, points], ...}, \"fixed\": {name: value}}, got "
+                             f"{spec!r}") from None
+        return cls(axes, fixed, run.state_variables, task=run.task_spec)
+
+    def same_as(self, other: StateGrid | None) -> bool:
+        """The same states in the same order: ``==`` and the axes in the same order."""
+        return (other is not None and self == other
+                and list(self.axes) == list(other.axes))
+
     # -- what the grid is ----------------------------------------------------------------------
 
     @classmethod

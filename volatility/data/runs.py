@@ -388,8 +388,14 @@ class Run:
                                             and index.max() < self.complete_updates))
         return bool(np.isin(index, self.weight_updates).all())
 
-    def parameters(self, updates: Sequence[int] | np.ndarray) -> list[torch.Tensor]:
-        """The weights of ``updates`` as float32 tensors ``[len(updates), member, ...]``."""
+    def parameters(self, updates: Sequence[int] | np.ndarray, *,
+                   broadcast: bool = True) -> list[torch.Tensor]:
+        """The weights of ``updates`` as float32 tensors ``[len(updates), member, ...]``.
+
+        An array shared by the members (no ``member`` dimension, such as a cnn's convolutions:
+        the decision model's ``shared``) is ``[len(updates), ...]`` as stored when
+        ``broadcast`` is false, else repeated along a ``member`` dimension (a view, no copy).
+        """
         index = _as_ints(updates)
         if index.size and (index.min() < 0 or index.max() >= self.complete_updates):
             raise IndexError(f"updates must lie in 0..{self.complete_updates - 1}")
@@ -408,28 +414,53 @@ class Run:
             selection = slice(int(rows[0]), int(rows[0]) + rows.size)  # a plain zarr slice
         names = list(self.decision_model.parameters)
         part = self.checkpoints[names].isel(update=selection)
-        return [torch.from_numpy(np.ascontiguousarray(part[n].values, dtype=np.float32))
-                for n in names]
+        out = []
+        for name in names:
+            array = part[name]
+            tensor = torch.from_numpy(np.ascontiguousarray(array.values, dtype=np.float32))
+            if broadcast and "member" not in array.dims:
+                tensor = tensor.unsqueeze(1).expand(tensor.shape[0], self.ensemble_size,
+                                                    *tensor.shape[1:])
+            out.append(tensor)
+        return out
 
-    def network(self, update: int = -1) -> MemberNetworks:
-        """The networks of every member at checkpoint ``update`` (negative counts from the end;
-        ``mlp`` runs)."""
-        if not isinstance(self.decision_model, NetworkSpec):
-            raise RunError(f"{self.name}'s decision model is {self.decision_model.kind!r}, not "
-                           "an mlp: evaluate it with volatility.q_values_at_states")
+    @cached_property
+    def update_bytes(self) -> int:
+        """Bytes of one update's weights as float32 (every array of the decision model, the
+        shared ones once): what a chunk of updates costs to read."""
+        total = 0
+        for name in self.decision_model.parameters:
+            shape = self.checkpoints[name].shape[1:]
+            total += 4 * int(np.prod(shape, dtype=np.int64))
+        return int(total)
+
+    def network(self, update: int = -1) -> Any:
+        """The networks of every member at checkpoint ``update`` (negative counts from the end):
+        a :class:`MemberNetworks` for ``mlp`` runs, ``net(states) -> Q [member, ..., action]``;
+        for ``cnn`` runs a :class:`volatility.data.models.cnn.ConvNetworks`, which also takes
+        the frames a pixel task's policy gets. The run's last update, when its weights are not
+        kept, is the last kept one."""
         n = self.complete_updates
         if not -n <= update < n:
             raise IndexError(f"update {update} is outside 0..{n - 1}")
         update = update % n
         if update == n - 1 and not self.has_weights([update]):
             update = int(self.weight_updates[-1])
-        params = [p[0] for p in self.parameters([update])]
         if self.checkpoint_every == 1:
             step = int(self.steps[update])
         else:
             row = int(np.searchsorted(self.weight_updates, update))
             step = int(self.checkpoints["step"].values[row])
-        return MemberNetworks(self.decision_model, params, update, step)
+        if isinstance(self.decision_model, NetworkSpec):
+            params = [p[0] for p in self.parameters([update])]
+            return MemberNetworks(self.decision_model, params, update, step)
+        params = [p[0] for p in self.parameters([update], broadcast=False)]
+        try:
+            return self.decision_model.networks(params, update, step)
+        except NotImplementedError:
+            raise RunError(f"{self.name}'s decision model is {self.decision_model.kind!r}, "
+                           "which has no networks to call: evaluate it with "
+                           "volatility.q_values_at_states") from None
 
 
 def open_run(path: str | Path) -> Run:

@@ -20,7 +20,9 @@ computed together, a chunk of updates at a time, by :mod:`volatility.stats.slice
 kernel for the swing-up's network shape, the decision model's general evaluation for any
 other). ``--slice fixed`` defaults to the run's analysis grid (64 x 64), computed once.
 Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF;
-every frame size is a multiple of 16.
+every frame size is a multiple of 16. A pixel run's movie (task ``swingup-pixels``) also shows,
+beneath the cart-pole, the two grey frames the agent saw at each time step, enlarged by whole
+pixels (:mod:`volatility.plots.features`); a low-dimensional run's frames are as before.
 
 A movie has at most :data:`MAX_FRAMES` frames. Failures say which side failed: reading a run
 (a damaged or unreadable store) raises :class:`~volatility.data.records.RunError` naming it; writing
@@ -46,6 +48,7 @@ from volatility.data.windows import (
     window_spec,
     with_weights,
 )
+from volatility.plots.features import enlarge, is_pixel_task, seen_frames, seen_scale
 from volatility.plots.video import FORMATS, write_atomically
 from volatility.stats.qvalues import iter_q_values
 from volatility.stats.slices import SLICE_GRID, read_steps, reading, slice_change_fraction
@@ -83,19 +86,21 @@ def _open(run: RunLike) -> Run:
     return run if isinstance(run, Run) else open_run(run)
 
 
-# --- change maps over many slices -------------------------------------------------------------
-
-
 # --- drawing ----------------------------------------------------------------------------------
 
 
-def _size(width: int | None, panels: int) -> tuple[int, int]:
-    """Frame width and height in pixels, both multiples of 16."""
+def _size(width: int | None, panels: int, extra: int = 0) -> tuple[int, int]:
+    """Frame width and height in pixels, both multiples of 16 (``extra``: base pixels added
+    at the bottom, for the frames a pixel agent saw)."""
     if width is None:
         width = 560 * panels + 112
     width = max(320, int(round(width / 16)) * 16)
-    height = int(round(width / (560 * panels + 112) * 640 / 16)) * 16
+    height = int(round(width / (560 * panels + 112) * (640 + extra) / 16)) * 16
     return width, max(224, height)
+
+
+_SEEN_MARGIN = 34
+"""Base pixels above and below the row of the frames a pixel agent saw (for their titles)."""
 
 
 _ACTION_COLOURS = {-1.0: "#3b6fb6", 0.0: "#bdbdbd", 1.0: "#e08a2c"}
@@ -124,33 +129,51 @@ class _Canvas:
     """One figure, redrawn in place for every frame (much faster than a figure per frame).
 
     Per run shown, a map (top) and a small axes beneath it (the cart-pole, or the evaluation
-    curve); with ``colourbar``, one colour bar right of the maps, shared by all of them.
+    curve); with ``colourbar``, one colour bar right of the maps, shared by all of them. With
+    ``seen`` (per panel, the ``(H, W)`` of a pixel agent's input frames, or ``None``), a row
+    beneath holds the two frames it saw (:attr:`seen_axes`), each enlarged by a whole factor
+    (:attr:`seen_scales`) that fits the panel.
     """
 
-    def __init__(self, panels: int, width: int | None, colourbar: bool, below: str = "cart"):
+    def __init__(self, panels: int, width: int | None, colourbar: bool, below: str = "cart",
+                 seen: Sequence[tuple[int, int] | None] | None = None):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
-        self.width, self.height = _size(width, panels)
         # Lay out at the default size in "base pixels", then scale the dpi: text and lines
         # keep their proportions at any width.
-        w, h = 560 * panels + 112, 640
-        dpi = DPI * self.width / w
-        self.figure = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)
-        FigureCanvasAgg(self.figure)
+        w = 560 * panels + 112
         left, gap = 85, 95
         right = 110 if colourbar else 30
         panel = (w - left - right - gap * (panels - 1)) / panels
+        fitted = [None if s is None else seen_scale(s, panel) for s in (seen or [None] * panels)]
+        self.seen_scales = [f[0] if f else 1 for f in fitted]
+        sizes = [f[1] for f in fitted if f]
+        extra = -(-(max(s[0] for s in sizes) + _SEEN_MARGIN) // 16) * 16 if sizes else 0
+        self.width, self.height = _size(width, panels, extra)
+        h = 640 + extra
+        dpi = DPI * self.width / w
+        self.figure = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)
+        FigureCanvasAgg(self.figure)
         curve = below == "curve"
         top = h - (115 if curve else 95)
-        map_bottom = 255 if curve else 215
+        map_bottom = (255 if curve else 215) + extra
         low, low_height = (55, 125) if curve else (4, 120)
-        self.maps, self.carts = [], []
+        low += extra
+        self.maps, self.carts, self.seen_axes = [], [], []
         for p in range(panels):
             x0 = (left + p * (panel + gap)) / w
             self.maps.append(self.figure.add_axes(
                 (x0, map_bottom / h, panel / w, (top - map_bottom) / h)))
             self.carts.append(self.figure.add_axes((x0, low / h, panel / w, low_height / h)))
+            if fitted[p] is not None:
+                fh, fw = fitted[p][1]
+                space = (panel - 2 * fw) // 3  # whole pixels: a frame pixel is scale pixels
+                self.seen_axes.append([self.figure.add_axes(
+                    ((left + p * (panel + gap) + space + c * (fw + space)) / w, 6 / h,
+                     fw / w, fh / h)) for c in range(2)])
+            else:
+                self.seen_axes.append(None)
         self.colourbar_axes = self.figure.add_axes(
             ((w - right + 20) / w, map_bottom / h, 16 / w, (top - map_bottom) / h)
         ) if colourbar else None
@@ -181,11 +204,18 @@ class _FollowMovie:
                  grid: StateGrid, vmax: float, width: int | None, follow: bool):
         self.runs, self.paths, self.maps, self.grid = runs, paths, maps, grid
         self.tasks = [task_of(run) for run in runs]
-        self.canvas = _Canvas(len(runs), width, colourbar=True)
+        # A pixel run's input frames at every time step (none for low-dimensional runs).
+        self.seen = [seen_frames(task, np.stack([p[v].values for v in r.state_variables],
+                                                axis=-1)) if is_pixel_task(task) else None
+                     for task, r, p in zip(self.tasks, runs, paths)]
+        self.canvas = _Canvas(len(runs), width, colourbar=True,
+                              seen=[None if f is None else f.shape[-2:] for f in self.seen])
+        self.scales = self.canvas.seen_scales
         first, second = grid.names
         lo1, hi1 = grid.coords[first][[0, -1]]
         lo2, hi2 = grid.coords[second][[0, -1]]
         self.images, self.dots, self.cart_images, self.labels = [], [], [], []
+        self.seen_images: list = []
         for k, (run, ax, change) in enumerate(zip(runs, self.canvas.maps, maps)):
             image = ax.imshow(change.values[0], origin="lower", extent=(lo1, hi1, lo2, hi2),
                               aspect="auto", cmap="viridis", vmin=0.0, vmax=vmax,
@@ -209,13 +239,33 @@ class _FollowMovie:
             self.dots.append(dot)
             self.cart_images.append(cart)
             self.labels.append(label)
+            self._seen_images(k)
         bar = self.canvas.figure.colorbar(self.images[0], cax=self.canvas.colourbar_axes)
         bar.set_label("fraction of updates in the window at which the decision changed",
                       fontsize=8)
         fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
         self.where = ("slice through the agent's state" if follow
                       else f"fixed slice ({fixed or 'defaults'})")
-        self.canvas.animate([*self.images, *self.dots, *self.labels, *self.cart_images])
+        self.canvas.animate([*self.images, *self.dots, *self.labels, *self.cart_images,
+                             *self.seen_images])
+
+    def _seen_images(self, k: int) -> None:
+        """The two input frames of a pixel run ``k`` (previous, current), enlarged."""
+        axes = self.canvas.seen_axes[k]
+        if axes is None:
+            return
+        h, w = self.seen[k].shape[-2:]
+        for c, ax in enumerate(axes):
+            ax.set_axis_off()  # no spine over the frame's edge pixels
+            what = "previous state" if c == 0 else "state"
+            ax.set_title(f"input frame {c + 1}: {what} ({w} x {h} px, x{self.scales[k]})",
+                         fontsize=7, pad=3)
+            self.seen_images.append(ax.imshow(self._seen(k, 0, c), interpolation="nearest",
+                                              aspect="auto"))
+
+    def _seen(self, k: int, t: int, c: int) -> np.ndarray:
+        """Frame ``c`` of time ``t``, enlarged, as RGB: its grey levels exactly, no colour map."""
+        return np.repeat(enlarge(self.seen[k][t, c], self.scales[k])[..., None], 3, axis=-1)
 
     def _cart(self, k: int, t: int) -> np.ndarray:
         state = [float(self.paths[k][v].values[t]) for v in self.runs[k].state_variables]
@@ -240,6 +290,11 @@ class _FollowMovie:
             self.labels[k].set_text(f"{_state_text(run, state)};  return so far "
                                     f"{np.nansum(rewards):+.0f}")
             self.cart_images[k].set_data(self._cart(k, t))
+        images = iter(self.seen_images)
+        for k in range(len(self.runs)):
+            if self.seen[k] is not None:
+                for c in range(2):
+                    next(images).set_data(self._seen(k, t, c))
         seconds = t * self.tasks[0].control_dt
         self.canvas.title.set_text(f"time step {t} ({seconds:.2f} s) — {self.where}")
         return self.canvas.frame()

@@ -1,5 +1,10 @@
 """The paper's Figures 1 and 2 (and a forgetting chart), drawn from evaluation records alone.
 
+Runs of the pixel task (``swingup-pixels``) give the paper's Figures 3 (the learning curves)
+and 4b (the solved fraction) with the same functions, titled with the task
+(:data:`PAPER_FIGURES`, :func:`figure_numbers`); runs of several tasks are refused (their
+returns share no curve).
+
 The numbers come from :mod:`volatility.stats.curves`; ``runs`` is what its functions take (a
 folder of runs, a :class:`volatility.data.runs.RunCollection`, Runs, or the Dataset of
 :func:`~volatility.stats.curves.evaluation_curves`: read once, plot many times)::
@@ -32,11 +37,13 @@ from volatility.plots.axes import axes_or_new
 from volatility.stats.curves import (
     checked_size,
     choose_runs,
+    curves_task,
     evaluation_curves,
     figure2_sizes,
     forgetting_summary,
     learning_curves,
     solved_fraction,
+    task_title,
 )
 
 __all__ = [
@@ -45,14 +52,40 @@ __all__ = [
     "plot_runs",
     "plot_forgetting",
     "size_colors",
+    "figure_numbers",
     "COLORMAP",
+    "PAPER_FIGURES",
 ]
 
 COLORMAP = "turbo"
 """The colour map of ensemble sizes: sizes are spread evenly over it in order (blue for the
 smallest, red for the largest), light colours darkened to read on white."""
+PAPER_FIGURES = {
+    "": {"learning": "1a", "solved": "1b", "runs": "2"},
+    "swingup-pixels": {"learning": "3", "solved": "4b", "runs": None},
+}
+"""The paper's figure numbers of the learning curves, the solved fraction and the runs drawn,
+by task id (``""``: every task not listed, as the low-dimensional swing-up). ``None``: the
+paper has no such figure for the task. A listed task is also named in the titles."""
 _COLOR_RANGE = (0.05, 0.9)  # turbo's ends are near black and dark red
 _MAX_LIGHTNESS = 0.42
+
+
+def figure_numbers(task: str) -> dict[str, str | None]:
+    """:data:`PAPER_FIGURES` of task id ``task``: ``{"learning", "solved", "runs"}`` -> the
+    paper's figure number (``"1a"``, ``"3"``, ...), or ``None`` where the paper has none."""
+    return dict(PAPER_FIGURES.get(task, PAPER_FIGURES[""]))
+
+
+def _heading(curves: xr.Dataset, role: str) -> str:
+    """``"Fig. 1a: "`` for the low-dimensional swing-up (as before), ``"Fig. 3: cart-pole
+    swing-up from pixels\n"`` for a task :data:`PAPER_FIGURES` lists (the task's name alone
+    where the paper has no such figure)."""
+    task = curves_task(curves)
+    number = figure_numbers(task)[role]
+    if task in PAPER_FIGURES and task:
+        return (f"Fig. {number}: " if number else "") + f"{task_title(task)}\n"
+    return f"Fig. {number}: " if number else ""
 
 
 # --- plots --------------------------------------------------------------------------------------
@@ -116,8 +149,8 @@ def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
     ax.set_ylabel("evaluation return")
     ax.set_xlim(0, steps.max())
     smoothing = f"\nrolling mean over {smooth} evaluations per run" if smooth > 1 else ""
-    ax.set_title(f"Fig. 1a: mean evaluation return over runs, {100 * ci:g}% bootstrap band"
-                 f"{smoothing}", fontsize="medium")
+    ax.set_title(f"{_heading(curves, 'learning')}mean evaluation return over runs, "
+                 f"{100 * ci:g}% bootstrap band{smoothing}", fontsize="medium")
     ax.legend(fontsize="small", loc="lower right")
     ax.grid(True, alpha=0.3)
     return ax
@@ -144,8 +177,8 @@ def plot_solved_fraction(runs: Any, ax: Axes | None = None) -> Axes:
     ax.set_ylabel("fraction of runs solved")
     threshold = curves.attrs.get("solved_threshold")
     what = f"{threshold:g}" if threshold is not None else "the threshold"
-    ax.set_title(f"Fig. 1b: fraction of runs solved (an evaluation return >= {what}) by each "
-                 "step", fontsize="medium")
+    ax.set_title(f"{_heading(curves, 'solved')}fraction of runs solved (an evaluation return "
+                 f">= {what}) by each step", fontsize="medium")
     ax.legend(fontsize="small", loc="lower right")
     ax.grid(True, alpha=0.3)
     return ax
@@ -179,8 +212,8 @@ def plot_runs(runs: Any, ensemble_size: int | None = None, n: int = 4, seed: int
     ax.set_xlabel("training steps")
     ax.set_ylabel("evaluation return")
     ax.set_xlim(0, curves["step"].values.max())
-    ax.set_title(f"Fig. 2: N_e = {size}, {len(names)} of {_runs_text(total)} drawn with "
-                 f"default_rng({seed})", fontsize="medium")
+    ax.set_title(f"{_heading(curves, 'runs')}N_e = {size}, {len(names)} of "
+                 f"{_runs_text(total)} drawn with default_rng({seed})", fontsize="medium")
     # below the axes: inside, it would hide the dips that Figure 2 is about
     ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=3,
               frameon=False)
@@ -225,8 +258,10 @@ def plot_forgetting(runs: Any, ax: Axes | None = None) -> Axes:
     from matplotlib.ticker import PercentFormatter
 
     ax.yaxis.set_major_formatter(PercentFormatter(1.0, decimals=None))
-    ax.set_title("Catastrophic forgetting: post-solve evaluations below half the threshold\n"
-                 "(forgetting events / evaluations after the first solve, all runs)",
+    task = summary.attrs.get("task", "")
+    named = f" ({task_title(task)})" if task in PAPER_FIGURES and task else ""
+    ax.set_title(f"Catastrophic forgetting{named}: post-solve evaluations below half the "
+                 "threshold\n(forgetting events / evaluations after the first solve, all runs)",
                  fontsize="medium")
     ax.grid(True, axis="y", alpha=0.3)
     return ax

@@ -146,7 +146,10 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
         from volatility.report.analysis_page import analysis_notes
 
         notes = analysis_notes(ds) + figure_notes + list(training.notes)
-        files = [f for f in FILES if f not in TRAINING_FILES or f in training.files]
+        # The training figures under the names the runs' task gives them (fig3 and fig4b for
+        # pixel runs), where the low-dimensional ones stand in FILES.
+        files = [f for f in FILES if f not in TRAINING_FILES]
+        files[1:1] = training.files
         written = Analysis(out, ds, runs, images, command, root, small, large,
                            dict(training.chosen), notes, files)
         try:

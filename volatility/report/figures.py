@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     import xarray as xr
 
 __all__ = ["TrainingFigures", "draw_training_figures", "write_training_figures", "save_figures",
+           "paper_names",
            "analysis_figures", "figure_sizes", "FORMATS", "FIGURE_NAMES", "TABLE", "DPI",
            "SMOOTH"]
 
@@ -114,7 +115,46 @@ def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, 
     table = tc.format_forgetting(summary)
     texts = {TABLE: _table_file(table, curves)}
     captions[TABLE] = "forgetting table (Markdown): solving and forgetting per ensemble size"
-    return TrainingFigures(figures, texts, captions, chosen, table, _training_notes(curves, sizes))
+    drawn = TrainingFigures(figures, texts, captions, chosen, table,
+                            _training_notes(curves, sizes))
+    return paper_names(drawn, tc.curves_task(curves), fmt)
+
+
+def paper_names(drawn: TrainingFigures, task: str, fmt: str) -> TrainingFigures:
+    """The drawn training figures under the paper's names for ``task``
+    (:func:`volatility.plots.training.figure_numbers`): the pixel swing-up's learning curves
+    are ``fig3``, its solved fraction ``fig4b`` and its runs drawn ``runs`` (the paper has no
+    Figure 2 for it); the low-dimensional swing-up's files keep ``fig1a``, ``fig1b``, ``fig2``.
+    """
+    from volatility.plots.training import figure_numbers
+    from volatility.stats.curves import task_title
+
+    numbers = figure_numbers(task)
+    if numbers == figure_numbers(""):
+        return drawn
+    names = {f"fig1a.{fmt}": (numbers["learning"], "Figure 1a"),
+             f"fig1b.{fmt}": (numbers["solved"], "Figure 1b"),
+             f"fig2.{fmt}": (numbers["runs"], "Figure 2")}
+    title = task_title(task)
+
+    def rename(name: str) -> str:
+        if name not in names:
+            return name
+        number = names[name][0]
+        return f"fig{number}.{fmt}" if number else f"runs.{fmt}"
+
+    def caption(name: str, text: str) -> str:
+        if name not in names:
+            return text
+        number, old = names[name]
+        what = text.split(": ", 1)[1] if text.startswith(old) else text
+        head = f"Figure {number}" if number else "runs drawn"
+        return f"{head} ({title}): {what}"
+
+    return TrainingFigures(
+        figures={rename(k): v for k, v in drawn.figures.items()}, texts=dict(drawn.texts),
+        captions={rename(k): caption(k, v) for k, v in drawn.captions.items()},
+        chosen=drawn.chosen, table=drawn.table, notes=list(drawn.notes))
 
 
 def _table_file(table: str, curves: xr.Dataset) -> str:

@@ -15,8 +15,6 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
-from volatility.cli.flags import TRAIN_FLAGS
-
 __all__ = ["analysis_command", "quoted_command", "train_commands", "training_provenance",
            "seed_ranges"]
 
@@ -71,29 +69,47 @@ def seed_ranges(seeds) -> str:
     return ",".join(parts)
 
 
+def _learners() -> dict[tuple[str, str], tuple[type, str]]:
+    """(task, algorithm) -> (the learner's config class, the Python function that trains it
+    with settings ``volatility train`` has no flag for), for the runs ``volatility train``
+    writes."""
+    from agents.algorithms.crowddqn import CrowdDQNConfig
+    from agents.algorithms.crowdq import CrowdQConfig
+    from agents.core.driver import ALGORITHM, PIXELS_ALGORITHM, PIXELS_TASK, TASK
+
+    return {(TASK, ALGORITHM): (CrowdQConfig, "agents.core.driver.train_swingup"),
+            (PIXELS_TASK, PIXELS_ALGORITHM): (CrowdDQNConfig, "agents.core.driver.train_pixels")}
+
+
+def _setting(config: dict, task_settings: dict, name: str) -> object:
+    """The value of a dotted setting (``batch_size``, ``task.screen``) of a run, unflattened."""
+    if name.startswith("task."):
+        return task_settings.get(name[len("task."):])
+    return config.get(name)
+
+
 def train_commands(runs) -> list[str]:
     """The ``volatility train`` command of each configuration (and folder) of ``runs``, or a
     comment line where ``volatility train`` cannot write such runs.
 
-    A flag is given for every setting (the learner's ``config`` and the task's settings, as
-    :func:`agents.core.driver.run_settings` names them) that differs from ``CrowdQConfig()`` and
-    the default :class:`~agents.tasks.swingup.SwingUpPhysics` and that ``volatility train`` has a
-    flag for; settings that differ and have none follow the command in
-    a comment (train those with :func:`agents.core.driver.train_swingup`).
+    ``volatility train TASK`` writes the runs of ``swingup`` (crowdq) and ``swingup-pixels``
+    (crowddqn). A flag is given for every setting (the learner's ``config`` and the task's
+    settings, as :func:`agents.core.driver.run_settings` names them) that differs from the
+    learner's default config and the task's default settings and that ``volatility train TASK``
+    has a flag for (:func:`volatility.cli.flags.options_for`); settings that differ and have
+    none follow the command in a comment (train those with the driver's Python function,
+    :func:`agents.core.driver.train_swingup` or :func:`~agents.core.driver.train_pixels`).
 
     The lines are safe to paste into a shell: every value from run.json or a path is quoted
     (:func:`volatility.report.page.shell_join`); a command with a value holding a control character
     is withheld (a comment says so), and comments show such characters escaped.
     """
-    import dataclasses
-
-    from agents.algorithms.crowdq import CrowdQConfig
+    import agents.tasks
     from agents.core.driver import run_settings
-    from agents.tasks.swingup import SwingUpPhysics
+    from volatility.cli.flags import options_for
     from volatility.report.page import shell_comment, shell_join
 
-    defaults = CrowdQConfig().to_dict()
-    default = run_settings(defaults, dataclasses.asdict(SwingUpPhysics()))
+    learners = _learners()
     lines: list[str] = []
     for label, members in runs.groups.items():
         by_parent: dict[Path, list] = {}
@@ -103,25 +119,38 @@ def train_commands(runs) -> list[str]:
             first = group[0]
             seeds = seed_ranges(r.seed for r in group)
             where = f"{label} (seeds {seeds}, in {parent})"
-            if first.algorithm != "crowdq" or first.task != "swingup":
+            learner = learners.get((first.task, first.algorithm))
+            if learner is None:
                 lines.append(shell_comment(f"{where}: written by another tool (algorithm "
                                            f"{first.algorithm}, task {first.task}), not by "
                                            "volatility train"))
                 continue
+            config_class, function = learner
+            defaults = config_class().to_dict()
+            default_task = agents.tasks.get(first.task).settings()
+            default = run_settings(defaults, default_task)
             config = first.config
-            argv = ["volatility", "train", "swingup", "--ensemble-size",
+            task_settings = dict(first.task_spec.settings)
+            options = options_for(first.task)
+            argv = ["volatility", "train", first.task, "--ensemble-size",
                     str(first.ensemble_size), "--seeds", seeds, "--steps",
                     str(config.get("total_steps", defaults["total_steps"]))]
-            settings = run_settings(config, dict(first.task_spec.settings))
+            flagged = {"seed", "ensemble_size", "total_steps", *options}
+            if "record_q" in defaults:  # a switch of its own (--record-q)
+                flagged.add("record_q")
+                if config.get("record_q"):
+                    argv.append("--record-q")
             unflagged = []
-            for key, value in settings.items():
-                if key in ("seed", "ensemble_size", "total_steps") or key in TRAIN_FLAGS:
+            for key, value in run_settings(config, task_settings).items():
+                if key in flagged or any(key.startswith(f"{o}.") for o in options):
                     continue
                 if key not in default or value != default[key]:
                     unflagged.append(f"{key}={value!r}")
-            for key, flag in TRAIN_FLAGS.items():
-                if key in settings and settings[key] != default[key]:
-                    argv += _option(flag, settings[key])
+            for name, option in options.items():
+                value = _setting(config, task_settings, name)
+                if value is None or value == _setting(defaults, default_task, name):
+                    continue
+                argv += _option(option.flag, option.show(value) if option.show else value)
             argv += _option("--out", parent)
             try:
                 lines.append(shell_join(argv))
@@ -133,7 +162,7 @@ def train_commands(runs) -> list[str]:
             if unflagged:
                 lines.append(shell_comment(f"  {label} also sets {', '.join(unflagged)}: "
                                            "volatility train has no flag for these (use "
-                                           "agents.core.driver.train_swingup)"))
+                                           f"{function})"))
     return lines
 
 

@@ -30,14 +30,16 @@ from volatility.data.windows import (
 )
 from volatility.progress import progress_bar
 from volatility.stats.metrics import (
+    SOURCES,
     decision_changes,
     ensemble_decision,
     majority_size,
     policy_churn,
+    recorded_decisions,
 )
 from volatility.stats.qvalues import iter_q_values
 
-__all__ = ["analyze", "RunVolatility", "analyze_run"]
+__all__ = ["analyze", "RunVolatility", "analyze_run", "records_grid_problem"]
 
 
 class RunVolatility:
@@ -48,7 +50,13 @@ class RunVolatility:
     :attr:`notes`, the update pairs that touch them are left out of the decision changes (the
     change fraction divides by the pairs counted) and have NaN churn, and the updates are left
     out of the majority size. ``q_final`` is the last update's, whatever it holds.
+
+    :meth:`from_records` measures the same from a run's decision records on its probe grid,
+    every update of the window (:attr:`source` says which: ``weights`` or ``records``).
     """
+
+    source = "weights"
+    """Where the decisions came from: ``weights`` (Q on the grid) or ``records``."""
 
     def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
                  threads: int | None = None, device: str | None = None):
@@ -102,6 +110,59 @@ class RunVolatility:
         self.q_final: xr.DataArray = last_q.mean("member")
         self.notes: list[str] = [self._non_finite_note(n)] if self.non_finite.size else []
 
+    @classmethod
+    def from_records(cls, run: Run, index: np.ndarray, grid: StateGrid,
+                     chunk: int | None = None, threads: int | None = None,
+                     device: str | None = None) -> RunVolatility:
+        """The window ``index`` measured from the run's decision records on ``grid`` (its
+        records' grid: :func:`records_grid_problem` is ``None``): decision changes, change
+        fraction, majority size and churn over every update of the window, the decision
+        being the recorded vote (:func:`volatility.stats.metrics.recorded_decisions`);
+        ``q_final`` from the last update of the window whose weights are kept (a note says
+        which)."""
+        self = cls.__new__(cls)
+        self.source = "records"
+        self.run, self.updates, self.steps = run, index, run.steps[index]
+        cells = int(np.prod(grid.shape))
+        changes = np.zeros(cells, dtype=np.int64)
+        agree = np.zeros(cells, dtype=np.int64)
+        churn: list[np.ndarray] = []
+        previous = None
+        for _, _, greedy, decision in recorded_decisions(run, index):
+            agree += (greedy == decision[:, None, :]).sum(axis=(0, 1))
+            sequence = decision if previous is None else np.concatenate([previous, decision])
+            changed = sequence[1:] != sequence[:-1]
+            changes += changed.sum(0)
+            churn.append(changed.mean(1))
+            previous = decision[-1:]
+        n = len(index)
+        template = xr.DataArray(np.zeros(grid.shape), dims=grid.dims, coords=_grid_coords(grid))
+        self.non_finite = np.zeros(0, dtype=np.int64)
+        self.pairs = n - 1
+        self.decision_changes = template.copy(data=changes.reshape(grid.shape)).rename(
+            "decision_changes").assign_attrs(long_name="decision changes along update")
+        self.change_fraction = self.decision_changes / self.pairs
+        self.majority_size = template.copy(data=(agree / n).reshape(grid.shape)).rename(
+            "majority_size")
+        self.churn = np.concatenate(churn)
+        kept = run.weight_updates
+        with_weights = index[np.isin(index, kept)]
+        last = int(with_weights[-1]) if with_weights.size else int(kept[kept <= index[-1]][-1])
+        q = next(iter_q_values(run, grid, [last], chunk, threads, device))
+        self.q_final = q.isel(update=-1).mean("member")
+        where = ("the window's last update" if last == index[-1] else
+                 "the last update of the window with weights" if with_weights.size else
+                 "the last update with weights before the window ends")
+        self.notes = [f"{printable(run.name)}: decision changes, majority size and churn over "
+                      f"all {n} updates of the window from its decision records on its probe "
+                      f"grid (the learner's recorded vote); the final Q surface is update "
+                      f"{last}'s (step {int(run.steps[last])}), {where}, evaluated from its "
+                      "weights"]
+        if not np.isfinite(self.q_final.values).all():
+            self.notes.append(f"{printable(run.name)}: Q is not finite (NaN or inf) on the grid "
+                              f"at update {last}, the final Q surface")
+        return self
+
     def _non_finite_note(self, n: int) -> str:
         bad = self.non_finite
         shown = ", ".join(str(int(u)) for u in bad[:5]) + (", ..." if bad.size > 5 else "")
@@ -141,16 +202,59 @@ def _changes_between_finite(decisions: xr.DataArray, ok: np.ndarray
     return changes, per_pair, valid
 
 
+def records_grid_problem(run: Run, grid: StateGrid, index: np.ndarray | None = None
+                         ) -> str | None:
+    """Why ``run``'s decision records cannot give its maps on ``grid`` (at the updates
+    ``index``), or ``None`` when they can: the run declares its records' grid
+    (``decision_records.grid``), it is ``grid``, the probe states are its states, and every
+    update asked for has a record."""
+    if run.decision_records is None:
+        return f"{run.name} keeps no decision records"
+    recorded = StateGrid.of_records(run)
+    if recorded is None:
+        return f"{run.name}'s decision records declare no grid (decision_records.grid)"
+    if not grid.same_as(recorded):
+        return (f"the grid {grid.spec} ({grid.fixed_spec}) is not {run.name}'s records' grid "
+                f"{recorded.spec} ({recorded.fixed_spec})")
+    probe = np.asarray(run.decision_records["probe_state"].values, dtype=np.float32)
+    states = grid.states().reshape(-1, len(grid.state_variables)).astype(np.float32)
+    if probe.shape != states.shape or not np.array_equal(probe, states):
+        return (f"{run.name}'s probe states are not the states of the grid its records "
+                "declare")
+    if index is not None:
+        recorded_updates = np.asarray(run.decision_records["update"].values, dtype=np.int64)
+        missing = ~np.isin(index, recorded_updates)
+        if missing.any():
+            return (f"update {int(index[missing][0])} of {run.name}'s window has no decision "
+                    "record")
+    return None
+
+
 def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
                 min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
-                threads: int | None = None, device: str | None = None) -> RunVolatility:
+                threads: int | None = None, device: str | None = None,
+                source: str = "auto") -> RunVolatility:
     """Measure one run's window (raises :class:`NeverSolvedError`/:class:`EmptyWindowError`).
 
-    A run that keeps its weights only every ``checkpoint_every`` > 1 updates is measured on the
-    grid at the window's updates that have weights; its decision records, where it keeps them,
-    give the change fraction on its probe states over every update of the window (a note)."""
+    ``source``: ``auto`` reads the decisions from the run's decision records when they were
+    made on ``grid`` (``decision_records.grid``, the default grid of such a run: every update of
+    the window, :meth:`RunVolatility.from_records`), else from the weights; ``weights`` or
+    ``records`` choose (``records`` raises ValueError where they cannot serve). On the weights
+    path, a run that keeps its weights only every ``checkpoint_every`` > 1 updates is measured
+    on the grid at the window's updates that have weights; its decision records, where it keeps
+    them, give the change fraction on its probe states over every update of the window (a
+    note)."""
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}: use one of {', '.join(SOURCES)}")
     grid = grid or StateGrid(state_variables=run.state_variables)
     index = select_window(run, window, min_step)
+    if source != "weights":
+        problem = records_grid_problem(run, grid, index)
+        if problem is None:
+            return RunVolatility.from_records(run, index, grid, chunk, threads, device)
+        if source == "records":
+            raise ValueError(f"{problem}: its decision records cannot give the maps (use "
+                             "source='weights', or the records' grid)")
     kept = with_weights(run, index, window)
     if kept is index:
         return RunVolatility(run, index, grid, chunk, threads, device)
@@ -218,7 +322,8 @@ def _grid_coords(grid: StateGrid) -> dict:
 def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
             grid: StateGrid | None = None, window: Window = "solved", progress: bool = True,
             min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
-            threads: int | None = None, device: str | None = None) -> xr.Dataset:
+            threads: int | None = None, device: str | None = None,
+            source: str = "auto") -> xr.Dataset:
     """Decision-space volatility per ensemble size, averaged over reruns (Figures 6 and 7).
 
     Args:
@@ -232,6 +337,9 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         chunk: updates evaluated at once (default: about 128 MiB of Q-values).
         threads: Q-evaluation worker threads (default ``torch.get_num_threads()``).
         device: the torch device Q is evaluated on (default the CPU; ``"cuda"`` on a GPU).
+        source: where decisions come from (:func:`analyze_run`): ``auto`` (a run's decision
+            records where they were made on ``grid``, every update of the window; else the
+            weights), ``weights`` or ``records``.
 
     Returns:
         A Dataset, dims ``ensemble_size``, ``action``, the grid's two axes, ``run`` and
@@ -247,7 +355,8 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
     left_out: list[dict] = []
     for run in progress_bar(all_runs, enabled=progress, desc="analyze", unit="run"):
         try:
-            measured.append(analyze_run(run, grid, window, min_step, chunk, threads, device))
+            measured.append(analyze_run(run, grid, window, min_step, chunk, threads, device,
+                                        source))
         except (NeverSolvedError, EmptyWindowError) as error:
             left_out.append({"run": printable(run.name), "path": printable(run.path),
                              "ensemble_size": run.ensemble_size, "seed": run.seed,

@@ -60,7 +60,14 @@ __all__ = [
     "ensemble_sizes",
     "checked_size",
     "rolling_mean",
+    "task_title",
+    "curves_task",
+    "TASK_TITLES",
 ]
+
+TASK_TITLES = {"swingup": "cart-pole swing-up",
+               "swingup-pixels": "cart-pole swing-up from pixels"}
+"""What the figures call a task (by ``run.json`` task id); other ids are shown as they are."""
 
 
 # --- reading ------------------------------------------------------------------------------------
@@ -71,10 +78,16 @@ def _is_curves(runs: Any) -> bool:
             and tuple(runs["return"].dims) == ("run", "step"))
 
 
+def _task_id(meta: dict) -> str:
+    """``run.json``'s task id: format 1's string, format 2's ``task.id``."""
+    task = meta.get("task")
+    return str(task.get("id", "")) if isinstance(task, dict) else str(task or "")
+
+
 def _evaluations(runs: Any, progress: bool,
-                 skipped: list | None = None) -> list[tuple[xr.Dataset, str, str]]:
-    """(evaluations, identifier, status) per run, from a path or from Run objects; folders a
-    path holds that could not be read go to ``skipped``."""
+                 skipped: list | None = None) -> list[tuple[xr.Dataset, str, str, str]]:
+    """(evaluations, identifier, status, task id) per run, from a path or from Run objects;
+    folders a path holds that could not be read go to ``skipped``."""
     if isinstance(runs, (str, Path)):
         root = Path(runs)
         items = []
@@ -82,7 +95,8 @@ def _evaluations(runs: Any, progress: bool,
         for path in _progress(paths, progress):
             meta = read_meta(path)
             ident = str(path.relative_to(root)) if path != root else path.name
-            items.append((evaluation_dataset(path, meta), ident, str(meta["status"])))
+            items.append((evaluation_dataset(path, meta), ident, str(meta["status"]),
+                          _task_id(meta)))
         return items
     if isinstance(runs, xr.Dataset):
         raise TypeError("a Dataset given as runs must be evaluation_curves' result (a 'return' "
@@ -98,7 +112,8 @@ def _evaluations(runs: Any, progress: bool,
             raise TypeError(f"runs must be a folder, a RunCollection or Runs; got a "
                             f"{type(run).__name__} among them")
         status = str(getattr(run, "status", "complete"))
-        items.append((run.evaluations, str(getattr(run, "path", run.name)), status))
+        items.append((run.evaluations, str(getattr(run, "path", run.name)), status,
+                      str(getattr(run, "task", ""))))
     return items
 
 
@@ -120,8 +135,8 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
       ``post_solve_evaluations``, ``forgetting_events``, ``lowest_post_solve_return`` (NaN if
       it never solved or has no evaluation after solving) and ``last_step``;
     * ``run`` coordinates: ``run`` (the run directory's name; the path below the folder where
-      names repeat), ``ensemble_size``, ``seed`` and ``status``;
-    * attribute ``solved_threshold`` when every run has the same one.
+      names repeat), ``ensemble_size``, ``seed``, ``status`` and ``task`` (the task id);
+    * attributes ``solved_threshold`` and ``task`` when every run has the same one.
 
     Runs are sorted by ensemble size, seed and name. A Dataset from this function given back
     as ``runs`` is returned as it is. ``progress``: a tqdm bar over the runs read.
@@ -133,11 +148,11 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
     items = _evaluations(runs, progress, skipped)
     if not items:
         raise RunError("no runs given: pass a folder of runs, a RunCollection or a list of Runs")
-    names = [str(ev.attrs.get("run", ident)) for ev, ident, _ in items]
+    names = [str(ev.attrs.get("run", ident)) for ev, ident, _, _ in items]
     if len(set(names)) != len(names):  # runs gathered from several folders may share names
-        names = [ident for _, ident, _ in items]
+        names = [ident for _, ident, _, _ in items]
     rows = []
-    for (ev, _, status), name in zip(items, names):
+    for (ev, _, status, task), name in zip(items, names):
         step = np.asarray(ev["step"].values, dtype=np.int64)
         ret = np.asarray(ev["return"].values, dtype=np.float64)
         keep = step >= 0  # a record without a step cannot be placed
@@ -149,7 +164,7 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
             else None
         after = ret[first_index + 1:] if first_index is not None else ret[:0]
         rows.append({
-            "name": name, "status": status, "step": step, "return": ret,
+            "name": name, "status": status, "task": task, "step": step, "return": ret,
             "ensemble_size": int(ev.attrs["ensemble_size"]), "seed": int(ev.attrs["seed"]),
             "threshold": threshold,
             "first_solve_step": (-1 if summary.first_solve_step is None
@@ -185,15 +200,37 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
         coords={"run": [r["name"] for r in rows], "step": steps,
                 "ensemble_size": per_run("ensemble_size", np.int64),
                 "seed": per_run("seed", np.int64),
-                "status": ("run", np.array([r["status"] for r in rows], dtype=str))},
+                "status": ("run", np.array([r["status"] for r in rows], dtype=str)),
+                "task": ("run", np.array([r["task"] for r in rows], dtype=str))},
     )
     if np.unique(thresholds).size == 1:
         ds.attrs["solved_threshold"] = float(thresholds[0])
+    tasks = {r["task"] for r in rows}
+    if len(tasks) == 1:
+        ds.attrs["task"] = tasks.pop()
     if skipped:  # folders below the root that could not be read (JSON list of notes)
         ds.attrs["skipped"] = json.dumps([f"not read: {s}" for s in skipped])
     ds["return"].attrs["long_name"] = "evaluation return"
     ds["step"].attrs["long_name"] = "training steps"
     return ds
+
+
+def task_title(task: str) -> str:
+    """A task id as the figures name it (:data:`TASK_TITLES`; an unknown id as it is)."""
+    return TASK_TITLES.get(task, task)
+
+
+def curves_task(runs: Any) -> str:
+    """The one task id of the runs (``""`` where run.json names none); ``ValueError`` when the
+    runs belong to several tasks, whose returns share no curve."""
+    curves = evaluation_curves(runs)
+    if "task" not in curves.coords:  # a Dataset from an older version
+        return ""
+    tasks = sorted({str(t) for t in curves["task"].values})
+    if len(tasks) > 1:
+        raise ValueError(f"the runs belong to several tasks ({', '.join(tasks)}), whose returns "
+                         "share no curve: plot each task's runs on their own (one folder each)")
+    return tasks[0] if tasks else ""
 
 
 # --- statistics ---------------------------------------------------------------------------------

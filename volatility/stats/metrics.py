@@ -16,6 +16,8 @@ coordinate), never indices, so they read the same whatever the action order. Def
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import torch
 import xarray as xr
@@ -27,6 +29,7 @@ from volatility.stats.qvalues import Updates, q_values_at_states, resolve_update
 __all__ = [
     "greedy_actions",
     "probe_decisions",
+    "recorded_decisions",
     "vote_greedy",
     "SOURCES",
     "ensemble_decision",
@@ -130,21 +133,63 @@ def _probe_coords(run: Run, index: np.ndarray, steps: np.ndarray, probe: np.ndar
     return coords
 
 
-def _from_records(run: Run, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    records = run.decision_records
-    kept = np.asarray(records["update"].values, dtype=np.int64)
+def _record_rows(run: Run, index: np.ndarray) -> np.ndarray:
+    """The rows of ``decisions.zarr`` holding the updates ``index`` (ValueError if one has
+    none)."""
+    kept = np.asarray(run.decision_records["update"].values, dtype=np.int64)
     rows = np.searchsorted(kept, index)
     absent = (rows >= len(kept)) | (kept[np.minimum(rows, len(kept) - 1)] != index)
     if absent.any():
         raise ValueError(f"update {int(index[absent][0])} of {run.name} has no decision record "
                          "(records are kept every "
                          f"{run.meta['decision_records'].get('every', 1)} updates)")
-    greedy = np.asarray(records["greedy"].isel(update=rows).values, dtype=np.int64)
+    return rows
+
+
+def _from_records(run: Run, index: np.ndarray, rows: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Recorded greedy indices ``[U, M, P]``, steps ``[U]`` and decision indices ``[U, P]``."""
+    records = run.decision_records
+    rows = _record_rows(run, index) if rows is None else rows
+    selection: slice | np.ndarray = rows
+    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+        selection = slice(int(rows[0]), int(rows[0]) + rows.size)  # a plain zarr slice
+    part = records.isel(update=selection)
+    greedy = np.asarray(part["greedy"].values, dtype=np.int64)
+    steps = np.asarray(part["step"].values, dtype=np.int64)
+    if "decision" in part:  # the vote as the learner cast it
+        return greedy, steps, np.asarray(part["decision"].values, dtype=np.int64)
     q_mean = None
-    if "q" in records:  # (update, member, action, probe) -> mean over members (update, probe, A)
-        q = np.asarray(records["q"].isel(update=rows).values, dtype=np.float32)
+    if "q" in part:  # (update, member, action, probe) -> mean over members (update, probe, A)
+        q = np.asarray(part["q"].values, dtype=np.float32)
         q_mean = np.moveaxis(q.mean(1), 1, -1)
-    return greedy, np.asarray(records["step"].isel(update=rows).values, dtype=np.int64), q_mean
+    chosen = vote_greedy(np.moveaxis(greedy, 1, -1), len(run.actions), q_mean)
+    return greedy, steps, np.asarray(chosen, dtype=np.int64)
+
+
+def recorded_decisions(run: Run, updates: Updates = None, chunk: int | None = None
+                       ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """The decision records of ``updates`` (default every recorded one), a chunk of updates at
+    a time: ``(updates [c], steps [c], greedy [c, M, P], decision [c, P])``, action indices.
+
+    ``decision`` is the recorded ``decision`` (the learner's vote) where the run records it,
+    else :func:`vote_greedy` of the recorded greedy actions (ties by the recorded ``q``).
+    ``chunk``: updates per piece (default: about 32 MiB of records).
+    """
+    records = run.decision_records
+    if records is None:
+        raise ValueError(f"{run.name} keeps no decision records")
+    if updates is None:
+        index = np.asarray(records["update"].values, dtype=np.int64)
+    else:
+        index = resolve_updates(run, updates)
+    rows = _record_rows(run, index)
+    per_update = 8 * records.sizes["probe"] * (run.ensemble_size + 1)
+    size = int(chunk) if chunk else max(1, (32 << 20) // per_update)
+    for start in range(0, len(index), size):
+        part = slice(start, start + size)
+        greedy, steps, decision = _from_records(run, index[part], rows[part])
+        yield index[part], steps, greedy, decision
 
 
 def probe_decisions(run: Run, updates: Updates = None, *, source: str = "auto",
@@ -154,9 +199,10 @@ def probe_decisions(run: Run, updates: Updates = None, *, source: str = "auto",
     The probe set is the ``probe_state`` of the run's decision records (``decisions.zarr``).
     With ``source="weights"`` the decision model is evaluated there (the decision is the
     training vote on the Q-values); with ``"records"`` the recorded greedy actions are read
-    (the decision is :func:`vote_greedy` of them, ties broken by the recorded ``q`` where it
-    is kept); ``"auto"`` reads the weights when every update asked for has them, so a run
-    that keeps weights only every k > 1 updates is read from its records. ``updates`` default:
+    (the decision is the recorded ``decision``, the learner's own vote, where the run keeps it,
+    else :func:`vote_greedy` of them, ties broken by the recorded ``q`` where it is kept);
+    ``"auto"`` reads the weights when every update asked for has them, so a run that keeps
+    weights only every k > 1 updates is read from its records. ``updates`` default:
     every recorded update.
 
     Returns a Dataset over ``(update, member, state)``: ``greedy_action``, ``decision`` and
@@ -190,8 +236,7 @@ def probe_decisions(run: Run, updates: Updates = None, *, source: str = "auto",
         greedy_values, decision_values = greedy.values, decision.values
         majority_values = majority.values
     else:
-        greedy_index, steps, q_mean = _from_records(run, index)  # [U, M, P]
-        chosen = vote_greedy(np.moveaxis(greedy_index, 1, -1), len(actions), q_mean)  # [U, P]
+        greedy_index, steps, chosen = _from_records(run, index)  # [U, M, P], [U], [U, P]
         greedy_values = actions[greedy_index]
         decision_values = actions[chosen]
         majority_values = (greedy_index == chosen[:, None, :]).sum(1).astype(np.int64)

@@ -29,6 +29,8 @@ __all__ = ["q_values", "iter_q_values", "q_values_at_states", "resolve_updates",
 Updates = int | slice | Sequence[int] | np.ndarray | None
 CHUNK_BYTES = 128 << 20
 """Default size of one chunk of Q-values (float32): sets how many updates are evaluated at once."""
+WEIGHT_CHUNK_BYTES = 256 << 20
+"""The most weights (float32) one default chunk reads: a cnn's update holds megabytes."""
 MEMORY_BUDGET_GIB = 4.0
 """The default memory budget of an analysis (GiB): grids whose working set
 (:func:`grid_working_set_bytes`) exceeds it are refused up front (:func:`check_grid_budget`)."""
@@ -173,12 +175,17 @@ def _action_coord(actions: Sequence[float]) -> np.ndarray:
     return values.astype(np.int64) if np.all(values == np.round(values)) else values
 
 
-def _chunk_updates(per_update_bytes: int, chunk: int | None) -> int:
+def _chunk_updates(per_update_bytes: int, chunk: int | None, run: Run | None = None) -> int:
+    """``chunk`` if given, else the updates of about :data:`CHUNK_BYTES` of Q-values (and, for
+    ``run``, at most :data:`WEIGHT_CHUNK_BYTES` of its weights)."""
     if chunk is not None:
         if chunk < 1:
             raise ValueError("chunk must be >= 1 update")
         return int(chunk)
-    return max(1, CHUNK_BYTES // max(1, per_update_bytes))
+    size = max(1, CHUNK_BYTES // max(1, per_update_bytes))
+    if run is not None:
+        size = min(size, max(1, WEIGHT_CHUNK_BYTES // max(1, run.update_bytes)))
+    return size
 
 
 # --- the kernels ------------------------------------------------------------------------------
@@ -237,8 +244,9 @@ def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None
     model = run.decision_model
     members, n_actions = run.ensemble_size, len(run.actions)
     n2, n1 = grid.shape
-    size = _chunk_updates(4 * members * n_actions * n2 * n1, chunk)
+    size = _chunk_updates(4 * members * n_actions * n2 * n1, chunk, run)
     fast = uses_fast_grid(run) and device.type == "cpu"
+    # float32, as the probe states of decision records are stored (a cnn renders from these)
     states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
                           dtype=torch.float32, device=device)
     workers = torch.get_num_threads() if threads is None else int(threads)
@@ -247,13 +255,13 @@ def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None
     with _worker_pool(workers if fast else 1) as pool:
         for start in range(0, len(index), size):
             stop = min(start + size, len(index))
-            params = run.parameters(index[start:stop])
             c = stop - start
-            flat = [p.reshape(c * p.shape[1], *p.shape[2:]).to(device)
-                    for p in params]  # [update*member]
-            if not fast:
-                q = model.values(flat, states).cpu()
+            if not fast:  # the members' shared arrays (a cnn's trunk) once per update
+                params = run.parameters(index[start:stop], broadcast=False)
+                q = model.update_values([p.to(device) for p in params], states).cpu()
             else:
+                params = run.parameters(index[start:stop])
+                flat = [p.reshape(c * p.shape[1], *p.shape[2:]) for p in params]
                 q = torch.empty(c * members, n_actions, n2, n1, dtype=torch.float32)
                 bounds = np.linspace(0, c * members, min(workers, c * members) + 1).astype(int)
                 pieces = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
@@ -267,7 +275,7 @@ def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None
                         piece(ab)
                 else:
                     list(pool.map(piece, pieces))
-            yield start, stop, q.view(c, members, n_actions, n2, n1)
+            yield start, stop, q.reshape(c, members, n_actions, n2, n1)
 
 
 # --- the public functions ---------------------------------------------------------------------
@@ -350,14 +358,13 @@ def q_values_at_states(run: Run, states: np.ndarray, updates: Updates = None,
     index = resolve_updates(run, updates)
     model = run.decision_model
     members, n_actions, n_states = run.ensemble_size, len(run.actions), states_t.shape[0]
-    size = _chunk_updates(4 * members * n_actions * n_states, chunk)
+    size = _chunk_updates(4 * members * n_actions * n_states, chunk, run)
     out = np.empty((len(index), members, n_actions, n_states), dtype=np.float32)
     for start in range(0, len(index), size):
         stop = min(start + size, len(index))
-        params = run.parameters(index[start:stop])
-        flat = [p.reshape(-1, *p.shape[2:]) for p in params]
-        q = model.values(flat, states_t)
-        out[start:stop] = q.view(stop - start, members, n_actions, n_states).numpy()
+        params = run.parameters(index[start:stop], broadcast=False)
+        q = model.update_values(params, states_t)
+        out[start:stop] = q.reshape(stop - start, members, n_actions, n_states).numpy()
     coords = {"update": index, "step": ("update", run.steps[index]),
               "member": np.arange(members), "action": _action_coord(run.actions),
               "state": np.arange(n_states)}

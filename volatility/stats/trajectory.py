@@ -62,7 +62,8 @@ def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr
     """The greedy ensemble of checkpoint ``update`` driven from the start state for ``steps``.
 
     The evaluation protocol of training (the task's ``evaluate``, with the run's task settings,
-    and the training vote over members). Returns a Dataset along ``time`` (0 = the start
+    and the training vote over members); a pixel task's policy sees the frames it renders, and a
+    cnn run's networks evaluate them as they come. Returns a Dataset along ``time`` (0 = the start
     state, ``steps + 1`` entries) with one variable per state variable, ``action`` (the action
     taken at that time; NaN at the last) and ``reward`` (received on arriving; NaN at 0);
     attrs ``run``, ``update``, ``step`` and ``return`` (the sum of the rewards).
@@ -78,8 +79,10 @@ def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr
     actions_taken: list[float] = []
     values = torch.tensor(run.actions, dtype=torch.float64)
 
-    def policy(states: torch.Tensor) -> torch.Tensor:
-        q = net(states.to(torch.float32))  # [member, n, action]
+    frames = getattr(net, "takes_frames", False)  # a cnn: a pixel task's policy gets frames
+
+    def policy(observed: torch.Tensor) -> torch.Tensor:
+        q = net(observed if frames else observed.to(torch.float32))  # [member, n, action]
         chosen = values[vote(q.movedim(0, -2))]
         actions_taken.append(float(chosen[0]))
         return chosen

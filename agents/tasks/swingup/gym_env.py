@@ -1,4 +1,5 @@
-"""The swing-up task as a gymnasium environment, and a numpy-only renderer of its states."""
+"""The swing-up task as gymnasium environments (state or grey-frame observations), and a
+numpy-only renderer of its states."""
 
 from __future__ import annotations
 
@@ -10,6 +11,13 @@ from gymnasium import spaces
 
 from agents.tasks.swingup.batch import START_STATE, ArrayLike, SwingUpBatch, as_array
 from agents.tasks.swingup.physics import SwingUpPhysics
+from agents.tasks.swingup.pixels import (
+    PIXEL_FORCE,
+    Screen,
+    frame_pairs,
+    previous_states,
+    render_grey,
+)
 
 # Colours (RGB) of the drawing.
 _BACKGROUND = (255, 255, 255)
@@ -177,3 +185,43 @@ class CartPoleSwingUp(gymnasium.Env):
             )
             return None
         return render_state(self._simulation.state[0], self.physics)
+
+
+class CartPoleSwingUpPixels(CartPoleSwingUp):
+    """:class:`CartPoleSwingUp` observed as two grey frames (the pixel task).
+
+    Observation: uint8 ``[2, H, W]``, the previous and the current frame drawn by
+    :func:`agents.tasks.swingup.pixels.render_grey` on ``screen`` (default :meth:`Screen.fit`
+    of the physics, 64 x 24). After a reset the previous frame is that of
+    :func:`agents.tasks.swingup.pixels.previous_states` of the state (so the start state, at
+    rest, is seen twice). ``physics`` defaults to :class:`SwingUpPhysics` with ``force = 0.2``
+    (the authors' pixel variant). Actions, reward, truncation and ``render()`` are the state
+    env's.
+    """
+
+    def __init__(
+        self, physics: SwingUpPhysics | None = None, screen: Screen | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        physics = physics if physics is not None else SwingUpPhysics(force=PIXEL_FORCE)
+        super().__init__(physics, render_mode=render_mode)
+        self.screen = screen if screen is not None else Screen.fit(physics)
+        self.observation_space = spaces.Box(
+            low=0, high=255, shape=(2,) + self.screen.shape, dtype=np.uint8
+        )
+        self._frame = np.zeros(self.screen.shape, dtype=np.uint8)
+
+    def _observation(self) -> np.ndarray:
+        state = self._simulation.state
+        pair = frame_pairs(previous_states(state, self.physics.control_dt), state, self.physics,
+                           self.screen)[0].numpy()
+        self._frame = pair[1].copy()
+        return pair
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """As :meth:`CartPoleSwingUp.step`; the observation is (last frame, new frame)."""
+        _, reward, terminated, truncated, info = super().step(action)
+        frame = render_grey(self._simulation.state, self.physics, self.screen)[0].numpy()
+        observation = np.stack((self._frame, frame))
+        self._frame = frame
+        return observation, reward, terminated, truncated, info

@@ -3,8 +3,9 @@
 A run's ``run.json`` names its model in ``decision_model.kind`` (``docs/run-format.md``). Each
 kind is a class registered with :func:`register`, built from a run's (version-2) metadata by
 its ``from_meta(meta, where)``, and evaluated through the interface of :class:`DecisionModel`;
-:func:`model_for` gives a run's model. The built-in kind ``mlp`` (:mod:`.mlp`) is the swing-up
-Q-network of the paper.
+:func:`model_for` gives a run's model. The built-in kinds are ``mlp`` (:mod:`.mlp`), the swing-up
+Q-network of the paper, and ``cnn`` (:mod:`.cnn`), the pixel crowd's shared convolutional trunk
+with one head per member.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from volatility.data.records import RunError
 __all__ = ["DecisionModel", "register", "model_for", "model_from_meta", "known_kinds"]
 
 _REGISTRY: dict[str, Any] = {}
-_BUILTIN = {"mlp": "volatility.data.models.mlp"}
+_BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn"}
 """Built-in kinds, imported when first asked for."""
 
 
@@ -31,7 +32,10 @@ class DecisionModel:
     ``values`` is the general evaluation every kind has; ``grid_values`` and ``slice_changes``
     are fast paths a kind may offer (``fast_grid``, ``fast_slices`` say whether it does).
     Parameters are the run's checkpoint arrays :attr:`parameters` as float32 tensors with one
-    leading *network* dimension (updates x members flattened).
+    leading *network* dimension (updates x members flattened; an array shared by the members,
+    :attr:`shared`, repeated for each). :meth:`update_values` takes them as stored instead
+    (``[update, member, ...]``, shared arrays ``[update, ...]``), so a model can evaluate what
+    the members share once per update.
     """
 
     kind: str = ""
@@ -40,6 +44,8 @@ class DecisionModel:
     actions: tuple[float, ...] = ()
     """The discrete action values (``action_space.values``)."""
     state_variables: tuple[str, ...] = ()
+    shared: tuple[str, ...] = ()
+    """The arrays of :attr:`parameters` without a ``member`` dimension (shared by the members)."""
     fast_grid: bool = False
     """Whether :meth:`grid_values` is offered (a fast path over regular 2-D grids)."""
     fast_slices: bool = False
@@ -48,6 +54,29 @@ class DecisionModel:
     def values(self, params: Sequence[torch.Tensor], states: torch.Tensor) -> torch.Tensor:
         """Values of networks ``[N, ...]`` at states ``[P, S]`` -> ``[N, action, P]`` float32."""
         raise NotImplementedError(f"decision model {self.kind!r} does not evaluate states")
+
+    def update_values(self, params: Sequence[torch.Tensor], states: torch.Tensor
+                      ) -> torch.Tensor:
+        """Values of a chunk of updates at states ``[P, S]`` -> ``[U, M, action, P]``.
+
+        ``params`` as :meth:`volatility.data.runs.Run.parameters` ``(broadcast=False)`` gives
+        them: ``[U, M, ...]``, the :attr:`shared` arrays ``[U, ...]``. This default repeats the
+        shared arrays for every member and calls :meth:`values`.
+        """
+        shared = set(self.shared)
+        names = list(self.parameters) or [""] * len(params)
+        own = [p for n, p in zip(names, params) if n not in shared]
+        n_updates, members = own[0].shape[:2]
+        flat = [(p.unsqueeze(1).expand(n_updates, members, *p.shape[1:]) if n in shared else p)
+                .reshape(n_updates * members, *p.shape[(1 if n in shared else 2):])
+                for n, p in zip(names, params)]
+        q = self.values(flat, states)
+        return q.view(n_updates, members, *q.shape[1:])
+
+    def networks(self, params: Sequence[torch.Tensor], update: int = -1, step: int = -1) -> Any:
+        """One checkpoint's networks, callable on states (``params`` of one update, as stored,
+        without the update dimension); kinds that offer it override this."""
+        raise NotImplementedError(f"decision model {self.kind!r} has no networks to call")
 
     def grid_values(self, params: Sequence[torch.Tensor], grid: Any, out: torch.Tensor) -> None:
         """Values over a :class:`~volatility.data.grid.StateGrid` into ``out [N, A, n2, n1]``

@@ -1,0 +1,290 @@
+"""The pixel crowd DQN's costs, measured side by side in one process.
+
+* ``update``: one Adam update of an N_e-member crowd, each member its own minibatch of ``B``
+  through the shared trunk and the stacked heads, against (a) one network trained on one
+  minibatch of ``N_e * B`` (goal: the crowd within 1.5x), (b) the same trunk call with a Python
+  loop over the members' heads, and (c) a loop over the members, each through the trunk and its
+  head (goal: the crowd at least 5x faster than a loop), for N_e = 10 and 50. The variants run
+  interleaved, repetition by repetition, so machine noise hits them alike.
+* ``shares``: where a training episode's time goes (acting, rendering, updates, decision
+  records, evaluation) for N_e = 1 and 10 on the default settings; the renderer's share counts
+  every frame drawn (acting, sampled batches, evaluation); goals: rendering < 10%, decision
+  records < 1/3 of training time.
+* ``throughput``: env steps/s with updates of a whole run for N_e = 1 and 10, beside
+  Stable-Baselines3 DQN with its CnnPolicy on the same frames at the same minibatch and update
+  rate (``pip install stable-baselines3``; its NatureCNN needs frames of 36 pixels or more, so
+  that comparison runs on the 84 x 84 screen, ours on both screens).
+
+    python benchmarks/bench_pixels.py [--threads 2] [--parts update,shares,throughput]
+        [--repeats 5] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+import agents.algorithms.crowddqn as crowddqn
+import agents.tasks.swingup.pixel_task as pixel_task
+from agents.algorithms.crowddqn import CrowdDQN, CrowdDQNConfig
+from agents.core.convnets import ConvCrowd
+from agents.tasks import get as get_task
+
+FRAMES = (2, 24, 64)
+
+
+# --- one update ---------------------------------------------------------------------------------
+
+
+def _adam(net: ConvCrowd) -> torch.optim.Adam:
+    return torch.optim.Adam(net.params, lr=1e-3, foreach=False)
+
+
+def _head(net: ConvCrowd, features: torch.Tensor, member: int) -> torch.Tensor:
+    """Member ``member``'s head alone on ``features [B, F]``."""
+    head = net.params[2 * len(net.conv):]
+    z = features
+    for i in range(len(head) // 2):
+        z = z @ head[2 * i][member] + head[2 * i + 1][member]
+        if i < len(head) // 2 - 1:
+            z = torch.tanh(z)
+    return z
+
+
+def update_variants(members: int, batch: int) -> dict:
+    """Closures doing one Adam update each, on the same shapes of data."""
+    frames = torch.randint(0, 256, (members, batch, *FRAMES), dtype=torch.uint8)
+    targets = torch.randn(members, batch)
+    actions = torch.randint(0, 3, (members, batch))
+    crowd, single = ConvCrowd(members, 3, FRAMES), ConvCrowd(1, 3, FRAMES)
+    heads_loop, members_loop = ConvCrowd(members, 3, FRAMES), ConvCrowd(members, 3, FRAMES)
+    opts = {k: _adam(n) for k, n in (("crowd", crowd), ("single", single),
+                                      ("heads_loop", heads_loop),
+                                      ("members_loop", members_loop))}
+
+    def td(q, m=None):
+        a = actions if m is None else actions[m]
+        t = targets if m is None else targets[m]
+        return (q.gather(-1, a.unsqueeze(-1)).squeeze(-1) - t).square().mean(-1).sum()
+
+    def step(name, loss_fn):
+        opts[name].zero_grad(set_to_none=True)
+        loss_fn().backward()
+        opts[name].step()
+
+    def crowd_update():
+        step("crowd", lambda: td(crowd.q_members(frames)))
+
+    def single_update():
+        flat = frames.reshape(1, members * batch, *FRAMES)
+        step("single", lambda: (single.q_members(flat).gather(
+            -1, actions.reshape(1, -1, 1)).squeeze(-1) - targets.reshape(1, -1)).square()
+            .mean())
+
+    def heads_loop_update():
+        def loss():
+            features = heads_loop.trunk(frames.reshape(members * batch, *FRAMES))
+            features = features.reshape(members, batch, -1)
+            return sum(td(_head(heads_loop, features[m], m), m) for m in range(members))
+        step("heads_loop", loss)
+
+    def members_loop_update():
+        def loss():
+            return sum(td(_head(members_loop, members_loop.trunk(frames[m]), m), m)
+                       for m in range(members))
+        step("members_loop", loss)
+
+    return {"crowd": crowd_update, "single": single_update, "heads_loop": heads_loop_update,
+            "members_loop": members_loop_update}
+
+
+def measure_update(members: int, batch: int, repeats: int) -> dict:
+    variants = update_variants(members, batch)
+    for run in variants.values():  # warm-up
+        run()
+    times = {k: [] for k in variants}
+    for _ in range(repeats):
+        for name, run in variants.items():
+            t0 = time.perf_counter()
+            run()
+            times[name].append(time.perf_counter() - t0)
+    best = {k: statistics.median(v) for k, v in times.items()}
+    return {"members": members, "batch": batch, "seconds": best,
+            "crowd_over_single": best["crowd"] / best["single"],
+            "heads_loop_over_crowd": best["heads_loop"] / best["crowd"],
+            "members_loop_over_crowd": best["members_loop"] / best["crowd"]}
+
+
+# --- where an episode's time goes ---------------------------------------------------------------
+
+
+class RenderClock:
+    """Counts the seconds spent in the renderer, wherever the learner and the task call it."""
+
+    def __init__(self):
+        self.seconds = 0.0
+        self.frames = 0
+        self._saved = []
+
+    def __enter__(self):
+        for module in (crowddqn, pixel_task):
+            original = module.render_grey
+
+            def timed(*args, _original=original, **kwargs):
+                t0 = time.perf_counter()
+                out = _original(*args, **kwargs)
+                self.seconds += time.perf_counter() - t0
+                self.frames += len(out)
+                return out
+
+            self._saved.append((module, original))
+            module.render_grey = timed
+        return self
+
+    def __exit__(self, *exc):
+        for module, original in self._saved:
+            module.render_grey = original
+
+
+def measure_shares(members: int, episodes: int, settings=None) -> dict:
+    """Time one seed's training episodes (after a warm-up one), every one with its evaluation
+    amortised as the default config schedules it (every ``evaluation_every`` episodes)."""
+    config = CrowdDQNConfig(ensemble_size=members, evaluation_every=1)
+    task = get_task("swingup-pixels", settings)
+    learner = CrowdDQN(config, [0], task=task)
+    learner.run_episode()
+    totals = dict.fromkeys(("act", "render", "update", "record", "evaluate"), 0.0)
+    wall = 0.0
+    with RenderClock() as clock:
+        for _ in range(episodes):
+            result = learner.run_episode()
+            for k, v in result.timings.items():
+                totals[k] += v
+            wall += result.wall_time
+    every = CrowdDQNConfig().evaluation_every
+    per_episode = {k: v / episodes for k, v in totals.items()}
+    per_episode["evaluate"] /= every  # the default schedule evaluates every `every` episodes
+    renders = clock.seconds / episodes - (1 - 1 / every) * _eval_render_share(learner)
+    wall = wall / episodes - (1 - 1 / every) * totals["evaluate"] / episodes
+    return {"members": members, "episode_seconds": wall, "seconds": per_episode,
+            "renderer_seconds": renders, "renderer_share": renders / wall,
+            "record_share": per_episode["record"] / wall,
+            "steps_per_second": config.steps_per_episode / wall}
+
+
+def _eval_render_share(learner: CrowdDQN) -> float:
+    """Renderer seconds of one evaluation (measured on its own)."""
+    with RenderClock() as clock:
+        learner.evaluate()
+    return clock.seconds
+
+
+# --- whole-run throughput beside Stable-Baselines3 ------------------------------------------------
+
+
+def ours_throughput(members: int, settings, episodes: int) -> float:
+    """Env steps/s with updates (no evaluation) of one seed on ``settings``' screen."""
+    config = CrowdDQNConfig(ensemble_size=members, evaluation_every=10**9)
+    learner = CrowdDQN(config, [0], task=get_task("swingup-pixels", settings))
+    learner.run_episode()
+    t0 = time.perf_counter()
+    for _ in range(episodes):
+        learner.run_episode()
+    return episodes * config.steps_per_episode / (time.perf_counter() - t0)
+
+
+def sb3_throughput(episodes: int) -> float | None:
+    """Stable-Baselines3 DQN (CnnPolicy) on CartPoleSwingUpPixels-v0 at 84 x 84 with our
+    minibatch (128) and update rate (100 updates per 1000 steps): env steps/s."""
+    try:
+        import gymnasium
+        from stable_baselines3 import DQN
+    except ImportError:
+        return None
+    import agents  # noqa: F401  (registers the envs)
+
+    config = CrowdDQNConfig()
+    env = gymnasium.make("agents:CartPoleSwingUpPixels-v0", screen={"width": 84, "height": 84})
+    model = DQN("CnnPolicy", env, batch_size=config.batch_size, learning_starts=0,
+                train_freq=(config.steps_per_episode, "step"),
+                gradient_steps=config.replays_per_episode * config.adam_steps,
+                buffer_size=(episodes + 1) * config.steps_per_episode, learning_rate=1e-3,
+                gamma=config.gamma, exploration_initial_eps=0.1, exploration_final_eps=0.1,
+                policy_kwargs={"normalize_images": True}, device="cpu", verbose=0, seed=0)
+    model.learn(total_timesteps=config.steps_per_episode)  # warm-up
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=episodes * config.steps_per_episode,
+                reset_num_timesteps=False)
+    return episodes * config.steps_per_episode / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--parts", default="update,shares,throughput",
+                        help="comma-separated parts to run (default all)")
+    parser.add_argument("--repeats", type=int, default=5, help="update repetitions (default 5)")
+    parser.add_argument("--episodes", type=int, default=2,
+                        help="episodes per shares/throughput measurement (default 2)")
+    parser.add_argument("--batch", type=int, default=CrowdDQNConfig.batch_size,
+                        help="per-member minibatch of the update part (default: the config's)")
+    parser.add_argument("--json", type=Path, default=Path("benchmarks/results/bench_pixels.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    parts = set(args.parts.split(","))
+    print(f"pixel crowd DQN, torch threads = {args.threads}, screen 64x24 unless said")
+    result: dict = {"threads": args.threads}
+    if "update" in parts:
+        print(f"\none Adam update, {args.batch} samples per member (median of {args.repeats})")
+        print(f"{'N_e':>5}{'crowd ms':>10}{'single ms':>11}{'crowd/single':>14}"
+              f"{'heads loop/crowd':>18}{'members loop/crowd':>20}")
+        result["update"] = []
+        for members in (10, 50):
+            r = measure_update(members, args.batch, args.repeats)
+            result["update"].append(r)
+            s = r["seconds"]
+            print(f"{members:>5}{1e3 * s['crowd']:>10.1f}{1e3 * s['single']:>11.1f}"
+                  f"{r['crowd_over_single']:>14.2f}{r['heads_loop_over_crowd']:>18.2f}"
+                  f"{r['members_loop_over_crowd']:>20.2f}")
+    if "shares" in parts:
+        print("\nwhere an episode (1000 steps, 100 updates) goes, one seed, default settings")
+        print(f"{'N_e':>5}{'s/episode':>11}{'act':>7}{'render':>8}{'update':>8}{'record':>8}"
+              f"{'eval':>7}{'renderer %':>12}{'records %':>11}{'steps/s':>9}")
+        result["shares"] = []
+        for members in (1, 10):
+            r = measure_shares(members, args.episodes)
+            result["shares"].append(r)
+            s = r["seconds"]
+            print(f"{members:>5}{r['episode_seconds']:>11.2f}{s['act']:>7.2f}{s['render']:>8.2f}"
+                  f"{s['update']:>8.2f}{s['record']:>8.2f}{s['evaluate']:>7.2f}"
+                  f"{100 * r['renderer_share']:>12.1f}{100 * r['record_share']:>11.1f}"
+                  f"{r['steps_per_second']:>9.0f}")
+    if "throughput" in parts:
+        print("\nenv steps/s with updates (no evaluation), one seed")
+        rows = []
+        for label, settings in (("64x24", None),
+                                ("84x84", {"screen": {"width": 84, "height": 84}})):
+            for members in (1, 10):
+                rows.append({"learner": "crowd DQN", "screen": label, "members": members,
+                             "steps_per_second": ours_throughput(members, settings,
+                                                                 args.episodes)})
+        sb3 = sb3_throughput(args.episodes)
+        rows.append({"learner": "SB3 DQN CnnPolicy", "screen": "84x84", "members": 1,
+                     "steps_per_second": sb3})
+        result["throughput"] = rows
+        for row in rows:
+            value = "not installed" if row["steps_per_second"] is None else \
+                f"{row['steps_per_second']:.0f}"
+            print(f"{row['learner']:>20}{row['screen']:>7} N_e={row['members']:<3}{value:>14}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,397 @@
+"""The ``cnn`` decision model: a shared convolutional trunk on rendered frames, one head per member.
+
+``run.json`` ``decision_model`` (``docs/run-format.md``)::
+
+    {"kind": "cnn", "observation": {"frames": 2, "scale": 1/255, "previous": "linear",
+                                    "screen": {...}},
+     "conv": [{"weights": "conv0_w", "bias": "conv0_b", "stride": 2}, ...],
+     "conv_activation": "relu", "dense": [["fc0_w", "fc0_b"], ..., ["out_w", "out_b"]],
+     "dense_activation": "tanh", "shared": ["conv0_w", "conv0_b", ...],
+     "parameters": [...], "output": "q"}
+
+The network sees a state as the frames its task renders (``task.observe(
+task.previous_states(s), s)``, the task from ``run.json`` ``task`` through
+:func:`agents.tasks.get`): ``x = frames * scale``; ``h = act(conv2d(h, w, b, stride))`` per
+convolution (no padding); ``z = h.flatten(1)`` (channel, row, column); ``z = act(z @ w + b)``
+per dense layer but the last, which is linear: one Q per action.
+
+The convolutions (``shared``: no ``member`` dimension in ``checkpoints.zarr``) are evaluated
+once per update for all its members, and the updates of a chunk together: the first layer as
+one convolution with every update's filters side by side (the frames are the same), the next
+ones as grouped convolutions (a group per update). The members' heads are batched matrix
+products, never a Python loop over members. :func:`conv_features` gives the convolutional
+layers' activations of one network (Figure 10).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from volatility.data.models import DecisionModel, register
+from volatility.data.records import RunError
+
+__all__ = ["ConvNetSpec", "ConvNetworks", "conv_features", "BLOCK_FLOATS", "FRAME_CACHE_BYTES"]
+
+BLOCK_FLOATS = 1 << 23
+"""The largest intermediate (float32 values) one block of updates x states may hold (32 MiB)."""
+FRAME_CACHE_BYTES = 64 << 20
+"""States whose frames take at most this are rendered once and kept (a grid, a probe set)."""
+
+_ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "identity": lambda x: x}
+
+
+def _act(name: str, x: torch.Tensor) -> torch.Tensor:
+    return _ACTIVATIONS[name](x)
+
+
+@register("cnn")
+class ConvNetSpec(DecisionModel):
+    """A run's convolutional crowd (``decision_model`` of kind ``cnn``), checked, ready to
+    evaluate on states (rendered through the run's task) or on frames."""
+
+    def __init__(self, *, conv: Sequence[tuple[str, str, int]], dense: Sequence[tuple[str, str]],
+                 conv_activation: str, dense_activation: str, parameter_names: Sequence[str],
+                 shared: Sequence[str], actions: Sequence[float], state_variables: Sequence[str],
+                 observation: Mapping[str, Any], task_id: str, task_settings: Mapping[str, Any],
+                 where: Path | str = "run"):
+        self.conv = tuple((str(w), str(b), int(s)) for w, b, s in conv)
+        self.dense = tuple((str(w), str(b)) for w, b in dense)
+        self.conv_activation = conv_activation
+        self.dense_activation = dense_activation
+        self.parameter_names = tuple(parameter_names)
+        self.shared = tuple(shared)
+        self.actions = tuple(float(a) for a in actions)
+        self.state_variables = tuple(state_variables)
+        self.observation = dict(observation)
+        self.scale = float(self.observation.get("scale", 1.0 / 255.0))
+        self.task_id = task_id
+        self.task_settings = dict(task_settings)
+        self.where = where
+        self._task = None
+        self._frames: tuple[Any, torch.Tensor] | None = None
+        position = {n: i for i, n in enumerate(self.parameter_names)}
+        self._conv_at = [(position[w], position[b]) for w, b, _ in self.conv]
+        self._dense_at = [(position[w], position[b]) for w, b in self.dense]
+
+    @property
+    def parameters(self) -> tuple[str, ...]:  # type: ignore[override]
+        """The checkpoint arrays, in ``decision_model.parameters`` order."""
+        return self.parameter_names
+
+    @property
+    def screen(self) -> dict[str, Any]:
+        """``observation.screen`` (the renderer's screen, ``Screen.to_dict()``)."""
+        return dict(self.observation.get("screen") or {})
+
+    def hidden_width(self) -> int:
+        """Per grid state and action, the float32 values the general path keeps beyond Q: the
+        grid's rendered frames (uint8), kept while a grid is analysed; the activations are
+        bounded by :data:`BLOCK_FLOATS` whatever the grid."""
+        screen = self.screen
+        pixels = int(screen.get("width", 84)) * int(screen.get("height", 84))
+        frames = int(self.observation.get("frames", 2))
+        return max(1, math.ceil(frames * pixels / (4 * 3 * max(1, len(self.actions)))))
+
+    @classmethod
+    def from_meta(cls, meta: dict[str, Any], where: Path | str) -> ConvNetSpec:
+        """Parse and check a version-2 run.json's ``decision_model``; raise :class:`RunError`
+        naming the problem."""
+        net = meta.get("decision_model")
+
+        def bad(problem: str) -> RunError:
+            return RunError(f"{where}: run.json 'decision_model' {problem} (see "
+                            "docs/run-format.md, 'decision_model', kind cnn); fix the writer or "
+                            "the file")
+
+        space = meta.get("action_space") or {}
+        if space.get("kind") != "discrete":
+            raise RunError(f"{where}: a cnn decision model needs a discrete action_space, got "
+                           f"kind {space.get('kind')!r}; analyse the run with the program that "
+                           "wrote it")
+        try:
+            conv = [(c["weights"], c["bias"], int(c.get("stride", 1))) for c in net["conv"]]
+            dense = [(w, b) for w, b in net["dense"]]
+            actions = [float(a) for a in space["values"]]
+            names = list(net.get("parameters") or [n for pair in
+                                                   [*(c[:2] for c in conv), *dense]
+                                                   for n in pair])
+            shared = list(net.get("shared", [n for c in conv for n in c[:2]]))
+            observation = dict(net.get("observation") or {})
+        except (KeyError, TypeError, ValueError, AttributeError) as error:
+            raise bad(f"lacks or mangles {error}") from None
+        if not conv or not dense:
+            raise bad("needs at least one conv and one dense layer")
+        if any(s < 1 for _, _, s in conv):
+            raise bad("has a stride below 1")
+        for key in ("conv_activation", "dense_activation"):
+            if net.get(key, "relu" if key == "conv_activation" else "tanh") not in _ACTIVATIONS:
+                raise bad(f"has {key} {net.get(key)!r}; this reader knows "
+                          f"{', '.join(_ACTIVATIONS)}")
+        used = [n for c in conv for n in c[:2]] + [n for pair in dense for n in pair]
+        if not all(isinstance(n, str) for n in [*names, *used, *shared]):
+            raise bad("names a parameter that is not a string")
+        missing = [n for n in used if n not in names]
+        if missing:
+            raise bad(f"uses {', '.join(missing)}, which are not among its parameters")
+        trunk = {n for c in conv for n in c[:2]}
+        if set(shared) != trunk:
+            raise bad(f"shares {sorted(shared)}; this reader evaluates runs whose shared arrays "
+                      f"are exactly the convolutions' ({sorted(trunk)})")
+        scale = observation.get("scale", 1.0 / 255.0)
+        if not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale == 0:
+            raise bad(f"has an observation scale of {scale!r}")
+        arrays = (meta.get("stores") or {}).get("checkpoints.zarr", {}).get("arrays", {})
+        for name in used:
+            dims = (arrays.get(name) or {}).get("dims")
+            if isinstance(dims, list) and ("member" in dims) == (name in trunk):
+                raise bad(f"has {name} {'with' if name in trunk else 'without'} a member "
+                          f"dimension in stores; the convolutions are shared, the dense layers "
+                          "one per member")
+        if not actions:
+            raise bad("has no actions (action_space.values)")
+        task = meta.get("task") or {}
+        return cls(conv=conv, dense=dense, conv_activation=net.get("conv_activation", "relu"),
+                   dense_activation=net.get("dense_activation", "tanh"), parameter_names=names,
+                   shared=shared, actions=actions,
+                   state_variables=[v["name"] for v in task.get("state", [])],
+                   observation=observation, task_id=str(task.get("id")),
+                   task_settings=task.get("settings") or {}, where=where)
+
+    # -- the frames ----------------------------------------------------------------------------
+
+    @property
+    def task(self):
+        """The run's task (:func:`agents.tasks.get` of ``task.id`` and ``task.settings``): it
+        renders the frames the network sees."""
+        if self._task is None:
+            import agents.tasks
+
+            try:
+                task = agents.tasks.get(self.task_id, dict(self.task_settings))
+            except (TypeError, ValueError, KeyError) as error:
+                raise RunError(f"{self.where}: its task {self.task_id!r} cannot render frames "
+                               f"({error}); a cnn run needs a task this version knows (or a "
+                               "newer crowd-volatility)") from None
+            if not hasattr(task, "observe") or not hasattr(task, "previous_states"):
+                raise RunError(f"{self.where}: its task {self.task_id!r} draws no observations "
+                               "(observe, previous_states), so its cnn cannot be evaluated")
+            self._task = task
+        return self._task
+
+    def render(self, states: torch.Tensor) -> torch.Tensor:
+        """The frames the network sees at ``states [P, S]``: ``uint8 [P, frames, H, W]`` on the
+        states' device (``task.observe(task.previous_states(s), s)``, in float64)."""
+        s = states.to(torch.float64)
+        frames = self.task.observe(self.task.previous_states(s), s)
+        return torch.as_tensor(frames).to(states.device)
+
+    def frames(self, states: torch.Tensor) -> torch.Tensor:
+        """:meth:`render`, kept for the last states asked for when they are few (a grid)."""
+        key = (tuple(states.shape), str(states.device), states.dtype,
+               hash(states.detach().cpu().numpy().tobytes()))
+        if self._frames is not None and self._frames[0] == key:
+            return self._frames[1]
+        frames = self.render(states)
+        if frames.numel() <= FRAME_CACHE_BYTES:
+            self._frames = (key, frames)
+        return frames
+
+    # -- evaluation ----------------------------------------------------------------------------
+
+    def _split(self, params: Sequence[torch.Tensor]):
+        trunk = [(params[w], params[b], stride)
+                 for (w, b), (_, _, stride) in zip(self._conv_at, self.conv)]
+        heads = [(params[w], params[b]) for w, b in self._dense_at]
+        return trunk, heads
+
+    def forward(self, params: Sequence[torch.Tensor], frames: torch.Tensor) -> torch.Tensor:
+        """Q of ``U`` updates: the convolutions ``[U, ...]`` (no member dimension), the heads
+        ``[U, M, ...]``, at frames ``[P, C, H, W]`` (uint8 grey levels, or floats on the same
+        scale) -> ``[U, M, A, P]`` float32, in blocks of updates and frames."""
+        trunk, heads = self._split(params)
+        n_updates, members = heads[0][0].shape[:2]
+        n_frames = frames.shape[0]
+        if frames.ndim != 4 or frames.shape[1] != trunk[0][0].shape[2]:
+            raise ValueError(f"frames must be [n, {trunk[0][0].shape[2]}, H, W] (the first "
+                             f"convolution's inputs), got {tuple(frames.shape)}")
+        per_pair = self._floats_per_pair(frames.shape[1:], trunk, heads)
+        updates_per_block = max(1, min(n_updates, BLOCK_FLOATS // (per_pair * min(n_frames, 64))))
+        frames_per_block = max(1, BLOCK_FLOATS // (per_pair * updates_per_block))
+        out = torch.empty(n_updates, members, len(self.actions), n_frames, dtype=torch.float32,
+                          device=frames.device)
+        for u0 in range(0, n_updates, updates_per_block):
+            u1 = min(u0 + updates_per_block, n_updates)
+            block_trunk = [(w[u0:u1], b[u0:u1], s) for w, b, s in trunk]
+            block_heads = [(w[u0:u1], b[u0:u1]) for w, b in heads]
+            for p0 in range(0, n_frames, frames_per_block):
+                p1 = min(p0 + frames_per_block, n_frames)
+                features = self._trunk(block_trunk, frames[p0:p1])
+                out[u0:u1, :, :, p0:p1] = self._heads(block_heads, features)
+        return out
+
+    @staticmethod
+    def _floats_per_pair(frame_shape, trunk, heads) -> int:
+        """The float32 values one (update, frame) pair holds at once on the widest layer (the
+        input, a convolution's output, or all members' widest dense layer), doubled for the
+        temporaries."""
+        channels, rows, cols = (int(v) for v in frame_shape)
+        widest = channels * rows * cols
+        for w, _, stride in trunk:
+            rows = (rows - w.shape[-2]) // stride + 1
+            cols = (cols - w.shape[-1]) // stride + 1
+            widest = max(widest, w.shape[1] * max(rows, 1) * max(cols, 1))
+        members = heads[0][0].shape[1]
+        hidden = max(w.shape[-1] for w, _ in heads)
+        return int(max(widest, members * hidden) * 2)
+
+    def _trunk(self, trunk, frames: torch.Tensor) -> torch.Tensor:
+        """Features ``[U, P, F]`` of frames ``[P, C, H, W]`` under ``U`` trunks."""
+        n_updates = trunk[0][0].shape[0]
+        x = frames.to(torch.float32) * self.scale  # grey levels (uint8 or float) as trained
+        for k, (w, b, stride) in enumerate(trunk):
+            out_channels = w.shape[1]
+            x = F.conv2d(x, w.reshape(n_updates * out_channels, *w.shape[2:]),
+                         b.reshape(n_updates * out_channels), stride=stride,
+                         groups=1 if k == 0 else n_updates)
+            x = _act(self.conv_activation, x)
+        n_frames = x.shape[0]
+        return x.reshape(n_frames, n_updates, -1).transpose(0, 1)  # [U, P, F]
+
+    def _heads(self, heads, features: torch.Tensor) -> torch.Tensor:
+        """Every member's head on its update's features ``[U, P, F]`` -> ``[U, M, A, P]``."""
+        n_updates, n_frames, _ = features.shape
+        w, b = heads[0]
+        members, fan_in, fan_out = w.shape[1:]
+        # The first dense layer: one matmul per update for all its members.
+        z = torch.bmm(features, w.permute(0, 2, 1, 3).reshape(n_updates, fan_in,
+                                                                 members * fan_out))
+        z = z.view(n_updates, n_frames, members, fan_out).permute(0, 2, 1, 3)
+        z = (z + b[:, :, None, :]).reshape(n_updates * members, n_frames, fan_out)
+        for w, b in heads[1:]:
+            z = _act(self.dense_activation, z)
+            z = torch.baddbmm(b.reshape(n_updates * members, 1, -1), z,
+                              w.reshape(n_updates * members, *w.shape[2:]))
+        return z.view(n_updates, members, n_frames, -1).transpose(2, 3)
+
+    def update_values(self, params: Sequence[torch.Tensor], states: torch.Tensor
+                      ) -> torch.Tensor:
+        """Q of a chunk of updates at states ``[P, S]``: ``params`` as
+        :meth:`volatility.data.runs.Run.parameters` ``(broadcast=False)`` gives them (the
+        convolutions ``[U, ...]``, the heads ``[U, M, ...]``) -> ``[U, M, A, P]``; the trunk
+        runs once per update."""
+        return self.forward(params, self.frames(states))
+
+    def values(self, params: Sequence[torch.Tensor], states: torch.Tensor) -> torch.Tensor:
+        """``N`` networks (every array ``[N, ...]``, the trunk too) at states ``[P, S]`` ->
+        ``[N, A, P]``. Consecutive networks with equal trunks (the members of one update) share
+        one trunk evaluation."""
+        n = params[0].shape[0]
+        trunk_at = [i for pair in self._conv_at for i in pair]
+        same = torch.ones(max(n - 1, 0), dtype=torch.bool, device=params[0].device)
+        for i in trunk_at:
+            p = params[i].reshape(n, -1)
+            same &= (p[1:] == p[:-1]).all(1)
+        starts = [0] + [k + 1 for k in torch.nonzero(~same).flatten().tolist()]
+        lengths = np.diff([*starts, n])
+        frames = self.frames(states)
+        if len(set(lengths.tolist())) == 1:  # groups of one size: all in one pass
+            groups, size = len(starts), int(lengths[0])
+            grouped = [p[::size] if i in trunk_at else p.reshape(groups, size, *p.shape[1:])
+                       for i, p in enumerate(params)]
+            return self.forward(grouped, frames).reshape(n, len(self.actions), -1)
+        out = torch.empty(n, len(self.actions), states.shape[0], dtype=torch.float32,
+                          device=frames.device)
+        for start, length in zip(starts, lengths.tolist()):  # a loop over trunks, not members
+            part = [p[start:start + 1] if i in trunk_at else p[None, start:start + length]
+                    for i, p in enumerate(params)]
+            out[start:start + length] = self.forward(part, frames)[0]
+        return out
+
+    def networks(self, params: Sequence[torch.Tensor], update: int = -1,
+                 step: int = -1) -> ConvNetworks:
+        """One update's networks (the trunk as stored, the heads ``[M, ...]``)."""
+        return ConvNetworks(self, params, update, step)
+
+
+def conv_features(spec: ConvNetSpec, params: Sequence[torch.Tensor] | Mapping[str, Any],
+                  frames: Any) -> list[torch.Tensor]:
+    """Each convolutional layer's activations (after its activation, ReLU) of one network at
+    frames ``[N, C, H, W]`` (uint8 grey levels, NumPy or torch) -> ``[[N, C_k, h_k, w_k], ...]``.
+
+    ``params`` are one update's arrays in ``spec.parameters`` order (the trunk without any
+    leading dimension; the heads are not used) or a mapping name -> array.
+    """
+    if isinstance(params, Mapping):
+        params = [params[n] if n in params else torch.zeros(0) for n in spec.parameters]
+    tensors = [torch.as_tensor(np.asarray(p) if not isinstance(p, torch.Tensor) else p,
+                               dtype=torch.float32) for p in params]
+    x = torch.as_tensor(np.asarray(frames) if not isinstance(frames, torch.Tensor) else frames)
+    if x.ndim == 3:
+        x = x[None]
+    x = x.to(torch.float32) * spec.scale
+    out = []
+    with torch.no_grad():
+        for (w, b), (_, _, stride) in zip(spec._conv_at, spec.conv):
+            x = _act(spec.conv_activation, F.conv2d(x, tensors[w], tensors[b], stride=stride))
+            out.append(x)
+    return out
+
+
+class ConvNetworks:
+    """One checkpoint's networks (all members): ``net(x) -> Q [member, ..., action]``.
+
+    ``x`` is frames ``[n, C, H, W]`` (uint8 grey levels, or floats on the same 0..255 scale:
+    what a pixel task's ``evaluate`` gives its policy) or states ``[..., S]`` (rendered through
+    the run's task first). NumPy in gives NumPy out.
+    """
+
+    takes_frames = True
+    """The policy of a pixel task's rollout gets frames; pass them as they come."""
+
+    def __init__(self, spec: ConvNetSpec, params: Sequence[torch.Tensor], update: int = -1,
+                 step: int = -1):
+        self.spec = spec
+        self.params = [torch.as_tensor(p, dtype=torch.float32) for p in params]
+        self.update = update
+        self.step = step
+
+    @property
+    def members(self) -> int:
+        """The ensemble size."""
+        return int(self.params[self.spec._dense_at[0][0]].shape[0])
+
+    def _stacked(self) -> list[torch.Tensor]:
+        return [p[None] for p in self.params]  # one update: trunk [1, ...], heads [1, M, ...]
+
+    def __call__(self, x: Any) -> Any:
+        as_numpy = not isinstance(x, torch.Tensor)
+        t = torch.as_tensor(np.asarray(x)) if as_numpy else x
+        n_state = len(self.spec.state_variables)
+        with torch.no_grad():
+            if t.ndim == 4 and t.shape[-1] != n_state:  # frames [n, C, H, W]
+                batch = t.shape[:1]
+                q = self.spec.forward(self._stacked(), t)[0]  # [M, A, n]
+            else:
+                if t.ndim < 1 or t.shape[-1] != n_state:
+                    raise ValueError(f"give frames [n, C, H, W] or states [..., {n_state}], got "
+                                     f"{tuple(t.shape)}")
+                batch = t.shape[:-1]
+                q = self.spec.update_values(self._stacked(),
+                                            t.reshape(-1, n_state).to(torch.float64))[0]
+        q = q.movedim(-2, -1).reshape(q.shape[0], *batch, q.shape[-2])  # [M, ..., A]
+        return q.numpy() if as_numpy else q
+
+    def features(self, frames: Any) -> list[torch.Tensor]:
+        """:func:`conv_features` of this checkpoint's trunk."""
+        return conv_features(self.spec, self.params, frames)
+
+    def __repr__(self) -> str:
+        return (f"ConvNetworks(update={self.update}, step={self.step}, members={self.members}, "
+                f"conv={[c[0] for c in self.spec.conv]})")
