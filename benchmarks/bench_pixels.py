@@ -15,8 +15,13 @@
   rate (``pip install stable-baselines3``; its NatureCNN needs frames of 36 pixels or more, so
   that comparison runs on the 84 x 84 screen, ours on both screens).
 
+* ``projection``: one episode per ensemble size of a protocol (``--sizes``, ``--seeds`` in
+  lockstep, ``--steps`` per run) on ``--device``, projected to the whole protocol's hours
+  (what ``benchmarks/reproduce_pixels.sh`` prints before it starts).
+
     python benchmarks/bench_pixels.py [--threads 2] [--parts update,shares,throughput]
         [--repeats 5] [--json PATH]
+    python benchmarks/bench_pixels.py --parts projection --device cuda --seeds 10
 """
 
 from __future__ import annotations
@@ -209,7 +214,9 @@ def sb3_throughput(episodes: int) -> float | None:
     import agents  # noqa: F401  (registers the envs)
 
     config = CrowdDQNConfig()
-    env = gymnasium.make("agents:CartPoleSwingUpPixels-v0", screen={"width": 84, "height": 84})
+    from agents.tasks.swingup.pixels import Screen
+
+    env = gymnasium.make("agents:CartPoleSwingUpPixels-v0", screen=Screen.fit(None, 84, 84))
     model = DQN("CnnPolicy", env, batch_size=config.batch_size, learning_starts=0,
                 train_freq=(config.steps_per_episode, "step"),
                 gradient_steps=config.replays_per_episode * config.adam_steps,
@@ -223,6 +230,31 @@ def sb3_throughput(episodes: int) -> float | None:
     return episodes * config.steps_per_episode / (time.perf_counter() - t0)
 
 
+# --- the full protocol's expected time ----------------------------------------------------------
+
+
+def measure_projection(sizes: list[int], seeds: int, steps: int, device: str) -> dict:
+    """Seconds of one training episode (1000 steps and their 100 updates, with the default
+    schedule's share of an evaluation) for every ensemble size, ``seeds`` in lockstep on
+    ``device``, after a warm-up episode; and the whole protocol's projected hours."""
+    rows = []
+    for members in sizes:
+        config = CrowdDQNConfig(ensemble_size=members, total_steps=steps)
+        learner = CrowdDQN(config, list(range(seeds)), task=get_task("swingup-pixels"),
+                           device=device)
+        learner.run_episode()
+        t0 = time.perf_counter()
+        result = learner.run_episode()
+        episode = time.perf_counter() - t0 - result.timings["evaluate"]
+        t0 = time.perf_counter()
+        learner.evaluate()
+        episode += (time.perf_counter() - t0) / config.evaluation_every
+        rows.append({"members": members, "episode_seconds": episode,
+                     "run_hours": episode * config.episodes / 3600})
+    return {"device": device, "seeds": seeds, "steps": steps, "sizes": rows,
+            "total_hours": sum(r["run_hours"] for r in rows)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -233,6 +265,13 @@ def main() -> None:
                         help="episodes per shares/throughput measurement (default 2)")
     parser.add_argument("--batch", type=int, default=CrowdDQNConfig.batch_size,
                         help="per-member minibatch of the update part (default: the config's)")
+    parser.add_argument("--sizes", default="1,5,10,20,50",
+                        help="projection: the ensemble sizes (default 1,5,10,20,50)")
+    parser.add_argument("--seeds", type=int, default=10,
+                        help="projection: seeds per size, trained in lockstep (default 10)")
+    parser.add_argument("--steps", type=int, default=CrowdDQNConfig.total_steps,
+                        help="projection: steps per run (default the paper's 1.5e6)")
+    parser.add_argument("--device", default="cpu", help="projection: torch device (default cpu)")
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results/bench_pixels.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -281,6 +320,15 @@ def main() -> None:
             value = "not installed" if row["steps_per_second"] is None else \
                 f"{row['steps_per_second']:.0f}"
             print(f"{row['learner']:>20}{row['screen']:>7} N_e={row['members']:<3}{value:>14}")
+    if "projection" in parts:
+        sizes = [int(v) for v in args.sizes.split(",")]
+        r = measure_projection(sizes, args.seeds, args.steps, args.device)
+        result["projection"] = r
+        print(f"\nthe protocol on {args.device}: {args.seeds} seeds x {args.steps} steps per size")
+        print(f"{'N_e':>5}{'s/episode':>11}{'hours':>8}")
+        for row in r["sizes"]:
+            print(f"{row['members']:>5}{row['episode_seconds']:>11.2f}{row['run_hours']:>8.1f}")
+        print(f"total: {r['total_hours']:.1f} hours")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2))
     print(f"\nwrote {args.json}")

@@ -6,7 +6,8 @@
 ``runs``: every run directory found in both folders (by name) is compared array by array: every
 array of every zarr store (``checkpoints.zarr``, ``replay.zarr``, and ``decisions.zarr`` where
 present), its dtype, shape and every value bit for bit (NaN payloads included: the raw bytes),
-and ``training.jsonl`` / ``evaluation.jsonl`` record by record without ``wall_time``.
+and ``training.jsonl`` / ``evaluation.jsonl`` record by record without ``wall_time`` (and the
+pixel learner's ``seconds``: timings).
 ``run.json`` is not compared (a format upgrade changes it by design). ``analysis``: every
 variable and coordinate of two ``volatility.nc`` files, dims and values bit for bit; the
 attributes are listed where they differ. Prints one line per difference and a summary; exit 1
@@ -26,7 +27,7 @@ import zarr
 
 STORES = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 RECORDS = ("training.jsonl", "evaluation.jsonl")
-VOLATILE = {"wall_time"}
+VOLATILE = {"wall_time", "seconds"}
 
 
 def _records(path: Path) -> list[dict]:

@@ -200,6 +200,14 @@ def test_cli_trains_pixel_runs_and_refuses_other_tasks_options(tmp_path):
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in out.iterdir()) == ["swingup-pixels-crowddqn-e1-s0",
                                                      "swingup-pixels-crowddqn-e2-s0"]
+    # The same volatility commands analyse them, under the paper's pixel figure numbers.
+    analysed = _cli("analyze", str(out), "--window", "all", "--no-progress")
+    assert analysed.returncode == 0, analysed.stderr
+    for name in ("fig3.png", "fig4b.png", "fig6d.png", "fig7b.png", "volatility.nc"):
+        assert (out / "analysis" / name).is_file(), name
+    assert not (out / "analysis" / "fig1a.png").exists()
+    page = (out / "analysis" / "index.html").read_text()
+    assert "volatility train swingup-pixels" in page and "fig3.png" in page
     wrong = _cli("train", "swingup-pixels", "--scg-iterations", "5", "--out", str(out))
     assert wrong.returncode == 2 and "--scg-iterations does not apply to swingup-pixels" in \
         wrong.stderr and "Traceback" not in wrong.stderr
@@ -208,3 +216,15 @@ def test_cli_trains_pixel_runs_and_refuses_other_tasks_options(tmp_path):
     again = _cli("train", "swingup-pixels", "--ensemble-size", "1", "--seeds", "0", "--steps",
                  "40", "--out", str(out))
     assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
+
+
+def test_large_batches_go_through_the_trunk_in_chunks_with_the_same_numbers():
+    from agents.core import convnets
+
+    net = ConvCrowd(1, 3, (2, 24, 64), generator=torch.Generator().manual_seed(3))
+    frames = torch.randint(0, 256, (convnets.TRUNK_CHUNK + 37, 2, 24, 64), dtype=torch.uint8)
+    x = frames.float() * convnets.PIXEL_SCALE
+    for i in range(2):
+        x = torch.relu(torch.nn.functional.conv2d(x, net.params[2 * i], net.params[2 * i + 1],
+                                                  stride=2))
+    torch.testing.assert_close(net.trunk(frames), x.flatten(1), rtol=1e-5, atol=1e-6)

@@ -70,7 +70,8 @@ def videos(notebook) -> list[str]:
             if "<video" in o.get("data", {}).get("text/html", "")]
 
 
-@pytest.mark.parametrize("name", ["01_explore_a_run.ipynb", "02_figures_1_to_9.ipynb"])
+@pytest.mark.parametrize("name", ["01_explore_a_run.ipynb", "02_figures_1_to_9.ipynb",
+                                  "03_pixels.ipynb"])
 def test_notebooks_are_saved_without_outputs(name):
     notebook = nbformat.read(NOTEBOOKS / name, as_version=4)
     nbformat.validate(notebook)

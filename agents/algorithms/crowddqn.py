@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -39,23 +38,32 @@ from torch import Tensor
 
 from agents.algorithms.crowdq import vote
 from agents.core.convnets import PAPER_CONV, PAPER_HIDDEN, PIXEL_SCALE, ConvCrowd
-from agents.core.layout import ArraySpec, StoreSpec
+from agents.core.layout import ArraySpec, StoreSpec, replay_spec
 from agents.core.learner import EpisodeResult
 from agents.core.replay import ReplayMemory
+from agents.core.streams import (
+    EpisodeSchedule,
+    exploration,
+    restore_streams,
+    seed_streams,
+    stream_states,
+)
 from agents.tasks.spec import TaskSpec
 from agents.tasks.swingup.pixels import render_grey
 
 __all__ = ["CrowdDQNConfig", "CrowdDQN", "crowddqn_for", "probe_grid"]
 
+SEED_SALT = 11
+"""Keys this learner's random streams (:func:`agents.core.streams.seed_streams`): a pixel run
+of seed s draws other numbers than a low-dimensional run of seed s."""
 CHECKPOINT_CHUNK = 4
 """Weight rows per zarr chunk (rows are large and few)."""
 DECISION_CHUNK = 100
 """Decision-record rows per zarr chunk."""
-TRANSITION_CHUNK = 10_000
 
 
 @dataclass(frozen=True)
-class CrowdDQNConfig:
+class CrowdDQNConfig(EpisodeSchedule):
     """Every hyper-parameter of the pixel crowd DQN (the task's settings are the task's).
 
     The defaults and the reasons for them are in ``docs/reproduction.md`` (Pixels)."""
@@ -120,18 +128,6 @@ class CrowdDQNConfig:
             if not ok:
                 raise ValueError(message)
 
-    @property
-    def episodes(self) -> int:
-        """Episodes of a run (the last one may be shorter)."""
-        return math.ceil(self.total_steps / self.steps_per_episode)
-
-    def epsilon_at(self, steps: np.ndarray) -> np.ndarray:
-        """Exploration probability at each of the training steps ``steps``."""
-        if self.epsilon_final is None or self.epsilon_decay_steps <= 0:
-            return np.full(steps.shape, self.epsilon)
-        fraction = np.clip(steps / self.epsilon_decay_steps, 0.0, 1.0)
-        return self.epsilon + fraction * (self.epsilon_final - self.epsilon)
-
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dictionary (``from_dict`` inverts it)."""
         out = dataclasses.asdict(self)
@@ -166,14 +162,6 @@ def acting_threads():
         yield
     finally:
         torch.set_num_threads(threads)
-
-
-def _seed_streams(seed: int) -> tuple[int, np.random.Generator, np.random.Generator]:
-    """Independent streams of one seed: weight initialisation, exploration, replay sampling."""
-    init, explore, sample = np.random.SeedSequence([seed, 11]).spawn(3)
-    init_seed = int(init.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
-    return init_seed, np.random.Generator(np.random.PCG64(explore)), np.random.Generator(
-        np.random.PCG64(sample))
 
 
 def probe_grid(task: TaskSpec) -> tuple[np.ndarray, dict[str, Any]]:
@@ -238,7 +226,7 @@ class CrowdDQN:
         self.task = task
         self.device = torch.device(device)
         self.checkpoint_every = config.checkpoint_every
-        streams = [_seed_streams(s) for s in self.seeds]
+        streams = [seed_streams(s, SEED_SALT) for s in self.seeds]
         self.explore_rngs = [e for _, e, _ in streams]
         self.sample_rngs = [s for _, _, s in streams]
         self.actions = torch.tensor(task.action_values, dtype=torch.float64)
@@ -279,11 +267,9 @@ class CrowdDQN:
         return self.actions[vote(self.q_values(frames)).cpu()]
 
     def _exploration(self, steps: int) -> tuple[Tensor, Tensor]:
-        explore = np.stack([rng.random(steps) for rng in self.explore_rngs])
-        random_actions = np.stack([rng.integers(0, len(self.actions), steps)
-                                   for rng in self.explore_rngs])
-        epsilon = self.config.epsilon_at(self.step + np.arange(steps))
-        return torch.from_numpy(explore < epsilon), torch.from_numpy(random_actions)
+        """Per seed, whether each step of this episode explores and its random action."""
+        return exploration(self.explore_rngs, len(self.actions),
+                           self.config.epsilon_at(self.step + np.arange(steps)))
 
     # -- one episode -------------------------------------------------------------------------
 
@@ -513,12 +499,7 @@ class CrowdDQN:
                                      "float16", "each member's Q of every action")
         return {
             "checkpoints.zarr": StoreSpec("checkpoints", arrays, CHECKPOINT_CHUNK),
-            "replay.zarr": StoreSpec("transitions", {
-                "state": ArraySpec(("transition", "variable"), (d,)),
-                "action": ArraySpec(("transition",), ()),
-                "reward": ArraySpec(("transition",), ()),
-                "next_state": ArraySpec(("transition", "variable"), (d,)),
-            }, TRANSITION_CHUNK),
+            "replay.zarr": replay_spec(d),
             "decisions.zarr": StoreSpec("decisions", records, DECISION_CHUNK,
                                         fixed={"probe_state": self.probe_states.numpy()}),
         }
@@ -545,8 +526,7 @@ class CrowdDQN:
             "updates": self.updates,
             "simulator_state": np.asarray(sim).tolist(),
             "previous_state": self.previous[index].tolist(),
-            "explore_rng": self.explore_rngs[index].bit_generator.state,
-            "sample_rng": self.sample_rngs[index].bit_generator.state,
+            **stream_states(self.explore_rngs[index], self.sample_rngs[index]),
         }
 
     def restore(self, states: list[dict[str, Any]], checkpoint: dict[str, Tensor],
@@ -558,9 +538,7 @@ class CrowdDQN:
         self.step = states[0]["step"]
         self.episode = states[0]["episode"]
         self.updates = states[0]["updates"]
-        for i, saved in enumerate(states):
-            self.explore_rngs[i].bit_generator.state = saved["explore_rng"]
-            self.sample_rngs[i].bit_generator.state = saved["sample_rng"]
+        restore_streams(self.explore_rngs, self.sample_rngs, states)
         sim = self.env.get_state_dict()
         sim["state"] = np.array([s["simulator_state"] for s in states], dtype=np.float64)
         self.env.set_state_dict(sim)

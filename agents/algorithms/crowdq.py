@@ -42,6 +42,13 @@ from agents.core.nets import (
     swingup_q_network,
 )
 from agents.core.replay import SAMPLING_MODES, ReplayMemory, sample_indices
+from agents.core.streams import (
+    EpisodeSchedule,
+    exploration,
+    restore_streams,
+    seed_streams,
+    stream_states,
+)
 from agents.optim import SCG
 from agents.tasks.spec import TaskSpec
 from agents.tasks.swingup import EVALUATION_STEPS, SOLVED_THRESHOLD
@@ -60,7 +67,7 @@ TRANSITION_CHUNK = 10_000
 
 
 @dataclass(frozen=True)
-class CrowdQConfig:
+class CrowdQConfig(EpisodeSchedule):
     """Every hyper-parameter of crowd-ensemble Q-learning (the task's settings are the task's)."""
 
     ensemble_size: int = 10
@@ -121,18 +128,6 @@ class CrowdQConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
-
-    @property
-    def episodes(self) -> int:
-        """Episodes of a run (the last one may be shorter than ``steps_per_episode``)."""
-        return math.ceil(self.total_steps / self.steps_per_episode)
-
-    def epsilon_at(self, steps: np.ndarray) -> np.ndarray:
-        """Exploration probability at each of the training steps ``steps``."""
-        if self.epsilon_final is None or self.epsilon_decay_steps <= 0:
-            return np.full(steps.shape, self.epsilon)
-        fraction = np.clip(steps / self.epsilon_decay_steps, 0.0, 1.0)
-        return self.epsilon + fraction * (self.epsilon_final - self.epsilon)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dictionary (``from_dict`` inverts it)."""
@@ -218,14 +213,6 @@ class CrowdQEpisode(EpisodeResult):
     """``return`` and ``first_up_step`` ``[R]``, if the episode ended with an evaluation."""
 
 
-def _seed_streams(seed: int) -> tuple[int, np.random.Generator, np.random.Generator]:
-    """Independent streams of one seed: weight initialisation, exploration, replay sampling."""
-    init, explore, sample = np.random.SeedSequence(seed).spawn(3)
-    init_seed = int(init.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
-    return init_seed, np.random.Generator(np.random.PCG64(explore)), np.random.Generator(
-        np.random.PCG64(sample))
-
-
 def param_name(index: int) -> str:
     """Name of the ``index``-th tensor of ``[W0, b0, W1, b1, ...]``: ``w0, b0, w1, b1, ...``."""
     return f"{'wb'[index % 2]}{index // 2}"
@@ -234,7 +221,7 @@ def param_name(index: int) -> str:
 def crowdq_network(config: CrowdQConfig, seeds: list[int],
                    device: torch.device | str = "cpu") -> EnsembleMLP:
     """The members' Q-networks ``[R, N_e]``, each seed initialised from its own stream."""
-    generators = [torch.Generator().manual_seed(_seed_streams(s)[0]) for s in seeds]
+    generators = [torch.Generator().manual_seed(seed_streams(s)[0]) for s in seeds]
     return swingup_q_network((len(seeds), config.ensemble_size), config.hidden,
                              generators=generators, device=device)
 
@@ -280,7 +267,7 @@ class CrowdQ:
         self.task = task
         self.device = torch.device(device)
         n = len(self.seeds)
-        streams = [_seed_streams(s) for s in self.seeds]
+        streams = [seed_streams(s) for s in self.seeds]
         self.explore_rngs = [e for _, e, _ in streams]
         self.sample_rngs = [s for _, _, s in streams]
         net = network if network is not None else crowdq_network(config, self.seeds, device)
@@ -334,12 +321,9 @@ class CrowdQ:
         return self.actions[vote(self.q_values(states)).cpu()]
 
     def _exploration(self, steps: int) -> tuple[Tensor, Tensor]:
-        """Per seed, this episode's uniforms and random action indices (one draw per episode)."""
-        explore = np.stack([rng.random(steps) for rng in self.explore_rngs])
-        random_actions = np.stack([rng.integers(0, len(self.actions), steps)
-                                   for rng in self.explore_rngs])
-        epsilon = self.config.epsilon_at(self.step + np.arange(steps))
-        return torch.from_numpy(explore < epsilon), torch.from_numpy(random_actions)
+        """Per seed, whether each step of this episode explores and its random action."""
+        return exploration(self.explore_rngs, len(self.actions),
+                           self.config.epsilon_at(self.step + np.arange(steps)))
 
     # -- one episode ------------------------------------------------------------------------
 
@@ -490,8 +474,7 @@ class CrowdQ:
             "step": self.step,
             "episode": self.episode,
             "simulator_state": self.env.get_state_dict()["state"][index].tolist(),
-            "explore_rng": self.explore_rngs[index].bit_generator.state,
-            "sample_rng": self.sample_rngs[index].bit_generator.state,
+            **stream_states(self.explore_rngs[index], self.sample_rngs[index]),
         }
 
     def restore(self, states: list[dict[str, Any]], checkpoint: dict[str, Tensor],
@@ -502,9 +485,7 @@ class CrowdQ:
             raise ValueError("the seeds of a lockstep group must resume from the same step")
         self.step = steps.pop()
         self.episode = states[0]["episode"]
-        for i, saved in enumerate(states):
-            self.explore_rngs[i].bit_generator.state = saved["explore_rng"]
-            self.sample_rngs[i].bit_generator.state = saved["sample_rng"]
+        restore_streams(self.explore_rngs, self.sample_rngs, states)
         sim = self.env.get_state_dict()
         sim["state"] = np.array([s["simulator_state"] for s in states], dtype=np.float64)
         self.env.set_state_dict(sim)

@@ -32,6 +32,10 @@ PAPER_HIDDEN = (100, 20)
 """Widths of the fully connected tanh layers of each head (the paper's)."""
 PIXEL_SCALE = 1.0 / 255.0
 """Frames are uint8 grey levels; the network sees them times this."""
+TRUNK_CHUNK = 256
+"""Samples per trunk call: the convolutions run fastest on batches of a few hundred on a CPU
+(larger ones spill out of cache: ``benchmarks/bench_pixels.py``), so larger batches go through in
+chunks of this many (the same numbers for every batch size)."""
 
 
 def conv_output_shape(height: int, width: int, conv: Sequence[Sequence[int]] = PAPER_CONV
@@ -126,9 +130,11 @@ class ConvCrowd:
     def trunk(self, frames: Tensor) -> Tensor:
         """Features ``[B, F]`` of frame pairs ``[B, 2, H, W]`` (uint8 grey levels, or floats
         already scaled)."""
+        if len(frames) > TRUNK_CHUNK:
+            return torch.cat([self.trunk(frames[i:i + TRUNK_CHUNK])
+                              for i in range(0, len(frames), TRUNK_CHUNK)])
         x = frames.to(torch.float32) * PIXEL_SCALE if frames.dtype == torch.uint8 else frames
-        n = len(self.conv)
-        for i in range(n):
+        for i in range(len(self.conv)):
             x = torch.relu(F.conv2d(x, self.params[2 * i], self.params[2 * i + 1],
                                     stride=self.strides[i]))
         return x.flatten(1)

@@ -4,8 +4,13 @@ A movie that follows the agent needs, for every frame, the change fraction over 
 state space through the agent's current state. :func:`slice_change_fraction` computes the maps
 of all frames together, a chunk of updates at a time, through the run's decision model: the
 fused compiled kernel where the model offers it (the swing-up MLP,
-:meth:`volatility.data.models.mlp.NetworkSpec.slice_changes`), else the model's general
-evaluation and the training vote (:func:`ensemble_decisions_at`)::
+:meth:`volatility.data.models.mlp.NetworkSpec.slice_changes`), else the model's evaluation and
+the training vote: for a model whose members share arrays (a pixel run's ``cnn``, its
+convolutional trunk) per update, :meth:`~volatility.data.models.DecisionModel.update_values` on
+the weights as stored (:func:`update_decisions_at`), the states of all frames' slices in one
+batch whose frames are rendered once (:meth:`volatility.data.models.cnn.ConvNetSpec.keep_frames`,
+up to :data:`RENDER_BYTES`); else per network (:func:`ensemble_decisions_at`). Both give the same
+decisions (``tests/test_pixel_slices.py``)::
 
     maps = vol.slice_change_fraction(run, states)    # (frame, theta_dot, theta)
 """
@@ -14,7 +19,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 import numpy as np
 import torch
@@ -32,8 +37,9 @@ from volatility.data.windows import (
     with_weights,
 )
 
-__all__ = ["slice_change_fraction", "slice_change_counts", "ensemble_decisions_at", "slice_grid",
-           "reading", "read_steps", "numba_threads", "SLICE_GRID", "READ_FAILURES"]
+__all__ = ["slice_change_fraction", "slice_change_counts", "ensemble_decisions_at",
+           "update_decisions_at", "slice_grid", "reading", "read_steps", "numba_threads",
+           "SLICE_GRID", "READ_FAILURES", "RENDER_BYTES"]
 
 SLICE_GRID = "theta=-pi:pi:32,theta_dot=-10:10:32"
 """The default slice of a movie that follows the agent: every frame is a new slice, so every
@@ -41,6 +47,11 @@ frame costs a whole analysis of the window; 32 x 32 keeps a 120-frame movie of a
 near a minute on two cores (``benchmarks/bench_movie.py``)."""
 CHUNK_BYTES = 64 << 20
 """About how much one chunk of updates may take (the kernel's pieces, or the general path's Q)."""
+RENDER_BYTES = 512 << 20
+"""The most rendered frames (a pixel model's input, uint8) kept for all the frames' slices: up
+to this they are rendered once for the whole window (a 120-frame movie of 32 x 32 slices of
+two 64 x 24 frames: 377 MiB); beyond it the slices go in groups of frames, each rendered again
+for every chunk of updates (rendering costs a few percent of the evaluation)."""
 
 RunLike = Run | str | os.PathLike
 
@@ -81,13 +92,24 @@ def slice_grid(run: Run, grid: StateGrid | str | None, default: str) -> StateGri
 
 def ensemble_decisions_at(run: Run, params: Sequence[torch.Tensor], states: torch.Tensor
                           ) -> np.ndarray:
-    """Ensemble decision indices ``[c, P]`` of a chunk of updates (``params [c, M, ...]``) at
-    states ``[P, S]``: the decision model's values and the training vote."""
+    """Ensemble decision indices ``[c, P]`` of a chunk of updates (``params [c, M, ...]``, as
+    :meth:`~volatility.data.runs.Run.parameters` gives them by default) at states ``[P, S]``:
+    the decision model's general values (every array per network) and the training vote."""
     c, members = params[0].shape[:2]
     flat = [p.reshape(c * members, *p.shape[2:]) for p in params]
     q = run.decision_model.values(flat, states)  # [c*M, A, P]
     q = q.view(c, members, q.shape[-2], q.shape[-1]).permute(0, 3, 1, 2)  # [c, P, M, A]
     return vote(q).numpy()
+
+
+def update_decisions_at(run: Run, params: Sequence[torch.Tensor], states: torch.Tensor
+                        ) -> np.ndarray:
+    """:func:`ensemble_decisions_at` from the weights as stored (``run.parameters(updates,
+    broadcast=False)``: the arrays the members share ``[c, ...]``, once per update) through the
+    model's :meth:`~volatility.data.models.DecisionModel.update_values`: a ``cnn`` runs its
+    trunk once per update. The same decisions."""
+    q = run.decision_model.update_values(params, states)  # [c, M, A, P]
+    return vote(q.permute(0, 3, 1, 2)).numpy()
 
 
 def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
@@ -169,31 +191,52 @@ def slice_change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np
     chunk = max(1, min(50, CHUNK_BYTES // max(1, per_update)))
     counts = np.zeros((frames, n2, n1), dtype=np.int32)
     previous = np.full((frames, n2, n1), -1, dtype=np.int8)
-    flat_states = None
+    flat_states = torch.empty(0)
     if not fast:  # every frame's slice: the grid's states with the frame's fixed values
         slices = np.repeat(grid.states()[None], frames, axis=0)
         slices[..., fixed_cols] = states[:, None, None, fixed_cols]
         flat_states = torch.tensor(slices.reshape(-1, states.shape[1]), dtype=torch.float32)
+    # Members sharing arrays (a cnn's trunk): the weights as stored, evaluated once per update.
+    stored = not fast and bool(model.shared)
+    decide = update_decisions_at if stored else ensemble_decisions_at
+    groups, kept = _frame_groups(model, flat_states, frames, n2 * n1)
     bar = _bar(len(index), progress, f"{run.name}: decision changes")
     workers = torch.get_num_threads() if threads is None else int(threads)
     if workers < 1:
         raise ValueError("threads must be >= 1")
-    with numba_threads(workers):
+    with numba_threads(workers), kept:
         for start in range(0, len(index), chunk):
             with reading(run):
-                params = run.parameters(index[start:start + chunk])
+                params = run.parameters(index[start:start + chunk], broadcast=not stored)
             if fast:
                 model.slice_changes(params, grid, states[:, fixed_cols], fixed_names, previous,
                                     counts)
             else:
-                decisions = ensemble_decisions_at(run, params, flat_states).reshape(
-                    -1, frames, n2, n1).astype(np.int8)
+                parts = [decide(run, params, flat_states[a:b]) for a, b in groups]
+                decisions = (parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+                             ).reshape(-1, frames, n2, n1).astype(np.int8)
                 for d in decisions:
                     counts += (previous >= 0) & (previous != d)
                     previous[:] = d
             bar.update(len(params[0]))
     bar.close()
     return counts
+
+
+def _frame_groups(model, flat_states: torch.Tensor, frames: int, cells: int):
+    """The ranges of ``flat_states`` (``frames`` slices of ``cells`` states) evaluated together,
+    and a context keeping their rendered frames: all at once, rendered once, where the model
+    renders (``keep_frames``) and they fit :data:`RENDER_BYTES`; else groups of frames that
+    fit, each rendered when evaluated."""
+    keep = getattr(model, "keep_frames", None)
+    per_frame = cells * int(getattr(model, "frame_bytes", 0) or 0)
+    if keep is None or not per_frame or not len(flat_states):
+        return [(0, len(flat_states))], nullcontext()
+    if frames * per_frame <= RENDER_BYTES:
+        return [(0, len(flat_states))], keep(flat_states)
+    step = max(1, RENDER_BYTES // per_frame) * cells
+    return [(a, min(a + step, len(flat_states))) for a in range(0, len(flat_states), step)], \
+        nullcontext()
 
 
 @contextmanager

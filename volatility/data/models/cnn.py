@@ -18,15 +18,20 @@ per dense layer but the last, which is linear: one Q per action.
 The convolutions (``shared``: no ``member`` dimension in ``checkpoints.zarr``) are evaluated
 once per update for all its members, and the updates of a chunk together: the first layer as
 one convolution with every update's filters side by side (the frames are the same), the next
-ones as grouped convolutions (a group per update). The members' heads are batched matrix
-products, never a Python loop over members. :func:`conv_features` gives the convolutional
+ones as grouped convolutions (a group per update), in channels-last memory layout (oneDNN's
+fast kernels: about 2-4x the default layout's speed on CPU; Q agrees with it to float32
+rounding, about 1e-6). The members' heads are batched matrix products, never a Python loop over
+members; every weight is laid out once per block of updates, not once per block of frames.
+:meth:`ConvNetSpec.keep_frames` keeps the frames of a large set of states rendered while a
+computation reuses them (a movie's slices). :func:`conv_features` gives the convolutional
 layers' activations of one network (Figure 10).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -39,12 +44,17 @@ from volatility.data.records import RunError
 
 __all__ = ["ConvNetSpec", "ConvNetworks", "conv_features", "BLOCK_FLOATS", "FRAME_CACHE_BYTES"]
 
-BLOCK_FLOATS = 1 << 23
-"""The largest intermediate (float32 values) one block of updates x states may hold (32 MiB)."""
+BLOCK_FLOATS = 1 << 25
+"""The largest intermediate (float32 values) one block of updates x states may hold (128 MiB):
+large blocks keep the number of kernel calls low, which on a busy CPU costs more than their
+arithmetic (each parallel call waits for its threads)."""
 FRAME_CACHE_BYTES = 64 << 20
 """States whose frames take at most this are rendered once and kept (a grid, a probe set)."""
 
 _ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "identity": lambda x: x}
+_IN_PLACE = {"relu": torch.relu_, "tanh": torch.tanh_, "identity": lambda x: x}
+"""The same activations, overwriting a fresh intermediate (the same values, no allocation)."""
+_LAST = torch.channels_last
 
 
 def _act(name: str, x: torch.Tensor) -> torch.Tensor:
@@ -84,6 +94,13 @@ class ConvNetSpec(DecisionModel):
     def parameters(self) -> tuple[str, ...]:  # type: ignore[override]
         """The checkpoint arrays, in ``decision_model.parameters`` order."""
         return self.parameter_names
+
+    @property
+    def frame_bytes(self) -> int:
+        """Bytes of one state's rendered frames (``frames x height x width`` uint8)."""
+        screen = self.screen
+        return (int(self.observation.get("frames", 2)) * int(screen.get("width", 84))
+                * int(screen.get("height", 84)))
 
     @property
     def screen(self) -> dict[str, Any]:
@@ -187,21 +204,54 @@ class ConvNetSpec(DecisionModel):
 
     def render(self, states: torch.Tensor) -> torch.Tensor:
         """The frames the network sees at ``states [P, S]``: ``uint8 [P, frames, H, W]`` on the
-        states' device (``task.observe(task.previous_states(s), s)``, in float64)."""
+        states' device (``task.observe(task.previous_states(s), s)``, in float64).
+
+        On one CPU thread: the drawing is hundreds of elementwise passes, as fast on one thread
+        as on two, and each pass on several threads waits for all of them, which on a busy
+        machine costs far more than the pass (the frames are the same on any thread count)."""
         s = states.to(torch.float64)
-        frames = self.task.observe(self.task.previous_states(s), s)
+        before = torch.get_num_threads()
+        if s.device.type == "cpu" and before > 1:
+            torch.set_num_threads(1)
+        try:
+            frames = self.task.observe(self.task.previous_states(s), s)
+        finally:
+            if torch.get_num_threads() != before:
+                torch.set_num_threads(before)
         return torch.as_tensor(frames).to(states.device)
 
+    @staticmethod
+    def _key(states: torch.Tensor) -> tuple:
+        return (tuple(states.shape), str(states.device), states.dtype,
+                hash(states.detach().cpu().numpy().tobytes()))
+
     def frames(self, states: torch.Tensor) -> torch.Tensor:
-        """:meth:`render`, kept for the last states asked for when they are few (a grid)."""
-        key = (tuple(states.shape), str(states.device), states.dtype,
-               hash(states.detach().cpu().numpy().tobytes()))
+        """:meth:`render`, kept for the last states asked for when they are few (a grid) or
+        while :meth:`keep_frames` keeps them."""
+        key = self._key(states)
         if self._frames is not None and self._frames[0] == key:
             return self._frames[1]
         frames = self.render(states)
         if frames.numel() <= FRAME_CACHE_BYTES:
             self._frames = (key, frames)
         return frames
+
+    @contextmanager
+    def keep_frames(self, states: torch.Tensor) -> Iterator[torch.Tensor]:
+        """Render ``states [P, S]`` once and keep their frames, whatever their size, while the
+        block runs: every :meth:`update_values` or :meth:`values` at these states reuses them
+        (a movie's slices, evaluated a chunk of updates at a time). Yields the frames; after
+        the block only frames within :data:`FRAME_CACHE_BYTES` stay kept."""
+        key = self._key(states)
+        kept = self._frames if self._frames is not None and self._frames[0] == key else None
+        frames = kept[1] if kept is not None else self.render(states)
+        self._frames = (key, frames)
+        try:
+            yield frames
+        finally:
+            if frames.numel() > FRAME_CACHE_BYTES and self._frames is not None and \
+                    self._frames[0] == key:
+                self._frames = None
 
     # -- evaluation ----------------------------------------------------------------------------
 
@@ -228,8 +278,8 @@ class ConvNetSpec(DecisionModel):
                           device=frames.device)
         for u0 in range(0, n_updates, updates_per_block):
             u1 = min(u0 + updates_per_block, n_updates)
-            block_trunk = [(w[u0:u1], b[u0:u1], s) for w, b, s in trunk]
-            block_heads = [(w[u0:u1], b[u0:u1]) for w, b in heads]
+            block_trunk = self._conv_weights([(w[u0:u1], b[u0:u1], s) for w, b, s in trunk])
+            block_heads = self._dense_weights([(w[u0:u1], b[u0:u1]) for w, b in heads])
             for p0 in range(0, n_frames, frames_per_block):
                 p1 = min(p0 + frames_per_block, n_frames)
                 features = self._trunk(block_trunk, frames[p0:p1])
@@ -251,33 +301,63 @@ class ConvNetSpec(DecisionModel):
         hidden = max(w.shape[-1] for w, _ in heads)
         return int(max(widest, members * hidden) * 2)
 
-    def _trunk(self, trunk, frames: torch.Tensor) -> torch.Tensor:
-        """Features ``[U, P, F]`` of frames ``[P, C, H, W]`` under ``U`` trunks."""
+    @staticmethod
+    def _conv_weights(trunk) -> tuple[int, list[tuple[torch.Tensor, torch.Tensor, int, int]]]:
+        """``U`` updates' convolutions ``[(w [U, C_out, C_in, h, w], b, stride), ...]`` as the
+        convolutions of all updates at once: ``(U, [(weights [U*C_out, C_in, h, w]
+        (channels-last), bias [U*C_out], stride, groups), ...])``, the first over the shared
+        frames, the next grouped by update."""
         n_updates = trunk[0][0].shape[0]
-        x = frames.to(torch.float32) * self.scale  # grey levels (uint8 or float) as trained
+        layers = []
         for k, (w, b, stride) in enumerate(trunk):
-            out_channels = w.shape[1]
-            x = F.conv2d(x, w.reshape(n_updates * out_channels, *w.shape[2:]),
-                         b.reshape(n_updates * out_channels), stride=stride,
-                         groups=1 if k == 0 else n_updates)
-            x = _act(self.conv_activation, x)
+            out_channels = n_updates * w.shape[1]
+            layers.append((w.reshape(out_channels, *w.shape[2:]).contiguous(memory_format=_LAST),
+                           b.reshape(out_channels), stride, 1 if k == 0 else n_updates))
+        return n_updates, layers
+
+    @staticmethod
+    def _dense_weights(heads) -> tuple[int, int, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """``U`` updates' heads ``[(w [U, M, in, out], b [U, M, out]), ...]`` laid out for
+        :meth:`_heads`: ``(U, M, [(first w [U, in, M*out], b [U, M, 1, out]), (w [U*M, in,
+        out], b [U*M, 1, out]), ...])``."""
+        w, b = heads[0]
+        n_updates, members, fan_in, fan_out = w.shape
+        first = (w.permute(0, 2, 1, 3).reshape(n_updates, fan_in, members * fan_out),
+                 b[:, :, None, :])
+        rest = [(w.reshape(n_updates * members, *w.shape[2:]),
+                 b.reshape(n_updates * members, 1, -1)) for w, b in heads[1:]]
+        return n_updates, members, [first, *rest]
+
+    def _trunk(self, trunk, frames: torch.Tensor) -> torch.Tensor:
+        """Features ``[U, P, F]`` of frames ``[P, C, H, W]`` under the ``U`` trunks of
+        :meth:`_conv_weights`."""
+        n_updates, layers = trunk
+        # grey levels (uint8 or float) scaled as trained, channels-last as the kernels like:
+        # one copy into (frame, row, column, channel) order, scaled in place
+        x = frames.permute(0, 2, 3, 1).to(torch.float32, copy=True).mul_(self.scale)
+        x = x.permute(0, 3, 1, 2)
+        for w, b, stride, groups in layers:
+            x = F.conv2d(x, w, b, stride=stride, groups=groups)
+            x = _IN_PLACE[self.conv_activation](x)
         n_frames = x.shape[0]
+        # (channel, row, column) per update, as the dense layers read them
         return x.reshape(n_frames, n_updates, -1).transpose(0, 1)  # [U, P, F]
 
     def _heads(self, heads, features: torch.Tensor) -> torch.Tensor:
-        """Every member's head on its update's features ``[U, P, F]`` -> ``[U, M, A, P]``."""
-        n_updates, n_frames, _ = features.shape
-        w, b = heads[0]
-        members, fan_in, fan_out = w.shape[1:]
+        """Every member's head (:meth:`_dense_weights`) on its update's features ``[U, P, F]``
+        -> ``[U, M, A, P]``."""
+        n_updates, members, layers = heads
+        n_frames = features.shape[1]
+        (w, b), rest = layers[0], layers[1:]
+        fan_out = w.shape[-1] // members
         # The first dense layer: one matmul per update for all its members.
-        z = torch.bmm(features, w.permute(0, 2, 1, 3).reshape(n_updates, fan_in,
-                                                                 members * fan_out))
+        z = torch.bmm(features, w)
         z = z.view(n_updates, n_frames, members, fan_out).permute(0, 2, 1, 3)
-        z = (z + b[:, :, None, :]).reshape(n_updates * members, n_frames, fan_out)
-        for w, b in heads[1:]:
-            z = _act(self.dense_activation, z)
-            z = torch.baddbmm(b.reshape(n_updates * members, 1, -1), z,
-                              w.reshape(n_updates * members, *w.shape[2:]))
+        z = torch.add(z, b, out=z.new_empty(n_updates, members, n_frames, fan_out))
+        z = z.view(n_updates * members, n_frames, fan_out)
+        for w, b in rest:
+            z = _IN_PLACE[self.dense_activation](z)
+            z = torch.baddbmm(b, z, w)
         return z.view(n_updates, members, n_frames, -1).transpose(2, 3)
 
     def update_values(self, params: Sequence[torch.Tensor], states: torch.Tensor
