@@ -12,7 +12,7 @@
   records < 1/3 of training time.
 * ``throughput``: env steps/s with updates of a whole run for N_e = 1 and 10, beside
   Stable-Baselines3 DQN with its CnnPolicy on the same frames at the same minibatch and update
-  rate (``pip install stable-baselines3``; its NatureCNN needs frames of 36 pixels or more, so
+  rate (``pip install -e ".[sb3]"``; its NatureCNN needs frames of 36 pixels or more, so
   that comparison runs on the 84 x 84 screen, ours on both screens).
 
 * ``projection``: one episode per ensemble size of a protocol (``--sizes``, ``--seeds`` in
@@ -156,12 +156,13 @@ class RenderClock:
             module.render_grey = original
 
 
-def measure_shares(members: int, episodes: int, settings=None) -> dict:
-    """Time one seed's training episodes (after a warm-up one), every one with its evaluation
-    amortised as the default config schedules it (every ``evaluation_every`` episodes)."""
+def measure_shares(members: int, episodes: int, settings=None, seeds: int = 1) -> dict:
+    """Time training episodes of ``seeds`` in lockstep (after a warm-up one), every one with
+    its evaluation amortised as the default config schedules it (every ``evaluation_every``
+    episodes)."""
     config = CrowdDQNConfig(ensemble_size=members, evaluation_every=1)
     task = get_task("swingup-pixels", settings)
-    learner = CrowdDQN(config, [0], task=task)
+    learner = CrowdDQN(config, list(range(seeds)), task=task)
     learner.run_episode()
     totals = dict.fromkeys(("act", "render", "update", "record", "evaluate"), 0.0)
     wall = 0.0
@@ -176,10 +177,10 @@ def measure_shares(members: int, episodes: int, settings=None) -> dict:
     per_episode["evaluate"] /= every  # the default schedule evaluates every `every` episodes
     renders = clock.seconds / episodes - (1 - 1 / every) * _eval_render_share(learner)
     wall = wall / episodes - (1 - 1 / every) * totals["evaluate"] / episodes
-    return {"members": members, "episode_seconds": wall, "seconds": per_episode,
+    return {"members": members, "seeds": seeds, "episode_seconds": wall, "seconds": per_episode,
             "renderer_seconds": renders, "renderer_share": renders / wall,
             "record_share": per_episode["record"] / wall,
-            "steps_per_second": config.steps_per_episode / wall}
+            "steps_per_second": seeds * config.steps_per_episode / wall}
 
 
 def _eval_render_share(learner: CrowdDQN) -> float:
@@ -291,15 +292,16 @@ def main() -> None:
                   f"{r['crowd_over_single']:>14.2f}{r['heads_loop_over_crowd']:>18.2f}"
                   f"{r['members_loop_over_crowd']:>20.2f}")
     if "shares" in parts:
-        print("\nwhere an episode (1000 steps, 100 updates) goes, one seed, default settings")
-        print(f"{'N_e':>5}{'s/episode':>11}{'act':>7}{'render':>8}{'update':>8}{'record':>8}"
-              f"{'eval':>7}{'renderer %':>12}{'records %':>11}{'steps/s':>9}")
+        print("\nwhere an episode (1000 steps, 100 updates) goes, default settings")
+        print(f"{'N_e':>5}{'seeds':>6}{'s/episode':>11}{'act':>7}{'render':>8}{'update':>8}"
+              f"{'record':>8}{'eval':>7}{'renderer %':>12}{'records %':>11}{'steps/s':>9}")
         result["shares"] = []
-        for members in (1, 10):
-            r = measure_shares(members, args.episodes)
+        for members, seeds in ((1, 1), (1, 3), (10, 1), (10, 3)):
+            r = measure_shares(members, args.episodes, seeds=seeds)
             result["shares"].append(r)
             s = r["seconds"]
-            print(f"{members:>5}{r['episode_seconds']:>11.2f}{s['act']:>7.2f}{s['render']:>8.2f}"
+            print(f"{members:>5}{seeds:>6}{r['episode_seconds']:>11.2f}{s['act']:>7.2f}"
+                  f"{s['render']:>8.2f}"
                   f"{s['update']:>8.2f}{s['record']:>8.2f}{s['evaluate']:>7.2f}"
                   f"{100 * r['renderer_share']:>12.1f}{100 * r['record_share']:>11.1f}"
                   f"{r['steps_per_second']:>9.0f}")
