@@ -557,7 +557,8 @@ def test_the_swingup_task_describes_itself_for_run_json():
 def test_an_unknown_task_is_refused_in_one_line():
     from agents.tasks import get
 
-    with pytest.raises(ValueError, match=r"^unknown task 'pixels'; known tasks: swingup$"):
+    with pytest.raises(ValueError,
+                       match=r"^unknown task 'pixels'; known tasks: swingup, swingup-pixels$"):
         get("pixels")
 
 
