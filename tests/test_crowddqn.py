@@ -228,3 +228,42 @@ def test_large_batches_go_through_the_trunk_in_chunks_with_the_same_numbers():
         x = torch.relu(torch.nn.functional.conv2d(x, net.params[2 * i], net.params[2 * i + 1],
                                                   stride=2))
     torch.testing.assert_close(net.trunk(frames), x.flatten(1), rtol=1e-5, atol=1e-6)
+
+
+PIXEL_CLI = ["train", "swingup-pixels", "--ensemble-size", "2", "--seeds", "0-1", "--steps",
+             "200", "--steps-per-episode", "40", "--batch-size", "8", "--adam-steps", "2",
+             "--replays-per-episode", "1", "--checkpoint-every", "3", "--flush-every", "1",
+             "--threads", "1", "--no-progress"]
+
+
+def test_kill_9_then_resume_is_bit_identical(tmp_path):
+    """A real SIGKILL of a pixel training subprocess after its second flush, then --resume."""
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "killed"
+    code = "import sys; from volatility.cli.main import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", code, *PIXEL_CLI, "--out", str(out)],
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    meta_path = out / "swingup-pixels-crowddqn-e2-s0" / "run.json"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        try:
+            if json.loads(meta_path.read_text())["counts"]["flushes"] >= 2:
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert json.loads(meta_path.read_text())["status"] == "running"
+    assert _cli(*PIXEL_CLI, "--out", str(out), "--resume").returncode == 0
+    assert _cli(*PIXEL_CLI, "--out", str(tmp_path / "straight")).returncode == 0
+    for seed in (0, 1):
+        name = f"swingup-pixels-crowddqn-e2-s{seed}"
+        for store in ("checkpoints.zarr", "decisions.zarr", "replay.zarr"):
+            left, right = _arrays(out / name, store), _arrays(tmp_path / "straight" / name, store)
+            assert left.keys() == right.keys()
+            assert all(np.array_equal(left[k], right[k]) for k in left), (name, store)
+        assert json.loads((out / name / "run.json").read_text())["status"] == "complete"
