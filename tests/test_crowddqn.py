@@ -200,6 +200,8 @@ def test_cli_trains_pixel_runs_and_refuses_other_tasks_options(tmp_path):
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in out.iterdir()) == ["swingup-pixels-crowddqn-e1-s0",
                                                      "swingup-pixels-crowddqn-e2-s0"]
+    checked = _cli("check", str(out))
+    assert checked.returncode == 0 and "2 runs: 2 complete" in checked.stdout, checked.stdout
     # The same volatility commands analyse them, under the paper's pixel figure numbers.
     analysed = _cli("analyze", str(out), "--window", "all", "--no-progress")
     assert analysed.returncode == 0, analysed.stderr

@@ -68,14 +68,14 @@ def _plural(n: int, word: str) -> str:
 def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
     """The full check of one run directory (never raises for a damaged or unreadable run)."""
     from agents.core.integrity import check_run
+    from volatility.data.models import model_from_meta
     from volatility.data.records import RunError, cannot_read, printable, read_meta
-    from volatility.data.runs import NetworkSpec
 
     path = Path(path)
     name = printable(path.name if name is None else name)
     try:
         meta = read_meta(path)
-        NetworkSpec.from_meta(meta, path)
+        model_from_meta(meta, path)  # the run's own decision model: any kind this reader knows
     except RunError as error:
         return RunCheck(path, name, "unreadable", str(error))
     try:
