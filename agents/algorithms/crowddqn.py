@@ -26,7 +26,6 @@ are kept with the weights, so a run resumes exactly.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -43,6 +42,7 @@ from agents.core.learner import EpisodeResult
 from agents.core.replay import ReplayMemory
 from agents.core.streams import (
     EpisodeSchedule,
+    acting_threads,
     exploration,
     restore_streams,
     seed_streams,
@@ -149,19 +149,6 @@ class CrowdDQNConfig(EpisodeSchedule):
         if "conv" in values:
             values["conv"] = tuple(tuple(c) for c in values["conv"])
         return cls(**values)
-
-
-@contextlib.contextmanager
-def acting_threads():
-    """One torch thread while acting and evaluating: a step evaluates one frame pair per seed,
-    ops far too small to share between threads, and on a busy machine a second thread waiting
-    for a core costs milliseconds per op. Updates and decision records run on every thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def probe_grid(task: TaskSpec) -> tuple[np.ndarray, dict[str, Any]]:

@@ -48,7 +48,8 @@ from agents.tasks.swingup import SwingUpPhysics, SwingUpTask
 __all__ = ["train", "train_swingup", "plan_runs", "plan_group", "Plan", "flat_settings",
            "run_settings", "EpisodeProgress", "run_metadata", "check_device", "swingup_task",
            "TASK", "ALGORITHM", "train_pixels", "plan_pixel_group", "pixels_task",
-           "PIXELS_TASK", "PIXELS_ALGORITHM"]
+           "PIXELS_TASK", "PIXELS_ALGORITHM", "train_ddpg", "plan_ddpg", "gym_task",
+           "DDPG_ALGORITHM"]
 
 TASK = "swingup"
 ALGORITHM = "crowdq"
@@ -108,8 +109,11 @@ def run_metadata(learner: Learner, task: TaskSpec, seed: int, group: Sequence[in
         "versions": environment_versions(),
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    records = getattr(learner, "decision_records", None)
     grid = getattr(learner, "decision_records_grid", None)
-    if grid is not None:  # the probe states are a regular grid: say which
+    if records is not None:  # the learner describes its records itself
+        meta["decision_records"] = records()
+    elif grid is not None:  # the probe states are a regular grid: say which
         spec = learner.stores()["decisions.zarr"]
         meta["decision_records"] = {"store": "decisions.zarr", "probe": "probe_state",
                                     "every": 1, "records": list(spec.arrays), "grid": grid()}
@@ -229,9 +233,13 @@ def plan_runs(config: Any, task: TaskSpec, seeds: Sequence[int], paths: Sequence
         return Plan("resume", len(paths))
     if config.total_steps == stored.total_steps:
         return Plan("complete", len(paths))
-    episodes = math.ceil(stored.total_steps / stored.steps_per_episode)
-    if (stored.total_steps % stored.steps_per_episode
-            or episodes % getattr(stored, "evaluation_every", 1)):
+    if hasattr(stored, "extendable"):
+        exact = stored.extendable()
+    else:
+        episodes = math.ceil(stored.total_steps / stored.steps_per_episode)
+        exact = not (stored.total_steps % stored.steps_per_episode
+                     or episodes % getattr(stored, "evaluation_every", 1))
+    if not exact:
         raise RunStoreError(
             f"{paths[0]} ended with a short episode or an unscheduled evaluation (total_steps "
             f"{stored.total_steps}), so training on would not match a run trained to "
@@ -337,12 +345,16 @@ def train(
                 learner.restore(writer.resume_states(), writer.last_checkpoint(),
                                 writer.transitions())
             else:
+                # A learner may act before its stores exist (DDPG's warm-up draws the probe set).
+                early = learner.prepare() if hasattr(learner, "prepare") else []
                 metas = [run_metadata(learner, task, s, seeds, threads, algorithm)
                          for s in seeds]
                 writer = RunGroupWriter.create(out, names, metas, learner.stores(), force=True,
                                                checkpoint_every=learner.checkpoint_every)
-                writer.add_update(learner.checkpoint(), step=learner.step, episode=0, replay=0,
+                writer.add_update(learner.checkpoint(), step=0, episode=0, replay=0,
                                   decisions=learner.decision_record())
+                for result in early:
+                    _write_episode(writer, result)
             with _graceful_stop() as stop:
                 return _train_loop(learner, writer, paths, flush_every, on_episode,
                                    stop_after_episodes, stop)
@@ -368,6 +380,8 @@ def _write_episode(writer: RunGroupWriter, result) -> None:
 
 def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_episodes, stop):
     seeds = learner.seeds
+    if learner.done and writer.pending_updates:  # done by what the learner did beforehand
+        writer.flush([learner.resume_state(i) for i in range(len(seeds))])
     solved = _solved_so_far(writer)
     episodes_here = 0
     snapshot = None  # resume states matching what is buffered (whole episodes only)
@@ -499,3 +513,68 @@ def train_pixels(
     return train(learner, task, out, _pixel_names(config, seeds), algorithm=PIXELS_ALGORITHM,
                  resume=resume, force=force, flush_every=flush_every, threads=threads,
                  on_episode=on_episode, stop_after_episodes=stop_after_episodes)
+
+
+# --- DDPG with a crowd of critics -----------------------------------------------------------------
+
+DDPG_ALGORITHM = "ddpg"
+
+
+def gym_task(config: Any, settings: dict[str, Any] | None = None) -> TaskSpec:
+    """The gym Box task of ``settings`` (run.json ``task.settings``: ``env_id``, ``kwargs``,
+    ``evaluation_steps``, ``exploration_cap``; ``None``: BipedalWalker-v3), solved as ``config``
+    says; a one-line ``ValueError`` for an environment DDPG cannot train."""
+    task = get_task("gym", settings)
+    task.solved_threshold = float(config.solved_threshold)
+    return task
+
+
+def _ddpg_paths(task: TaskSpec, config: Any, seeds: Sequence[int], out: Path) -> list[Path]:
+    return [Path(out) / run_name(task.slug, DDPG_ALGORITHM, config.ensemble_size, s)
+            for s in seeds]
+
+
+def plan_ddpg(config: Any, seeds: Sequence[int], out: Path, *,
+              settings: dict[str, Any] | None = None, resume: bool = False,
+              force: bool = False) -> list[Plan]:
+    """:func:`plan_runs` for each seed of :func:`train_ddpg` (every seed is its own group)."""
+    task = gym_task(config, settings)
+    return [plan_runs(config, task, [s], [p], resume=resume, force=force)
+            for s, p in zip(seeds, _ddpg_paths(task, config, seeds, out))]
+
+
+def train_ddpg(
+    config: Any,
+    seeds: Sequence[int],
+    out: Path,
+    *,
+    settings: dict[str, Any] | None = None,
+    device: str | torch.device = "cpu",
+    resume: bool = False,
+    force: bool = False,
+    flush_every: int = 10,
+    threads: int | None = None,
+    on_episode: Callable[[EpisodeProgress], None] | None = None,
+    on_seed: Callable[[int], None] | None = None,
+    stop_after_episodes: int | None = None,
+) -> list[Path]:
+    """Train a :class:`agents.algorithms.ddpg.DDPGConfig` on the gym task of ``settings`` into
+    ``out/<env>-ddpg-e<N>-s<seed>/``, one seed after another (each its own group: episodes
+    have their own lengths); return the run dirs. ``on_seed(seed)`` is called as each starts.
+    The rest is :func:`train`."""
+    from agents.algorithms.ddpg import ddpg_for
+
+    device = check_device(device)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    task = gym_task(config, settings)
+    paths = []
+    for seed, path in zip(seeds, _ddpg_paths(task, config, seeds, out)):
+        if on_seed is not None:
+            on_seed(seed)
+        seed_task = gym_task(config, settings)  # each run chooses its own grid and reference
+        learner = ddpg_for(seed_task, config, seed, device)
+        paths += train(learner, seed_task, out, [path.name], algorithm=DDPG_ALGORITHM,
+                       resume=resume, force=force, flush_every=flush_every, threads=threads,
+                       on_episode=on_episode, stop_after_episodes=stop_after_episodes)
+    return paths

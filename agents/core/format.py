@@ -277,7 +277,11 @@ def _check_v2(meta: dict[str, Any], bad) -> None:
     if not _is_int(records.get("every", 1)) or records.get("every", 1) < 1:
         raise bad(f"decision_records.every must be an integer >= 1, got {records.get('every')!r}")
     kinds = records.get("records", ["greedy"])
-    if not _is_names(kinds) or "greedy" not in kinds:
+    box = (meta.get("action_space") or {}).get("kind") == "box"
+    if box and not (_is_names(kinds) and "action" in kinds):
+        raise bad(f"decision_records.records of continuous actions must list \"action\" (and "
+                  f"optionally \"critic_q\"), got {kinds!r}")
+    if not box and (not _is_names(kinds) or "greedy" not in kinds):
         raise bad(f"decision_records.records must list \"greedy\" (and optionally \"decision\", "
                   f"\"q\"), got {kinds!r}")
     grid = records.get("grid")

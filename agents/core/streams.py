@@ -9,6 +9,7 @@ and gives epsilon at each step; :func:`exploration` draws an episode's explorati
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -18,7 +19,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["seed_streams", "EpisodeSchedule", "exploration", "stream_states",
-           "restore_streams"]
+           "restore_streams", "acting_threads"]
 
 
 def seed_streams(seed: int, salt: int | None = None
@@ -79,3 +80,16 @@ def restore_streams(explore: Sequence[np.random.Generator], sample: Sequence[np.
     for i, saved in enumerate(states):
         explore[i].bit_generator.state = saved["explore_rng"]
         sample[i].bit_generator.state = saved["sample_rng"]
+
+
+@contextlib.contextmanager
+def acting_threads():
+    """One torch thread while acting and evaluating: a step evaluates one observation per seed,
+    ops far too small to share between threads, and on a busy machine a second thread waiting
+    for a core costs milliseconds per op. Updates and decision records run on every thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)

@@ -1,4 +1,5 @@
-"""Tasks: one package each (``swingup``: the cart-pole swing-up), found by id with :func:`get`."""
+"""Tasks: one package each (``swingup``: the cart-pole swing-up; ``gym``: any gymnasium
+environment with Box observations and actions), found by id with :func:`get`."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ __all__ = ["StateVariable", "TaskSpec", "get", "known_tasks"]
 _REGISTRY: dict[str, str] = {
     "swingup": "agents.tasks.swingup.task:SwingUpTask",
     "swingup-pixels": "agents.tasks.swingup.pixel_task:SwingUpPixelsTask",
+    "gym": "agents.tasks.gym_box:GymBoxTask",
 }
 """Task id -> ``module:class``; the class has ``from_settings(settings | None)``. Imported only
 when asked for, so listing tasks imports no simulator."""

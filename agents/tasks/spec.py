@@ -52,8 +52,8 @@ class TaskSpec:
     """Values of the variables off the grid, or ``"reference"`` (use :attr:`reference_state`)."""
     reference_state: tuple[float, ...] | None = None
     """A visited state, for ``fixed = "reference"``."""
-    start_state: tuple[float, ...] = ()
-    """Where training and evaluation start."""
+    start_state: tuple[float, ...] | None = ()
+    """Where training and evaluation start (``None`` where the environment's reset decides)."""
     evaluation_steps: int = 0
     """Steps of one evaluation."""
     solved_threshold: float = 0.0
@@ -92,7 +92,8 @@ class TaskSpec:
                       else {k: float(v) for k, v in self.fixed.items()}),
             "reference_state": (None if self.reference_state is None
                                 else [float(v) for v in self.reference_state]),
-            "start_state": [float(v) for v in self.start_state],
+            "start_state": (None if self.start_state is None
+                            else [float(v) for v in self.start_state]),
             "evaluation": {"steps": int(self.evaluation_steps),
                            "solved_threshold": float(self.solved_threshold)},
         }

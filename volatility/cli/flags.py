@@ -15,7 +15,8 @@ from typing import Any
 from volatility.errors import UsageError
 
 __all__ = ["parse_seeds", "TrainingOption", "TRAINING_OPTIONS", "TRAIN_FLAGS",
-           "add_training_options", "options_for", "parse_screen", "show_screen"]
+           "add_training_options", "options_for", "parse_screen", "show_screen",
+           "parse_kwargs", "show_kwargs"]
 
 
 def parse_seeds(items: Sequence[str]) -> list[int]:
@@ -86,6 +87,28 @@ def show_screen(value: Any) -> str:
 
 LOW = ("swingup",)
 PIXELS = ("swingup-pixels",)
+DDPG = ("ddpg",)
+
+
+def parse_kwargs(text: str) -> dict[str, Any]:
+    """``'{"hardcore": true}'`` -> the environment's keyword arguments (``--env-kwargs``)."""
+    import json
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"malformed --env-kwargs {text!r}: give a JSON object, "
+                                         'e.g. \'{"hardcore": true}\'')
+    return value
+
+
+def show_kwargs(value: Any) -> str:
+    """Stored environment keyword arguments as ``--env-kwargs`` reads them."""
+    import json
+
+    return json.dumps(value, sort_keys=True)
 
 TRAINING_OPTIONS: tuple[TrainingOption, ...] = (
     TrainingOption("--scg-iterations", "scg_iterations", int,
@@ -110,8 +133,8 @@ TRAINING_OPTIONS: tuple[TrainingOption, ...] = (
                    "swingup-pixels: push force in N (default 0.2, the authors' pixel "
                    "variant; the low-dimensional task uses 0.15)", tasks=PIXELS),
     TrainingOption("--batch-size", "batch_size", int,
-                   "swingup-pixels: transitions each member samples per replay (default 128)",
-                   tasks=PIXELS),
+                   "swingup-pixels, ddpg: transitions each member samples per replay (pixels) or "
+                   "each critic and the actor per update (ddpg); default 128", tasks=PIXELS + DDPG),
     TrainingOption("--adam-steps", "adam_steps", int,
                    "swingup-pixels: Adam updates per replay (default 20)", tasks=PIXELS),
     TrainingOption("--replays-per-episode", "replays_per_episode", int,
@@ -119,11 +142,54 @@ TRAINING_OPTIONS: tuple[TrainingOption, ...] = (
     TrainingOption("--learning-rate", "learning_rate", float,
                    "swingup-pixels: Adam's step size (default 1e-3)", tasks=PIXELS),
     TrainingOption("--evaluation-every", "evaluation_every", int,
-                   "swingup-pixels: episodes between evaluations (default 5)", tasks=PIXELS),
+                   "swingup-pixels, ddpg: episodes between evaluations (default 5)",
+                   tasks=PIXELS + DDPG),
     TrainingOption("--checkpoint-every", "checkpoint_every", int,
-                   "swingup-pixels: keep the full weights every this many updates (default "
-                   "1000; the decisions on the probe grid are recorded after every update)",
-                   tasks=PIXELS),
+                   "swingup-pixels, ddpg: keep the full weights every this many updates "
+                   "(default 1000; the decision records are kept after every update)",
+                   tasks=PIXELS + DDPG),
+    TrainingOption("--env", "task.env_id", str,
+                   "ddpg: the gymnasium id of an environment with Box observations and Box "
+                   "actions (default BipedalWalker-v3)", tasks=DDPG),
+    TrainingOption("--env-kwargs", "task.kwargs", parse_kwargs,
+                   "ddpg: the environment's keyword arguments as JSON, e.g. "
+                   "'{\"hardcore\": true}'", tasks=DDPG, show=show_kwargs),
+    TrainingOption("--evaluation-steps", "task.evaluation_steps", int,
+                   "ddpg: steps of an evaluation episode (default 2000, the paper's)",
+                   tasks=DDPG),
+    TrainingOption("--exploration-cap", "task.exploration_cap", int,
+                   "ddpg: steps after which an exploration episode is cut (default 1600, "
+                   "the authors')", tasks=DDPG),
+    TrainingOption("--schedule", "schedule", str,
+                   "ddpg: episode (--updates-per-episode updates after each episode, the "
+                   "authors'; the default) or step (one update per step, Lillicrap's)",
+                   ("episode", "step"), tasks=DDPG),
+    TrainingOption("--updates-per-episode", "updates_per_episode", int,
+                   "ddpg: optimiser updates after each episode (default 100)", tasks=DDPG),
+    TrainingOption("--actor-learning-rate", "actor_learning_rate", float,
+                   "ddpg: the actor's Adam step size (default 1e-3, the authors'; Lillicrap "
+                   "1e-4)", tasks=DDPG),
+    TrainingOption("--critic-learning-rate", "critic_learning_rate", float,
+                   "ddpg: the critics' Adam step size (default 1e-3)", tasks=DDPG),
+    TrainingOption("--critic-weight-decay", "critic_weight_decay", float,
+                   "ddpg: L2 penalty on the critics' weights (default 1e-2, Lillicrap's)",
+                   tasks=DDPG),
+    TrainingOption("--tau", "tau", float, "ddpg: Polyak rate of the targets (default 1e-3)",
+                   tasks=DDPG),
+    TrainingOption("--gamma", "gamma", float, "ddpg: discount factor (default 0.99)",
+                   tasks=DDPG),
+    TrainingOption("--combine", "combine", str,
+                   "ddpg: how the actor combines the critics' Q (default mean, the authors')",
+                   ("mean", "median"), tasks=DDPG),
+    TrainingOption("--ou-sigma", "ou_sigma", float,
+                   "ddpg: Ornstein-Uhlenbeck noise scale (default 0.2; theta 0.15)", tasks=DDPG),
+    TrainingOption("--warmup-steps", "warmup_steps", int,
+                   "ddpg: steps of the initial actor before the first update; the probe states "
+                   "are drawn from them (default 2000)", tasks=DDPG),
+    TrainingOption("--probe-size", "probe_size", int,
+                   "ddpg: probe states of the decision records (default 128)", tasks=DDPG),
+    TrainingOption("--replay-capacity", "replay_capacity", int,
+                   "ddpg: transitions the replay holds (default 1e6)", tasks=DDPG),
 )
 """In the order ``volatility train --help`` lists them (besides ``--ensemble-size`` and
 ``--steps``)."""

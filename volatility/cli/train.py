@@ -11,11 +11,14 @@ from tqdm.auto import tqdm
 
 from agents.algorithms.crowddqn import CrowdDQNConfig
 from agents.algorithms.crowdq import CrowdQConfig
+from agents.algorithms.ddpg import DDPGConfig
 from agents.core.driver import (
     EpisodeProgress,
     check_device,
+    plan_ddpg,
     plan_group,
     plan_pixel_group,
+    train_ddpg,
     train_pixels,
     train_swingup,
 )
@@ -24,8 +27,9 @@ from agents.tasks.swingup import SwingUpPhysics
 from volatility.cli.flags import TRAINING_OPTIONS, add_training_options, parse_seeds
 from volatility.errors import UsageError
 
-CONFIGS = {"swingup": CrowdQConfig, "swingup-pixels": CrowdDQNConfig}
-"""Each task's learner configuration (crowd Q-learning by SCG; the crowd DQN from pixels)."""
+CONFIGS = {"swingup": CrowdQConfig, "swingup-pixels": CrowdDQNConfig, "ddpg": DDPGConfig}
+"""What ``volatility train`` trains: each word's learner configuration (crowd Q-learning by SCG;
+the crowd DQN from pixels; DDPG with a crowd of critics on a gymnasium Box environment)."""
 
 MAX_THREADS = 256
 """The most torch threads ``--threads`` accepts (far more crashes torch's thread pool)."""
@@ -36,22 +40,27 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     :func:`volatility.cli.main.build_parser`)."""
     train = subparsers.add_parser(
         "train",
-        help="train crowd ensembles of Q-learners (one run directory per ensemble size and seed)",
-        description="Train crowd ensembles on the swing-up task: every ensemble size in turn, all "
-        "seeds of a size in lockstep, every optimiser update checkpointed into OUT. swingup: "
-        "the low-dimensional crowd Q-learner (SCG); swingup-pixels: the crowd DQN from two grey "
-        "frames (shared convolutional trunk, Adam; decisions on a probe grid after every "
-        "update, full weights every --checkpoint-every updates).",
+        help="train crowd ensembles (one run directory per ensemble size and seed)",
+        description="Train crowd ensembles: every ensemble size in turn, every optimiser update "
+        "checkpointed into OUT. swingup: the low-dimensional crowd Q-learner (SCG; all seeds of "
+        "a size in lockstep); swingup-pixels: the crowd DQN from two grey frames (shared "
+        "convolutional trunk, Adam; decisions on a probe grid after every update, full weights "
+        "every --checkpoint-every updates); ddpg: DDPG with a crowd of critics on a gymnasium "
+        "environment with Box actions (--env, default BipedalWalker-v3; one seed after "
+        "another; the actor's action and every critic's Q on a probe set after every update, "
+        "full weights every --checkpoint-every updates).",
     )
     train.add_argument("task", choices=list(CONFIGS),
-                       help="the task: swingup (low-dimensional) or swingup-pixels (from frames)")
+                       help="what to train: swingup (low-dimensional), swingup-pixels (from "
+                       "frames) or ddpg (a crowd of critics; the environment by --env)")
     train.add_argument("--ensemble-size", type=int, nargs="+", default=[10], metavar="N",
                        help="ensemble sizes N_e, trained one after another (default 10)")
     train.add_argument("--seeds", nargs="+", default=["0"], metavar="S",
                        help="seeds: a range 0-29, a list 0,1,2 or several values (default 0)")
     train.add_argument("--steps", type=int, default=None,
                        help="training steps per run (default: swingup 300000, swingup-pixels "
-                       "1500000, the paper's budgets)")
+                       "1500000, ddpg 1000000, the paper's budgets; ddpg stops at the end of the "
+                       "episode that reaches it)")
     train.add_argument("--out", default="runs", help="folder of run directories (default runs)")
     train.add_argument("--resume", action="store_true",
                        help="continue unfinished runs from their last flush (bit-identical)")
@@ -111,6 +120,22 @@ def config_from_args(args: argparse.Namespace, ensemble_size: int):
         return CrowdQConfig(**overrides)
     except ValueError as error:
         raise UsageError(f"invalid option: {error}") from None
+
+
+def gym_settings(args: argparse.Namespace) -> dict:
+    """The gym task's settings (``env_id``, ``kwargs``, ``evaluation_steps``,
+    ``exploration_cap``) from ``--env``, ``--env-kwargs``, ``--evaluation-steps`` and
+    ``--exploration-cap``; UsageError for an environment DDPG cannot train (a discrete-action
+    one, an unknown id) or a malformed value."""
+    import agents.tasks
+
+    given = {"env_id": args.env, "kwargs": args.env_kwargs,
+             "evaluation_steps": args.evaluation_steps, "exploration_cap": args.exploration_cap}
+    try:
+        return agents.tasks.get("gym", {k: v for k, v in given.items()
+                                        if v is not None}).settings()
+    except (TypeError, ValueError) as error:
+        raise UsageError(f"--env: {error}") from None
 
 
 def physics_from_args(args: argparse.Namespace) -> SwingUpPhysics:
@@ -181,9 +206,12 @@ def run_training(args: argparse.Namespace) -> int:
         raise UsageError(f"an ensemble size is repeated in --ensemble-size {given}")
     out = Path(args.out)
     check_out(out)
-    configs = [config_from_args(args, n) for n in sizes]
-    pixels = args.task == "swingup-pixels"
-    if pixels:
+    settings = gym_settings(args) if args.task == "ddpg" else None  # the env first: it names
+    configs = [config_from_args(args, n) for n in sizes]        # the worse problem
+    if args.task == "ddpg":
+        task_options = {"settings": settings}
+        plan, trainer = plan_ddpg, train_ddpg
+    elif args.task == "swingup-pixels":
         task_options = {"settings": pixel_settings(args)}
         plan, trainer = plan_pixel_group, train_pixels
     else:
@@ -194,6 +222,8 @@ def run_training(args: argparse.Namespace) -> int:
             plan(config, seeds, out, resume=args.resume, force=args.force, **task_options)
     except RunStoreError as error:
         raise UsageError(str(error)) from None
+    if args.task == "ddpg" and args.threads is None:
+        args.threads = 1  # small matmuls and a Python environment: one thread is fastest
     for config in configs:
         started = time.perf_counter()
         try:
@@ -219,10 +249,10 @@ def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
                desc=f"N_e={config.ensemble_size} x {len(seeds)} seeds", disable=not progress)
 
     def show(p: EpisodeProgress) -> None:
-        if bar.n == 0 and p.step > config.steps_per_episode:
+        if trainer is not train_ddpg and bar.n == 0 and p.step > config.steps_per_episode:
             # A resumed run: start the bar where it left off, so the rate counts only new steps.
             bar.n = bar.initial = p.step - config.steps_per_episode
-        bar.update(p.step - bar.n)
+        bar.update(min(p.step, config.total_steps) - bar.n)
         post = {"solved": f"{p.solved}/{p.seeds}"}
         if p.last_returns:
             post["eval"] = f"{min(p.last_returns):.0f}..{max(p.last_returns):.0f}"
@@ -230,6 +260,13 @@ def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
             post["flush"] = f"{p.flush_seconds:.2f}s"
         bar.set_postfix(post, refresh=False)
 
+    if trainer is train_ddpg:  # one seed after another: a bar per seed
+        def next_seed(seed: int) -> None:
+            bar.reset(total=config.total_steps)
+            bar.set_postfix({}, refresh=False)
+            bar.set_description(f"N_e={config.ensemble_size} seed {seed}")
+
+        options["on_seed"] = next_seed
     try:
         return trainer(config, seeds, out, on_episode=show, **options)
     finally:

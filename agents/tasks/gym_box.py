@@ -1,0 +1,186 @@
+"""Any gymnasium environment with Box observations and Box actions, as a task (id ``gym``).
+
+The DDPG learner (:mod:`agents.algorithms.ddpg`) trains on these; BipedalWalker-v3 is the
+paper's. The task's ``settings`` name the environment (``env_id`` and its ``kwargs``), the length
+of an evaluation (2000 steps by default, what the paper's Figure 5 uses; BipedalWalker's own
+limit is 1600) and the cap on exploration episodes (1600, the authors'). A state is the
+environment's observation; its variables are named where the environment is known
+(:data:`OBSERVATION_NAMES`) and ``obs0, obs1, ...`` otherwise.
+
+Environments are created with :meth:`GymBoxTask.make`; an id gymnasium does not know, or an
+environment whose spaces are not 1-D Boxes, is a one-line ``ValueError`` saying why.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+
+from agents.tasks.spec import StateVariable, TaskSpec
+
+__all__ = ["GymBoxTask", "OBSERVATION_NAMES", "ACTION_NAMES", "TASK_GRIDS", "env_slug",
+           "EVALUATION_STEPS", "EXPLORATION_CAP"]
+
+EVALUATION_STEPS = 2000
+"""Steps of one evaluation (the paper's Figure 5 counts 2000 evaluation steps)."""
+EXPLORATION_CAP = 1600
+"""Steps after which an exploration episode is cut (the authors'; BipedalWalker's own limit)."""
+
+_LEGS = [f"{part}{leg}_{what}" for leg in (1, 2)
+         for part, what in (("hip", "angle"), ("hip", "speed"), ("knee", "angle"),
+                            ("knee", "speed"), ("leg", "contact"))]
+_BIPED = ("hull_angle", "hull_angular_velocity", "hull_velocity_x", "hull_velocity_y",
+          *_LEGS, *(f"lidar{i}" for i in range(10)))
+OBSERVATION_NAMES: dict[str, tuple[str, ...]] = {
+    "BipedalWalker-v3": _BIPED,
+    "BipedalWalkerHardcore-v3": _BIPED,
+    "Pendulum-v1": ("cos_theta", "sin_theta", "theta_dot"),
+    "MountainCarContinuous-v0": ("position", "velocity"),
+}
+"""The names of the observation variables of environments whose documentation gives them."""
+ACTION_NAMES: dict[str, tuple[str, ...]] = {
+    "BipedalWalker-v3": ("hip1", "knee1", "hip2", "knee2"),
+    "BipedalWalkerHardcore-v3": ("hip1", "knee1", "hip2", "knee2"),
+    "Pendulum-v1": ("torque",),
+    "MountainCarContinuous-v0": ("force",),
+}
+TASK_GRIDS: dict[str, dict[str, tuple[float, float, int]]] = {
+    "BipedalWalker-v3": {"hull_angle": (-0.5, 0.5, 64), "hull_angular_velocity": (-0.2, 0.2, 64)},
+    "BipedalWalkerHardcore-v3": {"hull_angle": (-0.5, 0.5, 64),
+                                 "hull_angular_velocity": (-0.2, 0.2, 64)},
+}
+"""Default analysis grids where a sensible range is known: the walker's hull tilt and its rate
+(observation units: radians, and 2 x angular velocity / FPS), which cover the upright gaits. Other
+environments grid their first two variables over the probe states' range."""
+
+
+def env_slug(env_id: str) -> str:
+    """A gymnasium id as the first part of a run's name: ``BipedalWalker-v3`` ->
+    ``bipedalwalker-v3`` (letters, digits and ``-`` only)."""
+    return re.sub(r"[^a-z0-9]+", "-", env_id.split(":")[-1].lower()).strip("-")
+
+
+class GymBoxTask(TaskSpec):
+    """A gymnasium environment with 1-D Box observations and Box actions."""
+
+    id = "gym"
+
+    def __init__(self, env_id: str = "BipedalWalker-v3", kwargs: dict[str, Any] | None = None,
+                 *, evaluation_steps: int = EVALUATION_STEPS,
+                 exploration_cap: int = EXPLORATION_CAP, solved_threshold: float | None = None):
+        import gymnasium as gym
+
+        self.env_id = str(env_id)
+        self.kwargs = dict(kwargs or {})
+        if evaluation_steps < 1 or exploration_cap < 1:
+            raise ValueError("evaluation_steps and exploration_cap must be >= 1")
+        self.evaluation_steps = int(evaluation_steps)
+        self.exploration_cap = int(exploration_cap)
+        env = self.make()
+        try:
+            obs, act = env.observation_space, env.action_space
+            if not isinstance(act, gym.spaces.Box):
+                raise ValueError(
+                    f"{self.env_id} has {type(act).__name__} actions; DDPG needs continuous "
+                    "(Box) actions: train a discrete-action task with the crowd Q-learners")
+            if not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
+                raise ValueError(
+                    f"{self.env_id} observes {obs}; this learner needs a 1-D Box observation "
+                    "(a vector of numbers)")
+            if len(act.shape) != 1 or not (np.all(np.isfinite(act.low))
+                                           and np.all(np.isfinite(act.high))):
+                raise ValueError(f"{self.env_id}'s actions {act} need finite bounds and one "
+                                 "dimension, as DDPG's tanh actor spans them")
+            threshold = (env.spec.reward_threshold if env.spec is not None else None)
+        finally:
+            env.close()
+        names = OBSERVATION_NAMES.get(self.env_id)
+        if names is None or len(names) != obs.shape[0]:
+            names = tuple(f"obs{i}" for i in range(obs.shape[0]))
+        self.state = tuple(StateVariable(n, "") for n in names)
+        actions = ACTION_NAMES.get(self.env_id)
+        if actions is None or len(actions) != act.shape[0]:
+            actions = tuple(f"a{i}" for i in range(act.shape[0]))
+        self.action_space = {"kind": "box", "low": [float(v) for v in act.low],
+                             "high": [float(v) for v in act.high], "names": list(actions)}
+        self.solved_threshold = float(solved_threshold if solved_threshold is not None
+                                      else (threshold if threshold is not None else 0.0))
+        self.grid = dict(TASK_GRIDS.get(self.env_id, {}))
+        self.fixed = "reference"
+        self.reference_state = None
+        self.start_state = None  # where the environment's (seeded) reset puts it
+
+    @classmethod
+    def from_settings(cls, settings: dict[str, Any] | None) -> GymBoxTask:
+        """The task of run.json ``task.settings`` (``None``: BipedalWalker-v3)."""
+        settings = dict(settings or {})
+        unknown = set(settings) - {"env_id", "kwargs", "evaluation_steps", "exploration_cap"}
+        if unknown:
+            raise ValueError(f"unknown gym task settings: {sorted(unknown)}")
+        return cls(settings.get("env_id", "BipedalWalker-v3"), settings.get("kwargs"),
+                   evaluation_steps=int(settings.get("evaluation_steps", EVALUATION_STEPS)),
+                   exploration_cap=int(settings.get("exploration_cap", EXPLORATION_CAP)))
+
+    def settings(self) -> dict[str, Any]:
+        """run.json ``task.settings``: the environment and the episode lengths."""
+        return {"env_id": self.env_id, "kwargs": dict(self.kwargs),
+                "evaluation_steps": self.evaluation_steps,
+                "exploration_cap": self.exploration_cap}
+
+    @property
+    def slug(self) -> str:
+        """The first part of this task's run names (:func:`env_slug`)."""
+        return env_slug(self.env_id)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_space["low"])
+
+    def make(self, max_episode_steps: int | None = None, render_mode: str | None = None):
+        """A new environment (``max_episode_steps`` replaces the registered time limit);
+        a one-line ``ValueError`` if gymnasium cannot make it."""
+        import gymnasium as gym
+
+        options: dict[str, Any] = dict(self.kwargs)
+        if max_episode_steps is not None:
+            options["max_episode_steps"] = int(max_episode_steps)
+        if render_mode is not None:
+            options["render_mode"] = render_mode
+        try:
+            return gym.make(self.env_id, **options)
+        except gym.error.Error as error:
+            raise ValueError(f"gymnasium cannot make {self.env_id!r} ({error}); give a "
+                             "registered id such as BipedalWalker-v3") from None
+        except (ImportError, ModuleNotFoundError) as error:
+            raise ValueError(f"{self.env_id} needs a package that is not installed ({error}); "
+                             "for Box2D environments: pip install 'gymnasium[box2d]'") from None
+        except TypeError as error:
+            raise ValueError(f"{self.env_id} refuses the settings {options} ({error})") from None
+
+    def choose_grid(self, probe: np.ndarray) -> None:
+        """Set the default analysis grid (where none is known, the first two variables over the
+        range of the ``probe`` states, widened by a tenth) and the reference state: the probe
+        state nearest the probe states' median, in units of their spread."""
+        if not self.grid:
+            names = self.state_names[:2]
+            grid = {}
+            for k, name in enumerate(names):
+                lo, hi = float(probe[:, k].min()), float(probe[:, k].max())
+                pad = 0.1 * (hi - lo) if hi > lo else 1.0
+                grid[name] = (lo - pad, hi + pad, 64)
+            self.grid = grid
+        spread = probe.std(0)
+        spread[spread == 0] = 1.0
+        distance = np.abs((probe - np.median(probe, 0)) / spread).sum(1)
+        self.reference_state = tuple(float(v) for v in probe[int(np.argmin(distance))])
+
+    @property
+    def control_dt(self) -> float:
+        """Seconds per step: the environment's ``1 / metadata['render_fps']`` (50 for the walker)."""
+        env = self.make()
+        try:
+            return 1.0 / float(env.metadata.get("render_fps") or 50)
+        finally:
+            env.close()
