@@ -207,11 +207,10 @@ class CrowdDDPG:
                              f"({config.warmup_steps} steps and an episode of up to "
                              f"{task.exploration_cap}): give at least "
                              f"{config.warmup_steps + task.exploration_cap}")
-        self._replay = {"state": torch.zeros(self.capacity, s), "action": torch.zeros(self.capacity, a),
-                        "reward": torch.zeros(self.capacity),
-                        "next_state": torch.zeros(self.capacity, s),
-                        "terminated": torch.zeros(self.capacity)}
-        self._replay = {k: v.to(self.device) for k, v in self._replay.items()}
+        shapes = {"state": (s,), "action": (a,), "reward": (), "next_state": (s,),
+                  "terminated": ()}
+        self._replay = {k: torch.zeros(self.capacity, *shape, device=self.device)
+                        for k, shape in shapes.items()}
         self.transitions = 0
         self.probe_states: Tensor | None = None
         self.probe_from = 0

@@ -184,6 +184,18 @@ def _layout(meta: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return stores, counts
 
 
+def _record_arrays(meta: dict[str, Any], records: dict[str, Any]) -> tuple[str, ...]:
+    """The decision-record arrays a run must hold: ``greedy`` for discrete actions; for box
+    actions (DDPG) the actor's ``action`` and, where ``records`` lists it (or lists nothing),
+    each critic's ``critic_q``."""
+    space = meta.get("action_space")
+    if not (isinstance(space, dict) and space.get("kind") == "box"):
+        return ("greedy",)
+    listed = records.get("records")
+    listed = listed if isinstance(listed, list) else ["action", "critic_q"]
+    return ("action", *(["critic_q"] if "critic_q" in listed else []))
+
+
 def _required(meta: dict[str, Any], stores: dict[str, Any]) -> dict[str, tuple[str, ...]]:
     """The arrays each store must hold when it counts rows (fixed arrays: always)."""
     model = meta.get("decision_model") if meta.get("format_version", 1) >= 2 else \
@@ -193,7 +205,7 @@ def _required(meta: dict[str, Any], stores: dict[str, Any]) -> dict[str, tuple[s
     required = {"checkpoints.zarr": ("step", *parameters), "replay.zarr": REPLAY_ARRAYS}
     records = meta.get("decision_records")
     if isinstance(records, dict) and isinstance(records.get("store"), str):
-        required[records["store"]] = ("update", "greedy")
+        required[records["store"]] = ("update", *_record_arrays(meta, records))
     if meta.get("format_version", 1) >= 2:  # the run declares its arrays: all are required
         for name, store in stores.items():
             arrays = store.get("arrays") if isinstance(store, dict) else None
@@ -210,7 +222,8 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
     Generic over ``meta["stores"]`` (a format-1 run: its v1 layout): each store's arrays along
     its row dim hold the rows ``counts[rows]`` counts, with a chunk file for each chunk of them;
     the fixed arrays (``probe_state``) exist whole; the parameters of ``decision_model``, the
-    four replay arrays, ``step`` and (with decision records) ``update`` and ``greedy`` exist.
+    four replay arrays, ``step`` and (with decision records) ``update`` and ``greedy`` (box
+    actions: ``action`` and ``critic_q``) exist.
     Empty when the run is whole up to its counts. ``decode=False`` is the quick form (files and
     shapes only, no chunk is read).
     """

@@ -178,7 +178,7 @@ class GymBoxTask(TaskSpec):
 
     @property
     def control_dt(self) -> float:
-        """Seconds per step: the environment's ``1 / metadata['render_fps']`` (50 for the walker)."""
+        """Seconds per step: ``1 / metadata['render_fps']`` of the environment (the walker: 50)."""
         env = self.make()
         try:
             return 1.0 / float(env.metadata.get("render_fps") or 50)

@@ -16,7 +16,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 __all__ = ["analysis_command", "quoted_command", "train_commands", "training_provenance",
-           "seed_ranges"]
+           "seed_ranges", "TRAIN_WORDS"]
 
 
 def quoted_command(argv: Iterable[object], what: str = "this analysis's command line") -> str:
@@ -75,10 +75,22 @@ def _learners() -> dict[tuple[str, str], tuple[type, str]]:
     writes."""
     from agents.algorithms.crowddqn import CrowdDQNConfig
     from agents.algorithms.crowdq import CrowdQConfig
-    from agents.core.driver import ALGORITHM, PIXELS_ALGORITHM, PIXELS_TASK, TASK
+    from agents.algorithms.ddpg import DDPGConfig
+    from agents.core.driver import (
+        ALGORITHM,
+        DDPG_ALGORITHM,
+        PIXELS_ALGORITHM,
+        PIXELS_TASK,
+        TASK,
+    )
 
     return {(TASK, ALGORITHM): (CrowdQConfig, "agents.core.driver.train_swingup"),
-            (PIXELS_TASK, PIXELS_ALGORITHM): (CrowdDQNConfig, "agents.core.driver.train_pixels")}
+            (PIXELS_TASK, PIXELS_ALGORITHM): (CrowdDQNConfig, "agents.core.driver.train_pixels"),
+            ("gym", DDPG_ALGORITHM): (DDPGConfig, "agents.core.driver.train_ddpg")}
+
+
+TRAIN_WORDS = {"gym": "ddpg"}
+"""The ``volatility train`` word of a task whose word is not its id (a gym task trains DDPG)."""
 
 
 def _setting(config: dict, task_settings: dict, name: str) -> object:
@@ -93,12 +105,14 @@ def train_commands(runs) -> list[str]:
     comment line where ``volatility train`` cannot write such runs.
 
     ``volatility train TASK`` writes the runs of ``swingup`` (crowdq) and ``swingup-pixels``
-    (crowddqn). A flag is given for every setting (the learner's ``config`` and the task's
-    settings, as :func:`agents.core.driver.run_settings` names them) that differs from the
-    learner's default config and the task's default settings and that ``volatility train TASK``
+    (crowddqn); ``volatility train ddpg --env ID`` those of the task ``gym`` (ddpg). A flag is
+    given for every setting (the learner's ``config`` and the task's settings, as
+    :func:`agents.core.driver.run_settings` names them) that differs from the learner's
+    default config and the task's default settings and that ``volatility train TASK``
     has a flag for (:func:`volatility.cli.flags.options_for`); settings that differ and have
     none follow the command in a comment (train those with the driver's Python function,
-    :func:`agents.core.driver.train_swingup` or :func:`~agents.core.driver.train_pixels`).
+    :func:`agents.core.driver.train_swingup`, :func:`~agents.core.driver.train_pixels` or
+    :func:`~agents.core.driver.train_ddpg`).
 
     The lines are safe to paste into a shell: every value from run.json or a path is quoted
     (:func:`volatility.report.page.shell_join`); a command with a value holding a control character
@@ -131,8 +145,9 @@ def train_commands(runs) -> list[str]:
             default = run_settings(defaults, default_task)
             config = first.config
             task_settings = dict(first.task_spec.settings)
-            options = options_for(first.task)
-            argv = ["volatility", "train", first.task, "--ensemble-size",
+            word = TRAIN_WORDS.get(first.task, first.task)
+            options = options_for(word)
+            argv = ["volatility", "train", word, "--ensemble-size",
                     str(first.ensemble_size), "--seeds", seeds, "--steps",
                     str(config.get("total_steps", defaults["total_steps"]))]
             flagged = {"seed", "ensemble_size", "total_steps", *options}
@@ -148,7 +163,8 @@ def train_commands(runs) -> list[str]:
                     unflagged.append(f"{key}={value!r}")
             for name, option in options.items():
                 value = _setting(config, task_settings, name)
-                if value is None or value == _setting(defaults, default_task, name):
+                if value is None or (value == _setting(defaults, default_task, name)
+                                     and name != "task.env_id"):  # the env is always named
                     continue
                 argv += _option(option.flag, option.show(value) if option.show else value)
             argv += _option("--out", parent)
