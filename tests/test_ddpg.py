@@ -18,9 +18,10 @@ import torch
 import zarr
 
 import agents.tasks
-from agents.algorithms.ddpg import CrowdDDPG, DDPGConfig, ou_path
+from agents.algorithms.ddpg import CrowdDDPG, DDPGConfig
 from agents.core.critics import Actor, StackedCritics
 from agents.core.driver import train_ddpg
+from agents.core.streams import ou_path
 
 torch.set_num_threads(1)
 
@@ -317,3 +318,20 @@ def test_any_box_environment_trains_unchanged(tmp_path):
     assert [v["name"] for v in meta["task"]["state"]] == ["cos_theta", "sin_theta", "theta_dot"]
     assert meta["action_space"]["high"] == [2.0] and list(meta["task"]["grid"]) == [
         "cos_theta", "sin_theta"]
+    # Pendulum's own 200-step limit bounds exploration and evaluation (not the walker's 1600
+    # and 2000), unless --evaluation-steps says otherwise
+    assert meta["task"]["settings"]["evaluation_steps"] == 30
+    lines = (tmp_path / "pendulum-v1-ddpg-e2-s0" / "training.jsonl").read_text().splitlines()
+    assert [json.loads(line)["length"] for line in lines] == [200] * len(lines)
+    assert agents.tasks.get("gym", {"env_id": "Pendulum-v1"}).evaluation_steps == 200
+    assert agents.tasks.get("gym").evaluation_steps == 2000
+
+
+def test_the_warm_up_acts_with_the_initial_actor_or_uniformly():
+    spreads = {}
+    for policy in ("actor", "uniform"):
+        learner = _warm(dataclasses.replace(SMALL, warmup_policy=policy))
+        actions = learner._replay["action"][:learner.probe_from]
+        spreads[policy] = float(actions.abs().mean())
+    # OU noise around a near-zero actor, against uniform over [-1, 1] (mean |a| = 0.5)
+    assert spreads["actor"] < 0.4 and abs(spreads["uniform"] - 0.5) < 0.05

@@ -39,13 +39,20 @@ from torch import Tensor
 from agents.core.critics import PAPER_HIDDEN, Actor, StackedCritics, copy_params
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
-from agents.core.streams import acting_threads, restore_streams, seed_streams, stream_states
+from agents.core.streams import (
+    acting_threads,
+    ou_path,
+    restore_streams,
+    seed_streams,
+    stream_states,
+)
 
-__all__ = ["DDPGConfig", "CrowdDDPG", "ddpg_for", "SCHEDULES", "COMBINES"]
+__all__ = ["DDPGConfig", "CrowdDDPG", "ddpg_for", "SCHEDULES", "COMBINES", "WARMUP_POLICIES"]
 
 SEED_SALT = 12
 """Keys this learner's random streams (:func:`agents.core.streams.seed_streams`)."""
 SCHEDULES = ("episode", "step")
+WARMUP_POLICIES = ("uniform", "actor")
 COMBINES = ("mean", "median")
 CHECKPOINT_CHUNK = 1
 """Weight rows per zarr chunk (a row of ten critics, their targets and Adam moments is ~23 MB)."""
@@ -86,7 +93,11 @@ class DDPGConfig:
     combine: str = "mean"
     """How the actor combines the critics: ``mean`` (the authors') or ``median``."""
     warmup_steps: int = 2000
-    """Steps (whole episodes) of the initial actor before the first update."""
+    """Steps (whole episodes) before the first update."""
+    warmup_policy: str = "actor"
+    """How the warm-up acts: ``actor`` (the initial actor with the noise, as the authors' first
+    episodes act) or ``uniform`` (uniformly random actions over the bounds, as SB3's
+    ``learning_starts`` and TD3's start steps)."""
     probe_size: int = 128
     """Probe states (drawn from the warm-up's) on which every update's decisions are recorded."""
     evaluation_every: int = 5
@@ -99,6 +110,8 @@ class DDPGConfig:
             (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
             (self.total_steps >= 1, "total_steps must be >= 1"),
             (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
+            (self.warmup_policy in WARMUP_POLICIES,
+             f"warmup_policy must be one of {', '.join(WARMUP_POLICIES)}"),
             (self.updates_per_episode >= 0, "updates_per_episode must be >= 0"),
             (self.batch_size >= 1, "batch_size must be >= 1"),
             (self.actor_learning_rate > 0 and self.critic_learning_rate > 0,
@@ -160,20 +173,6 @@ def _derived_seed(*key: int) -> int:
     return int(np.random.SeedSequence(list(key)).generate_state(1)[0] >> np.uint32(1))
 
 
-def ou_path(rng: np.random.Generator, steps: int, dims: int, theta: float,
-            sigma: float) -> np.ndarray:
-    """An Ornstein-Uhlenbeck path ``[steps, dims]`` from 0: ``x_t = x_{t-1} - theta x_{t-1} +
-    sigma N(0, 1)`` (one draw of ``steps x dims`` normals, so its length never depends on how
-    long the episode lasts)."""
-    noise = rng.standard_normal((steps, dims))
-    out = np.empty_like(noise)
-    x = np.zeros(dims)
-    for t in range(steps):
-        x = x - theta * x + sigma * noise[t]
-        out[t] = x
-    return out
-
-
 class CrowdDDPG:
     """One seed of the crowd DDPG on a gym Box task (a lockstep group of one)."""
 
@@ -200,13 +199,13 @@ class CrowdDDPG:
         self.low = np.asarray(low, dtype=np.float64)
         self.high = np.asarray(high, dtype=np.float64)
         self.half_range = (self.high - self.low) / 2
-        self.env = task.make(max_episode_steps=task.exploration_cap)
-        self.capacity = min(config.replay_capacity, config.total_steps + task.exploration_cap)
-        if self.capacity < config.warmup_steps + task.exploration_cap:
+        self.env = task.make(max_episode_steps=task.exploration_steps)
+        self.capacity = min(config.replay_capacity, config.total_steps + task.exploration_steps)
+        if self.capacity < config.warmup_steps + task.exploration_steps:
             raise ValueError(f"replay_capacity {config.replay_capacity} cannot hold the warm-up "
                              f"({config.warmup_steps} steps and an episode of up to "
-                             f"{task.exploration_cap}): give at least "
-                             f"{config.warmup_steps + task.exploration_cap}")
+                             f"{task.exploration_steps}): give at least "
+                             f"{config.warmup_steps + task.exploration_steps}")
         shapes = {"state": (s,), "action": (a,), "reward": (), "next_state": (s,),
                   "terminated": ()}
         self._replay = {k: torch.zeros(self.capacity, *shape, device=self.device)
@@ -302,9 +301,12 @@ class CrowdDDPG:
              timings: dict[str, float]) -> dict[str, np.ndarray]:
         """One exploration episode from a reset seeded by (seed, episode)."""
         cfg, task = self.config, self.task
-        cap = task.exploration_cap
+        cap = task.exploration_steps
         noise = ou_path(self.explore_rng, cap, len(self.low), cfg.ou_theta, cfg.ou_sigma)
         noise *= self.half_range
+        uniform = self.probe_states is None and cfg.warmup_policy == "uniform"
+        if uniform:  # the warm-up: uniformly random actions, from the exploration stream
+            random_actions = self.explore_rng.uniform(self.low, self.high, (cap, len(self.low)))
         # A fresh environment every episode: a reused Box2D world keeps state across resets
         # (contacts, proxy order), so the same seed would not give the same episode after a
         # resume. Making one costs ~4 ms.
@@ -316,10 +318,13 @@ class CrowdDDPG:
         per_step = cfg.schedule == "step"
         t0 = time.perf_counter()
         for t in range(cap):
-            with acting_threads(), torch.inference_mode():
-                mean = self.actor(torch.as_tensor(obs, dtype=torch.float32,
-                                                  device=self.device)[None])[0]
-            action = np.clip(mean.double().cpu().numpy() + noise[t], self.low, self.high)
+            if uniform:
+                action = random_actions[t]
+            else:
+                with acting_threads(), torch.inference_mode():
+                    mean = self.actor(torch.as_tensor(obs, dtype=torch.float32,
+                                                      device=self.device)[None])[0]
+                action = np.clip(mean.double().cpu().numpy() + noise[t], self.low, self.high)
             nxt, reward, terminated, truncated, _ = self.env.step(action.astype(np.float32))
             for name, value in (("state", obs), ("action", action), ("reward", reward),
                                 ("next_state", nxt), ("terminated", terminated)):

@@ -1,5 +1,5 @@
-"""What every lockstep learner does alike: per-seed random streams, the episode schedule and
-epsilon-greedy exploration.
+"""What every learner does alike: per-seed random streams, the episode schedule, epsilon-greedy
+and Ornstein-Uhlenbeck exploration (:func:`ou_path`), one torch thread while acting.
 
 Every seed has three independent streams (:func:`seed_streams`): the weight initialisation, the
 exploration and the replay sampling, so a seed behaves the same whether it trains alone or
@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["seed_streams", "EpisodeSchedule", "exploration", "stream_states",
-           "restore_streams", "acting_threads"]
+           "restore_streams", "acting_threads", "ou_path"]
 
 
 def seed_streams(seed: int, salt: int | None = None
@@ -93,3 +93,17 @@ def acting_threads():
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def ou_path(rng: np.random.Generator, steps: int, dims: int, theta: float,
+            sigma: float) -> np.ndarray:
+    """An Ornstein-Uhlenbeck path ``[steps, dims]`` from 0: ``x_t = x_{t-1} - theta x_{t-1} +
+    sigma N(0, 1)`` (one draw of ``steps x dims`` normals, so its length never depends on how
+    long the episode lasts)."""
+    noise = rng.standard_normal((steps, dims))
+    out = np.empty_like(noise)
+    x = np.zeros(dims)
+    for t in range(steps):
+        x = x - theta * x + sigma * noise[t]
+        out[t] = x
+    return out

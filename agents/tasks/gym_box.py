@@ -24,7 +24,8 @@ __all__ = ["GymBoxTask", "OBSERVATION_NAMES", "ACTION_NAMES", "TASK_GRIDS", "env
            "EVALUATION_STEPS", "EXPLORATION_CAP"]
 
 EVALUATION_STEPS = 2000
-"""Steps of one evaluation (the paper's Figure 5 counts 2000 evaluation steps)."""
+"""Steps of one evaluation of the walker (the paper's Figure 5 counts 2000 evaluation steps;
+other environments default to their own time limit)."""
 EXPLORATION_CAP = 1600
 """Steps after which an exploration episode is cut (the authors'; BipedalWalker's own limit)."""
 
@@ -68,16 +69,16 @@ class GymBoxTask(TaskSpec):
     id = "gym"
 
     def __init__(self, env_id: str = "BipedalWalker-v3", kwargs: dict[str, Any] | None = None,
-                 *, evaluation_steps: int = EVALUATION_STEPS,
+                 *, evaluation_steps: int | None = None,
                  exploration_cap: int = EXPLORATION_CAP, solved_threshold: float | None = None):
         import gymnasium as gym
 
         self.env_id = str(env_id)
         self.kwargs = dict(kwargs or {})
-        if evaluation_steps < 1 or exploration_cap < 1:
+        if (evaluation_steps is not None and evaluation_steps < 1) or exploration_cap < 1:
             raise ValueError("evaluation_steps and exploration_cap must be >= 1")
-        self.evaluation_steps = int(evaluation_steps)
         self.exploration_cap = int(exploration_cap)
+        self.episode_limit: int | None = None
         env = self.make()
         try:
             obs, act = env.observation_space, env.action_space
@@ -94,8 +95,14 @@ class GymBoxTask(TaskSpec):
                 raise ValueError(f"{self.env_id}'s actions {act} need finite bounds and one "
                                  "dimension, as DDPG's tanh actor spans them")
             threshold = (env.spec.reward_threshold if env.spec is not None else None)
+            limit = env.spec.max_episode_steps if env.spec is not None else None
         finally:
             env.close()
+        self.episode_limit = int(limit) if limit else None
+        if evaluation_steps is None:  # the paper's 2000 for the walker, else the env's own limit
+            evaluation_steps = (EVALUATION_STEPS if self.env_id.startswith("BipedalWalker")
+                                else self.episode_limit or EVALUATION_STEPS)
+        self.evaluation_steps = int(evaluation_steps)
         names = OBSERVATION_NAMES.get(self.env_id)
         if names is None or len(names) != obs.shape[0]:
             names = tuple(f"obs{i}" for i in range(obs.shape[0]))
@@ -120,7 +127,7 @@ class GymBoxTask(TaskSpec):
         if unknown:
             raise ValueError(f"unknown gym task settings: {sorted(unknown)}")
         return cls(settings.get("env_id", "BipedalWalker-v3"), settings.get("kwargs"),
-                   evaluation_steps=int(settings.get("evaluation_steps", EVALUATION_STEPS)),
+                   evaluation_steps=settings.get("evaluation_steps"),
                    exploration_cap=int(settings.get("exploration_cap", EXPLORATION_CAP)))
 
     def settings(self) -> dict[str, Any]:
@@ -128,6 +135,14 @@ class GymBoxTask(TaskSpec):
         return {"env_id": self.env_id, "kwargs": dict(self.kwargs),
                 "evaluation_steps": self.evaluation_steps,
                 "exploration_cap": self.exploration_cap}
+
+    @property
+    def exploration_steps(self) -> int:
+        """The longest exploration episode: the cap, or the environment's own time limit where
+        that is shorter (Pendulum's 200 steps)."""
+        if self.episode_limit is None:
+            return self.exploration_cap
+        return min(self.exploration_cap, self.episode_limit)
 
     @property
     def slug(self) -> str:

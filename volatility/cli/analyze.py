@@ -27,21 +27,34 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "fig6a-d.png (Q surface, Q per action, Q difference, decision changes; "
         "N_e = 1), fig7a-b.png (majority size, decision changes; the largest ensemble), "
         "churn.png and index.html (a page showing them all, the table and the commands that "
-        "reproduce them; it opens from disk); then print a table per ensemble size.",
+        "reproduce them; it opens from disk); then print a table per ensemble size. A folder "
+        "of DDPG runs (box actions) gets the continuous-action analysis: per update on the "
+        "probe states the action change ||a_k - a_(k-1)||, the fraction of states moved by "
+        "more than --tolerance and the critics' disagreement, and maps over the grid from "
+        "every kept checkpoint (volatility.nc, action_change.png, moved_fraction.png, "
+        "critic_spread.png, map_moves.png, map_action_change.png, map_critic_spread.png, "
+        "final_action.png, index.html; docs/analysis.md, DDPG runs).",
     )
     analyze.add_argument("runs", help="a folder of runs (or one run directory)")
     analyze.add_argument("--out", default=None,
                          help="output folder (default RUNS/analysis); files in it are replaced")
     analyze.add_argument("--grid", default=None, metavar="SPEC",
                          help="the two state variables plotted, NAME=LOW:HIGH:POINTS,... "
-                         "(default theta=-pi:pi:64,theta_dot=-10:10:64)")
+                         "(default the task's grid: theta=-pi:pi:64,theta_dot=-10:10:64 for "
+                         "the swing-up)")
     analyze.add_argument("--fixed", default=None, metavar="SPEC",
                          help="values of the other state variables, NAME=VALUE,... "
-                         "(default x=0,x_dot=0; any not given are 0)")
-    analyze.add_argument("--window", default="solved", metavar="solved|all|A:B",
+                         "(default the task's: x=0,x_dot=0 for the swing-up, the reference "
+                         "state for DDPG runs; those not given keep the task's value)")
+    analyze.add_argument("--window", default=None, metavar="solved|all|A:B",
                          help="updates analysed: solved (from the first solve and step 1e5 to "
-                         "the end, the paper's protocol; the default), all, or training steps "
-                         "A:B such as 1e5:3e5")
+                         "the end, the paper's protocol; the default for discrete-action runs), "
+                         "all (the default for DDPG runs), or training steps A:B such as "
+                         "1e5:3e5")
+    analyze.add_argument("--tolerance", type=float, default=None, metavar="X",
+                         help="DDPG runs: an action change counts as a move when larger than X "
+                         "(action units; default 0.05 of the action range, 0.1 for "
+                         "BipedalWalker)")
     analyze.add_argument("--threads", type=int, default=None, metavar="N",
                          help="Q-evaluation worker threads (default: torch's thread count)")
     analyze.add_argument("--device", default=None,
@@ -58,7 +71,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     analysis = analyze_folder(args.runs, out=args.out, grid=args.grid, fixed=args.fixed,
                               window=args.window, threads=args.threads,
                               progress=not args.no_progress, command=command_line(args),
-                              device=args.device)
+                              device=args.device, tolerance=getattr(args, "tolerance", None))
     print_analysis(analysis)
     return 0
 
@@ -68,10 +81,18 @@ def print_analysis(analysis: Any) -> None:
     :class:`~volatility.report.analysis.Analysis`): the files, the grid and window, the summary
     table, Figure 2's seeds and the notes."""
     from volatility.report.analysis_page import format_summary
-    from volatility.report.page import shell_comment
 
     ds = analysis.ds
     print(f"wrote {analysis.out}: {', '.join(analysis.files)}")
+    if getattr(analysis, "kind", "discrete") == "continuous":
+        from volatility.report.continuous import format_continuous_summary
+
+        print(f"DDPG runs: curves on the probe states, window {ds.attrs['window']}; maps over "
+              f"the grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}) from every "
+              f"kept checkpoint; a move is a change larger than {ds.attrs['tolerance']:g}")
+        print(format_continuous_summary(ds))
+        _print_notes(analysis.notes)
+        return
     print(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
           f"{ds.attrs['window']}; Figure 6 from N_e = {analysis.small}, Figure 7 from N_e = "
           f"{analysis.large}")
@@ -79,9 +100,15 @@ def print_analysis(analysis: Any) -> None:
     for size, seeds in analysis.chosen.items():
         print(f"Figure 2: N_e = {size} seeds {', '.join(map(str, seeds))} (drawn with "
               "default_rng(2019))")
-    if analysis.notes:
+    _print_notes(analysis.notes)
+
+
+def _print_notes(notes) -> None:
+    from volatility.report.page import shell_comment
+
+    if notes:
         print("notes:")
-        for note in analysis.notes:  # run.json's strings, with control characters shown escaped
+        for note in notes:  # run.json's strings, with control characters shown escaped
             print(f"  - {shell_comment(note)[2:]}")
 
 
@@ -93,8 +120,12 @@ def command_line(args: argparse.Namespace) -> str:
     from volatility.report.provenance import analysis_command, quoted_command
 
     argv = getattr(args, "argv", None)
-    if argv is None:
-        return analysis_command(args.runs, out=args.out, grid=args.grid, fixed=args.fixed,
-                                window=args.window, threads=args.threads,
-                                progress=not args.no_progress, device=args.device)
+    if argv is None:  # no --window: each kind's default (analysis_command leaves it out)
+        command = analysis_command(args.runs, out=args.out, grid=args.grid, fixed=args.fixed,
+                                   window=args.window or "solved", threads=args.threads,
+                                   progress=not args.no_progress, device=args.device)
+        tolerance = getattr(args, "tolerance", None)
+        if tolerance is not None and command.startswith("volatility "):
+            command += f" --tolerance {tolerance!r}"
+        return command
     return quoted_command(argv)

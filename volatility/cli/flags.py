@@ -155,7 +155,8 @@ TRAINING_OPTIONS: tuple[TrainingOption, ...] = (
                    "ddpg: the environment's keyword arguments as JSON, e.g. "
                    "'{\"hardcore\": true}'", tasks=DDPG, show=show_kwargs),
     TrainingOption("--evaluation-steps", "task.evaluation_steps", int,
-                   "ddpg: steps of an evaluation episode (default 2000, the paper's)",
+                   "ddpg: steps of an evaluation episode (default: 2000 for BipedalWalker, the "
+                   "paper's; other environments their own time limit)",
                    tasks=DDPG),
     TrainingOption("--exploration-cap", "task.exploration_cap", int,
                    "ddpg: steps after which an exploration episode is cut (default 1600, "
@@ -186,6 +187,10 @@ TRAINING_OPTIONS: tuple[TrainingOption, ...] = (
     TrainingOption("--warmup-steps", "warmup_steps", int,
                    "ddpg: steps of the initial actor before the first update; the probe states "
                    "are drawn from them (default 2000)", tasks=DDPG),
+    TrainingOption("--warmup-policy", "warmup_policy", str,
+                   "ddpg: the warm-up's actions: actor (the initial actor with the noise, the "
+                   "default) or uniform (random over the bounds)", ("actor", "uniform"),
+                   tasks=DDPG),
     TrainingOption("--probe-size", "probe_size", int,
                    "ddpg: probe states of the decision records (default 128)", tasks=DDPG),
     TrainingOption("--replay-capacity", "replay_capacity", int,

@@ -4,6 +4,9 @@ A thin layer over :func:`volatility.movie`: options are checked, the runs opened
 windows found before anything is computed; the movie is written beside its destination and
 renamed into place, while this process holds the writer lock of the destination's folder (the
 one ``analyze`` and ``plot`` hold), so a second writer of that folder is refused in one line.
+
+A DDPG run gets :func:`volatility.plots.walker_movie.walker_movie` instead: one evaluation
+episode re-simulated from its checkpoint, the walker beside its action and critic-spread traces.
 """
 
 from __future__ import annotations
@@ -20,6 +23,12 @@ __all__ = ["add_parser", "run_movie"]
 
 MAX_FRAMES = 2000
 """:data:`volatility.plots.movies.MAX_FRAMES` (here too, so ``--help`` does not import torch)."""
+STEPS, FPS = 120, 15.0
+"""The default frames and frame rate of a swing-up movie (a DDPG run's: the whole evaluation
+episode, at the environment's rate)."""
+WALKER_ONLY = {"compare": "--compare", "window": "--window", "grid": "--grid",
+               "fixed": "--fixed", "vmax": "--vmax"}
+"""Options of the decision-map movies that a DDPG run's movie has no use for."""
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -40,15 +49,21 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     movie.add_argument("run", help="a run directory")
     movie.add_argument("--compare", nargs="+", default=None, metavar="RUN",
                        help="run directories drawn beside RUN, on the same colour scale")
-    movie.add_argument("--steps", type=int, default=120,
+    movie.add_argument("--steps", type=int, default=None,
                        help="frames: time steps of the rollout, the start state first "
-                       f"(default 120, as in the paper; at most {MAX_FRAMES}, one evaluation "
+                       f"(default {STEPS}, as in the paper; at most {MAX_FRAMES}, one evaluation "
                        "episode). Each frame of a following slice is a slice analysis of the "
                        "window: 120 frames of a 20-member run take about a minute on two "
-                       "cores, and the time grows with the frames")
+                       "cores, and the time grows with the frames. DDPG runs: the first "
+                       "STEPS time steps of the episode (default all)")
     movie.add_argument("--update", default="last", metavar="last|N",
                        help="the checkpoint that acts: last (default) or an update index "
-                       "(negative counts from the end)")
+                       "(negative counts from the end); DDPG runs: the last evaluation of "
+                       "update N")
+    movie.add_argument("--evaluation", type=int, default=None, metavar="INDEX",
+                       help="DDPG runs: the evaluation record re-simulated, by its index in "
+                       "evaluation.jsonl (negative counts from the end; default: the last "
+                       "one whose weights are kept)")
     movie.add_argument("--window", default=None, metavar="solved|all|A:B",
                        help="updates whose decision changes colour the map (default solved: "
                        "from the first solve and step 1e5 to the end); with --decisions, the "
@@ -68,16 +83,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="animate the ensemble's decision map over the training updates")
     movie.add_argument("--every", type=int, default=1, metavar="K",
                        help="with --decisions: one frame every K updates (default 1; at most "
-                       f"{MAX_FRAMES} frames)")
+                       f"{MAX_FRAMES} frames); DDPG runs: one frame every K time steps")
     movie.add_argument("--vmax", type=float, default=None,
                        help="top of the colour scale (default: the highest change fraction "
                        "shown)")
-    movie.add_argument("--fps", type=float, default=15.0, help="frames per second (default 15)")
+    movie.add_argument("--fps", type=float, default=None,
+                       help=f"frames per second (default {FPS:g}; DDPG runs: the environment's, "
+                       "50 for the walker, over --every: real time)")
     movie.add_argument("--format", choices=["mp4", "gif"], default=None,
                        help="mp4 (H.264, yuv420p; default) or gif; default from --out's suffix")
     movie.add_argument("--width", type=int, default=None, metavar="PX",
                        help="frame width in pixels, rounded to a multiple of 16 (default 560 "
-                       "per run shown + 112)")
+                       "per run shown + 112; DDPG runs 1216)")
     movie.add_argument("--out", default=None,
                        help="the file, or an existing folder to write the default name into "
                        "(default: analysis/ beside RUN, e.g. "
@@ -90,15 +107,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _check(args: argparse.Namespace) -> None:
-    if args.steps < 1:
+    if args.steps is not None and args.steps < 1:
         raise UsageError(f"--steps must be at least 1, got {args.steps}")
-    if args.steps > MAX_FRAMES and not args.decisions:
+    if args.steps is not None and args.steps > MAX_FRAMES and not args.decisions:
         raise UsageError(f"--steps {args.steps}: a movie has at most {MAX_FRAMES} frames (one "
                          "evaluation episode); each frame of a following slice is a slice "
                          "analysis of the window, so give fewer --steps")
     if args.every < 1:
         raise UsageError(f"--every must be at least 1, got {args.every}")
-    if not (math.isfinite(args.fps) and args.fps > 0):
+    if args.fps is not None and not (math.isfinite(args.fps) and args.fps > 0):
         raise UsageError(f"--fps must be a positive number, got {args.fps}")
     if args.vmax is not None and not (math.isfinite(args.vmax) and args.vmax > 0):
         raise UsageError(f"--vmax must be a positive number, got {args.vmax}")
@@ -171,6 +188,7 @@ def run_movie(args: argparse.Namespace) -> int:
     from volatility.data.windows import EmptyWindowError, NeverSolvedError, parse_window
     from volatility.plots.movies import movie
     from volatility.plots.video import MovieWriteError
+    from volatility.stats.ddpg import is_ddpg
     from volatility.stats.slices import SLICE_GRID
 
     _check(args)
@@ -181,7 +199,18 @@ def run_movie(args: argparse.Namespace) -> int:
         except ValueError as error:
             raise UsageError(f"--window: {error}") from None
     try:
-        runs = [open_run(p) for p in [args.run, *(args.compare or [])]]
+        first = open_run(args.run)
+    except RunError as error:
+        raise UsageError(str(error)) from None
+    if is_ddpg(first.meta):
+        return _walker_movie(args, first)
+    if args.evaluation is not None:
+        raise UsageError("--evaluation chooses the evaluation episode of a DDPG run's movie; "
+                         f"{first.name} is not a DDPG run: choose its checkpoint with --update")
+    args.steps = STEPS if args.steps is None else args.steps
+    args.fps = FPS if args.fps is None else args.fps
+    try:
+        runs = [first, *(open_run(p) for p in args.compare or [])]
     except RunError as error:
         raise UsageError(str(error)) from None
     out, fmt = _destination(args, runs)
@@ -224,4 +253,67 @@ def run_movie(args: argparse.Namespace) -> int:
             print(f"  {run.name}: return over the {args.steps} steps {ret:+.0f}, highest change "
                   f"fraction {top:.3f}")
         print(f"colour scale 0..{info['vmax']:.3f} (window {info['window']})")
+    return 0
+
+
+def _walker_movie(args: argparse.Namespace, run: Any) -> int:
+    """``volatility movie`` of a DDPG run: one evaluation episode re-simulated."""
+    import warnings
+
+    from volatility.data.outputs import clean_stale, output_lock
+    from volatility.data.records import RunError
+    from volatility.plots.video import MovieWriteError
+    from volatility.plots.walker_movie import ResimulationWarning, walker_movie
+
+    given = [flag for key, flag in WALKER_ONLY.items() if getattr(args, key) is not None]
+    given += ["--decisions"] if args.decisions else []
+    given += ["--slice fixed"] if args.slice != "follow" else []
+    if given:
+        raise UsageError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply "
+                         f"to a DDPG run's movie ({run.name}: the walker beside its action "
+                         "and critic-spread traces); choose the episode with --evaluation or "
+                         "--update, the frames with --steps and --every")
+    update = None if args.update == "last" else int(args.update)
+    if update is not None and args.evaluation is not None:
+        raise UsageError("give --evaluation or --update, not both: each chooses the episode")
+    out, fmt = _destination(args, [run])
+    threads = None
+    if args.threads is not None:
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(args.threads)
+    info: dict = {}
+    try:
+        with output_lock(out.parent), warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ResimulationWarning)
+            clean_stale(out.parent)
+            try:
+                path = walker_movie(run, out, args.evaluation, update=update, steps=args.steps,
+                                    every=args.every, fps=args.fps, format=fmt,
+                                    width=args.width, progress=not args.no_progress,
+                                    info=info)
+            except MovieWriteError as error:
+                raise UsageError(_write_failure(out, error)) from None
+            except (RunError, ValueError) as error:
+                raise UsageError(str(error)) from None
+            except OSError as error:
+                raise UsageError(f"cannot read {run.path} ({error.strerror or error}): a read "
+                                 "error; nothing was written") from None
+    finally:
+        if threads is not None:
+            import torch
+
+            torch.set_num_threads(threads)
+    episode = info["episode"]
+    print(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}")
+    print(f"  {run.name}: evaluation {episode.attrs['evaluation']} (episode "
+          f"{episode.attrs['episode']}, update {episode.attrs['update']}, env seed "
+          f"{episode.attrs['env_seed']}): re-simulated return {info['return']:+.2f} over "
+          f"{episode.sizes['time']} steps, recorded {info['recorded_return']:+.2f}")
+    import sys
+
+    for warning in caught:
+        if issubclass(warning.category, ResimulationWarning):
+            print(f"warning: {warning.message}", file=sys.stderr)
     return 0

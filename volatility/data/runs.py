@@ -223,8 +223,13 @@ class Run:
         return StateVariables(self.task_spec.state_variables, self.task_spec)
 
     @property
+    def is_continuous(self) -> bool:
+        """Whether the run's actions are a box (continuous, e.g. DDPG's), not discrete."""
+        return self.meta["action_space"].get("kind") == "box"
+
+    @property
     def actions(self) -> tuple[float, ...]:
-        """The discrete action values (``action_space.values``)."""
+        """The discrete action values (``action_space.values``; empty for box actions)."""
         return tuple(float(a) for a in self.meta["action_space"].get("values", ()))
 
     @property
@@ -291,7 +296,9 @@ class Run:
         """The decision records (``decisions.zarr``), lazily, or ``None`` when the run keeps
         none: ``greedy (update, member, probe)`` int8 (each member's greedy action index),
         ``q (update, member, action, probe)`` float16 where recorded, and ``probe_state
-        (probe, variable)``; coordinates ``update`` and ``step``."""
+        (probe, variable)``; coordinates ``update`` and ``step``. A box-action run
+        (:attr:`is_continuous`, DDPG) records ``action (update, action_dim, probe)`` and
+        ``critic_q (update, member, probe)`` float32 instead of ``greedy``."""
         spec = self.meta.get("decision_records")
         if not spec:
             return None
@@ -301,7 +308,11 @@ class Run:
                            "restore the store from a copy, or retrain the run")
         ds = self._open_store(name, int(self.meta["counts"]["decisions"]))
         probe = spec.get("probe", "probe_state")
-        for array in ("greedy", probe):
+        wanted = ["greedy"]
+        if self.is_continuous:  # box actions: the actor's action, each critic's Q(s, pi(s))
+            wanted = [r for r in ("action", "critic_q")
+                      if r == "action" or r in spec.get("records", ["critic_q"])]
+        for array in (*wanted, probe):
             if array not in ds:
                 raise RunError(f"{printable(self.path / name)} lacks {array!r} (see "
                                "docs/run-format.md, decision records)")
@@ -438,8 +449,10 @@ class Run:
         """The networks of every member at checkpoint ``update`` (negative counts from the end):
         a :class:`MemberNetworks` for ``mlp`` runs, ``net(states) -> Q [member, ..., action]``;
         for ``cnn`` runs a :class:`volatility.data.models.cnn.ConvNetworks`, which also takes
-        the frames a pixel task's policy gets. The run's last update, when its weights are not
-        kept, is the last kept one."""
+        the frames a pixel task's policy gets; for ``ddpg`` runs a
+        :class:`volatility.data.models.ddpg.DDPGNetworks` (``net.act(states)``, ``net(states)
+        -> Q_i(s, pi(s))``). The run's last update, when its weights are not kept, is the last
+        kept one."""
         n = self.complete_updates
         if not -n <= update < n:
             raise IndexError(f"update {update} is outside 0..{n - 1}")

@@ -24,7 +24,7 @@ import xarray as xr
 from volatility.errors import UsageError
 from volatility.report.figures import DPI
 
-__all__ = ["analyze_folder", "Analysis", "FILES", "TRAINING_FILES", "REPORT"]
+__all__ = ["analyze_folder", "Analysis", "FILES", "TRAINING_FILES", "REPORT", "CONTINUOUS_FILES"]
 
 TRAINING_FILES = ("fig1a.png", "fig1b.png", "fig2.png", "forgetting.png", "forgetting.md")
 """The training figures (``volatility plot``'s files), drawn from the evaluation records."""
@@ -33,6 +33,11 @@ FILES = ("volatility.nc", *TRAINING_FILES, "fig6a.png", "fig6b.png", "fig6c.png"
 """What ``volatility analyze`` writes into its output folder (the page that shows them last)."""
 REPORT = "index.html"
 """The page's file name."""
+CONTINUOUS_FILES = ("volatility.nc", "action_change.png", "moved_fraction.png",
+                    "critic_spread.png", "map_moves.png", "map_action_change.png",
+                    "map_critic_spread.png", "final_action.png", "index.html")
+"""What ``volatility analyze`` writes for a folder of DDPG runs (and the training figures of
+``volatility plot`` where the runs have evaluations)."""
 
 
 @dataclass
@@ -61,25 +66,35 @@ class Analysis:
     """Runs left out, the figures' and the training figures' notes (run.json's strings)."""
     files: list[str] = field(default_factory=lambda: list(FILES))
     """The files written into ``out`` (the training figures only where runs have evaluations)."""
+    kind: str = "discrete"
+    """``discrete`` (Figures 6 and 7) or ``continuous`` (DDPG runs, :data:`CONTINUOUS_FILES`)."""
 
     def report(self, movies: dict[str, str] | None = None):
-        """The page again (:func:`~volatility.report.analysis_page.analysis_report`), with
-        ``movies`` (file -> caption)."""
+        """The page again (:func:`~volatility.report.analysis_page.analysis_report`, or
+        :func:`~volatility.report.continuous.continuous_report` for DDPG runs), with ``movies``
+        (file -> caption; discrete runs)."""
         from volatility.report.analysis_page import analysis_report
+
+        if self.kind == "continuous":
+            from volatility.report.continuous import continuous_report
+
+            return continuous_report(self.out, self.ds, self.runs, self.command,
+                                     self.training_figures, root=self.root)
 
         return analysis_report(self.out, self.ds, self.runs, self.command,
                                self.training_figures, root=self.root, movies=movies)
 
 
 def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str | None = None,
-                   fixed: str | None = None, window: Any = "solved", threads: int | None = None,
+                   fixed: str | None = None, window: Any = None, threads: int | None = None,
                    progress: bool = True, command: str | None = None,
-                   device: str | None = None) -> Analysis:
+                   device: str | None = None, tolerance: float | None = None) -> Analysis:
     """Analyse the runs below ``root`` and write the folder ``out`` (default ROOT/analysis).
 
     ``grid`` and ``fixed``: the grid's specs (``NAME=LOW:HIGH:POINTS,...`` and
-    ``NAME=VALUE,...``; default theta x theta_dot, 64 x 64, the others 0); ``window``:
-    ``solved``, ``all`` or training steps ``A:B`` (or a window of
+    ``NAME=VALUE,...``; default the task's grid: theta x theta_dot, 64 x 64, the others 0 for
+    the swing-up); ``window``: ``solved`` (the default for discrete runs), ``all`` (the default
+    for DDPG runs) or training steps ``A:B`` (or a window of
     :func:`volatility.data.windows.parse_window`); ``threads``: Q-evaluation worker threads;
     ``device``: the torch device Q is evaluated on (default cpu; ``cuda`` on a GPU);
     ``progress``: a progress bar; ``command``: the command line the page shows (default:
@@ -87,6 +102,11 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     :data:`FILES` into ``out``, replacing the folder as a whole; prints nothing. Raises
     :class:`~volatility.errors.UsageError` (one line naming the problem and the fix) on bad
     input and when the analysis cannot be computed or written; nothing is written then.
+
+    A folder of DDPG (box-action) runs gets the continuous-action analysis instead
+    (:func:`volatility.stats.continuous_analysis.analyze_continuous`; ``tolerance``: a move's
+    tolerance in action units, default 0.05 of the action range): :data:`CONTINUOUS_FILES`.
+    A folder that mixes DDPG and discrete-action runs is refused.
     """
     from volatility.data.records import RunError
     from volatility.data.runs import open_runs
@@ -107,17 +127,26 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     except ValueError as error:
         raise UsageError(f"--device: {error}") from None
     try:
-        parsed = parse_window(window if isinstance(window, str) else window_spec(window))
+        parsed = None if window is None else parse_window(
+            window if isinstance(window, str) else window_spec(window))
     except ValueError as error:
         fix = "; give the smaller step first" if "needs" in str(error) else ""
         raise UsageError(f"--window: {error}{fix}") from None
-    if command is None:
-        command = analysis_command(given_root, out=given, grid=grid, fixed=fixed, window=window,
-                                   threads=threads, progress=progress, device=device)
     try:
         runs = open_runs(root)
     except RunError as error:
         raise UsageError(str(error)) from None
+    if _continuous_kind(runs, root):
+        return _analyze_continuous(runs, root, out, grid, fixed, parsed, threads, progress,
+                                   command, device, tolerance, given_root, given)
+    if tolerance is not None:
+        raise UsageError("--tolerance applies to DDPG (box-action) runs only; the runs below "
+                         f"{root} have discrete actions: leave it out")
+    if window is None:
+        window = parsed = "solved"
+    if command is None:
+        command = analysis_command(given_root, out=given, grid=grid, fixed=fixed, window=window,
+                                   threads=threads, progress=progress, device=device)
     state_grid = _grid(grid, fixed, runs)
     estimate = _check_memory(state_grid, runs)
     _check_windows(runs, parsed, root)
@@ -159,17 +188,114 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     return written
 
 
+def _continuous_kind(runs, root: Path) -> bool:
+    """Whether the runs are DDPG (box-action) runs; a folder mixing them with discrete-action
+    runs is a one-line UsageError."""
+    boxes = [run for run in runs if run.is_continuous]
+    others = [run for run in runs if not run.is_continuous]
+    if boxes and others:
+        raise UsageError(f"{root} mixes {len(boxes)} DDPG (box-action) run(s), such as "
+                         f"{boxes[0].name}, with {len(others)} discrete-action run(s), such as "
+                         f"{others[0].name}: move the DDPG runs into a folder of their own and "
+                         "analyse each folder separately")
+    return bool(boxes)
+
+
+def _analyze_continuous(runs, root: Path, out: Path, grid, fixed, window, threads, progress,
+                        command, device, tolerance, given_root, given) -> Analysis:
+    """:func:`analyze_folder` for DDPG runs: checks, then the continuous-action analysis
+    (:func:`volatility.stats.continuous_analysis.analyze_continuous`) written as a whole."""
+    import math
+
+    import torch
+
+    from volatility.data.outputs import output_lock
+    from volatility.data.records import RunError
+    from volatility.report.continuous import continuous_figures, continuous_notes
+    from volatility.report.figures import draw_training_figures
+    from volatility.report.provenance import quoted_command
+    from volatility.stats.continuous_analysis import analyze_continuous
+
+    window = "all" if window is None else window
+    if tolerance is not None and not (math.isfinite(tolerance) and tolerance >= 0):
+        raise UsageError(f"--tolerance must be a finite number >= 0 (action units), got "
+                         f"{tolerance}")
+    state_grid = _grid(grid, fixed, runs)
+    estimate = _check_continuous_memory(state_grid, runs)
+    _check_output(out, root, runs)
+    if command is None:
+        from volatility.data.windows import window_spec
+
+        argv = ["analyze", str(given_root)]
+        for flag, value in (("--out", given), ("--grid", grid), ("--fixed", fixed),
+                            ("--threads", threads), ("--device", device),
+                            ("--tolerance", tolerance)):
+            if value is not None:
+                argv += [flag, str(value)]
+        if window != "all":
+            argv += ["--window", window_spec(window)]
+        command = quoted_command(argv + ([] if progress else ["--no-progress"]))
+    with output_lock(out):
+        before = torch.get_num_threads()
+        try:
+            if threads is not None:
+                torch.set_num_threads(threads)
+            ds = analyze_continuous(runs, state_grid, window, tolerance, progress,
+                                    device=device)
+        except (RunError, ValueError) as error:
+            raise UsageError(str(error)) from None
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
+        finally:
+            torch.set_num_threads(before)
+        try:
+            training = (draw_training_figures(runs, "png") if _any_evaluations(runs)
+                        else _no_training_figures(len(runs), "Figures 4 and 5"))
+        except (RunError, ValueError) as error:
+            raise UsageError(f"the training figures: {error}") from None
+        images = {k: v for k, v in training.captions.items() if k in training.figures}
+        files = [CONTINUOUS_FILES[0], *training.files, *CONTINUOUS_FILES[1:]]
+        written = Analysis(out, ds, runs, images, command, root,
+                           notes=continuous_notes(ds) + list(training.notes), files=files,
+                           kind="continuous")
+        try:
+            _write(out, ds, 1, 1, written.report(), training, continuous_figures(ds))
+        except MemoryError:
+            raise UsageError(_out_of_memory(estimate)) from None
+    return written
+
+
+def _check_continuous_memory(grid, runs) -> int:
+    """Refuse a grid whose maps exceed the memory budget (one update's actions and critic
+    values over the grid, and a dozen maps per run); return the estimate."""
+    from volatility.stats.qvalues import format_bytes, memory_budget_bytes
+
+    cells = int(grid.shape[0]) * int(grid.shape[1])
+    width = max(run.ensemble_size + run.decision_model.action_dim for run in runs)
+    estimate = cells * (3 * 4 * width + 8 * 12 * (len(runs) + 1)) + (64 << 20)
+    try:
+        budget = memory_budget_bytes()
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    if estimate > budget:
+        raise UsageError(f"--grid: the {grid.shape[1]} x {grid.shape[0]} grid needs about "
+                         f"{format_bytes(estimate)} for the maps of {len(runs)} runs, over the "
+                         f"budget of {format_bytes(budget)}: use a smaller --grid, or raise "
+                         "VOLATILITY_MEMORY_GIB")
+    return estimate
+
+
 def _any_evaluations(runs) -> bool:
     return any(int(run.meta["counts"].get("evaluations", 0)) > 0 for run in runs)
 
 
-def _no_training_figures(n_runs: int):
+def _no_training_figures(n_runs: int, which: str = "Figures 1 and 2, forgetting"):
     """Runs without evaluation records (an agent that records none, such as a user's own):
     the training figures are left out, and the page says so."""
     from volatility.report.figures import TrainingFigures
 
     note = (f"none of the {n_runs} runs has evaluation records, so the training figures "
-            "(Figures 1 and 2, forgetting) are left out")
+            f"({which}) are left out")
     return TrainingFigures({}, {}, {}, {}, "", [note])
 
 
@@ -300,7 +426,7 @@ def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
 
 
 def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
-           training=None) -> None:
+           training=None, figures: dict | None = None) -> None:
     """Write everything into a temporary folder beside ``out``, then swap it into place.
 
     ``report`` (a :class:`volatility.report.page.Report`) is written last into the temporary folder,
@@ -311,7 +437,8 @@ def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
     from volatility.data.outputs import staged_folder
     from volatility.report.figures import analysis_figures
 
-    figures = analysis_figures(ds, small, large)  # drawn before anything touches the disk
+    if figures is None:  # drawn before anything touches the disk
+        figures = analysis_figures(ds, small, large)
     try:
         with staged_folder(out) as staging:
             _write_netcdf(ds, staging / "volatility.nc", out)

@@ -4,7 +4,9 @@
   :func:`draw_training_figures` reads the evaluation records once and draws Figures 1a, 1b, 2
   and the forgetting chart with :mod:`volatility.plots.training`, and the forgetting table
   (``forgetting.md``) with :mod:`volatility.stats.curves`; :func:`write_training_figures`
-  writes them into a folder.
+  writes them into a folder. DDPG runs (:func:`volatility.stats.ddpg.is_ddpg`) get the
+  paper's Figures 4a, 4b and 5 in place of 1a and 1b (:func:`draw_ddpg_figures`, drawn with
+  :mod:`volatility.plots.ddpg`), beside the runs drawn and the forgetting chart and table.
 * The analysis figures (``volatility analyze``'s fig6a-d, fig7a-b and churn):
   :func:`analysis_figures` draws them from the analysis Dataset with :mod:`volatility.plots.maps`;
   :func:`figure_sizes` says which ensemble sizes Figures 6 and 7 show.
@@ -20,14 +22,16 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import xarray as xr
 
-__all__ = ["TrainingFigures", "draw_training_figures", "write_training_figures", "save_figures",
-           "paper_names",
+__all__ = ["TrainingFigures", "draw_training_figures", "draw_ddpg_figures",
+           "write_training_figures", "save_figures", "paper_names", "DDPG_FIGURE_NAMES",
            "analysis_figures", "figure_sizes", "FORMATS", "FIGURE_NAMES", "TABLE", "DPI",
            "SMOOTH"]
 
 FORMATS = ("png", "pdf", "svg")
 FIGURE_NAMES = ("fig1a", "fig1b", "fig2", "forgetting")
 """The training figures, each written as ``<name>.<format>``; ``forgetting.md`` comes with them."""
+DDPG_FIGURE_NAMES = ("fig4a", "fig4b", "fig5", "runs", "forgetting")
+"""The training figures of DDPG runs (:func:`draw_ddpg_figures`), with ``forgetting.md``."""
 TABLE = "forgetting.md"
 DPI = 120
 """The resolution every figure file is saved at."""
@@ -53,6 +57,8 @@ class TrainingFigures:
     table: str
     """The forgetting table (Markdown)."""
     notes: list[str] = field(default_factory=list)
+    solutions: dict[int, list[tuple[str, int]]] = field(default_factory=dict)
+    """Figure 5 (DDPG runs): ensemble size -> the solutions drawn, (run, episode)."""
 
     @property
     def files(self) -> list[str]:
@@ -64,13 +70,21 @@ def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, 
                           *, smooth: int = SMOOTH, progress: bool = False) -> TrainingFigures:
     """Read the runs once and draw every training figure (no pyplot; safe on any backend).
 
-    Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
+    DDPG runs given as a folder, a RunCollection or Runs get :func:`draw_ddpg_figures` (with
+    its defaults for Figure 5). Raises :class:`volatility.data.records.RunError` or
+    ``ValueError`` on bad input.
     """
+    import xarray as xr
     from matplotlib.figure import Figure
 
     from volatility.plots import training as tp
     from volatility.stats import curves as tc
+    from volatility.stats.ddpg import ddpg_runs
 
+    if not isinstance(runs, (str, Path, xr.Dataset)):
+        runs = list(runs)  # read twice below: an iterator would be spent
+    if not isinstance(runs, xr.Dataset) and ddpg_runs(runs):
+        return draw_ddpg_figures(runs, fmt, choice_seed, n, smooth=smooth, progress=progress)
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
     if n < 1:
@@ -118,6 +132,92 @@ def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, 
     drawn = TrainingFigures(figures, texts, captions, chosen, table,
                             _training_notes(curves, sizes))
     return paper_names(drawn, tc.curves_task(curves), fmt)
+
+
+def draw_ddpg_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4, *,
+                      smooth: int = SMOOTH, solutions_after: int | None = None,
+                      solutions: int | None = None, progress: bool = False) -> TrainingFigures:
+    """The training figures of DDPG runs (no pyplot; safe on any backend): ``fig4a`` (mean
+    evaluation return per ensemble size against training episodes, bootstrap band; ``smooth``
+    as Figure 1a's), ``fig4b`` (fraction of runs solved against episodes), ``fig5`` (per
+    size, the histogram of the reward per step of ``solutions`` solutions, default 10, found
+    after ``solutions_after`` training episodes, default 1000, drawn with
+    ``default_rng(choice_seed)``), ``runs`` (``n`` runs drawn per size, against steps, as
+    Figure 2), ``forgetting`` and ``forgetting.md``; :data:`DDPG_FIGURE_NAMES`.
+    Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
+    """
+    from matplotlib.figure import Figure
+
+    from volatility.plots import ddpg as dp
+    from volatility.stats import ddpg as td
+    from volatility.stats.curves import evaluation_curves
+
+    after = td.SOLUTIONS_AFTER if solutions_after is None else int(solutions_after)
+    drawn_per_size = td.SOLUTIONS_DRAWN if solutions is None else int(solutions)
+    if drawn_per_size < 1:
+        raise ValueError(f"the solutions drawn per size for Figure 5 must be at least 1, got "
+                         f"{drawn_per_size}")
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
+    curves = td.episode_curves(runs, after, progress=progress)
+    # Figure 2's runs drawn and the forgetting chart and table, as for every learner
+    base = draw_training_figures(evaluation_curves(runs, progress=progress), fmt, choice_seed,
+                                 n, smooth=smooth)
+    figures, captions = {}, {}
+    figure = Figure(figsize=(7.5, 4.6), layout="constrained")
+    dp.plot_episode_returns(curves, ax=figure.add_subplot(), smooth=smooth)
+    title = td.env_title(curves)
+    named = f", {title}" if title else ""
+    figures[f"fig4a.{fmt}"] = figure
+    smoothing = f" (rolling mean over {smooth} evaluations)" if smooth > 1 else ""
+    captions[f"fig4a.{fmt}"] = (f"Figure 4a{named}: mean evaluation return per ensemble size "
+                                f"against training episodes, 95% bootstrap band over "
+                                f"runs{smoothing}")
+    figure = Figure(figsize=(7.5, 4.6), layout="constrained")
+    dp.plot_episode_solved(curves, ax=figure.add_subplot())
+    figures[f"fig4b.{fmt}"] = figure
+    captions[f"fig4b.{fmt}"] = (f"Figure 4b{named}: fraction of runs solved against training "
+                                "episodes")
+    hist = td.reward_histograms(curves, drawn_per_size, choice_seed)
+    sizes = [int(s) for s in hist["ensemble_size"].values]
+    figure = Figure(figsize=(max(3.6 * len(sizes) + 0.8, 7.5), 4.0), layout="constrained")
+    axes = figure.subplots(1, len(sizes), sharex=True, sharey=True, squeeze=False)[0]
+    dp.plot_reward_histograms(hist, axes=axes)
+    for ax in axes[1:]:
+        ax.tick_params(labelleft=True)
+    figure.suptitle(f"Fig. 5: solution efficiency{named}\nreward per step of up to "
+                    f"{drawn_per_size} solutions per N_e found after episode {after} (drawn "
+                    f"with default_rng({choice_seed}))", fontsize="medium")
+    figures[f"fig5.{fmt}"] = figure
+    captions[f"fig5.{fmt}"] = (f"Figure 5{named}: histograms of the reward per step of "
+                               f"{drawn_per_size} solutions per ensemble size found after "
+                               f"{after} episodes")
+    chosen_solutions, notes = {}, []
+    for k, size in enumerate(sizes):
+        used = int(hist["drawn"].values[k])
+        chosen_solutions[size] = [(str(hist["chosen_run"].values[k, i]),
+                                   int(hist["chosen_episode"].values[k, i]))
+                                  for i in range(used)]
+        available = int(hist["available"].values[k])
+        if available == 0:
+            notes.append(f"Figure 5: N_e = {size} has no solution after episode {after}"
+                         + (" (shorter runs: a lower threshold, volatility plot "
+                            "--solutions-after)" if after else ""))
+        elif available < drawn_per_size:
+            notes.append(f"Figure 5: N_e = {size} has {available} solution(s) after episode "
+                         f"{after}, fewer than {drawn_per_size}: all are shown")
+    if curves.attrs.get("unrewarded"):
+        notes.append(f"Figure 5: {curves.attrs['unrewarded']} solved evaluation(s) have no "
+                     "rewards recorded and were left out")
+    rest = {k: v for k, v in base.captions.items() if not k.startswith(("fig1a.", "fig1b."))}
+    figures.update({k: v for k, v in base.figures.items() if k in rest})
+    captions.update({k.replace("fig2.", "runs.") if k.startswith("fig2.") else k:
+                     v.replace("Figure 2:", "runs drawn:", 1) for k, v in rest.items()})
+    figures = {k.replace("fig2.", "runs.") if k.startswith("fig2.") else k: v
+               for k, v in figures.items()}
+    base_notes = [note.replace("Figure 2", "the runs-drawn figure") for note in base.notes]
+    return TrainingFigures(figures, dict(base.texts), captions, dict(base.chosen), base.table,
+                           base_notes + notes, chosen_solutions)
 
 
 def paper_names(drawn: TrainingFigures, task: str, fmt: str) -> TrainingFigures:

@@ -4,8 +4,9 @@ A run's ``run.json`` names its model in ``decision_model.kind`` (``docs/run-form
 kind is a class registered with :func:`register`, built from a run's (version-2) metadata by
 its ``from_meta(meta, where)``, and evaluated through the interface of :class:`DecisionModel`;
 :func:`model_for` gives a run's model. The built-in kinds are ``mlp`` (:mod:`.mlp`), the swing-up
-Q-network of the paper, and ``cnn`` (:mod:`.cnn`), the pixel crowd's shared convolutional trunk
-with one head per member.
+Q-network of the paper, ``cnn`` (:mod:`.cnn`), the pixel crowd's shared convolutional trunk
+with one head per member, and ``ddpg`` (:mod:`.ddpg`), one actor and a crowd of critics for box
+(continuous) actions.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from volatility.data.records import RunError
 __all__ = ["DecisionModel", "register", "model_for", "model_from_meta", "known_kinds"]
 
 _REGISTRY: dict[str, Any] = {}
-_BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn"}
+_BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn",
+            "ddpg": "volatility.data.models.ddpg"}
 """Built-in kinds, imported when first asked for."""
 
 

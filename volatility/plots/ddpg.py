@@ -1,0 +1,183 @@
+"""The paper's Figures 4 and 5 (DDPG with a crowd of critics on the bipedal walker).
+
+The numbers come from :mod:`volatility.stats.ddpg`; ``runs`` is what its functions take (a
+folder of DDPG runs, a RunCollection, Runs, or the Dataset of
+:func:`~volatility.stats.ddpg.episode_curves`: read once, plot many times)::
+
+    from volatility.plots import ddpg as dp
+    from volatility.stats import ddpg as td
+
+    curves = td.episode_curves("runs/biped")       # solutions after episode 1000
+    dp.plot_episode_returns(curves)                # Figure 4a
+    dp.plot_episode_solved(curves)                 # Figure 4b
+    dp.plot_reward_histograms(curves)              # Figure 5: one panel per ensemble size
+
+Each ensemble size has the colour :func:`volatility.plots.training.size_colors` gives it in
+every figure. Plot functions take optional axes and return them; with axes given no pyplot
+state is touched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import xarray as xr
+from matplotlib.axes import Axes
+
+from volatility.plots.axes import axes_or_new
+from volatility.plots.training import size_colors
+from volatility.stats.ddpg import (
+    BINS,
+    CHOICE_SEED,
+    SOLUTIONS_DRAWN,
+    env_title,
+    episode_curves,
+    episode_learning_curves,
+    episode_solved_fraction,
+    reward_histograms,
+)
+
+__all__ = ["plot_episode_returns", "plot_episode_solved", "plot_reward_histograms",
+           "reward_panel_title"]
+
+
+def _runs_text(n: int) -> str:
+    return f"{n} run{'s' if n != 1 else ''}"
+
+
+def _heading(curves: xr.Dataset, number: str) -> str:
+    title = env_title(curves)
+    return f"Fig. {number}: {title}\n" if title else f"Fig. {number}: "
+
+
+def _thresholds(curves: xr.Dataset, ax: Axes) -> None:
+    values = np.unique(curves["solved_threshold"].values)
+    for value in values[np.isfinite(values)]:
+        ax.axhline(value, color="0.3", ls="--", lw=1, zorder=1,
+                   label=f"solved threshold ({value:g})")
+
+
+def plot_episode_returns(runs: Any, ax: Axes | None = None, ci: float = 0.95,
+                         n_boot: int = 1000, seed: int = 0, smooth: int = 1) -> Axes:
+    """Figure 4a: the mean evaluation return over runs against training episodes, per
+    ensemble size, with the percentile bootstrap band of
+    :func:`~volatility.stats.ddpg.episode_learning_curves` and the solved threshold dashed."""
+    curves = episode_curves(runs)
+    stats = episode_learning_curves(curves, ci, n_boot, seed, smooth)
+    colors = size_colors(stats["ensemble_size"].values)
+    ax = axes_or_new(ax, (7.0, 4.5))
+    episodes = stats["episode"].values
+    for size in stats["ensemble_size"].values:
+        row = stats.sel(ensemble_size=size)
+        has = np.isfinite(row["mean"].values)
+        color = colors[int(size)]
+        ax.fill_between(episodes[has], row["low"].values[has], row["high"].values[has],
+                        color=color, alpha=0.18, lw=0)
+        ax.plot(episodes[has], row["mean"].values[has], color=color, lw=1.1,
+                label=f"N_e = {int(size)} ({_runs_text(int(row['runs']))})")
+    _thresholds(curves, ax)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("evaluation return")
+    ax.set_xlim(0, max(int(episodes.max()), 1))
+    smoothing = f"\nrolling mean over {smooth} evaluations per run" if smooth > 1 else ""
+    ax.set_title(f"{_heading(curves, '4a')}mean evaluation return over runs, {100 * ci:g}% "
+                 f"bootstrap band{smoothing}", fontsize="medium")
+    ax.legend(fontsize="small", loc="lower right")
+    ax.grid(True, alpha=0.3)
+    return ax
+
+
+def plot_episode_solved(runs: Any, ax: Axes | None = None) -> Axes:
+    """Figure 4b: the fraction of runs that have solved (an evaluation ``solved``: return >=
+    the threshold) by each training episode, per ensemble size."""
+    curves = episode_curves(runs)
+    fraction = episode_solved_fraction(curves)
+    colors = size_colors(fraction["ensemble_size"].values)
+    ax = axes_or_new(ax, (7.0, 4.5))
+    episodes = np.concatenate([[0], fraction["episode"].values])
+    n_sizes = fraction.sizes["ensemble_size"]
+    for k, size in enumerate(fraction["ensemble_size"].values):
+        n = int((curves["ensemble_size"].values == size).sum())
+        values = np.concatenate([[0.0], fraction.sel(ensemble_size=size).values])
+        # later sizes drawn thinner, so lines that coincide all stay visible
+        ax.plot(episodes, values, drawstyle="steps-post", color=colors[int(size)],
+                lw=1.2 + 1.6 * (n_sizes - 1 - k) / max(n_sizes - 1, 1),
+                label=f"N_e = {int(size)} ({_runs_text(n)})")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(0, max(int(episodes.max()), 1))
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("fraction of runs solved")
+    threshold = curves.attrs.get("solved_threshold")
+    what = f"{threshold:g}" if threshold is not None else "the threshold"
+    ax.set_title(f"{_heading(curves, '4b')}fraction of runs solved (an evaluation return "
+                 f">= {what}) by each episode", fontsize="medium")
+    ax.legend(fontsize="small", loc="lower right")
+    ax.grid(True, alpha=0.3)
+    return ax
+
+
+def reward_panel_title(histograms: xr.Dataset, size: int) -> str:
+    """Figure 5's panel title of ensemble size ``size``: how many solutions it shows (of how
+    many after the episode threshold), or that there are none."""
+    row = histograms.sel(ensemble_size=size)
+    after = int(histograms.attrs["solutions_after"])
+    available, drawn = int(row["available"]), int(row["drawn"])
+    n = int(histograms.attrs["n"])
+    head = f"N_e = {size}"
+    if drawn == 0:
+        return f"{head}: no solution after episode {after}"
+    if available > n:
+        what = f"{drawn} of {available} solutions after episode {after}"
+    elif available == n:
+        what = f"all {available} solutions after episode {after}"
+    else:
+        plural = "s" if available != 1 else ""
+        what = f"only {available} solution{plural} after episode {after} (fewer than {n})"
+    return (f"{head}: {what}\n{int(row['steps'])} steps, mean reward per step "
+            f"{float(row['mean_reward']):.3f}")
+
+
+def plot_reward_histograms(runs: Any, axes: Sequence[Axes] | None = None,
+                           n: int = SOLUTIONS_DRAWN, seed: int = CHOICE_SEED,
+                           bins: int = BINS) -> list[Axes]:
+    """Figure 5: per ensemble size (one panel each, sizes ascending), the histogram of the
+    reward per step over every step of ``n`` solutions drawn with ``default_rng(seed)``
+    (:func:`~volatility.stats.ddpg.reward_histograms`): the share of the steps in each bin,
+    on one set of bins; the mean reward per step dashed. A size without solutions says so.
+    ``runs`` may also be the Dataset of ``reward_histograms``. ``axes``: one per size (default:
+    a new row). The first axes get ``histograms`` (that Dataset).
+    """
+    hist = runs if isinstance(runs, xr.Dataset) and "chosen_run" in runs else \
+        reward_histograms(runs, n, seed, bins)
+    sizes = [int(s) for s in hist["ensemble_size"].values]
+    if axes is None:
+        import matplotlib.pyplot as plt
+
+        _, grid = plt.subplots(1, len(sizes), figsize=(3.6 * len(sizes) + 0.8, 3.8),
+                               sharex=True, sharey=True, squeeze=False, layout="constrained")
+        axes = list(grid[0])
+    axes = list(axes)
+    if len(axes) != len(sizes):
+        raise ValueError(f"Figure 5 has {len(sizes)} panels (N_e = "
+                         f"{', '.join(map(str, sizes))}); {len(axes)} axes were given")
+    colors = size_colors(sizes)
+    edges = hist["edge"].values
+    for ax, size in zip(axes, sizes):
+        row = hist.sel(ensemble_size=size)
+        if int(row["drawn"]):
+            ax.stairs(row["fraction"].values, edges, fill=True, color=colors[size], alpha=0.85)
+            ax.axvline(float(row["mean_reward"]), color="0.2", ls="--", lw=1,
+                       label="mean per step")
+            ax.legend(fontsize="x-small", loc="upper left")
+        else:
+            ax.text(0.5, 0.5, f"no solution after\nepisode {hist.attrs['solutions_after']}",
+                    transform=ax.transAxes, ha="center", va="center", color="0.35")
+        ax.set_title(reward_panel_title(hist, size), fontsize="small")
+        ax.set_xlabel("reward per step")
+        ax.set_xlim(edges[0], edges[-1])
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("share of the steps")
+    axes[0].histograms = hist
+    return axes

@@ -1,0 +1,383 @@
+"""Continuous-action volatility: how a DDPG actor's actions and its critics' values move.
+
+The continuous analogues of :mod:`volatility.stats.metrics` (``docs/analysis.md``, "DDPG runs"),
+pure functions on DataArrays with named dimensions:
+
+* action change: per update and state, ``||a_k - a_{k-1}||_2`` over ``action_dim`` (NaN for
+  the first update of the sequence: it has no predecessor), :func:`action_change`;
+* moved fraction: per update, the fraction of states whose action moved by more than a
+  tolerance (the analogue of policy churn; per state, counted over the updates, the analogue of
+  decision changes), :func:`moved_fraction`, :func:`moves`;
+* critic disagreement: per update and state, the spread over the critics of Q_i(s, pi(s)) --
+  the population standard deviation and max - min (the analogue of the majority size), NaN for
+  a single critic (N_e = 1: no crowd to disagree), :func:`critic_disagreement`.
+
+Reading them from a run: :func:`probe_policy` (the decision records on the probe states, or
+the weights there), :func:`iter_policy_values` (the actor and critics over a grid, a chunk of
+checkpoints at a time) and :func:`policy_maps` (the per-cell maps over the checkpoints).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import torch
+import xarray as xr
+
+from volatility.data.grid import StateGrid
+from volatility.data.records import RunError
+from volatility.data.runs import Run
+from volatility.stats.qvalues import Updates, analysis_device, resolve_updates
+
+__all__ = ["TOLERANCE_FRACTION", "default_tolerance", "action_change", "moves",
+           "moved_fraction", "critic_std", "critic_range", "critic_disagreement",
+           "probe_policy", "iter_policy_values", "policy_maps", "ACTION_DIM"]
+
+TOLERANCE_FRACTION = 0.05
+"""The default tolerance of a move, as a fraction of the action range (the mean width of the
+action components): 0.1 for BipedalWalker's [-1, 1]^4. Why: far above float32 noise and a
+small fraction of what training does to an action anyway (the Ornstein-Uhlenbeck exploration
+noise of Lillicrap et al., theta 0.15 and sigma 0.2, has a stationary standard deviation of about
+0.37 per component), while a discrete decision change, its analogue, moves the swing-up's force
+by at least half its range; smaller moves are drift, not a changed decision."""
+ACTION_DIM = "action_dim"
+"""The dimension of the action components (``decisions.zarr`` ``action``)."""
+
+
+def _check_dims(x: xr.DataArray, *dims: str) -> None:
+    missing = [d for d in dims if d not in x.dims]
+    if missing:
+        raise ValueError(f"expected a DataArray with dimensions {', '.join(dims)}; it lacks "
+                         f"{', '.join(missing)} (it has {', '.join(map(str, x.dims))})")
+
+
+def default_tolerance(low: Sequence[float], high: Sequence[float],
+                      fraction: float = TOLERANCE_FRACTION) -> float:
+    """The default move tolerance of a box ``[low, high]``: ``fraction`` of the mean width of
+    its components (:data:`TOLERANCE_FRACTION`)."""
+    width = np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)
+    if width.size == 0 or not np.isfinite(width).all():
+        raise ValueError(f"no finite action range to take a tolerance from ({low} .. {high}); "
+                         "give the tolerance")
+    return float(fraction * width.mean())
+
+
+def action_change(actions: xr.DataArray, dim: str = "update") -> xr.DataArray:
+    """Per entry of ``dim`` and state: ``||a_k - a_{k-1}||`` (Euclidean over ``action_dim``).
+
+    ``actions`` has dims ``dim`` and ``action_dim`` (and any states: ``probe``, or a grid's
+    two axes). The first entry along ``dim`` has no predecessor: NaN. Float64; coordinates
+    kept; attrs ``tolerance`` carried over (the default of :func:`moved_fraction`)."""
+    _check_dims(actions, dim, ACTION_DIM)
+    ordered = actions.transpose(dim, ACTION_DIM, ...)
+    values = ordered.values.astype(np.float64)
+    out = np.full((values.shape[0], *values.shape[2:]), np.nan)
+    if values.shape[0] > 1:
+        out[1:] = np.sqrt(np.sum((values[1:] - values[:-1]) ** 2, axis=1))
+    template = ordered.isel({ACTION_DIM: 0}, drop=True)
+    attrs = {"long_name": f"||a_k - a_(k-1)|| (Euclidean over the action components) along "
+                          f"{dim}", "units": "action units"}
+    if "tolerance" in actions.attrs:
+        attrs["tolerance"] = actions.attrs["tolerance"]
+    return xr.DataArray(out, dims=template.dims, coords=template.coords, name="action_change",
+                        attrs=attrs)
+
+
+def _tolerance(changes: xr.DataArray, tolerance: float | None) -> float:
+    if tolerance is None:
+        tolerance = changes.attrs.get("tolerance")
+        if tolerance is None:
+            raise ValueError("give the tolerance (in action units): these changes carry no "
+                             "default (volatility.stats.continuous.default_tolerance(low, high))")
+    tolerance = float(tolerance)
+    if not np.isfinite(tolerance) or tolerance < 0:
+        raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance}")
+    return tolerance
+
+
+def moves(changes: xr.DataArray, tolerance: float | None = None,
+          dim: str = "update") -> xr.DataArray:
+    """Per state: how many entries along ``dim`` moved the action by more than ``tolerance``
+    (the analogue of :func:`volatility.stats.metrics.decision_changes`). ``changes`` from
+    :func:`action_change`; ``tolerance`` in action units (default its ``tolerance`` attr). NaN
+    changes (the first entry, non-finite actions) never count. Int64."""
+    _check_dims(changes, dim)
+    tol = _tolerance(changes, tolerance)
+    out = (changes > tol).sum(dim).astype(np.int64)
+    out.attrs = {"long_name": f"moves larger than {tol:g} along {dim}", "tolerance": tol}
+    return out.rename("moves")
+
+
+def moved_fraction(changes: xr.DataArray, tolerance: float | None = None,
+                   dim: str = "update") -> xr.DataArray:
+    """Per entry of ``dim``: the fraction of states whose action moved by more than
+    ``tolerance`` since the previous entry (the analogue of
+    :func:`volatility.stats.metrics.policy_churn`).
+
+    ``changes`` from :func:`action_change`; ``tolerance`` in action units, default the
+    ``tolerance`` attr (:func:`probe_policy` sets :func:`default_tolerance` of the run's box).
+    The fraction is over the states with a finite change: NaN for the first entry and where no
+    change is finite."""
+    _check_dims(changes, dim)
+    tol = _tolerance(changes, tolerance)
+    others = [d for d in changes.dims if d != dim]
+    finite = np.isfinite(changes)
+    moved = (changes > tol).sum(others) if others else (changes > tol).astype(np.int64)
+    counted = finite.sum(others) if others else finite.astype(np.int64)
+    out = (moved / counted.where(counted > 0)).astype(np.float64)
+    out.attrs = {"long_name": f"fraction of states whose action moved by more than {tol:g} "
+                              f"since the previous {dim}", "tolerance": tol}
+    return out.rename("moved_fraction")
+
+
+def _spread(q: xr.DataArray, dim: str, how: str) -> xr.DataArray:
+    _check_dims(q, dim)
+    if q.sizes[dim] < 2:  # one critic: no crowd to disagree; NaN, not a perfect agreement
+        out = xr.full_like(q.isel({dim: 0}, drop=True), np.nan, dtype=np.float64)
+    elif how == "std":
+        out = q.astype(np.float64).std(dim, ddof=0)
+    else:
+        out = (q.max(dim) - q.min(dim)).astype(np.float64)
+    return out
+
+
+def critic_std(q: xr.DataArray, dim: str = "member") -> xr.DataArray:
+    """The population standard deviation (ddof 0: the crowd is the whole population) of
+    Q_i(s, pi(s)) over the critics ``dim``; NaN for one critic."""
+    out = _spread(q, dim, "std")
+    out.attrs = {"long_name": "std over critics of Q_i(s, pi(s))"}
+    return out.rename("critic_std")
+
+
+def critic_range(q: xr.DataArray, dim: str = "member") -> xr.DataArray:
+    """max_i - min_i of Q_i(s, pi(s)) over the critics ``dim``; NaN for one critic."""
+    out = _spread(q, dim, "range")
+    out.attrs = {"long_name": "max - min over critics of Q_i(s, pi(s))"}
+    return out.rename("critic_range")
+
+
+def critic_disagreement(q: xr.DataArray, dim: str = "member") -> xr.Dataset:
+    """Critic disagreement (the analogue of the majority size): ``critic_std`` and
+    ``critic_range`` of Q_i(s, pi(s)) over ``dim``, per every other coordinate (update and
+    state). Undefined for one critic (N_e = 1, plain DDPG): both NaN."""
+    return xr.Dataset({"critic_std": critic_std(q, dim), "critic_range": critic_range(q, dim)})
+
+
+# --- reading them from a run --------------------------------------------------------------------
+
+
+def _model(run: Run):
+    model = run.decision_model
+    if not hasattr(model, "policy_values"):
+        raise ValueError(f"{run.name}'s decision model is {model.kind!r}; the continuous-action "
+                         "analysis needs an actor and critics (kind ddpg)")
+    return model
+
+
+def _attrs(run: Run) -> dict:
+    model = _model(run)
+    return {"run": run.name, "ensemble_size": run.ensemble_size, "seed": run.seed,
+            "tolerance": default_tolerance(model.action_low, model.action_high),
+            "action_low": list(model.action_low), "action_high": list(model.action_high)}
+
+
+def _record_rows(records: xr.Dataset, index: np.ndarray) -> np.ndarray:
+    kept = np.asarray(records["update"].values, dtype=np.int64)
+    rows = np.searchsorted(kept, index)
+    absent = (rows >= len(kept)) | (kept[np.minimum(rows, len(kept) - 1)] != index)
+    if absent.any():
+        raise ValueError(f"update {int(index[absent][0])} has no decision record")
+    return rows
+
+
+def _policy_dataset(run: Run, index, steps, action, q, dims: tuple[str, ...],
+                    state_dims: dict, extra: dict) -> xr.Dataset:
+    model = _model(run)
+    coords = {"update": ("update", np.asarray(index, dtype=np.int64)),
+              "step": ("update", np.asarray(steps, dtype=np.int64)),
+              ACTION_DIM: (ACTION_DIM, list(model.action_names)),
+              "member": ("member", np.arange(q.shape[1])), **state_dims, **extra}
+    return xr.Dataset(
+        {"action": (("update", ACTION_DIM, *dims), action,
+                    {"long_name": "the actor's action", "tolerance": _attrs(run)["tolerance"],
+                     "action_low": list(model.action_low),
+                     "action_high": list(model.action_high)}),
+         "critic_q": (("update", "member", *dims), q,
+                      {"long_name": "each critic's Q(s, pi(s))"})},
+        coords=coords, attrs=_attrs(run))
+
+
+def probe_policy(run: Run, updates: Updates = None, *, source: str = "auto",
+                 device: str | None = None) -> xr.Dataset:
+    """The actor's action and every critic's Q(s, pi(s)) on the run's probe states.
+
+    ``source``: ``records`` (``decisions.zarr``: every recorded update), ``weights`` (the
+    ``ddpg`` decision model evaluated at the probe states; only updates with kept weights), or
+    ``auto`` (the records where the run keeps them). ``updates``: default every recorded
+    update (``weights``: every kept checkpoint). Returns a Dataset: ``action (update,
+    action_dim, probe)`` and ``critic_q (update, member, probe)`` float32, coordinates
+    ``update``, ``step``, ``action_dim`` (the components' names) and the probe states'
+    variables along ``probe``; attrs ``tolerance`` (:func:`default_tolerance` of the run's
+    box), ``action_low``, ``action_high``."""
+    model = _model(run)
+    records = run.decision_records
+    if source not in ("auto", "weights", "records"):
+        raise ValueError(f"source {source!r}: use auto, weights or records")
+    if source == "auto":
+        source = "records" if records is not None else "weights"
+    if records is None:
+        raise ValueError(f"{run.name} keeps no decision records, so it has no probe states")
+    probe = np.asarray(records["probe_state"].values, dtype=np.float32)
+    extra = {name: ("probe", probe[:, k].astype(np.float64))
+             for k, name in enumerate(run.state_variables)}
+    if source == "records":
+        index = (np.asarray(records["update"].values, dtype=np.int64) if updates is None
+                 else resolve_updates(run, updates))
+        rows = _record_rows(records, index)
+        contiguous = rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size))
+        part = records.isel(update=slice(int(rows[0]), int(rows[0]) + rows.size)
+                            if contiguous else rows)  # a plain zarr slice where it can
+        action = np.asarray(part["action"].transpose("update", ACTION_DIM, "probe").values,
+                            dtype=np.float32)
+        if "critic_q" in part:
+            q = np.asarray(part["critic_q"].transpose("update", "member", "probe").values,
+                           dtype=np.float32)
+        else:
+            q = np.full((len(index), run.ensemble_size, probe.shape[0]), np.nan, np.float32)
+        steps = part["step"].values
+    else:
+        index = resolve_updates(run, updates if updates is not None else run.weight_updates)
+        dev = analysis_device(device)
+        params = [p.to(dev) for p in run.parameters(index, broadcast=False)]
+        action_t, q_t = model.policy_values(params, torch.from_numpy(probe).to(dev))
+        action, q = action_t.cpu().numpy(), q_t.cpu().numpy()
+        steps = _steps(run, index)
+    ds = _policy_dataset(run, index, steps, action, q, ("probe",),
+                         {"probe": np.arange(probe.shape[0])}, extra)
+    ds.attrs["source"] = source
+    return ds
+
+
+def _steps(run: Run, index: np.ndarray) -> np.ndarray:
+    """The training step of each update of ``index`` (from the records when the run keeps
+    weights sparsely, else the checkpoints)."""
+    try:
+        return np.asarray(run.steps[index], dtype=np.int64)
+    except RunError:  # sparse weights and no record of every update: the checkpoints' steps
+        rows = np.searchsorted(run.weight_updates, index)
+        return np.asarray(run.checkpoints["step"].values[rows], dtype=np.int64)
+
+
+def _grid_coords(grid: StateGrid) -> dict:
+    return {name: (name, values, {"units": grid.units(name), "long_name": name})
+            for name, values in grid.coords.items()}
+
+
+def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
+                       chunk: int | None = None, device: str | None = None
+                       ) -> Iterator[xr.Dataset]:
+    """The actor's action and every critic's Q(s, pi(s)) over ``grid`` (default: the task's
+    grid through its reference state), a chunk of checkpoints at a time: Datasets as
+    :func:`probe_policy`'s with the grid's two dims instead of ``probe``. ``updates``: default
+    every kept checkpoint; ``chunk``: updates per piece (default about 256 MiB of weights and at
+    most 128 MiB of values)."""
+    from volatility.stats.qvalues import CHUNK_BYTES, WEIGHT_CHUNK_BYTES
+
+    model = _model(run)
+    grid = grid or StateGrid.for_run(run)
+    grid.check(run.state_variables)
+    index = resolve_updates(run, updates if updates is not None else run.weight_updates)
+    dev = analysis_device(device)
+    n2, n1 = grid.shape
+    states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
+                          dtype=torch.float32, device=dev)
+    per_update = 4 * (model.action_dim + run.ensemble_size) * n2 * n1
+    size = int(chunk) if chunk else max(1, min(WEIGHT_CHUNK_BYTES // max(1, run.update_bytes),
+                                               CHUNK_BYTES // per_update))
+    if size < 1:
+        raise ValueError("chunk must be >= 1 update")
+    coords = _grid_coords(grid)
+    for start in range(0, len(index), size):
+        part = index[start:start + size]
+        params = [p.to(dev) for p in run.parameters(part, broadcast=False)]
+        action, q = model.policy_values(params, states)
+        c = len(part)
+        yield _policy_dataset(run, part, _steps(run, part),
+                              action.cpu().numpy().reshape(c, model.action_dim, n2, n1),
+                              q.cpu().numpy().reshape(c, q.shape[1], n2, n1), grid.dims,
+                              coords, {})
+
+
+def policy_maps(run: Run, grid: StateGrid | None = None, updates: Updates = None,
+                tolerance: float | None = None, chunk: int | None = None,
+                device: str | None = None, progress=None) -> xr.Dataset:
+    """The per-cell maps of a run over ``grid``, from its checkpoints (default every kept row).
+
+    Returns a Dataset over the grid's two dims: ``moves`` (checkpoint-to-checkpoint moves of
+    the action larger than ``tolerance``, int64; default :func:`default_tolerance`),
+    ``move_fraction`` (moves / checkpoint pairs), ``mean_action_change`` (mean of
+    :func:`action_change` over the pairs), ``mean_critic_std`` (mean of :func:`critic_std` over
+    the checkpoints; NaN for one critic), and at the last checkpoint ``final_action
+    (action_dim, ...)``, ``final_critic_std`` and ``final_value`` (the crowd's combined
+    Q(s, pi(s)), ``decision_model.combine``). Attrs ``pairs``, ``tolerance``, ``final_update``.
+    ``progress``: a tqdm bar advanced by each chunk's updates.
+    """
+    model = _model(run)
+    grid = grid or StateGrid.for_run(run)
+    index = resolve_updates(run, updates if updates is not None else run.weight_updates)
+    if len(index) < 2:
+        raise ValueError(f"{run.name} has {len(index)} checkpoint(s) to map, and a move needs "
+                         "two: train it longer")
+    tol = _tolerance(xr.DataArray(0.0, attrs=_attrs(run)), tolerance)
+    cells = grid.shape
+    moved = np.zeros(cells, dtype=np.int64)
+    change_sum = np.zeros(cells)
+    change_count = np.zeros(cells, dtype=np.int64)
+    spread_sum = np.zeros(cells)
+    spread_count = np.zeros(cells, dtype=np.int64)
+    previous = last = None
+    for part in iter_policy_values(run, grid, index, chunk, device):
+        actions = part["action"]
+        if previous is not None:
+            actions = xr.concat([previous, actions], dim="update")
+        changes = action_change(actions).isel(update=slice(1 if previous is not None else 0,
+                                                           None))
+        values = changes.transpose("update", *grid.dims).values
+        finite = np.isfinite(values)
+        moved += (values > tol).sum(0)
+        change_sum += np.where(finite, values, 0).sum(0)
+        change_count += finite.sum(0)
+        spread = critic_std(part["critic_q"]).transpose("update", *grid.dims).values
+        spread_sum += np.nansum(spread, 0)
+        spread_count += np.isfinite(spread).sum(0)
+        previous = part["action"].isel(update=[-1])
+        last = part.isel(update=-1)
+        if progress is not None:
+            progress.update(part.sizes["update"])
+    pairs = len(index) - 1
+    template = xr.DataArray(np.zeros(cells), dims=grid.dims, coords=_grid_coords(grid))
+    q_last = torch.from_numpy(np.asarray(last["critic_q"].values))
+    data = {
+        "moves": template.copy(data=moved).assign_attrs(
+            long_name=f"checkpoint-to-checkpoint moves larger than {tol:g}"),
+        "move_fraction": template.copy(data=moved / pairs).assign_attrs(
+            long_name="fraction of checkpoint pairs moving the action beyond the tolerance"),
+        "mean_action_change": template.copy(
+            data=change_sum / np.where(change_count > 0, change_count, np.nan)).assign_attrs(
+            long_name="mean ||a_k - a_(k-1)|| between consecutive checkpoints"),
+        "mean_critic_std": template.copy(
+            data=spread_sum / np.where(spread_count > 0, spread_count, np.nan)).assign_attrs(
+            long_name="mean over checkpoints of the std over critics of Q_i(s, pi(s))"),
+        "final_action": last["action"].transpose(ACTION_DIM, *grid.dims).drop_vars(
+            ["update", "step"]).astype(np.float64).assign_attrs(
+            long_name="the actor's action at the last checkpoint"),
+        "final_critic_std": critic_std(last["critic_q"]).transpose(*grid.dims).drop_vars(
+            ["update", "step"]),
+        "final_value": template.copy(data=model.combined(q_last, 0).numpy().astype(
+            np.float64)).assign_attrs(long_name=f"{model.combine} over critics of "
+                                                "Q_i(s, pi(s)) at the last checkpoint"),
+    }
+    return xr.Dataset(data, attrs={**_attrs(run), "tolerance": tol, "pairs": pairs,
+                                   "final_update": int(index[-1]), "grid": grid.spec,
+                                   "fixed": grid.fixed_spec})

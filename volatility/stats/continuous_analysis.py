@@ -1,0 +1,318 @@
+"""The continuous-action analysis of a folder of DDPG runs: what ``volatility analyze`` computes
+for box-action runs (``docs/analysis.md``, "DDPG runs: continuous-action volatility").
+
+Per run, :func:`run_curves` streams the decision records (every recorded update on the probe
+states) a chunk at a time through the pure functions of :mod:`volatility.stats.continuous`, and
+:func:`~volatility.stats.continuous.policy_maps` evaluates every kept checkpoint over the grid;
+:func:`analyze_continuous` averages them over the reruns of each ensemble size.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Iterable
+
+import numpy as np
+import xarray as xr
+
+from volatility import __version__
+from volatility.data.grid import StateGrid
+from volatility.data.records import printable
+from volatility.data.runs import Run, RunCollection
+from volatility.data.windows import (
+    EmptyWindowError,
+    NeverSolvedError,
+    select_window,
+    window_spec,
+)
+from volatility.progress import progress_bar
+from volatility.stats.continuous import (
+    ACTION_DIM,
+    action_change,
+    critic_disagreement,
+    default_tolerance,
+    moved_fraction,
+    policy_maps,
+    probe_policy,
+)
+
+__all__ = ["run_curves", "analyze_continuous", "CURVES", "record_updates", "map_updates"]
+
+CURVES = ("action_change", "moved_fraction", "critic_std", "critic_range")
+"""The per-update curves (each a mean over the probe states, or a fraction of them)."""
+RECORD_CHUNK_BYTES = 32 << 20
+"""Decision records read at once (float32 actions and critic values)."""
+
+
+def _window_updates(run: Run, window) -> np.ndarray | None:
+    """The updates of ``window`` (``None`` for all); raises Never/EmptyWindowError."""
+    if window in (None, "all"):
+        return None
+    return select_window(run, window, min_step=0)
+
+
+def _spec(window) -> str:
+    return "all" if window in (None, "all") else window_spec(window)
+
+
+def record_updates(run: Run, window="all") -> np.ndarray:
+    """The recorded updates of the window (``all``, ``solved``: from the first solving
+    evaluation on, or training steps ``A:B``)."""
+    records = run.decision_records
+    if records is None:
+        raise ValueError(f"{printable(run.name)} keeps no decision records (decisions.zarr), "
+                         "which the continuous analysis reads its per-update curves from: "
+                         "retrain it with decision records")
+    index = np.asarray(records["update"].values, dtype=np.int64)
+    chosen = _window_updates(run, window)
+    return index if chosen is None else index[np.isin(index, chosen)]
+
+
+def map_updates(run: Run, window="all") -> np.ndarray:
+    """The kept checkpoints (weights) of the window."""
+    index = np.asarray(run.weight_updates, dtype=np.int64)
+    chosen = _window_updates(run, window)
+    return index if chosen is None else index[np.isin(index, chosen)]
+
+
+def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | None = None,
+               chunk: int | None = None, progress=None) -> xr.Dataset:
+    """Per recorded update (default all) of ``run``, on its probe states: the mean action
+    change, the moved fraction (beyond ``tolerance``, default the run's
+    :func:`~volatility.stats.continuous.default_tolerance`), and the mean critic std and range.
+
+    The records are read ``chunk`` updates at a time (default about 32 MiB), the last action of
+    a chunk paired with the next chunk's first. Returns a Dataset along ``update`` (coordinate
+    ``step``) of :data:`CURVES`, float64; the first update's changes are NaN."""
+    index = record_updates(run) if updates is None else np.asarray(updates, dtype=np.int64)
+    records = run.decision_records
+    per_update = 4 * records.sizes["probe"] * (run.ensemble_size + records.sizes[ACTION_DIM])
+    size = int(chunk) if chunk else max(1, RECORD_CHUNK_BYTES // per_update)
+    out = {name: np.full(len(index), np.nan) for name in CURVES}
+    steps = np.zeros(len(index), dtype=np.int64)
+    previous = None
+    tol = None
+    for start in range(0, len(index), size):
+        part = probe_policy(run, index[start:start + size], source="records")
+        tol = part.attrs["tolerance"] if tolerance is None else float(tolerance)
+        actions = part["action"]
+        if previous is not None:
+            actions = xr.concat([previous, actions], dim="update")
+        changes = action_change(actions)
+        if previous is not None:
+            changes = changes.isel(update=slice(1, None))
+        here = slice(start, start + part.sizes["update"])
+        with warnings.catch_warnings():  # all-NaN slices: the first update, one critic
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out["action_change"][here] = changes.mean("probe").values
+            out["moved_fraction"][here] = moved_fraction(changes, tol).values
+            spread = critic_disagreement(part["critic_q"]).mean("probe")
+        out["critic_std"][here] = spread["critic_std"].values
+        out["critic_range"][here] = spread["critic_range"].values
+        steps[here] = part["step"].values
+        previous = part["action"].isel(update=[-1])
+        if progress is not None:
+            progress.update(part.sizes["update"])
+    long = {"action_change": "mean over probe states of ||a_k - a_(k-1)||",
+            "moved_fraction": "fraction of probe states whose action moved beyond the tolerance",
+            "critic_std": "mean over probe states of the std over critics of Q_i(s, pi(s))",
+            "critic_range": "mean over probe states of max - min over critics of Q_i(s, pi(s))"}
+    return xr.Dataset({name: ("update", out[name], {"long_name": long[name]}) for name in CURVES},
+                      coords={"update": index, "step": ("update", steps)},
+                      attrs={"run": run.name, "tolerance": tol if tol is not None else np.nan})
+
+
+def _as_runs(runs) -> tuple[list[Run], list[str]]:
+    if isinstance(runs, Run):
+        return [runs], []
+    skipped = runs.skipped_notes if isinstance(runs, RunCollection) else []
+    out = list(runs)
+    if not out:
+        raise ValueError("no runs to analyse")
+    return out, skipped
+
+
+def _check(runs: list[Run]) -> None:
+    odd = [r.name for r in runs if not r.is_continuous or not hasattr(r.decision_model,
+                                                                       "policy_values")]
+    if odd:
+        raise ValueError(f"{printable(odd[0])} is not a DDPG (box-action) run; the continuous "
+                         "analysis takes DDPG runs only: analyse the others separately")
+    boxes = {(r.decision_model.action_low, r.decision_model.action_high) for r in runs}
+    if len(boxes) > 1 or len({tuple(r.state_variables) for r in runs}) > 1:
+        raise ValueError("the runs have different action boxes or state variables; analyse "
+                         "them separately")
+    configs: dict[int, set] = {}
+    for run in runs:  # one configuration per ensemble size, else the means would mix them
+        config = {k: v for k, v in run.config.items() if k not in ("seed", "ensemble_size")}
+        configs.setdefault(run.ensemble_size, set()).add(json.dumps(
+            [run.algorithm, run.task_spec.env_id, config], sort_keys=True, default=str))
+    mixed = [size for size, keys in configs.items() if len(keys) > 1]
+    if mixed:
+        raise ValueError(f"the runs with ensemble size {mixed[0]} come from more than one "
+                         "configuration; analyse each configuration's folder separately")
+
+
+def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGrid | None = None,
+                       window="all", tolerance: float | None = None, progress: bool = True,
+                       chunk: int | None = None, device: str | None = None) -> xr.Dataset:
+    """Continuous-action volatility per ensemble size, averaged over reruns (DDPG runs).
+
+    Args:
+        runs: DDPG runs (a :class:`RunCollection` or a list).
+        grid: the maps' grid (default the task's: ``task.grid`` through ``task.reference_state``).
+        window: ``all`` (default), ``solved`` (from each run's first solving evaluation) or
+            training steps ``A:B``; runs without it are left out (attrs ``left_out``).
+        tolerance: a move's tolerance in action units (default
+            :func:`~volatility.stats.continuous.default_tolerance` of the runs' box).
+        progress: a progress bar over the updates read and the checkpoints evaluated.
+        chunk: checkpoints evaluated at once on the grid; device: the torch device of that.
+
+    Returns:
+        A Dataset; dims ``ensemble_size``, ``run``, ``update``, ``action_dim`` and the grid's
+        two; its variables are described in ``docs/analysis.md`` ("DDPG runs").
+    """
+    all_runs, skipped = _as_runs(runs)
+    _check(all_runs)
+    first = all_runs[0]
+    grid = grid or StateGrid.for_run(first)
+    for run in all_runs:
+        grid.check(run.state_variables)
+    tol = float(tolerance) if tolerance is not None else default_tolerance(
+        first.decision_model.action_low, first.decision_model.action_high)
+    if not np.isfinite(tol) or tol < 0:
+        raise ValueError(f"the tolerance must be a finite number >= 0, got {tol}")
+    chosen, left_out = [], []
+    for run in all_runs:
+        try:
+            chosen.append((run, record_updates(run, window), map_updates(run, window)))
+        except (NeverSolvedError, EmptyWindowError) as error:
+            left_out.append({"run": printable(run.name), "ensemble_size": run.ensemble_size,
+                             "seed": run.seed, "message": str(error)})
+    if not chosen:
+        raise EmptyWindowError(f"none of the {len(all_runs)} runs has the window "
+                               f"{_spec(window)!r}: choose another --window, e.g. all")
+    for run, _, kept in chosen:
+        if len(kept) < 2:
+            raise ValueError(f"{printable(run.name)} has {len(kept)} checkpoint(s) in the "
+                             f"window, and a map of moves needs two: train it longer (weights "
+                             f"are kept every {run.checkpoint_every} updates) or widen --window")
+    total = sum(len(r) + len(k) for _, r, k in chosen)
+    bar = progress_bar(None, enabled=progress, total=total, desc="analyze", unit="update")
+    try:
+        curves = [run_curves(run, records, tol, progress=bar) for run, records, _ in chosen]
+        maps = [policy_maps(run, grid, kept, tol, chunk, device, progress=bar)
+                for run, _, kept in chosen]
+    finally:
+        bar.close()
+    return _assemble(all_runs, [c[0] for c in chosen], curves, maps, grid, window, tol,
+                     left_out, skipped)
+
+
+def _mean(stack: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    if not stack:
+        return np.full(shape, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(np.stack(stack), axis=0)
+
+
+def _assemble(all_runs, measured, curves, maps, grid, window, tol, left_out, skipped):
+    sizes = sorted({r.ensemble_size for r in all_runs})
+    cells = grid.dims
+    updates = np.unique(np.concatenate([c["update"].values for c in curves]))
+    n_runs = len(measured)
+    per_run = {name: np.full((n_runs, len(updates)), np.nan, dtype=np.float32)
+               for name in CURVES}
+    run_step = np.full((n_runs, len(updates)), -1, dtype=np.int64)
+    for i, c in enumerate(curves):
+        at = np.searchsorted(updates, c["update"].values)
+        for name in CURVES:
+            per_run[name][i, at] = c[name].values
+        run_step[i, at] = c["step"].values
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        run_means = {name: np.nanmean(per_run[name], axis=1) for name in CURVES}
+    model = measured[0].decision_model
+    map_names = ("moves", "move_fraction", "mean_action_change", "mean_critic_std",
+                 "final_critic_std", "final_value")
+    data: dict = {}
+    for name in CURVES:
+        data[f"run_{name}"] = (("run", "update"), per_run[name],
+                               dict(curves[0][name].attrs))
+        data[f"run_mean_{name}"] = (("run",), run_means[name],
+                                    {"long_name": f"{name} (mean over the run's updates)"})
+    data["run_step"] = (("run", "update"), run_step,
+                        {"long_name": "training step of each update (-1: not analysed)"})
+    for name in map_names:
+        data[f"run_map_{name}"] = (("run", *cells),
+                                   np.stack([m[name].transpose(*cells).values for m in maps]),
+                                   dict(maps[0][name].attrs))
+    data["run_final_action"] = (("run", ACTION_DIM, *cells),
+                                np.stack([m["final_action"].transpose(ACTION_DIM, *cells).values
+                                          for m in maps]),
+                                {"long_name": "the actor's action at the last checkpoint"})
+    data["run_map_pairs"] = (("run",), np.array([m.attrs["pairs"] for m in maps],
+                                                dtype=np.int64),
+                             {"long_name": "checkpoint pairs of the maps"})
+    data["run_final_update"] = (("run",), np.array([m.attrs["final_update"] for m in maps],
+                                                   dtype=np.int64),
+                                {"long_name": "the maps' last checkpoint"})
+    shape = grid.shape
+    for name in CURVES:
+        data[name] = (("ensemble_size", "update"),
+                      np.stack([_mean([per_run[name][i] for i, r in enumerate(measured)
+                                       if r.ensemble_size == s], (len(updates),))
+                                for s in sizes]),
+                      {"long_name": f"{curves[0][name].attrs['long_name']} (mean over reruns)"})
+        data[f"mean_{name}"] = (("ensemble_size",),
+                                np.array([_mean([run_means[name][i] for i, r in
+                                                 enumerate(measured) if r.ensemble_size == s],
+                                                ()) for s in sizes]),
+                                {"long_name": f"{name}: mean over updates, then reruns"})
+    for name in map_names:
+        data[f"map_{name}"] = (("ensemble_size", *cells),
+                               np.stack([_mean([maps[i][name].transpose(*cells).values
+                                                for i, r in enumerate(measured)
+                                                if r.ensemble_size == s], shape)
+                                         for s in sizes]),
+                               {"long_name": f"{maps[0][name].attrs.get('long_name', name)} "
+                                             "(mean over reruns)"})
+    data["final_action"] = (("ensemble_size", ACTION_DIM, *cells),
+                            np.stack([_mean([maps[i]["final_action"].transpose(
+                                ACTION_DIM, *cells).values for i, r in enumerate(measured)
+                                if r.ensemble_size == s], (model.action_dim, *shape))
+                                for s in sizes]),
+                            {"long_name": "the actor's action at the last checkpoint (mean "
+                                          "over reruns)"})
+    data["runs_total"] = (("ensemble_size",), np.array(
+        [sum(r.ensemble_size == s for r in all_runs) for s in sizes], dtype=np.int64),
+        {"long_name": "runs found"})
+    data["runs_analyzed"] = (("ensemble_size",), np.array(
+        [sum(r.ensemble_size == s for r in measured) for s in sizes], dtype=np.int64),
+        {"long_name": "runs with the window, averaged here"})
+    coords = {
+        "ensemble_size": ("ensemble_size", np.array(sizes, dtype=np.int64)),
+        "update": ("update", updates.astype(np.int64)),
+        ACTION_DIM: (ACTION_DIM, np.array(model.action_names, dtype=object)),
+        **{name: (name, values, {"units": grid.units(name), "long_name": name})
+           for name, values in grid.coords.items()},
+        "run": ("run", np.arange(n_runs, dtype=np.int64)),
+        "run_name": ("run", np.array([printable(r.name) for r in measured], dtype=object)),
+        "seed": ("run", np.array([r.seed for r in measured], dtype=np.int64)),
+        "run_ensemble_size": ("run", np.array([r.ensemble_size for r in measured],
+                                              dtype=np.int64)),
+    }
+    notes = [printable(r.note) for r in all_runs if r.note] + list(skipped)
+    if 1 in sizes:
+        notes.append("N_e = 1 (plain DDPG) has one critic: its critic disagreement is "
+                     "undefined (NaN)")
+    attrs = {"title": "continuous-action volatility (DDPG runs)", "kind": "continuous",
+             "window": _spec(window), "tolerance": tol,
+             "grid": grid.spec, "fixed": grid.fixed_spec,
+             "state_variables": ",".join(grid.state_variables),
+             "action_low": list(model.action_low), "action_high": list(model.action_high),
+             "combine": model.combine, "left_out": json.dumps(left_out),
+             "notes": json.dumps(notes), "crowd_volatility_version": __version__}
+    return xr.Dataset(data, coords=coords, attrs=attrs)
