@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.core.critics import PAPER_HIDDEN, Actor, StackedCritics, copy_params
+from agents.core.critics import PAPER_HIDDEN, Actor, StackedCritics, copy_params, flush_denormals
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
 from agents.core.streams import (
@@ -254,7 +254,11 @@ class CrowdDDPG:
 
     def run_episode(self) -> EpisodeResult:
         """Act for one episode (updating after every step with the ``step`` schedule), then
-        update (``episode`` schedule); evaluate when due."""
+        update (``episode`` schedule); evaluate when due. Denormals are flushed to zero."""
+        with flush_denormals():
+            return self._episode()
+
+    def _episode(self) -> EpisodeResult:
         cfg = self.config
         started = time.perf_counter()
         timings = dict.fromkeys(("act", "update", "record", "evaluate"), 0.0)

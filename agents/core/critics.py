@@ -14,13 +14,15 @@ crowd's first critic is the ``N_e = 1`` critic of the same seed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 
-__all__ = ["Actor", "StackedCritics", "FINAL_SCALE", "PAPER_HIDDEN", "uniform_layer", "copy_params"]
+__all__ = ["Actor", "StackedCritics", "FINAL_SCALE", "PAPER_HIDDEN", "uniform_layer", "copy_params",
+           "flush_denormals"]
 
 FINAL_SCALE = 3e-3
 """Half-width of the uniform initialisation of both networks' last layer (Lillicrap et al.)."""
@@ -146,3 +148,18 @@ class StackedCritics:
 def copy_params(params: Sequence[Tensor]) -> list[Tensor]:
     """Detached copies (target networks start as copies of the online ones)."""
     return [p.detach().clone() for p in params]
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush denormal floats to zero while training (then back to torch's default, off).
+
+    The critics' L2 weight decay shrinks the weights of dead units geometrically once Adam's
+    step on them falls below its ``eps``: after ~1e5 steps about a tenth of a critic's weights
+    are denormal, and denormal arithmetic made an update of one 400-300 critic 6.6x slower
+    (69 ms against 10 ms, measured on a trained run). Flushed, they are zero."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)

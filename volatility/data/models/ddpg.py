@@ -232,8 +232,18 @@ class DDPGModel(DecisionModel):
         ``params`` as :meth:`volatility.data.runs.Run.parameters` ``(broadcast=False)`` gives
         them (the actor ``[U, ...]``, the critics ``[U, M, ...]``), ``states [P, S]`` ->
         ``(action [U, action_dim, P], q [U, M, P])`` float32 on the states' device, in blocks
-        of updates and states (:data:`BLOCK_FLOATS`).
+        of updates and states (:data:`BLOCK_FLOATS`). Denormal floats are flushed to zero
+        meanwhile: a trained critic's decayed weights are denormal, and arithmetic on them is
+        several times slower (``docs/analysis.md``).
         """
+        torch.set_flush_denormal(True)
+        try:
+            return self._policy_values(params, states)
+        finally:
+            torch.set_flush_denormal(False)
+
+    def _policy_values(self, params: Sequence[torch.Tensor], states: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
         actor, critic = self._split(params)
         n_updates, members = critic[0][0].shape[:2]
         n_states = states.shape[0]
