@@ -27,7 +27,7 @@ import xarray as xr
 from matplotlib.axes import Axes
 
 from volatility.plots.axes import axes_or_new
-from volatility.plots.training import size_colors
+from volatility.plots.training import draw_bands, size_colors
 from volatility.stats.ddpg import (
     BINS,
     CHOICE_SEED,
@@ -66,17 +66,9 @@ def plot_episode_returns(runs: Any, ax: Axes | None = None, ci: float = 0.95,
     :func:`~volatility.stats.ddpg.episode_learning_curves` and the solved threshold dashed."""
     curves = episode_curves(runs)
     stats = episode_learning_curves(curves, ci, n_boot, seed, smooth)
-    colors = size_colors(stats["ensemble_size"].values)
     ax = axes_or_new(ax, (7.0, 4.5))
     episodes = stats["episode"].values
-    for size in stats["ensemble_size"].values:
-        row = stats.sel(ensemble_size=size)
-        has = np.isfinite(row["mean"].values)
-        color = colors[int(size)]
-        ax.fill_between(episodes[has], row["low"].values[has], row["high"].values[has],
-                        color=color, alpha=0.18, lw=0)
-        ax.plot(episodes[has], row["mean"].values[has], color=color, lw=1.1,
-                label=f"N_e = {int(size)} ({_runs_text(int(row['runs']))})")
+    draw_bands(ax, stats, episodes)
     _thresholds(curves, ax)
     ax.set_xlabel("training episodes")
     ax.set_ylabel("evaluation return")

@@ -52,6 +52,7 @@ __all__ = [
     "plot_runs",
     "plot_forgetting",
     "size_colors",
+    "draw_bands",
     "figure_numbers",
     "COLORMAP",
     "PAPER_FIGURES",
@@ -123,6 +124,21 @@ def _runs_text(n: int) -> str:
     return f"{n} run{'s' if n != 1 else ''}"
 
 
+def draw_bands(ax: Axes, stats: Any, x: np.ndarray) -> None:
+    """Per ensemble size of ``stats`` (``mean``, ``low``, ``high``, ``runs`` over
+    ``ensemble_size`` and the x dim), the mean line and its band against ``x``, where finite,
+    labelled with the number of runs (Figures 1a, 3 and 4a)."""
+    colors = size_colors(stats["ensemble_size"].values)
+    for size in stats["ensemble_size"].values:
+        row = stats.sel(ensemble_size=size)
+        has = np.isfinite(row["mean"].values)
+        color = colors[int(size)]
+        ax.fill_between(x[has], row["low"].values[has], row["high"].values[has],
+                        color=color, alpha=0.18, lw=0)
+        ax.plot(x[has], row["mean"].values[has], color=color, lw=1.1,
+                label=f"N_e = {int(size)} ({_runs_text(int(row['runs']))})")
+
+
 def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
                          n_boot: int = 1000, seed: int = 0, smooth: int = 1) -> Axes:
     """Figure 1a: mean evaluation return against training steps per ensemble size.
@@ -133,17 +149,9 @@ def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
     """
     curves = evaluation_curves(runs)
     stats = learning_curves(curves, ci, n_boot, seed, smooth)
-    colors = size_colors(stats["ensemble_size"].values)
     ax = axes_or_new(ax, (7.0, 4.5))
     steps = stats["step"].values
-    for size in stats["ensemble_size"].values:
-        row = stats.sel(ensemble_size=size)
-        has = np.isfinite(row["mean"].values)
-        color = colors[int(size)]
-        ax.fill_between(steps[has], row["low"].values[has], row["high"].values[has],
-                        color=color, alpha=0.18, lw=0)
-        ax.plot(steps[has], row["mean"].values[has], color=color, lw=1.1,
-                label=f"N_e = {int(size)} ({_runs_text(int(row['runs']))})")
+    draw_bands(ax, stats, steps)
     _thresholds(curves, ax)
     ax.set_xlabel("training steps")
     ax.set_ylabel("evaluation return")
