@@ -145,7 +145,9 @@ def _check(runs: list[Run]) -> None:
                          "them separately")
     configs: dict[int, set] = {}
     for run in runs:  # one configuration per ensemble size, else the means would mix them
-        config = {k: v for k, v in run.config.items() if k not in ("seed", "ensemble_size")}
+        # (the budget is not the learner: runs being extended to more steps still compare)
+        config = {k: v for k, v in run.config.items()
+                  if k not in ("seed", "ensemble_size", "total_steps")}
         configs.setdefault(run.ensemble_size, set()).add(json.dumps(
             [run.algorithm, run.task_spec.env_id, config], sort_keys=True, default=str))
     mixed = [size for size, keys in configs.items() if len(keys) > 1]
