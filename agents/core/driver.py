@@ -193,7 +193,10 @@ def plan_runs(config: Any, task: TaskSpec, seeds: Sequence[int], paths: Sequence
     if not resume:
         path, meta = next((p, m) for p, m in zip(paths, metas) if m is not None)
         raise exists_error(path, meta.get("status", "unknown"))
-    never_flushed = all(m is None or m["counts"].get("flushes", 0) == 0 for m in metas)
+    flushes = [m["counts"].get("flushes", 0) for m in metas if m is not None]
+    # Never flushed, or killed between the run.json writes of the group's first flush: no
+    # flush is common to the group, so nothing of it can be kept.
+    never_flushed = min(flushes) == 0 and max(flushes) <= 1
     if never_flushed:
         return Plan("replace", sum(present))  # killed before its first flush: nothing to keep
     if not all(present):
