@@ -27,7 +27,7 @@ import xarray as xr
 from matplotlib.axes import Axes
 
 from volatility.plots.axes import axes_or_new
-from volatility.plots.training import draw_bands, size_colors
+from volatility.plots.training import draw_bands, draw_solved, size_colors
 from volatility.stats.ddpg import (
     BINS,
     CHOICE_SEED,
@@ -86,17 +86,8 @@ def plot_episode_solved(runs: Any, ax: Axes | None = None) -> Axes:
     the threshold) by each training episode, per ensemble size."""
     curves = episode_curves(runs)
     fraction = episode_solved_fraction(curves)
-    colors = size_colors(fraction["ensemble_size"].values)
     ax = axes_or_new(ax, (7.0, 4.5))
-    episodes = np.concatenate([[0], fraction["episode"].values])
-    n_sizes = fraction.sizes["ensemble_size"]
-    for k, size in enumerate(fraction["ensemble_size"].values):
-        n = int((curves["ensemble_size"].values == size).sum())
-        values = np.concatenate([[0.0], fraction.sel(ensemble_size=size).values])
-        # later sizes drawn thinner, so lines that coincide all stay visible
-        ax.plot(episodes, values, drawstyle="steps-post", color=colors[int(size)],
-                lw=1.2 + 1.6 * (n_sizes - 1 - k) / max(n_sizes - 1, 1),
-                label=f"N_e = {int(size)} ({_runs_text(n)})")
+    episodes = draw_solved(ax, fraction, curves, "episode")
     ax.set_ylim(0, 1.02)
     ax.set_xlim(0, max(int(episodes.max()), 1))
     ax.set_xlabel("training episodes")

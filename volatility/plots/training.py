@@ -53,6 +53,7 @@ __all__ = [
     "plot_forgetting",
     "size_colors",
     "draw_bands",
+    "draw_solved",
     "figure_numbers",
     "COLORMAP",
     "PAPER_FIGURES",
@@ -164,21 +165,28 @@ def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
     return ax
 
 
-def plot_solved_fraction(runs: Any, ax: Axes | None = None) -> Axes:
-    """Figure 1b: the fraction of runs that have solved against training steps, per size."""
-    curves = evaluation_curves(runs)
-    fraction = solved_fraction(curves)
+def draw_solved(ax: Axes, fraction: Any, curves: Any, dim: str) -> np.ndarray:
+    """Per ensemble size, the fraction of runs solved by each ``dim`` value (``step`` or
+    ``episode``) as a step line from 0 (Figures 1b and 4b); later sizes drawn thinner, so lines
+    that coincide (at 1, say) all stay visible. Returns the x values drawn."""
     colors = size_colors(fraction["ensemble_size"].values)
-    ax = axes_or_new(ax, (7.0, 4.5))
-    steps = np.concatenate([[0], fraction["step"].values])
+    x = np.concatenate([[0], fraction[dim].values])
     n_sizes = fraction.sizes["ensemble_size"]
     for k, size in enumerate(fraction["ensemble_size"].values):
         n = int((curves["ensemble_size"].values == size).sum())
         values = np.concatenate([[0.0], fraction.sel(ensemble_size=size).values])
-        # later sizes drawn thinner, so lines that coincide (at 1, say) all stay visible
-        ax.plot(steps, values, drawstyle="steps-post", color=colors[int(size)],
+        ax.plot(x, values, drawstyle="steps-post", color=colors[int(size)],
                 lw=1.2 + 1.6 * (n_sizes - 1 - k) / max(n_sizes - 1, 1),
                 label=f"N_e = {int(size)} ({_runs_text(n)})")
+    return x
+
+
+def plot_solved_fraction(runs: Any, ax: Axes | None = None) -> Axes:
+    """Figure 1b: the fraction of runs that have solved against training steps, per size."""
+    curves = evaluation_curves(runs)
+    fraction = solved_fraction(curves)
+    ax = axes_or_new(ax, (7.0, 4.5))
+    steps = draw_solved(ax, fraction, curves, "step")
     ax.set_ylim(0, 1.02)
     ax.set_xlim(0, steps.max())
     ax.set_xlabel("training steps")
