@@ -285,6 +285,7 @@ def train_swingup(
     threads: int | None = None,
     on_episode: Callable[[EpisodeProgress], None] | None = None,
     stop_after_episodes: int | None = None,
+    on_flush: Callable[[list[Path]], None] | None = None,
 ) -> list[Path]:
     """Train ``seeds`` of ``config`` in lockstep on the swing-up under ``physics`` (default
     :class:`SwingUpPhysics`'s) into ``out/<run name>/``; return the run dirs.
@@ -299,7 +300,8 @@ def train_swingup(
                          probe_states=probe_states, record_q=record_q)
     return train(learner, task, out, _run_names(config, seeds), algorithm=ALGORITHM,
                  resume=resume, force=force, flush_every=flush_every, threads=threads,
-                 on_episode=on_episode, stop_after_episodes=stop_after_episodes)
+                 on_episode=on_episode, stop_after_episodes=stop_after_episodes,
+                 on_flush=on_flush)
 
 
 def train(
@@ -315,6 +317,7 @@ def train(
     threads: int | None = None,
     on_episode: Callable[[EpisodeProgress], None] | None = None,
     stop_after_episodes: int | None = None,
+    on_flush: Callable[[list[Path]], None] | None = None,
 ) -> list[Path]:
     """Train ``learner`` (a lockstep group, one run per seed) on ``task`` into ``out/<name>``
     for each of ``names`` (one per seed); return the run directories.
@@ -323,8 +326,10 @@ def train(
     extends complete runs to a larger ``config.total_steps`` (bit-identical to training that
     long from the start); ``force`` replaces existing runs. Each run directory is locked while
     training (``RUN/.lock``): a second writer is refused. ``stop_after_episodes`` stops early
-    (after a flush) -- for tests and for splitting long runs. Store faults (a damaged run, a
-    full disk) raise :class:`RunStoreError` with a one-line message; what was flushed is kept.
+    (after a flush) -- for tests and for splitting long runs. ``on_flush(paths)`` is called
+    after every flush and after the final status is written (a mirror to object storage
+    uploads then: :mod:`agents.core.remote`). Store faults (a damaged run, a full disk) raise
+    :class:`RunStoreError` with a one-line message; what was flushed is kept.
     ``learner`` must be fresh (step 0): a resume restores it from the runs.
     """
     if len(names) != len(learner.seeds):
@@ -360,7 +365,7 @@ def train(
                     _write_episode(writer, result)
             with _graceful_stop() as stop:
                 return _train_loop(learner, writer, paths, flush_every, on_episode,
-                                   stop_after_episodes, stop)
+                                   stop_after_episodes, stop, on_flush or _no_hook)
     except OSError as error:
         where = error.filename or out
         raise RunStoreError(
@@ -381,10 +386,16 @@ def _write_episode(writer: RunGroupWriter, result) -> None:
         writer.add_evaluation(result.evaluation)
 
 
-def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_episodes, stop):
+def _no_hook(paths: list[Path]) -> None:
+    return None
+
+
+def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_episodes, stop,
+                on_flush):
     seeds = learner.seeds
     if learner.done and writer.pending_updates:  # done by what the learner did beforehand
         writer.flush([learner.resume_state(i) for i in range(len(seeds))])
+        on_flush(paths)
     solved = _solved_so_far(writer)
     episodes_here = 0
     snapshot = None  # resume states matching what is buffered (whole episodes only)
@@ -406,6 +417,7 @@ def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_epis
             if learner.done or stopping or result.episode % flush_every == 0:
                 t0 = time.perf_counter()
                 writer.flush(snapshot)
+                on_flush(paths)
                 flush_seconds = time.perf_counter() - t0
             if on_episode is not None:
                 on_episode(EpisodeProgress(result.step, learner.config.total_steps,
@@ -421,6 +433,7 @@ def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_epis
             writer.flush(snapshot)
         flushed = consistent and not writer.flushing and writer.pending_updates == 0
         writer.finish("complete" if learner.done and flushed else "running")
+        on_flush(paths)
         raise
     except Exception as error:
         with contextlib.suppress(OSError):  # a full disk may refuse these writes too
@@ -429,6 +442,7 @@ def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_epis
             writer.finish("failed", error=f"{type(error).__name__}: {error}")
         raise
     writer.finish("complete" if learner.done else "running")
+    on_flush(paths)
     return paths
 
 
@@ -501,6 +515,7 @@ def train_pixels(
     threads: int | None = None,
     on_episode: Callable[[EpisodeProgress], None] | None = None,
     stop_after_episodes: int | None = None,
+    on_flush: Callable[[list[Path]], None] | None = None,
 ) -> list[Path]:
     """Train ``seeds`` of a :class:`agents.algorithms.crowddqn.CrowdDQNConfig` in lockstep on
     the swing-up from pixels (task ``settings``: physics and screen) into ``out/<run name>/``;
@@ -515,7 +530,8 @@ def train_pixels(
     learner = crowddqn_for(task, config, list(seeds), device)
     return train(learner, task, out, _pixel_names(config, seeds), algorithm=PIXELS_ALGORITHM,
                  resume=resume, force=force, flush_every=flush_every, threads=threads,
-                 on_episode=on_episode, stop_after_episodes=stop_after_episodes)
+                 on_episode=on_episode, stop_after_episodes=stop_after_episodes,
+                 on_flush=on_flush)
 
 
 # --- DDPG with a crowd of critics -----------------------------------------------------------------
@@ -560,6 +576,7 @@ def train_ddpg(
     on_episode: Callable[[EpisodeProgress], None] | None = None,
     on_seed: Callable[[int], None] | None = None,
     stop_after_episodes: int | None = None,
+    on_flush: Callable[[list[Path]], None] | None = None,
 ) -> list[Path]:
     """Train a :class:`agents.algorithms.ddpg.DDPGConfig` on the gym task of ``settings`` into
     ``out/<env>-ddpg-e<N>-s<seed>/``, one seed after another (each its own group: episodes
@@ -579,5 +596,6 @@ def train_ddpg(
         learner = ddpg_for(seed_task, config, seed, device)
         paths += train(learner, seed_task, out, [path.name], algorithm=DDPG_ALGORITHM,
                        resume=resume, force=force, flush_every=flush_every, threads=threads,
-                       on_episode=on_episode, stop_after_episodes=stop_after_episodes)
+                       on_episode=on_episode, stop_after_episodes=stop_after_episodes,
+                 on_flush=on_flush)
     return paths
