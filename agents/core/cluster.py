@@ -63,6 +63,7 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, *,
         return
     cluster = distributed.LocalCluster(
         n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},  # its HTTP routes: any free port
         silence_logs=logging.ERROR, env=dict(WORKER_ENV))
     client = distributed.Client(cluster)
     try:

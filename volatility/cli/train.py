@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -15,14 +17,13 @@ from agents.algorithms.ddpg import DDPGConfig
 from agents.core.driver import (
     EpisodeProgress,
     check_device,
-    plan_ddpg,
-    plan_group,
-    plan_pixel_group,
     train_ddpg,
     train_pixels,
     train_swingup,
 )
 from agents.core.store import RunStoreError
+from agents.core.sweep import default_group_size, run_sweep, sweep_groups
+from agents.core.sweep import plan_group as plan_sweep_group
 from agents.tasks.swingup import SwingUpPhysics
 from volatility.cli.flags import TRAINING_OPTIONS, add_training_options, parse_seeds
 from volatility.errors import UsageError
@@ -76,6 +77,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     train.add_argument("--device", default="cpu",
                        help="torch device of the networks and updates: cpu (default) or cuda "
                        "(the simulator runs on the CPU)")
+    train.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="train on a local dask.distributed cluster of N worker processes, "
+                       "one lockstep group (ensemble size x seed chunk) per task, one torch "
+                       "thread each unless --threads (docs/distributed.md)")
+    train.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="train on an existing dask cluster (tcp://host:8786); its workers "
+                       "must see --out")
+    train.add_argument("--seeds-per-group", type=int, default=None, metavar="K",
+                       help="seeds trained in lockstep per group (task): default all of them, "
+                       "or an even share per worker with --workers/--scheduler; runs being "
+                       "resumed keep the group they were started in. Like --threads, the "
+                       "group is part of what makes the bits")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(handler=run_training)
     return train
@@ -209,35 +222,127 @@ def run_training(args: argparse.Namespace) -> int:
     settings = gym_settings(args) if args.task == "ddpg" else None  # the env first: it names
     configs = [config_from_args(args, n) for n in sizes]        # the worse problem
     if args.task == "ddpg":
-        task_options = {"settings": settings}
-        plan, trainer = plan_ddpg, train_ddpg
+        task_options, trainer = {"settings": settings}, train_ddpg
     elif args.task == "swingup-pixels":
-        task_options = {"settings": pixel_settings(args)}
-        plan, trainer = plan_pixel_group, train_pixels
+        task_options, trainer = {"settings": pixel_settings(args)}, train_pixels
     else:
-        task_options = {"physics": physics_from_args(args)}
-        plan, trainer = plan_group, train_swingup
-    try:
-        for config in configs:  # refuse before training any size, not after the first
-            plan(config, seeds, out, resume=args.resume, force=args.force, **task_options)
-    except RunStoreError as error:
-        raise UsageError(str(error)) from None
+        task_options, trainer = {"physics": physics_from_args(args)}, train_swingup
+    workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
+    distributed = workers is not None or scheduler is not None
+    if workers is not None and scheduler is not None:
+        raise UsageError("--workers and --scheduler contradict each other: a local cluster of "
+                         "N workers, or an existing one at ADDRESS")
+    if workers is not None and not 1 <= workers <= MAX_THREADS:
+        raise UsageError(f"--workers must lie in 1..{MAX_THREADS}, got {workers}")
+    group_size = getattr(args, "seeds_per_group", None)
+    if group_size is not None and group_size < 1:
+        raise UsageError(f"--seeds-per-group must be >= 1, got {group_size}")
+    if distributed and args.threads is None:
+        args.threads = 1  # one task per single-threaded worker process
     if args.task == "ddpg" and args.threads is None:
         args.threads = 1  # small matmuls and a Python environment: one thread is fastest
-    for config in configs:
-        started = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        client = None
+        if scheduler is not None:  # its size sets the default chunk
+            client = stack.enter_context(_client(None, scheduler))
+        if distributed and group_size is None:
+            group_size = default_group_size(
+                len(seeds), workers if client is None else _worker_count(client))
+        groups = sweep_groups(args.task, configs, seeds, out, group_size=group_size,
+                              task_options=task_options, resume=args.resume)
         try:
-            paths = train_with_progress(config, seeds, out, device=device, resume=args.resume,
-                                        force=args.force, flush_every=args.flush_every,
-                                        threads=args.threads, progress=not args.no_progress,
-                                        trainer=trainer, **task_options)
+            for group in groups:  # refuse before training any group, not after the first
+                plan_sweep_group(group, resume=args.resume, force=args.force)
         except RunStoreError as error:
             raise UsageError(str(error)) from None
-        except ValueError as error:  # a screen too small for the network, ...
-            raise UsageError(f"invalid option: {error}") from None
+        if workers is not None:  # the local cluster only once everything is checked
+            client = stack.enter_context(_client(workers, None))
+        options = {"resume": args.resume, "force": args.force, "flush_every": args.flush_every,
+                   "threads": args.threads}
+        if client is not None:
+            _train_on_cluster(client, groups, configs, out, str(device), options,
+                              progress=not args.no_progress)
+        else:
+            _train_serially(groups, configs, out, device, options, trainer,
+                            progress=not args.no_progress)
+    return 0
+
+
+def _client(workers, scheduler):
+    from agents.core.cluster import ClusterError, cluster_client
+
+    @contextlib.contextmanager
+    def checked():
+        try:
+            manager = cluster_client(workers, scheduler)
+            client = manager.__enter__()
+        except ClusterError as error:
+            raise UsageError(str(error)) from None
+        try:
+            yield client
+        except BaseException:
+            if not manager.__exit__(*sys.exc_info()):
+                raise
+        else:
+            manager.__exit__(None, None, None)
+
+    return checked()
+
+
+def _worker_count(client) -> int:
+    """The cluster's worker processes (at least 1)."""
+    try:
+        return max(1, len(client.scheduler_info()["workers"]))
+    except Exception:
+        return 1
+
+
+def _train_serially(groups, configs, out, device, options, trainer, *, progress: bool) -> None:
+    """Every group in this process, one after another, each with its progress bar."""
+    for config in configs:
+        started = time.perf_counter()
+        paths = []
+        for group in (g for g in groups if g.config is config):
+            try:
+                paths += train_with_progress(config, list(group.seeds), out, device=device,
+                                             progress=progress, trainer=trainer,
+                                             **options, **group.task_options)
+            except RunStoreError as error:
+                raise UsageError(str(error)) from None
+            except ValueError as error:  # a screen too small for the network, ...
+                raise UsageError(f"invalid option: {error}") from None
         print(f"N_e={config.ensemble_size}: {len(paths)} runs in {out} "
               f"({time.perf_counter() - started:.0f} s)")
-    return 0
+
+
+def _train_on_cluster(client, groups, configs, out, device, options, *, progress: bool) -> None:
+    """Every group as a dask task on ``client``'s cluster; one progress bar over all steps."""
+    bar = tqdm(total=sum(g.steps for g in groups), unit="step", unit_scale=True,
+               dynamic_ncols=True, disable=not progress,
+               desc=f"{len(groups)} groups on {_worker_count(client)} workers")
+    finished = []
+
+    def show(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+        bar.set_postfix({"groups": f"{len(finished)}/{len(groups)}"}, refresh=False)
+
+    started = time.perf_counter()
+    try:
+        results = run_sweep(client, groups, device=device, progress=show,
+                            done=finished.append, **options)
+    except RunStoreError as error:
+        raise UsageError(f"{error} (the other groups were stopped; what they flushed "
+                         "continues with --resume)") from None
+    except ValueError as error:
+        raise UsageError(f"invalid option: {error}") from None
+    finally:
+        bar.close()
+    for config in configs:
+        runs = sum(len(r["paths"]) for g, r in zip(groups, results) if g.config is config)
+        busy = sum(r["seconds"] for g, r in zip(groups, results) if g.config is config)
+        print(f"N_e={config.ensemble_size}: {runs} runs in {out} ({busy:.0f} s of worker time)")
+    print(f"{len(groups)} groups on {_worker_count(client)} workers in "
+          f"{time.perf_counter() - started:.0f} s")
 
 
 def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
