@@ -440,6 +440,8 @@ def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_epis
             if snapshot is not None and consistent and not writer.flushing:
                 writer.flush(snapshot)
             writer.finish("failed", error=f"{type(error).__name__}: {error}")
+        with contextlib.suppress(Exception):  # the mirror too, where it can
+            on_flush(paths)
         raise
     writer.finish("complete" if learner.done else "running")
     on_flush(paths)

@@ -22,6 +22,7 @@ sweep created as its own: even under ``force`` a retry resumes rather than start
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import math
 import time
@@ -31,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["Group", "sweep_groups", "run_group", "run_sweep", "TRAINERS", "group_paths",
-           "default_group_size"]
+           "default_group_size", "staged", "group_names"]
 
 TRAINERS = ("swingup", "swingup-pixels", "ddpg")
 """The words of ``volatility train``: which trainer of :mod:`agents.core.driver` a group uses."""
@@ -47,7 +48,9 @@ class Group:
     """The learner's config (its ``ensemble_size`` and ``total_steps`` among others)."""
     seeds: tuple[int, ...]
     out: str
-    """The folder of run directories (absolute: workers may run elsewhere)."""
+    """The folder of run directories (absolute: workers may run elsewhere), or a URL
+    (``s3://bucket/runs``: each task trains into a staging copy and pushes every flush,
+    :mod:`agents.core.remote`)."""
     task_options: dict[str, Any] = field(default_factory=dict)
     """The trainer's task keyword: ``physics`` (swingup) or ``settings`` (the others)."""
 
@@ -96,6 +99,41 @@ def group_paths(kind: str, config: Any, seeds: Sequence[int], out: str | Path,
     return driver._ddpg_paths(task, config, seeds, out)
 
 
+def group_names(group: Group) -> list[str]:
+    """The run directory names of ``group`` (whether its ``out`` is a folder or a URL)."""
+    return [p.name for p in group_paths(group.kind, group.config, group.seeds, "/",
+                                        group.task_options)]
+
+
+@contextlib.contextmanager
+def staged(group: Group, *, force: bool = False):
+    """``(folder, push)`` to train ``group`` into: its ``out`` and ``None``; for a URL, the
+    local staging copy of :class:`agents.core.remote.RemoteRuns` (the group's remote locks
+    held, its runs pulled, ``force``: replaced) and the push to call after every flush."""
+    from agents.core.remote import RemoteRuns, is_url
+
+    if not is_url(group.out):
+        yield Path(group.out), None
+        return
+    names = group_names(group)
+    with RemoteRuns(group.out) as remote:
+        remote.lock(names)
+        remote.pull(names, replace=force)
+        yield remote.local, remote.push
+
+
+def _chain(*hooks):
+    hooks = [h for h in hooks if h is not None]
+    if not hooks:
+        return None
+
+    def both(paths):
+        for hook in hooks:
+            hook(paths)
+
+    return both
+
+
 def default_group_size(seeds: int, workers: int) -> int:
     """Seeds per group on ``workers`` workers: an even share (every configuration then has at
     least ``workers`` tasks, so the workers stay busy to the end)."""
@@ -123,9 +161,11 @@ def sweep_groups(kind: str, configs: Sequence[Any], seeds: Sequence[int], out: s
     lengths). With ``resume``, seeds whose runs exist keep the group they were started with
     (its seeds must all be among ``seeds``; :func:`agents.core.driver.plan_runs` refuses
     otherwise)."""
+    from agents.core.remote import is_url
+
     task_options = dict(task_options or {})
     seeds = [int(s) for s in seeds]
-    out = str(Path(out).absolute())
+    out = str(out).rstrip("/") if is_url(out) else str(Path(out).absolute())
     size = 1 if kind == "ddpg" else (group_size or len(seeds))
     if size < 1:
         raise ValueError(f"seeds per group must be >= 1, got {size}")
@@ -184,16 +224,18 @@ def run_group(group: Group, *, resume: bool = False, force: bool = False, flush_
     (at or after ``started``): a task retried after its worker died resumes what the first
     attempt flushed. Under ``force`` likewise: only the first attempt replaces.
     """
-    paths = group_paths(group.kind, group.config, group.seeds, group.out, group.task_options)
-    if (force or not resume) and _created_by_sweep(paths, started):
-        resume, force = True, False
     t0 = time.perf_counter()
-    trained = trainer_of(group.kind)(group.config, list(group.seeds), Path(group.out),
-                                     resume=resume, force=force, flush_every=flush_every,
-                                     threads=threads, device=device, on_episode=on_episode,
-                                     on_flush=on_flush, **group.task_options)
-    return {"paths": [str(p) for p in trained], "seconds": time.perf_counter() - t0,
-            "label": group.label}
+    with staged(group, force=force) as (out, push):
+        paths = group_paths(group.kind, group.config, group.seeds, out, group.task_options)
+        if (force or not resume) and _created_by_sweep(paths, started):
+            resume, force = True, False
+        trained = trainer_of(group.kind)(group.config, list(group.seeds), out,
+                                         resume=resume, force=force, flush_every=flush_every,
+                                         threads=threads, device=device, on_episode=on_episode,
+                                         on_flush=_chain(on_flush, push), **group.task_options)
+    where = group.out.rstrip("/")
+    return {"paths": [f"{where}/{Path(p).name}" for p in trained],
+            "seconds": time.perf_counter() - t0, "label": group.label}
 
 
 def _task(group: Group, options: dict[str, Any], queue_name: str | None, index: int

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
 from volatility.errors import UsageError
@@ -50,9 +49,9 @@ def run_check(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from volatility.data.check import RunCheck, check_paths, count_line
-    from volatility.data.records import RunError, Skipped, find_runs
+    from volatility.data.records import RunError, Skipped, find_runs, location
 
-    root = Path(args.runs)
+    root = location(args.runs)
     skipped: list[Skipped] = []
     try:
         paths = find_runs(root, skipped, empty_ok=True)

@@ -22,7 +22,7 @@ from agents.core.driver import (
     train_swingup,
 )
 from agents.core.store import RunStoreError
-from agents.core.sweep import default_group_size, run_sweep, sweep_groups
+from agents.core.sweep import default_group_size, group_names, run_sweep, staged, sweep_groups
 from agents.core.sweep import plan_group as plan_sweep_group
 from agents.tasks.swingup import SwingUpPhysics
 from volatility.cli.flags import TRAINING_OPTIONS, add_training_options, parse_seeds
@@ -62,7 +62,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                        help="training steps per run (default: swingup 300000, swingup-pixels "
                        "1500000, ddpg 1000000, the paper's budgets; ddpg stops at the end of the "
                        "episode that reaches it)")
-    train.add_argument("--out", default="runs", help="folder of run directories (default runs)")
+    train.add_argument("--out", default="runs",
+                       help="folder of run directories (default runs), or a URL such as "
+                       "s3://bucket/runs (trained into a local staging copy, pushed after every "
+                       "flush: docs/object-storage.md)")
     train.add_argument("--resume", action="store_true",
                        help="continue unfinished runs from their last flush (bit-identical)")
     train.add_argument("--force", action="store_true", help="replace existing runs")
@@ -217,8 +220,12 @@ def run_training(args: argparse.Namespace) -> int:
     if len(set(sizes)) != len(sizes):
         given = " ".join(map(str, sizes))
         raise UsageError(f"an ensemble size is repeated in --ensemble-size {given}")
-    out = Path(args.out)
-    check_out(out)
+    from agents.core.remote import is_url
+
+    remote_url = str(args.out).rstrip("/") if is_url(args.out) else None
+    out = Path(args.out) if remote_url is None else remote_url
+    if remote_url is None:
+        check_out(out)
     settings = gym_settings(args) if args.task == "ddpg" else None  # the env first: it names
     configs = [config_from_args(args, n) for n in sizes]        # the worse problem
     if args.task == "ddpg":
@@ -248,13 +255,20 @@ def run_training(args: argparse.Namespace) -> int:
         if distributed and group_size is None:
             group_size = default_group_size(
                 len(seeds), workers if client is None else _worker_count(client))
-        groups = sweep_groups(args.task, configs, seeds, out, group_size=group_size,
+        local = out if remote_url is None else _pull_for_planning(
+            remote_url, args.task, configs, seeds, task_options, force=args.force)
+        groups = sweep_groups(args.task, configs, seeds, local, group_size=group_size,
                               task_options=task_options, resume=args.resume)
         try:
             for group in groups:  # refuse before training any group, not after the first
                 plan_sweep_group(group, resume=args.resume, force=args.force)
         except RunStoreError as error:
-            raise UsageError(str(error)) from None
+            message = str(error)
+            if remote_url is not None:  # name the remote run, not its staging copy
+                message = message.replace(str(local), remote_url)
+            raise UsageError(message) from None
+        if remote_url is not None:  # each group trains into a staging copy and pushes
+            groups = [dataclasses.replace(g, out=remote_url) for g in groups]
         if workers is not None:  # the local cluster only once everything is checked
             client = stack.enter_context(_client(workers, None))
         options = {"resume": args.resume, "force": args.force, "flush_every": args.flush_every,
@@ -266,6 +280,24 @@ def run_training(args: argparse.Namespace) -> int:
             _train_serially(groups, configs, out, device, options, trainer,
                             progress=not args.no_progress)
     return 0
+
+
+def _pull_for_planning(url: str, kind: str, configs, seeds, task_options, *, force: bool):
+    """The staging folder of the runs at ``url``, with every run of this command pulled (under
+    the remote locks, released again) so that the plan sees them; nothing is pulled under
+    ``--force`` (each group replaces its runs when it starts)."""
+    from agents.core.remote import RemoteRuns
+
+    names = [name for group in sweep_groups(kind, configs, seeds, "/", task_options=task_options)
+             for name in group_names(group)]
+    try:
+        with RemoteRuns(url) as remote:
+            if not force:
+                with remote.lock(names):
+                    remote.pull(names)
+            return remote.local
+    except RunStoreError as error:
+        raise UsageError(str(error)) from None
 
 
 def _client(workers, scheduler):
@@ -304,9 +336,11 @@ def _train_serially(groups, configs, out, device, options, trainer, *, progress:
         paths = []
         for group in (g for g in groups if g.config is config):
             try:
-                paths += train_with_progress(config, list(group.seeds), out, device=device,
-                                             progress=progress, trainer=trainer,
-                                             **options, **group.task_options)
+                with staged(group, force=options["force"]) as (folder, push):
+                    paths += train_with_progress(config, list(group.seeds), folder,
+                                                 device=device, progress=progress,
+                                                 trainer=trainer, on_flush=push, **options,
+                                                 **group.task_options)
             except RunStoreError as error:
                 raise UsageError(str(error)) from None
             except ValueError as error:  # a screen too small for the network, ...

@@ -6,7 +6,9 @@ counts imply is missing or does not decode, a record file cut short, an array wh
 count is not the ensemble size) or *unreadable* (why: run.json cannot be read or breaks the
 format, a folder that cannot be listed, a run's stores without a run.json). The check is
 :func:`agents.core.integrity.check_run` in its full form: every chunk up to the counts is decoded
-and every counted record parsed, so it reads the whole run.
+and every counted record parsed, so it reads the whole run. A root or run may be a URL
+(``s3://bucket/runs``): its objects are checked in place
+(:func:`agents.core.remote.check_remote_run`).
 """
 
 from __future__ import annotations
@@ -66,12 +68,19 @@ def _plural(n: int, word: str) -> str:
 
 
 def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
-    """The full check of one run directory (never raises for a damaged or unreadable run)."""
-    from agents.core.integrity import check_run
+    """The full check of one run directory, or of a run at a URL (never raises for a damaged
+    or unreadable run)."""
     from volatility.data.models import model_from_meta
-    from volatility.data.records import RunError, cannot_read, printable, read_meta
+    from volatility.data.records import (
+        RunError,
+        cannot_read,
+        check_damage,
+        location,
+        printable,
+        read_meta,
+    )
 
-    path = Path(path)
+    path = location(path)
     name = printable(path.name if name is None else name)
     try:
         meta = read_meta(path)
@@ -79,7 +88,9 @@ def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
     except RunError as error:
         return RunCheck(path, name, "unreadable", str(error))
     try:
-        damage = check_run(path, meta, decode=True)
+        damage = check_damage(path, meta, decode=True)
+    except RunError as error:
+        return RunCheck(path, name, "unreadable", str(error))
     except OSError as error:
         return RunCheck(path, name, "unreadable",
                         cannot_read(Path(error.filename or path), error))
@@ -111,10 +122,11 @@ def check_runs(root: str | Path, progress: bool = False,
 
     ``on_result`` is called with each result as it comes (the command line prints it). Raises
     :class:`volatility.RunError` when ``root`` does not exist or cannot be read, or holds no run.
+    ``root`` may be a URL.
     """
-    from volatility.data.records import Skipped, find_runs
+    from volatility.data.records import Skipped, find_runs, location
 
-    root = Path(root)
+    root = location(root)
     skipped: list[Skipped] = []
     paths = find_runs(root, skipped, empty_ok=True)
     return check_paths(root, paths, skipped, progress, on_result)

@@ -3,6 +3,10 @@
 Everything here follows ``docs/run-format.md`` only (never the writer's code), so runs written
 by other programs read the same. Records are sliced to the counts in ``run.json``: a run still
 being written, or killed, reads up to its last complete flush.
+
+A run or folder may be a local path or a URL (``s3://bucket/runs``, anything fsspec reaches):
+:func:`location` makes a URL a :class:`agents.core.remote.UrlPath`, and every reader here takes
+either, reading objects through fsspec (``docs/object-storage.md``).
 """
 
 from __future__ import annotations
@@ -14,7 +18,8 @@ import os
 import shlex
 import stat
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,10 +31,13 @@ from xarray.core import indexing
 
 from agents.core.integrity import Damage, MetaError
 from agents.core.integrity import check_meta as _check_meta
+from agents.core.remote import UrlPath, is_url, url_path
+from agents.core.rundir import RunStoreError
 
 __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
            "evaluation_dataset", "solved_threshold", "printable", "cannot_read",
-           "damaged_message", "check_command", "one_line", "GuardedArray", "guarded"]
+           "damaged_message", "check_command", "one_line", "GuardedArray", "guarded",
+           "location", "store_exists", "zarr_source", "check_damage"]
 
 STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 """A folder holding one of these looks like a run, with or without its run.json."""
@@ -37,6 +45,63 @@ STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 
 class RunError(Exception):
     """A run directory that cannot be read; the message names the problem and the fix."""
+
+
+def location(where: str | os.PathLike) -> Path | UrlPath:
+    """A run or a folder of runs to read: a :class:`~agents.core.remote.UrlPath` for a URL
+    (``s3://bucket/runs``; ``file://`` URLs are local paths), else a :class:`~pathlib.Path`."""
+    if isinstance(where, UrlPath):
+        return where
+    if isinstance(where, str) and is_url(where):
+        return url_path(where)
+    if isinstance(where, str) and where.startswith("file://"):
+        return Path(where[len("file://"):])
+    return Path(where)
+
+
+@contextmanager
+def _remote_errors() -> Iterator[None]:
+    """Turn the one-line errors of :mod:`agents.core.remote` into :class:`RunError`."""
+    try:
+        yield
+    except RunStoreError as error:
+        raise RunError(str(error)) from None
+
+
+def store_exists(store: Path | UrlPath) -> bool:
+    """Whether the zarr store ``store`` (a run's ``checkpoints.zarr``, ...) is there."""
+    if isinstance(store, UrlPath):
+        from agents.core import remote
+
+        with _remote_errors():
+            return remote.object_exists(store / "zarr.json") or \
+                remote.object_exists(store / ".zgroup")
+    return store.is_dir()
+
+
+def zarr_source(store: Path | UrlPath) -> Any:
+    """What ``xarray.open_zarr`` opens for the store ``store``: the path itself, or a zarr
+    ``FsspecStore`` for a URL (nothing is downloaded whole)."""
+    if isinstance(store, UrlPath):
+        from agents.core import remote
+
+        with _remote_errors():
+            return remote.zarr_store(store)
+    return store
+
+
+def check_damage(run_dir: Path | UrlPath, meta: dict[str, Any], *,
+                 decode: bool) -> list[Damage]:
+    """:func:`agents.core.integrity.check_run` of a local run, or
+    :func:`agents.core.remote.check_remote_run` of one at a URL."""
+    if isinstance(run_dir, UrlPath):
+        from agents.core import remote
+
+        with _remote_errors():
+            return remote.check_remote_run(run_dir, meta, decode=decode)
+    from agents.core.integrity import check_run
+
+    return check_run(run_dir, meta, decode=decode)
 
 
 def printable(text: Any) -> str:
@@ -88,9 +153,12 @@ def read_meta(run_dir: Path) -> dict[str, Any]:
     """``run.json`` of a run, checked against the format (:func:`check_meta`).
 
     Raises :class:`RunError` with a one-line message: the folder is not a run, ``run.json``
-    cannot be read (permissions, I/O), is not valid JSON, or breaks the format.
+    cannot be read (permissions, I/O), is not valid JSON, or breaks the format. ``run_dir``
+    may be a URL (:func:`location`).
     """
-    run_dir = Path(run_dir)
+    run_dir = location(run_dir)
+    if isinstance(run_dir, UrlPath):
+        return _read_remote_meta(run_dir)
     path = run_dir / "run.json"
     found = _stat(run_dir)
     if found is None or not stat.S_ISDIR(found.st_mode):
@@ -103,6 +171,28 @@ def read_meta(run_dir: Path) -> dict[str, Any]:
         text = path.read_bytes()
     except OSError as error:
         raise RunError(cannot_read(path, error)) from None
+    return _parse_meta(text, path)
+
+
+def _read_remote_meta(run_dir: UrlPath) -> dict[str, Any]:
+    """:func:`read_meta` of a run at a URL."""
+    from agents.core import remote
+
+    path = run_dir / "run.json"
+    with _remote_errors():
+        try:
+            text = remote.read_bytes(path)
+        except FileNotFoundError:
+            if remote.list_folder(run_dir) is None:
+                raise RunError(f"{run_dir} does not exist (nothing is stored below it): give "
+                               "the URL of a run (a folder holding run.json)") from None
+            raise RunError(f"{run_dir} has no run.json, so it is not a run (see "
+                           "docs/run-format.md)") from None
+    return _parse_meta(text, path)
+
+
+def _parse_meta(text: bytes, path: Path | UrlPath) -> dict[str, Any]:
+    """``run.json``'s bytes parsed and checked (:func:`check_meta`)."""
     try:
         meta = json.loads(text)
     except ValueError as error:  # JSONDecodeError and UnicodeDecodeError
@@ -145,8 +235,11 @@ def find_runs(root: Path, skipped: list[Skipped] | None = None, *,
     ``run.json``, and links not followed are appended to ``skipped`` when it is given (when it
     is not, unreadable ones are warned about). A RunError is raised when ``root`` cannot be
     read, and when no run can be read below it (unless ``empty_ok``: then the list is empty).
+    ``root`` may be a URL (:func:`location`): the runs are then :class:`UrlPath` s.
     """
-    root = Path(root)
+    root = location(root)
+    if isinstance(root, UrlPath):
+        return _find_remote_runs(root, skipped, empty_ok=empty_ok)
     found = _stat(root)
     if found is None:
         raise RunError(f"{printable(root)} does not exist: give the folder your runs were "
@@ -216,15 +309,86 @@ def find_runs(root: Path, skipped: list[Skipped] | None = None, *,
     return sorted(path for _, path in runs.values())
 
 
+def _find_remote_runs(root: UrlPath, skipped: list[Skipped] | None,
+                      *, empty_ok: bool) -> list[UrlPath]:
+    """:func:`find_runs` below a URL: one listing per folder (the folders of one level listed
+    concurrently); a run's own folders are not listed."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from agents.core import remote
+
+    def listing(folder: UrlPath) -> tuple[set[str], set[str]] | None | RunError:
+        try:
+            with _remote_errors():
+                return remote.list_folder(folder)
+        except RunError as error:
+            return error
+
+    top = listing(root)
+    if isinstance(top, RunError):
+        raise top
+    if top is None:
+        raise RunError(f"{root} does not exist (nothing is stored below it): give the folder "
+                       "your runs were written to")
+    runs: list[UrlPath] = []
+    notes: list[Skipped] = []
+    level = [(root, top)]
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        while level:
+            below: list[UrlPath] = []
+            for folder, found in level:
+                if isinstance(found, RunError):
+                    notes.append(Skipped(folder, f"cannot be read ({found}): runs in it, if "
+                                                 "any, were not read"))
+                    continue
+                if found is None:
+                    continue
+                files, folders = found
+                if "run.json" in files:
+                    runs.append(folder)
+                    continue
+                store = next((n for n in STORE_FOLDERS if n in folders), None)
+                if store:
+                    notes.append(Skipped(folder, f"holds {store} but no run.json, so it cannot "
+                                         "be read as a run (its creation was interrupted, or "
+                                         "run.json was lost): restore run.json from a copy, or "
+                                         "retrain the run"))
+                    continue
+                below += [folder / name for name in sorted(folders)]
+            level = list(zip(below, pool.map(listing, below)))
+    if skipped is not None:
+        skipped.extend(notes)
+    elif notes:
+        warnings.warn("; ".join(map(str, notes)), stacklevel=3)
+    if not runs and not (empty_ok and notes):
+        if notes:
+            more = f" (and {len(notes) - 1} more)" if len(notes) > 1 else ""
+            raise RunError(f"no readable runs below {root}: {notes[0]}{more}")
+        raise RunError(f"no runs below {root} (no run.json found): train some with "
+                       "'volatility train' or point at the right folder")
+    return sorted(runs)
+
+
+def _read_prefix(path: Path | UrlPath, n_bytes: int | None) -> bytes:
+    """The first ``n_bytes`` of a file or object (all of it for ``None``)."""
+    if isinstance(path, UrlPath):
+        from agents.core import remote
+
+        with _remote_errors():
+            return remote.read_bytes(path, n_bytes)
+    with path.open("rb") as f:
+        return f.read() if n_bytes is None else f.read(n_bytes)
+
+
 def read_records(run_dir: Path, kind: str, meta: dict[str, Any] | None = None) -> list[dict]:
-    """The complete lines of ``training.jsonl`` or ``evaluation.jsonl`` as dictionaries."""
+    """The complete lines of ``training.jsonl`` or ``evaluation.jsonl`` as dictionaries
+    (``run_dir`` may be a URL)."""
     meta = meta or read_meta(run_dir)
-    path = Path(run_dir) / f"{kind}.jsonl"
+    path = location(run_dir) / f"{kind}.jsonl"
     n_bytes = meta["counts"].get(f"{kind}_bytes")
     where = printable(path)
     try:
-        with path.open("rb") as f:
-            data = f.read() if n_bytes is None else f.read(n_bytes)
+        data = _read_prefix(path, n_bytes)
     except FileNotFoundError:
         if n_bytes:
             raise RunError(f"{where} is missing but run.json counts {n_bytes} bytes of it: the "
@@ -257,6 +421,7 @@ def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.
     Coordinates ``step``, ``update`` (the checkpoint evaluated) and ``episode``; -1 where a
     record lacks them. ``solved`` is recomputed from the threshold where a record lacks it.
     """
+    run_dir = location(run_dir)
     meta = meta or read_meta(run_dir)
     records = read_records(run_dir, "evaluation", meta)
     count = meta["counts"].get("evaluations")
@@ -274,7 +439,7 @@ def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.
                            for r, ret in zip(records, returns)], dtype=bool)
         columns = {key: ints(key) for key in ("first_up_step", "step", "update", "episode")}
     except (TypeError, ValueError, OverflowError) as error:
-        raise RunError(f"{printable(Path(run_dir) / 'evaluation.jsonl')} has a record with a "
+        raise RunError(f"{printable(run_dir / 'evaluation.jsonl')} has a record with a "
                        f"value of the wrong type ({error}); see docs/run-format.md") from None
     return xr.Dataset(
         {"return": ("evaluation", returns),
@@ -283,7 +448,7 @@ def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.
         coords={"step": ("evaluation", columns["step"]),
                 "update": ("evaluation", columns["update"]),
                 "episode": ("evaluation", columns["episode"])},
-        attrs={"run": Path(run_dir).name, "solved_threshold": threshold,
+        attrs={"run": run_dir.name, "solved_threshold": threshold,
                "seed": int(meta["seed"]), "ensemble_size": int(meta["ensemble_size"])},
     )
 
@@ -332,8 +497,14 @@ class GuardedArray(BackendArray):
         except (MemoryError, RunError):
             raise
         except OSError as error:
-            raise RunError(cannot_read(Path(error.filename or self.store), error)) from None
+            where = Path(error.filename) if error.filename else self.store
+            raise RunError(cannot_read(where, error)) from None
         except Exception as error:  # a chunk that does not decode: zarr/numcodecs errors
+            if isinstance(self.store, UrlPath) and type(error).__module__.split(".")[0] in (
+                    "botocore", "aiobotocore", "aiohttp", "s3fs", "fsspec", "gcsfs", "adlfs"):
+                from agents.core.remote import remote_error
+
+                raise RunError(str(remote_error("read", self.store, error))) from None
             raise RunError(f"{printable(self.store)}: a chunk cannot be decoded "
                            f"({type(error).__name__}: {one_line(error)}): the store is damaged;"
                            f" run `{check_command(self.run)}` for the full list, then retrain "

@@ -5,6 +5,11 @@ replay memory, its training and evaluation records, and :meth:`Run.network` to e
 checkpoint's Q-networks. :func:`open_runs` finds every run below a folder and groups the reruns
 of each configuration (everything but the seed). Every array and record is sliced to the counts
 in ``run.json``, so a run still being written reads up to its last complete flush.
+
+Both take a local path or a URL (``s3://bucket/runs``, anything fsspec reaches; credentials
+and endpoint from the environment or fsspec's configuration, ``docs/object-storage.md``): a
+run at a URL is read in place through zarr's ``FsspecStore`` (nothing is downloaded whole),
+with the same checks and the same one-line errors. :attr:`Run.location` says where a run is.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import xarray as xr
 
 from agents.core.format import upgrade_meta
 from agents.core.integrity import check_run
+from agents.core.remote import UrlPath
 from volatility.data.models import DecisionModel, model_from_meta
 from volatility.data.models.mlp import MemberNetworks, NetworkSpec
 from volatility.data.records import (
@@ -30,15 +36,19 @@ from volatility.data.records import (
     Skipped,
     cannot_read,
     check_command,
+    check_damage,
     damaged_message,
     evaluation_dataset,
     find_runs,
     guarded,
+    location,
     one_line,
     printable,
     read_meta,
     read_records,
     solved_threshold,
+    store_exists,
+    zarr_source,
 )
 
 __all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "TaskView", "StateVariables",
@@ -119,8 +129,13 @@ class Run:
     Open it with :func:`open_run`. Arrays are lazy: nothing big is read until asked for.
     """
 
-    def __init__(self, path: Path, meta: dict[str, Any]):
-        self.path = Path(path)
+    def __init__(self, path: Path | UrlPath, meta: dict[str, Any]):
+        self.path = path if isinstance(path, UrlPath) else Path(path)
+        """The run directory: a :class:`~pathlib.Path`, or a
+        :class:`~agents.core.remote.UrlPath` (printing as its URL) for a run read from a URL."""
+        self.location = str(self.path)
+        """Where the run is, as a string :func:`open_run` opens again (in another process): the
+        URL of a run read from one, else the local path."""
         self.format_version = int(meta["format_version"])
         """The format version of ``run.json`` on disk (:attr:`meta` is always version 2)."""
         self.meta = upgrade_meta(meta)
@@ -246,7 +261,9 @@ class Run:
         """A store of the run sliced to ``rows`` along ``update``, its reads guarded."""
         store = self.path / name
         try:
-            ds = xr.open_zarr(store, consolidated=None)
+            ds = xr.open_zarr(zarr_source(store), consolidated=None)
+        except RunError:
+            raise
         except Exception as error:  # zarr raises many kinds; all mean the same to a reader
             raise RunError(f"{printable(store)} cannot be opened ({type(error).__name__}: "
                            f"{one_line(error)}); the store is damaged: run "
@@ -273,7 +290,7 @@ class Run:
         each flush): the ``update`` coordinate gives each row's optimiser-update index.
         """
         store = self.path / "checkpoints.zarr"
-        if not store.is_dir():
+        if not store_exists(store):
             raise RunError(f"{self.path} has no checkpoints.zarr, so its networks cannot be "
                            "read; retrain the run or copy the store back")
         ds = self._open_store("checkpoints.zarr", int(self.meta["counts"]["checkpoints"]))
@@ -303,7 +320,7 @@ class Run:
         if not spec:
             return None
         name = spec.get("store", "decisions.zarr")
-        if not (self.path / name).is_dir():
+        if not store_exists(self.path / name):
             raise RunError(f"{self.path} has no {name} but run.json declares decision records; "
                            "restore the store from a copy, or retrain the run")
         ds = self._open_store(name, int(self.meta["counts"]["decisions"]))
@@ -338,11 +355,13 @@ class Run:
     def replay(self) -> xr.Dataset:
         """The replay memory, lazily: ``state``, ``action``, ``reward``, ``next_state``."""
         store = self.path / "replay.zarr"
-        if not store.is_dir():
+        if not store_exists(store):
             raise RunError(f"{self.path} has no replay.zarr, so visited states are unknown; "
                            "analyse the grid only, or retrain the run")
         try:
-            ds = xr.open_zarr(store, consolidated=None)
+            ds = xr.open_zarr(zarr_source(store), consolidated=None)
+        except RunError:
+            raise
         except Exception as error:
             raise RunError(f"{printable(store)} cannot be opened ({type(error).__name__}); the "
                            f"store is damaged: run `{check_command(self.path)}`") from None
@@ -479,13 +498,18 @@ class Run:
 def open_run(path: str | Path) -> Run:
     """Open one run directory; raise :class:`RunError` with a one-line message if it is not one.
 
+    ``path`` is a local folder or a URL (``s3://bucket/runs/swingup-crowdq-e20-s3``; anything
+    fsspec reaches), read in place, with the same checks.
+
     ``run.json`` is checked against the format, and the run against its counts (the quick
     :func:`agents.core.integrity.check_run`: every chunk and record the counts imply is on disk, the
     arrays are long enough and hold ``ensemble_size`` members), so a damaged run is refused
     here rather than read as zeros. A chunk that is on disk but does not decode raises a
     RunError when it is read.
     """
-    path = Path(path)
+    path = location(path)
+    if isinstance(path, UrlPath):
+        return _open_remote_run(path)
     try:
         exists = path.exists()
     except OSError as error:
@@ -504,6 +528,21 @@ def open_run(path: str | Path) -> Run:
         damage = check_run(path, meta, decode=False)
     except OSError as error:
         raise RunError(cannot_read(Path(error.filename or path), error)) from None
+    if damage:
+        raise RunError(damaged_message(path, damage))
+    return Run(path, meta)
+
+
+def _open_remote_run(path: UrlPath) -> Run:
+    """:func:`open_run` of a run at a URL: the same checks, over one listing of its objects."""
+    meta = read_meta(path)
+    if meta["complete_updates"] < 1:
+        raise RunError(f"{path} has zero complete updates (nothing flushed yet): wait for its "
+                       "first flush, or resume/retrain it")
+    if not store_exists(path / "checkpoints.zarr"):
+        raise RunError(f"{path} has no checkpoints.zarr, so its networks cannot be read; "
+                       "retrain the run or copy the store back")
+    damage = check_damage(path, meta, decode=False)
     if damage:
         raise RunError(damaged_message(path, damage))
     return Run(path, meta)
@@ -578,8 +617,9 @@ def open_runs(root: str | Path) -> RunCollection:
 
     Folders that cannot be read, or that hold a run's stores without a ``run.json``, are listed
     in :attr:`RunCollection.skipped` (and its :attr:`~RunCollection.notes`); a RunError is
-    raised when no run can be read, or when a run found is damaged.
+    raised when no run can be read, or when a run found is damaged. ``root`` may be a URL
+    (``s3://bucket/runs``): its runs are read in place.
     """
     skipped: list[Skipped] = []
-    paths = find_runs(Path(root), skipped)
+    paths = find_runs(location(root), skipped)
     return RunCollection([open_run(p) for p in paths], skipped)

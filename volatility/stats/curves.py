@@ -46,7 +46,13 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from volatility.data.records import RunError, evaluation_dataset, find_runs, read_meta
+from volatility.data.records import (
+    RunError,
+    evaluation_dataset,
+    find_runs,
+    location,
+    read_meta,
+)
 from volatility.stats.summary import summarize_run
 
 __all__ = [
@@ -89,7 +95,7 @@ def _evaluations(runs: Any, progress: bool,
     """(evaluations, identifier, status, task id) per run, from a path or from Run objects;
     folders a path holds that could not be read go to ``skipped``."""
     if isinstance(runs, (str, Path)):
-        root = Path(runs)
+        root = location(runs)
         items = []
         paths = find_runs(root, skipped)
         for path in _progress(paths, progress):

@@ -85,7 +85,7 @@ def _sources(runs: Any, skipped: list | None = None) -> list[tuple[Path, dict[st
     """(run directory, run.json) of every run: from a folder (the folders it holds that could
     not be read go to ``skipped``), or from Run objects."""
     if isinstance(runs, (str, Path)):
-        found = find_runs(Path(runs), [] if skipped is None else skipped)
+        found = find_runs(runs, [] if skipped is None else skipped)
         return [(path, read_meta(path)) for path in found]
     try:
         given = list(runs)
@@ -96,7 +96,7 @@ def _sources(runs: Any, skipped: list | None = None) -> list[tuple[Path, dict[st
         if not (hasattr(run, "path") and hasattr(run, "meta")):
             raise TypeError(f"runs must be a folder, a RunCollection or Runs; got a "
                             f"{type(run).__name__} among them")
-    return [(Path(run.path), run.meta) for run in given]
+    return [(run.path, run.meta) for run in given]
 
 
 def ddpg_runs(runs: Any) -> bool:
