@@ -35,7 +35,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "critic_spread.png, map_moves.png, map_action_change.png, map_critic_spread.png, "
         "final_action.png, index.html; docs/analysis.md, DDPG runs).",
     )
-    analyze.add_argument("runs", help="a folder of runs (or one run directory)")
+    analyze.add_argument("runs", help="a folder of runs (or one run directory), or a URL "
+                         "such as s3://bucket/runs (then give --out)")
     analyze.add_argument("--out", default=None,
                          help="output folder (default RUNS/analysis); files in it are replaced")
     analyze.add_argument("--grid", default=None, metavar="SPEC",
@@ -56,7 +57,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                          "(action units; default 0.05 of the action range, 0.1 for "
                          "BipedalWalker)")
     analyze.add_argument("--threads", type=int, default=None, metavar="N",
-                         help="Q-evaluation worker threads (default: torch's thread count)")
+                         help="Q-evaluation worker threads (default: torch's thread count; 1 "
+                         "per task with --workers/--scheduler)")
+    analyze.add_argument("--workers", type=int, default=None, metavar="N",
+                         help="compute on a local dask.distributed cluster of N single-threaded "
+                         "worker processes: one task per run, and per piece of a long window; "
+                         "the same volatility.nc as without them at the same --threads "
+                         "(docs/analysis.md, Analysis on a cluster)")
+    analyze.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                         help="compute on an existing dask cluster (tcp://host:8786); its "
+                         "workers must see RUNS")
     analyze.add_argument("--device", default=None,
                          help="torch device Q is evaluated on: cpu (default) or cuda")
     analyze.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -71,7 +81,9 @@ def run_analyze(args: argparse.Namespace) -> int:
     analysis = analyze_folder(args.runs, out=args.out, grid=args.grid, fixed=args.fixed,
                               window=args.window, threads=args.threads,
                               progress=not args.no_progress, command=command_line(args),
-                              device=args.device, tolerance=getattr(args, "tolerance", None))
+                              device=args.device, tolerance=getattr(args, "tolerance", None),
+                              workers=getattr(args, "workers", None),
+                              scheduler=getattr(args, "scheduler", None))
     print_analysis(analysis)
     return 0
 

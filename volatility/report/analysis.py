@@ -88,7 +88,8 @@ class Analysis:
 def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str | None = None,
                    fixed: str | None = None, window: Any = None, threads: int | None = None,
                    progress: bool = True, command: str | None = None,
-                   device: str | None = None, tolerance: float | None = None) -> Analysis:
+                   device: str | None = None, tolerance: float | None = None,
+                   workers: int | None = None, scheduler: str | None = None) -> Analysis:
     """Analyse the runs below ``root`` and write the folder ``out`` (default ROOT/analysis).
 
     ``grid`` and ``fixed``: the grid's specs (``NAME=LOW:HIGH:POINTS,...`` and
@@ -107,7 +108,15 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     (:func:`volatility.stats.continuous_analysis.analyze_continuous`; ``tolerance``: a move's
     tolerance in action units, default 0.05 of the action range): :data:`CONTINUOUS_FILES`.
     A folder that mixes DDPG and discrete-action runs is refused.
+
+    ``workers``: compute on a LocalCluster of that many single-threaded worker processes;
+    ``scheduler``: on an existing dask cluster (its workers must see the runs). The runs (and
+    pieces of long windows) are tasks; the result is the serial one at the same ``threads``,
+    array for array (:func:`volatility.stats.analysis.analyze`, ``client``). ``root`` may be a URL
+    (``s3://bucket/runs``, read through :func:`~volatility.data.runs.open_runs`); ``out`` must
+    then be given, a local folder.
     """
+    from agents.core.cluster import ClusterError
     from volatility.data.records import RunError
     from volatility.data.runs import open_runs
     from volatility.data.windows import parse_window, window_spec
@@ -116,10 +125,19 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     from volatility.stats.analysis import analyze
 
     given_root, given = root, out
-    root = Path(root)
+    if _is_url(out):
+        raise UsageError(f"--out {out} is a URL: the analysis is written to a local folder; "
+                         "give one (and copy it up afterwards if you like)")
+    if _is_url(root):
+        if out is None:
+            raise UsageError(f"give --out, a local folder, for runs read from {root}")
+        root = str(root)
+    else:
+        root = Path(root)
     out = Path(out) if out else root / "analysis"
     if threads is not None and threads < 1:
         raise UsageError(f"--threads must be at least 1, got {threads}")
+    _check_cluster(workers, scheduler)
     from volatility.stats.qvalues import analysis_device
 
     try:
@@ -138,7 +156,8 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
         raise UsageError(str(error)) from None
     if _continuous_kind(runs, root):
         return _analyze_continuous(runs, root, out, grid, fixed, parsed, threads, progress,
-                                   command, device, tolerance, given_root, given)
+                                   command, device, tolerance, given_root, given, workers,
+                                   scheduler)
     if tolerance is not None:
         raise UsageError("--tolerance applies to DDPG (box-action) runs only; the runs below "
                          f"{root} have discrete actions: leave it out")
@@ -157,8 +176,10 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     with output_lock(out):  # one writer per output folder, from the computing on
         try:
             ds = analyze(runs, state_grid, parsed, progress=progress, threads=threads,
-                         device=device)
+                         device=device, workers=workers, scheduler=scheduler)
         except (RunError, ValueError) as error:
+            raise UsageError(str(error)) from None
+        except ClusterError as error:
             raise UsageError(str(error)) from None
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
@@ -188,6 +209,22 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     return written
 
 
+def _is_url(location) -> bool:
+    """Whether ``location`` is a URL (``s3://...``) rather than a local path."""
+    return location is not None and "://" in str(location)
+
+
+def _check_cluster(workers: int | None, scheduler: str | None) -> None:
+    """Refuse contradictory or impossible ``--workers``/``--scheduler``."""
+    if workers is not None and scheduler is not None:
+        raise UsageError("--workers and --scheduler contradict each other: a local cluster of "
+                         "N workers, or an existing one at ADDRESS")
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {workers}")
+    if scheduler is not None and not str(scheduler).strip():
+        raise UsageError("--scheduler needs an address, such as tcp://host:8786")
+
+
 def _continuous_kind(runs, root: Path) -> bool:
     """Whether the runs are DDPG (box-action) runs; a folder mixing them with discrete-action
     runs is a one-line UsageError."""
@@ -202,13 +239,15 @@ def _continuous_kind(runs, root: Path) -> bool:
 
 
 def _analyze_continuous(runs, root: Path, out: Path, grid, fixed, window, threads, progress,
-                        command, device, tolerance, given_root, given) -> Analysis:
+                        command, device, tolerance, given_root, given, workers=None,
+                        scheduler=None) -> Analysis:
     """:func:`analyze_folder` for DDPG runs: checks, then the continuous-action analysis
     (:func:`volatility.stats.continuous_analysis.analyze_continuous`) written as a whole."""
     import math
 
     import torch
 
+    from agents.core.cluster import ClusterError
     from volatility.data.outputs import output_lock
     from volatility.data.records import RunError
     from volatility.report.continuous import continuous_figures, continuous_notes
@@ -237,12 +276,16 @@ def _analyze_continuous(runs, root: Path, out: Path, grid, fixed, window, thread
         command = quoted_command(argv + ([] if progress else ["--no-progress"]))
     with output_lock(out):
         before = torch.get_num_threads()
+        cluster = workers is not None or scheduler is not None
         try:
-            if threads is not None:
+            if threads is not None and not cluster:
                 torch.set_num_threads(threads)
             ds = analyze_continuous(runs, state_grid, window, tolerance, progress,
-                                    device=device)
+                                    device=device, workers=workers, scheduler=scheduler,
+                                    threads=threads)
         except (RunError, ValueError) as error:
+            raise UsageError(str(error)) from None
+        except ClusterError as error:
             raise UsageError(str(error)) from None
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
@@ -404,7 +447,8 @@ def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
     if problem:
         raise UsageError(f"{problem}: choose another --out")
     real = real_path(out)
-    default = real_path(root) / "analysis" if root is not None else None
+    default = (real_path(root) / "analysis" if root is not None and not _is_url(root)
+               else None)
     for folder in enclosing_runs(out):
         if folder == real:
             raise UsageError(f"--out {out} is a run directory: write the analysis outside "
@@ -414,6 +458,8 @@ def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
         raise UsageError(f"--out {out} lies inside the run directory {folder}: write the "
                          "analysis outside the run (choose another --out)")
     for run in runs or ():
+        if _is_url(getattr(run, "location", None)):
+            continue  # a run read from a URL is not below a local folder
         if real_path(run.path).is_relative_to(real):
             raise UsageError(f"--out {out} holds the run {run.path}, which the analysis folder "
                              "would replace: choose another --out")

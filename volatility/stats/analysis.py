@@ -7,16 +7,19 @@ memory stays at one chunk however long the runs.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import xarray as xr
 
 from volatility import __version__
 from volatility.data.grid import StateGrid
-from volatility.data.records import printable
+from volatility.data.records import RunError, printable
 from volatility.data.runs import Run, RunCollection, open_runs
 from volatility.data.windows import (
     SOLVED_MIN_STEP,
@@ -39,7 +42,9 @@ from volatility.stats.metrics import (
 )
 from volatility.stats.qvalues import iter_q_values
 
-__all__ = ["analyze", "RunVolatility", "analyze_run", "records_grid_problem"]
+__all__ = ["analyze", "RunVolatility", "analyze_run", "records_grid_problem", "WindowPiece",
+           "measure_piece", "location_of", "ClusterTaskError", "TASK_EVALUATIONS",
+           "on_worker", "on_client"]
 
 
 class RunVolatility:
@@ -60,43 +65,48 @@ class RunVolatility:
 
     def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
                  threads: int | None = None, device: str | None = None):
+        self._finish(run, index, [measure_piece(run, index, grid, chunk, threads, device)])
+
+    @classmethod
+    def from_pieces(cls, run: Run, index: np.ndarray, pieces: list[WindowPiece]
+                    ) -> RunVolatility:
+        """The window ``index`` measured from its :class:`WindowPiece` s (consecutive pieces of
+        ``index``, in order: :func:`measure_piece`, perhaps on other machines). Each pair of
+        neighbouring pieces is paired across their boundary, so the result is the one
+        ``RunVolatility(run, index, ...)`` computes in one pass, array for array."""
+        self = cls.__new__(cls)
+        self._finish(run, index, pieces)
+        return self
+
+    def _finish(self, run: Run, index: np.ndarray, pieces: list[WindowPiece]) -> None:
+        """Merge ``pieces`` (covering ``index`` in order) into this run's measures."""
         self.run = run
         self.updates = index
         self.steps = run.steps[index]
         changes = None
         agree = None
         churn: list[np.ndarray] = []
-        previous = None  # the last decision of the previous chunk, to pair across chunks
-        previous_ok = np.ones(0, dtype=bool)
-        last_q = None
-        finite_updates = 0
         pairs = 0
+        finite_updates = 0
         bad: list[np.ndarray] = []
-        for q in iter_q_values(run, grid, index, chunk, threads, device):
-            ok = _finite_updates(q)
-            decisions = ensemble_decision(q)
-            size = majority_size(q, decisions)
-            size = size.sum("update") if ok.all() else size.isel(update=ok).sum("update")
-            agree = size if agree is None else agree + size
-            finite_updates += int(ok.sum())
-            if not ok.all():
-                bad.append(q["update"].values[~ok])
-            if previous is not None:
-                decisions = xr.concat([previous, decisions], dim="update")
-            ok = np.concatenate([previous_ok, ok])
-            if decisions.sizes["update"] >= 2:
-                if ok.all():
-                    counted = decision_changes(decisions)
-                    churn.append(policy_churn(decisions).values)
-                    pairs += decisions.sizes["update"] - 1
-                else:
-                    counted, pair_churn, valid = _changes_between_finite(decisions, ok)
-                    churn.append(pair_churn)
-                    pairs += int(valid.sum())
+        previous: WindowPiece | None = None
+        for piece in pieces:
+            if previous is not None:  # the pair across the boundary of two pieces
+                counted, pair_churn, counted_pairs = _count_pairs(
+                    xr.concat([previous.last, piece.first], dim="update"),
+                    np.array([previous.last_ok, piece.first_ok]))
                 changes = counted if changes is None else changes + counted
-            previous = decisions.isel(update=[-1])
-            previous_ok = ok[-1:]
-            last_q = q.isel(update=-1)
+                churn.append(pair_churn)
+                pairs += counted_pairs
+            if piece.changes is not None:
+                changes = piece.changes if changes is None else changes + piece.changes
+            churn.extend(piece.churn)
+            pairs += piece.pairs
+            agree = piece.agree if agree is None else agree + piece.agree
+            finite_updates += piece.finite_updates
+            if piece.non_finite.size:
+                bad.append(piece.non_finite)
+            previous = piece
         n = len(index)
         self.non_finite = np.concatenate(bad) if bad else np.zeros(0, dtype=np.int64)
         """The window's updates whose Q is not finite somewhere on the grid."""
@@ -107,7 +117,7 @@ class RunVolatility:
         self.majority_size: xr.DataArray = (agree / finite_updates if finite_updates
                                             else agree * np.nan)
         self.churn = np.concatenate(churn)
-        self.q_final: xr.DataArray = last_q.mean("member")
+        self.q_final: xr.DataArray = pieces[-1].q_last
         self.notes: list[str] = [self._non_finite_note(n)] if self.non_finite.size else []
 
     @classmethod
@@ -176,6 +186,91 @@ class RunVolatility:
                 f"{n - 1}) and have no churn.{last}")
 
 
+@dataclass
+class WindowPiece:
+    """What consecutive updates of a run's window give on the grid, before they are paired
+    with their neighbours' (:func:`measure_piece`; :meth:`RunVolatility.from_pieces` merges
+    them). Everything in it is a count or a per-pair value, so pieces merge exactly."""
+
+    first: xr.DataArray
+    """The ensemble decision at the piece's first update (``update`` of length 1)."""
+    first_ok: bool
+    """Whether Q is finite everywhere at the first update."""
+    last: xr.DataArray
+    """The ensemble decision at the piece's last update (``update`` of length 1)."""
+    last_ok: bool
+    """Whether Q is finite everywhere at the last update."""
+    changes: xr.DataArray | None
+    """Decision changes per cell over the pairs inside the piece (``None``: one update)."""
+    pairs: int
+    """The pairs inside the piece counted in :attr:`changes`."""
+    churn: list[np.ndarray]
+    """The churn of every pair inside the piece (NaN: a pair with a non-finite update)."""
+    agree: xr.DataArray
+    """The majority size per cell summed over the piece's finite updates."""
+    finite_updates: int
+    """The piece's updates whose Q is finite everywhere."""
+    non_finite: np.ndarray
+    """The piece's updates whose Q is not finite somewhere."""
+    q_last: xr.DataArray
+    """Q at the piece's last update, mean over members (``action`` and the grid's dims)."""
+
+
+def measure_piece(run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
+                  threads: int | None = None, device: str | None = None) -> WindowPiece:
+    """Measure the consecutive updates ``index`` (a piece of a window, or all of it) of
+    ``run`` on ``grid``, streaming Q a chunk at a time (:func:`iter_q_values`): the
+    :class:`WindowPiece` that :meth:`RunVolatility.from_pieces` pairs with its neighbours."""
+    changes = None
+    agree = None
+    churn: list[np.ndarray] = []
+    previous = None  # the last decision of the previous chunk, to pair across chunks
+    previous_ok = np.ones(0, dtype=bool)
+    first = first_ok = last_q = None
+    finite_updates = 0
+    pairs = 0
+    bad: list[np.ndarray] = []
+    for q in iter_q_values(run, grid, index, chunk, threads, device):
+        ok = _finite_updates(q)
+        decisions = ensemble_decision(q)
+        if first is None:
+            first, first_ok = decisions.isel(update=[0]), bool(ok[0])
+        size = majority_size(q, decisions)
+        size = size.sum("update") if ok.all() else size.isel(update=ok).sum("update")
+        agree = size if agree is None else agree + size
+        finite_updates += int(ok.sum())
+        if not ok.all():
+            bad.append(q["update"].values[~ok])
+        if previous is not None:
+            decisions = xr.concat([previous, decisions], dim="update")
+        ok = np.concatenate([previous_ok, ok])
+        if decisions.sizes["update"] >= 2:
+            counted, pair_churn, counted_pairs = _count_pairs(decisions, ok)
+            churn.append(pair_churn)
+            pairs += counted_pairs
+            changes = counted if changes is None else changes + counted
+        previous = decisions.isel(update=[-1])
+        previous_ok = ok[-1:]
+        last_q = q.isel(update=-1)
+    return WindowPiece(first=first, first_ok=first_ok, last=previous,
+                       last_ok=bool(previous_ok[0]), changes=changes, pairs=pairs, churn=churn,
+                       agree=agree, finite_updates=finite_updates,
+                       non_finite=(np.concatenate(bad) if bad
+                                   else np.zeros(0, dtype=np.int64)),
+                       q_last=last_q.mean("member"))
+
+
+def _count_pairs(decisions: xr.DataArray, ok: np.ndarray
+                 ) -> tuple[xr.DataArray, np.ndarray, int]:
+    """The decision changes per cell, the churn per pair and the pairs counted along
+    ``update`` of ``decisions`` (``ok``: which updates have finite Q)."""
+    if ok.all():
+        return (decision_changes(decisions), policy_churn(decisions).values,
+                decisions.sizes["update"] - 1)
+    counted, pair_churn, valid = _changes_between_finite(decisions, ok)
+    return counted, pair_churn, int(valid.sum())
+
+
 def _finite_updates(q: xr.DataArray) -> np.ndarray:
     """Per update of ``q``: whether every Q value (all members, actions and cells) is finite."""
     values = q.transpose("update", ...).values
@@ -230,6 +325,35 @@ def records_grid_problem(run: Run, grid: StateGrid, index: np.ndarray | None = N
     return None
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """How one run's window is measured: from its decision records (every update of
+    ``index``), or from its weights at the updates ``kept`` (``sparse``: fewer than ``index``,
+    a run keeping weights every k > 1 updates)."""
+
+    index: np.ndarray
+    records: bool
+    kept: np.ndarray
+    sparse: bool
+
+
+def _plan(run: Run, grid: StateGrid, window: Window, min_step: int, source: str) -> _Plan:
+    """The window of ``run`` and where its decisions come from (raises
+    :class:`NeverSolvedError`/:class:`EmptyWindowError`; ValueError for ``source``)."""
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}: use one of {', '.join(SOURCES)}")
+    index = select_window(run, window, min_step)
+    if source != "weights":
+        problem = records_grid_problem(run, grid, index)
+        if problem is None:
+            return _Plan(index, True, index, False)
+        if source == "records":
+            raise ValueError(f"{problem}: its decision records cannot give the maps (use "
+                             "source='weights', or the records' grid)")
+    kept = with_weights(run, index, window)
+    return _Plan(index, False, kept, kept is not index)
+
+
 def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
                 min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
                 threads: int | None = None, device: str | None = None,
@@ -244,22 +368,13 @@ def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solve
     on the grid at the window's updates that have weights; its decision records, where it keeps
     them, give the change fraction on its probe states over every update of the window (a
     note)."""
-    if source not in SOURCES:
-        raise ValueError(f"source {source!r}: use one of {', '.join(SOURCES)}")
     grid = grid or StateGrid(state_variables=run.state_variables)
-    index = select_window(run, window, min_step)
-    if source != "weights":
-        problem = records_grid_problem(run, grid, index)
-        if problem is None:
-            return RunVolatility.from_records(run, index, grid, chunk, threads, device)
-        if source == "records":
-            raise ValueError(f"{problem}: its decision records cannot give the maps (use "
-                             "source='weights', or the records' grid)")
-    kept = with_weights(run, index, window)
-    if kept is index:
-        return RunVolatility(run, index, grid, chunk, threads, device)
-    measured = RunVolatility(run, kept, grid, chunk, threads, device)
-    measured.notes.append(_sparse_weights_note(run, index, kept))
+    plan = _plan(run, grid, window, min_step, source)
+    if plan.records:
+        return RunVolatility.from_records(run, plan.index, grid, chunk, threads, device)
+    measured = RunVolatility(run, plan.kept, grid, chunk, threads, device)
+    if plan.sparse:
+        measured.notes.append(_sparse_weights_note(run, plan.index, plan.kept))
     return measured
 
 
@@ -323,23 +438,39 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
             grid: StateGrid | None = None, window: Window = "solved", progress: bool = True,
             min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
             threads: int | None = None, device: str | None = None,
-            source: str = "auto") -> xr.Dataset:
+            source: str = "auto", *, client=None, workers: int | None = None,
+            scheduler: str | None = None, task_updates: int | None = None) -> xr.Dataset:
     """Decision-space volatility per ensemble size, averaged over reruns (Figures 6 and 7).
 
     Args:
-        runs: a :class:`RunCollection`, runs, or a folder of runs.
+        runs: a :class:`RunCollection`, runs, or a folder of runs (a local path, or a URL
+            :func:`~volatility.data.runs.open_runs` reads).
         grid: the states (default :class:`StateGrid()`).
         window: ``"solved"`` (Figure 6d protocol), ``"all"``, ``(step_a, step_b)`` or ``"A:B"``.
             Runs without the window (never solved, or too short) are left out and listed in
             the ``left_out`` attribute.
-        progress: show a progress bar over runs.
+        progress: show a progress bar over runs (over tasks on a cluster).
         min_step: the ``solved`` window starts at training step >= this too.
         chunk: updates evaluated at once (default: about 128 MiB of Q-values).
-        threads: Q-evaluation worker threads (default ``torch.get_num_threads()``).
+        threads: Q-evaluation worker threads (default ``torch.get_num_threads()``; 1 per task
+            on a cluster).
         device: the torch device Q is evaluated on (default the CPU; ``"cuda"`` on a GPU).
         source: where decisions come from (:func:`analyze_run`): ``auto`` (a run's decision
             records where they were made on ``grid``, every update of the window; else the
             weights), ``weights`` or ``records``.
+        client: a :class:`distributed.Client`: measure the runs as tasks on its cluster (one
+            per run, and one per piece of ``task_updates`` updates where a window is longer),
+            each task opening its run itself (:func:`~volatility.data.runs.open_run` of the
+            run's location: the workers must see it); the pieces are merged here by the same
+            code as the serial path, so the Dataset is the serial one at the same ``threads``
+            and ``chunk``, array for array (at any ``threads`` on grids where the fast kernel
+            takes one network per block, the default 64 x 64 among them; ``docs/analysis.md``,
+            "Analysis on a cluster").
+        workers: instead of ``client``, a LocalCluster of that many single-threaded worker
+            processes for this call (:func:`agents.core.cluster.cluster_client`).
+        scheduler: instead of ``client``, the address of an existing dask scheduler.
+        task_updates: the most updates one task measures on a cluster (rounded up to a whole
+            number of chunks); default about :data:`TASK_EVALUATIONS` Q values per task.
 
     Returns:
         A Dataset, dims ``ensemble_size``, ``action``, the grid's two axes, ``run`` and
@@ -350,18 +481,28 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
     for run in all_runs:
         grid.check(run.state_variables)
     _check_comparable(all_runs)
+    if task_updates is not None and task_updates < 1:
+        raise ValueError(f"task_updates must be >= 1, got {task_updates}")
 
     measured: list[RunVolatility] = []
     left_out: list[dict] = []
-    for run in progress_bar(all_runs, enabled=progress, desc="analyze", unit="run"):
-        try:
-            measured.append(analyze_run(run, grid, window, min_step, chunk, threads, device,
-                                        source))
-        except (NeverSolvedError, EmptyWindowError) as error:
-            left_out.append({"run": printable(run.name), "path": printable(run.path),
-                             "ensemble_size": run.ensemble_size, "seed": run.seed,
-                             "reason": "never solved" if isinstance(error, NeverSolvedError)
-                             else "empty window", "message": str(error)})
+    if client is not None or workers is not None or scheduler is not None:
+        with contextlib.ExitStack() as stack:
+            if client is None:
+                from agents.core.cluster import cluster_client
+
+                client = stack.enter_context(cluster_client(workers, scheduler))
+            stack.enter_context(on_client())  # after the client, which sets itself as default
+            measured, left_out = _measure_on_cluster(client, all_runs, grid, window, min_step,
+                                                     chunk, threads, device, source, progress,
+                                                     task_updates)
+    else:
+        for run in progress_bar(all_runs, enabled=progress, desc="analyze", unit="run"):
+            try:
+                measured.append(analyze_run(run, grid, window, min_step, chunk, threads,
+                                            device, source))
+            except (NeverSolvedError, EmptyWindowError) as error:
+                left_out.append(_left_out(run, error))
     if not measured:
         reasons = " or ".join(sorted({item["reason"] for item in left_out}))
         fix = ("choose another --window, e.g. all"
@@ -370,6 +511,219 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         raise EmptyWindowError(f"none of the {len(all_runs)} runs has the window "
                                f"{window_spec(window)!r} ({reasons}); {fix}")
     return _assemble(all_runs, measured, left_out, grid, window, min_step, skipped)
+
+
+def _left_out(run: Run, error: Exception) -> dict:
+    """The ``left_out`` entry of a run without the window."""
+    return {"run": printable(run.name), "path": printable(run.path),
+            "ensemble_size": run.ensemble_size, "seed": run.seed,
+            "reason": "never solved" if isinstance(error, NeverSolvedError)
+            else "empty window", "message": str(error)}
+
+
+# --- on a dask cluster -------------------------------------------------------------------------
+
+TASK_EVALUATIONS = 1 << 27
+"""Q values (member x action x cell x update) one cluster task evaluates by default: a few
+seconds of one core; a longer window is cut into pieces of whole chunks."""
+
+
+class ClusterTaskError(RunError):
+    """A cluster task that failed (it raised, or its workers kept dying): one line naming the
+    run."""
+
+
+def location_of(run: Run) -> str:
+    """Where a worker opens ``run`` (:func:`~volatility.data.runs.open_run`): its
+    ``location`` (a URL, or a local path made absolute: a worker may start elsewhere), else
+    its path."""
+    where = str(getattr(run, "location", None) or run.path)
+    return where if "://" in where else str(Path(where).absolute())
+
+
+def _grid_parts(grid: StateGrid) -> tuple[dict, dict]:
+    """The grid's axes and fixed values: what a worker rebuilds it from over its run's task
+    (a grid carries the client's task view, which does not pickle)."""
+    return dict(grid.axes), dict(grid.fixed)
+
+
+def _worker_grid(run: Run, parts: tuple[dict, dict]) -> StateGrid:
+    axes, fixed = parts
+    return StateGrid(axes, fixed, run.state_variables)
+
+
+@contextlib.contextmanager
+def on_worker(threads: int | None = None):
+    """The context of a cluster task's body: dask arrays (a run's lazy zarr stores) are read
+    in the task's own thread, not submitted back to the cluster (a single-threaded worker
+    waiting on its own cluster would wait forever); torch uses ``threads`` threads."""
+    import dask
+    import torch
+
+    before = torch.get_num_threads()
+    with dask.config.set(scheduler="synchronous"):
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
+
+
+def on_client():
+    """The context of the client's own reads while it holds a cluster: dask arrays are read
+    here, with dask's threads, rather than sent to the cluster as tasks."""
+    import dask
+
+    return dask.config.set(scheduler="threads")
+
+
+def _piece_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chunk, threads,
+                device) -> WindowPiece:
+    """A cluster task: :func:`measure_piece` of the updates ``index`` of the run at
+    ``location`` (opened here, on the worker)."""
+    from volatility.data.runs import open_run
+
+    with on_worker(threads):
+        run = open_run(location)
+        return measure_piece(run, index, _worker_grid(run, parts), chunk, threads, device)
+
+
+def _records_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chunk, threads,
+                  device) -> dict:
+    """A cluster task: :meth:`RunVolatility.from_records`, without its run (the client's is
+    put back)."""
+    from volatility.data.runs import open_run
+
+    with on_worker(threads):
+        run = open_run(location)
+        measured = RunVolatility.from_records(run, index, _worker_grid(run, parts), chunk,
+                                              threads, device)
+    return {k: v for k, v in vars(measured).items() if k != "run"}
+
+
+def _note_task(location: str, index: np.ndarray, kept: np.ndarray) -> str:
+    """A cluster task: the note of a run that keeps weights every k > 1 updates."""
+    from volatility.data.runs import open_run
+
+    with on_worker():
+        return _sparse_weights_note(open_run(location), index, kept)
+
+
+def _task_updates(run: Run, grid: StateGrid, chunk: int | None, task_updates: int | None
+                  ) -> int:
+    """The updates of one piece of ``run``'s window: ``task_updates`` (default about
+    :data:`TASK_EVALUATIONS` Q values) rounded up to whole chunks of :func:`iter_q_values`."""
+    from volatility.stats.qvalues import _chunk_updates
+
+    values = run.ensemble_size * max(1, len(run.actions)) * int(np.prod(grid.shape))
+    size = _chunk_updates(4 * values, chunk, run)
+    wanted = task_updates if task_updates is not None else max(1, TASK_EVALUATIONS // values)
+    return size * max(1, -(-int(wanted) // size))
+
+
+def _measure_on_cluster(client, all_runs: list[Run], grid: StateGrid, window: Window,
+                        min_step: int, chunk, threads, device, source: str, progress: bool,
+                        task_updates: int | None) -> tuple[list[RunVolatility], list[dict]]:
+    """:func:`analyze`'s loop over runs as tasks on ``client``'s cluster: the windows are
+    chosen here (:func:`_plan`, as the serial path does), every run or piece of a window is
+    measured on a worker and the pieces are merged here (:meth:`RunVolatility.from_pieces`)."""
+    threads = 1 if threads is None else threads
+    parts = _grid_parts(grid)
+    planned: dict[int, _Plan] = {}
+    left_out: list[dict] = []
+    tasks: list[tuple[Any, int, str, int]] = []  # (future, run, kind, piece)
+    for i, run in enumerate(all_runs):
+        try:
+            plan = planned[i] = _plan(run, grid, window, min_step, source)
+        except (NeverSolvedError, EmptyWindowError) as error:
+            left_out.append(_left_out(run, error))
+            continue
+        where = location_of(run)
+        priority = run.ensemble_size * len(plan.kept)  # the largest first: a short tail
+        if plan.records:
+            tasks.append((client.submit(_records_task, where, plan.index, parts, chunk,
+                                        threads, device, pure=False, priority=priority),
+                          i, "records", 0))
+            continue
+        size = _task_updates(run, grid, chunk, task_updates)
+        for k, start in enumerate(range(0, len(plan.kept), size)):
+            tasks.append((client.submit(_piece_task, where, plan.kept[start:start + size],
+                                        parts, chunk, threads, device, pure=False,
+                                        priority=priority), i, "piece", k))
+        if plan.sparse:
+            tasks.append((client.submit(_note_task, where, plan.index, plan.kept, pure=False,
+                                        priority=priority), i, "note", 0))
+    results = _gather(client, tasks, all_runs, progress)
+    measured = []
+    for i, run in enumerate(all_runs):
+        if i not in planned:
+            continue
+        mine = results[i]
+        if planned[i].records:
+            measured.append(_attach(run, mine["records"][0]))
+            continue
+        pieces = [mine["piece"][k] for k in sorted(mine["piece"])]
+        one = RunVolatility.from_pieces(run, planned[i].kept, pieces)
+        if planned[i].sparse:
+            one.notes.append(mine["note"][0])
+        measured.append(one)
+    return measured, left_out
+
+
+def _attach(run: Run, state: dict) -> RunVolatility:
+    """A :class:`RunVolatility` from a worker's attributes and the client's ``run``."""
+    measured = RunVolatility.__new__(RunVolatility)
+    vars(measured).update(state)
+    measured.run = run
+    return measured
+
+
+def _gather(client, tasks: list, all_runs: list[Run], progress: bool) -> dict:
+    """Every task's result, as ``{run: {kind: {piece: result}}}``, with a progress bar over
+    the tasks (``tasks``: ``(future, run, kind, piece)``, emptied here so that each result is
+    let go on the cluster once it is here); a task that failed cancels the others and raises
+    :class:`ClusterTaskError` naming its run."""
+    from distributed import as_completed
+
+    owner = {future.key: (i, kind, k) for future, i, kind, k in tasks}
+    pending = {future.key: future for future, *_ in tasks}
+    tasks.clear()
+    results: dict[int, dict[str, dict[int, Any]]] = {}
+    bar = progress_bar(None, enabled=progress, total=len(pending), desc="analyze", unit="task")
+    try:
+        for future in as_completed(list(pending.values())):
+            i, kind, k = owner[future.key]
+            try:
+                value = future.result()
+            except Exception as error:  # noqa: BLE001 -- any failure: one line naming the run
+                client.cancel(list(pending.values()))
+                raise ClusterTaskError(_task_failure(all_runs[i], error)) from None
+            results.setdefault(i, {}).setdefault(kind, {})[k] = value
+            del pending[future.key]
+            bar.update(1)
+    finally:
+        bar.close()
+    return results
+
+
+def _task_failure(run: Run, error: BaseException) -> str:
+    """The one line of a failed cluster task of ``run``."""
+    from volatility.data.records import one_line
+
+    name = printable(run.name)
+    if type(error).__name__ == "KilledWorker":
+        return (f"analysing {name}: its task's worker died again and again (dask's "
+                "distributed.scheduler.allowed-failures): look at the workers' memory and logs, "
+                "or run it without --workers/--scheduler")
+    if isinstance(error, MemoryError):
+        return (f"analysing {name}: a worker ran out of memory: use a smaller --grid or fewer "
+                "--workers per machine")
+    if isinstance(error, (RunError, ValueError)):  # their messages name the fix: in full
+        message = " ".join(str(error).split()) or type(error).__name__
+        return message if name in message else f"{name}: {message}"
+    message = one_line(error) or type(error).__name__
+    return f"analysing {name} on a worker failed ({type(error).__name__}: {message})"
 
 
 def _assemble(all_runs: list[Run], measured: list[RunVolatility], left_out: list[dict],

@@ -158,7 +158,9 @@ def _check(runs: list[Run]) -> None:
 
 def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGrid | None = None,
                        window="all", tolerance: float | None = None, progress: bool = True,
-                       chunk: int | None = None, device: str | None = None) -> xr.Dataset:
+                       chunk: int | None = None, device: str | None = None, *, client=None,
+                       workers: int | None = None, scheduler: str | None = None,
+                       threads: int | None = None) -> xr.Dataset:
     """Continuous-action volatility per ensemble size, averaged over reruns (DDPG runs).
 
     Args:
@@ -170,6 +172,14 @@ def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGri
             :func:`~volatility.stats.continuous.default_tolerance` of the runs' box).
         progress: a progress bar over the updates read and the checkpoints evaluated.
         chunk: checkpoints evaluated at once on the grid; device: the torch device of that.
+        client: a :class:`distributed.Client`: each run's curves and its maps are two tasks
+            on its cluster, each opening the run itself (from its location: the workers must
+            see it); the Dataset is assembled here by the same code as the serial path, so it
+            is the same, array for array. ``workers``/``scheduler`` instead: a LocalCluster of
+            that many single-threaded processes, or an existing scheduler, for this call
+            (:func:`agents.core.cluster.cluster_client`).
+        threads: torch threads of a cluster task (default 1); the serial path uses torch's
+            own setting.
 
     Returns:
         A Dataset; dims ``ensemble_size``, ``run``, ``update``, ``action_dim`` and the grid's
@@ -200,16 +210,72 @@ def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGri
             raise ValueError(f"{printable(run.name)} has {len(kept)} checkpoint(s) in the "
                              f"window, and a map of moves needs two: train it longer (weights "
                              f"are kept every {run.checkpoint_every} updates) or widen --window")
-    total = sum(len(r) + len(k) for _, r, k in chosen)
-    bar = progress_bar(None, enabled=progress, total=total, desc="analyze", unit="update")
-    try:
-        curves = [run_curves(run, records, tol, progress=bar) for run, records, _ in chosen]
-        maps = [policy_maps(run, grid, kept, tol, chunk, device, progress=bar)
-                for run, _, kept in chosen]
-    finally:
-        bar.close()
+    if client is not None or workers is not None or scheduler is not None:
+        curves, maps = _on_cluster(client, workers, scheduler, chosen, grid, tol, chunk, device,
+                                   threads, progress)
+    else:
+        total = sum(len(r) + len(k) for _, r, k in chosen)
+        bar = progress_bar(None, enabled=progress, total=total, desc="analyze", unit="update")
+        try:
+            curves = [run_curves(run, records, tol, progress=bar) for run, records, _ in chosen]
+            maps = [policy_maps(run, grid, kept, tol, chunk, device, progress=bar)
+                    for run, _, kept in chosen]
+        finally:
+            bar.close()
     return _assemble(all_runs, [c[0] for c in chosen], curves, maps, grid, window, tol,
                      left_out, skipped)
+
+
+def _curves_task(location: str, updates: np.ndarray, tolerance: float) -> xr.Dataset:
+    """A cluster task: :func:`run_curves` of the run at ``location`` (opened on the worker)."""
+    from volatility.data.runs import open_run
+    from volatility.stats.analysis import on_worker
+
+    with on_worker():
+        return run_curves(open_run(location), updates, tolerance)
+
+
+def _maps_task(location: str, parts: tuple[dict, dict], kept: np.ndarray, tolerance: float,
+               chunk, device, threads) -> xr.Dataset:
+    """A cluster task: :func:`~volatility.stats.continuous.policy_maps` of the run at
+    ``location`` over the grid of ``parts`` (its axes and fixed values)."""
+    from volatility.data.runs import open_run
+    from volatility.stats.analysis import on_worker
+
+    with on_worker(threads):
+        run = open_run(location)
+        axes, fixed = parts
+        grid = StateGrid(axes, fixed, run.state_variables, task=run.task_spec)
+        return policy_maps(run, grid, kept, tolerance, chunk, device)
+
+
+def _on_cluster(client, workers, scheduler, chosen, grid: StateGrid, tol: float, chunk, device,
+                threads, progress: bool) -> tuple[list[xr.Dataset], list[xr.Dataset]]:
+    """The runs' curves and maps as two tasks per run on a cluster (``client``, else one of
+    :func:`agents.core.cluster.cluster_client`), in the order of ``chosen``."""
+    import contextlib
+
+    from volatility.stats.analysis import _gather, location_of, on_client
+
+    threads = 1 if threads is None else threads
+    parts = (dict(grid.axes), dict(grid.fixed))
+    with contextlib.ExitStack() as stack:
+        if client is None:
+            from agents.core.cluster import cluster_client
+
+            client = stack.enter_context(cluster_client(workers, scheduler))
+        stack.enter_context(on_client())
+        tasks = []
+        for i, (run, records, kept) in enumerate(chosen):
+            where = location_of(run)
+            tasks.append((client.submit(_maps_task, where, parts, kept, tol, chunk, device,
+                                        threads, pure=False, priority=run.ensemble_size
+                                        * len(kept)), i, "maps", 0))
+            tasks.append((client.submit(_curves_task, where, records, tol, pure=False), i,
+                          "curves", 0))
+        results = _gather(client, tasks, [run for run, _, _ in chosen], progress)
+    return ([results[i]["curves"][0] for i in range(len(chosen))],
+            [results[i]["maps"][0] for i in range(len(chosen))])
 
 
 def _mean(stack: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:

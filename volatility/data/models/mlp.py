@@ -258,8 +258,19 @@ class NetworkSpec(DecisionModel):
                 elif self.activation == "relu":
                     torch.relu_(pre)
                 # The output slice is contiguous either way: whole networks, or lines of one.
-                torch.baddbmm(b_out[n0:n_end], pre.view(m, k * n1, hidden), w_out[n0:n_end],
-                              out=q[n0:n_end, l0 * n1:l_end * n1].view(m, k * n1, 1))
+                result = q[n0:n_end, l0 * n1:l_end * n1].view(m, k * n1, 1)
+                if m == 1 and nets_per_block > 1:
+                    # torch's baddbmm computes a batch of one by another path than a batch,
+                    # with other bits: a network alone in its block (the last of a chunk or of
+                    # a thread's share) goes as a batch of two of itself, so its Q is the same
+                    # whichever networks share its chunk (a cluster's pieces, --threads).
+                    result.copy_(torch.baddbmm(
+                        b_out[n0:n_end].expand(2, 1, 1),
+                        pre.view(1, k * n1, hidden).expand(2, k * n1, hidden),
+                        w_out[n0:n_end].expand(2, hidden, 1))[:1])
+                else:
+                    torch.baddbmm(b_out[n0:n_end], pre.view(m, k * n1, hidden),
+                                  w_out[n0:n_end], out=result)
 
     # -- the fast slice path (a movie's frames) ------------------------------------------------
 
