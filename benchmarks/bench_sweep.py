@@ -80,10 +80,14 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 5, 20])
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--ways", nargs="+", default=["serial", "serial-1", "workers"],
+                        choices=["serial", "serial-1", "workers"],
+                        help="which ways to time (serial is always timed: the reference)")
     parser.add_argument("--json", type=Path, default=RESULTS)
     args = parser.parse_args()
     ways = {"serial": ["--threads", "2"], "serial-1": ["--threads", "1"],
             "workers": ["--workers", "2"]}
+    ways = {w: extra for w, extra in ways.items() if w == "serial" or w in args.ways}
     seconds: dict[str, list[float]] = {w: [] for w in ways}
     written: dict[str, int] = {}
     root = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
@@ -101,12 +105,15 @@ def main() -> None:
     moved = task_bytes(args.sizes, args.seeds, args.steps, 2)
     print(f"sweep: N_e {' '.join(map(str, args.sizes))} x {args.seeds} seeds x {args.steps} "
           f"steps ({steps} env steps); best of {args.repeats} interleaved; torch threads: "
-          "serial 2, serial-1 1, workers 1 per worker process (2 workers)")
+          "serial 2, serial-1 1, workers 1 per worker process (2 workers); wall times of "
+          "whole commands (the cluster's start and the workers' imports included)")
     print("| way | wall s | env steps/s | vs serial |")
     print("| --- | --- | --- | --- |")
     for way in ways:
         print(f"| {way} | {best[way]:.1f} | {steps / best[way]:.0f} | "
               f"{best['serial'] / best[way]:.2f} |")
+    if "workers" not in best:
+        return
     per_task_write = written["workers"] / moved["tasks"]
     print(f"\nper task: {moved['bytes_in_per_task']} B in (group + options), "
           f"{moved['bytes_out_per_task']} B out (result), {moved['progress_message_bytes']} B "

@@ -268,7 +268,8 @@ def test_the_task_registry_refuses_an_unknown_id_in_one_line():
 
     with pytest.raises(ValueError) as error:
         get("acrobot")
-    assert str(error.value) == "unknown task 'acrobot'; known tasks: swingup, swingup-pixels, gym"
+    assert str(error.value) == ("unknown task 'acrobot'; known tasks: swingup, swingup-pixels, "
+                                "gym, gym-discrete")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")

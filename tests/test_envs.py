@@ -558,7 +558,8 @@ def test_an_unknown_task_is_refused_in_one_line():
     from agents.tasks import get
 
     with pytest.raises(ValueError,
-                       match=r"^unknown task 'pixels'; known tasks: swingup, swingup-pixels, gym$"):
+                       match=r"^unknown task 'pixels'; known tasks: swingup, "
+                             r"swingup-pixels, gym, gym-discrete$"):
         get("pixels")
 
 

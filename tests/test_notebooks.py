@@ -7,6 +7,7 @@ The notebooks are stored without outputs; the executed copies stay in memory.
 """
 
 import base64
+import json
 import os
 import time
 from pathlib import Path
@@ -71,7 +72,7 @@ def videos(notebook) -> list[str]:
 
 
 @pytest.mark.parametrize("name", ["01_explore_a_run.ipynb", "02_figures_1_to_9.ipynb",
-                                  "03_pixels.ipynb"])
+                                  "03_pixels.ipynb", "04_sb3.ipynb"])
 def test_notebooks_are_saved_without_outputs(name):
     notebook = nbformat.read(NOTEBOOKS / name, as_version=4)
     nbformat.validate(notebook)
@@ -115,3 +116,18 @@ def test_figures_1_to_9(runs):
                                   if "data" in o)  # the forgetting table
     assert "seed 0: swingup-crowdq-e1-s0 beside swingup-crowdq-e3-s0" in printed
     assert "saved " in printed  # a fresh analysis; the second run of the notebook reuses it
+
+
+def test_sb3(tmp_path, monkeypatch):
+    """A real SB3 DQN training recorded by agents.sb3.RecordRun, then the xarray analysis."""
+    pytest.importorskip("stable_baselines3")
+    monkeypatch.setenv("VOLATILITY_SB3_STEPS", "3000")  # a short training: 500 gradient steps
+    notebook, seconds = execute("04_sb3.ipynb", tmp_path)
+    assert seconds < 60, f"took {seconds:.0f} s"
+    run = tmp_path / "sb3-notebook" / "cartpole-v1-sb3-dqn-e1-s0"
+    assert json.loads((run / "run.json").read_text())["status"] == "complete"
+    images = pngs(notebook)
+    assert len(images) >= 6 and all(image.startswith(PNG) for image in images)
+    printed = text(notebook)
+    assert "largest difference from model.q_net: 0.0" in printed  # Q read back is SB3's
+    assert "500 update pairs; highest change fraction" in printed

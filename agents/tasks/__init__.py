@@ -14,6 +14,7 @@ _REGISTRY: dict[str, str] = {
     "swingup": "agents.tasks.swingup.task:SwingUpTask",
     "swingup-pixels": "agents.tasks.swingup.pixel_task:SwingUpPixelsTask",
     "gym": "agents.tasks.gym_box:GymBoxTask",
+    "gym-discrete": "agents.tasks.gym_discrete:GymDiscreteTask",
 }
 """Task id -> ``module:class``; the class has ``from_settings(settings | None)``. Imported only
 when asked for, so listing tasks imports no simulator."""

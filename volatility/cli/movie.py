@@ -7,6 +7,9 @@ one ``analyze`` and ``plot`` hold), so a second writer of that folder is refused
 
 A DDPG run gets :func:`volatility.plots.walker_movie.walker_movie` instead: one evaluation
 episode re-simulated from its checkpoint, the walker beside its action and critic-spread traces.
+A discrete-action run of a gymnasium environment (task ``gym-discrete``: Stable-Baselines3 DQN
+runs) gets :func:`volatility.plots.gym_movie.gym_movie`: one greedy episode, the environment's
+frame beside the decision map with the agent's path.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ episode, at the environment's rate)."""
 WALKER_ONLY = {"compare": "--compare", "window": "--window", "grid": "--grid",
                "fixed": "--fixed", "vmax": "--vmax"}
 """Options of the decision-map movies that a DDPG run's movie has no use for."""
+GYM_UNUSED = {"compare": "--compare", "window": "--window", "vmax": "--vmax"}
+"""Options that a gym-discrete run's movie has no use for."""
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -204,6 +209,8 @@ def run_movie(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     if is_ddpg(first.meta):
         return _walker_movie(args, first)
+    if first.task == "gym-discrete":
+        return _gym_movie(args, first)
     if args.evaluation is not None:
         raise UsageError("--evaluation chooses the evaluation episode of a DDPG run's movie; "
                          f"{first.name} is not a DDPG run: choose its checkpoint with --update")
@@ -253,6 +260,70 @@ def run_movie(args: argparse.Namespace) -> int:
             print(f"  {run.name}: return over the {args.steps} steps {ret:+.0f}, highest change "
                   f"fraction {top:.3f}")
         print(f"colour scale 0..{info['vmax']:.3f} (window {info['window']})")
+    return 0
+
+
+def _gym_movie(args: argparse.Namespace, run: Any) -> int:
+    """``volatility movie`` of a gym-discrete run: one greedy episode beside its decision
+    map."""
+    from volatility.data.grid import StateGrid
+    from volatility.data.outputs import clean_stale, output_lock
+    from volatility.data.records import RunError
+    from volatility.plots.gym_movie import gym_movie
+    from volatility.plots.video import MovieWriteError
+
+    given = [flag for key, flag in GYM_UNUSED.items() if getattr(args, key) is not None]
+    given += ["--decisions"] if args.decisions else []
+    if given:
+        raise UsageError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply "
+                         f"to the movie of {run.name} (a gym-discrete run: the environment "
+                         "beside the greedy decision map); choose the episode with --update "
+                         "or --evaluation, the slice with --slice, --grid and --fixed")
+    if args.evaluation is not None and args.update != "last":
+        raise UsageError("give --evaluation or --update, not both: each chooses the episode")
+    grid = None
+    if args.grid or args.fixed:
+        try:
+            grid = StateGrid.parse(args.grid, args.fixed, run.state_variables,
+                                   task=run.task_spec)
+        except ValueError as error:
+            raise UsageError(f"--grid/--fixed: {error}") from None
+    out, fmt = _destination(args, [run])
+    threads = None
+    if args.threads is not None:
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(args.threads)
+    info: dict = {}
+    try:
+        with output_lock(out.parent):
+            clean_stale(out.parent)
+            try:
+                path = gym_movie(run, out, args.update if args.update == "last"
+                                 else int(args.update), evaluation=args.evaluation,
+                                 steps=args.steps, every=args.every, slice=args.slice,
+                                 grid=grid, fps=args.fps, format=fmt, width=args.width,
+                                 progress=not args.no_progress, info=info)
+            except MovieWriteError as error:
+                raise UsageError(_write_failure(out, error)) from None
+            except (RunError, ValueError) as error:
+                raise UsageError(str(error)) from None
+            except OSError as error:
+                raise UsageError(f"cannot read {run.path} ({error.strerror or error}): a read "
+                                 "error; nothing was written") from None
+    finally:
+        if threads is not None:
+            import torch
+
+            torch.set_num_threads(threads)
+    episode = info["episode"]
+    recorded = episode.attrs["recorded_return"]
+    versus = "" if recorded != recorded else f", recorded {recorded:+.2f}"
+    print(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}")
+    print(f"  {run.name}: update {episode.attrs['update']}, env seed "
+          f"{episode.attrs['env_seed']}: return {episode.attrs['return']:+.2f} over "
+          f"{episode.sizes['time'] - 1} steps{versus}")
     return 0
 
 

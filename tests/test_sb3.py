@@ -1,0 +1,366 @@
+"""Stable-Baselines3 runs recorded by agents.sb3.RecordRun: real short trainings (DQN on
+CartPole-v1 and the swing-up, TD3 and SAC on Pendulum-v1), the recorded weights and decision
+records checked against SB3's own networks after every gradient step, and the volatility
+commands (analyze, movie) on them."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import xarray as xr
+
+sb3 = pytest.importorskip("stable_baselines3")
+
+import volatility as vol  # noqa: E402
+from agents.sb3 import RecordRun, SB3RecordError, check_spaces  # noqa: E402
+from volatility.cli.main import main  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """SB3's small networks on one thread: a second one only waits (and, on a loaded
+    machine, makes a training many times slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def snapshot_steps(model, params):
+    """Clones of ``params`` after every step of the model's (first) optimizer: what the
+    network was after each gradient step, taken independently of the recorder."""
+    taken = []
+    model.policy.optimizer.register_step_post_hook(
+        lambda *_: taken.append([p.detach().clone() for p in params]))
+    return taken
+
+
+@pytest.fixture(scope="module")
+def cartpole(tmp_path_factory):
+    """DQN on CartPole-v1 with SB3's default 64-64 network: every gradient step's weights."""
+    torch.manual_seed(0)
+    root = tmp_path_factory.mktemp("cartpole")
+    model = sb3.DQN("MlpPolicy", "CartPole-v1", seed=0, learning_starts=200,
+                    learning_rate=2e-3, train_freq=4, target_update_interval=100)
+    initial = [p.detach().clone() for p in model.q_net.parameters()]
+    taken = snapshot_steps(model, list(model.q_net.parameters()))
+    record = RecordRun(root / "runs", evaluation_every=500, flush_every=600)
+    model.learn(2000, callback=record)
+    return {"model": model, "path": record.path, "initial": initial, "taken": taken,
+            "root": root}
+
+
+def test_a_dqn_run_holds_every_gradient_step_in_format_2(cartpole):
+    path, model = cartpole["path"], cartpole["model"]
+    assert path.name == "cartpole-v1-sb3-dqn-e1-s0"
+    meta = json.loads((path / "run.json").read_text())
+    assert meta["format_version"] == 2 and meta["status"] == "complete"
+    assert meta["algorithm"] == "sb3-dqn" and meta["task"]["id"] == "gym-discrete"
+    assert [v["name"] for v in meta["task"]["state"]] == ["x", "x_dot", "theta", "theta_dot"]
+    assert list(meta["task"]["grid"]) == ["theta", "theta_dot"]
+    model_meta = meta["decision_model"]
+    assert model_meta["kind"] == "mlp" and model_meta["activation"] == "relu"
+    assert model_meta["layers"] == [[4, 64], [64, 64], [64, 2]]
+    assert meta["config"]["weights"] == "every" and meta["config"]["parameters"] == 4610
+    assert meta["config"]["solved_threshold"] == 475.0
+    assert meta["action_space"]["values"] == [-1.0, 1.0]
+    assert meta["complete_updates"] == model._n_updates + 1 == len(cartpole["taken"]) + 1
+    assert meta["counts"]["transitions"] == 2000 and meta["counts"]["flushes"] >= 3
+    run = vol.open_run(path)
+    assert run.checkpoint_every == 1 and run.decision_records is None
+
+
+def test_the_recorded_weights_are_the_q_net_after_each_gradient_step(cartpole):
+    run = vol.open_run(cartpole["path"])
+    params = run.parameters(np.arange(run.complete_updates))  # w0, b0, w1, b1, w2, b2
+    for update, state in enumerate([cartpole["initial"], *cartpole["taken"]]):
+        for k, (stored, actual) in enumerate(zip(params, state)):
+            expected = actual.T if k % 2 == 0 else actual
+            assert torch.equal(stored[update, 0], expected), (update, k)
+    final = [p.detach() for p in cartpole["model"].q_net.parameters()]
+    assert torch.equal(params[0][-1, 0], final[0].T)
+    # the steps of the updates: 4 env steps per gradient step after the warm-up
+    assert run.steps[0] == 0 and run.steps[1] == 204 and run.steps[-1] == 2000
+
+
+def test_q_read_back_is_what_sb3s_q_net_computes(cartpole):
+    run = vol.open_run(cartpole["path"])
+    grid = vol.StateGrid.for_run(run, {"theta": (-0.2, 0.2, 9), "theta_dot": (-2, 2, 7)})
+    q = vol.q_values(run, grid, updates=[run.complete_updates - 1])
+    states = torch.as_tensor(grid.states(), dtype=torch.float32).reshape(-1, 4)
+    with torch.no_grad():
+        expected = cartpole["model"].q_net(states).numpy()
+    got = q.isel(update=0, member=0).transpose(*grid.dims, "action").values.reshape(-1, 2)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_recording_changes_nothing_of_the_training(cartpole):
+    model = sb3.DQN("MlpPolicy", "CartPole-v1", seed=0, learning_starts=200,
+                    learning_rate=2e-3, train_freq=4, target_update_interval=100)
+    model.learn(2000)
+    for mine, recorded in zip(model.q_net.parameters(), cartpole["model"].q_net.parameters()):
+        assert torch.equal(mine, recorded)
+
+
+def test_transitions_training_and_evaluation_records(cartpole):
+    run = vol.open_run(cartpole["path"])
+    replay = run.replay
+    state, following = replay["state"].values, replay["next_state"].values
+    terminated = replay["terminated"].values.astype(bool)
+    assert set(np.unique(replay["action"].values)) <= {-1.0, 1.0}
+    training = [json.loads(line) for line in (run.path / "training.jsonl").read_text()
+                .splitlines()]
+    ends = np.cumsum([r["length"] for r in training]) - 1
+    assert terminated.sum() == sum(r["terminated"] for r in training) > 0
+    inside = np.setdiff1d(np.arange(len(state) - 1), ends)
+    np.testing.assert_array_equal(following[inside], state[inside + 1])  # episodes chain
+    assert [r["return"] for r in training] == [r["length"] for r in training]  # CartPole's +1s
+    evaluations = [json.loads(line) for line in (run.path / "evaluation.jsonl").read_text()
+                   .splitlines()]
+    assert [r["step"] for r in evaluations] == [500, 1000, 1500, 2000]
+    assert all(isinstance(r["env_seed"], int) and r["solved"] == (r["return"] >= 475)
+               for r in evaluations)
+    assert len({r["env_seed"] for r in evaluations}) == 4
+
+
+def test_analyze_and_movie_work_on_a_dqn_run(cartpole, capsys):
+    out = cartpole["root"] / "analysis"
+    code = main(["analyze", str(cartpole["path"].parent), "--window", "all", "--out", str(out),
+                 "--grid", "theta=-0.21:0.21:16,theta_dot=-2:2:16", "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    with xr.open_dataset(out / "volatility.nc") as ds:
+        assert list(ds["run_window_updates"].values) == [vol.open_run(
+            cartpole["path"]).complete_updates]
+        assert float(ds["change_fraction"].max()) > 0  # Adam moves the greedy decisions
+    assert (out / "index.html").is_file()
+    movie = cartpole["root"] / "cartpole.mp4"
+    code = main(["movie", str(cartpole["path"]), "--steps", "12", "--out", str(movie),
+                 "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    assert movie.stat().st_size > 5_000
+    from volatility.plots.gym_movie import gym_movie_frames
+
+    frames = gym_movie_frames(cartpole["path"], steps=3, slice="fixed", width=640)
+    assert frames.shape[0] == 4 and frames.shape[1] % 16 == 0 and frames.shape[2] == 640
+    capsys.readouterr()
+    code = main(["movie", str(cartpole["path"]), "--compare", str(cartpole["path"])])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert "--compare does not apply" in err and "\n" not in err
+
+
+def test_probe_mode_keeps_decision_records_every_step(tmp_path, capsys):
+    model = sb3.DQN("MlpPolicy", "CartPole-v1", seed=1, learning_starts=100,
+                    learning_rate=2e-3, train_freq=2)
+    taken = snapshot_steps(model, list(model.q_net.parameters()))
+    record = RecordRun(tmp_path / "runs", weights="probe", checkpoint_every=100,
+                       record_q=True, probe_points=8, flush_every=450, evaluation_every=0)
+    model.learn(1000, callback=record)
+    run = vol.open_run(record.path)
+    assert run.checkpoint_every == 100 and run.complete_updates == len(taken) + 1 == 451
+    kept = set(run.weight_updates.tolist())
+    assert set(range(0, 451, 100)) <= kept and len(kept) <= 8  # and the last before a flush
+    records = run.decision_records
+    probe = torch.as_tensor(records["probe_state"].values)
+    assert probe.shape == (64, 4)  # the 8 x 8 probe grid, the run's default grid
+    assert run.meta["decision_records"]["grid"]["axes"]["theta"][2] == 8
+    net = sb3.DQN("MlpPolicy", "CartPole-v1").q_net
+    greedy, q = records["greedy"].values, records["q"].values
+    for update in (1, 37, 200, 450):
+        with torch.no_grad():
+            for p, value in zip(net.parameters(), taken[update - 1]):
+                p.copy_(value)
+            expected = net(probe)
+        np.testing.assert_array_equal(greedy[update, 0], expected.argmax(1).numpy())
+        np.testing.assert_allclose(q[update, 0], expected.T.numpy(), rtol=2e-3, atol=2e-3)
+    out = tmp_path / "analysis"
+    code = main(["analyze", str(record.path), "--window", "all", "--out", str(out),
+                 "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    with xr.open_dataset(out / "volatility.nc") as ds:  # every update, from the records
+        assert list(ds["run_window_updates"].values) == [451]
+
+
+@pytest.fixture(scope="module")
+def swingup(tmp_path_factory):
+    """DQN on the swing-up env (32-32 network), recorded with the house's evaluation."""
+    import agents  # noqa: F401  (registers agents:CartPoleSwingUp-v0)
+
+    root = tmp_path_factory.mktemp("swingup")
+    model = sb3.DQN("MlpPolicy", "agents:CartPoleSwingUp-v0", seed=0, learning_starts=500,
+                    learning_rate=1e-3, train_freq=8, policy_kwargs={"net_arch": [32, 32]})
+    record = RecordRun(root / "runs")
+    model.learn(2000, callback=record)
+    return {"model": model, "path": record.path, "root": root}
+
+
+def test_a_swingup_run_is_evaluated_with_the_house_protocol(swingup):
+    run = vol.open_run(swingup["path"])
+    assert run.name == "swingup-sb3-dqn-e1-s0" and run.task == "swingup"
+    assert run.meta["task"]["start_state"][2] == pytest.approx(np.pi)
+    assert run.solved_threshold == 1800.0
+    evaluations = [json.loads(line) for line in (run.path / "evaluation.jsonl").read_text()
+                   .splitlines()]
+    assert [r["step"] for r in evaluations] == [1000, 2000]  # after every 1000-step "episode"
+    for record in evaluations:  # the rollout of the recorded weights gives the same return
+        again = vol.trajectory(run, record["update"], steps=2000)
+        assert again.attrs["return"] == record["return"]
+        assert record["length"] == 2000 and record["first_up_step"] >= -1
+
+
+def test_analyze_and_the_swingup_movie_work_on_it(swingup, capsys):
+    out = swingup["root"] / "analysis"
+    code = main(["analyze", str(swingup["path"]), "--window", "all", "--out", str(out),
+                 "--grid", "theta=-pi:pi:16,theta_dot=-10:10:16", "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    with xr.open_dataset(out / "volatility.nc") as ds:
+        assert float(ds["change_fraction"].max()) > 0
+    movie = swingup["root"] / "swingup.mp4"
+    code = main(["movie", str(swingup["path"]), "--slice", "fixed", "--window", "all",
+                 "--grid", "theta=-pi:pi:16,theta_dot=-10:10:16", "--steps", "6", "--out",
+                 str(movie), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    assert movie.stat().st_size > 5_000
+
+
+@pytest.mark.parametrize("algorithm", ["TD3", "SAC"])
+def test_actor_critic_records_on_pendulum(algorithm, tmp_path):
+    cls = getattr(sb3, algorithm)
+    model = cls("MlpPolicy", "Pendulum-v1", seed=0, learning_starts=100,
+                policy_kwargs={"net_arch": [32, 32]})
+    record = RecordRun(tmp_path, weights="probe", checkpoint_every=40, probe_size=50,
+                       evaluation_every=150, flush_every=120)
+    model.learn(300, callback=record)
+    run = vol.open_run(record.path)
+    name = algorithm.lower()
+    assert run.name == f"pendulum-v1-sb3-{name}-e2-s0" and run.ensemble_size == 2
+    assert run.meta["decision_model"]["kind"] == "ddpg"
+    assert run.complete_updates == model._n_updates + 1 == 201
+    records = run.decision_records
+    probe = records["probe_state"].values
+    assert probe.shape == (50, 3)
+    action, critic_q = records["action"].values, records["critic_q"].values  # [U, A, P], [U, M, P]
+    # the last record is SB3's final actor and critics, by SB3's own networks
+    with torch.no_grad():
+        states = torch.as_tensor(probe)
+        u = model.actor(states, deterministic=True) if name == "sac" else model.actor(states)
+        q = torch.cat(model.critic(states, u), 1).T.numpy()
+    np.testing.assert_allclose(action[-1], 2 * u.T.numpy(), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(critic_q[-1], q, rtol=1e-6, atol=1e-6)
+    # every kept checkpoint, evaluated by the ddpg decision model, gives its record
+    for update in run.weight_updates:
+        a, values = run.network(int(update)).evaluate(probe)
+        np.testing.assert_allclose(a.T, action[update], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(values, critic_q[update], rtol=1e-4, atol=1e-4)
+    moved = np.abs(np.diff(action, axis=0)).max(axis=(1, 2)) > 0
+    if name == "td3":  # the actor moves on every second gradient step (policy_delay 2) only
+        assert moved[1::2].all() and not moved[0::2].any()
+    else:
+        assert moved.all()
+    evaluations = [json.loads(line) for line in (run.path / "evaluation.jsonl").read_text()
+                   .splitlines()]
+    assert [r["step"] for r in evaluations] == [150, 300]
+    assert all(len(r["rewards"]) == r["length"] == 200 for r in evaluations)
+
+
+def test_a_killed_recording_leaves_a_readable_run(tmp_path):
+    script = textwrap.dedent(f"""
+        import stable_baselines3 as sb3
+        from agents.sb3 import RecordRun
+        model = sb3.DQN("MlpPolicy", "CartPole-v1", seed=0, learning_starts=100)
+        model.learn(10**6, callback=RecordRun({str(tmp_path)!r}, flush_every=200))
+    """)
+    child = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    run_json = tmp_path / "cartpole-v1-sb3-dqn-e1-s0" / "run.json"
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline:
+            try:
+                if json.loads(run_json.read_text())["counts"]["flushes"] >= 3:
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            assert child.poll() is None, child.stderr.read().decode()
+            time.sleep(0.05)
+        else:
+            pytest.fail("no third flush within 60 s")
+    finally:
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait()
+    from agents.core.integrity import check_run
+
+    meta = json.loads(run_json.read_text())
+    assert meta["status"] == "running"
+    assert check_run(run_json.parent, meta, decode=True) == []
+    run = vol.open_run(run_json.parent)
+    assert run.complete_updates == meta["counts"]["updates"] >= 2
+    assert run.parameters([run.complete_updates - 1])[0].shape == (1, 1, 4, 64)
+
+
+def test_what_cannot_be_recorded_is_refused_in_one_line(tmp_path):
+    import gymnasium as gym
+
+    model = sb3.DQN("MlpPolicy", "FrozenLake-v1", learning_starts=10)
+    with pytest.raises(SB3RecordError, match="needs a 1-D Box observation") as error:
+        model.learn(20, callback=RecordRun(tmp_path))
+    assert "\n" not in str(error.value)
+    pendulum = gym.make("Pendulum-v1")
+    with pytest.raises(SB3RecordError, match="the DQN recorder needs Discrete actions") as error:
+        check_spaces("dqn", pendulum.observation_space, pendulum.action_space, "Pendulum-v1")
+    assert "\n" not in str(error.value)
+    cartpole = gym.make("CartPole-v1")
+    with pytest.raises(SB3RecordError, match="needs 1-D Box actions"):
+        check_spaces("td3", cartpole.observation_space, cartpole.action_space)
+    with pytest.raises(SB3RecordError, match="weights="):
+        RecordRun(tmp_path, weights="sometimes")
+    model = sb3.DQN("MlpPolicy", "CartPole-v1", learning_starts=10, seed=0)
+    model.learn(20, callback=RecordRun(tmp_path, evaluation_every=0))
+    with pytest.raises(SB3RecordError, match="already holds a run .*force=True"):
+        model.learn(20, callback=RecordRun(tmp_path, evaluation_every=0))
+    again = RecordRun(tmp_path, evaluation_every=0, force=True)
+    model.learn(30, callback=again)
+    assert vol.open_run(again.path).meta["counts"]["transitions"] == model.num_timesteps >= 30
+    with pytest.raises(SB3RecordError, match="one learn"):
+        model.learn(20, callback=again)
+    from stable_baselines3.common.env_util import make_vec_env
+
+    vec = sb3.DQN("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2))
+    with pytest.raises(SB3RecordError, match="n_envs=1"):
+        vec.learn(20, callback=RecordRun(tmp_path / "vec"))
+
+
+def test_the_pages_example_runs(tmp_path):
+    page = (ROOT / "docs" / "sb3.md").read_text()
+    train, analyse = [block.split("```", 1)[0] for block in page.split("```python\n")[1:3]]
+    assert len([line for line in train.splitlines() if line.strip()]) <= 15
+    out = str(tmp_path / "runs" / "sb3")
+    assert '"runs/sb3"' in train and "20_000" in train
+    exec(train.replace('"runs/sb3"', repr(out)).replace("20_000", "1_200"), {})
+    exec(analyse.replace('"runs/sb3/', f'"{out}/'), {})
+    run = vol.open_run(Path(out) / "cartpole-v1-sb3-dqn-e1-s0")
+    assert run.complete_updates == 1 + (1200 - 1000) // 4
+
+
+def test_a_big_network_gets_decision_records(tmp_path):
+    model = sb3.DQN("MlpPolicy", "CartPole-v1", seed=0, learning_starts=50, train_freq=10,
+                    policy_kwargs={"net_arch": [256, 256]})
+    record = RecordRun(tmp_path, evaluation_every=0)
+    model.learn(100, callback=record)
+    run = vol.open_run(record.path)
+    assert run.meta["config"]["weights"] == "probe" and run.checkpoint_every == 1000
+    assert run.meta["config"]["parameters"] == 67_586
+    assert list(run.weight_updates) == [0, run.complete_updates - 1]  # update 0, the last
+    assert run.decision_records["greedy"].shape == (run.complete_updates, 1, 32 * 32)
