@@ -25,7 +25,10 @@ import volatility as vol  # noqa: E402
 from agents.core.cluster import cluster_client  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
 from volatility.data.records import RunError  # noqa: E402
-from volatility.stats import analysis  # noqa: E402
+from volatility.stats import (
+    analysis,  # noqa: E402
+    cluster_analysis,  # noqa: E402
+)
 from volatility.stats.continuous_analysis import analyze_continuous  # noqa: E402
 
 GRID = vol.StateGrid({"theta": (-3.0, 3.0, 24), "theta_dot": (-8.0, 8.0, 20)})
@@ -172,7 +175,7 @@ def test_a_failing_task_is_one_line_naming_its_run(swingup, cluster, tmp_path):
     with pytest.raises(RunError) as caught:
         vol.analyze(runs, GRID, window="all", progress=False, client=cluster)
     message = str(caught.value)
-    assert isinstance(caught.value, analysis.ClusterTaskError)
+    assert isinstance(caught.value, cluster_analysis.ClusterTaskError)
     assert "swingup-crowdq-e3-s1" in message and "checkpoints.zarr" in message
     assert "\n" not in message
 
@@ -222,21 +225,23 @@ def test_the_task_bodies_give_the_serial_measures_of_records_and_sparse_weights(
     """The records task and the sparse-weights note task (run here, in this process: the
     pixel stand-in task these runs render with is this module's), against analyze_run."""
     run = vol.open_run(pixels.write_cnn_run(tmp_path, members=3, updates=12, every=4))
-    where = analysis.location_of(run)
+    where = cluster_analysis.location_of(run)
     grid = vol.StateGrid(state_variables=run.state_variables)
     serial = analysis.analyze_run(run, window="all")
-    plan = analysis._plan(run, grid, "all", 0, "auto")
+    plan = analysis.plan_window(run, grid, "all", 0, "auto")
     assert plan.records and serial.source == "records"
-    state = analysis._records_task(where, plan.index, analysis._grid_parts(grid), None, 1, None)
-    again = analysis._attach(run, state)
+    parts = cluster_analysis._grid_parts(grid)
+    state = cluster_analysis._records_task(where, plan.index, parts, None, 1, None)
+    again = cluster_analysis._attach(run, state)
     other = vol.StateGrid.for_run(run, {"theta": (-3.0, 3.0, 5), "theta_dot": (-8.0, 8.0, 4)})
     sparse = analysis.analyze_run(run, other, window="all")
-    plan = analysis._plan(run, other, "all", 0, "auto")
+    plan = analysis.plan_window(run, other, "all", 0, "auto")
     assert plan.sparse and plan.kept.tolist() == [0, 4, 8, 9, 12]
-    pieces = [analysis._piece_task(where, plan.kept[a:a + 2], analysis._grid_parts(other), 1,
+    parts = cluster_analysis._grid_parts(other)
+    pieces = [cluster_analysis._piece_task(where, plan.kept[a:a + 2], parts, 1,
                                    1, None) for a in (0, 2, 4)]
     merged = analysis.RunVolatility.from_pieces(run, plan.kept, pieces)
-    merged.notes.append(analysis._note_task(where, plan.index, plan.kept))
+    merged.notes.append(cluster_analysis._note_task(where, plan.index, plan.kept))
     for one, two in ((serial, again), (sparse, merged)):
         for name in ("decision_changes", "change_fraction", "majority_size", "q_final"):
             np.testing.assert_array_equal(getattr(one, name).values, getattr(two, name).values)

@@ -37,7 +37,7 @@ _EXPORTS = {
     "check_runs": "volatility.data.check",
     "RunCheck": "volatility.data.check",
     "StateGrid": "volatility.data.grid",
-    "TaskView": "volatility.data.runs",
+    "TaskView": "volatility.data.taskview",
     "model_for": "volatility.data.models",
     "q_values": "volatility.stats.qvalues",
     "iter_q_values": "volatility.stats.qvalues",

@@ -3,10 +3,9 @@
 :func:`train` runs any :class:`agents.core.learner.Learner` (a lockstep group of seeds) on its
 task and streams every update, transition and record into one run directory per seed
 (:mod:`agents.core.store`), flushing every ``flush_every`` episodes and at the end; it locks the
-runs, decides what to do with runs already there (:func:`plan_runs`: create, replace, resume,
-extend, or nothing), stops gracefully on Ctrl-C / SIGTERM and resumes bit-identically.
-:func:`train_swingup` is the crowd-ensemble Q-learner (:class:`agents.algorithms.crowdq.CrowdQ`)
-on the swing-up through it.
+runs, decides what to do with runs already there (:func:`plan_runs`), stops gracefully on
+Ctrl-C / SIGTERM and resumes bit-identically. :func:`train_swingup`, :func:`train_pixels` and
+:func:`train_ddpg` are the three learners through it.
 """
 
 from __future__ import annotations
@@ -49,7 +48,7 @@ __all__ = ["train", "train_swingup", "plan_runs", "plan_group", "Plan", "flat_se
            "run_settings", "EpisodeProgress", "run_metadata", "check_device", "swingup_task",
            "TASK", "ALGORITHM", "train_pixels", "plan_pixel_group", "pixels_task",
            "PIXELS_TASK", "PIXELS_ALGORITHM", "train_ddpg", "plan_ddpg", "gym_task",
-           "DDPG_ALGORITHM"]
+           "DDPG_ALGORITHM", "run_names", "pixel_names", "ddpg_paths"]
 
 TASK = "swingup"
 ALGORITHM = "crowdq"
@@ -250,7 +249,8 @@ def plan_runs(config: Any, task: TaskSpec, seeds: Sequence[int], paths: Sequence
     return Plan("extend", len(paths))
 
 
-def _run_names(config: CrowdQConfig, seeds: Sequence[int]) -> list[str]:
+def run_names(config: CrowdQConfig, seeds: Sequence[int]) -> list[str]:
+    """The run directory names of ``seeds`` of a swing-up ``config``."""
     return [run_name(TASK, ALGORITHM, config.ensemble_size, s) for s in seeds]
 
 
@@ -265,7 +265,7 @@ def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *,
                physics: SwingUpPhysics | None = None, resume: bool = False,
                force: bool = False) -> Plan:
     """:func:`plan_runs` for :func:`train_swingup`'s runs of ``config`` in ``out``."""
-    paths = [Path(out) / n for n in _run_names(config, seeds)]
+    paths = [Path(out) / n for n in run_names(config, seeds)]
     return plan_runs(config, swingup_task(config, physics), seeds, paths, resume=resume,
                      force=force)
 
@@ -298,7 +298,7 @@ def train_swingup(
     task = swingup_task(config, physics)
     learner = crowdq_for(task, config, list(seeds), device,
                          probe_states=probe_states, record_q=record_q)
-    return train(learner, task, out, _run_names(config, seeds), algorithm=ALGORITHM,
+    return train(learner, task, out, run_names(config, seeds), algorithm=ALGORITHM,
                  resume=resume, force=force, flush_every=flush_every, threads=threads,
                  on_episode=on_episode, stop_after_episodes=stop_after_episodes,
                  on_flush=on_flush)
@@ -329,8 +329,7 @@ def train(
     (after a flush) -- for tests and for splitting long runs. ``on_flush(paths)`` is called
     after every flush and after the final status is written (a mirror to object storage
     uploads then: :mod:`agents.core.remote`). Store faults (a damaged run, a full disk) raise
-    :class:`RunStoreError` with a one-line message; what was flushed is kept.
-    ``learner`` must be fresh (step 0): a resume restores it from the runs.
+    :class:`RunStoreError` in one line; what was flushed is kept. ``learner`` must be fresh.
     """
     if len(names) != len(learner.seeds):
         raise ValueError(f"give one run name per seed: {len(names)} names, "
@@ -365,7 +364,7 @@ def train(
                     _write_episode(writer, result)
             with _graceful_stop() as stop:
                 return _train_loop(learner, writer, paths, flush_every, on_episode,
-                                   stop_after_episodes, stop, on_flush or _no_hook)
+                                   stop_after_episodes, stop, on_flush or (lambda paths: None))
     except OSError as error:
         where = error.filename or out
         raise RunStoreError(
@@ -384,10 +383,6 @@ def _write_episode(writer: RunGroupWriter, result) -> None:
     writer.add_training(result.training)
     if result.evaluation is not None:
         writer.add_evaluation(result.evaluation)
-
-
-def _no_hook(paths: list[Path]) -> None:
-    return None
 
 
 def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_episodes, stop,
@@ -491,7 +486,8 @@ def pixels_task(config: Any, settings: dict[str, Any] | None = None) -> TaskSpec
     return task
 
 
-def _pixel_names(config: Any, seeds: Sequence[int]) -> list[str]:
+def pixel_names(config: Any, seeds: Sequence[int]) -> list[str]:
+    """The run directory names of ``seeds`` of a pixel ``config``."""
     return [run_name(PIXELS_TASK, PIXELS_ALGORITHM, config.ensemble_size, s) for s in seeds]
 
 
@@ -499,7 +495,7 @@ def plan_pixel_group(config: Any, seeds: Sequence[int], out: Path, *,
                      settings: dict[str, Any] | None = None, resume: bool = False,
                      force: bool = False) -> Plan:
     """:func:`plan_runs` for :func:`train_pixels`'s runs of ``config`` in ``out``."""
-    paths = [Path(out) / n for n in _pixel_names(config, seeds)]
+    paths = [Path(out) / n for n in pixel_names(config, seeds)]
     return plan_runs(config, pixels_task(config, settings), seeds, paths, resume=resume,
                      force=force)
 
@@ -530,7 +526,7 @@ def train_pixels(
         torch.set_num_threads(threads)
     task = pixels_task(config, settings)
     learner = crowddqn_for(task, config, list(seeds), device)
-    return train(learner, task, out, _pixel_names(config, seeds), algorithm=PIXELS_ALGORITHM,
+    return train(learner, task, out, pixel_names(config, seeds), algorithm=PIXELS_ALGORITHM,
                  resume=resume, force=force, flush_every=flush_every, threads=threads,
                  on_episode=on_episode, stop_after_episodes=stop_after_episodes,
                  on_flush=on_flush)
@@ -550,7 +546,8 @@ def gym_task(config: Any, settings: dict[str, Any] | None = None) -> TaskSpec:
     return task
 
 
-def _ddpg_paths(task: TaskSpec, config: Any, seeds: Sequence[int], out: Path) -> list[Path]:
+def ddpg_paths(task: TaskSpec, config: Any, seeds: Sequence[int], out: Path) -> list[Path]:
+    """The run directories of ``seeds`` of a DDPG ``config`` on ``task`` in ``out``."""
     return [Path(out) / run_name(task.slug, DDPG_ALGORITHM, config.ensemble_size, s)
             for s in seeds]
 
@@ -561,7 +558,7 @@ def plan_ddpg(config: Any, seeds: Sequence[int], out: Path, *,
     """:func:`plan_runs` for each seed of :func:`train_ddpg` (every seed is its own group)."""
     task = gym_task(config, settings)
     return [plan_runs(config, task, [s], [p], resume=resume, force=force)
-            for s, p in zip(seeds, _ddpg_paths(task, config, seeds, out))]
+            for s, p in zip(seeds, ddpg_paths(task, config, seeds, out))]
 
 
 def train_ddpg(
@@ -591,7 +588,7 @@ def train_ddpg(
         torch.set_num_threads(threads)
     task = gym_task(config, settings)
     paths = []
-    for seed, path in zip(seeds, _ddpg_paths(task, config, seeds, out)):
+    for seed, path in zip(seeds, ddpg_paths(task, config, seeds, out)):
         if on_seed is not None:
             on_seed(seed)
         seed_task = gym_task(config, settings)  # each run chooses its own grid and reference

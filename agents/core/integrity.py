@@ -46,7 +46,7 @@ class Damage:
         return f"{self.path}: {self.problem}"
 
 
-def _count(counts: dict[str, Any], key: str) -> int | None:
+def counted(counts: dict[str, Any], key: str) -> int | None:
     value = counts.get(key)
     if isinstance(value, bool) or not isinstance(value, int):
         return None
@@ -146,7 +146,7 @@ def _check_records(run_dir: Path, counts: dict[str, Any], decode: bool) -> list[
     damage = []
     for file, bytes_key, lines_key in RECORDS:
         path = run_dir / file
-        n_bytes = _count(counts, bytes_key)
+        n_bytes = counted(counts, bytes_key)
         if not n_bytes:
             continue
         if not path.is_file():
@@ -167,14 +167,14 @@ def _check_records(run_dir: Path, counts: dict[str, Any], decode: bool) -> list[
         except ValueError as error:
             damage.append(Damage(path, f"has a damaged record in its counted part ({error})"))
             continue
-        expected = _count(counts, lines_key)
+        expected = counted(counts, lines_key)
         if expected is not None and expected != len(lines):
             damage.append(Damage(path, f"holds {len(lines)} records but run.json counts "
                                        f"{expected}"))
     return damage
 
 
-def _layout(meta: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+def store_layout(meta: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """``(stores, counts)`` of a checked run.json: format 2's own, format 1's through
     :func:`agents.core.format.upgrade_meta` (the v1 layout as v2 describes it)."""
     if meta.get("format_version") == 1:
@@ -196,7 +196,7 @@ def _record_arrays(meta: dict[str, Any], records: dict[str, Any]) -> tuple[str, 
     return ("action", *(["critic_q"] if "critic_q" in listed else []))
 
 
-def _required(meta: dict[str, Any], stores: dict[str, Any]) -> dict[str, tuple[str, ...]]:
+def required_arrays(meta: dict[str, Any], stores: dict[str, Any]) -> dict[str, tuple[str, ...]]:
     """The arrays each store must hold when it counts rows (fixed arrays: always)."""
     model = meta.get("decision_model") if meta.get("format_version", 1) >= 2 else \
         {"parameters": (meta.get("network") or {}).get("parameter_names")}
@@ -230,14 +230,14 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
     run_dir = Path(run_dir)
     members = meta.get("ensemble_size")
     members = members if isinstance(members, int) and not isinstance(members, bool) else None
-    stores, counts = _layout(meta)
-    required = _required(meta, stores)
+    stores, counts = store_layout(meta)
+    required = required_arrays(meta, stores)
     damage: list[Damage] = []
     for name, store in stores.items():
         if not isinstance(store, dict):
             continue
         rows = store.get("rows")
-        count = _count(counts, rows) if isinstance(rows, str) else None
+        count = counted(counts, rows) if isinstance(rows, str) else None
         dim = row_dim(store)
         if count is None or dim is None:
             continue

@@ -92,11 +92,11 @@ def group_paths(kind: str, config: Any, seeds: Sequence[int], out: str | Path,
     driver = _driver()
     out = Path(out)
     if kind == "swingup":
-        return [out / n for n in driver._run_names(config, seeds)]
+        return [out / n for n in driver.run_names(config, seeds)]
     if kind == "swingup-pixels":
-        return [out / n for n in driver._pixel_names(config, seeds)]
+        return [out / n for n in driver.pixel_names(config, seeds)]
     task = driver.gym_task(config, task_options.get("settings"))
-    return driver._ddpg_paths(task, config, seeds, out)
+    return driver.ddpg_paths(task, config, seeds, out)
 
 
 def group_names(group: Group) -> list[str]:

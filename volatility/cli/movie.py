@@ -15,6 +15,7 @@ frame beside the decision map with the agent's path.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import math
 from pathlib import Path
@@ -268,9 +269,7 @@ def _gym_movie(args: argparse.Namespace, run: Any) -> int:
     map."""
     from volatility.data.grid import StateGrid
     from volatility.data.outputs import clean_stale, output_lock
-    from volatility.data.records import RunError
     from volatility.plots.gym_movie import gym_movie
-    from volatility.plots.video import MovieWriteError
 
     given = [flag for key, flag in GYM_UNUSED.items() if getattr(args, key) is not None]
     given += ["--decisions"] if args.decisions else []
@@ -289,34 +288,15 @@ def _gym_movie(args: argparse.Namespace, run: Any) -> int:
         except ValueError as error:
             raise UsageError(f"--grid/--fixed: {error}") from None
     out, fmt = _destination(args, [run])
-    threads = None
-    if args.threads is not None:
-        import torch
-
-        threads = torch.get_num_threads()
-        torch.set_num_threads(args.threads)
     info: dict = {}
-    try:
-        with output_lock(out.parent):
-            clean_stale(out.parent)
-            try:
-                path = gym_movie(run, out, args.update if args.update == "last"
-                                 else int(args.update), evaluation=args.evaluation,
-                                 steps=args.steps, every=args.every, slice=args.slice,
-                                 grid=grid, fps=args.fps, format=fmt, width=args.width,
-                                 progress=not args.no_progress, info=info)
-            except MovieWriteError as error:
-                raise UsageError(_write_failure(out, error)) from None
-            except (RunError, ValueError) as error:
-                raise UsageError(str(error)) from None
-            except OSError as error:
-                raise UsageError(f"cannot read {run.path} ({error.strerror or error}): a read "
-                                 "error; nothing was written") from None
-    finally:
-        if threads is not None:
-            import torch
-
-            torch.set_num_threads(threads)
+    with _torch_threads(args.threads), output_lock(out.parent):
+        clean_stale(out.parent)
+        with _movie_faults(run, out):
+            path = gym_movie(run, out, args.update if args.update == "last"
+                             else int(args.update), evaluation=args.evaluation,
+                             steps=args.steps, every=args.every, slice=args.slice,
+                             grid=grid, fps=args.fps, format=fmt, width=args.width,
+                             progress=not args.no_progress, info=info)
     episode = info["episode"]
     recorded = episode.attrs["recorded_return"]
     versus = "" if recorded != recorded else f", recorded {recorded:+.2f}"
@@ -332,8 +312,6 @@ def _walker_movie(args: argparse.Namespace, run: Any) -> int:
     import warnings
 
     from volatility.data.outputs import clean_stale, output_lock
-    from volatility.data.records import RunError
-    from volatility.plots.video import MovieWriteError
     from volatility.plots.walker_movie import ResimulationWarning, walker_movie
 
     given = [flag for key, flag in WALKER_ONLY.items() if getattr(args, key) is not None]
@@ -348,34 +326,15 @@ def _walker_movie(args: argparse.Namespace, run: Any) -> int:
     if update is not None and args.evaluation is not None:
         raise UsageError("give --evaluation or --update, not both: each chooses the episode")
     out, fmt = _destination(args, [run])
-    threads = None
-    if args.threads is not None:
-        import torch
-
-        threads = torch.get_num_threads()
-        torch.set_num_threads(args.threads)
     info: dict = {}
-    try:
-        with output_lock(out.parent), warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", ResimulationWarning)
-            clean_stale(out.parent)
-            try:
-                path = walker_movie(run, out, args.evaluation, update=update, steps=args.steps,
-                                    every=args.every, fps=args.fps, format=fmt,
-                                    width=args.width, progress=not args.no_progress,
-                                    info=info)
-            except MovieWriteError as error:
-                raise UsageError(_write_failure(out, error)) from None
-            except (RunError, ValueError) as error:
-                raise UsageError(str(error)) from None
-            except OSError as error:
-                raise UsageError(f"cannot read {run.path} ({error.strerror or error}): a read "
-                                 "error; nothing was written") from None
-    finally:
-        if threads is not None:
-            import torch
-
-            torch.set_num_threads(threads)
+    with _torch_threads(args.threads), output_lock(out.parent), \
+            warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResimulationWarning)
+        clean_stale(out.parent)
+        with _movie_faults(run, out):
+            path = walker_movie(run, out, args.evaluation, update=update, steps=args.steps,
+                                every=args.every, fps=args.fps, format=fmt,
+                                width=args.width, progress=not args.no_progress, info=info)
     episode = info["episode"]
     print(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}")
     print(f"  {run.name}: evaluation {episode.attrs['evaluation']} (episode "
@@ -388,3 +347,38 @@ def _walker_movie(args: argparse.Namespace, run: Any) -> int:
         if issubclass(warning.category, ResimulationWarning):
             print(f"warning: {warning.message}", file=sys.stderr)
     return 0
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int | None):
+    """torch on ``threads`` threads for the block (``None``: unchanged), restored after."""
+    if threads is None:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def _movie_faults(run: Any, out: Path):
+    """A one-run movie's faults (a gym env's, a DDPG walker's) as one-line UsageErrors: writing
+    the file says "cannot write", a run or an option its message, any other OSError is a read
+    error."""
+    from volatility.data.records import RunError
+    from volatility.plots.video import MovieWriteError
+
+    try:
+        yield
+    except MovieWriteError as error:
+        raise UsageError(_write_failure(out, error)) from None
+    except (RunError, ValueError) as error:
+        raise UsageError(str(error)) from None
+    except OSError as error:
+        raise UsageError(f"cannot read {run.path} ({error.strerror or error}): a read "
+                         "error; nothing was written") from None

@@ -321,6 +321,27 @@ def _client(workers, scheduler):
     return checked()
 
 
+@contextlib.contextmanager
+def _stop_on_sigterm():
+    """SIGTERM stops a sweep as Ctrl-C does: the tasks are cancelled and the cluster closed
+    (its workers stop wherever they are; their runs resume from their last flush)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _worker_count(client) -> int:
     """The cluster's worker processes (at least 1)."""
     try:
@@ -362,8 +383,15 @@ def _train_on_cluster(client, groups, configs, out, device, options, *, progress
 
     started = time.perf_counter()
     try:
-        results = run_sweep(client, groups, device=device, progress=show,
-                            done=finished.append, **options)
+        with _stop_on_sigterm():
+            results = run_sweep(client, groups, device=device, progress=show,
+                                done=finished.append, **options)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"stopped: {len(finished)} of {len(groups)} groups finished; every run is "
+              "intact up to its last flush and continues with the same command and --resume",
+              file=sys.stderr)
+        raise
     except RunStoreError as error:
         raise UsageError(f"{error} (the other groups were stopped; what they flushed "
                          "continues with --resume)") from None

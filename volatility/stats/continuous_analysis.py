@@ -229,7 +229,7 @@ def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGri
 def _curves_task(location: str, updates: np.ndarray, tolerance: float) -> xr.Dataset:
     """A cluster task: :func:`run_curves` of the run at ``location`` (opened on the worker)."""
     from volatility.data.runs import open_run
-    from volatility.stats.analysis import on_worker
+    from volatility.stats.cluster_analysis import on_worker
 
     with on_worker():
         return run_curves(open_run(location), updates, tolerance)
@@ -240,7 +240,7 @@ def _maps_task(location: str, parts: tuple[dict, dict], kept: np.ndarray, tolera
     """A cluster task: :func:`~volatility.stats.continuous.policy_maps` of the run at
     ``location`` over the grid of ``parts`` (its axes and fixed values)."""
     from volatility.data.runs import open_run
-    from volatility.stats.analysis import on_worker
+    from volatility.stats.cluster_analysis import on_worker
 
     with on_worker(threads):
         run = open_run(location)
@@ -255,7 +255,7 @@ def _on_cluster(client, workers, scheduler, chosen, grid: StateGrid, tol: float,
     :func:`agents.core.cluster.cluster_client`), in the order of ``chosen``."""
     import contextlib
 
-    from volatility.stats.analysis import _gather, location_of, on_client
+    from volatility.stats.cluster_analysis import gather, location_of, on_client
 
     threads = 1 if threads is None else threads
     parts = (dict(grid.axes), dict(grid.fixed))
@@ -273,7 +273,7 @@ def _on_cluster(client, workers, scheduler, chosen, grid: StateGrid, tol: float,
                                         * len(kept)), i, "maps", 0))
             tasks.append((client.submit(_curves_task, where, records, tol, pure=False), i,
                           "curves", 0))
-        results = _gather(client, tasks, [run for run, _, _ in chosen], progress)
+        results = gather(client, tasks, [run for run, _, _ in chosen], progress)
     return ([results[i]["curves"][0] for i in range(len(chosen))],
             [results[i]["maps"][0] for i in range(len(chosen))])
 

@@ -92,7 +92,7 @@ def grid_working_set_bytes(cells: int, members: int, actions: int, runs: int = 1
     """
     cells, members, actions = int(cells), max(1, int(members)), max(1, int(actions))
     if chunk is not None:
-        chunk_cells = _chunk_updates(1, chunk) * cells
+        chunk_cells = chunk_updates(1, chunk) * cells
     else:
         chunk_cells = max(cells, CHUNK_BYTES // (4 * members * actions))
     if updates is not None:
@@ -175,7 +175,7 @@ def _action_coord(actions: Sequence[float]) -> np.ndarray:
     return values.astype(np.int64) if np.all(values == np.round(values)) else values
 
 
-def _chunk_updates(per_update_bytes: int, chunk: int | None, run: Run | None = None) -> int:
+def chunk_updates(per_update_bytes: int, chunk: int | None, run: Run | None = None) -> int:
     """``chunk`` if given, else the updates of about :data:`CHUNK_BYTES` of Q-values (and, for
     ``run``, at most :data:`WEIGHT_CHUNK_BYTES` of its weights)."""
     if chunk is not None:
@@ -244,7 +244,7 @@ def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None
     model = run.decision_model
     members, n_actions = run.ensemble_size, len(run.actions)
     n2, n1 = grid.shape
-    size = _chunk_updates(4 * members * n_actions * n2 * n1, chunk, run)
+    size = chunk_updates(4 * members * n_actions * n2 * n1, chunk, run)
     fast = uses_fast_grid(run) and device.type == "cpu"
     # float32, as the probe states of decision records are stored (a cnn renders from these)
     states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
@@ -358,7 +358,7 @@ def q_values_at_states(run: Run, states: np.ndarray, updates: Updates = None,
     index = resolve_updates(run, updates)
     model = run.decision_model
     members, n_actions, n_states = run.ensemble_size, len(run.actions), states_t.shape[0]
-    size = _chunk_updates(4 * members * n_actions * n_states, chunk, run)
+    size = chunk_updates(4 * members * n_actions * n_states, chunk, run)
     out = np.empty((len(index), members, n_actions, n_states), dtype=np.float32)
     for start in range(0, len(index), size):
         stop = min(start + size, len(index))

@@ -1,0 +1,234 @@
+"""``volatility analyze`` on a dask.distributed cluster: the tasks (one per run, and per piece
+of a long window), what a worker runs (it opens its run itself, from its location), and how the
+client gathers the pieces back into :class:`~volatility.stats.analysis.RunVolatility` objects,
+which :func:`volatility.stats.analysis.analyze` then reduces with the serial path's code.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from volatility.data.grid import StateGrid
+from volatility.data.records import RunError, printable
+from volatility.data.runs import Run
+from volatility.data.windows import EmptyWindowError, NeverSolvedError, Window
+from volatility.progress import progress_bar
+from volatility.stats.measure import (
+    RunVolatility,
+    WindowPiece,
+    WindowPlan,
+    left_out_entry,
+    measure_piece,
+    plan_window,
+    sparse_weights_note,
+)
+
+__all__ = ["TASK_EVALUATIONS", "ClusterTaskError", "location_of", "on_worker", "on_client",
+           "measure_on_cluster", "gather"]
+
+
+TASK_EVALUATIONS = 1 << 27
+"""Q values (member x action x cell x update) one cluster task evaluates by default: a few
+seconds of one core; a longer window is cut into pieces of whole chunks."""
+
+
+class ClusterTaskError(RunError):
+    """A cluster task that failed (it raised, or its workers kept dying): one line naming the
+    run."""
+
+
+def location_of(run: Run) -> str:
+    """Where a worker opens ``run`` (:func:`~volatility.data.runs.open_run`): its
+    ``location`` (a URL, or a local path made absolute: a worker may start elsewhere), else
+    its path."""
+    where = str(getattr(run, "location", None) or run.path)
+    return where if "://" in where else str(Path(where).absolute())
+
+
+def _grid_parts(grid: StateGrid) -> tuple[dict, dict]:
+    """The grid's axes and fixed values: what a worker rebuilds it from over its run's task
+    (a grid carries the client's task view, which does not pickle)."""
+    return dict(grid.axes), dict(grid.fixed)
+
+
+def _worker_grid(run: Run, parts: tuple[dict, dict]) -> StateGrid:
+    axes, fixed = parts
+    return StateGrid(axes, fixed, run.state_variables)
+
+
+@contextlib.contextmanager
+def on_worker(threads: int | None = None):
+    """The context of a cluster task's body: dask arrays (a run's lazy zarr stores) are read
+    in the task's own thread, not submitted back to the cluster (a single-threaded worker
+    waiting on its own cluster would wait forever); torch uses ``threads`` threads."""
+    import dask
+    import torch
+
+    before = torch.get_num_threads()
+    with dask.config.set(scheduler="synchronous"):
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
+
+
+def on_client():
+    """The context of the client's own reads while it holds a cluster: dask arrays are read
+    here, with dask's threads, rather than sent to the cluster as tasks."""
+    import dask
+
+    return dask.config.set(scheduler="threads")
+
+
+def _piece_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chunk, threads,
+                device) -> WindowPiece:
+    """A cluster task: :func:`measure_piece` of the updates ``index`` of the run at
+    ``location`` (opened here, on the worker)."""
+    from volatility.data.runs import open_run
+
+    with on_worker(threads):
+        run = open_run(location)
+        return measure_piece(run, index, _worker_grid(run, parts), chunk, threads, device)
+
+
+def _records_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chunk, threads,
+                  device) -> dict:
+    """A cluster task: :meth:`RunVolatility.from_records`, without its run (the client's is
+    put back)."""
+    from volatility.data.runs import open_run
+
+    with on_worker(threads):
+        run = open_run(location)
+        measured = RunVolatility.from_records(run, index, _worker_grid(run, parts), chunk,
+                                              threads, device)
+    return {k: v for k, v in vars(measured).items() if k != "run"}
+
+
+def _note_task(location: str, index: np.ndarray, kept: np.ndarray) -> str:
+    """A cluster task: the note of a run that keeps weights every k > 1 updates."""
+    from volatility.data.runs import open_run
+
+    with on_worker():
+        return sparse_weights_note(open_run(location), index, kept)
+
+
+def _task_updates(run: Run, grid: StateGrid, chunk: int | None, task_updates: int | None
+                  ) -> int:
+    """The updates of one piece of ``run``'s window: ``task_updates`` (default about
+    :data:`TASK_EVALUATIONS` Q values) rounded up to whole chunks of :func:`iter_q_values`."""
+    from volatility.stats.qvalues import chunk_updates
+
+    values = run.ensemble_size * max(1, len(run.actions)) * int(np.prod(grid.shape))
+    size = chunk_updates(4 * values, chunk, run)
+    wanted = task_updates if task_updates is not None else max(1, TASK_EVALUATIONS // values)
+    return size * max(1, -(-int(wanted) // size))
+
+
+def measure_on_cluster(client, all_runs: list[Run], grid: StateGrid, window: Window,
+                        min_step: int, chunk, threads, device, source: str, progress: bool,
+                        task_updates: int | None) -> tuple[list[RunVolatility], list[dict]]:
+    """:func:`analyze`'s loop over runs as tasks on ``client``'s cluster: the windows are
+    chosen here (:func:`plan_window`, as the serial path does), every run or piece of a window is
+    measured on a worker and the pieces are merged here (:meth:`RunVolatility.from_pieces`)."""
+    threads = 1 if threads is None else threads
+    parts = _grid_parts(grid)
+    planned: dict[int, WindowPlan] = {}
+    left_out: list[dict] = []
+    tasks: list[tuple[Any, int, str, int]] = []  # (future, run, kind, piece)
+    for i, run in enumerate(all_runs):
+        try:
+            plan = planned[i] = plan_window(run, grid, window, min_step, source)
+        except (NeverSolvedError, EmptyWindowError) as error:
+            left_out.append(left_out_entry(run, error))
+            continue
+        where = location_of(run)
+        priority = run.ensemble_size * len(plan.kept)  # the largest first: a short tail
+        if plan.records:
+            tasks.append((client.submit(_records_task, where, plan.index, parts, chunk,
+                                        threads, device, pure=False, priority=priority),
+                          i, "records", 0))
+            continue
+        size = _task_updates(run, grid, chunk, task_updates)
+        for k, start in enumerate(range(0, len(plan.kept), size)):
+            tasks.append((client.submit(_piece_task, where, plan.kept[start:start + size],
+                                        parts, chunk, threads, device, pure=False,
+                                        priority=priority), i, "piece", k))
+        if plan.sparse:
+            tasks.append((client.submit(_note_task, where, plan.index, plan.kept, pure=False,
+                                        priority=priority), i, "note", 0))
+    results = gather(client, tasks, all_runs, progress)
+    measured = []
+    for i, run in enumerate(all_runs):
+        if i not in planned:
+            continue
+        mine = results[i]
+        if planned[i].records:
+            measured.append(_attach(run, mine["records"][0]))
+            continue
+        pieces = [mine["piece"][k] for k in sorted(mine["piece"])]
+        one = RunVolatility.from_pieces(run, planned[i].kept, pieces)
+        if planned[i].sparse:
+            one.notes.append(mine["note"][0])
+        measured.append(one)
+    return measured, left_out
+
+
+def _attach(run: Run, state: dict) -> RunVolatility:
+    """A :class:`RunVolatility` from a worker's attributes and the client's ``run``."""
+    measured = RunVolatility.__new__(RunVolatility)
+    vars(measured).update(state)
+    measured.run = run
+    return measured
+
+
+def gather(client, tasks: list, all_runs: list[Run], progress: bool) -> dict:
+    """Every task's result, as ``{run: {kind: {piece: result}}}``, with a progress bar over
+    the tasks (``tasks``: ``(future, run, kind, piece)``, emptied here so that each result is
+    let go on the cluster once it is here); a task that failed cancels the others and raises
+    :class:`ClusterTaskError` naming its run."""
+    from distributed import as_completed
+
+    owner = {future.key: (i, kind, k) for future, i, kind, k in tasks}
+    pending = {future.key: future for future, *_ in tasks}
+    tasks.clear()
+    results: dict[int, dict[str, dict[int, Any]]] = {}
+    bar = progress_bar(None, enabled=progress, total=len(pending), desc="analyze", unit="task")
+    try:
+        for future in as_completed(list(pending.values())):
+            i, kind, k = owner[future.key]
+            try:
+                value = future.result()
+            except Exception as error:  # noqa: BLE001 -- any failure: one line naming the run
+                client.cancel(list(pending.values()))
+                raise ClusterTaskError(_task_failure(all_runs[i], error)) from None
+            results.setdefault(i, {}).setdefault(kind, {})[k] = value
+            del pending[future.key]
+            bar.update(1)
+    finally:
+        bar.close()
+    return results
+
+
+def _task_failure(run: Run, error: BaseException) -> str:
+    """The one line of a failed cluster task of ``run``."""
+    from volatility.data.records import one_line
+
+    name = printable(run.name)
+    if type(error).__name__ == "KilledWorker":
+        return (f"analysing {name}: its task's worker died again and again (dask's "
+                "distributed.scheduler.allowed-failures): look at the workers' memory and logs, "
+                "or run it without --workers/--scheduler")
+    if isinstance(error, MemoryError):
+        return (f"analysing {name}: a worker ran out of memory: use a smaller --grid or fewer "
+                "--workers per machine")
+    if isinstance(error, (RunError, ValueError)):  # their messages name the fix: in full
+        message = " ".join(str(error).split()) or type(error).__name__
+        return message if name in message else f"{name}: {message}"
+    message = one_line(error) or type(error).__name__
+    return f"analysing {name} on a worker failed ({type(error).__name__}: {message})"

@@ -1,0 +1,392 @@
+"""One run's window measured: :class:`RunVolatility` (decision changes, change fraction,
+majority size, churn, the final Q surface) from its weights or decision records, piece by piece
+(:func:`measure_piece`, :meth:`RunVolatility.from_pieces`), and which updates a window holds
+(:func:`plan_window`). :mod:`volatility.stats.analysis` averages these over reruns; the cluster
+path (:mod:`volatility.stats.cluster_analysis`) measures the pieces on workers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import xarray as xr
+
+from volatility.data.grid import StateGrid
+from volatility.data.records import printable
+from volatility.data.runs import Run
+from volatility.data.windows import (
+    SOLVED_MIN_STEP,
+    NeverSolvedError,
+    Window,
+    select_window,
+    with_weights,
+)
+from volatility.stats.assemble import grid_coords
+from volatility.stats.metrics import (
+    SOURCES,
+    decision_changes,
+    ensemble_decision,
+    majority_size,
+    policy_churn,
+    recorded_decisions,
+)
+from volatility.stats.qvalues import iter_q_values
+
+__all__ = ["RunVolatility", "analyze_run", "records_grid_problem", "WindowPiece",
+           "measure_piece", "WindowPlan", "plan_window", "left_out_entry", "sparse_weights_note"]
+
+
+class RunVolatility:
+    """One run's window, measured: what :func:`analyze` averages over reruns.
+
+    Updates whose Q values on the grid are not all finite (NaN or inf anywhere: diverged or
+    damaged weights) have no defined decisions: they are listed in :attr:`non_finite` and
+    :attr:`notes`, the update pairs that touch them are left out of the decision changes (the
+    change fraction divides by the pairs counted) and have NaN churn, and the updates are left
+    out of the majority size. ``q_final`` is the last update's, whatever it holds.
+
+    :meth:`from_records` measures the same from a run's decision records on its probe grid,
+    every update of the window (:attr:`source` says which: ``weights`` or ``records``).
+    """
+
+    source = "weights"
+    """Where the decisions came from: ``weights`` (Q on the grid) or ``records``."""
+
+    def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
+                 threads: int | None = None, device: str | None = None):
+        self._finish(run, index, [measure_piece(run, index, grid, chunk, threads, device)])
+
+    @classmethod
+    def from_pieces(cls, run: Run, index: np.ndarray, pieces: list[WindowPiece]
+                    ) -> RunVolatility:
+        """The window ``index`` measured from its :class:`WindowPiece` s (consecutive pieces of
+        ``index``, in order: :func:`measure_piece`, perhaps on other machines). Each pair of
+        neighbouring pieces is paired across their boundary, so the result is the one
+        ``RunVolatility(run, index, ...)`` computes in one pass, array for array."""
+        self = cls.__new__(cls)
+        self._finish(run, index, pieces)
+        return self
+
+    def _finish(self, run: Run, index: np.ndarray, pieces: list[WindowPiece]) -> None:
+        """Merge ``pieces`` (covering ``index`` in order) into this run's measures."""
+        self.run = run
+        self.updates = index
+        self.steps = run.steps[index]
+        changes = None
+        agree = None
+        churn: list[np.ndarray] = []
+        pairs = 0
+        finite_updates = 0
+        bad: list[np.ndarray] = []
+        previous: WindowPiece | None = None
+        for piece in pieces:
+            if previous is not None:  # the pair across the boundary of two pieces
+                counted, pair_churn, counted_pairs = _count_pairs(
+                    xr.concat([previous.last, piece.first], dim="update"),
+                    np.array([previous.last_ok, piece.first_ok]))
+                changes = counted if changes is None else changes + counted
+                churn.append(pair_churn)
+                pairs += counted_pairs
+            if piece.changes is not None:
+                changes = piece.changes if changes is None else changes + piece.changes
+            churn.extend(piece.churn)
+            pairs += piece.pairs
+            agree = piece.agree if agree is None else agree + piece.agree
+            finite_updates += piece.finite_updates
+            if piece.non_finite.size:
+                bad.append(piece.non_finite)
+            previous = piece
+        n = len(index)
+        self.non_finite = np.concatenate(bad) if bad else np.zeros(0, dtype=np.int64)
+        """The window's updates whose Q is not finite somewhere on the grid."""
+        self.pairs = pairs
+        """The update pairs counted in :attr:`decision_changes` (``n - 1`` when all finite)."""
+        self.decision_changes: xr.DataArray = changes
+        self.change_fraction: xr.DataArray = changes / pairs if pairs else changes * np.nan
+        self.majority_size: xr.DataArray = (agree / finite_updates if finite_updates
+                                            else agree * np.nan)
+        self.churn = np.concatenate(churn)
+        self.q_final: xr.DataArray = pieces[-1].q_last
+        self.notes: list[str] = [self._non_finite_note(n)] if self.non_finite.size else []
+
+    @classmethod
+    def from_records(cls, run: Run, index: np.ndarray, grid: StateGrid,
+                     chunk: int | None = None, threads: int | None = None,
+                     device: str | None = None) -> RunVolatility:
+        """The window ``index`` measured from the run's decision records on ``grid`` (its
+        records' grid: :func:`records_grid_problem` is ``None``): decision changes, change
+        fraction, majority size and churn over every update of the window, the decision
+        being the recorded vote (:func:`volatility.stats.metrics.recorded_decisions`);
+        ``q_final`` from the last update of the window whose weights are kept (a note says
+        which)."""
+        self = cls.__new__(cls)
+        self.source = "records"
+        self.run, self.updates, self.steps = run, index, run.steps[index]
+        cells = int(np.prod(grid.shape))
+        changes = np.zeros(cells, dtype=np.int64)
+        agree = np.zeros(cells, dtype=np.int64)
+        churn: list[np.ndarray] = []
+        previous = None
+        for _, _, greedy, decision in recorded_decisions(run, index):
+            agree += (greedy == decision[:, None, :]).sum(axis=(0, 1))
+            sequence = decision if previous is None else np.concatenate([previous, decision])
+            changed = sequence[1:] != sequence[:-1]
+            changes += changed.sum(0)
+            churn.append(changed.mean(1))
+            previous = decision[-1:]
+        n = len(index)
+        template = xr.DataArray(np.zeros(grid.shape), dims=grid.dims, coords=grid_coords(grid))
+        self.non_finite = np.zeros(0, dtype=np.int64)
+        self.pairs = n - 1
+        self.decision_changes = template.copy(data=changes.reshape(grid.shape)).rename(
+            "decision_changes").assign_attrs(long_name="decision changes along update")
+        self.change_fraction = self.decision_changes / self.pairs
+        self.majority_size = template.copy(data=(agree / n).reshape(grid.shape)).rename(
+            "majority_size")
+        self.churn = np.concatenate(churn)
+        kept = run.weight_updates
+        with_weights = index[np.isin(index, kept)]
+        last = int(with_weights[-1]) if with_weights.size else int(kept[kept <= index[-1]][-1])
+        q = next(iter_q_values(run, grid, [last], chunk, threads, device))
+        self.q_final = q.isel(update=-1).mean("member")
+        where = ("the window's last update" if last == index[-1] else
+                 "the last update of the window with weights" if with_weights.size else
+                 "the last update with weights before the window ends")
+        self.notes = [f"{printable(run.name)}: decision changes, majority size and churn over "
+                      f"all {n} updates of the window from its decision records on its probe "
+                      f"grid (the learner's recorded vote); the final Q surface is update "
+                      f"{last}'s (step {int(run.steps[last])}), {where}, evaluated from its "
+                      "weights"]
+        if not np.isfinite(self.q_final.values).all():
+            self.notes.append(f"{printable(run.name)}: Q is not finite (NaN or inf) on the grid "
+                              f"at update {last}, the final Q surface")
+        return self
+
+    def _non_finite_note(self, n: int) -> str:
+        bad = self.non_finite
+        shown = ", ".join(str(int(u)) for u in bad[:5]) + (", ..." if bad.size > 5 else "")
+        last = (" The final Q surface is the last update's, which is one of them (NaN or inf)."
+                if bad[-1] == self.updates[-1] else "")
+        return (f"{printable(self.run.name)}: Q is not finite (NaN or inf) on the grid at "
+                f"{bad.size} of the window's {n} updates (update {shown}; diverged or damaged "
+                f"weights): their decisions are undefined, so they are left out of the "
+                f"majority size, and the update pairs touching them are left out of the "
+                f"decision changes (the change fraction is over the {self.pairs} pairs left of "
+                f"{n - 1}) and have no churn.{last}")
+
+
+@dataclass
+class WindowPiece:
+    """What consecutive updates of a run's window give on the grid, before they are paired
+    with their neighbours' (:func:`measure_piece`; :meth:`RunVolatility.from_pieces` merges
+    them). Everything in it is a count or a per-pair value, so pieces merge exactly."""
+
+    first: xr.DataArray
+    """The ensemble decision at the piece's first update (``update`` of length 1)."""
+    first_ok: bool
+    """Whether Q is finite everywhere at the first update."""
+    last: xr.DataArray
+    """The ensemble decision at the piece's last update (``update`` of length 1)."""
+    last_ok: bool
+    """Whether Q is finite everywhere at the last update."""
+    changes: xr.DataArray | None
+    """Decision changes per cell over the pairs inside the piece (``None``: one update)."""
+    pairs: int
+    """The pairs inside the piece counted in :attr:`changes`."""
+    churn: list[np.ndarray]
+    """The churn of every pair inside the piece (NaN: a pair with a non-finite update)."""
+    agree: xr.DataArray
+    """The majority size per cell summed over the piece's finite updates."""
+    finite_updates: int
+    """The piece's updates whose Q is finite everywhere."""
+    non_finite: np.ndarray
+    """The piece's updates whose Q is not finite somewhere."""
+    q_last: xr.DataArray
+    """Q at the piece's last update, mean over members (``action`` and the grid's dims)."""
+
+
+def measure_piece(run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
+                  threads: int | None = None, device: str | None = None) -> WindowPiece:
+    """Measure the consecutive updates ``index`` (a piece of a window, or all of it) of
+    ``run`` on ``grid``, streaming Q a chunk at a time (:func:`iter_q_values`): the
+    :class:`WindowPiece` that :meth:`RunVolatility.from_pieces` pairs with its neighbours."""
+    changes = None
+    agree = None
+    churn: list[np.ndarray] = []
+    previous = None  # the last decision of the previous chunk, to pair across chunks
+    previous_ok = np.ones(0, dtype=bool)
+    first = first_ok = last_q = None
+    finite_updates = 0
+    pairs = 0
+    bad: list[np.ndarray] = []
+    for q in iter_q_values(run, grid, index, chunk, threads, device):
+        ok = _finite_updates(q)
+        decisions = ensemble_decision(q)
+        if first is None:
+            first, first_ok = decisions.isel(update=[0]), bool(ok[0])
+        size = majority_size(q, decisions)
+        size = size.sum("update") if ok.all() else size.isel(update=ok).sum("update")
+        agree = size if agree is None else agree + size
+        finite_updates += int(ok.sum())
+        if not ok.all():
+            bad.append(q["update"].values[~ok])
+        if previous is not None:
+            decisions = xr.concat([previous, decisions], dim="update")
+        ok = np.concatenate([previous_ok, ok])
+        if decisions.sizes["update"] >= 2:
+            counted, pair_churn, counted_pairs = _count_pairs(decisions, ok)
+            churn.append(pair_churn)
+            pairs += counted_pairs
+            changes = counted if changes is None else changes + counted
+        previous = decisions.isel(update=[-1])
+        previous_ok = ok[-1:]
+        last_q = q.isel(update=-1)
+    return WindowPiece(first=first, first_ok=first_ok, last=previous,
+                       last_ok=bool(previous_ok[0]), changes=changes, pairs=pairs, churn=churn,
+                       agree=agree, finite_updates=finite_updates,
+                       non_finite=(np.concatenate(bad) if bad
+                                   else np.zeros(0, dtype=np.int64)),
+                       q_last=last_q.mean("member"))
+
+
+def _count_pairs(decisions: xr.DataArray, ok: np.ndarray
+                 ) -> tuple[xr.DataArray, np.ndarray, int]:
+    """The decision changes per cell, the churn per pair and the pairs counted along
+    ``update`` of ``decisions`` (``ok``: which updates have finite Q)."""
+    if ok.all():
+        return (decision_changes(decisions), policy_churn(decisions).values,
+                decisions.sizes["update"] - 1)
+    counted, pair_churn, valid = _changes_between_finite(decisions, ok)
+    return counted, pair_churn, int(valid.sum())
+
+
+def _finite_updates(q: xr.DataArray) -> np.ndarray:
+    """Per update of ``q``: whether every Q value (all members, actions and cells) is finite."""
+    values = q.transpose("update", ...).values
+    return np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1)
+
+
+def _changes_between_finite(decisions: xr.DataArray, ok: np.ndarray
+                            ) -> tuple[xr.DataArray, np.ndarray, np.ndarray]:
+    """Decision changes over the consecutive pairs of finite updates only.
+
+    Returns the changes per cell (as :func:`decision_changes`), the churn per pair (NaN for a
+    pair with a non-finite update) and which pairs were counted.
+    """
+    ordered = decisions.transpose("update", ...)
+    values = ordered.values
+    valid = ok[1:] & ok[:-1]
+    changed = values[1:] != values[:-1]
+    counted = changed[valid].sum(axis=0).astype(np.int64)
+    template = ordered.isel(update=0, drop=True)
+    per_pair = changed.reshape(changed.shape[0], -1).mean(axis=1)
+    per_pair[~valid] = np.nan
+    changes = template.copy(data=counted).rename("decision_changes")
+    changes.attrs = {"long_name": "decision changes along update"}
+    return changes, per_pair, valid
+
+
+def records_grid_problem(run: Run, grid: StateGrid, index: np.ndarray | None = None
+                         ) -> str | None:
+    """Why ``run``'s decision records cannot give its maps on ``grid`` (at the updates
+    ``index``), or ``None`` when they can: the run declares its records' grid
+    (``decision_records.grid``), it is ``grid``, the probe states are its states, and every
+    update asked for has a record."""
+    if run.decision_records is None:
+        return f"{run.name} keeps no decision records"
+    recorded = StateGrid.of_records(run)
+    if recorded is None:
+        return f"{run.name}'s decision records declare no grid (decision_records.grid)"
+    if not grid.same_as(recorded):
+        return (f"the grid {grid.spec} ({grid.fixed_spec}) is not {run.name}'s records' grid "
+                f"{recorded.spec} ({recorded.fixed_spec})")
+    probe = np.asarray(run.decision_records["probe_state"].values, dtype=np.float32)
+    states = grid.states().reshape(-1, len(grid.state_variables)).astype(np.float32)
+    if probe.shape != states.shape or not np.array_equal(probe, states):
+        return (f"{run.name}'s probe states are not the states of the grid its records "
+                "declare")
+    if index is not None:
+        recorded_updates = np.asarray(run.decision_records["update"].values, dtype=np.int64)
+        missing = ~np.isin(index, recorded_updates)
+        if missing.any():
+            return (f"update {int(index[missing][0])} of {run.name}'s window has no decision "
+                    "record")
+    return None
+
+
+@dataclass(frozen=True)
+class WindowPlan:
+    """How one run's window is measured: from its decision records (every update of
+    ``index``), or from its weights at the updates ``kept`` (``sparse``: fewer than ``index``,
+    a run keeping weights every k > 1 updates)."""
+
+    index: np.ndarray
+    records: bool
+    kept: np.ndarray
+    sparse: bool
+
+
+def plan_window(run: Run, grid: StateGrid, window: Window, min_step: int,
+                source: str) -> WindowPlan:
+    """The window of ``run`` and where its decisions come from (raises
+    :class:`NeverSolvedError`/:class:`EmptyWindowError`; ValueError for ``source``)."""
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}: use one of {', '.join(SOURCES)}")
+    index = select_window(run, window, min_step)
+    if source != "weights":
+        problem = records_grid_problem(run, grid, index)
+        if problem is None:
+            return WindowPlan(index, True, index, False)
+        if source == "records":
+            raise ValueError(f"{problem}: its decision records cannot give the maps (use "
+                             "source='weights', or the records' grid)")
+    kept = with_weights(run, index, window)
+    return WindowPlan(index, False, kept, kept is not index)
+
+
+def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
+                min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
+                threads: int | None = None, device: str | None = None,
+                source: str = "auto") -> RunVolatility:
+    """Measure one run's window (raises :class:`NeverSolvedError`/:class:`EmptyWindowError`).
+
+    ``source``: ``auto`` reads the decisions from the run's decision records when they were
+    made on ``grid`` (``decision_records.grid``, the default grid of such a run: every update of
+    the window, :meth:`RunVolatility.from_records`), else from the weights; ``weights`` or
+    ``records`` choose (``records`` raises ValueError where they cannot serve). On the weights
+    path, a run that keeps its weights only every ``checkpoint_every`` > 1 updates is measured
+    on the grid at the window's updates that have weights; its decision records, where it keeps
+    them, give the change fraction on its probe states over every update of the window (a
+    note)."""
+    grid = grid or StateGrid(state_variables=run.state_variables)
+    plan = plan_window(run, grid, window, min_step, source)
+    if plan.records:
+        return RunVolatility.from_records(run, plan.index, grid, chunk, threads, device)
+    measured = RunVolatility(run, plan.kept, grid, chunk, threads, device)
+    if plan.sparse:
+        measured.notes.append(sparse_weights_note(run, plan.index, plan.kept))
+    return measured
+
+
+def sparse_weights_note(run: Run, index: np.ndarray, kept: np.ndarray) -> str:
+    """What the grid maps of a run with sparse weights are, and what its records say."""
+    from volatility.stats.metrics import change_fraction, probe_decisions
+
+    note = (f"{printable(run.name)} keeps weights every {run.checkpoint_every} updates: its grid "
+            f"maps use the {kept.size} of the window's {index.size} updates that have them "
+            f"(decisions {run.checkpoint_every} updates apart)")
+    if run.decision_records is None:
+        return note + "; it keeps no decision records"
+    probe = probe_decisions(run, index, source="records")
+    fraction = float(change_fraction(probe["decision"]).mean())
+    return (note + f"; on its {probe.sizes['state']} probe states its decision records give a "
+            f"mean change fraction of {fraction:.4f} over all {index.size} updates "
+            "(vol.probe_decisions)")
+
+
+def left_out_entry(run: Run, error: Exception) -> dict:
+    """The ``left_out`` entry of a run without the window."""
+    return {"run": printable(run.name), "path": printable(run.path),
+            "ensemble_size": run.ensemble_size, "seed": run.seed,
+            "reason": "never solved" if isinstance(error, NeverSolvedError)
+            else "empty window", "message": str(error)}
