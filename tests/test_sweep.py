@@ -178,3 +178,22 @@ def test_an_unreachable_scheduler_is_a_one_line_error():
     with pytest.raises(ClusterError, match="cannot reach the dask scheduler"):
         with cluster_client(scheduler="tcp://127.0.0.1:9", timeout=2):
             pass
+
+
+@pytest.mark.parametrize("command", ["train", "analyze"])
+def test_an_unreachable_scheduler_stops_the_command_in_one_line(tmp_path, monkeypatch, command):
+    """Through the CLI, with dask's connect timeout from the environment (as a user sets it)."""
+    monkeypatch.setenv("DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT", "2s")
+    out = tmp_path / "x"
+    if command == "train":
+        result = volatility(*SWEEP, "--scheduler", "tcp://127.0.0.1:9", "--out", str(out))
+        assert not out.exists()
+    else:
+        runs = tmp_path / "runs"
+        assert volatility(*SWEEP, "--out", str(runs)).returncode == 0
+        before = sorted(p.relative_to(runs) for p in runs.rglob("*"))
+        result = volatility("analyze", str(runs), "--window", "all", "--scheduler",
+                            "tcp://127.0.0.1:9")
+        assert sorted(p.relative_to(runs) for p in runs.rglob("*")) == before
+    assert_one_line_error(result, "cannot reach the dask scheduler at 'tcp://127.0.0.1:9'",
+                          "--workers N")

@@ -28,14 +28,16 @@ class ClusterError(RuntimeError):
 
 @contextlib.contextmanager
 def cluster_client(workers: int | None = None, scheduler: str | None = None, *,
-                   timeout: float = 20.0) -> Iterator[Any]:
+                   timeout: float | str | None = None) -> Iterator[Any]:
     """A :class:`distributed.Client` for the life of the block.
 
     ``workers``: start a LocalCluster of that many worker processes, one thread each (closed
     with the block); ``scheduler``: connect to an existing scheduler (``tcp://host:8786``;
     the cluster is left running). Exactly one of the two. Raise :class:`ClusterError` if
     distributed is missing, the arguments are wrong or the scheduler cannot be reached within
-    ``timeout`` seconds.
+    ``timeout`` (seconds or a dask duration such as ``"5s"``; default dask's
+    ``distributed.comm.timeouts.connect``, 30 s unless configured, e.g. with the environment
+    variable ``DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=5s``).
     """
     if (workers is None) == (scheduler is None):
         raise ClusterError("give either --workers N (a local cluster) or --scheduler ADDRESS "
@@ -49,7 +51,8 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, *,
                            "'dask[distributed]'") from None
     if scheduler is not None:
         try:
-            client = distributed.Client(scheduler, timeout=timeout)
+            client = distributed.Client(scheduler, **({} if timeout is None
+                                                      else {"timeout": timeout}))
         except (OSError, TimeoutError, ValueError) as error:
             reason = str(error).splitlines()[0] if str(error) else type(error).__name__
             raise ClusterError(f"cannot reach the dask scheduler at {scheduler!r} ({reason}); "

@@ -13,12 +13,11 @@ environment whose spaces are not 1-D Boxes, is a one-line ``ValueError`` saying 
 
 from __future__ import annotations
 
-import re
 from typing import Any
 
 import numpy as np
 
-from agents.tasks.spec import StateVariable, TaskSpec
+from agents.tasks.gym_env import GymEnvTask, env_slug, variable_names
 
 __all__ = ["GymBoxTask", "OBSERVATION_NAMES", "ACTION_NAMES", "TASK_GRIDS", "env_slug",
            "EVALUATION_STEPS", "EXPLORATION_CAP"]
@@ -57,16 +56,12 @@ TASK_GRIDS: dict[str, dict[str, tuple[float, float, int]]] = {
 environments grid their first two variables over the probe states' range."""
 
 
-def env_slug(env_id: str) -> str:
-    """A gymnasium id as the first part of a run's name: ``BipedalWalker-v3`` ->
-    ``bipedalwalker-v3`` (letters, digits and ``-`` only)."""
-    return re.sub(r"[^a-z0-9]+", "-", env_id.split(":")[-1].lower()).strip("-")
-
-
-class GymBoxTask(TaskSpec):
+class GymBoxTask(GymEnvTask):
     """A gymnasium environment with 1-D Box observations and Box actions."""
 
     id = "gym"
+    example_id = "BipedalWalker-v3"
+    default_fps = 50.0
 
     def __init__(self, env_id: str = "BipedalWalker-v3", kwargs: dict[str, Any] | None = None,
                  *, evaluation_steps: int | None = None,
@@ -79,37 +74,26 @@ class GymBoxTask(TaskSpec):
             raise ValueError("evaluation_steps and exploration_cap must be >= 1")
         self.exploration_cap = int(exploration_cap)
         self.episode_limit: int | None = None
-        env = self.make()
-        try:
-            obs, act = env.observation_space, env.action_space
+
+        def check(act) -> None:
             if not isinstance(act, gym.spaces.Box):
                 raise ValueError(
                     f"{self.env_id} has {type(act).__name__} actions; DDPG needs continuous "
                     "(Box) actions: train a discrete-action task with the crowd Q-learners")
-            if not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
-                raise ValueError(
-                    f"{self.env_id} observes {obs}; this learner needs a 1-D Box observation "
-                    "(a vector of numbers)")
             if len(act.shape) != 1 or not (np.all(np.isfinite(act.low))
                                            and np.all(np.isfinite(act.high))):
                 raise ValueError(f"{self.env_id}'s actions {act} need finite bounds and one "
                                  "dimension, as DDPG's tanh actor spans them")
-            threshold = (env.spec.reward_threshold if env.spec is not None else None)
-            limit = env.spec.max_episode_steps if env.spec is not None else None
-        finally:
-            env.close()
-        self.episode_limit = int(limit) if limit else None
+
+        facts = self.inspect(check)
+        obs, act, threshold = facts.observation_space, facts.action_space, facts.reward_threshold
+        self.episode_limit, self.fps = facts.episode_limit, facts.fps
         if evaluation_steps is None:  # the paper's 2000 for the walker, else the env's own limit
             evaluation_steps = (EVALUATION_STEPS if self.env_id.startswith("BipedalWalker")
                                 else self.episode_limit or EVALUATION_STEPS)
         self.evaluation_steps = int(evaluation_steps)
-        names = OBSERVATION_NAMES.get(self.env_id)
-        if names is None or len(names) != obs.shape[0]:
-            names = tuple(f"obs{i}" for i in range(obs.shape[0]))
-        self.state = tuple(StateVariable(n, "") for n in names)
-        actions = ACTION_NAMES.get(self.env_id)
-        if actions is None or len(actions) != act.shape[0]:
-            actions = tuple(f"a{i}" for i in range(act.shape[0]))
+        self.name_state(OBSERVATION_NAMES.get(self.env_id), None, int(obs.shape[0]))
+        actions = variable_names(ACTION_NAMES.get(self.env_id), int(act.shape[0]), "a")
         self.action_space = {"kind": "box", "low": [float(v) for v in act.low],
                              "high": [float(v) for v in act.high], "names": list(actions)}
         self.solved_threshold = float(solved_threshold if solved_threshold is not None
@@ -145,57 +129,5 @@ class GymBoxTask(TaskSpec):
         return min(self.exploration_cap, self.episode_limit)
 
     @property
-    def slug(self) -> str:
-        """The first part of this task's run names (:func:`env_slug`)."""
-        return env_slug(self.env_id)
-
-    @property
     def action_dim(self) -> int:
         return len(self.action_space["low"])
-
-    def make(self, max_episode_steps: int | None = None, render_mode: str | None = None):
-        """A new environment (``max_episode_steps`` replaces the registered time limit);
-        a one-line ``ValueError`` if gymnasium cannot make it."""
-        import gymnasium as gym
-
-        options: dict[str, Any] = dict(self.kwargs)
-        if max_episode_steps is not None:
-            options["max_episode_steps"] = int(max_episode_steps)
-        if render_mode is not None:
-            options["render_mode"] = render_mode
-        try:
-            return gym.make(self.env_id, **options)
-        except gym.error.Error as error:
-            raise ValueError(f"gymnasium cannot make {self.env_id!r} ({error}); give a "
-                             "registered id such as BipedalWalker-v3") from None
-        except (ImportError, ModuleNotFoundError) as error:
-            raise ValueError(f"{self.env_id} needs a package that is not installed ({error}); "
-                             "for Box2D environments: pip install 'gymnasium[box2d]'") from None
-        except TypeError as error:
-            raise ValueError(f"{self.env_id} refuses the settings {options} ({error})") from None
-
-    def choose_grid(self, probe: np.ndarray) -> None:
-        """Set the default analysis grid (where none is known, the first two variables over the
-        range of the ``probe`` states, widened by a tenth) and the reference state: the probe
-        state nearest the probe states' median, in units of their spread."""
-        if not self.grid:
-            names = self.state_names[:2]
-            grid = {}
-            for k, name in enumerate(names):
-                lo, hi = float(probe[:, k].min()), float(probe[:, k].max())
-                pad = 0.1 * (hi - lo) if hi > lo else 1.0
-                grid[name] = (lo - pad, hi + pad, 64)
-            self.grid = grid
-        spread = probe.std(0)
-        spread[spread == 0] = 1.0
-        distance = np.abs((probe - np.median(probe, 0)) / spread).sum(1)
-        self.reference_state = tuple(float(v) for v in probe[int(np.argmin(distance))])
-
-    @property
-    def control_dt(self) -> float:
-        """Seconds per step: ``1 / metadata['render_fps']`` of the environment (the walker: 50)."""
-        env = self.make()
-        try:
-            return 1.0 / float(env.metadata.get("render_fps") or 50)
-        finally:
-            env.close()

@@ -30,8 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.tasks.gym_box import env_slug
-from agents.tasks.spec import StateVariable, TaskSpec
+from agents.tasks.gym_env import GymEnvTask
 
 __all__ = ["GymDiscreteTask", "OBSERVATION_NAMES", "OBSERVATION_UNITS", "ACTION_VALUES",
            "TASK_GRIDS", "TASK_FIXED", "DEFAULT_EVALUATION_STEPS"]
@@ -77,7 +76,7 @@ TASK_FIXED: dict[str, dict[str, float]] = {
 """The values of the variables off a known grid (the cart at rest in the middle)."""
 
 
-class GymDiscreteTask(TaskSpec):
+class GymDiscreteTask(GymEnvTask):
     """A gymnasium environment with a 1-D Box observation and Discrete actions.
 
     ``solved_threshold`` defaults to the environment's ``spec.reward_threshold`` (CartPole-v1:
@@ -85,6 +84,8 @@ class GymDiscreteTask(TaskSpec):
     """
 
     id = "gym-discrete"
+    example_id = "CartPole-v1"
+    default_fps = 30.0
 
     def __init__(self, env_id: str = "CartPole-v1", kwargs: dict[str, Any] | None = None, *,
                  evaluation_steps: int | None = None, solved_threshold: float | None = None):
@@ -94,37 +95,25 @@ class GymDiscreteTask(TaskSpec):
         self.kwargs = dict(kwargs or {})
         if evaluation_steps is not None and evaluation_steps < 1:
             raise ValueError(f"evaluation_steps must be >= 1, got {evaluation_steps}")
-        env = self.make()
-        try:
-            obs, act = env.observation_space, env.action_space
-            if not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
-                raise ValueError(f"{self.env_id} observes {obs}; this task needs a 1-D Box "
-                                 "observation (a vector of numbers)")
+
+        def check(act) -> None:
             if not isinstance(act, gym.spaces.Discrete):
                 raise ValueError(f"{self.env_id} has {type(act).__name__} actions; this task "
                                  "needs Discrete actions (continuous ones are the task 'gym')")
             if int(act.n) > 127:
                 raise ValueError(f"{self.env_id} has {int(act.n)} actions; the run format "
                                  "keeps an action index in an int8, so at most 127")
-            threshold = env.spec.reward_threshold if env.spec is not None else None
-            limit = env.spec.max_episode_steps if env.spec is not None else None
-            low, high = np.asarray(obs.low, np.float64), np.asarray(obs.high, np.float64)
-            fps = env.metadata.get("render_fps")
-        finally:
-            env.close()
-        self.episode_limit = int(limit) if limit else None
+
+        facts = self.inspect(check)
+        obs, act, threshold = facts.observation_space, facts.action_space, facts.reward_threshold
+        low, high = np.asarray(obs.low, np.float64), np.asarray(obs.high, np.float64)
+        self.episode_limit, self.fps = facts.episode_limit, facts.fps
         self.evaluation_steps = int(evaluation_steps if evaluation_steps is not None
                                     else self.episode_limit or DEFAULT_EVALUATION_STEPS)
         self.observation_low, self.observation_high = low, high
-        self.fps = float(fps) if fps else None
-        dim = int(obs.shape[0])
-        names = OBSERVATION_NAMES.get(self.env_id)
-        if names is None or len(names) != dim:
-            names = tuple(f"obs{i}" for i in range(dim))
-        units = OBSERVATION_UNITS.get(self.env_id) if names == OBSERVATION_NAMES.get(
-            self.env_id) else None
-        units = units or ("",) * dim
-        self.state = tuple(StateVariable(n, u) for n, u in zip(names, units))
+        known_names = OBSERVATION_NAMES.get(self.env_id)
+        self.name_state(known_names, OBSERVATION_UNITS.get(self.env_id), int(obs.shape[0]))
+        names = self.state_names
         values, name = ACTION_VALUES.get(self.env_id, ((), "action"))
         if len(values) != int(act.n):
             values, name = tuple(float(i) for i in range(int(act.n))), "action"
@@ -163,60 +152,9 @@ class GymDiscreteTask(TaskSpec):
         return meta
 
     @property
-    def slug(self) -> str:
-        """The first part of this task's run names (``CartPole-v1`` -> ``cartpole-v1``)."""
-        return env_slug(self.env_id)
-
-    @property
     def action_count(self) -> int:
         """The number of actions."""
         return len(self.action_space["values"])
-
-    def make(self, max_episode_steps: int | None = None, render_mode: str | None = None):
-        """A new environment (``max_episode_steps`` replaces the registered time limit); a
-        one-line ``ValueError`` if gymnasium cannot make it."""
-        import gymnasium as gym
-
-        options: dict[str, Any] = dict(self.kwargs)
-        if max_episode_steps is not None:
-            options["max_episode_steps"] = int(max_episode_steps)
-        if render_mode is not None:
-            options["render_mode"] = render_mode
-        try:
-            return gym.make(self.env_id, **options)
-        except gym.error.Error as error:
-            raise ValueError(f"gymnasium cannot make {self.env_id!r} ({error}); give a "
-                             "registered id such as CartPole-v1 (an environment of your own "
-                             "must be registered before it is made)") from None
-        except (ImportError, ModuleNotFoundError) as error:
-            raise ValueError(f"{self.env_id} needs a package that is not installed "
-                             f"({error})") from None
-        except TypeError as error:
-            raise ValueError(f"{self.env_id} refuses the settings {options} ({error})") from None
-
-    def choose_grid(self, states: np.ndarray) -> None:
-        """Where no grid is known: the first two variables over the range of ``states``
-        (visited ones, ``[N, state_dim]``) widened by a tenth, 64 x 64; and the reference
-        state, the one of ``states`` nearest their median in units of their spread."""
-        states = np.asarray(states, dtype=np.float64).reshape(-1, self.state_dim)
-        if not len(states):
-            raise ValueError("choose_grid needs at least one visited state")
-        if not self.grid:
-            grid = {}
-            for k, name in enumerate(self.state_names[:2]):
-                lo, hi = float(states[:, k].min()), float(states[:, k].max())
-                pad = 0.1 * (hi - lo) if hi > lo else 1.0
-                grid[name] = (lo - pad, hi + pad, 64)
-            self.grid = grid
-        spread = states.std(0)
-        spread[spread == 0] = 1.0
-        distance = np.abs((states - np.median(states, 0)) / spread).sum(1)
-        self.reference_state = tuple(float(v) for v in states[int(np.argmin(distance))])
-
-    @property
-    def control_dt(self) -> float:
-        """Seconds per step: ``1 / metadata['render_fps']`` (CartPole: 50), else 1/30."""
-        return 1.0 / (self.fps or 30.0)
 
     def __repr__(self) -> str:
         return f"GymDiscreteTask({self.env_id!r})"

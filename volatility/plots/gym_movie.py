@@ -37,7 +37,7 @@ import xarray as xr
 from volatility.data.grid import StateGrid
 from volatility.data.records import RunError
 from volatility.data.runs import Run, open_run
-from volatility.plots.video import FORMATS, write_atomically
+from volatility.plots.video import movie_destination, write_atomically
 
 __all__ = ["gym_episode", "gym_movie_frames", "gym_movie", "is_gym_discrete", "BASE_SIZE",
            "FOLLOW_POINTS", "MAX_FRAMES"]
@@ -386,15 +386,7 @@ def gym_movie(run: RunLike, out: str | os.PathLike | None = None, update: int | 
     The file is written beside its destination and renamed into place.
     """
     first = _open(run)
-    fmt = (format or (Path(out).suffix.lstrip(".").lower() if out else "mp4")) or "mp4"
-    if fmt not in FORMATS:
-        raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
-    if fps is not None and not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be a positive number, got {fps}")
-    path = Path(out) if out is not None else (first.path.absolute().parent / "analysis"
-                                              / f"movie-{first.name}.{fmt}")
-    if path.suffix.lower() != f".{fmt}":
-        path = path.with_name(path.name + f".{fmt}")
+    path, fmt = movie_destination(out, first.path.parent / first.name, format, fps)
     stream, count, episode = _frames(first, update, evaluation, steps, every, slice, grid,
                                      width, progress)
     rate = fps if fps is not None else episode.attrs["fps"] / every

@@ -10,6 +10,7 @@ error while the frames are produced (reading a run) is a
 from __future__ import annotations
 
 import errno
+import math
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -18,7 +19,7 @@ import numpy as np
 
 from volatility.data.records import RunError
 
-__all__ = ["FORMATS", "MovieWriteError", "write_movie", "write_atomically"]
+__all__ = ["FORMATS", "MovieWriteError", "write_movie", "write_atomically", "movie_destination"]
 
 FORMATS = ("mp4", "gif")
 
@@ -29,6 +30,22 @@ class MovieWriteError(OSError):
     nothing was written and an earlier file at the destination is unchanged."""
 
 
+def movie_destination(out: str | os.PathLike | None, run_path: Path, format: str | None,
+                      fps: float | None) -> tuple[Path, str]:
+    """``(path, format)`` of a one-run movie: ``out`` (its suffix added where it lacks the
+    format's), else ``analysis/movie-<run>.<format>`` beside the run at ``run_path``; the
+    format from ``format`` or ``out``'s suffix (default mp4). A ``ValueError`` for an unknown
+    format or an ``fps`` that is not a positive number."""
+    fmt = (format or (Path(out).suffix.lstrip(".").lower() if out else "mp4")) or "mp4"
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number, got {fps}")
+    path = Path(out) if out is not None else (run_path.absolute().parent / "analysis"
+                                              / f"movie-{run_path.name}.{fmt}")
+    if path.suffix.lower() != f".{fmt}":
+        path = path.with_name(path.name + f".{fmt}")
+    return path, fmt
 
 
 def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLike,

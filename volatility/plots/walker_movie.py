@@ -44,7 +44,7 @@ import xarray as xr
 
 from volatility.data.records import RunError, read_records
 from volatility.data.runs import Run, open_run
-from volatility.plots.video import FORMATS, write_atomically
+from volatility.plots.video import movie_destination, write_atomically
 
 __all__ = ["walker_episode", "walker_movie_frames", "walker_movie", "choose_evaluation",
            "checkpoint_actor", "ResimulationWarning", "MAX_FRAMES", "BASE_SIZE"]
@@ -452,15 +452,7 @@ def walker_movie(run: RunLike, out: str | os.PathLike | None = None,
     The file is written beside its destination and renamed into place.
     """
     first = _open(run)
-    fmt = (format or (Path(out).suffix.lstrip(".").lower() if out else "mp4")) or "mp4"
-    if fmt not in FORMATS:
-        raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
-    if fps is not None and not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be a positive number, got {fps}")
-    path = Path(out) if out is not None else (first.path.absolute().parent / "analysis"
-                                              / f"movie-{first.name}.{fmt}")
-    if path.suffix.lower() != f".{fmt}":
-        path = path.with_name(path.name + f".{fmt}")
+    path, fmt = movie_destination(out, first.path.parent / first.name, format, fps)
     stream, count, episode = _frames(first, evaluation, update, steps, every, width, progress)
     rate = fps if fps is not None else episode.attrs["fps"] / every
     write_atomically(path, fmt, stream, rate)
