@@ -8,7 +8,9 @@ interleaved, each into a fresh folder:
   size's seeds in one lockstep group (the default without ``--workers``);
 * ``serial-1``: the same on one thread (what one worker does alone);
 * ``workers``: ``--workers 2``: a LocalCluster of two single-threaded worker processes, the
-  seeds cut into an even share per worker (``--seeds-per-group`` default), one task per group.
+  seeds cut into an even share per worker (``--seeds-per-group`` default), one task per group;
+* ``workers-whole``: the same with ``--seeds-per-group`` = all seeds, so the groups (and the
+  bits) are the serial sweep's and only the ensemble sizes run side by side.
 
 Goal: ``workers`` within 10% of ``serial`` in env steps per second (the engine costs nothing).
 The table also gives the scaling model: tasks per sweep, the bytes a task moves between the
@@ -39,7 +41,7 @@ def folder_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def train(out: Path, sizes, seeds: int, steps: int, extra: list[str]) -> float:
+def train(out: Path, sizes, seeds: int, steps: int, extra: list[str]) -> tuple[float, str]:
     command = [sys.executable, "-m", "volatility", "train", "swingup", "--ensemble-size",
                *map(str, sizes), "--seeds", f"0-{seeds - 1}", "--steps", str(steps),
                "--out", str(out), "--no-progress", *extra]
@@ -48,7 +50,7 @@ def train(out: Path, sizes, seeds: int, steps: int, extra: list[str]) -> float:
     seconds = time.perf_counter() - t0
     if result.returncode != 0:
         raise SystemExit(f"{' '.join(command)} failed: {result.stderr.strip()}")
-    return seconds
+    return seconds, result.stdout
 
 
 def task_bytes(sizes, seeds: int, steps: int, workers: int) -> dict:
@@ -81,21 +83,26 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--ways", nargs="+", default=["serial", "serial-1", "workers"],
-                        choices=["serial", "serial-1", "workers"],
+                        choices=["serial", "serial-1", "workers", "workers-whole"],
                         help="which ways to time (serial is always timed: the reference)")
     parser.add_argument("--json", type=Path, default=RESULTS)
     args = parser.parse_args()
     ways = {"serial": ["--threads", "2"], "serial-1": ["--threads", "1"],
-            "workers": ["--workers", "2"]}
+            "workers": ["--workers", "2"],
+            "workers-whole": ["--workers", "2", "--seeds-per-group", str(args.seeds)]}
     ways = {w: extra for w, extra in ways.items() if w == "serial" or w in args.ways}
     seconds: dict[str, list[float]] = {w: [] for w in ways}
     written: dict[str, int] = {}
+    busy: dict[str, list[str]] = {}
     root = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
     try:
         for _ in range(args.repeats):
             for way, extra in ways.items():
                 out = root / way
-                seconds[way].append(train(out, args.sizes, args.seeds, args.steps, extra))
+                took, printed = train(out, args.sizes, args.seeds, args.steps, extra)
+                seconds[way].append(took)
+                busy[way] = [line for line in printed.splitlines()
+                             if "s of worker time" in line or " groups on " in line]
                 written[way] = folder_bytes(out)
                 shutil.rmtree(out)
     finally:
@@ -112,6 +119,9 @@ def main() -> None:
     for way in ways:
         print(f"| {way} | {best[way]:.1f} | {steps / best[way]:.0f} | "
               f"{best['serial'] / best[way]:.2f} |")
+    for way, lines in busy.items():
+        if lines:
+            print(f"{way}, last repetition: " + "; ".join(lines))
     if "workers" not in best:
         return
     per_task_write = written["workers"] / moved["tasks"]
@@ -126,7 +136,7 @@ def main() -> None:
               "repeats": args.repeats, "seconds": seconds, "best_seconds": best,
               "env_steps_per_second": {w: steps / b for w, b in best.items()},
               "workers_vs_serial": best["serial"] / best["workers"],
-              "bytes_written": written, **moved}
+              "bytes_written": written, "worker_time": busy, **moved}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(record, indent=1))
     print(f"wrote {args.json}")

@@ -8,6 +8,11 @@ writer's runs, ``docs/run-format.md``); readers run the quick form (every implie
 exists, every record file is long enough) when they open a run, and ``volatility check`` and
 ``volatility train --resume`` the full form (every chunk up to the counts decodes, every counted
 record line parses).
+
+The checks are written once for any place a run is kept: :func:`check_layout` (the stores of
+``run.json``, then the records), :func:`check_arrays` (the arrays of one opened store) and
+:func:`check_records` take the way to reach files as functions;
+:func:`agents.core.remote.check_remote_run` reaches them through an object listing.
 """
 
 from __future__ import annotations
@@ -16,10 +21,10 @@ import itertools
 import json
 import math
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from pathlib import Path, PurePath
+from typing import Any, TypeVar
 
 import zarr
 
@@ -33,6 +38,11 @@ REPLAY_ARRAYS = ("state", "action", "reward", "next_state")
 """The arrays every replay.zarr holds."""
 RECORDS = (("training.jsonl", "training_bytes", "episodes"),
            ("evaluation.jsonl", "evaluation_bytes", "evaluations"))
+"""The JSON-lines record files: ``(file, counts key of its bytes, counts key of its lines)``."""
+RunPath = TypeVar("RunPath", bound=PurePath)
+"""A run's paths: :class:`~pathlib.Path` locally, ``UrlPath`` on object storage."""
+StoreCheck = Callable[..., "list[Damage]"]
+"""A check of one store of a run, called as :func:`check_layout` says."""
 
 
 @dataclass(frozen=True)
@@ -66,8 +76,9 @@ def _chunk_rows(array: zarr.Array, count: int) -> Iterator[tuple[int, int]]:
         yield start, min(start + step, count)
 
 
-def _missing_chunks(array: zarr.Array, folder: Path, count: int) -> list[str]:
-    """Chunk keys implied by the first ``count`` rows that have no file (local v3 stores)."""
+def missing_chunks(array: Any, count: int, exists: Callable[[str], bool]) -> list[str]:
+    """Chunk keys implied by the first ``count`` rows of ``array`` (zarr 3 metadata, or any
+    with ``encode_chunk_key``) for which ``exists(key)`` is false."""
     metadata = array.metadata
     encode = getattr(metadata, "encode_chunk_key", None)
     if encode is None or array.ndim == 0:
@@ -77,9 +88,71 @@ def _missing_chunks(array: zarr.Array, folder: Path, count: int) -> list[str]:
     missing = []
     for coords in itertools.product(range(rows), *(range(g) for g in grid)):
         key = encode(coords)
-        if not (folder / key).is_file():
+        if not exists(key):
             missing.append(key)
     return missing
+
+
+def check_arrays(store: RunPath, names: Sequence[str], dim: str, count: int, *,
+                 open_array: Callable[[str], tuple[Any, list[str]]],
+                 chunk_test: Callable[[str], Callable[[str], bool]],
+                 decode: Callable[[RunPath, Any, int], list[Damage]] | None,
+                 members: int | None, required: tuple[str, ...],
+                 fixed: tuple[str, ...]) -> list[Damage]:
+    """The damage in the arrays ``names`` of the opened store ``store`` (the checks of
+    :func:`check_store`, however the store is reached): the ``required`` and ``fixed`` arrays
+    exist, ``member`` dimensions hold ``members``, arrays along ``dim`` hold ``count`` rows (a
+    fixed array: all its rows) with every chunk, and then ``decode(path, array, rows)`` gives
+    the damage of decoding them (``None``: no decoding).
+
+    ``open_array(name)`` gives the array and its dimension names (it raises when the metadata
+    is unreadable); ``chunk_test(name)`` a test of whether a chunk key of that array exists.
+    """
+    damage = [Damage(store / name, "is missing (run.json or the format requires it)")
+              for name in (*required, *(f for f in fixed if f not in required))
+              if name not in names]
+    for name in names:
+        path = store / name
+        try:
+            array, dims = open_array(name)
+        except Exception as error:  # zarr raises many kinds for unreadable metadata
+            damage.append(Damage(path, f"has unreadable metadata ({type(error).__name__})"))
+            continue
+        held = array.shape[dims.index("member")] if "member" in dims else None
+        if members is not None and held is not None and held != members:
+            damage.append(Damage(path, f"has {held} members but run.json says ensemble_size "
+                                       f"{members}"))
+        rows = count
+        if name in fixed and array.ndim:
+            rows = array.shape[0]  # a fixed array is whole from its creation
+        elif not dims or dims[0] != dim or count <= 0:
+            continue
+        if array.shape[0] < rows:
+            damage.append(Damage(path, f"holds {array.shape[0]} {dim}s but run.json counts "
+                                       f"{count}"))
+            continue
+        missing = missing_chunks(array, rows, chunk_test(name))
+        if missing:
+            more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+            damage.append(Damage(path / missing[0], f"chunk file is missing{more} (it would "
+                                                    "read as zeros)"))
+            continue
+        if decode is not None:
+            damage += decode(path, array, rows)
+    return damage
+
+
+def _decode_chunks(path: Path, array: zarr.Array, rows: int) -> list[Damage]:
+    """The first chunk of ``array``'s first ``rows`` rows that does not decode, if any (read
+    chunk by chunk)."""
+    for start, stop in _chunk_rows(array, rows):
+        try:
+            array[start:stop]
+        except Exception as error:
+            key = array.metadata.encode_chunk_key((start // array.chunks[0],
+                                                   *[0] * (array.ndim - 1)))
+            return [Damage(path / key, f"cannot be decoded ({type(error).__name__}: {error})")]
+    return []
 
 
 def check_store(store: Path, dim: str, count: int, *, decode: bool = True,
@@ -99,67 +172,43 @@ def check_store(store: Path, dim: str, count: int, *, decode: bool = True,
         names = sorted(group.array_keys())
     except Exception as error:  # zarr raises many kinds for unreadable metadata
         return [Damage(store, f"cannot be opened ({type(error).__name__}: {error})")]
-    damage = [Damage(store / name, "is missing (run.json or the format requires it)")
-              for name in (*required, *(f for f in fixed if f not in required))
-              if name not in names]
-    for name in names:
-        path = store / name
-        try:
-            array = group[name]
-            dims = list(array.metadata.dimension_names or [])
-        except Exception as error:
-            damage.append(Damage(path, f"has unreadable metadata ({type(error).__name__})"))
-            continue
-        held = array.shape[dims.index("member")] if "member" in dims else None
-        if members is not None and held is not None and held != members:
-            damage.append(Damage(path, f"has {held} members but run.json says ensemble_size "
-                                       f"{members}"))
-        rows = count
-        if name in fixed and array.ndim:
-            rows = array.shape[0]  # a fixed array is whole from its creation
-        elif not dims or dims[0] != dim or count <= 0:
-            continue
-        if array.shape[0] < rows:
-            damage.append(Damage(path, f"holds {array.shape[0]} {dim}s but run.json counts "
-                                       f"{count}"))
-            continue
-        missing = _missing_chunks(array, path, rows)
-        if missing:
-            more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
-            damage.append(Damage(path / missing[0], f"chunk file is missing{more} (it would "
-                                                    "read as zeros)"))
-            continue
-        if decode:
-            for start, stop in _chunk_rows(array, rows):
-                try:
-                    array[start:stop]
-                except Exception as error:
-                    key = array.metadata.encode_chunk_key((start // array.chunks[0],
-                                                           *[0] * (array.ndim - 1)))
-                    damage.append(Damage(path / key, f"cannot be decoded "
-                                                     f"({type(error).__name__}: {error})"))
-                    break
-    return damage
+
+    def open_array(name: str) -> tuple[zarr.Array, list[str]]:
+        array = group[name]
+        return array, list(array.metadata.dimension_names or [])
+
+    def chunk_test(name: str) -> Callable[[str], bool]:
+        folder = store / name
+        return lambda key: (folder / key).is_file()
+
+    return check_arrays(store, names, dim, count, open_array=open_array, chunk_test=chunk_test,
+                        decode=_decode_chunks if decode else None, members=members,
+                        required=required, fixed=fixed)
 
 
-def _check_records(run_dir: Path, counts: dict[str, Any], decode: bool) -> list[Damage]:
+def check_records(run: RunPath, counts: dict[str, Any], decode: bool, *,
+                  size: Callable[[str], int | None],
+                  head: Callable[[str, int], bytes]) -> list[Damage]:
+    """The damage in the JSON-lines records (:data:`RECORDS`) of the run at ``run``: each file
+    holds the bytes ``counts`` counts and (with ``decode``) their lines parse, one JSON object
+    each, as many as counted. ``size(file)`` is the size of the run's ``file`` in bytes (``None``
+    when there is none), ``head(file, n)`` its first ``n`` bytes."""
     damage = []
     for file, bytes_key, lines_key in RECORDS:
-        path = run_dir / file
+        path = run / file
         n_bytes = counted(counts, bytes_key)
         if not n_bytes:
             continue
-        if not path.is_file():
+        held = size(file)
+        if held is None:
             damage.append(Damage(path, f"is missing but run.json counts {n_bytes} bytes of it"))
             continue
-        size = path.stat().st_size
-        if size < n_bytes:
-            damage.append(Damage(path, f"holds {size} bytes but run.json counts {n_bytes}"))
+        if held < n_bytes:
+            damage.append(Damage(path, f"holds {held} bytes but run.json counts {n_bytes}"))
             continue
         if not decode:
             continue
-        with path.open("rb") as f:
-            data = f.read(n_bytes)
+        data = head(file, n_bytes)
         try:
             lines = [json.loads(line) for line in data.decode().splitlines()]
             if not data.endswith(b"\n") or not all(isinstance(x, dict) for x in lines):
@@ -228,6 +277,29 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
     shapes only, no chunk is read).
     """
     run_dir = Path(run_dir)
+
+    def check_one(name: str, dim: str, count: int, **options: Any) -> list[Damage]:
+        return check_store(run_dir / name, dim, count, **options)
+
+    def size(file: str) -> int | None:
+        path = run_dir / file
+        return path.stat().st_size if path.is_file() else None
+
+    def head(file: str, n: int) -> bytes:
+        with (run_dir / file).open("rb") as f:
+            return f.read(n)
+
+    return check_layout(run_dir, meta, decode=decode, store_check=check_one, size=size,
+                        head=head)
+
+
+def check_layout(run: RunPath, meta: dict[str, Any], *, decode: bool, store_check: StoreCheck,
+                 size: Callable[[str], int | None],
+                 head: Callable[[str, int], bytes]) -> list[Damage]:
+    """:func:`check_run` of the run at ``run``, however it is reached: for each store of
+    ``meta`` that counts rows, ``store_check(name, dim, count, decode=, members=, required=,
+    fixed=)`` (as :func:`check_store`), then :func:`check_records` through ``size`` and
+    ``head``."""
     members = meta.get("ensemble_size")
     members = members if isinstance(members, int) and not isinstance(members, bool) else None
     stores, counts = store_layout(meta)
@@ -241,9 +313,8 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
         dim = row_dim(store)
         if count is None or dim is None:
             continue
-        fixed = tuple(fixed_names(store))
-        damage += check_store(run_dir / name, dim, count, decode=decode, members=members,
+        damage += store_check(name, dim, count, decode=decode, members=members,
                               required=required.get(name, ()) if count > 0 else (),
-                              fixed=fixed)
-    damage += _check_records(run_dir, counts, decode)
+                              fixed=tuple(fixed_names(store)))
+    damage += check_records(run, counts, decode, size=size, head=head)
     return damage

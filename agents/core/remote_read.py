@@ -8,16 +8,16 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import json
 import os
 import re
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import PurePosixPath
 from typing import Any
 
-from agents.core.integrity import RECORDS, Damage, counted, required_arrays, store_layout
-from agents.core.layout import fixed_names, row_dim
+from agents.core.integrity import Damage, check_arrays, check_layout
 from agents.core.rundir import RunStoreError
 
 __all__ = ["is_url", "UrlPath", "url_path", "one_line", "remote_error", "filesystem",
@@ -286,9 +286,6 @@ def _check_remote_store(run: UrlPath, objects: dict[str, int], name: str, dim: s
                         *, decode: bool, members: int | None, required: tuple[str, ...],
                         fixed: tuple[str, ...]) -> list[Damage]:
     """:func:`agents.core.integrity.check_store` of the remote store ``run/name``."""
-    import itertools
-    import math
-
     store = run / name
     keys = {k[len(name) + 1:]: size for k, size in objects.items() if k.startswith(name + "/")}
     if not keys:
@@ -305,46 +302,26 @@ def _check_remote_store(run: UrlPath, objects: dict[str, int], name: str, dim: s
         return [Damage(store, f"cannot be opened ({type(error).__name__}: {one_line(error)})")]
     names = sorted({k.rsplit("/", 1)[0] for k in keys
                     if k.rsplit("/", 1)[-1] in ("zarr.json", ".zarray") and "/" in k})
-    damage = [Damage(store / n, "is missing (run.json or the format requires it)")
-              for n in (*required, *(f for f in fixed if f not in required)) if n not in names]
     opened = _open_arrays(store, names, keys)
-    decoding = []
-    for array_name in names:
-        path = store / array_name
+
+    def open_array(array_name: str) -> tuple[Any, list[str]]:
         array = opened[array_name]
         if isinstance(array, Exception):
-            damage.append(Damage(path, f"has unreadable metadata ({type(array).__name__})"))
-            continue
-        dims = list(getattr(array.metadata, "dimension_names", None) or [])
-        held = array.shape[dims.index("member")] if "member" in dims else None
-        if members is not None and held is not None and held != members:
-            damage.append(Damage(path, f"has {held} members but run.json says ensemble_size "
-                                       f"{members}"))
-        rows = count
-        if array_name in fixed and array.ndim:
-            rows = array.shape[0]
-        elif not dims or dims[0] != dim or count <= 0:
-            continue
-        if array.shape[0] < rows:
-            damage.append(Damage(path, f"holds {array.shape[0]} {dim}s but run.json counts "
-                                       f"{count}"))
-            continue
-        encode = getattr(array.metadata, "encode_chunk_key", None)
-        if encode is not None and array.ndim:
-            grid = [math.ceil(s / c) for s, c in zip(array.shape[1:], array.chunks[1:])]
-            missing = []
-            for coords in itertools.product(range(math.ceil(rows / array.chunks[0])),
-                                            *(range(g) for g in grid)):
-                key = encode(coords)
-                if f"{array_name}/{key}" not in keys:
-                    missing.append(key)
-            if missing:
-                more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
-                damage.append(Damage(path / missing[0], f"chunk file is missing{more} (it "
-                                                        "would read as zeros)"))
-                continue
-        if decode:
-            decoding.append((path, array, rows))
+            raise array
+        return array, list(getattr(array.metadata, "dimension_names", None) or [])
+
+    def chunk_test(array_name: str) -> Callable[[str], bool]:
+        return lambda key: f"{array_name}/{key}" in keys
+
+    decoding: list[tuple[UrlPath, Any, int]] = []
+
+    def later(path: UrlPath, array: Any, rows: int) -> list[Damage]:
+        decoding.append((path, array, rows))  # decoded below, several arrays at a time
+        return []
+
+    damage = check_arrays(store, names, dim, count, open_array=open_array,
+                          chunk_test=chunk_test, decode=later if decode else None,
+                          members=members, required=required, fixed=fixed)
     if decoding:
         from concurrent.futures import ThreadPoolExecutor
 
@@ -381,38 +358,6 @@ def _decode(path: UrlPath, array: Any, rows: int) -> list[Damage]:
     return []
 
 
-def _check_remote_records(run: UrlPath, objects: dict[str, int], counts: dict[str, Any],
-                          decode: bool) -> list[Damage]:
-    damage = []
-    for file, bytes_key, lines_key in RECORDS:
-        path = run / file
-        n_bytes = counted(counts, bytes_key)
-        if not n_bytes:
-            continue
-        if file not in objects:
-            damage.append(Damage(path, f"is missing but run.json counts {n_bytes} bytes of it"))
-            continue
-        if objects[file] < n_bytes:
-            damage.append(Damage(path, f"holds {objects[file]} bytes but run.json counts "
-                                       f"{n_bytes}"))
-            continue
-        if not decode:
-            continue
-        data = read_bytes(path, n_bytes)
-        try:
-            lines = [json.loads(line) for line in data.decode().splitlines()]
-            if not data.endswith(b"\n") or not all(isinstance(x, dict) for x in lines):
-                raise ValueError("not one JSON object per line")
-        except ValueError as error:
-            damage.append(Damage(path, f"has a damaged record in its counted part ({error})"))
-            continue
-        expected = counted(counts, lines_key)
-        if expected is not None and expected != len(lines):
-            damage.append(Damage(path, f"holds {len(lines)} records but run.json counts "
-                                       f"{expected}"))
-    return damage
-
-
 def check_remote_run(run: str | UrlPath, meta: dict[str, Any], *,
                      decode: bool = True) -> list[Damage]:
     """:func:`agents.core.integrity.check_run` of the run at the URL ``run``: every object its
@@ -421,25 +366,13 @@ def check_remote_run(run: str | UrlPath, meta: dict[str, Any], *,
     every counted record parses. The damaged parts' paths are :class:`UrlPath` s."""
     run = url_path(run)
     objects = list_objects(run)
-    members = meta.get("ensemble_size")
-    members = members if isinstance(members, int) and not isinstance(members, bool) else None
-    stores, counts = store_layout(meta)
-    required = required_arrays(meta, stores)
-    damage: list[Damage] = []
-    for name, store in stores.items():
-        if not isinstance(store, dict):
-            continue
-        rows = store.get("rows")
-        count = counted(counts, rows) if isinstance(rows, str) else None
-        dim = row_dim(store)
-        if count is None or dim is None:
-            continue
-        damage += _check_remote_store(run, objects, name, dim, count, decode=decode,
-                                      members=members,
-                                      required=required.get(name, ()) if count > 0 else (),
-                                      fixed=tuple(fixed_names(store)))
-    damage += _check_remote_records(run, objects, counts, decode)
-    return damage
+
+    def head(file: str, n: int) -> bytes:
+        return read_bytes(run / file, n)
+
+    return check_layout(run, meta, decode=decode,
+                        store_check=functools.partial(_check_remote_store, run, objects),
+                        size=objects.get, head=head)
 
 
 # --- comparing run.json counts and ordering uploads (used by RemoteRuns) ---
