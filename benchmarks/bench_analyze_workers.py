@@ -16,6 +16,11 @@ Torch threads: serial, torch's own count in the child (2 on a 2-core machine) an
 
     python benchmarks/bench_analyze_workers.py [FOLDER] [--window solved] [--grid SPEC]
                                                 [--repeats 2] [--workers 2] [--json PATH]
+                                                [--keep DIR]
+
+``--keep DIR`` moves the last ``--workers`` trial's whole output folder (volatility.nc, figures,
+index.html) to DIR (which must not exist) instead of deleting it, so the measured analysis is
+also the one to read.
 
 FOLDER defaults to runs/full30 (the 150-run reproduction: 5 ensemble sizes x 30 seeds).
 """
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -124,6 +130,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="trials per mode (default 2)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    parser.add_argument("--keep", type=Path, default=None,
+                        help="move the last --workers trial's output folder here (must not exist)")
     parser.add_argument("--child", choices=("serial", "workers"), help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -132,6 +140,8 @@ def main() -> None:
         return
     if not (args.folder / "run.json").exists() and not any(args.folder.rglob("run.json")):
         raise SystemExit(f"{args.folder} holds no runs: train them first, or give a folder")
+    if args.keep is not None and args.keep.exists():
+        raise SystemExit(f"--keep {args.keep} exists: give a new folder, or remove it first")
     import volatility as vol
 
     n_runs = len(vol.open_runs(args.folder))
@@ -146,6 +156,10 @@ def main() -> None:
                                  outs["workers"] / "volatility.nc")
         with xr_open(outs["serial"] / "volatility.nc") as ds:
             analysed = int(ds.sizes["run"])
+        if args.keep is not None:
+            args.keep.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(outs["workers"]), str(args.keep))
+            print(f"kept the --workers output in {args.keep}", file=sys.stderr)
     summary = {}
     for mode in ("serial", "workers"):
         mine = [t for t in trials if t["mode"] == mode]
