@@ -51,6 +51,14 @@ def per_run(root: Path, final_window: int) -> dict[str, list[dict]]:
     return rows
 
 
+def algorithm(folder: Path) -> str:
+    """The ``algorithm`` of the first run below ``folder`` (its run.json)."""
+    first = find_runs(folder)
+    if not first:
+        return "?"
+    return str(json.loads((first[0] / "run.json").read_text()).get("algorithm", "?"))
+
+
 def bootstrap_mean(values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """``BOOTSTRAP`` resampled means of ``values``."""
     idx = rng.integers(0, values.size, size=(BOOTSTRAP, values.size))
@@ -116,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", type=Path, help="a folder of runs (one row per ensemble size)")
     p.add_argument("--peer", type=Path, action="append", default=[],
-                   help="a folder of peer runs, one row labelled by its folder name (repeatable)")
+                   help="a folder of peer runs: rows labelled by algorithm and folder (repeatable)")
     p.add_argument("--by", type=int, nargs="+", default=[170_000, 300_000],
                    help="report solving by these steps (default 170000 300000)")
     p.add_argument("--reference", type=int, default=5,
@@ -136,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         groups[f"N_e = {size}"] = runs
     for folder in a.peer:
         for size, runs in sorted(per_run(folder, a.final_window).items()):
-            groups[f"{folder.name} (N_e = {size})"] = runs
+            groups[f"{algorithm(folder)}, N_e = {size} ({folder.name})"] = runs
     if not groups:
         print(f"claims_table: no runs below {a.runs}", file=sys.stderr)
         return 2
