@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from volatility.data.records import evaluation_dataset, find_runs
+from volatility.stats.curves import _bootstrap_means
 from volatility.stats.summary import summarize_run
 
 BOOTSTRAP = 10_000
@@ -60,9 +61,9 @@ def algorithm(folder: Path) -> str:
 
 
 def bootstrap_mean(values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``BOOTSTRAP`` resampled means of ``values``."""
-    idx = rng.integers(0, values.size, size=(BOOTSTRAP, values.size))
-    return values[idx].mean(axis=1)
+    """``BOOTSTRAP`` resampled means of ``values`` (runs drawn with replacement), by the same
+    resampling as Figure 1a's band (:mod:`volatility.stats.curves`)."""
+    return _bootstrap_means(values[:, None], BOOTSTRAP, rng)[:, 0]
 
 
 def table(groups: dict[str, list[dict]], by: list[int], reference: str | None) -> list[dict]:
@@ -115,7 +116,8 @@ def markdown(rows: list[dict], by: list[int], reference: str | None) -> str:
                  + [med, f"{r['final_return']:.0f} ({lo:.0f} to {hi:.0f})"]
                  + ([vs] if reference is not None else [])
                  + [f"{r['forgetting_runs']}/{r['runs']}", str(r["forgetting_events"]),
-                    f"{100 * r['forgetting_fraction']:.1f}% of {r['post_solve_evals']}"])
+                    (f"{100 * r['forgetting_fraction']:.1f}% of {r['post_solve_evals']}"
+                     if r["post_solve_evals"] else "- (none solved)")])
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -140,11 +142,16 @@ def main(argv: list[str] | None = None) -> int:
                   f"volatility train", file=sys.stderr)
             return 2
     groups: dict[str, list[dict]] = {}
-    for size, runs in sorted(per_run(a.runs, a.final_window).items()):
-        groups[f"N_e = {size}"] = runs
-    for folder in a.peer:
-        for size, runs in sorted(per_run(folder, a.final_window).items()):
-            groups[f"{algorithm(folder)}, N_e = {size} ({folder.name})"] = runs
+    try:
+        for size, runs in sorted(per_run(a.runs, a.final_window).items()):
+            groups[f"N_e = {size}"] = runs
+        for folder in a.peer:
+            for size, runs in sorted(per_run(folder, a.final_window).items()):
+                groups[f"{algorithm(folder)}, N_e = {size} ({folder.name})"] = runs
+    except (OSError, ValueError, KeyError) as error:
+        print(f"claims_table: a run could not be read ({type(error).__name__}: {error}); "
+              f"run volatility check on the folder", file=sys.stderr)
+        return 2
     if not groups:
         print(f"claims_table: no runs below {a.runs}", file=sys.stderr)
         return 2
