@@ -36,15 +36,13 @@ BOOTSTRAP = 10_000
 
 
 def per_run(root: Path, final_window: int) -> dict[str, list[dict]]:
-    """Label ("N_e = k", or ``label`` for a peer) -> one dict per run."""
+    """Ensemble size -> one dict per run below ``root``."""
     rows: dict[str, list[dict]] = defaultdict(list)
     for path in find_runs(root):
         ev = evaluation_dataset(path)
         s = summarize_run(ev, final_window)
-        ret = ev["return"].values
-        threshold = float(ev.attrs["solved_threshold"])
-        solved = np.flatnonzero(ret >= threshold)
-        post = int(ret.size - solved[0] - 1) if solved.size else 0
+        post = (0 if s.first_solve_step is None
+                else int((ev["step"].values > s.first_solve_step).sum()))
         rows[s.ensemble_size].append(dict(seed=s.seed, first_solve=s.first_solve_step,
                                           final_return=s.final_return,
                                           forgetting=s.forgetting_events, post_solve=post,
@@ -74,10 +72,10 @@ def table(groups: dict[str, list[dict]], by: list[int], reference: str | None) -
     out = []
     for label, runs in groups.items():
         finals = np.array([r["final_return"] for r in runs])
-        firsts = [r["first_solve"] for r in runs if r["first_solve"] is not None]
+        firsts_all = [r["first_solve"] for r in runs]
+        firsts = [f for f in firsts_all if f is not None]
         row = dict(label=label, runs=len(runs),
-                   solved_by={str(b): sum(f is not None and f <= b
-                                          for f in (r["first_solve"] for r in runs))
+                   solved_by={str(b): sum(f is not None and f <= b for f in firsts_all)
                               for b in by},
                    median_first_solve=float(np.median(firsts)) if firsts else None,
                    final_return=float(finals.mean()),
@@ -98,11 +96,9 @@ def table(groups: dict[str, list[dict]], by: list[int], reference: str | None) -
 
 def markdown(rows: list[dict], by: list[int], reference: str | None) -> str:
     head = (["", "runs"] + [f"solved by {b:.2g}" for b in by]
-            + ["median first solve", "mean return, last 5e4 (95% CI)",
-               f"minus {reference} (95% CI)", "runs that forgot", "forgetting evals",
-               "post-solve evals below 900"])
-    if reference is None:
-        head.remove("minus None (95% CI)")
+            + ["median first solve", "mean return, last 5e4 (95% CI)"]
+            + ([f"minus {reference} (95% CI)"] if reference is not None else [])
+            + ["runs that forgot", "forgetting evals", "post-solve evals below 900"])
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
         lo, hi = r["final_return_ci"]
