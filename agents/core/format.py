@@ -227,11 +227,29 @@ def _check_action_space(space: Any, bad) -> None:
                       f"{low!r} and {high!r}")
 
 
+def _plain_name(name: Any) -> bool:
+    """A name that is one path component: no separator, not ``.``/``..``, no control
+    character (so that ``folder / name`` stays inside ``folder``)."""
+    return isinstance(name, str) and name not in ("", ".", "..") and name.isprintable() and \
+        not any(c in name for c in "/\\:") and not name.startswith("~")
+
+
 def _check_stores(meta: dict[str, Any], bad) -> None:
+    from agents.core.layout import STORE_NAMES
+
     stores, counts = meta["stores"], meta["counts"]
     if not isinstance(stores, dict) or "checkpoints.zarr" not in stores:
         raise bad("stores must be an object that declares checkpoints.zarr")
+    for name in stores:  # each key is a folder of the run: only the format's own names
+        if name not in STORE_NAMES:
+            raise bad(f"stores names {name!r}, which is not a store of this format (a run "
+                      f"holds only {', '.join(STORE_NAMES)}, inside its own folder)")
     for name, store in stores.items():
+        arrays = store.get("arrays") if isinstance(store, dict) else None
+        odd = [a for a in arrays if not _plain_name(a)] if isinstance(arrays, dict) else []
+        if odd:
+            raise bad(f"stores.{name}.arrays names {odd[0]!r}, which is not an array name "
+                      "(one path component: no /, \\, .. or control character)")
         if not isinstance(store, dict) or not isinstance(store.get("rows"), str) or \
                 not isinstance(store.get("arrays"), dict):
             raise bad(f"stores.{name} must be an object with rows (a counts key) and arrays")

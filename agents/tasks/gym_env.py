@@ -89,16 +89,21 @@ class GymEnvTask(TaskSpec):
 
     def make(self, max_episode_steps: int | None = None, render_mode: str | None = None):
         """A new environment (``max_episode_steps`` replaces the registered time limit); a
-        one-line ``ValueError`` if gymnasium cannot make it."""
+        one-line ``ValueError`` if gymnasium cannot make it. The id passes
+        :func:`agents.tasks.env_ids.resolve_env_id` first: only registered environments are
+        made, and a ``module:`` prefix imports nothing the user did not allow."""
         import gymnasium as gym
 
+        from agents.tasks.env_ids import resolve_env_id
+
+        registered = resolve_env_id(self.env_id)
         options: dict[str, Any] = dict(self.kwargs)
         if max_episode_steps is not None:
             options["max_episode_steps"] = int(max_episode_steps)
         if render_mode is not None:
             options["render_mode"] = render_mode
         try:
-            return gym.make(self.env_id, **options)
+            return gym.make(registered, **options)
         except gym.error.Error as error:
             raise ValueError(f"gymnasium cannot make {self.env_id!r} ({error}); give a "
                              f"registered id such as {self.example_id} (an environment of "

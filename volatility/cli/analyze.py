@@ -92,23 +92,25 @@ def print_analysis(analysis: Any) -> None:
     """Print what :func:`~volatility.report.analysis.analyze_folder` wrote (an
     :class:`~volatility.report.analysis.Analysis`): the files, the grid and window, the summary
     table, Figure 2's seeds and the notes."""
+    from volatility.data.records import printable
     from volatility.report.analysis_page import format_summary
 
     ds = analysis.ds
-    print(f"wrote {analysis.out}: {', '.join(analysis.files)}")
+    print(printable(f"wrote {analysis.out}: {', '.join(analysis.files)}"))
     if getattr(analysis, "kind", "discrete") == "continuous":
         from volatility.report.continuous import format_continuous_summary
 
-        print(f"DDPG runs: curves on the probe states, window {ds.attrs['window']}; maps over "
-              f"the grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}) from every "
-              f"kept checkpoint; a move is a change larger than {ds.attrs['tolerance']:g}")
-        print(format_continuous_summary(ds))
+        print(printable(f"DDPG runs: curves on the probe states, window {ds.attrs['window']}; "
+                        f"maps over the grid {ds.attrs['grid']} (fixed "
+                        f"{ds.attrs['fixed'] or 'none'}) from every kept checkpoint; a move is "
+                        f"a change larger than {ds.attrs['tolerance']:g}"))
+        print(printable(format_continuous_summary(ds), lines=True))
         _print_notes(analysis.notes)
         return
-    print(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
-          f"{ds.attrs['window']}; Figure 6 from N_e = {analysis.small}, Figure 7 from N_e = "
-          f"{analysis.large}")
-    print(format_summary(ds))
+    print(printable(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
+                    f"{ds.attrs['window']}; Figure 6 from N_e = {analysis.small}, Figure 7 "
+                    f"from N_e = {analysis.large}"))
+    print(printable(format_summary(ds), lines=True))
     for size, seeds in analysis.chosen.items():
         print(f"Figure 2: N_e = {size} seeds {', '.join(map(str, seeds))} (drawn with "
               "default_rng(2019))")

@@ -49,7 +49,7 @@ def run_check(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from volatility.data.check import RunCheck, check_paths, count_line
-    from volatility.data.records import RunError, Skipped, find_runs, location
+    from volatility.data.records import RunError, Skipped, find_runs, location, printable
 
     root = location(args.runs)
     skipped: list[Skipped] = []
@@ -61,11 +61,11 @@ def run_check(args: argparse.Namespace) -> int:
 
     def show(result: RunCheck) -> None:
         for line in result.lines():
-            tqdm.write(line, file=sys.stdout)
+            tqdm.write(printable(line), file=sys.stdout)
 
     results = check_paths(root, paths, skipped, many and not args.no_progress, show)
     for item in skipped:
         if not item.unreadable:
-            print(f"note: not followed: {item}")
-    print(count_line(results))
+            print(printable(f"note: not followed: {item}"))
+    print(printable(count_line(results)))
     return 0 if all(r.ok for r in results) else 1

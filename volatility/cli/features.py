@@ -110,7 +110,7 @@ def _destination(given: str | None, run: Any) -> tuple[Path, str]:
 def run_features(args: argparse.Namespace) -> int:
     """Run ``volatility features`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
     from volatility.data.outputs import output_lock, staged_file
-    from volatility.data.records import RunError
+    from volatility.data.records import RunError, printable
     from volatility.data.runs import open_run
     from volatility.plots.features import FEATURES, plot_features
 
@@ -145,5 +145,5 @@ def run_features(args: argparse.Namespace) -> int:
                              "written: choose another --out or free some space") from None
     info = figure.features_info
     where = info["where"].replace("\n", ": ")
-    print(f"wrote {out}: update {info['update']}, {where}")
+    print(printable(f"wrote {out}: update {info['update']}, {where}"))
     return 0

@@ -14,7 +14,7 @@ from volatility.errors import UsageError  # noqa: E402  (one class, also under p
 
 
 def _summary(args: argparse.Namespace) -> int:
-    from volatility.data.records import RunError, Skipped
+    from volatility.data.records import RunError, Skipped, printable
     from volatility.stats.summary import NoMatchingSeeds, format_table, summarize
 
     if args.final_window < 1:
@@ -35,11 +35,11 @@ def _summary(args: argparse.Namespace) -> int:
         raise UsageError(f"--seeds: {error}") from None
     except RunError as error:
         raise UsageError(str(error)) from None
-    print(format_table(groups))
+    print(printable(format_table(groups), lines=True))
     if skipped:
         print("notes:")
         for item in skipped:
-            print(f"  - not read: {item}")
+            print(printable(f"  - not read: {item}"))
     return 0
 
 

@@ -21,6 +21,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from volatility.cli.allow import add_allow_flag, env_modules
+from volatility.data.records import printable
 from volatility.errors import UsageError
 
 __all__ = ["add_parser", "run_movie"]
@@ -108,6 +110,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     movie.add_argument("--threads", type=int, default=None, metavar="N",
                        help="compute threads (default: torch's thread count)")
     movie.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_allow_flag(movie)
     movie.set_defaults(handler=run_movie)
     return movie
 
@@ -186,7 +189,14 @@ def _empty_window(error: Exception, runs: list, window) -> str:
 
 
 def run_movie(args: argparse.Namespace) -> int:
-    """Run ``volatility movie`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
+    """Run ``volatility movie`` (``args`` from :func:`volatility.cli.main.build_parser`): the
+    run's environment is made only from a registered id, importing no module but those of
+    ``--allow-env-module``."""
+    with env_modules(args):
+        return _run_movie(args)
+
+
+def _run_movie(args: argparse.Namespace) -> int:
     from volatility.data.grid import StateGrid
     from volatility.data.outputs import clean_stale, output_lock
     from volatility.data.records import RunError
@@ -252,15 +262,15 @@ def run_movie(args: argparse.Namespace) -> int:
             names = ", ".join(str(r.path) for r in runs)
             raise UsageError(f"cannot read {names} ({error.strerror or error}): a read error; "
                              "nothing was written") from None
-    print(f"wrote {path}: {info['frames']} frames, {fmt}")
+    print(printable(f"wrote {path}: {info['frames']} frames, {fmt}"))
     if args.decisions:
         spans = ", ".join(f"{r.name} updates {a}-{b}" for r, (a, b) in zip(runs, info["updates"]))
-        print(f"decision maps of {spans} (every {args.every})")
+        print(printable(f"decision maps of {spans} (every {args.every})"))
     else:
         for run, ret, top in zip(runs, info["returns"], info["max_change_fraction"]):
-            print(f"  {run.name}: return over the {args.steps} steps {ret:+.0f}, highest change "
-                  f"fraction {top:.3f}")
-        print(f"colour scale 0..{info['vmax']:.3f} (window {info['window']})")
+            print(printable(f"  {run.name}: return over the {args.steps} steps {ret:+.0f}, "
+                            f"highest change fraction {top:.3f}"))
+        print(printable(f"colour scale 0..{info['vmax']:.3f} (window {info['window']})"))
     return 0
 
 
@@ -300,10 +310,10 @@ def _gym_movie(args: argparse.Namespace, run: Any) -> int:
     episode = info["episode"]
     recorded = episode.attrs["recorded_return"]
     versus = "" if recorded != recorded else f", recorded {recorded:+.2f}"
-    print(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}")
-    print(f"  {run.name}: update {episode.attrs['update']}, env seed "
-          f"{episode.attrs['env_seed']}: return {episode.attrs['return']:+.2f} over "
-          f"{episode.sizes['time'] - 1} steps{versus}")
+    print(printable(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}"))
+    print(printable(f"  {run.name}: update {episode.attrs['update']}, env seed "
+                    f"{episode.attrs['env_seed']}: return {episode.attrs['return']:+.2f} over "
+                    f"{episode.sizes['time'] - 1} steps{versus}"))
     return 0
 
 
@@ -336,16 +346,17 @@ def _walker_movie(args: argparse.Namespace, run: Any) -> int:
                                 every=args.every, fps=args.fps, format=fmt,
                                 width=args.width, progress=not args.no_progress, info=info)
     episode = info["episode"]
-    print(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}")
-    print(f"  {run.name}: evaluation {episode.attrs['evaluation']} (episode "
-          f"{episode.attrs['episode']}, update {episode.attrs['update']}, env seed "
-          f"{episode.attrs['env_seed']}): re-simulated return {info['return']:+.2f} over "
-          f"{episode.sizes['time']} steps, recorded {info['recorded_return']:+.2f}")
+    print(printable(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}"))
+    print(printable(f"  {run.name}: evaluation {episode.attrs['evaluation']} (episode "
+                    f"{episode.attrs['episode']}, update {episode.attrs['update']}, env seed "
+                    f"{episode.attrs['env_seed']}): re-simulated return {info['return']:+.2f} "
+                    f"over {episode.sizes['time']} steps, recorded "
+                    f"{info['recorded_return']:+.2f}"))
     import sys
 
     for warning in caught:
         if issubclass(warning.category, ResimulationWarning):
-            print(f"warning: {warning.message}", file=sys.stderr)
+            print(printable(f"warning: {warning.message}"), file=sys.stderr)
     return 0
 
 

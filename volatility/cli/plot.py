@@ -117,23 +117,25 @@ def run_plot(args: argparse.Namespace) -> int:
         except (RunError, ValueError) as error:
             raise UsageError(str(error)) from None
         _write(out, drawn)
-    print(f"wrote {out}:")
+    from volatility.data.records import printable
+
+    print(printable(f"wrote {out}:"))
     width = max(len(name) for name in drawn.files)
     for name in drawn.files:
-        print(f"  {name.ljust(width)}  {drawn.captions[name]}")
+        print(printable(f"  {name.ljust(width)}  {drawn.captions[name]}"))
     runs_figure = "Figure 2" if "fig2" in " ".join(drawn.files) else "runs drawn"
     for size, seeds in drawn.chosen.items():
         print(f"{runs_figure}: N_e = {size} seeds {', '.join(map(str, seeds))} "
               f"(drawn with default_rng({args.choice_seed}))")
     for size, solutions in drawn.solutions.items():
         shown = ", ".join(f"{run} episode {episode}" for run, episode in solutions) or "none"
-        print(f"Figure 5: N_e = {size} solutions {shown} (after episode "
-              f"{args.solutions_after}, drawn with default_rng({args.choice_seed}))")
-    print(drawn.table)
+        print(printable(f"Figure 5: N_e = {size} solutions {shown} (after episode "
+                        f"{args.solutions_after}, drawn with default_rng({args.choice_seed}))"))
+    print(printable(drawn.table, lines=True))
     if drawn.notes:
         print("notes:")
         for note in drawn.notes:
-            print(f"  - {note}")
+            print(printable(f"  - {note}"))
     return 0
 
 

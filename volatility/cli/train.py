@@ -25,7 +25,9 @@ from agents.core.store import RunStoreError
 from agents.core.sweep import default_group_size, group_names, run_sweep, staged, sweep_groups
 from agents.core.sweep import plan_group as plan_sweep_group
 from agents.tasks.swingup import SwingUpPhysics
+from volatility.cli.allow import add_allow_flag, env_modules
 from volatility.cli.flags import TRAINING_OPTIONS, add_training_options, parse_seeds
+from volatility.data.records import printable
 from volatility.errors import UsageError
 
 CONFIGS = {"swingup": CrowdQConfig, "swingup-pixels": CrowdDQNConfig, "ddpg": DDPGConfig}
@@ -93,6 +95,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                        "resumed keep the group they were started in. Like --threads, the "
                        "group is part of what makes the bits")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_allow_flag(train)
     train.set_defaults(handler=run_training)
     return train
 
@@ -201,8 +204,15 @@ def run_training(args: argparse.Namespace) -> int:
     """Train every requested ensemble size in turn; print where the runs are.
 
     Every option, and what each ensemble size would do with the runs already in ``--out``, is
-    checked before any training starts.
+    checked before any training starts. The environment may import the modules of
+    ``--allow-env-module`` and the one ``--env module:Name`` names (typed by the user; the
+    workers of a local cluster inherit the permission).
     """
+    with env_modules(args, getattr(args, "env", None), export=True):
+        return _run_training(args)
+
+
+def _run_training(args: argparse.Namespace) -> int:
     try:
         device = check_device(args.device)
     except ValueError as error:
@@ -366,8 +376,8 @@ def _train_serially(groups, configs, out, device, options, trainer, *, progress:
                 raise UsageError(str(error)) from None
             except ValueError as error:  # a screen too small for the network, ...
                 raise UsageError(f"invalid option: {error}") from None
-        print(f"N_e={config.ensemble_size}: {len(paths)} runs in {out} "
-              f"({time.perf_counter() - started:.0f} s)")
+        print(printable(f"N_e={config.ensemble_size}: {len(paths)} runs in {out} "
+                        f"({time.perf_counter() - started:.0f} s)"))
 
 
 def _train_on_cluster(client, groups, configs, out, device, options, *, progress: bool) -> None:
@@ -402,7 +412,8 @@ def _train_on_cluster(client, groups, configs, out, device, options, *, progress
     for config in configs:
         runs = sum(len(r["paths"]) for g, r in zip(groups, results) if g.config is config)
         busy = sum(r["seconds"] for g, r in zip(groups, results) if g.config is config)
-        print(f"N_e={config.ensemble_size}: {runs} runs in {out} ({busy:.0f} s of worker time)")
+        print(printable(f"N_e={config.ensemble_size}: {runs} runs in {out} ({busy:.0f} s of "
+                        "worker time)"))
     print(f"{len(groups)} groups on {_worker_count(client)} workers in "
           f"{time.perf_counter() - started:.0f} s")
 

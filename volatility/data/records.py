@@ -33,6 +33,7 @@ from agents.core.integrity import Damage, MetaError
 from agents.core.integrity import check_meta as _check_meta
 from agents.core.remote import UrlPath, is_url, url_path
 from agents.core.rundir import RunStoreError
+from agents.core.text import printable  # the one function every printed name passes
 
 __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
            "evaluation_dataset", "solved_threshold", "printable", "cannot_read",
@@ -102,20 +103,6 @@ def check_damage(run_dir: Path | UrlPath, meta: dict[str, Any], *,
     from agents.core.integrity import check_run
 
     return check_run(run_dir, meta, decode=decode)
-
-
-def printable(text: Any) -> str:
-    """``text`` (a path or string) safe to print and to write as UTF-8.
-
-    Folder names that are not valid UTF-8 come from the operating system as lone surrogates
-    (``surrogateescape``), which a UTF-8 stream refuses; they are shown as ``\\xNN`` escapes.
-    """
-    text = os.fspath(text) if isinstance(text, os.PathLike) else str(text)
-    try:
-        text.encode("utf-8")
-        return text
-    except UnicodeEncodeError:
-        return os.fsencode(text).decode("utf-8", "backslashreplace")
 
 
 def cannot_read(path: Path, error: OSError) -> str:

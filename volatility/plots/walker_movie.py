@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from volatility.data.records import RunError, read_records
+from volatility.data.records import RunError, printable, read_records
 from volatility.data.runs import Run, open_run
 from volatility.plots.video import movie_destination, write_atomically
 
@@ -144,20 +144,32 @@ def checkpoint_actor(networks: Any) -> Any:
 def _make_env(run: Run, render: bool = False) -> Any:
     import gymnasium as gym
 
+    from agents.tasks.env_ids import EnvIdError, resolve_env_id
+
     task = run.task_spec
     settings = dict(task.settings)
     env_id = task.env_id or settings.get("env_id")
     if not env_id:
         raise RunError(f"{run.name}: run.json task names no env_id, so its environment cannot "
                        "be made")
-    options = dict(settings.get("kwargs") or {})
+    kwargs = settings.get("kwargs") or {}
     steps = settings.get("evaluation_steps") or task.evaluation.get("steps")
+    if not isinstance(kwargs, dict) or not isinstance(steps or 0, int) or \
+            isinstance(steps, bool):
+        raise RunError(f"{printable(run.name)}: run.json task.settings kwargs {kwargs!r} and "
+                       f"evaluation_steps {steps!r} must be an object and an integer: restore "
+                       "run.json from a copy of the run")
+    options = dict(kwargs)
     if steps:
         options["max_episode_steps"] = int(steps)
     if render:
         options["render_mode"] = "rgb_array"
+    try:  # only a registered id; a module: prefix imports nothing the user did not allow
+        registered = resolve_env_id(env_id)
+    except EnvIdError as error:
+        raise RunError(f"{printable(run.name)}: {error}") from None
     try:
-        return gym.make(env_id, **options)
+        return gym.make(registered, **options)
     except gym.error.Error as error:
         raise RunError(f"gymnasium cannot make {env_id!r} ({error}): install the version that "
                        "trained the run") from None

@@ -30,6 +30,8 @@ from html.parser import HTMLParser
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from urllib.parse import quote, unquote
 
+from agents.core.text import printable
+
 __all__ = ["Report", "referenced_files", "VIDEO_TYPES", "shell_quote", "shell_join",
            "shell_comment", "unsafe_in_shell"]
 
@@ -77,13 +79,7 @@ def unsafe_in_shell(text: object) -> str | None:
 
 
 def _escaped(char: str) -> str:
-    code = ord(char)
-    named = {"\n": "\\n", "\r": "\\r", "\t": "\\t", "\0": "\\0"}
-    if char in named:
-        return named[char]
-    if 0xDC80 <= code <= 0xDCFF:  # a byte that is not UTF-8, kept by surrogateescape
-        return f"\\x{code - 0xDC00:02x}"
-    return f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}"
+    return printable(char)
 
 
 def shell_quote(value: object) -> str:
@@ -109,12 +105,14 @@ def shell_comment(text: object) -> str:
 
 
 def _shown(text: object) -> str:
-    return "".join(_escaped(c) if unicodedata.category(c) in _UNSAFE_CATEGORIES else c
-                   for c in str(text))
+    return printable(text)
 
 
-def _escape(text: object) -> str:
-    return html.escape(str(text), quote=True)
+def _escape(text: object, lines: bool = False) -> str:
+    """``text`` as HTML text or attribute: control characters (which ``html.escape`` keeps:
+    ESC, BEL, NUL, C1, bidirectional overrides, line breaks...) shown as escapes first; with
+    ``lines``, the line breaks of a block (preformatted text) kept."""
+    return html.escape(printable(text, lines=lines), quote=True)
 
 
 def _paragraphs(text: str) -> list[str]:
@@ -252,7 +250,7 @@ class Report:
 
     def preformatted(self, text: str) -> Report:
         """Text shown as is, in a fixed-width font (a printed table, a log, notes)."""
-        self._blocks.append(f"<pre>{_escape(str(text).rstrip())}</pre>")
+        self._blocks.append(f"<pre>{_escape(str(text).rstrip(), lines=True)}</pre>")
         return self
 
     def commands(self, lines: Iterable[str]) -> Report:
@@ -269,7 +267,8 @@ class Report:
                 f"a line was withheld here: it holds the control character {char}, so it is not "
                 "safe to paste into a shell"))
         text = "\n".join(shown)
-        self._blocks.append(f'<pre class="commands"><code>{_escape(text)}</code></pre>')
+        self._blocks.append(f'<pre class="commands"><code>{_escape(text, lines=True)}</code>'
+                            "</pre>")
         return self
 
     # -- output ---------------------------------------------------------------------------------
