@@ -35,6 +35,8 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import fuzz_s3
+from fuzz_s3 import s3_server  # noqa: F401  (re-exported: one module for the harness)
 from hypothesis import strategies as st
 
 KINDS = ("swingup", "pixels", "ddpg", "sb3", "s3")
@@ -282,9 +284,7 @@ def _set(meta, keys, value=None, delete=False):
 
 
 def _get(meta, keys):
-    for key in keys:
-        meta = meta[key]
-    return meta
+    return _get(meta[keys[0]], keys[1:]) if keys else meta
 
 
 _RAW = "\x00RAW\x00"
@@ -506,63 +506,6 @@ class Case:
     failures: list[tuple[str, str]] = field(default_factory=list)
 
 
-def _upload(runs: Path, url: str) -> None:
-    import s3fs
-
-    fs = s3fs.S3FileSystem(use_listings_cache=False)
-    fs.pipe({f"{url.removeprefix('s3://')}/{p.relative_to(runs).as_posix()}": p.read_bytes()
-             for p in runs.rglob("*") if p.is_file()})
-
-
-def _objects(url: str) -> dict[str, str]:
-    import s3fs
-
-    fs = s3fs.S3FileSystem(use_listings_cache=False)
-    keys = fs.find(url.removeprefix("s3://"))
-    return {k: hashlib.sha1(v).hexdigest() for k, v in fs.cat(keys).items()} if keys else {}
-
-
-AWS = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION",
-       "AWS_PROFILE", "AWS_SESSION_TOKEN", "AWS_CONFIG_FILE", "AWS_SHARED_CREDENTIALS_FILE")
-
-
-@contextlib.contextmanager
-def s3_server(scratch: Path, bucket: str = "fuzz-runs"):
-    """A moto S3 server on a free loopback port (as tests/test_object_store.py starts one),
-    found through ``AWS_ENDPOINT_URL``, with one bucket; yields ``s3://bucket``."""
-    import logging
-    import socket
-
-    import s3fs
-    from moto.server import ThreadedMotoServer
-
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    saved = {k: os.environ.get(k) for k in AWS}
-    for key in AWS:
-        os.environ.pop(key, None)
-    empty = scratch / "no-aws-config"
-    os.environ.update(AWS_ENDPOINT_URL=f"http://127.0.0.1:{port}", AWS_ACCESS_KEY_ID="testing",
-                      AWS_SECRET_ACCESS_KEY="testing", AWS_DEFAULT_REGION="us-east-1",
-                      AWS_CONFIG_FILE=str(empty), AWS_SHARED_CREDENTIALS_FILE=str(empty))
-    s3fs.S3FileSystem.clear_instance_cache()
-    s3fs.S3FileSystem().mkdir(bucket)
-    try:
-        yield f"s3://{bucket}"
-    finally:
-        s3fs.S3FileSystem.clear_instance_cache()
-        server.stop()
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-
-
 EVILMOD = "from pathlib import Path\nPath({marker!r}).write_text('imported')\nclass Evil: pass\n"
 
 
@@ -585,7 +528,7 @@ def run_case(p: Pristine, m: Mutation, folder: Path, *, plot: bool = True,
         target = str(runs)
         if s3 is not None:
             target = f"{s3}/{folder.name}"
-            _upload(runs, target)
+            fuzz_s3.upload(runs, target)
         commands = [("check", ["check", target, "--no-progress"]),
                     ("summary", ["summary", target]),
                     ("analyze", ["analyze", target, "--out", str(folder / "out-analyze"),
@@ -598,9 +541,9 @@ def run_case(p: Pristine, m: Mutation, folder: Path, *, plot: bool = True,
             commands.append(("train", p.resume(runs, extend)))
         skip = ("out-analyze", "out-plot")
         for command, argv in commands:
-            before = snapshot(folder, skip) if s3 is None else _objects(target)
+            before = snapshot(folder, skip) if s3 is None else fuzz_s3.objects(target)
             o = call(argv, cwd, evil)
-            after = snapshot(folder, skip) if s3 is None else _objects(target)
+            after = snapshot(folder, skip) if s3 is None else fuzz_s3.objects(target)
             case.outcomes[command] = o
             faults = command_faults(o, command)
             legit = command == "train" and o.code == 0 and \
