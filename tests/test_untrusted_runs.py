@@ -194,3 +194,37 @@ def test_a_hostile_folder_name_reaches_no_terminal_and_no_report_raw(tmp_path, c
     page = (out / "index.html").read_text(encoding="utf-8")
     assert not [c for c in page if not c.isprintable() and c not in "\n"]
     assert "\\x1b[31mred\\x07" in page and "boom\\x1b[2J\\x07\\u202eevil" in page
+
+
+def _tree_bytes(path: Path) -> dict[str, bytes]:
+    if path.is_file():
+        return {"": path.read_bytes()}
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
+            if p.is_file()}
+
+
+@pytest.mark.parametrize("linked", ["training.jsonl", "replay.zarr", "checkpoints.zarr/w0"])
+def test_a_symbolic_link_in_a_run_is_refused_and_never_written_through(tiny_run, tmp_path,
+                                                                       linked, capsys):
+    from agents.algorithms.crowdq import CrowdQConfig
+    from agents.core.driver import train_swingup
+    from agents.core.store import RunStoreError
+
+    root = tmp_path / "runs"
+    run = root / tiny_run.name
+    shutil.copytree(tiny_run, run)
+    victim = tmp_path / "elsewhere" / Path(linked).name  # someone else's data
+    victim.parent.mkdir()
+    shutil.move(run / linked, victim)
+    (run / linked).symlink_to(victim, target_is_directory=victim.is_dir())
+    before = _tree_bytes(victim)
+    capsys.readouterr()
+    assert main(["check", str(run)]) == 1
+    out = capsys.readouterr().out
+    assert "symbolic link" in out and "damaged" in out
+    longer = CrowdQConfig(ensemble_size=1, total_steps=800, steps_per_episode=200,
+                          replays_per_episode=2, batch_size=32, scg_iterations=2,
+                          evaluation_steps=50, solved_threshold=-1e9)
+    with pytest.raises(RunStoreError, match="symbolic link"):
+        train_swingup(longer, [0], root, resume=True, threads=1)
+    assert _tree_bytes(victim) == before

@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -265,6 +266,24 @@ def required_arrays(meta: dict[str, Any], stores: dict[str, Any]) -> dict[str, t
     return required
 
 
+def _links(run_dir: Path, names: Sequence[str]) -> list[Damage]:
+    """The first symbolic link among the run's stores (anywhere inside them) and record files:
+    a run's data lies inside its own folder."""
+    problem = ("is a symbolic link; a run's data must lie inside its own folder: replace the "
+               "link with a copy of what it points to")
+    for name in names:
+        top = run_dir / name
+        if top.is_symlink():
+            return [Damage(top, problem)]
+        if not top.is_dir():
+            continue
+        for folder, dirs, files in os.walk(top):
+            for entry in (*dirs, *files):
+                if os.path.islink(os.path.join(folder, entry)):
+                    return [Damage(Path(folder) / entry, problem)]
+    return []
+
+
 def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> list[Damage]:
     """Every damaged part of the run at ``run_dir`` whose checked ``run.json`` is ``meta``.
 
@@ -277,6 +296,9 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
     shapes only, no chunk is read).
     """
     run_dir = Path(run_dir)
+    linked = _links(run_dir, [*store_layout(meta)[0], *(file for file, _, _ in RECORDS)])
+    if linked:  # reading would follow it out of the run folder, a resume write through it
+        return linked
 
     def check_one(name: str, dim: str, count: int, **options: Any) -> list[Damage]:
         return check_store(run_dir / name, dim, count, **options)

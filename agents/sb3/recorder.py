@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.core.text import printable
 from agents.sb3.common import (
     AUTO_MAX_PARAMETERS,
     CHECKPOINT_EVERY,
@@ -540,9 +541,10 @@ class Recording(EvaluationMixin):
                 self._group.finish(status, error=error)
                 if self.verbose:
                     counts = self._group.runs[0].meta["counts"]
-                    print(f"RecordRun: {self.path}: {counts['updates']} updates, "
-                          f"{counts['checkpoints']} with weights, {counts['transitions']} "
-                          f"transitions, {counts['evaluations']} evaluations")
+                    print(printable(f"RecordRun: {self.path}: {counts['updates']} updates, "
+                                    f"{counts['checkpoints']} with weights, "
+                                    f"{counts['transitions']} transitions, "
+                                    f"{counts['evaluations']} evaluations"))
         finally:
             if self._lock is not None:
                 self._lock.close()

@@ -32,6 +32,7 @@ from agents.algorithms.crowdq import CrowdQConfig
 from agents.tasks.swingup import EVALUATION_STEPS, SwingUpPhysics, evaluate, render_state
 from agents.tasks.swingup.controllers import SwingUpController
 from volatility.cli.train import train_with_progress
+from volatility.data.records import printable
 from volatility.data.windows import SOLVED_MIN_STEP
 from volatility.errors import UsageError
 
@@ -163,7 +164,7 @@ def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequen
     print(f"1. Simulator: {carts} carts, {steps} steps each, mean evaluation return")
     for name, score in scores.items():
         print(f"     {name:<22}{score:>8.0f}   (at most {steps})")
-    print(f"   drawing of the controller's swing-up: {out / 'swingup.png'}")
+    print(printable(f"   drawing of the controller's swing-up: {out / 'swingup.png'}"))
 
     runs_dir = out / "runs"
     print(f"\n2. Training N_e = {' and N_e = '.join(map(str, sizes))} on seeds {list(seeds)}, "
@@ -188,9 +189,10 @@ def _run_demo(out: Path, carts: int, steps: int, train_steps: int, seeds: Sequen
 
     analysis = out / "analysis"
     window, note = _choose_window(runs, window)
-    print(f"\n3. Analysis (`volatility analyze`) into {analysis}, window {window}")
+    print(printable(f"\n3. Analysis (`volatility analyze`) into {analysis}, window {window}",
+                    lines=True))
     if note:
-        print(f"   ({note})")
+        print(printable(f"   ({note})"))
     argv = ["analyze", str(runs_dir), "--out", str(analysis), "--window", window]
     if grid:
         argv += ["--grid", grid]
@@ -219,7 +221,8 @@ def _movie_and_report(out: Path, analysis: Path, analysis_written, runs, sizes: 
     else:
         a, b = pair
         path = analysis / f"movie-{a.name}-vs-{b.name}.mp4"
-        print(f"\n4. Movie (Figures 8 and 9): {a.name} beside {b.name}, {movie_steps} steps")
+        print(printable(f"\n4. Movie (Figures 8 and 9): {a.name} beside {b.name}, "
+                        f"{movie_steps} steps", lines=True))
         info: dict = {}
         movie(a, path, compare=b, steps=movie_steps, window=window, progress=progress,
               info=info)
@@ -231,7 +234,7 @@ def _movie_and_report(out: Path, analysis: Path, analysis_written, runs, sizes: 
                              f"(right), seed {a.seed}, last update; colour scale 0 to "
                              f"{info['vmax']:.2f}; return over the {movie_steps} steps: "
                              f"{returns}")
-        print(f"   {path}")
+        print(printable(f"   {path}"))
 
     report = analysis_written.report(movies)  # analyze's page, now with the movie
     report.section("This demo")
@@ -240,7 +243,8 @@ def _movie_and_report(out: Path, analysis: Path, analysis_written, runs, sizes: 
         commands.append(shlex.join(movie_command))
     report.commands(commands)
     page = report.write(analysis, "index.html")
-    print(f"\n5. Report: {page}  (open it in a browser; it needs no server)")
+    print(printable(f"\n5. Report: {page}  (open it in a browser; it needs no server)",
+                    lines=True))
     print(f"\nDone in {time.perf_counter() - started:.0f} s. A full reproduction of the paper: "
           "docs/reproduction.md")
     return page

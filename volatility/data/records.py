@@ -284,7 +284,7 @@ def find_runs(root: Path, skipped: list[Skipped] | None = None, *,
     if skipped is not None:
         skipped.extend(notes)
     elif unreadable:
-        warnings.warn("; ".join(map(str, unreadable)), stacklevel=2)
+        warnings.warn(printable("; ".join(map(str, unreadable))), stacklevel=2)
     if not runs and not (empty_ok and notes):
         if unreadable:
             more = f" (and {len(unreadable) - 1} more)" if len(unreadable) > 1 else ""
@@ -346,7 +346,7 @@ def _find_remote_runs(root: UrlPath, skipped: list[Skipped] | None,
     if skipped is not None:
         skipped.extend(notes)
     elif notes:
-        warnings.warn("; ".join(map(str, notes)), stacklevel=3)
+        warnings.warn(printable("; ".join(map(str, notes))), stacklevel=3)
     if not runs and not (empty_ok and notes):
         if notes:
             more = f" (and {len(notes) - 1} more)" if len(notes) > 1 else ""

@@ -251,7 +251,7 @@ def walker_episode(run: RunLike, evaluation: int | None = None, *,
     ret = float(np.sum(rewards_a, dtype=np.float64))
     mismatch = _mismatch(run, record, rewards_a, ret)
     if mismatch and warn:
-        warnings.warn(mismatch, ResimulationWarning, stacklevel=2)
+        warnings.warn(printable(mismatch), ResimulationWarning, stacklevel=2)
     combined = q.mean(0) if networks.model.combine == "mean" else np.median(q, 0)
     names = list(networks.model.action_names)
     return xr.Dataset(
