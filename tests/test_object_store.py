@@ -415,3 +415,33 @@ def test_volatility_train_out_s3_serially_and_on_workers(s3, tmp_path):
     err = again.stderr.strip()
     assert again.returncode == 2 and len(err.splitlines()) == 1, err
     assert f"{serial}/swingup-crowdq-e2-s0 already exists" in err and "--force" in err, err
+
+
+def test_the_resume_promise_holds_for_runs_on_s3(s3, pushed, tmp_path):
+    """(issue 22) On s3 as in a folder: counts beyond the stores are named in the local check's
+    words, counts that contradict each other make run.json unreadable, and a run whose
+    run.json is gone is never written over (the pull refuses, changing nothing)."""
+    url, _ = pushed
+    from volatility.data.check import check_run_folder
+
+    copy = f"{s3}/promise"
+    _copy(f"{url}/{NAMES[0]}", f"{BUCKET}/promise/{NAMES[0]}")  # one run is enough
+    fs, key = _fs(), f"{BUCKET}/promise/{NAMES[0]}/run.json"
+    meta = json.loads(fs.cat_file(key))
+    big = 10**15
+    fs.pipe(key, json.dumps({**meta, "complete_updates": big, "counts": {
+        **meta["counts"], "updates": big, "checkpoints": big, "decisions": big}}).encode())
+    result = check_run_folder(f"{copy}/{NAMES[0]}")
+    assert result.state == "damaged" and f"updates but run.json counts {big}" in result.detail
+    fs.pipe(key, json.dumps({**meta, "complete_updates": big, "counts": {
+        **meta["counts"], "updates": big}}).encode())
+    result = check_run_folder(f"{copy}/{NAMES[0]}")
+    assert result.state == "unreadable" and f"and counts.updates {big}" in result.detail
+    fs.rm(key)
+    before = _objects(copy)
+    with RemoteRuns(copy, staging=tmp_path / "staging") as remote:
+        with pytest.raises(RunStoreError, match="holds checkpoints.zarr, decisions.zarr, "
+                                                "evaluation.jsonl, replay.zarr and "
+                                                "training.jsonl but no run.json"):
+            remote.pull(NAMES[:1])
+    assert _objects(copy) == before

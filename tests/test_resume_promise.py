@@ -340,3 +340,29 @@ def test_check_finds_record_bytes_beyond_the_file(trained, tmp_path, key):
     edit_meta(run, lambda meta: meta["counts"].update({key: 10**15}))
     result = check_run_folder(run)
     assert result.state == "damaged" and "but run.json counts 1000000000000000" in result.detail
+
+
+def test_an_sb3_recording_keeps_the_promise_too(tmp_path):
+    """RecordRun never writes over a recording whose run.json is gone (force=True does), and
+    check refuses a recording whose counts.updates exceeds its checkpoints."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    from agents.sb3 import RecordRun, SB3RecordError
+    from volatility.data.check import check_run_folder
+
+    model = sb3.DQN("MlpPolicy", "CartPole-v1", learning_starts=10, seed=0)
+    first = RecordRun(tmp_path, evaluation_every=0)
+    model.learn(30, callback=first)
+    meta = json.loads((first.path / "run.json").read_text())
+    assert meta["counts"]["updates"] > 1 and check_run_folder(first.path).state == "complete"
+    edit_meta(first.path, _inflate_updates)
+    result = check_run_folder(first.path)
+    assert result.state == "unreadable" and "and counts.updates 10000000000000" in \
+        result.detail, str(result)
+    (first.path / "run.json").unlink()
+    before = snapshot(tmp_path)
+    with pytest.raises(SB3RecordError, match="holds checkpoints.zarr.* but no run.json.*"
+                                             "force=True") as error:
+        model.learn(20, callback=RecordRun(tmp_path, evaluation_every=0))
+    assert "\n" not in str(error.value) and snapshot(tmp_path) == before
+    model.learn(20, callback=RecordRun(tmp_path, evaluation_every=0, force=True))
+    assert check_run_folder(first.path).state == "complete"

@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
-import math
 import signal
 import sys
 import threading
@@ -26,18 +25,15 @@ from typing import Any
 import torch
 
 from agents.algorithms.crowdq import CrowdQConfig, crowdq_for
-from agents.core.format import upgrade_meta
 from agents.core.learner import Learner
+from agents.core.plan import Plan, flat_settings, plan_runs, run_settings
 from agents.core.store import (
     FORMAT,
     WRITTEN_VERSION,
     RunGroupWriter,
     RunStoreError,
     environment_versions,
-    exists_error,
     lock_runs,
-    read_run_json,
-    run_contents,
     run_name,
 )
 from agents.tasks import TaskSpec
@@ -129,126 +125,6 @@ def _solved_so_far(writer: RunGroupWriter) -> list[bool]:
     return out
 
 
-def flat_settings(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """``{"physics": {"restitution": 0.5}}`` -> ``{"physics.restitution": 0.5}`` (a saved
-    config's settings by dotted name, as refusals and the report name them)."""
-    out: dict[str, Any] = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            out.update(flat_settings(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
-def run_settings(config: dict[str, Any], task_settings: dict[str, Any]) -> dict[str, Any]:
-    """Every setting of a run by dotted name: the learner's ``config`` keys, and the task's
-    settings as ``task.<name>`` (``task.restitution``, ``task.version``)."""
-    return {**flat_settings(config), **flat_settings(task_settings, "task.")}
-
-
-@dataclass(frozen=True)
-class Plan:
-    """What training a group will do with the run directories it finds (:func:`plan_runs`)."""
-
-    action: str
-    """``create`` (no runs yet), ``replace`` (``--force``, or runs never flushed), ``resume``
-    (continue unfinished runs; also to a changed ``total_steps``), ``extend`` (complete runs to a
-    larger ``total_steps``) or ``complete`` (nothing to do)."""
-    existing: int = 0
-    """How many of the group's runs exist."""
-
-
-def _stored(path: Path, meta: dict[str, Any], config_class: type) -> tuple[Any, dict[str, Any]]:
-    """A stored run's learner config and its task (id and full settings, defaults filled in)."""
-    try:
-        meta = upgrade_meta(meta)
-        stored = config_class.from_dict(meta["config"])
-        task = meta["task"]
-        settings = get_task(task["id"], task.get("settings") or {}).settings()
-    except (TypeError, ValueError, KeyError) as error:
-        raise RunStoreError(f"{path / 'run.json'} has a config this version cannot resume "
-                            f"({error}); retrain with --force") from None
-    return stored, {"id": task["id"], "settings": settings}
-
-
-def plan_runs(config: Any, task: TaskSpec, seeds: Sequence[int], paths: Sequence[Path], *,
-              resume: bool = False, force: bool = False) -> Plan:
-    """Decide what :func:`train` would do with the run directories ``paths``, changing nothing.
-
-    ``config`` is the learner's config (its class's ``from_dict`` reads the stored ones).
-    Raise :class:`RunStoreError` with a one-line message where it would refuse: runs that exist
-    without ``resume`` or ``force``; a resume with other seeds, another task, other settings
-    (the message names the setting by dotted name, task settings as ``task.<name>``, and its
-    stored value), fewer steps than already trained, or a run.json this version cannot read.
-    """
-    seeds, paths = list(seeds), [Path(p) for p in paths]
-    present = ["run.json" in (run_contents(p) or ()) for p in paths]
-    if not any(present):
-        return Plan("create")
-    if force:
-        return Plan("replace", sum(present))
-    metas = [read_run_json(p) if here else None for p, here in zip(paths, present)]
-    if not resume:
-        path, meta = next((p, m) for p, m in zip(paths, metas) if m is not None)
-        raise exists_error(path, meta.get("status", "unknown"))
-    flushes = [m["counts"].get("flushes", 0) for m in metas if m is not None]
-    # Never flushed, or killed between the run.json writes of the group's first flush: no
-    # flush is common to the group, so nothing of it can be kept.
-    never_flushed = min(flushes) == 0 and max(flushes) <= 1
-    if never_flushed:
-        return Plan("replace", sum(present))  # killed before its first flush: nothing to keep
-    if not all(present):
-        raise RunStoreError(f"only {sum(present)} of {len(paths)} runs of this group exist in "
-                            f"{paths[0].parent}; resume them with the seeds they were started "
-                            "with")
-    asked = run_settings(config.to_dict(), task.settings())
-    stored_configs = []
-    for path, meta in zip(paths, metas):
-        group = meta.get("group")
-        if not isinstance(group, dict) or not isinstance(group.get("seeds"), list):
-            raise RunStoreError(f"{path / 'run.json'} has no 'group' with the seeds trained in "
-                                "lockstep, so it cannot be resumed exactly; retrain with --force")
-        if group["seeds"] != seeds:
-            raise RunStoreError(
-                f"{path} was trained in lockstep with seeds {group['seeds']}; resume with "
-                "exactly those seeds so the checkpoints stay bit-identical")
-        stored, stored_task = _stored(path, meta, type(config))
-        if stored_task["id"] != task.id:
-            raise RunStoreError(f"{path} was trained on the task {stored_task['id']!r}, not "
-                                f"{task.id!r}; resume it on its task, or retrain with --force")
-        kept = run_settings(stored.to_dict(), stored_task["settings"])
-        for key in sorted(asked):
-            if key != "total_steps" and kept.get(key) != asked[key]:
-                raise RunStoreError(
-                    f"{path} was trained with {key} = {kept.get(key)!r}, not {asked[key]!r}; "
-                    "resume with the options it was started with, or retrain with --force")
-        stored_configs.append(stored)
-    stored = stored_configs[0]
-    done = min(int((m.get("resume") or {}).get("step", 0)) for m in metas)
-    if config.total_steps < done:
-        raise RunStoreError(f"{paths[0]} has trained {done} steps already; --steps "
-                            f"{config.total_steps} would shorten it: give --steps >= {done}, or "
-                            "retrain with --force")
-    complete = all(m.get("status") == "complete" for m in metas)
-    if not complete:
-        return Plan("resume", len(paths))
-    if config.total_steps == stored.total_steps:
-        return Plan("complete", len(paths))
-    if hasattr(stored, "extendable"):
-        exact = stored.extendable()
-    else:
-        episodes = math.ceil(stored.total_steps / stored.steps_per_episode)
-        exact = not (stored.total_steps % stored.steps_per_episode
-                     or episodes % getattr(stored, "evaluation_every", 1))
-    if not exact:
-        raise RunStoreError(
-            f"{paths[0]} ended with a short episode or an unscheduled evaluation (total_steps "
-            f"{stored.total_steps}), so training on would not match a run trained to "
-            f"{config.total_steps} from the start; retrain with --force")
-    return Plan("extend", len(paths))
-
-
 def run_names(config: CrowdQConfig, seeds: Sequence[int]) -> list[str]:
     """The run directory names of ``seeds`` of a swing-up ``config``."""
     return [run_name(TASK, ALGORITHM, config.ensemble_size, s) for s in seeds]
@@ -263,11 +139,11 @@ def swingup_task(config: CrowdQConfig, physics: SwingUpPhysics | None = None) ->
 
 def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *,
                physics: SwingUpPhysics | None = None, resume: bool = False,
-               force: bool = False) -> Plan:
+               force: bool = False, decode: bool = True) -> Plan:
     """:func:`plan_runs` for :func:`train_swingup`'s runs of ``config`` in ``out``."""
     paths = [Path(out) / n for n in run_names(config, seeds)]
     return plan_runs(config, swingup_task(config, physics), seeds, paths, resume=resume,
-                     force=force)
+                     force=force, decode=decode)
 
 
 def train_swingup(
@@ -343,14 +219,18 @@ def train(
     config = learner.config
     try:
         with lock_runs(paths):
-            plan = plan_runs(config, task, seeds, paths, resume=resume, force=force)
+            # Every check (the full integrity check included) before anything is written.
+            plan = plan_runs(config, task, seeds, paths, resume=resume, force=force,
+                             decision_model=learner.decision_model())
             if plan.action == "complete":
                 return paths
             if plan.action in ("resume", "extend"):
+                # The plan has just checked every run in full, under these locks; the learner
+                # restores before the writer changes a byte (a refusal leaves the runs as they
+                # were, run.json included).
                 writer = RunGroupWriter.open_for_resume(
-                    paths, config_updates={"total_steps": config.total_steps})
-                learner.restore(writer.resume_states(), writer.last_checkpoint(),
-                                writer.transitions())
+                    paths, config_updates={"total_steps": config.total_steps}, check=False,
+                    restore=lambda opened: _restore(learner, opened))
             else:
                 # A learner may act before its stores exist (DDPG's warm-up draws the probe set).
                 early = learner.prepare() if hasattr(learner, "prepare") else []
@@ -371,6 +251,19 @@ def train(
             f"cannot write {where} ({error.strerror or error}); every run is intact up to its "
             "last flush: fix that (free some space, permissions) and continue with --resume"
         ) from None
+
+
+def _restore(learner: Learner, writer: RunGroupWriter) -> None:
+    """``learner`` continued from the runs ``writer`` opened; a one-line ``RunStoreError``
+    where their run.json and arrays do not make a state it can continue from exactly."""
+    try:
+        learner.restore(writer.resume_states(), writer.last_checkpoint(), writer.transitions())
+    except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as error:
+        where = writer.runs[0].path / "run.json"
+        raise RunStoreError(f"{where}: its resume state does not fit its arrays "
+                            f"({type(error).__name__}: {' '.join(str(error).split())}), so it "
+                            "cannot be resumed exactly; restore the run from a copy, or retrain "
+                            "with --force") from None
 
 
 def _write_episode(writer: RunGroupWriter, result) -> None:
@@ -493,11 +386,11 @@ def pixel_names(config: Any, seeds: Sequence[int]) -> list[str]:
 
 def plan_pixel_group(config: Any, seeds: Sequence[int], out: Path, *,
                      settings: dict[str, Any] | None = None, resume: bool = False,
-                     force: bool = False) -> Plan:
+                     force: bool = False, decode: bool = True) -> Plan:
     """:func:`plan_runs` for :func:`train_pixels`'s runs of ``config`` in ``out``."""
     paths = [Path(out) / n for n in pixel_names(config, seeds)]
     return plan_runs(config, pixels_task(config, settings), seeds, paths, resume=resume,
-                     force=force)
+                     force=force, decode=decode)
 
 
 def train_pixels(
@@ -554,10 +447,10 @@ def ddpg_paths(task: TaskSpec, config: Any, seeds: Sequence[int], out: Path) -> 
 
 def plan_ddpg(config: Any, seeds: Sequence[int], out: Path, *,
               settings: dict[str, Any] | None = None, resume: bool = False,
-              force: bool = False) -> list[Plan]:
+              force: bool = False, decode: bool = True) -> list[Plan]:
     """:func:`plan_runs` for each seed of :func:`train_ddpg` (every seed is its own group)."""
     task = gym_task(config, settings)
-    return [plan_runs(config, task, [s], [p], resume=resume, force=force)
+    return [plan_runs(config, task, [s], [p], resume=resume, force=force, decode=decode)
             for s, p in zip(seeds, ddpg_paths(task, config, seeds, out))]
 
 

@@ -276,12 +276,9 @@ def _check_v2(meta: dict[str, Any], bad) -> None:
     if "checkpoints" not in counts:
         raise bad("counts lacks checkpoints (the rows of checkpoints.zarr)")
     updates = counts.get("updates", meta["complete_updates"])
-    if every == 1 and counts["checkpoints"] != updates:
-        raise bad(f"checkpoint_every is 1 but counts.checkpoints is {counts['checkpoints']} and "
-                  f"counts.updates {updates}; they must agree")
-    if counts["checkpoints"] > updates:
-        raise bad(f"counts.checkpoints ({counts['checkpoints']}) exceeds counts.updates "
-                  f"({updates})")
+    # checkpoints.zarr keeps updates 0, k, 2k, ... and the last before each flush.
+    _check_rows(bad, "checkpoint_every", every, "checkpoints", counts["checkpoints"], updates,
+                -(-updates // every))
     _check_stores(meta, bad)
     records = meta.get("decision_records")
     if records is None:
@@ -314,6 +311,22 @@ def _check_v2(meta: dict[str, Any], bad) -> None:
                   f"name: [...]}}, \"fixed\": {{name: value, ...}}}}, got {grid!r}")
     if "decisions" not in counts:
         raise bad("decision_records are declared but counts lacks decisions")
+    every = records.get("every", 1)  # a row per update (every 1), at most one in any case
+    updates = counts.get("updates", meta["complete_updates"])
+    _check_rows(bad, "decision_records.every", every, "decisions", counts["decisions"], updates,
+                updates if every == 1 else 0)
+
+
+def _check_rows(bad, setting: str, every: int, key: str, rows: int, updates: int,
+                low: int) -> None:
+    """Refuse ``counts[key]`` (``rows``) outside ``low..updates``: one wording for every store
+    whose rows follow the updates (integers only: counts of any size cost nothing)."""
+    if low <= rows <= updates:
+        return
+    need = "they must agree" if low == updates else (
+        f"it must be at most {updates}" if low == 0 else f"it must lie in {low}..{updates}")
+    raise bad(f"{setting} is {every} but counts.{key} is {rows} and counts.updates {updates}; "
+              f"{need}")
 
 
 # --- version 1 read as version 2 --------------------------------------------------------------

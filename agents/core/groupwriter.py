@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ from agents.core.rundir import (
     RunStoreError,
     clear_run_dir,
     exists_error,
+    orphan_error,
     read_run_json,
     run_contents,
     truncate_records,
@@ -125,7 +126,9 @@ class RunGroupWriter:
         ``checkpoint_every``.
 
         The caller holds the runs' locks (:func:`lock_runs`). A folder that holds no
-        ``run.json`` (a creation killed half-way) is started again without ``force``.
+        ``run.json`` and no recorded work (a creation killed half-way) is started again
+        without ``force``; one with recorded work but no ``run.json`` is refused
+        (:func:`agents.core.rundir.orphan_error`).
         """
         if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
@@ -133,7 +136,11 @@ class RunGroupWriter:
         root = Path(root)
         paths = [root / n for n in names]
         for path in paths:
-            if "run.json" in (run_contents(path) or ()) and not force:
+            names = run_contents(path)
+            orphan = None if force or not names else orphan_error(path, names)
+            if orphan is not None:
+                raise orphan
+            if "run.json" in (names or ()) and not force:
                 status = "unknown"
                 with contextlib.suppress(RunStoreError):
                     status = read_run_json(path).get("status", "unknown")
@@ -163,14 +170,21 @@ class RunGroupWriter:
 
     @classmethod
     def open_for_resume(cls, paths: Sequence[Path],
-                        config_updates: dict[str, Any] | None = None) -> RunGroupWriter:
+                        config_updates: dict[str, Any] | None = None, *,
+                        restore: Callable[[RunGroupWriter], None] | None = None,
+                        check: bool = True) -> RunGroupWriter:
         """Open a lockstep group to continue it, rolled back to its last common flush.
 
-        Every run is checked first (:func:`agents.core.integrity.check_run`, every chunk decoded):
-        a damaged run is refused, naming the damaged part, before anything is changed.
-        ``config_updates`` are written into each run's ``config`` (a longer ``total_steps``).
-        A format-1 run is upgraded (``agents.core.format.upgrade_meta``) and written back as
-        format 2. The caller holds the runs' locks (:func:`lock_runs`).
+        Every run is checked first (:func:`agents.core.integrity.check_run`, every chunk decoded;
+        ``check=False``: the caller has just done so under the same locks): a damaged run is
+        refused, naming the damaged part, before anything is changed. ``restore(writer)`` is
+        called next, with the runs opened but nothing written (it reads what a resume needs:
+        :meth:`resume_states`, :meth:`last_checkpoint`, :meth:`transitions`); if it raises,
+        nothing has changed. Only then are the arrays and records cut back to the counts and
+        each ``run.json`` written: ``config_updates`` go into each run's ``config`` (a longer
+        ``total_steps``), the status becomes ``running``. A format-1 run is upgraded
+        (``agents.core.format.upgrade_meta``) and written back as format 2. The caller holds
+        the runs' locks (:func:`lock_runs`).
         """
         metas = [read_run_json(p) for p in paths]
         flushes = [m["counts"]["flushes"] for m in metas]
@@ -190,7 +204,7 @@ class RunGroupWriter:
                 meta["complete_updates"] = meta["counts"]["updates"]
                 meta["previous"] = None  # the flush before that one is not kept
         for path, meta in zip(paths, metas):
-            damage = check_run(path, meta, decode=True)
+            damage = check_run(path, meta, decode=True) if check else []
             if damage:
                 more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
                 raise RunStoreError(f"{damage[0]}{more}: the run cannot be resumed exactly; "
@@ -200,7 +214,12 @@ class RunGroupWriter:
         for path, meta in zip(paths, metas):
             if config_updates:
                 meta["config"] = {**meta["config"], **config_updates}
-            run = _Run(path, meta)
+            runs.append(_Run(path, meta))
+        writer = cls(runs)
+        if restore is not None:
+            restore(writer)  # reads only: a refusal here leaves every byte as it was
+        for run in runs:
+            path, meta = run.path, run.meta
             for store, arrays in run.stores.items():
                 dim, fixed = row_dim(meta["stores"][store]), set(fixed_names(meta["stores"][store]))
                 for name, arr in arrays.items():
@@ -216,8 +235,7 @@ class RunGroupWriter:
             meta["status"] = "running"
             meta.pop("error", None)
             run.write_meta()
-            runs.append(run)
-        return cls(runs)
+        return writer
 
     # -- reading back what a resume needs ------------------------------------------------------
 

@@ -198,7 +198,10 @@ def check_records(run: RunPath, counts: dict[str, Any], decode: bool, *,
     for file, bytes_key, lines_key in RECORDS:
         path = run / file
         n_bytes = counted(counts, bytes_key)
+        expected = counted(counts, lines_key)
         if not n_bytes:
+            if n_bytes == 0 and expected:  # lines counted in no bytes: the counts lie
+                damage.append(Damage(path, f"holds 0 records but run.json counts {expected}"))
             continue
         held = size(file)
         if held is None:
@@ -217,7 +220,6 @@ def check_records(run: RunPath, counts: dict[str, Any], decode: bool, *,
         except ValueError as error:
             damage.append(Damage(path, f"has a damaged record in its counted part ({error})"))
             continue
-        expected = counted(counts, lines_key)
         if expected is not None and expected != len(lines):
             damage.append(Damage(path, f"holds {len(lines)} records but run.json counts "
                                        f"{expected}"))

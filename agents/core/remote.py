@@ -46,6 +46,7 @@ from agents.core.remote_read import (
     check_remote_run,
     filesystem,
     is_url,
+    kept_objects,
     key_order,
     list_folder,
     list_objects,
@@ -59,7 +60,7 @@ from agents.core.remote_read import (
     url_path,
     zarr_store,
 )
-from agents.core.rundir import WRITER_FILES, RunStoreError, run_contents
+from agents.core.rundir import WRITER_FILES, RunStoreError, no_run_json_error, run_contents
 
 __all__ = ["is_url", "UrlPath", "url_path", "filesystem", "zarr_store", "read_bytes",
            "list_objects", "list_folder", "object_exists", "check_remote_run", "remote_error",
@@ -308,7 +309,10 @@ class RemoteRuns(RunLocks):
     def _pull_one(self, name: str) -> str:
         state = self._inventory(name, refresh=True)
         remote = state.meta
-        if remote is None:
+        if remote is None:  # recorded work without its run.json is nobody's to write over
+            kept = kept_objects(state.objects)
+            if kept:
+                raise no_run_json_error(self.where(name), kept)
             return "absent"
         where = self.where(name, "run.json")
         if not remote:

@@ -18,12 +18,13 @@ from pathlib import PurePosixPath
 from typing import Any
 
 from agents.core.integrity import Damage, check_arrays, check_layout
+from agents.core.layout import FIXED_DIMS
 from agents.core.rundir import RunStoreError
 
 __all__ = ["is_url", "UrlPath", "url_path", "one_line", "remote_error", "filesystem",
            "zarr_store", "read_bytes", "object_exists", "list_objects", "list_folder",
            "check_remote_run", "key_order", "meta_counts", "same_run", "not_behind",
-           "META_NAMES"]
+           "META_NAMES", "kept_objects"]
 
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*)://")
 _LOCAL = frozenset({"file", "local"})
@@ -389,6 +390,24 @@ def key_order(rel: str) -> int:
     if leaf in META_NAMES:
         return 2 if rel.count("/") == 1 else 1
     return 0
+
+
+def kept_objects(objects: dict[str, Any]) -> list[str]:
+    """The parts of a remote run that hold recorded work, from its objects (key below the run
+    -> size, or ``(size, etag)``), as :func:`agents.core.rundir.kept_parts` says of a folder: a
+    store with a chunk of an array that is not fixed (``probe_state`` is written at creation),
+    a record file that is not empty."""
+    kept = set()
+    for rel, info in objects.items():
+        size = info[0] if isinstance(info, tuple) else info
+        top, _, rest = rel.partition("/")
+        if top.endswith(".jsonl") and not rest:
+            if size:
+                kept.add(top)
+        elif rest and rest.rsplit("/", 1)[-1] not in META_NAMES and \
+                rest.split("/", 1)[0] not in FIXED_DIMS:
+            kept.add(top)
+    return sorted(kept)
 
 
 def meta_counts(meta: dict[str, Any] | None) -> dict[str, int]:

@@ -12,6 +12,7 @@ import os
 import platform
 import shutil
 import subprocess
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,7 @@ import torch
 import zarr
 
 from agents.core.format import MetaError, check_meta
-from agents.core.layout import STORE_NAMES
+from agents.core.layout import FIXED_DIMS, STORE_NAMES
 from agents.core.locking import LOCK_NAME, LockedError, exclusive_lock
 
 __all__ = ["RunStoreError", "WRITER_FILES", "run_name", "write_json_atomic", "read_run_json",
@@ -133,6 +134,65 @@ def run_contents(path: Path) -> set[str] | None:
                             f"{' and more' if len(foreign) > 1 else ''}); it is not a run "
                             "directory, so it is left alone: choose another --out")
     return names
+
+
+def _holds_rows(store: Path) -> bool:
+    """Whether the zarr store ``store`` holds anything a run wrote: an array with rows (fixed
+    arrays such as ``probe_state``, written whole at creation, do not count), or files that do
+    not open as a store (what they are cannot be told, so they count)."""
+    if not any(p.is_file() for p in store.rglob("*")):
+        return False  # an empty folder (a creation killed before the store's metadata)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            group = zarr.open_group(store, mode="r", use_consolidated=False)
+            for name, array in group.arrays():
+                dims = list(array.metadata.dimension_names or [])
+                fixed = FIXED_DIMS.get(name, (f"{name}_0",))[0]
+                if array.ndim and array.shape[0] > 0 and dims[:1] != [fixed]:
+                    return True
+    except Exception:  # zarr raises many kinds for unreadable metadata
+        return True
+    return False
+
+
+def kept_parts(path: Path, names: set[str] | None = None) -> list[str]:
+    """The entries of the run directory ``path`` (``names``: its entries, as
+    :func:`run_contents` gives them) that hold recorded work: a zarr store with rows, a record
+    file that is not empty, ``run.json``. Empty stores and record files (a creation killed
+    before its ``run.json``), the lock file and ``run.json``'s temporary file hold none."""
+    path = Path(path)
+    names = run_contents(path) if names is None else names
+    kept = []
+    for name in sorted(names or ()):
+        entry = path / name
+        if name in (LOCK_NAME, ".run.json.tmp"):
+            continue
+        if name in STORE_NAMES and entry.is_dir() and not entry.is_symlink():
+            if _holds_rows(entry):
+                kept.append(name)
+        elif not entry.is_file() or entry.is_symlink() or entry.stat().st_size > 0:
+            kept.append(name)
+    return kept
+
+
+def orphan_error(path: Path, names: set[str] | None = None) -> RunStoreError | None:
+    """The refusal to write a run where a folder holds recorded work (:func:`kept_parts`) but
+    no ``run.json``; ``None`` when it holds none (an empty folder, or a creation killed before
+    its ``run.json``: nothing there is anybody's work)."""
+    kept = [n for n in kept_parts(path, names) if n != "run.json"]
+    if not kept or "run.json" in (names if names is not None else run_contents(path) or ()):
+        return None
+    return no_run_json_error(path, kept)
+
+
+def no_run_json_error(where: Any, kept: Sequence[str]) -> RunStoreError:
+    """The one-line refusal of a run at ``where`` (a folder or a URL) whose parts ``kept``
+    hold recorded work but which has no ``run.json`` (the same words locally and remotely)."""
+    listed = kept[0] if len(kept) == 1 else f"{', '.join(kept[:-1])} and {kept[-1]}"
+    return RunStoreError(f"{where} holds {listed} but no run.json, so it cannot be resumed or "
+                         "safely replaced: restore its run.json from a copy of the run, or use "
+                         "--force to replace it")
 
 
 @contextlib.contextmanager

@@ -184,13 +184,18 @@ def sweep_groups(kind: str, configs: Sequence[Any], seeds: Sequence[int], out: s
     return groups
 
 
-def plan_group(group: Group, *, resume: bool, force: bool) -> Any:
-    """What training ``group`` would do (raises the driver's one-line ``RunStoreError``)."""
+def plan_group(group: Group, *, resume: bool, force: bool, decode: bool = False) -> Any:
+    """What training ``group`` would do (raises the driver's one-line ``RunStoreError``): the
+    planning :func:`run_group`'s trainer does again under the runs' locks, before it writes.
+
+    A check before a sweep starts, so that no group trains when another would be refused; its
+    integrity check is the quick form unless ``decode`` (every chunk is decoded by the trainer
+    itself, under the locks, before it changes anything)."""
     driver = _driver()
     plan = {"swingup": driver.plan_group, "swingup-pixels": driver.plan_pixel_group,
             "ddpg": driver.plan_ddpg}[group.kind]
     return plan(group.config, list(group.seeds), Path(group.out), resume=resume, force=force,
-                **group.task_options)
+                decode=decode, **group.task_options)
 
 
 def _created_by_sweep(paths: Sequence[Path], started: str | None) -> bool:

@@ -148,7 +148,12 @@ class Recording(EvaluationMixin):
                 raise SB3RecordError(f"{self.path} already holds a run (status {status}); "
                                      "give RecordRun force=True to replace it, or another out "
                                      "or name")
+            from agents.core.rundir import orphan_error
             from agents.core.store import lock_runs
+
+            orphan = None if self.force or not held else orphan_error(self.path, held)
+            if orphan is not None:  # recorded work without its run.json: never written over
+                raise orphan
 
             self._lock = contextlib.ExitStack()
             self._lock.enter_context(lock_runs([self.path]))
