@@ -26,7 +26,7 @@ COMMON = ("format", "format_version", "algorithm", "task", "seed", "ensemble_siz
           "complete_updates", "counts", "config")
 REQUIRED = {1: (*COMMON, "network"),
             2: (*COMMON, "action_space", "decision_model", "stores", "checkpoint_every")}
-STATUSES = ("running", "complete", "failed")
+STATUSES = ("running", "complete", "failed", "diverged")
 COUNT_KEYS = ("updates", "checkpoints", "decisions", "transitions", "episodes", "evaluations",
               "training_bytes", "evaluation_bytes", "flushes")
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -25,8 +26,8 @@ from agents.core.format import MetaError, check_meta
 from agents.core.layout import FIXED_DIMS, STORE_NAMES
 from agents.core.locking import LOCK_NAME, LockedError, exclusive_lock
 
-__all__ = ["RunStoreError", "WRITER_FILES", "run_name", "write_json_atomic", "read_run_json",
-           "environment_versions", "truncate_records", "exists_error", "run_contents",
+__all__ = ["RunStoreError", "WRITER_FILES", "run_name", "write_json_atomic", "non_finite",
+           "read_run_json", "environment_versions", "truncate_records", "exists_error", "run_contents",
            "lock_runs", "clear_run_dir"]
 
 WRITER_FILES = frozenset({LOCK_NAME, *STORE_NAMES, "training.jsonl", "evaluation.jsonl",
@@ -45,10 +46,32 @@ def run_name(task: str, algorithm: str, ensemble_size: int, seed: int) -> str:
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON to a temporary file beside ``path``, then rename it over ``path``."""
+    """Write standard JSON (no ``NaN`` or ``Infinity``) to a temporary file beside ``path``,
+    then rename it over ``path``; a non-finite number is a :class:`RunStoreError` naming its
+    key, before anything is written."""
+    try:
+        text = json.dumps(obj, indent=1, allow_nan=False)
+    except ValueError:
+        where, value = non_finite(obj)
+        raise RunStoreError(f"cannot write {path}: {where or 'a value'} is {value}, not a "
+                            "finite number (standard JSON has none)") from None
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=True))
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def non_finite(obj: Any, where: str = "") -> tuple[str, Any]:
+    """The dotted key and value of the first non-finite float in ``obj`` (``("", None)`` if
+    none): what standard JSON cannot hold."""
+    if isinstance(obj, float):
+        return (where, obj) if not math.isfinite(obj) else ("", None)
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) \
+        if isinstance(obj, (list, tuple)) else ()
+    for key, value in items:
+        found = non_finite(value, f"{where}.{key}" if where else str(key))
+        if found[0] or found[1] is not None:
+            return found
+    return "", None
 
 
 def read_run_json(run_dir: Path) -> dict[str, Any]:
@@ -109,6 +132,9 @@ def truncate_records(path: Path, n_bytes: int) -> None:
 
 def exists_error(path: Path, status: str) -> RunStoreError:
     """The refusal to start a run where one exists (its ``status`` decides the advice)."""
+    if status == "diverged":  # a resume would diverge again (agents.core.divergence)
+        return RunStoreError(f"{path} already exists (status diverged); use --force to replace "
+                             "it (with other settings), or another --out")
     hint = "--resume to continue it" if status != "complete" else "another --out"
     return RunStoreError(f"{path} already exists (status {status}); use {hint}, or --force to "
                          "replace it")

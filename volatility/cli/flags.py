@@ -16,7 +16,7 @@ from volatility.errors import UsageError
 
 __all__ = ["parse_seeds", "TrainingOption", "TRAINING_OPTIONS", "TRAIN_FLAGS",
            "add_training_options", "options_for", "parse_screen", "show_screen",
-           "parse_kwargs", "show_kwargs"]
+           "parse_kwargs", "show_kwargs", "finite_float"]
 
 
 def parse_seeds(items: Sequence[str]) -> list[int]:
@@ -208,8 +208,22 @@ def options_for(task: str) -> dict[str, TrainingOption]:
     return {o.setting: o for o in TRAINING_OPTIONS if task in o.tasks}
 
 
+def finite_float(text: str) -> float:
+    """A float flag's value, refused unless finite (``inf`` and ``nan`` train nothing)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number: give a finite "
+                                         "value, e.g. 1e-3")
+    return value
+
+
 def add_training_options(parser: argparse.ArgumentParser) -> None:
-    """Add every :data:`TRAINING_OPTIONS` flag to ``parser`` (default ``None``: not given)."""
+    """Add every :data:`TRAINING_OPTIONS` flag to ``parser`` (default ``None``: not given; a
+    float flag must be finite)."""
     for option in TRAINING_OPTIONS:
-        parser.add_argument(option.flag, type=option.type, default=None, help=option.help,
+        kind = finite_float if option.type is float else option.type
+        parser.add_argument(option.flag, type=kind, default=None, help=option.help,
                             choices=list(option.choices) if option.choices else None)

@@ -28,16 +28,19 @@ def _summary(args: argparse.Namespace) -> int:
 
     seeds = parse_seeds(args.seeds) if args.seeds else None
     skipped: list[Skipped] = []
+    notes: list[str] = []  # diverged runs
     try:
         groups = summarize(Path(args.runs), tuple(args.by), args.final_window, seeds, args.until,
-                           skipped)
+                           skipped, notes)
     except NoMatchingSeeds as error:
         raise UsageError(f"--seeds: {error}") from None
     except RunError as error:
         raise UsageError(str(error)) from None
     print(printable(format_table(groups), lines=True))
-    if skipped:
+    if skipped or notes:
         print("notes:")
+        for note in notes:
+            print(printable(f"  - {note}"))
         for item in skipped:
             print(printable(f"  - not read: {item}"))
     return 0
