@@ -37,6 +37,7 @@ from torch import Tensor
 
 from agents.algorithms.crowdq import vote
 from agents.core.convnets import PAPER_CONV, PAPER_HIDDEN, PIXEL_SCALE, ConvCrowd
+from agents.core.divergence import check_finite_fields, check_update, finite_rows
 from agents.core.layout import ArraySpec, StoreSpec, replay_spec
 from agents.core.learner import EpisodeResult
 from agents.core.replay import ReplayMemory
@@ -107,6 +108,7 @@ class CrowdDQNConfig(EpisodeSchedule):
     """Record every member's Q of every action on the probe grid too (float16)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # inf and nan are refused as settings
         checks = [
             (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
             (self.total_steps >= 1, "total_steps must be >= 1"),
@@ -330,6 +332,8 @@ class CrowdDQN:
                 if k == 0:
                     td_errors.append(loss)
                 self.updates += 1
+                check_update(self.updates, self.seeds, td_loss=loss, weights=torch.cat(
+                    [finite_rows(net.params) for net in self.nets]))  # else the run stops
                 # Full weights every k updates, and after an episode's last update (a flush
                 # may follow: the writer keeps that row so a resume continues exactly).
                 keep = (self.updates % self.checkpoint_every == 0

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from agents.core.divergence import check_finite_fields, check_update
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
 from agents.core.nets import (
@@ -106,6 +107,7 @@ class CrowdQConfig(EpisodeSchedule):
     ``steps_per_episode``-step sequences (the paper's Algorithm 1)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # inf and nan are refused as settings
         checks = [
             (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
             (self.total_steps >= 1, "total_steps must be >= 1"),
@@ -357,6 +359,8 @@ class CrowdQ:
             result = self.optimiser(self.params, mse_objective(
                 inputs, targets.unsqueeze(-1), batch_ndim=2))                    # update
             self.params = result.params
+            check_update((self.episode - 1) * cfg.replays_per_episode + len(updates) + 1,
+                         self.seeds, scg_loss=result.loss, weights=self.params)  # else stop
             updates.append(self.checkpoint())  # SCG returns new tensors; nothing writes to them
             decisions.append(self.decision_record())
             td_errors.append(result.initial_loss)

@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from agents.core.critics import PAPER_HIDDEN, Actor, StackedCritics, copy_params, flush_denormals
+from agents.core.divergence import check_finite_fields, check_update
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
 from agents.core.streams import (
@@ -51,9 +52,7 @@ __all__ = ["DDPGConfig", "CrowdDDPG", "ddpg_for", "SCHEDULES", "COMBINES", "WARM
 
 SEED_SALT = 12
 """Keys this learner's random streams (:func:`agents.core.streams.seed_streams`)."""
-SCHEDULES = ("episode", "step")
-WARMUP_POLICIES = ("uniform", "actor")
-COMBINES = ("mean", "median")
+SCHEDULES, WARMUP_POLICIES, COMBINES = ("episode", "step"), ("uniform", "actor"), ("mean", "median")
 CHECKPOINT_CHUNK = 1
 """Weight rows per zarr chunk (a row of ten critics, their targets and Adam moments is ~23 MB)."""
 DECISION_CHUNK = 100
@@ -106,6 +105,7 @@ class DDPGConfig:
     checkpoint_every: int = 1000
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # inf and nan are refused as settings
         checks = [
             (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
             (self.total_steps >= 1, "total_steps must be >= 1"),
@@ -364,6 +364,9 @@ class CrowdDDPG:
         timings["update"] += t1 - t0
         decisions.append(self.decision_record())
         timings["record"] += time.perf_counter() - t1
+        check_update(self.updates, self.seeds, critic_loss=losses[-1][:1],  # a non-finite
+                     actor_loss=losses[-1][1:], weights=[*self.actor.params, *self.critics.params],
+                     decision_records=[*decisions[-1].values()])  # update stops the run
 
     def _combine(self, q: Tensor) -> Tensor:
         return q.mean(0) if self.config.combine == "mean" else q.median(0).values

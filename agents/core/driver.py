@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from agents.algorithms.crowdq import CrowdQConfig, crowdq_for
+from agents.core.divergence import Diverged, check_records, stop_diverged
 from agents.core.learner import Learner
 from agents.core.plan import Plan, flat_settings, plan_runs, run_settings
 from agents.core.store import (
@@ -268,6 +269,7 @@ def _restore(learner: Learner, writer: RunGroupWriter) -> None:
 
 def _write_episode(writer: RunGroupWriter, result) -> None:
     """Buffer one episode: its updates (and decision records), transitions and records."""
+    check_records(writer, result)  # before anything is buffered: standard JSON only
     decisions = result.decisions or [None] * len(result.updates)
     for k, (arrays, record) in enumerate(zip(result.updates, decisions), start=1):
         writer.add_update(arrays, step=result.step, episode=result.episode, replay=k,
@@ -286,7 +288,8 @@ def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_epis
         on_flush(paths)
     solved = _solved_so_far(writer)
     episodes_here = 0
-    snapshot = None  # resume states matching what is buffered (whole episodes only)
+    # Resume states matching what is buffered (whole episodes only); ``start``: before any.
+    snapshot, start = None, [learner.resume_state(i) for i in range(len(seeds))]
     consistent = True  # False while an episode is half-way into the buffers
     try:
         while not learner.done:
@@ -315,6 +318,8 @@ def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_epis
                 break
             if stop.requested and not learner.done:
                 raise KeyboardInterrupt("stop requested")
+    except Diverged as diverged:  # raised between whole episodes: keep what came before
+        raise stop_diverged(writer, paths, diverged, snapshot or start, on_flush) from None
     except KeyboardInterrupt:
         # Keep the whole episodes buffered, unless an episode or a flush was cut half-way.
         if snapshot is not None and consistent and not writer.flushing:

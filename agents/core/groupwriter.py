@@ -234,6 +234,7 @@ class RunGroupWriter:
                 consolidate(path / store)
             meta["status"] = "running"
             meta.pop("error", None)
+            meta.pop("diverged", None)
             run.write_meta()
         return writer
 
@@ -362,7 +363,8 @@ class RunGroupWriter:
                                        (self._evaluation, "evaluation", "evaluation.jsonl")):
                 if not records:
                     continue
-                text = "".join(json.dumps(r[i]) + "\n" for r in records).encode()
+                text = "".join(json.dumps(r[i], allow_nan=False) + "\n"
+                               for r in records).encode()
                 with (run.path / file).open("r+b") as f:
                     f.seek(counts[f"{key}_bytes"])
                     f.write(text)
@@ -387,13 +389,17 @@ class RunGroupWriter:
         self._evaluation.clear()
         self.flushing = False
 
-    def finish(self, status: str, error: str | None = None) -> None:
-        """Set every run's status (``complete``, ``running`` or ``failed``)."""
+    def finish(self, status: str, error: str | None = None,
+               diverged: dict[str, Any] | None = None) -> None:
+        """Set every run's status (``complete``, ``running``, ``failed``, or ``diverged`` with
+        run.json ``diverged``: the non-finite update, what was not finite, the seeds)."""
         for run in self.runs:
             run.meta["status"] = status
             run.meta["updated"] = now()
             if error:
                 run.meta["error"] = error
+            if diverged is not None:
+                run.meta["diverged"] = dict(diverged)
             run.write_meta()
 
 

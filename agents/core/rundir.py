@@ -27,8 +27,9 @@ from agents.core.layout import FIXED_DIMS, STORE_NAMES
 from agents.core.locking import LOCK_NAME, LockedError, exclusive_lock
 
 __all__ = ["RunStoreError", "WRITER_FILES", "run_name", "write_json_atomic", "non_finite",
-           "read_run_json", "environment_versions", "truncate_records", "exists_error", "run_contents",
-           "lock_runs", "clear_run_dir"]
+           "read_run_json", "environment_versions", "truncate_records", "exists_error",
+           "run_contents", "lock_runs", "clear_run_dir", "kept_parts", "orphan_error",
+           "no_run_json_error"]
 
 WRITER_FILES = frozenset({LOCK_NAME, *STORE_NAMES, "training.jsonl", "evaluation.jsonl",
                           "run.json", ".run.json.tmp"})
@@ -87,7 +88,9 @@ def read_run_json(run_dir: Path) -> dict[str, Any]:
     try:
         meta = json.loads(text)
     except (UnicodeDecodeError, ValueError) as error:
-        raise RunStoreError(f"{path} is damaged (not valid JSON: {error}); restore it from a "
+        detail = (f"{error.msg}: line {error.lineno} column {error.colno}"
+                  if isinstance(error, json.JSONDecodeError) else "not UTF-8")
+        raise RunStoreError(f"{path} is damaged (not valid JSON: {detail}); restore it from a "
                             "copy, or replace the run with --force") from None
     try:
         return check_meta(meta, str(path))

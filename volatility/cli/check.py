@@ -28,14 +28,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="Check every run below RUNS against its run.json, reading everything its "
         "counts promise: every chunk of every array is decoded and every counted training and "
         "evaluation record parsed. One line per run: complete; resumable (running or failed, "
-        "with its complete updates: `volatility train --resume` continues it); damaged (the "
+        "with its complete updates: `volatility train --resume` continues it); diverged "
+        "(training stopped at the non-finite update named; what came before it is intact); "
+        "damaged (the "
         "missing or undecodable chunk or array, the record file cut short, the member count "
         "that is not the ensemble size; further damage on indented lines); or unreadable "
         "(run.json cannot be read or breaks the format, a folder cannot be listed, a run's "
         "stores lie in a folder without run.json). The readers (analyze, plot, movie) make the "
         "quick form of this check when they open a run and refuse a damaged one.",
-        epilog="Exit status: 0 when every run is complete or resumable, 1 when any is damaged "
-        "or unreadable, 2 when RUNS does not exist, cannot be read or holds no run.",
+        epilog="Exit status: 0 when every run is complete, resumable or diverged, 1 when any is "
+        "damaged or unreadable, 2 when RUNS does not exist, cannot be read or holds no run.",
     )
     check.add_argument("runs", help="a run directory or a folder of runs")
     check.add_argument("--no-progress", action="store_true",

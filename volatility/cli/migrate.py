@@ -16,6 +16,7 @@ from pathlib import Path
 
 from agents.core.format import FORMAT_VERSION, check_meta, upgrade_meta
 from agents.core.locking import LOCK_NAME, exclusive_lock
+from agents.core.rundir import non_finite
 from volatility.data.records import RunError, find_runs, printable, read_meta
 
 __all__ = ["add_parser", "run_migrate", "migrate_run"]
@@ -40,10 +41,17 @@ def migrate_run(path: str | os.PathLike) -> bool:
             return False
         upgraded = upgrade_meta(meta)
         check_meta(upgraded, printable(path / "run.json"))
+        try:  # standard JSON only: a non-finite number is refused, nothing written
+            text = json.dumps(upgraded, indent=1, allow_nan=False)
+        except ValueError:
+            key, value = non_finite(upgraded)
+            raise RunError(f"{printable(path / 'run.json')} holds {key or 'a value'} = {value}, "
+                           "which is not a finite number, so it cannot be migrated to standard "
+                           "JSON: retrain the run with finite settings") from None
         temporary = path / TEMPORARY
         try:
             with temporary.open("w") as f:
-                json.dump(upgraded, f, indent=1, allow_nan=True)
+                f.write(text)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(temporary, path / "run.json")

@@ -1,13 +1,14 @@
 """The full check of every run below a folder (what ``volatility check RUNS`` prints).
 
 For each run: *complete*, *resumable* (running or failed, with its complete updates: ``volatility
-train --resume`` continues it), *damaged* (what and where: a chunk or array that run.json's
-counts imply is missing or does not decode, a record file cut short, an array whose member
-count is not the ensemble size) or *unreadable* (why: run.json cannot be read or breaks the
-format, a folder that cannot be listed, a run's stores without a run.json). The check is
-:func:`agents.core.integrity.check_run` in its full form: every chunk up to the counts is decoded
-and every counted record parsed, so it reads the whole run. A root or run may be a URL
-(``s3://bucket/runs``): its objects are checked in place
+train --resume`` continues it), *diverged* (training stopped at a non-finite update, named; its
+updates before it are intact, and it is retrained with ``--force``), *damaged* (what and
+where: a chunk or array that run.json's counts imply is missing or does not decode, a record
+file cut short, an array whose member count is not the ensemble size) or *unreadable* (why:
+run.json cannot be read or breaks the format, a folder that cannot be listed, a run's stores
+without a run.json). The check is :func:`agents.core.integrity.check_run` in its full form:
+every chunk up to the counts is decoded and every counted record parsed, so it reads the whole
+run. A root or run may be a URL (``s3://bucket/runs``): its objects are checked in place
 (:func:`agents.core.remote.check_remote_run`).
 """
 
@@ -21,7 +22,7 @@ from typing import Any
 
 __all__ = ["RunCheck", "check_run_folder", "check_runs", "check_paths", "count_line", "STATES"]
 
-STATES = ("complete", "resumable", "damaged", "unreadable")
+STATES = ("complete", "resumable", "diverged", "damaged", "unreadable")
 
 
 @dataclass
@@ -39,8 +40,9 @@ class RunCheck:
 
     @property
     def ok(self) -> bool:
-        """Whether the run can be read whole (``complete`` or ``resumable``)."""
-        return self.state in ("complete", "resumable")
+        """Whether the run can be read whole (``complete``, ``resumable`` or ``diverged``:
+        a diverged run's store is intact up to the update before its divergence)."""
+        return self.state in ("complete", "resumable", "diverged")
 
     def __str__(self) -> str:
         return f"{self.name}: {self.state}" + (f": {self.detail}" if self.state in (
@@ -109,6 +111,12 @@ def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
     held = _plural(updates, "update") + (f", {held}" if held else "")
     if meta["status"] == "complete":
         return RunCheck(path, name, "complete", held)
+    if meta["status"] == "diverged":  # stopped at a non-finite update: not to be resumed
+        info = meta.get("diverged") if isinstance(meta.get("diverged"), dict) else {}
+        at = f" at update {info['update']}" if "update" in info else ""
+        what = f", {printable(str(info['what']))} not finite" if "what" in info else ""
+        return RunCheck(path, name, "diverged", f"training diverged{at}{what}; kept before "
+                        f"it: {held}; retrain with other settings and --force")
     why = ""
     if meta["status"] == "failed":
         why = f": {' '.join(str(meta.get('error') or 'no reason recorded').split())}"
@@ -159,6 +167,9 @@ def check_paths(root: Path, paths: list[Path], skipped: list[Any], progress: boo
 
 
 def count_line(results: list[RunCheck]) -> str:
-    """``3 runs: 2 complete, 1 resumable, 0 damaged, 0 unreadable``."""
+    """``3 runs: 2 complete, 1 resumable, 0 damaged, 0 unreadable`` (``diverged`` only where
+    some run diverged)."""
     counts = {state: sum(r.state == state for r in results) for state in STATES}
+    if not counts["diverged"]:
+        del counts["diverged"]
     return f"{_plural(len(results), 'run')}: " + ", ".join(f"{n} {s}" for s, n in counts.items())

@@ -124,7 +124,7 @@ class Run:
 
     @property
     def status(self) -> str:
-        """``running``, ``complete`` or ``failed``."""
+        """``running``, ``complete``, ``failed`` or ``diverged``."""
         return str(self.meta["status"])
 
     @property
@@ -142,6 +142,13 @@ class Run:
         if self.is_complete:
             return None
         last = self.complete_updates - 1
+        if self.status == "diverged":  # stopped at a non-finite update (nothing after is kept)
+            info = self.meta.get("diverged") if isinstance(self.meta.get("diverged"), dict) \
+                else {}
+            at = f" at update {info['update']}" if "update" in info else ""
+            what = f" ({info['what']} not finite)" if "what" in info else ""
+            return (f"{self.name} diverged{at}{what}: read up to its last update before the "
+                    f"divergence, {last}; nothing after it is shown")
         if self.status == "failed":
             why = self.meta.get("error") or "no reason recorded"
             return f"{self.name} failed ({why}): read up to its last complete update, {last}"

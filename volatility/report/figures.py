@@ -271,7 +271,13 @@ def _table_file(table: str, curves: xr.Dataset) -> str:
 def _training_notes(curves: xr.Dataset, sizes: list[int]) -> list[str]:
     notes = list(json.loads(curves.attrs.get("skipped", "[]")))
     status = curves["status"].values
-    unfinished = [str(r) for r, s in zip(curves["run"].values, status) if s != "complete"]
+    diverged = [str(r) for r, s in zip(curves["run"].values, status) if s == "diverged"]
+    if diverged:  # stopped at a non-finite update: nothing after it was kept
+        notes.append(f"{len(diverged)} run(s) diverged ({', '.join(diverged[:3])}"
+                     f"{', ...' if len(diverged) > 3 else ''}): plotted up to their last "
+                     "evaluation before the divergence; returns after it are not shown")
+    unfinished = [str(r) for r, s in zip(curves["run"].values, status)
+                  if s not in ("complete", "diverged")]
     if unfinished:
         notes.append(f"{len(unfinished)} run(s) not complete ({', '.join(unfinished[:3])}"
                      f"{', ...' if len(unfinished) > 3 else ''}): plotted up to their last flush")

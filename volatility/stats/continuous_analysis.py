@@ -93,9 +93,18 @@ def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | N
     steps = np.zeros(len(index), dtype=np.int64)
     previous = None
     tol = None
+    finite = np.ones(len(index), dtype=bool)  # records finite everywhere (else left out)
     for start in range(0, len(index), size):
         part = probe_policy(run, index[start:start + size], source="records")
         tol = part.attrs["tolerance"] if tolerance is None else float(tolerance)
+        ok = np.ones(part.sizes["update"], dtype=bool)
+        for name in ("action", "critic_q"):
+            values = part[name].transpose("update", ...).values
+            ok &= np.isfinite(values.reshape(len(values), -1)).all(1)
+        finite[start:start + part.sizes["update"]] = ok
+        mask = xr.DataArray(ok, dims="update")  # non-finite updates: NaN, left out
+        part = part.assign(action=part["action"].where(mask),
+                           critic_q=part["critic_q"].where(mask))
         actions = part["action"]
         if previous is not None:
             actions = xr.concat([previous, actions], dim="update")
@@ -120,7 +129,21 @@ def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | N
             "critic_range": "mean over probe states of max - min over critics of Q_i(s, pi(s))"}
     return xr.Dataset({name: ("update", out[name], {"long_name": long[name]}) for name in CURVES},
                       coords={"update": index, "step": ("update", steps)},
-                      attrs={"run": run.name, "tolerance": tol if tol is not None else np.nan})
+                      attrs={"run": run.name, "tolerance": tol if tol is not None else np.nan,
+                             "non_finite_updates": index[~finite]})
+
+
+def _non_finite_note(name: str, curves: xr.Dataset) -> str | None:
+    """The note naming a run's updates whose decision records are not finite."""
+    bad = np.asarray(curves.attrs.get("non_finite_updates", []), dtype=np.int64)
+    if not bad.size:
+        return None
+    shown = ", ".join(str(int(u)) for u in bad[:5]) + (", ..." if bad.size > 5 else "")
+    return (f"{printable(name)}: the decision records are not finite (NaN or inf) at "
+            f"{bad.size} of its {curves.sizes['update']} analysed updates (update {shown}; "
+            "diverged or damaged weights): they are left out of the per-update curves and their "
+            "means (action change, moved fraction, critic spread), and so are the action "
+            "changes into and out of them")
 
 
 def _as_runs(runs) -> tuple[list[Run], list[str]]:
@@ -373,6 +396,7 @@ def _assemble(all_runs, measured, curves, maps, grid, window, tol, left_out, ski
                                               dtype=np.int64)),
     }
     notes = [printable(r.note) for r in all_runs if r.note] + list(skipped)
+    notes += [n for n in (_non_finite_note(r.name, c) for r, c in zip(measured, curves)) if n]
     if 1 in sizes:
         notes.append("N_e = 1 (plain DDPG) has one critic: its critic disagreement is "
                      "undefined (NaN)")

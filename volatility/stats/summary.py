@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from volatility.data.records import Skipped, evaluation_dataset, find_runs, printable
+from volatility.data.records import Skipped, evaluation_dataset, find_runs, printable, read_meta
 
 __all__ = ["RunSummary", "GroupSummary", "summarize_run", "summarize", "format_table",
-           "check_options", "NoMatchingSeeds"]
+           "check_options", "NoMatchingSeeds", "diverged_note"]
 
 
 class NoMatchingSeeds(ValueError):
@@ -92,9 +92,11 @@ def check_options(checkpoints: tuple[int, ...] = (170_000, 300_000), final_windo
 
 def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
               final_window: int = 50_000, seeds: list[int] | None = None,
-              until: int | None = None, skipped: list[Skipped] | None = None
-              ) -> list[GroupSummary]:
+              until: int | None = None, skipped: list[Skipped] | None = None,
+              notes: list[str] | None = None) -> list[GroupSummary]:
     """Per ensemble size, over every run below ``root`` (or only ``seeds``), up to ``until``.
+
+    ``notes`` gets one line per diverged run (its returns end before the divergence).
 
     Raises ``ValueError`` for a negative or zero ``final_window``, a negative ``until`` or
     checkpoint, and ``seeds`` that match no run (naming the seeds there are). Folders that
@@ -104,12 +106,15 @@ def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
     groups: dict[int, list[RunSummary]] = defaultdict(list)
     found: set[int] = set()
     for path in find_runs(root, skipped):
-        evaluation = evaluation_dataset(path)
+        meta = read_meta(path)
+        evaluation = evaluation_dataset(path, meta)
         found.add(int(evaluation.attrs["seed"]))
         if seeds is not None and evaluation.attrs["seed"] not in seeds:
             continue
         summary = summarize_run(evaluation, final_window, until)
         groups[summary.ensemble_size].append(summary)
+        if notes is not None and meta.get("status") == "diverged":
+            notes.append(diverged_note(path.name, meta, summary.last_step))
     if seeds is not None and not groups:
         raise NoMatchingSeeds(f"no run below {printable(root)} has the seed(s) "
                               f"{_seed_list(seeds)}; the runs there have the seeds "
@@ -132,6 +137,15 @@ def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
             final_window=final_window,
         ))
     return out
+
+
+def diverged_note(name: str, meta: dict, last_step: int) -> str:
+    """The note on a diverged run: where it diverged, and that nothing after is shown."""
+    info = meta.get("diverged") if isinstance(meta.get("diverged"), dict) else {}
+    at = f" at update {info['update']}" if "update" in info else ""
+    what = f" ({printable(str(info['what']))} not finite)" if "what" in info else ""
+    return (f"{printable(name)} diverged{at}{what}: its returns end at step {last_step}, "
+            "before the divergence; returns after it are not shown")
 
 
 def _seed_list(seeds: list[int]) -> str:
