@@ -299,6 +299,10 @@ def failed(record: dict) -> bool:
     return record["corrupt"] or record["unresumable"] or record["differ"] > 0
 
 
+class Blocked(Exception):
+    """A kind's straight reference run failed: its trials cannot run."""
+
+
 class References:
     """Straight local runs of each variant, trained once when first needed, and their
     timelines."""
@@ -313,7 +317,8 @@ class References:
             straight = [*command[:-len(WORKERS)], *extra] if extra else command
             done = watch([*straight, "--out", str(folder)], (folder, "*/run.json"))
             if done["exit"] != 0:
-                raise SystemExit(f"the straight {kind} {variant} run failed: {done['stderr']}")
+                raise Blocked(f"the straight run failed (exit {done['exit']}): volatility "
+                              f"{' '.join(straight)} --out DIR: {' | '.join(done['stderr'])}")
             if extra:  # the timeline of the distributed command itself
                 timing = self.root / "timing"
                 done = watch([*command, "--out", str(timing)], (timing, "*/run.json"))
@@ -334,8 +339,14 @@ def run_kind(kind: str, args, rng: random.Random, root: Path, refs: References) 
     else:
         plans = [((kind, variant), k) for (name, variant) in VARIANTS if name == kind
                  for k in range(args.trials)]
+    blocked = {}
     for (learner, variant), k in plans:
-        reference, straight = refs.get(learner, variant)
+        try:
+            reference, straight = refs.get(learner, variant)
+        except Blocked as error:
+            blocked[f"{learner}-{variant}"] = str(error)
+            print(f"{kind} {learner} {variant} {k}: blocked: {error}", flush=True)
+            continue
         command = VARIANTS[(learner, variant)][0]
         timeline, length = straight["timeline"], straight["length"]
         if kind == "s3" and (learner, variant) not in refs.made_s3:
@@ -375,6 +386,8 @@ def run_kind(kind: str, args, rng: random.Random, root: Path, refs: References) 
                "failed_again_on_rerun": sum(bool(t.get("stable")) for t in trials),
                "phases": {p: sum(t["phase"] == p for t in trials) for p in PHASES},
                "seconds": round(time.perf_counter() - t0, 1)}
+    if blocked:
+        summary["blocked"] = blocked
     if kind == "s3":
         summary["straight_s3_differs_from_local"] = {
             f"{a}-{b}": len(p) for (a, b), (_, p) in refs.made_s3.items()}
@@ -538,6 +551,9 @@ def table(kinds: dict) -> list[str]:
              "differ from straight | failed again on rerun | phases e/m/f | seconds |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for kind, entry in kinds.items():
+        if "summary" not in entry:
+            lines.append(f"| {kind} | blocked: the straight run failed | | | | | | | |")
+            continue
         groups: dict = {}
         for t in entry["trials"]:
             label = f"{t.get('learner', 'swingup')} {t.get('variant', 'workers')}"
@@ -581,7 +597,12 @@ def main() -> int:
         for kind in kinds:
             print(f"== {kind}", flush=True)
             if kind == "swingup":
-                original, entry = run_swingup(args, rng, root, refs)
+                try:
+                    original, entry = run_swingup(args, rng, root, refs)
+                except Blocked as error:
+                    print(f"swingup: blocked: {error}", flush=True)
+                    results["kinds"][kind] = {"blocked": str(error)}
+                    continue
                 results.update(original)
             else:
                 if kind == "s3":
@@ -603,6 +624,7 @@ def main() -> int:
     args.json.write_text(json.dumps(results, indent=1))
     print(f"wrote {args.json}")
     bad = sum(e["summary"]["corrupt"] + e["summary"]["unresumable"] + e["summary"]["differ"]
+              + len(e["summary"].get("blocked", ())) if "summary" in e else 1
               for e in results["kinds"].values())
     if "summary" in results:
         bad += results["summary"]["half_written_outputs"] \
