@@ -311,14 +311,18 @@ class References:
         self.root, self.made, self.made_s3 = root, {}, {}
 
     def get(self, kind: str, variant: str) -> tuple[Path, dict]:
+        if isinstance(self.made.get((kind, variant)), Blocked):
+            raise self.made[(kind, variant)]
         if (kind, variant) not in self.made:
             command, extra = VARIANTS[(kind, variant)]
             folder = self.root / f"reference-{kind}-{variant}"
             straight = [*command[:-len(WORKERS)], *extra] if extra else command
             done = watch([*straight, "--out", str(folder)], (folder, "*/run.json"))
             if done["exit"] != 0:
-                raise Blocked(f"the straight run failed (exit {done['exit']}): volatility "
-                              f"{' '.join(straight)} --out DIR: {' | '.join(done['stderr'])}")
+                self.made[(kind, variant)] = Blocked(
+                    f"the straight run failed (exit {done['exit']}): volatility "
+                    f"{' '.join(straight)} --out DIR: {' | '.join(done['stderr'])}")
+                raise self.made[(kind, variant)]
             if extra:  # the timeline of the distributed command itself
                 timing = self.root / "timing"
                 done = watch([*command, "--out", str(timing)], (timing, "*/run.json"))
@@ -334,13 +338,15 @@ def run_kind(kind: str, args, rng: random.Random, root: Path, refs: References) 
     trials = []
     if kind == "s3":
         order = S3_VARIANTS[:]
-        rng.shuffle(order)
-        plans = [(order[k % len(order)], k) for k in range(args.trials)]
+        rng.shuffle(order)  # a blocked learner's trials go to the next one
+        plans = [(order[k % len(order)], k) for k in range(args.trials * len(order))]
     else:
         plans = [((kind, variant), k) for (name, variant) in VARIANTS if name == kind
                  for k in range(args.trials)]
     blocked = {}
     for (learner, variant), k in plans:
+        if len(trials) == args.trials:
+            break
         try:
             reference, straight = refs.get(learner, variant)
         except Blocked as error:
