@@ -22,6 +22,7 @@ import zarr
 from agents.algorithms.crowddqn import CrowdDQNConfig
 from agents.algorithms.crowdq import CrowdQConfig
 from agents.algorithms.ddpg import CrowdDDPG, DDPGConfig
+from agents.core.divergence import Diverged, check_update
 from agents.core.driver import plan_ddpg, train_ddpg, train_swingup
 from agents.core.store import RunGroupWriter, RunStoreError, write_json_atomic
 from agents.optim import SCG
@@ -113,6 +114,19 @@ def test_run_json_is_written_as_standard_json_or_not_at_all(tmp_path):
 # --- a diverged learner stops the run ---------------------------------------------------------
 
 
+def test_the_check_names_the_first_non_finite_part_and_its_seeds():
+    loss = torch.ones(3, 4)  # [seed, member], as the swing-up crowd's SCG loss
+    loss[2, 1] = math.inf
+    weights = [torch.ones(3, 4, 5), torch.full((3, 2), 3e38)]  # a sum overflows: still finite
+    check_update(7, [0, 1, 5], td_loss=torch.ones(3), weights=weights)
+    with pytest.raises(Diverged, match="update 7: scg loss is not finite .* seed 5") as error:
+        check_update(7, [0, 1, 5], weights=weights, scg_loss=loss)
+    assert error.value.record() == {"update": 7, "what": "scg loss", "seeds": [5]}
+    weights[0][0, 3, 4] = math.nan
+    with pytest.raises(Diverged, match="weights is not finite .* seed 0"):
+        check_update(7, [0, 1, 5], scg_loss=torch.ones(3, 4), weights=weights)
+
+
 def nan_loss_at(monkeypatch, update: int) -> None:
     """Make DDPG's critic loss NaN at ``update`` (the weights stay as they would be)."""
     original = CrowdDDPG._update
@@ -177,7 +191,7 @@ def test_crowdq_group_stops_diverged_naming_the_seed_and_update(tmp_path, monkey
             result = dataclasses.replace(result, params=[bad, *result.params[1:]])
         return result
     monkeypatch.setattr(SCG, "__call__", patched)
-    config = CrowdQConfig(ensemble_size=2, total_steps=600, steps_per_episode=200,
+    config = CrowdQConfig(ensemble_size=3, total_steps=600, steps_per_episode=200,
                           replays_per_episode=2, batch_size=32, scg_iterations=2,
                           evaluation_steps=50)
     with pytest.raises(RunStoreError, match=r"diverged at update 4: weights is not finite .* "

@@ -67,12 +67,14 @@ def check_finite_fields(config: Any) -> None:
 
 
 def finite_rows(values: Sequence[Any], rows: int = 1) -> Tensor:
-    """Whether each of ``rows`` leading rows of ``values`` (tensors ``[rows, ...]``, or numbers
-    when ``rows`` is 1) is finite everywhere: a bool tensor ``[rows]``.
+    """Whether each of ``rows`` leading rows of ``values`` (a tensor or tensors ``[rows, ...]``,
+    or numbers when ``rows`` is 1) is finite everywhere: a bool tensor ``[rows]``.
 
     One sum per tensor and row in its own dtype, the fast path: a NaN or inf entry makes the
     sum non-finite, so a finite sum proves the row finite; a non-finite sum may be an overflow
     of finite entries, so only then is the row checked entry by entry."""
+    if isinstance(values, Tensor):  # one tensor, not a sequence of its rows
+        values = [values]
     tensors = [v.detach() if isinstance(v, Tensor)
                else torch.tensor(v, dtype=torch.float64) for v in values]
     sums = torch.stack([t.reshape(rows, -1).sum(1).double() for t in tensors])
