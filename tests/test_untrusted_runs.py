@@ -12,8 +12,8 @@ from pathlib import Path
 import gymnasium
 import pytest
 import torch
-
 from conftest import train_tiny_runs
+
 from volatility.cli.main import main
 
 torch.set_num_threads(1)
