@@ -53,6 +53,54 @@ def fuzz(pristines, strategy, examples: int, scratch: Path, s3: str | None, case
     one()
 
 
+def report(args, table: dict, cases: list, seconds: float, final: bool) -> None:
+    """Write the JSON (after every class, so that a run cut short leaves its results); print
+    the table and the signatures when ``final``."""
+    classes = sorted({c for c, _ in table}, key=lambda c: min(i for i, (c2, _) in
+                                                               enumerate(table) if c2 == c))
+    signatures: dict[str, dict] = {}
+    counts: Counter = Counter()
+    kinds_of: dict[str, set] = defaultdict(set)
+    for case in cases:
+        for command, fault in case.failures:
+            key = fz.signature(command, fault, case.mutation)
+            counts[key] += 1
+            kinds_of[key].add(case.kind)
+            signatures.setdefault(key, {"command": command, "class": case.mutation.cls,
+                                        "fault": fault,
+                                        "reproduction": fz.reproduction(case, command)})
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({
+            "examples_per_class_and_kind": args.examples, "seconds": round(seconds, 1),
+            "kinds": args.kinds, "cases": len(cases), "finished": final,
+            "table": {f"{c}|{k}": {"cases": v[0], "failing": v[1]} for (c, k), v in
+                      table.items()},
+            "signatures": [dict(signatures[k], signature=k, count=n,
+                                kinds=sorted(kinds_of[k])) for k, n in counts.most_common()],
+        }, indent=2, ensure_ascii=True))
+    if not final:
+        return
+    print(f"\ncases / failing cases per fault class x kind ({len(cases)} cases, "
+          f"{seconds:.0f} s)\n")
+    print("| class | " + " | ".join(args.kinds) + " |")
+    print("| --- |" + " --- |" * len(args.kinds))
+    for cls in classes:
+        cells = [f"{table[cls, k][0]} / {table[cls, k][1]}" if (cls, k) in table else "-"
+                 for k in args.kinds]
+        print(f"| {cls} | " + " | ".join(cells) + " |")
+    totals = [sum(table[c, k][i] for c in classes if (c, k) in table) for k in args.kinds
+              for i in (0, 1)]
+    print("| all | " + " | ".join(f"{totals[2 * i]} / {totals[2 * i + 1]}"
+                                  for i in range(len(args.kinds))) + " |")
+    print(f"\n{len(signatures)} distinct failure signatures (command | class | fault):\n")
+    for key, n in counts.most_common():
+        info = signatures[key]
+        print(f"- [{n}x, {','.join(sorted(kinds_of[key]))}] {key}\n    {info['reproduction']}")
+    if args.json:
+        print(f"\nwritten {args.json}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--examples", type=int, default=6, help="cases per class x kind (6)")
@@ -90,49 +138,14 @@ def main(argv=None) -> int:
                     table[cls, kind] = [len(mine), sum(bool(c.failures) for c in mine)]
                     print(f"  {cls:17s} {len(mine):3d} cases, {table[cls, kind][1]:3d} failing",
                           flush=True)
+                    for case in mine:
+                        for command, fault in case.failures:
+                            print(f"    ! {fz.signature(command, fault, case.mutation)}",
+                                  flush=True)
+                    report(args, table, cases, time.time() - started, final=False)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    seconds = time.time() - started
-    classes = sorted({c for c, _ in table}, key=lambda c: list(table).index((c, args.kinds[0]))
-                     if (c, args.kinds[0]) in table else 99)
-    print(f"\ncases / failing cases per fault class x kind ({len(cases)} cases, "
-          f"{seconds:.0f} s)\n")
-    print("| class | " + " | ".join(args.kinds) + " |")
-    print("| --- |" + " --- |" * len(args.kinds))
-    for cls in classes:
-        cells = [f"{table[cls, k][0]} / {table[cls, k][1]}" if (cls, k) in table else "-"
-                 for k in args.kinds]
-        print(f"| {cls} | " + " | ".join(cells) + " |")
-    totals = [sum(table[c, k][i] for c in classes if (c, k) in table) for k in args.kinds
-              for i in (0, 1)]
-    print("| all | " + " | ".join(f"{totals[2 * i]} / {totals[2 * i + 1]}"
-                                  for i in range(len(args.kinds))) + " |")
-    signatures: dict[str, dict] = {}
-    counts: Counter = Counter()
-    kinds_of: dict[str, set] = defaultdict(set)
-    for case in cases:
-        for command, fault in case.failures:
-            key = fz.signature(command, fault, case.mutation)
-            counts[key] += 1
-            kinds_of[key].add(case.kind)
-            signatures.setdefault(key, {"command": command, "class": case.mutation.cls,
-                                        "fault": fault,
-                                        "reproduction": fz.reproduction(case, command)})
-    print(f"\n{len(signatures)} distinct failure signatures (command | class | fault):\n")
-    for key, n in counts.most_common():
-        info = signatures[key]
-        print(f"- [{n}x, {','.join(sorted(kinds_of[key]))}] {key}\n    {info['reproduction']}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
-            "examples_per_class_and_kind": args.examples, "seconds": round(seconds, 1),
-            "kinds": args.kinds,
-            "table": {f"{c}|{k}": {"cases": v[0], "failing": v[1]} for (c, k), v in
-                      table.items()},
-            "signatures": [dict(signatures[k], signature=k, count=n,
-                                kinds=sorted(kinds_of[k])) for k, n in counts.most_common()],
-        }, indent=2, ensure_ascii=True))
-        print(f"\nwritten {args.json}")
+    report(args, table, cases, time.time() - started, final=True)
     return 0
 
 

@@ -586,7 +586,7 @@ def _consistency(case: Case, runs: Path, cwd: Path, evil: Path) -> None:
 
 def signature(command: str, fault: str, m: Mutation) -> str:
     """A failure with its numbers and paths blurred: one line per distinct defect."""
-    text = re.sub(r"/[^\s:,()']+", "<path>", fault)
+    text = re.sub(r"/[^\s:,()']+|(?<=Object at )\S+", "<path>", fault)
     text = re.sub(r"\d+", "N", text)
     return f"{command} | {m.cls} | {text[:150]}"
 
