@@ -9,6 +9,7 @@ import logging
 import os
 import shutil
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -445,3 +446,32 @@ def test_the_resume_promise_holds_for_runs_on_s3(s3, pushed, tmp_path):
                                                 "training.jsonl but no run.json"):
             remote.pull(NAMES[:1])
     assert _objects(copy) == before
+
+
+def test_a_complete_staging_copy_not_yet_pushed_is_pushed_on_resume(s3, tmp_path, monkeypatch):
+    """(issue 22, found by the soak) A run killed after its last flush but before that flush's
+    push: the remote copy says 'running', the staging copy 'complete'. ``--resume`` has nothing
+    to train, and must still push, so the remote run ends complete, equal to the staging one."""
+    from agents.core.sweep import Group, run_group
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    url = f"{s3}/ahead"
+    config = CrowdQConfig(ensemble_size=2, **TINY)
+    group = Group("swingup", config, tuple(SEEDS), url)
+    with RemoteRuns(url) as remote:  # the default staging copy, as the CLI uses
+        staging = remote.local
+        remote.lock(NAMES)
+        remote.pull(NAMES)
+        flushes = []
+
+        def push_all_but_last(paths):
+            flushes.append(paths)
+            if json.loads((Path(paths[0]) / "run.json").read_text())["status"] != "complete":
+                remote.push(paths)
+
+        _train(staging, on_flush=push_all_but_last)
+    assert [r.status for r in open_runs(url)] == ["running", "running"]
+    assert [r.status for r in open_runs(staging)] == ["complete", "complete"]
+    run_group(group, resume=True)
+    assert [r.status for r in open_runs(url)] == ["complete", "complete"]
+    _same_runs(open_runs(url), open_runs(staging))

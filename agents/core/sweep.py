@@ -238,6 +238,10 @@ def run_group(group: Group, *, resume: bool = False, force: bool = False, flush_
                                          resume=resume, force=force, flush_every=flush_every,
                                          threads=threads, device=device, on_episode=on_episode,
                                          on_flush=_chain(on_flush, push), **group.task_options)
+        if push is not None:
+            # A staging copy killed after its last flush but before that push ("ahead"), then
+            # resumed: training has nothing left to do and flushes nothing, so push here.
+            push(trained)
     where = group.out.rstrip("/")
     return {"paths": [f"{where}/{Path(p).name}" for p in trained],
             "seconds": time.perf_counter() - t0, "label": group.label}
