@@ -177,6 +177,11 @@ def _check_task(task: Any, bad) -> None:
         raise bad(f"task.env_id must be a string or null, got {task['env_id']!r}")
     if not isinstance(task.get("settings", {}), dict):
         raise bad(f"task.settings must be an object, got {task.get('settings')!r}")
+    kwargs = task.get("settings", {}).get("kwargs")
+    if kwargs is not None and not (isinstance(kwargs, dict)
+                                   and all(isinstance(k, str) for k in kwargs)):
+        raise bad("task.settings.kwargs (the environment's keyword arguments) must be an "
+                  f"object name -> value, got {kwargs!r}")
     names = _check_state(task, bad)
     grid = task.get("grid", {})
     if not isinstance(grid, dict):

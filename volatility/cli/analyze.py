@@ -11,12 +11,17 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-__all__ = ["add_parser", "run_analyze", "command_line", "print_analysis"]
+__all__ = ["add_parser", "run_analyze", "command_line", "print_analysis", "MAX_WORKERS"]
+
+MAX_WORKERS = 256
+"""The most worker processes ``--workers`` starts (as ``volatility train``'s)."""
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``analyze`` subcommand to ``subparsers`` (of
     :func:`volatility.cli.main.build_parser`)."""
+    from volatility.cli.flags import output_path
+
     analyze = subparsers.add_parser(
         "analyze",
         help="decision-space volatility of the runs below a folder: Figures 6 and 7, churn, "
@@ -37,7 +42,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     analyze.add_argument("runs", help="a folder of runs (or one run directory), or a URL "
                          "such as s3://bucket/runs (then give --out)")
-    analyze.add_argument("--out", default=None,
+    analyze.add_argument("--out", default=None, type=output_path,
                          help="output folder (default RUNS/analysis); files in it are replaced")
     analyze.add_argument("--grid", default=None, metavar="SPEC",
                          help="the two state variables plotted, NAME=LOW:HIGH:POINTS,... "
@@ -76,8 +81,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_analyze(args: argparse.Namespace) -> int:
     """Run ``volatility analyze`` (``args`` from :func:`volatility.cli.main.build_parser`)."""
+    from volatility.errors import UsageError
     from volatility.report.analysis import analyze_folder
 
+    workers = getattr(args, "workers", None)
+    if workers is not None and workers > MAX_WORKERS:  # a local cluster of them would hang
+        raise UsageError(f"--workers must lie in 1..{MAX_WORKERS}, got {workers}")
     analysis = analyze_folder(args.runs, out=args.out, grid=args.grid, fixed=args.fixed,
                               window=args.window, threads=args.threads,
                               progress=not args.no_progress, command=command_line(args),

@@ -26,6 +26,8 @@ MAX_TIME = 2000
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``features`` subcommand to ``subparsers`` (of
     :func:`volatility.cli.main.build_parser`)."""
+    from volatility.cli.flags import output_path
+
     features = subparsers.add_parser(
         "features",
         help="Figure 10: a pixel run's input frames and feature maps of its convolutional layers",
@@ -47,7 +49,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     features.add_argument("--features", nargs="+", default=None, metavar="A,B",
                           help="per convolutional layer, the features to show, 1-based "
                           "(default 1,20 1,40)")
-    features.add_argument("--out", default=None, metavar="FILE",
+    features.add_argument("--out", default=None, metavar="FILE", type=output_path,
                           help="the figure file (.png, .pdf or .svg), or an existing folder for "
                           "the default name (default: analysis/ beside RUN, "
                           "fig10-<run>.png)")

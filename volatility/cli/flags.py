@@ -19,8 +19,15 @@ __all__ = ["parse_seeds", "TrainingOption", "TRAINING_OPTIONS", "TRAIN_FLAGS",
            "parse_kwargs", "show_kwargs", "finite_float"]
 
 
+MAX_SEEDS = 100_000
+"""The most seeds ``--seeds`` names (the paper trains 30 per ensemble size)."""
+MAX_SEED = 2**63 - 1
+"""The largest seed (it is stored as a 64-bit integer)."""
+
+
 def parse_seeds(items: Sequence[str]) -> list[int]:
-    """Seeds from ``["0-29"]``, ``["0,3,5"]`` or ``["1", "2"]``; raise UsageError if malformed."""
+    """Seeds from ``["0-29"]``, ``["0,3,5"]`` or ``["1", "2"]``; raise UsageError if malformed
+    (or more than :data:`MAX_SEEDS` seeds, or one above :data:`MAX_SEED`)."""
     seeds: list[int] = []
     for item in items:
         for part in str(item).split(","):
@@ -33,12 +40,17 @@ def parse_seeds(items: Sequence[str]) -> list[int]:
                     a, b = int(lo), int(hi)
                     if b < a:
                         raise ValueError
-                    seeds.extend(range(a, b + 1))
                 else:
-                    seeds.append(int(part))
+                    a = b = int(part)
             except ValueError:
-                raise UsageError(f"malformed seed {part!r}: give a list (0,1,2) or a range "
-                                 "(0-29) of non-negative integers") from None
+                raise UsageError(f"--seeds: malformed seed {part!r}: give a list (0,1,2) or a "
+                                 "range (0-29) of non-negative integers") from None
+            if b > MAX_SEED:
+                raise UsageError(f"--seeds {part}: a seed is at most 2**63 - 1 ({MAX_SEED})")
+            if len(seeds) + b - a + 1 > MAX_SEEDS:
+                raise UsageError(f"--seeds {part}: that is {len(seeds) + b - a + 1:,} seeds; "
+                                 f"give at most {MAX_SEEDS:,}")
+            seeds.extend(range(a, b + 1))
     if not seeds or min(seeds) < 0:
         raise UsageError("give at least one non-negative seed, e.g. --seeds 0-9")
     if len(set(seeds)) != len(seeds):
@@ -78,6 +90,15 @@ def parse_screen(text: str) -> dict[str, int]:
         raise argparse.ArgumentTypeError(f"screen {text!r} is too small for the convolutions "
                                          "(at least 12x12)")
     return {"width": width, "height": height}
+
+
+def output_path(text: str) -> str:
+    """The argument type of every ``--out``: the text as given, refused when empty (``Path("")``
+    is the working directory, which nobody means by it)."""
+    if not str(text).strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is empty: name a folder or file (an "
+                                         "empty name would mean the working directory)")
+    return text
 
 
 def show_screen(value: Any) -> str:

@@ -125,7 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
         "1.01e5 steps, or none solved) are analysed over all their updates, and the demo says "
         "so.",
     )
-    demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    from volatility.cli.flags import output_path
+
+    demo.add_argument("--out", default="runs/demo", type=output_path,
+                      help="output folder (default runs/demo)")
     demo.add_argument("--steps", type=int, default=200_000,
                       help="training steps per run (default 200000; the 'solved' window of "
                       "the analysis starts at step 1e5, so shorter runs are analysed over all "

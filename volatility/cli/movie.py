@@ -42,6 +42,8 @@ GYM_UNUSED = {"compare": "--compare", "window": "--window", "vmax": "--vmax"}
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``movie`` subcommand to ``subparsers`` (of
     :func:`volatility.cli.main.build_parser`)."""
+    from volatility.cli.flags import output_path
+
     movie = subparsers.add_parser(
         "movie",
         help="a movie of the agent's rollout over its decision-change map (Figures 8 and 9)",
@@ -103,7 +105,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     movie.add_argument("--width", type=int, default=None, metavar="PX",
                        help="frame width in pixels, rounded to a multiple of 16 (default 560 "
                        "per run shown + 112; DDPG runs 1216)")
-    movie.add_argument("--out", default=None,
+    movie.add_argument("--out", default=None, type=output_path,
                        help="the file, or an existing folder to write the default name into "
                        "(default: analysis/ beside RUN, e.g. "
                        "runs/analysis/movie-<run>[-vs-<run>].mp4)")
@@ -124,8 +126,13 @@ def _check(args: argparse.Namespace) -> None:
                          "analysis of the window, so give fewer --steps")
     if args.every < 1:
         raise UsageError(f"--every must be at least 1, got {args.every}")
-    if args.fps is not None and not (math.isfinite(args.fps) and args.fps > 0):
-        raise UsageError(f"--fps must be a positive number, got {args.fps}")
+    if args.fps is not None:
+        from volatility.plots.video import check_fps
+
+        try:
+            check_fps(args.fps, "--fps")
+        except ValueError as error:
+            raise UsageError(str(error)) from None
     if args.vmax is not None and not (math.isfinite(args.vmax) and args.vmax > 0):
         raise UsageError(f"--vmax must be a positive number, got {args.vmax}")
     if args.width is not None and not 320 <= args.width <= 7680:
@@ -270,7 +277,7 @@ def _run_movie(args: argparse.Namespace) -> int:
         for run, ret, top in zip(runs, info["returns"], info["max_change_fraction"]):
             print(printable(f"  {run.name}: return over the {args.steps} steps {ret:+.0f}, "
                             f"highest change fraction {top:.3f}"))
-        print(printable(f"colour scale 0..{info['vmax']:.3f} (window {info['window']})"))
+        print(printable(f"colour scale 0..{info['vmax']:.4g} (window {info['window']})"))
     return 0
 
 

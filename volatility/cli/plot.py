@@ -35,6 +35,8 @@ __all__ = ["add_parser", "run_plot"]
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``plot`` subcommand to ``subparsers`` (of
     :func:`volatility.cli.main.build_parser`)."""
+    from volatility.cli.flags import output_path
+
     plot = subparsers.add_parser(
         "plot",
         help="the training figures of the runs below a folder: Figures 1a, 1b and 2 (pixel "
@@ -54,7 +56,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "and fig1b, and runs in place of fig2.",
     )
     plot.add_argument("runs", help="a folder of runs (or one run directory)")
-    plot.add_argument("--out", default=None,
+    plot.add_argument("--out", default=None, type=output_path,
                       help="output folder (default RUNS/analysis); our files in it are replaced, "
                       "others stay")
     plot.add_argument("--format", choices=FORMATS, default="png",

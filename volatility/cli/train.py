@@ -26,7 +26,13 @@ from agents.core.sweep import default_group_size, group_names, run_sweep, staged
 from agents.core.sweep import plan_group as plan_sweep_group
 from agents.tasks.swingup import SwingUpPhysics
 from volatility.cli.allow import add_allow_flag, env_modules
-from volatility.cli.flags import TRAINING_OPTIONS, add_training_options, parse_seeds
+from volatility.cli.flags import (
+    TRAINING_OPTIONS,
+    add_training_options,
+    output_path,
+    parse_seeds,
+)
+from volatility.cli.train_memory import allocation_failure, check_training_memory
 from volatility.data.records import printable
 from volatility.errors import UsageError
 
@@ -64,7 +70,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                        help="training steps per run (default: swingup 300000, swingup-pixels "
                        "1500000, ddpg 1000000, the paper's budgets; ddpg stops at the end of the "
                        "episode that reaches it)")
-    train.add_argument("--out", default="runs",
+    train.add_argument("--out", default="runs", type=output_path,
                        help="folder of run directories (default runs), or a URL such as "
                        "s3://bucket/runs (trained into a local staging copy, pushed after every "
                        "flush: docs/object-storage.md)")
@@ -265,6 +271,8 @@ def _run_training(args: argparse.Namespace) -> int:
         if distributed and group_size is None:
             group_size = default_group_size(
                 len(seeds), workers if client is None else _worker_count(client))
+        check_training_memory(args.task, configs, min(group_size or len(seeds), len(seeds)),
+                              task_options.get("settings"))
         local = out if remote_url is None else _pull_for_planning(
             remote_url, args.task, configs, seeds, task_options, force=args.force)
         groups = sweep_groups(args.task, configs, seeds, local, group_size=group_size,
@@ -376,6 +384,11 @@ def _train_serially(groups, configs, out, device, options, trainer, *, progress:
                 raise UsageError(str(error)) from None
             except ValueError as error:  # a screen too small for the network, ...
                 raise UsageError(f"invalid option: {error}") from None
+            except (MemoryError, RuntimeError) as error:  # an allocation the check let by
+                line = allocation_failure(error, group.kind)
+                if line is None:
+                    raise
+                raise UsageError(line) from None
         print(printable(f"N_e={config.ensemble_size}: {len(paths)} runs in {out} "
                         f"({time.perf_counter() - started:.0f} s)"))
 

@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["StateGrid", "STATE_VARIABLES", "UNITS", "DEFAULT_AXES", "DEFAULT_FIXED"]
+__all__ = ["StateGrid", "STATE_VARIABLES", "UNITS", "DEFAULT_AXES", "DEFAULT_FIXED", "MAX_BOUND"]
 
 STATE_VARIABLES = ("x", "x_dot", "theta", "theta_dot")
 """The swing-up's state variables in state order (used when a run does not name its own)."""
@@ -30,6 +30,9 @@ UNITS = {"x": "m", "x_dot": "m/s", "theta": "rad", "theta_dot": "rad/s"}
 DEFAULT_AXES = {"theta": (-math.pi, math.pi, 64), "theta_dot": (-10.0, 10.0, 64)}
 """The swing-up's default axes (used when no run's task gives them)."""
 DEFAULT_FIXED = {"x": 0.0, "x_dot": 0.0}
+MAX_BOUND = 1e300
+"""The largest magnitude of a grid bound: the plots of wider grids overflow (their spans, tick
+positions and cell edges are not finite)."""
 
 Axis = tuple[float, float, int]
 
@@ -112,7 +115,16 @@ class StateGrid:
                 raise ValueError(f"axis {name!r}: points must be an integer >= 2, got {points!r}")
             if not (math.isfinite(low) and math.isfinite(high) and low < high):
                 raise ValueError(f"axis {name!r}: need finite low < high, got {low} and {high}")
-            self.axes[name] = (float(low), float(high), int(points))
+            low, high, points = float(low), float(high), int(points)
+            if max(abs(low), abs(high)) > MAX_BOUND:  # its span, ticks and cells overflow
+                raise ValueError(f"axis {name!r}: the bounds {low:g} and {high:g} must lie "
+                                 f"within -{MAX_BOUND:g}..{MAX_BOUND:g} (beyond that the span "
+                                 "and the plots overflow a float)")
+            step = (high - low) / (points - 1)  # distinct floats: steps over their spacing
+            if not step > 2 * max(np.spacing(abs(low)), np.spacing(abs(high))):
+                raise ValueError(f"axis {name!r}: {points} points between {low!r} and {high!r} "
+                                 "are not distinct floats; give wider bounds or fewer points")
+            self.axes[name] = (low, high, points)
         # Every variable not on an axis has a value: the ones given, else 0 (the track centre,
         # at rest, for the swing-up's x and x_dot).
         self.fixed = {v: float(fixed.get(v, 0.0)) for v in self.state_variables if v not in axes}

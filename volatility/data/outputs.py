@@ -37,7 +37,7 @@ from pathlib import Path
 
 __all__ = ["umask", "staged_file", "staged_folder", "unwritable_folder", "unpublishable_folder",
            "output_lock", "clean_stale", "remove_stale_temporaries", "enclosing_runs", "real_path",
-           "MAX_KEPT_FILES"]
+           "encodable_path", "MAX_KEPT_FILES"]
 
 MAX_KEPT_FILES = 10_000
 """At most this many files of an existing output folder are carried over into its new version
@@ -137,6 +137,44 @@ def staged_file(path: Path, suffix: str = ".partial") -> Iterator[Path]:
                 os.unlink(temporary)
         finally:
             os.close(handle)
+
+
+@contextmanager
+def encodable_path(path: Path) -> Iterator[str]:
+    """Yield a name of the file ``path`` that encodes as UTF-8, for libraries that cannot take
+    any other (netCDF4 raises UnicodeEncodeError on a folder name that is not UTF-8).
+
+    ``str(path)`` where it encodes; else the folder is opened and the file named through
+    ``/proc/self/fd`` (Linux); else the file is written in the temporary folder and moved to
+    ``path`` on success (nothing is left there on failure).
+    """
+    path = Path(path)
+    text = str(path)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        pass
+    else:
+        yield text
+        return
+    try:
+        path.name.encode("utf-8")
+        name_ok = True
+    except UnicodeEncodeError:
+        name_ok = False
+    if name_ok and os.path.isdir("/proc/self/fd"):
+        folder = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            alias = f"/proc/self/fd/{folder}"
+            if os.path.samefile(alias, path.parent):
+                yield f"{alias}/{path.name}"
+                return
+        finally:
+            os.close(folder)
+    with tempfile.TemporaryDirectory(prefix=".volatility-") as temporary:
+        name = os.path.join(temporary, "file")
+        yield name
+        shutil.move(name, path)
 
 
 # --- folders ------------------------------------------------------------------------------------

@@ -184,7 +184,7 @@ def _parse_meta(text: bytes, path: Path | UrlPath) -> dict[str, Any]:
         meta = json.loads(text)
     except ValueError as error:  # JSONDecodeError and UnicodeDecodeError
         detail = error.msg if isinstance(error, json.JSONDecodeError) else "not UTF-8"
-        where = (f" at line {error.lineno} column {error.colno}"
+        where = (f": line {error.lineno} column {error.colno}"  # as json says it
                  if isinstance(error, json.JSONDecodeError) else "")
         raise RunError(f"{printable(path)} is corrupt (not valid JSON: {detail}{where}): "
                        "restore it from a copy (a backup) of the run") from None

@@ -45,8 +45,13 @@ def parse_window(text: str) -> Window:
         high = float(parts[1]) if parts[1].strip() else math.inf
     except ValueError:
         raise ValueError(f"malformed window {text!r}: {hint}") from None
-    if math.isnan(low) or math.isnan(high) or low > high:
-        raise ValueError(f"window {text!r} needs STEP_A <= STEP_B")
+    if math.isnan(low) or math.isnan(high):
+        raise ValueError(f"window {text!r}: nan is not a training step; {hint}")
+    if math.isinf(low) or high == -math.inf:
+        raise ValueError(f"window {text!r}: give finite training steps (leave the end out for "
+                         "an open window, e.g. 1e5:)")
+    if low > high:
+        raise ValueError(f"window {text!r} needs STEP_A <= STEP_B: give the smaller step first")
     return (low, high)
 
 
@@ -56,7 +61,9 @@ def window_spec(window: Window) -> str:
         return window
     low, high = window
     def show(v: float) -> str:
-        return "" if math.isinf(v) else (str(int(v)) if float(v).is_integer() else repr(v))
+        if math.isinf(v):
+            return ""
+        return str(int(v)) if float(v).is_integer() and abs(v) < 1e16 else repr(float(v))
     return f"{show(low)}:{show(high)}"
 
 

@@ -19,9 +19,26 @@ import numpy as np
 
 from volatility.data.records import RunError
 
-__all__ = ["FORMATS", "MovieWriteError", "write_movie", "write_atomically", "movie_destination"]
+__all__ = ["FORMATS", "MovieWriteError", "write_movie", "write_atomically", "movie_destination",
+           "check_fps", "MIN_FPS", "MAX_FPS"]
 
 FORMATS = ("mp4", "gif")
+MIN_FPS, MAX_FPS = 0.01, 1000.0
+"""The frame rates a movie may have: a GIF keeps each frame's duration in hundredths of a second
+(at most 655 s), and ffmpeg refuses rates far outside these."""
+
+
+def check_fps(fps: float, what: str = "fps") -> float:
+    """``fps`` as a float; a ``ValueError`` naming ``what`` unless it lies in
+    :data:`MIN_FPS`..:data:`MAX_FPS` frames per second."""
+    try:
+        value = float(fps)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number of frames per second, got {fps!r}") from None
+    if not (math.isfinite(value) and MIN_FPS <= value <= MAX_FPS):
+        raise ValueError(f"{what} must lie in {MIN_FPS:g}..{MAX_FPS:g} frames per second, got "
+                         f"{fps:g}")
+    return value
 
 
 class MovieWriteError(OSError):
@@ -39,8 +56,8 @@ def movie_destination(out: str | os.PathLike | None, run_path: Path, format: str
     fmt = (format or (Path(out).suffix.lstrip(".").lower() if out else "mp4")) or "mp4"
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
-    if fps is not None and not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be a positive number, got {fps}")
+    if fps is not None:
+        check_fps(fps)
     path = Path(out) if out is not None else (run_path.absolute().parent / "analysis"
                                               / f"movie-{run_path.name}.{fmt}")
     if path.suffix.lower() != f".{fmt}":
@@ -59,6 +76,7 @@ def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLi
     fmt = (format or path.suffix.lstrip(".").lower()) or "mp4"
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
+    check_fps(fps)
     frames = [np.asarray(f) for f in frames]
     if not frames:
         raise ValueError("no frames to write")
@@ -74,9 +92,12 @@ def write_movie(frames: np.ndarray | Sequence[np.ndarray], path: str | os.PathLi
 
 
 def write_atomically(path: Path, fmt: str, frames: Iterator[np.ndarray], fps: float) -> None:
-    """Write beside ``path`` and rename into place; a failure to write is a MovieWriteError."""
+    """Write beside ``path`` and rename into place; a failure to write is a MovieWriteError.
+    A rate outside :data:`MIN_FPS`..:data:`MAX_FPS` (a default derived from the frames' spacing,
+    say) is clamped into it; a rate a user gives is checked first (:func:`check_fps`)."""
     from volatility.data.outputs import staged_file
 
+    fps = min(max(float(fps), MIN_FPS), MAX_FPS) if math.isfinite(fps) else check_fps(fps)
     try:
         with staged_file(path, suffix=f".{fmt}") as temporary:  # ffmpeg needs the suffix
             (_write_mp4 if fmt == "mp4" else _write_gif)(temporary, _produced(frames), fps)

@@ -176,6 +176,9 @@ def _make_env(run: Run, render: bool = False) -> Any:
     except ImportError as error:
         raise RunError(f"{env_id} needs a package that is not installed ({error}); for Box2D "
                        "environments: pip install 'gymnasium[box2d]'") from None
+    except TypeError as error:  # keyword arguments the environment does not take
+        raise RunError(f"{run.name}: gymnasium cannot make {env_id!r} with run.json's "
+                       f"task.settings.kwargs {settings.get('kwargs')!r} ({error})") from None
 
 
 def _mismatch(run: Run, record: dict[str, Any], rewards: np.ndarray, ret: float) -> str:

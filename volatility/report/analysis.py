@@ -148,8 +148,7 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
         parsed = None if window is None else parse_window(
             window if isinstance(window, str) else window_spec(window))
     except ValueError as error:
-        fix = "; give the smaller step first" if "needs" in str(error) else ""
-        raise UsageError(f"--window: {error}{fix}") from None
+        raise UsageError(f"--window: {error}") from None
     try:
         runs = open_runs(root)
     except RunError as error:
@@ -506,8 +505,11 @@ def _write_netcdf(ds: xr.Dataset, path: Path, out: Path) -> None:
     """``ds.to_netcdf(path)``, its failures as one line: the netCDF library reports a full disk
     as "NetCDF: HDF error" (a RuntimeError) or even as "Permission denied", so the free space
     is looked at and named."""
+    from volatility.data.outputs import encodable_path
+
     try:
-        ds.to_netcdf(path)
+        with encodable_path(path) as name:  # netCDF4 takes only UTF-8 names
+            ds.to_netcdf(name)
     except (RuntimeError, OSError) as error:
         reason = (error.strerror if isinstance(error, OSError) and error.strerror
                   else " ".join(str(error).split()) or type(error).__name__)

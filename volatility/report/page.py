@@ -317,7 +317,7 @@ class Report:
                                  "write the file there first or drop it from the report")
         from volatility.data.outputs import staged_file
 
-        data = self.render().encode("utf-8")
+        data = self.render().encode("utf-8", "backslashreplace")  # a non-UTF-8 folder name
         with staged_file(folder / name) as temporary:
             temporary.write_bytes(data)
         return folder / name

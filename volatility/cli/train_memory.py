@@ -1,0 +1,112 @@
+"""``volatility train``'s memory check: a training group whose networks, optimiser state, frames
+or replay cannot fit in this machine's memory is refused before anything is written, naming the
+flag that asks for it (an ``--ensemble-size`` of 1e8, a ``--screen`` of 100000x100000...).
+
+The estimates are lower bounds (the arrays a learner certainly holds at once), so a command that
+can run is never refused; what they miss, the allocation itself reports
+(:func:`allocation_failure`).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+from volatility.errors import UsageError
+
+__all__ = ["physical_memory", "training_bytes", "check_training_memory", "allocation_failure"]
+
+_ALLOCATION_FAILURES = ("can't allocate memory", "not enough memory", "out of memory",
+                        "cannot allocate memory")
+"""What torch's allocators say when an allocation fails (CPU and CUDA)."""
+
+
+def physical_memory() -> int | None:
+    """This machine's physical memory in bytes (``None`` where the OS does not say)."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _mlp_parameters(sizes: Sequence[int]) -> int:
+    return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def training_bytes(task: str, config: Any, seeds: int, settings: dict | None = None) -> int:
+    """A lower bound on the bytes one group of ``seeds`` seeds of ``config`` holds while it
+    trains ``task`` (``settings``: the task's, for swingup-pixels and ddpg)."""
+    import agents.tasks
+
+    members = int(config.ensemble_size)
+    if task == "swingup":  # float64 weights and their gradient, per seed and member
+        state = agents.tasks.get("swingup").state_dim
+        return seeds * members * _mlp_parameters([state + 1, *config.hidden, 1]) * 8 * 2
+    if task == "swingup-pixels":  # float32 heads and Adam's two moments; the frames
+        from agents.core.convnets import conv_output_shape
+
+        spec = agents.tasks.get("swingup-pixels", settings)
+        channels, height, width = (int(v) for v in spec.observation_shape)
+        try:
+            c, rows, cols = conv_output_shape(height, width, config.conv)
+        except ValueError:
+            return 0  # refused where the network is built, with its own message
+        actions = len(spec.action_values)
+        head = _mlp_parameters([c * rows * cols, *config.hidden, actions])
+        probes = 1
+        for _, _, points in spec.grid.values():
+            probes *= int(points)
+        frames = (probes + seeds + int(config.batch_size)) * channels * height * width * 4
+        return seeds * members * head * 4 * 3 + frames
+    if task == "ddpg":  # the critics and Adam's moments; the replay and a batch (float32)
+        spec = agents.tasks.get("gym", settings)
+        state, action = int(spec.state_dim), int(spec.action_dim)
+        critics = _mlp_parameters([state + action, *config.hidden, 1])
+        capacity = min(int(config.replay_capacity),
+                       int(config.total_steps) + int(spec.exploration_steps))
+        replay = capacity * (2 * state + action + 2) * 4
+        batch = int(config.batch_size) * (2 * state + action + 2 + members * sum(config.hidden)) * 4
+        return members * critics * 4 * 3 + replay + batch
+    return 0
+
+
+def _flags(task: str) -> str:
+    return {"swingup": "a smaller --ensemble-size, or fewer seeds per group with "
+                       "--seeds-per-group",
+            "swingup-pixels": "a smaller --ensemble-size, --screen or --batch-size, or fewer "
+                              "seeds per group with --seeds-per-group",
+            "ddpg": "a smaller --ensemble-size, --batch-size or --replay-capacity, or fewer "
+                    "--steps"}[task]
+
+
+def check_training_memory(task: str, configs: Sequence[Any], group_seeds: int,
+                          settings: dict | None = None, memory: int | None = None) -> None:
+    """Refuse (UsageError) a training whose group of ``group_seeds`` seeds needs more than
+    ``memory`` bytes (default :func:`physical_memory`) for some config of ``configs``."""
+    memory = physical_memory() if memory is None else memory
+    if not memory:
+        return
+    for config in configs:
+        need = training_bytes(task, config, group_seeds, settings)
+        if need > memory:
+            raise UsageError(
+                f"N_e={config.ensemble_size} x {group_seeds} seed(s) of {task} needs at least "
+                f"{_gib(need)} of memory and this machine has {_gib(memory)}: ask for less "
+                f"at once ({_flags(task)})")
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:,.1f} GiB"
+
+
+def allocation_failure(error: BaseException, task: str) -> str | None:
+    """The one-line message of a failed allocation while training (a MemoryError, torch's
+    "can't allocate memory"/CUDA "out of memory" RuntimeError), else ``None``."""
+    text = " ".join(str(error).split())
+    if isinstance(error, MemoryError) or (
+            isinstance(error, RuntimeError)
+            and any(s in text.lower() for s in _ALLOCATION_FAILURES)):
+        return (f"out of memory building or training the {task} learner: ask for less at once "
+                f"({_flags(task)}), or use a machine with more memory")
+    return None
