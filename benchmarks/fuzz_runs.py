@@ -31,17 +31,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import fuzz_cases as fz  # noqa: E402
 
 
-def fuzz(pristines, strategy, examples: int, scratch: Path, s3: str | None, cases: list,
+def fuzz(pristines, cls: str, examples: int, scratch: Path, s3: str | None, cases: list,
          extend_every: int = 3) -> None:
-    """Run ``examples`` cases of ``strategy`` on the pristine runs, appending to ``cases``."""
+    """Run ``examples`` cases of fault class ``cls`` on the pristine runs (each mutated by its
+    own strategy: its own files and run.json), appending to ``cases``."""
     counter = [0]
+    strategies = {p.name: fz.class_strategies(p)[cls] for p in pristines}
 
     @settings(max_examples=examples, deadline=None, derandomize=True, database=None,
               phases=[Phase.generate], suppress_health_check=list(HealthCheck))
     @given(st.data())
     def one(data):
         p = data.draw(st.sampled_from(pristines), label="run")
-        m = data.draw(strategy, label="mutation")
+        m = data.draw(strategies[p.name], label="mutation")
         counter[0] += 1
         folder = scratch / f"case-{len(cases)}"
         try:
@@ -132,7 +134,7 @@ def main(argv=None) -> int:
                     if cls not in classes:
                         continue
                     first = len(cases)
-                    fuzz(pristines, classes[cls], args.examples, scratch,
+                    fuzz(pristines, cls, args.examples, scratch,
                          bucket if kind == "s3" else None, cases)
                     mine = cases[first:]
                     table[cls, kind] = [len(mine), sum(bool(c.failures) for c in mine)]

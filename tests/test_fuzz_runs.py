@@ -65,8 +65,8 @@ def pristine(scratch):
 def test_every_reader_keeps_the_contract_on_damaged_runs(kind, pristine, scratch, request):
     runs = pristine(kind)
     s3 = request.getfixturevalue("bucket") if kind == "s3" else None
-    classes = fz.class_strategies(runs[0])
-    mutation = st.sampled_from(sorted(classes)).flatmap(classes.__getitem__)
+    classes = {p.name: fz.class_strategies(p) for p in runs}  # each run: its files, run.json
+    names = st.sampled_from(sorted(classes[runs[0].name]))
     numbers = itertools.count()
     cases = []
 
@@ -76,7 +76,7 @@ def test_every_reader_keeps_the_contract_on_damaged_runs(kind, pristine, scratch
     @given(st.data())
     def one(data):
         p = data.draw(st.sampled_from(runs), label="run")
-        m = data.draw(mutation, label="mutation")
+        m = data.draw(classes[p.name][data.draw(names, label="class")], label="mutation")
         n = next(numbers)
         folder = scratch / f"{kind}-case-{n}"
         try:
