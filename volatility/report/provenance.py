@@ -195,8 +195,10 @@ def training_provenance(runs) -> list[str]:
     for label, members in runs.groups.items():
         seen: dict[str, int] = {}
         for run in members:
-            versions = run.meta.get("versions") or {}
-            threads = (run.meta.get("group") or {}).get("threads")
+            # informational fields, not checked by the format: anything but an object is absent
+            versions, group = (run.meta.get(key) for key in ("versions", "group"))
+            versions = versions if isinstance(versions, dict) else {}
+            threads = group.get("threads") if isinstance(group, dict) else None
             text = (f"crowd-volatility {versions.get('crowd_volatility', '?')}, commit "
                     f"{str(versions.get('git_commit') or '?')[:12]}, "
                     f"{threads if threads is not None else '?'} torch thread(s)")
