@@ -107,6 +107,16 @@ def test_a_deleted_step_array_is_refused(runs):
     one_line_error(analyze(runs), "checkpoints.zarr/step", "is missing")
 
 
+def test_a_deleted_array_metadata_is_one_line_without_zarrs_warning(runs):
+    """(issue 22, found by the fuzz harness) zarr warns on its own thread about a folder without
+    zarr.json; the refusal must stay the only line, in check and analyze."""
+    (runs / RUN / "checkpoints.zarr" / "b0" / "zarr.json").unlink()
+    one_line_error(analyze(runs), "checkpoints.zarr/b0", "is missing")
+    checked = cli("check", runs)
+    assert checked.returncode == 1 and checked.stderr == "", checked.stderr
+    assert "checkpoints.zarr/b0: is missing" in checked.stdout
+
+
 def test_open_run_names_the_first_damage_and_how_many_more(runs):
     run = runs / RUN
     (run / CHUNK).unlink()

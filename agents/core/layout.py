@@ -26,6 +26,12 @@ __all__ = ["ArraySpec", "StoreSpec", "STORE_NAMES", "ROWS", "COORDINATES", "FIXE
            "stores_meta", "row_dim", "fixed_names", "fixed_dims", "data_names", "empty_counts",
            "check_specs", "create_store", "open_arrays", "consolidate"]
 
+# zarr warns (on its own thread, so no caller can catch it) when a store holds a folder without
+# its zarr.json; the integrity check reports that folder as damage in one line, so the warning
+# would only print a second, library-worded line beside the refusal.
+warnings.filterwarnings("ignore", message=r"Object at .* is not recognized as a component of a "
+                        r"Zarr hierarchy", category=UserWarning)
+
 STORE_NAMES = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 """The stores a run may hold (a learner names some of these; a run directory holds no others)."""
 CHECKPOINTS, REPLAY, DECISIONS = STORE_NAMES
