@@ -406,7 +406,9 @@ def call(argv: list[str], cwd: Path, evil: Path) -> Outcome:
         os.chdir(cwd)
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
                 warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+            # what a user would see: the filters in force (the product's own among them), then
+            # every other warning, each time
+            warnings.simplefilter("always", append=True)
             code = main(argv)
     except SystemExit as stop:
         code = stop.code if isinstance(stop.code, int) else 2
@@ -554,13 +556,58 @@ def run_case(p: Pristine, m: Mutation, folder: Path, *, plot: bool = True,
                 faults.append("evilmod was imported (code ran from data)")
                 marker.unlink()
             case.failures += [(command, f) for f in faults]
-        _consistency(case, runs, cwd, evil)
+        _consistency(case, runs, cwd, evil, lambda: same_analysis(
+            folder / "out-analyze", reference_analysis(p, cwd, evil)))
     finally:
         sys.dont_write_bytecode = saved
     return case
 
 
-def _consistency(case: Case, runs: Path, cwd: Path, evil: Path) -> None:
+_REFERENCES: dict[tuple[str, str], Path] = {}
+
+
+def reference_analysis(p: Pristine, cwd: Path, evil: Path) -> Path:
+    """The analysis of the undamaged run ``p`` (made once, with a case's own options)."""
+    key = (str(p.root), p.name)
+    if key not in _REFERENCES:
+        out = p.root.parent / f"{p.root.name}-{p.name}-reference-analysis"
+        o = call(["analyze", str(p.root), "--out", str(out), "--window", "all", "--grid",
+                  p.grid, "--threads", "1", "--no-progress"], cwd, evil)
+        assert o.code == 0 and o.error is None, f"the pristine {p.kind} run's analysis failed"
+        _REFERENCES[key] = out
+    return _REFERENCES[key]
+
+
+def same_analysis(out: Path, reference: Path) -> bool:
+    """Whether ``out/volatility.nc`` holds the reference's numbers (every variable and
+    coordinate, NaN equal to NaN; attributes, which name paths and times, aside)."""
+    import numpy as np
+    import xarray as xr
+
+    try:
+        with xr.open_dataset(out / "volatility.nc") as a, \
+                xr.open_dataset(reference / "volatility.nc") as b:
+            names = sorted(a.variables)
+            if names != sorted(b.variables):
+                return False
+            for name in names:
+                x, y = a[name].values, b[name].values
+                if x.shape != y.shape or a[name].dims != b[name].dims:
+                    return False
+                if x.dtype.kind in "fc":
+                    if not np.array_equal(x, y, equal_nan=True):
+                        return False
+                elif not np.array_equal(x, y):
+                    return False
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+def _consistency(case: Case, runs: Path, cwd: Path, evil: Path, correct) -> None:
+    """``correct()``: whether the case's analysis equals the undamaged run's (asked only where
+    analyze accepted a run that check calls damaged: correct numbers keep the contract, e.g.
+    when the damage lies in a part the analysis does not read, such as the replay memory)."""
     o = case.outcomes
     state = verdict(o["check"])
     bad = state in ("damaged", "unreadable")
@@ -571,8 +618,9 @@ def _consistency(case: Case, runs: Path, cwd: Path, evil: Path) -> None:
         if state == "complete" and analyze.code == 2:
             case.failures.append(("analyze", "refuses a run check calls complete: "
                                   + analyze.err.strip()[:160]))
-        if bad and analyze.code == 0:
-            case.failures.append(("analyze", f"analyses a run check calls {state}"))
+        if bad and analyze.code == 0 and not correct():
+            case.failures.append(("analyze", f"analyses a run check calls {state}, and its "
+                                  "numbers differ from the undamaged run's"))
     train = o.get("train")
     if train is not None and train.error is None:
         if bad and train.code == 0:

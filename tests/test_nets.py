@@ -141,13 +141,18 @@ def test_mlp_forward_takes_any_leading_batch_dims():
         mlp_forward(params, x, "soft")
 
 
-@pytest.mark.parametrize(("hidden", "activation", "seed", "pinned"), [
-    ((20,), "tanh", None, (2.536236524581909, 85.57272634535911)),
-    ((6, 4), "relu", 8, (0.7655541896820068, 5.771884990714625)),
+@pytest.mark.parametrize(("hidden", "activation", "seed", "pins"), [
+    ((20,), "tanh", None, {"AVX512": (2.536236524581909, 85.57272634535911),
+                           "AVX2": (2.5362367630004883, 85.57272681588074)}),
+    ((6, 4), "relu", 8, {"AVX512": (0.7655541896820068, 5.771884990714625),
+                         "AVX2": (0.7655541896820068, 5.771884964080073)}),
 ])
-def test_the_hand_written_gradient_is_unchanged_bit_for_bit(hidden, activation, seed, pinned):
+def test_the_hand_written_gradient_is_unchanged_bit_for_bit(hidden, activation, seed, pins):
     # Sums pinned from the implementation before the activation table (float32): SCG's
-    # gradients, and so every checkpoint, must not move by a bit.
+    # gradients, and so every checkpoint, must not move by a bit. The last bits depend on the
+    # vector kernels torch picks for the processor (bits are promised per machine), so the pin
+    # is per CPU capability; on another one the sums must still agree to float32 rounding.
+    capability = torch.backends.cpu.get_cpu_capability()
     g = torch.Generator().manual_seed(7)
     tanh_params = swingup_q_network((2, 3), generators=g).parameters_list()
     params = tanh_params if seed is None else EnsembleMLP(
@@ -156,4 +161,9 @@ def test_the_hand_written_gradient_is_unchanged_bit_for_bit(hidden, activation, 
     x = torch.rand(2, 3, 50, 5, generator=g)
     y = torch.rand(2, 3, 50, 1, generator=g)
     loss, grads = mse_value_and_grad(params, x, y, batch_ndim=2, activation=activation)
-    assert (float(loss.sum()), float(sum(d.double().abs().sum() for d in grads))) == pinned
+    sums = (float(loss.sum()), float(sum(d.double().abs().sum() for d in grads)))
+    if capability in pins:
+        assert sums == pins[capability]
+    else:
+        for pinned in pins.values():
+            assert sums == pytest.approx(pinned, rel=1e-6)

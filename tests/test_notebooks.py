@@ -9,6 +9,7 @@ The notebooks are stored without outputs; the executed copies stay in memory.
 import base64
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -129,5 +130,8 @@ def test_sb3(tmp_path, monkeypatch):
     images = pngs(notebook)
     assert len(images) >= 6 and all(image.startswith(PNG) for image in images)
     printed = text(notebook)
-    assert "largest difference from model.q_net: 0.0" in printed  # Q read back is SB3's
+    # Q read back is SB3's, to float32 rounding (the last bits depend on the vector kernels
+    # torch picks for the processor: 0.0 on AVX-512, 9.5e-7 on an AVX2 machine)
+    found = re.search(r"largest difference from model\.q_net: (\S+)", printed)
+    assert found and float(found.group(1)) <= 1e-5, printed[:300]
     assert "500 update pairs; highest change fraction" in printed

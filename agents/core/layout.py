@@ -24,13 +24,20 @@ from zarr.codecs import ZstdCodec
 __all__ = ["ArraySpec", "StoreSpec", "STORE_NAMES", "ROWS", "COORDINATES", "FIXED_DIMS",
            "COMPRESSORS", "WRITE_CONFIG", "CHECKPOINT_CHUNK", "TRANSITION_CHUNK", "replay_spec",
            "stores_meta", "row_dim", "fixed_names", "fixed_dims", "data_names", "empty_counts",
-           "check_specs", "create_store", "open_arrays", "consolidate"]
+           "check_specs", "create_store", "open_arrays", "consolidate", "quiet_missing_metadata"]
 
-# zarr warns (on its own thread, so no caller can catch it) when a store holds a folder without
-# its zarr.json; the integrity check reports that folder as damage in one line, so the warning
-# would only print a second, library-worded line beside the refusal.
-warnings.filterwarnings("ignore", message=r"Object at .* is not recognized as a component of a "
-                        r"Zarr hierarchy", category=UserWarning)
+
+def quiet_missing_metadata() -> None:
+    """Silence zarr's warning about a folder without its ``zarr.json`` in a store (zarr warns on
+    its own thread, so no caller can catch it): the integrity check reports that folder as
+    damage in one line, and the warning would only print a second, library-worded line beside
+    the refusal. Called on import and by the command line (a ``warnings.catch_warnings`` block
+    around an import, as test runners use, would drop the filter at its end)."""
+    warnings.filterwarnings("ignore", message=r"Object at .* is not recognized as a component "
+                            r"of a Zarr hierarchy", category=UserWarning)
+
+
+quiet_missing_metadata()
 
 STORE_NAMES = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 """The stores a run may hold (a learner names some of these; a run directory holds no others)."""

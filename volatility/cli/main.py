@@ -193,6 +193,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     lock), 130 when interrupted; ``volatility check`` exits 1 when it finds damage.
     """
     _safe_streams()
+    from agents.core.layout import quiet_missing_metadata
+
+    quiet_missing_metadata()
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, as given
