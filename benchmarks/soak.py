@@ -36,6 +36,7 @@ whether the failure is stable. Goal: 0 everywhere.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -49,6 +50,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from fuzz_s3 import s3_server  # noqa: E402  (the moto server the tests use)
 from same_bits import compare_analyses, compare_runs  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "soak.json"
@@ -526,32 +529,6 @@ def run_swingup(args, rng: random.Random, root: Path, refs: References) -> tuple
     return {"summary": summary, "trials": trials, "analyses": analyses}, kind
 
 
-def moto(root: Path):
-    """A moto S3 server on a free loopback port with the bucket; the environment points every
-    volatility command at it. Returns the server (stop it)."""
-    import logging
-    import socket
-
-    import s3fs
-    from moto.server import ThreadedMotoServer
-
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    for key in ("AWS_PROFILE", "AWS_SESSION_TOKEN"):
-        os.environ.pop(key, None)
-    empty = root / "aws-none"
-    os.environ.update(AWS_ENDPOINT_URL=f"http://127.0.0.1:{port}", AWS_ACCESS_KEY_ID="testing",
-                      AWS_SECRET_ACCESS_KEY="testing", AWS_DEFAULT_REGION="us-east-1",
-                      AWS_CONFIG_FILE=str(empty), AWS_SHARED_CREDENTIALS_FILE=str(empty))
-    s3fs.S3FileSystem.clear_instance_cache()
-    s3fs.S3FileSystem().mkdir(BUCKET)
-    return server
-
-
 def table(kinds: dict) -> list[str]:
     lines = ["| kind | variant | trials | corrupt (check exit 1) | unresumable | "
              "differ from straight | failed again on rerun | phases e/m/f | seconds |",
@@ -598,7 +575,7 @@ def main() -> int:
     root = Path(tempfile.mkdtemp(prefix="soak-"))
     refs = References(root)
     results: dict = {"seed": args.seed, "trials_per_kind": args.trials, "kinds": {}}
-    server = None
+    servers = contextlib.ExitStack()
     try:
         for kind in kinds:
             print(f"== {kind}", flush=True)
@@ -612,13 +589,12 @@ def main() -> int:
                 results.update(original)
             else:
                 if kind == "s3":
-                    server = moto(root)
+                    servers.enter_context(s3_server(root, BUCKET))
                 entry = run_kind(kind, args, rng, root, refs)
             results["kinds"][kind] = entry
             print(f"{kind}: {entry['summary']}", flush=True)
     finally:
-        if server is not None:
-            server.stop()
+        servers.close()
         shutil.rmtree(root, ignore_errors=True)
     lines = table(results["kinds"])
     print("\n".join(lines))

@@ -5,7 +5,6 @@ remote copy at its previous flush; a pull and a resume give the bits of a straig
 keeps a second writer out; the analysis of the s3 runs is the local runs' analysis."""
 
 import json
-import logging
 import os
 import shutil
 import socket
@@ -15,7 +14,9 @@ import numpy as np
 import pytest
 
 pytest.importorskip("s3fs")
-moto_server = pytest.importorskip("moto.server")
+pytest.importorskip("moto.server")
+
+from fuzz_s3 import s3_server  # noqa: E402
 
 from agents.algorithms.crowdq import CrowdQConfig  # noqa: E402
 from agents.core.driver import train_swingup  # noqa: E402
@@ -31,45 +32,12 @@ TINY = dict(total_steps=600, steps_per_episode=200, replays_per_episode=2, batch
 """Three 200-step episodes, a flush after each (conftest's tiny runs)."""
 SEEDS = [0, 1]
 NAMES = [f"swingup-crowdq-e2-s{s}" for s in SEEDS]
-AWS = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION",
-       "AWS_PROFILE", "AWS_SESSION_TOKEN", "AWS_CONFIG_FILE", "AWS_SHARED_CREDENTIALS_FILE")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="session")
 def s3(tmp_path_factory):
     """A moto S3 server on a free loopback port, found through ``AWS_ENDPOINT_URL`` (as a
     user points at any S3-compatible server), with one bucket; yields ``s3://bucket``."""
-    import s3fs
-
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    port = _free_port()
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    saved = {k: os.environ.get(k) for k in AWS}
-    for key in AWS:
-        os.environ.pop(key, None)
-    empty = tmp_path_factory.mktemp("aws") / "none"
-    os.environ.update(AWS_ENDPOINT_URL=f"http://127.0.0.1:{port}", AWS_ACCESS_KEY_ID="testing",
-                      AWS_SECRET_ACCESS_KEY="testing", AWS_DEFAULT_REGION="us-east-1",
-                      AWS_CONFIG_FILE=str(empty), AWS_SHARED_CREDENTIALS_FILE=str(empty))
-    s3fs.S3FileSystem.clear_instance_cache()
-    s3fs.S3FileSystem().mkdir(BUCKET)
-    try:
-        yield f"s3://{BUCKET}"
-    finally:
-        s3fs.S3FileSystem.clear_instance_cache()
-        server.stop()
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+    with s3_server(tmp_path_factory.mktemp("aws"), BUCKET) as url:
+        yield url
 
 
 def _fs():
