@@ -373,3 +373,39 @@ def test_a_real_pixel_run_records_what_its_weights_decide(tmp_path):
                  "--evaluation-every 1", "--checkpoint-every 1"):
         assert flag in command
     assert "evaluation_steps=20" in comment and "train_pixels" in comment
+
+
+def test_a_screen_the_task_cannot_read_is_unreadable_for_check_and_every_reader(
+        tmp_path, capsys):
+    """(issue 22, found by the fuzz harness) A pixel run.json whose task.settings.screen width
+    is a string: check calls the run unreadable (it used to say complete), and analyze refuses
+    it in one line (it refused what check passed); a screen without its width (the task's
+    default then) is analysed, its command rebuilt (it used to raise KeyError)."""
+    import shutil
+
+    from agents.algorithms.crowddqn import CrowdDQNConfig
+    from agents.core.driver import train_pixels
+    from volatility.cli.main import main
+
+    config = CrowdDQNConfig(ensemble_size=2, total_steps=40, steps_per_episode=40,
+                            replays_per_episode=1, adam_steps=1, batch_size=4,
+                            evaluation_every=1, evaluation_steps=10, checkpoint_every=1)
+    path = train_pixels(config, [0], tmp_path / "runs", threads=1)[0]
+    meta = json.loads((path / "run.json").read_text())
+    del meta["task"]["settings"]["screen"]["width"]
+    (path / "run.json").write_text(json.dumps(meta))
+    assert main(["analyze", str(tmp_path / "runs"), "--out", str(tmp_path / "an"),
+                 "--window", "all", "--no-progress"]) == 0
+    meta["task"]["settings"]["screen"]["width"] = "4\u00b5LA"
+    (path / "run.json").write_text(json.dumps(meta))
+    before = sorted((p, p.read_bytes()) for p in path.rglob("*") if p.is_file())
+    capsys.readouterr()
+    assert main(["check", str(tmp_path / "runs"), "--no-progress"]) == 1
+    out = capsys.readouterr().out
+    assert "unreadable" in out and "task.settings cannot be read by the task" in out, out
+    code = main(["analyze", str(tmp_path / "runs"), "--out", str(tmp_path / "an2"),
+                 "--window", "all", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "task.settings" in err, err
+    assert sorted((p, p.read_bytes()) for p in path.rglob("*") if p.is_file()) == before
+    shutil.rmtree(tmp_path / "runs")

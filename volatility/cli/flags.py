@@ -102,8 +102,12 @@ def output_path(text: str) -> str:
 
 
 def show_screen(value: Any) -> str:
-    """A stored screen (run.json ``task.settings.screen``) as ``--screen`` reads it."""
-    return f"{value['width']}x{value['height']}"
+    """A stored screen (run.json ``task.settings.screen``, missing fields at their defaults, as
+    the task reads it) as ``--screen`` reads it."""
+    from agents.tasks.swingup.pixels import Screen
+
+    screen = Screen.from_dict(value)
+    return f"{screen.width}x{screen.height}"
 
 
 LOW = ("swingup",)

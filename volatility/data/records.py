@@ -121,9 +121,33 @@ def check_meta(meta: Any, path: Path) -> dict[str, Any]:
     """Check a parsed ``run.json`` (``path``) against the format
     (:func:`agents.core.integrity.check_meta`); raise :class:`RunError`."""
     try:
-        return _check_meta(meta, printable(path))
+        meta = _check_meta(meta, printable(path))
     except MetaError as error:
         raise RunError(str(error)) from None
+    _check_simulated_task(meta, path)
+    return meta
+
+
+SIMULATED_TASKS = ("swingup", "swingup-pixels")
+"""Tasks whose ``task.settings`` this project reads itself (physics constants, the screen), so
+every reader can check them when it reads ``run.json`` (gymnasium tasks' settings are checked
+when their environment is made)."""
+
+
+def _check_simulated_task(meta: dict[str, Any], path: Path) -> None:
+    """Refuse ``task.settings`` the run's own task cannot read, as a format fault: ``check``
+    then calls the run unreadable, as every reader that builds the task would refuse it."""
+    task = meta.get("task")
+    if not isinstance(task, dict) or task.get("id") not in SIMULATED_TASKS:
+        return
+    from agents.tasks import get as get_task
+
+    try:
+        get_task(task["id"], task.get("settings") or {})
+    except (ValueError, TypeError, KeyError, AttributeError) as error:
+        raise RunError(f"{printable(path)}: task.settings cannot be read by the task "
+                       f"{task['id']!r} ({printable(' '.join(str(error).split()))}); restore "
+                       "run.json from a copy (a backup) of the run") from None
 
 
 def _stat(path: Path) -> os.stat_result | None:
