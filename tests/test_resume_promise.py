@@ -223,6 +223,20 @@ def _decision_model_kind(run):
     edit_meta(run, lambda meta: meta["decision_model"].update(kind="linear"))
 
 
+def _decision_model_layers(run):
+    """(found by the fuzz harness) one layer of the decision model's description deleted:
+    check calls the run unreadable, and a resume must not go on writing it."""
+    def drop_a_layer(meta):
+        model = meta["decision_model"]
+        for part in (model.get("critic"), model.get("network"), model):
+            for name in ("layers", "dense"):
+                if isinstance(part, dict) and part.get(name):
+                    del part[name][0]
+                    return
+        raise AssertionError(f"no layers in {model}")
+    edit_meta(run, drop_a_layer)
+
+
 DAMAGE = {"deleted chunk": (_delete_chunk, "chunk file is missing"),
           "truncated chunk": (_truncate_chunk, "cannot be decoded"),
           "garbled chunk": (_garble_chunk, "cannot be decoded"),
@@ -230,7 +244,8 @@ DAMAGE = {"deleted chunk": (_delete_chunk, "chunk file is missing"),
           "truncated records": (_truncate_records, "training.jsonl"),
           "records beyond the file": (_records_beyond_file, "records but run.json counts"),
           "ensemble size": (_ensemble_size, "ensemble_size 3"),
-          "decision-model kind": (_decision_model_kind, "decision_model.kind 'linear'")}
+          "decision-model kind": (_decision_model_kind, "decision_model.kind 'linear'"),
+          "decision-model layers": (_decision_model_layers, "decision_model")}
 
 
 @pytest.mark.parametrize("damage", list(DAMAGE))

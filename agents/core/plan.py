@@ -32,7 +32,7 @@ from agents.core.rundir import (
 from agents.tasks import TaskSpec
 from agents.tasks import get as get_task
 
-__all__ = ["Plan", "plan_runs", "flat_settings", "run_settings", "damage_error"]
+__all__ = ["Plan", "plan_runs", "flat_settings", "run_settings", "damage_error", "model_difference"]
 
 
 def flat_settings(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -114,14 +114,40 @@ def _check_stored(path: Path, meta: dict[str, Any], seeds: list[int], task: Task
                 f"{path} was trained with {key} = {kept.get(key)!r}, not {asked[key]!r}; "
                 "resume with the options it was started with, or retrain with --force")
     if decision_model is not None:
-        (kind, parameters), (want, names) = (_model_key(upgrade_meta(meta)["decision_model"]),
+        stored_model = upgrade_meta(meta)["decision_model"]
+        (kind, parameters), (want, names) = (_model_key(stored_model),
                                              _model_key(decision_model))
         if kind != want or parameters != names:
             what = (f"decision_model.kind {kind!r}, not {want!r}" if kind != want else
                     "decision_model.parameters that are not the learner's")
+        else:
+            key = model_difference(stored_model, decision_model)
+            what = None if key is None else f"a decision_model.{key} that is not the learner's"
+        if what is not None:
             raise RunStoreError(f"{path / 'run.json'} has {what}: it is not what this learner "
                                 "trained; restore run.json from a copy, or retrain with --force")
     return stored
+
+
+def model_difference(stored: Any, learner: dict[str, Any]) -> str | None:
+    """The first key (dotted) of the learner's decision model whose value ``stored`` (a run's
+    ``decision_model``) does not hold, as JSON gives both back; ``None`` where all agree (keys
+    only the stored model has, which a reader may add, are not compared)."""
+    stored = json.loads(json.dumps(stored)) if isinstance(stored, dict) else {}
+    learner = json.loads(json.dumps(learner))
+
+    def first(a: Any, b: Any, where: str) -> str | None:
+        if isinstance(b, dict):
+            if not isinstance(a, dict):
+                return where
+            for key in b:
+                found = first(a.get(key), b[key], f"{where}.{key}" if where else str(key))
+                if found is not None:
+                    return found
+            return None
+        return None if a == b else where
+
+    return first(stored, learner, "")
 
 
 def plan_runs(config: Any, task: TaskSpec, seeds: Sequence[int], paths: Sequence[Path], *,
