@@ -48,6 +48,7 @@ from volatility.data.records import (
     store_exists,
     zarr_source,
 )
+from volatility.data.spaces import DecisionSpace, space_of
 from volatility.data.taskview import StateVariables, TaskView
 
 __all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "TaskView", "StateVariables",
@@ -178,6 +179,13 @@ class Run:
     def state_variables(self) -> StateVariables:
         """The state variables in state order (``task.state``), carrying the task's defaults."""
         return StateVariables(self.task_spec.state_variables, self.task_spec)
+
+    @cached_property
+    def decision_space(self) -> DecisionSpace:
+        """What a decision is for this run (:mod:`volatility.data.spaces`), from its
+        ``action_space``: :class:`~volatility.data.spaces.Discrete` or
+        :class:`~volatility.data.spaces.Box`."""
+        return space_of(self.meta["action_space"])
 
     @property
     def is_continuous(self) -> bool:
