@@ -2,6 +2,7 @@
 
     python benchmarks/same_bits.py runs OLD_RUNS NEW_RUNS
     python benchmarks/same_bits.py analysis OLD/volatility.nc NEW/volatility.nc
+    python benchmarks/same_bits.py tree OLD_OUT NEW_OUT  # two same_bits_inputs.py outputs
 
 ``runs``: every run directory found in both folders (by name) is compared array by array: every
 array of every zarr store (``checkpoints.zarr``, ``replay.zarr``, and ``decisions.zarr`` where
@@ -10,7 +11,11 @@ and ``training.jsonl`` / ``evaluation.jsonl`` record by record without ``wall_ti
 pixel learner's ``seconds``: timings).
 ``run.json`` is not compared (a format upgrade changes it by design). ``analysis``: every
 variable and coordinate of two ``volatility.nc`` files, dims and values bit for bit; the
-attributes are listed where they differ. Prints one line per difference and a summary; exit 1
+attributes are listed where they differ. ``tree``: two folders made by
+``benchmarks/same_bits_inputs.py`` (one per source tree): every run folder under ``runs/`` as
+``runs``, every ``volatility.nc`` as ``analysis``, every PNG and GIF by its decoded pixels (frame
+by frame), every other file by its bytes (listed as notes: reports carry timings and notes).
+Prints one line per difference and a summary; exit 1
 if anything differs, 2 on bad input.
 """
 
@@ -91,9 +96,54 @@ def compare_analyses(old: Path, new: Path) -> tuple[int, list[str]]:
     return compared, problems
 
 
+def _pixels(path: Path) -> list[np.ndarray]:
+    """The decoded frames of an image or an animation (RGBA, uint8)."""
+    from PIL import Image, ImageSequence
+
+    with Image.open(path) as image:
+        return [np.asarray(frame.convert("RGBA")) for frame in ImageSequence.Iterator(image)]
+
+
+def compare_trees(old: Path, new: Path) -> tuple[int, list[str]]:
+    """(things compared, differences) of two ``same_bits_inputs.py`` output folders."""
+    compared, problems = 0, []
+    runs = old / "runs"
+    for kind in sorted(p.name for p in runs.iterdir()) if runs.is_dir() else []:
+        if not (new / "runs" / kind).is_dir():
+            problems.append(f"runs/{kind}: only in {old}")
+            continue
+        n, found = compare_runs(runs / kind, new / "runs" / kind)
+        compared += n
+        problems += [f"runs/{kind}/{line}" for line in found]
+    for path in sorted(old.rglob("*")):
+        rel = path.relative_to(old)
+        if not path.is_file() or rel.parts[0] == "runs":
+            continue
+        other = new / rel
+        if not other.is_file():
+            problems.append(f"{rel}: only in {old}")
+            continue
+        compared += 1
+        if path.suffix == ".nc":
+            n, found = compare_analyses(path, other)
+            compared += n
+            problems += [f"{rel}: {line}" for line in found]
+        elif path.suffix in (".png", ".gif"):
+            a, b = _pixels(path), _pixels(other)
+            if len(a) != len(b) or any(not same_bits(x, y) for x, y in zip(a, b)):
+                problems.append(f"{rel}: pixels differ ({len(a)} vs {len(b)} frames)")
+        elif path.read_bytes() != other.read_bytes():
+            print(f"note: {rel}: bytes differ")
+    for path in sorted(new.rglob("*")):
+        rel = path.relative_to(new)
+        if path.is_file() and rel.parts[0] != "runs" and not (old / rel).exists():
+            print(f"note: {rel}: only in {new}")
+    return compared, problems
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=["runs", "analysis"])
+    parser.add_argument("what", choices=["runs", "analysis", "tree"])
     parser.add_argument("old", type=Path)
     parser.add_argument("new", type=Path)
     args = parser.parse_args()
@@ -101,7 +151,8 @@ def main() -> int:
         if not path.exists():
             print(f"same_bits: error: {path} does not exist", file=sys.stderr)
             return 2
-    compare = compare_runs if args.what == "runs" else compare_analyses
+    compare = {"runs": compare_runs, "analysis": compare_analyses,
+               "tree": compare_trees}[args.what]
     compared, problems = compare(args.old, args.new)
     for line in problems:
         print(line)
