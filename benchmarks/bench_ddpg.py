@@ -91,7 +91,7 @@ class LoopUpdate:
         learner, cfg = self.learner, self.learner.config
         m, b = cfg.ensemble_size, cfg.batch_size
         index = torch.from_numpy(self.rng.integers(0, learner.replay_size, size=(m + 1, b)))
-        batch = {k: v[index] for k, v in learner._replay.items()}
+        batch = {k: v[index] for k, v in learner.replay.fields.items()}
         loss = 0.0
         for i, (critic, target) in enumerate(zip(self.critics, self.targets)):
             with torch.no_grad():

@@ -110,7 +110,7 @@ def test_one_update_matches_a_hand_written_ddpg_step():
     cfg, m = learner.config, learner.config.ensemble_size
     rng = copy.deepcopy(learner.sample_rng)
     index = torch.from_numpy(rng.integers(0, learner.replay_size, size=(m + 1, cfg.batch_size)))
-    batch = {k: v[index] for k, v in learner._replay.items()}
+    batch = {k: v[index] for k, v in learner.replay.fields.items()}
     critics = [p.detach().clone().requires_grad_() for p in learner.critics.params]
     actor = [p.detach().clone().requires_grad_() for p in learner.actor.params]
     t_critics = [p.clone() for p in learner.target_critics]
@@ -161,7 +161,7 @@ def test_warm_up_draws_the_probe_set_and_records_follow_the_networks():
     assert learner.updates == 0 and learner.transitions >= SMALL.warmup_steps
     assert learner.critic_opt.state == {}  # update 0 is still the initial weights
     assert learner.probe_states.shape == (SMALL.probe_size, 24)
-    first = learner._replay["state"][:learner.probe_from]
+    first = learner.replay.fields["state"][:learner.probe_from]
     assert all(bool((first == p).all(1).any()) for p in learner.probe_states)
     learner.run_episode()
     record = learner.decision_record()
@@ -331,7 +331,7 @@ def test_the_warm_up_acts_with_the_initial_actor_or_uniformly():
     spreads = {}
     for policy in ("actor", "uniform"):
         learner = _warm(dataclasses.replace(SMALL, warmup_policy=policy))
-        actions = learner._replay["action"][:learner.probe_from]
+        actions = learner.replay.fields["action"][:learner.probe_from]
         spreads[policy] = float(actions.abs().mean())
     # OU noise around a near-zero actor, against uniform over [-1, 1] (mean |a| = 0.5)
     assert spreads["actor"] < 0.4 and abs(spreads["uniform"] - 0.5) < 0.05

@@ -6,7 +6,7 @@ heads (:class:`agents.core.convnets.ConvCrowd`), trained by Adam. One episode of
 :class:`CrowdDQN` follows Algorithm 1 as the low-dimensional learner does:
 
 1. vote, tally, act -- every member's greedy action on the current frame pair, the majority
-   (:func:`agents.algorithms.crowdq.vote`), epsilon-greedy over it;
+   (:func:`agents.core.voting.vote`), epsilon-greedy over it;
 2. observe -- the replay stores the *physical* states of every transition (never frames), so
    keeping every experience of 1.5e6 steps takes a few hundred MB; the sampled batch is
    rendered when it is sampled (the frame pair of a stored state is the frame of the state
@@ -35,7 +35,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.algorithms.crowdq import vote
 from agents.core.convnets import PAPER_CONV, PAPER_HIDDEN, PIXEL_SCALE, ConvCrowd
 from agents.core.divergence import check_finite_fields, check_update, finite_rows
 from agents.core.layout import ArraySpec, StoreSpec, replay_spec
@@ -49,6 +48,7 @@ from agents.core.streams import (
     seed_streams,
     stream_states,
 )
+from agents.core.voting import vote
 from agents.tasks.spec import TaskSpec
 from agents.tasks.swingup.pixels import render_grey
 

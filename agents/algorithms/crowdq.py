@@ -21,7 +21,6 @@ defaults. The simulator runs on the CPU; the networks, the replay and the update
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -50,6 +49,7 @@ from agents.core.streams import (
     seed_streams,
     stream_states,
 )
+from agents.core.voting import vote  # re-exported: the crowd decision lives in agents.core
 from agents.optim import SCG
 from agents.tasks.spec import TaskSpec
 from agents.tasks.swingup import EVALUATION_STEPS, SOLVED_THRESHOLD
@@ -162,21 +162,6 @@ def split_v1_config(config: dict[str, Any]) -> tuple[dict[str, Any], dict[str, A
 
 
 # --- the pure maths ---------------------------------------------------------------------------
-
-
-def vote(q: Tensor) -> Tensor:
-    """The ensemble decision from Q-values ``[..., member, action]`` -> action index ``[...]``.
-
-    Each member votes for its greedy action (ties within a member go to the lowest index); the
-    action with the most votes wins. A tie between actions goes to the tied action with the
-    highest mean Q over members, then to the lowest action index.
-    """
-    n_actions = q.shape[-1]
-    greedy = q.argmax(-1)  # argmax returns the first (lowest) index among equal maxima
-    # Votes per action: a loop over the (three) actions, cheaper than a one-hot tensor.
-    counts = torch.stack([(greedy == a).sum(-1) for a in range(n_actions)], dim=-1)
-    top = counts == counts.amax(-1, keepdim=True)
-    return q.mean(-2).masked_fill_(~top, -math.inf).argmax(-1)
 
 
 def td_targets(params: list[Tensor], reward: Tensor, next_state: Tensor, gamma: float,

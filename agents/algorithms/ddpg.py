@@ -40,6 +40,7 @@ from agents.core.critics import PAPER_HIDDEN, Actor, StackedCritics, copy_params
 from agents.core.divergence import check_finite_fields, check_update
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
+from agents.core.replay import RingReplay
 from agents.core.streams import (
     acting_threads,
     ou_path,
@@ -208,9 +209,7 @@ class CrowdDDPG:
                              f"{config.warmup_steps + task.exploration_steps}")
         shapes = {"state": (s,), "action": (a,), "reward": (), "next_state": (s,),
                   "terminated": ()}
-        self._replay = {k: torch.zeros(self.capacity, *shape, device=self.device)
-                        for k, shape in shapes.items()}
-        self.transitions = 0
+        self.replay = RingReplay(self.capacity, shapes, self.device)
         self.probe_states: Tensor | None = None
         self.probe_from = 0
         self.step = 0
@@ -223,27 +222,24 @@ class CrowdDDPG:
 
     # -- the replay ------------------------------------------------------------------------------
 
-    def _store(self, episode: dict[str, np.ndarray]) -> None:
-        """Append an episode's transitions to the replay (a ring of ``capacity`` slots: the
-        transition of global index t lives in slot ``t % capacity``)."""
-        n = len(episode["reward"])
-        slots = torch.arange(self.transitions, self.transitions + n) % self.capacity
-        slots = slots.to(self.device)
-        for name, values in episode.items():
-            self._replay[name][slots] = torch.as_tensor(values, dtype=torch.float32,
-                                                        device=self.device)
-        self.transitions += n
+    @property
+    def transitions(self) -> int:
+        """Transitions ever stored (the replay holds the last ``capacity`` of them)."""
+        return self.replay.count
+
+    @transitions.setter
+    def transitions(self, value: int) -> None:
+        self.replay.count = int(value)
 
     @property
     def replay_size(self) -> int:
-        return min(self.transitions, self.capacity)
+        """Transitions the replay holds."""
+        return self.replay.size
 
     def _sample(self) -> dict[str, Tensor]:
         """``M + 1`` minibatches ``[M + 1, B, ...]``: one per critic, then the actor's."""
         m, b = self.config.ensemble_size, self.config.batch_size
-        index = torch.from_numpy(self.sample_rng.integers(0, self.replay_size, size=(m + 1, b)))
-        index = index.to(self.device)
-        return {name: values[index] for name, values in self._replay.items()}
+        return self.replay.sample(self.sample_rng, (m + 1, b))
 
     # -- acting ----------------------------------------------------------------------------------
 
@@ -269,9 +265,10 @@ class CrowdDDPG:
         episode = self._act(updates, decisions, losses, timings)
         self.episode += 1
         self.step += len(episode["reward"])
-        self._store(episode)
+        self.replay.store(episode)
         if not warm and self.transitions >= cfg.warmup_steps:
-            self._choose_probe(self._replay["state"][:self.transitions].cpu(), self.transitions)
+            first = self.replay.fields["state"][:self.transitions].cpu()
+            self._choose_probe(first, self.transitions)
         if cfg.schedule == "episode" and warm:
             for _ in range(cfg.updates_per_episode):
                 self._update_and_record(updates, decisions, losses, timings)
@@ -350,7 +347,7 @@ class CrowdDDPG:
     def _store_step(self, rows: dict[str, list]) -> None:
         """With the ``step`` schedule, put the step just taken into the replay at once (the
         episode is stored again, whole, at its end, over the same slots)."""
-        self._store({k: np.asarray(v[-1:]) for k, v in rows.items()})
+        self.replay.store({k: np.asarray(v[-1:]) for k, v in rows.items()})
 
     # -- updates ---------------------------------------------------------------------------------
 
@@ -583,7 +580,7 @@ class CrowdDDPG:
         total = int(stored["reward"].shape[0])
         keep = max(0, total - self.capacity)
         self.transitions = keep
-        self._store({k: v[keep:].numpy() for k, v in stored.items()})
+        self.replay.store({k: v[keep:].numpy() for k, v in stored.items()})
         if int(state["probe_from"]):
             self._choose_probe(stored["state"], int(state["probe_from"]))
         with torch.no_grad():

@@ -1,8 +1,12 @@
-"""An unbounded replay memory for many seeds trained in lockstep.
+"""Replay memories.
 
-Every seed keeps every transition (s, a, r, s') it has seen; the seeds advance together, so they
-hold the same number of transitions. Storage grows by doubling, so appends are amortised O(1)
-and nothing is ever dropped (the paper stores all experiences).
+:class:`ReplayMemory`: an unbounded memory for many seeds trained in lockstep. Every seed keeps
+every transition (s, a, r, s') it has seen; the seeds advance together, so they hold the same
+number of transitions. Storage grows by doubling, so appends are amortised O(1) and nothing is
+ever dropped (the paper stores all experiences). :func:`sample_indices` draws their batches.
+
+:class:`RingReplay`: a bounded ring of named fields for one seed (DDPG's replay), sampled
+uniformly with replacement (:meth:`RingReplay.sample`).
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["ReplayMemory", "sample_indices"]
+__all__ = ["ReplayMemory", "RingReplay", "sample_indices"]
 
 SAMPLING_MODES = ("transitions", "sequences")
 
@@ -125,3 +129,38 @@ def sample_indices(
     starts = np.stack([rng.integers(0, n_sequences, size=n_members) for rng in rngs])
     offsets = np.arange(sequence_length)
     return torch.from_numpy(starts[..., None] * sequence_length + offsets)
+
+
+class RingReplay:
+    """A replay of ``capacity`` slots for one seed: named fields of the given per-transition
+    ``shapes`` (float32 on ``device``). The transition of global index ``t`` lives in slot
+    ``t % capacity``; :attr:`count` is how many were ever stored."""
+
+    def __init__(self, capacity: int, shapes: dict[str, tuple[int, ...]],
+                 device: torch.device | str = "cpu"):
+        self.capacity = int(capacity)
+        self.device = torch.device(device)
+        self.fields = {k: torch.zeros(self.capacity, *shape, device=self.device)
+                       for k, shape in shapes.items()}
+        self.count = 0
+
+    def store(self, values: dict[str, np.ndarray]) -> None:
+        """Append transitions (every field ``[n, ...]``), overwriting the oldest when full."""
+        n = len(next(iter(values.values())))
+        slots = torch.arange(self.count, self.count + n) % self.capacity
+        slots = slots.to(self.device)
+        for name, array in values.items():
+            self.fields[name][slots] = torch.as_tensor(array, dtype=torch.float32,
+                                                       device=self.device)
+        self.count += n
+
+    @property
+    def size(self) -> int:
+        """Transitions held (at most ``capacity``)."""
+        return min(self.count, self.capacity)
+
+    def sample(self, rng: np.random.Generator, shape: tuple[int, ...]) -> dict[str, Tensor]:
+        """Batches ``[*shape, ...]`` of every field at indices drawn uniformly with replacement
+        by one ``rng.integers(0, size, size=shape)``."""
+        index = torch.from_numpy(rng.integers(0, self.size, size=shape)).to(self.device)
+        return {name: values[index] for name, values in self.fields.items()}
