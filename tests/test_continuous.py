@@ -278,7 +278,7 @@ def weights_at(run, update):
 
 def test_the_model_reproduces_the_torch_nn_records_at_every_checkpoint(toy):
     run = vol.open_run(toy)
-    assert run.decision_model.kind == "ddpg" and run.is_continuous
+    assert run.decision_model.kind == "actor-critics" and run.is_continuous
     assert run.weight_updates.tolist() == [0, 3, 6]
     evaluated = cont.probe_policy(run, source="weights")
     recorded = cont.probe_policy(run, source="records")
@@ -317,9 +317,9 @@ def test_the_model_evaluates_in_blocks_of_states_and_updates(toy, monkeypatch):
     params = run.parameters(run.weight_updates, broadcast=False)
     states = torch.from_numpy(np.random.default_rng(1).normal(size=(50, 3)).astype(np.float32))
     whole = model.policy_values(params, states)
-    from volatility.data.models import ddpg
+    from volatility.data.models import actor_critics
 
-    monkeypatch.setattr(ddpg, "BLOCK_FLOATS", 64)  # one update and a state or two per block
+    monkeypatch.setattr(actor_critics, "BLOCK_FLOATS", 64)  # an update, a state or two a block
     blocked = model.policy_values(params, states)
     for a, b in zip(whole, blocked):
         torch.testing.assert_close(a, b)

@@ -177,3 +177,21 @@ def test_analyze_measures_a_sparse_run_on_its_kept_weights_and_its_records(tmp_p
     np.testing.assert_allclose(
         vol.slice_change_fraction(sparse, state, through, "all", threads=1).values[0],
         vol.change_fraction(decisions).values)
+
+
+@pytest.mark.parametrize("kind", ["actor-critics", "ddpg"])
+def test_actor_critics_opens_under_its_name_and_its_old_name_ddpg(tmp_path, kind):
+    from test_continuous import write_ddpg_run
+
+    from volatility.data.models import ALIASES, canonical_kind
+    from volatility.data.models.actor_critics import ActorCriticsModel
+
+    root = write_ddpg_run(tmp_path / "run")
+    meta = json.loads((root / "run.json").read_text())
+    meta["decision_model"]["kind"] = kind  # "ddpg": what format-2 runs wrote before the rename
+    (root / "run.json").write_text(json.dumps(meta))
+    run = vol.open_run(root)
+    assert isinstance(run.decision_model, ActorCriticsModel)
+    assert run.decision_model.kind == "actor-critics" == canonical_kind(kind)
+    assert ALIASES == {"ddpg": "actor-critics"} and "actor-critics" in known_kinds()
+    assert run.network(-1).act(np.zeros((2, len(run.decision_model.state_variables)))).shape[0] == 2

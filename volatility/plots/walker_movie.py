@@ -216,8 +216,8 @@ def walker_episode(run: RunLike, evaluation: int | None = None, *,
     import torch
 
     run = _open(run)
-    if run.decision_model.kind != "ddpg":
-        raise ValueError(f"{run.name} is not a DDPG run (its decision model is "
+    if run.decision_model.kind != "actor-critics":
+        raise ValueError(f"{run.name} is not an actor-critics run (its decision model is "
                          f"{run.decision_model.kind!r}): use volatility.movie")
     index, record = choose_evaluation(run, evaluation, update)
     checkpoint = int(record.get("update", -1))

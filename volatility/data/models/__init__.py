@@ -5,8 +5,9 @@ kind is a class registered with :func:`register`, built from a run's (version-2)
 its ``from_meta(meta, where)``, and evaluated through the interface of :class:`DecisionModel`;
 :func:`model_for` gives a run's model. The built-in kinds are ``mlp`` (:mod:`.mlp`), the swing-up
 Q-network of the paper, ``cnn`` (:mod:`.cnn`), the pixel crowd's shared convolutional trunk
-with one head per member, and ``ddpg`` (:mod:`.ddpg`), one actor and a crowd of critics for box
-(continuous) actions.
+with one head per member, and ``actor-critics`` (:mod:`.actor_critics`), one actor and a crowd
+of critics for box (continuous) actions. An old name of a kind (:data:`ALIASES`: ``ddpg``, what
+runs called ``actor-critics`` before it had that name) is read as the kind it names.
 """
 
 from __future__ import annotations
@@ -20,12 +21,16 @@ import torch
 
 from volatility.data.records import RunError
 
-__all__ = ["DecisionModel", "register", "model_for", "model_from_meta", "known_kinds"]
+__all__ = ["DecisionModel", "register", "model_for", "model_from_meta", "known_kinds", "ALIASES",
+           "canonical_kind"]
 
 _REGISTRY: dict[str, Any] = {}
 _BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn",
-            "ddpg": "volatility.data.models.ddpg"}
+            "actor-critics": "volatility.data.models.actor_critics"}
 """Built-in kinds, imported when first asked for."""
+ALIASES = {"ddpg": "actor-critics"}
+"""Old names of kinds, still read: ``decision_model.kind`` ``ddpg`` (format 2 runs written before
+the kind was named for what it is rather than for one algorithm that writes it)."""
 
 
 class DecisionModel:
@@ -109,11 +114,18 @@ def register(kind: str) -> Callable[[type], type]:
 
 
 def known_kinds() -> tuple[str, ...]:
-    """Every decision-model kind this reader knows (built-in and registered)."""
+    """Every decision-model kind this reader knows (built-in and registered; old names in
+    :data:`ALIASES` are read too)."""
     return tuple(sorted(set(_BUILTIN) | set(_REGISTRY)))
 
 
+def canonical_kind(kind: str) -> str:
+    """The kind ``kind`` names: itself, or the kind an old name in :data:`ALIASES` stands for."""
+    return ALIASES.get(kind, kind)
+
+
 def _model_class(kind: str) -> Any:
+    kind = canonical_kind(kind)
     if kind not in _REGISTRY and kind in _BUILTIN:
         import_module(_BUILTIN[kind])
     return _REGISTRY.get(kind)

@@ -1,8 +1,12 @@
-"""The ``ddpg`` decision model: one actor pi(s) and a crowd of critics Q_i(s, a) (box actions).
+"""The ``actor-critics`` decision model: one actor pi(s), a crowd of critics Q_i(s, a) (box
+actions).
+
+DDPG, and Stable-Baselines3's TD3 and SAC recordings, all write it; runs written before it had
+this name say ``"kind": "ddpg"``, read as the same model (:data:`volatility.data.models.ALIASES`).
 
 ``run.json`` ``decision_model`` (``docs/run-format.md``)::
 
-    {"kind": "ddpg",
+    {"kind": "actor-critics",
      "actor": {"layers": [[24, 400], [400, 300], [300, 4]], "activation": "relu",
                "output": "tanh", "parameters": ["actor_w0", ..., "actor_b2"],
                "action_low": [-1, ...], "action_high": [1, ...]},
@@ -38,7 +42,7 @@ import torch
 from volatility.data.models import DecisionModel, register
 from volatility.data.records import RunError
 
-__all__ = ["DDPGModel", "DDPGNetworks", "BLOCK_FLOATS", "COMBINES"]
+__all__ = ["ActorCriticsModel", "ActorCriticsNetworks", "BLOCK_FLOATS", "COMBINES"]
 
 BLOCK_FLOATS = 1 << 23
 """The most float32 intermediates (32 MiB) one block of updates x critics x states holds on its
@@ -54,9 +58,9 @@ def _layers(spec: Any) -> tuple[tuple[int, int], ...]:
     return tuple((int(a), int(b)) for a, b in spec)
 
 
-@register("ddpg")
-class DDPGModel(DecisionModel):
-    """A run's actor and critics (``decision_model`` of kind ``ddpg``), checked, ready to
+@register("actor-critics")
+class ActorCriticsModel(DecisionModel):
+    """A run's actor and critics (``decision_model`` of kind ``actor-critics``), checked, ready to
     evaluate the actor's action and every critic's Q(s, pi(s)) at states."""
 
     def __init__(self, *, actor_layers: Sequence[tuple[int, int]],
@@ -96,21 +100,21 @@ class DDPGModel(DecisionModel):
         return max(b for _, b in (*self.actor_layers[:-1], *self.critic_layers[:-1]))
 
     @classmethod
-    def from_meta(cls, meta: dict[str, Any], where: Path | str) -> DDPGModel:
+    def from_meta(cls, meta: dict[str, Any], where: Path | str) -> ActorCriticsModel:
         """Parse and check a version-2 run.json's ``decision_model``; raise :class:`RunError`
         naming the problem."""
         net = meta.get("decision_model")
 
         def bad(problem: str) -> RunError:
             return RunError(f"{where}: run.json 'decision_model' {problem} (see "
-                            "docs/run-format.md, 'decision_model', kind ddpg); fix the writer "
-                            "or the file")
+                            "docs/run-format.md, 'decision_model', kind actor-critics); fix the "
+                            "writer or the file")
 
         space = meta.get("action_space") or {}
         if space.get("kind") != "box":
-            raise RunError(f"{where}: a ddpg decision model needs a box action_space, got kind "
-                           f"{space.get('kind')!r}; analyse the run with the program that "
-                           "wrote it")
+            raise RunError(f"{where}: an actor-critics decision model needs a box action_space, "
+                           f"got kind {space.get('kind')!r}; analyse the run with the program "
+                           "that wrote it")
         state_variables = [v["name"] for v in (meta.get("task") or {}).get("state", [])]
         try:
             actor, critic = dict(net["actor"]), dict(net["critic"])
@@ -285,17 +289,17 @@ class DDPGModel(DecisionModel):
         return self.policy_values(stacked, states)[1].reshape(-1, 1, states.shape[0])
 
     def networks(self, params: Sequence[torch.Tensor], update: int = -1,
-                 step: int = -1) -> DDPGNetworks:
+                 step: int = -1) -> ActorCriticsNetworks:
         """One update's actor (as stored) and critics (``[M, ...]``)."""
-        return DDPGNetworks(self, params, update, step)
+        return ActorCriticsNetworks(self, params, update, step)
 
 
-class DDPGNetworks:
+class ActorCriticsNetworks:
     """One checkpoint's actor and critics: ``net.act(states) -> action [..., action_dim]``,
     ``net(states) -> Q_i(s, pi(s)) [member, ...]``, ``net.value(states)`` the crowd's combined
     value. States ``[..., S]``; NumPy in gives NumPy out."""
 
-    def __init__(self, model: DDPGModel, params: Sequence[torch.Tensor], update: int = -1,
+    def __init__(self, model: ActorCriticsModel, params: Sequence[torch.Tensor], update: int = -1,
                  step: int = -1):
         self.model = model
         self.params = [torch.as_tensor(p, dtype=torch.float32) for p in params]
@@ -336,5 +340,5 @@ class DDPGNetworks:
         return combined.numpy() if isinstance(q, np.ndarray) else combined
 
     def __repr__(self) -> str:
-        return (f"DDPGNetworks(update={self.update}, step={self.step}, "
+        return (f"ActorCriticsNetworks(update={self.update}, step={self.step}, "
                 f"critics={self.members}, actor={[list(x) for x in self.model.actor_layers]})")
