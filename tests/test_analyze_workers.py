@@ -29,7 +29,7 @@ from volatility.stats import (
     analysis,  # noqa: E402
     cluster_analysis,  # noqa: E402
 )
-from volatility.stats.continuous_analysis import analyze_continuous  # noqa: E402
+from volatility.stats.analysis import analyze  # noqa: E402
 
 GRID = vol.StateGrid({"theta": (-3.0, 3.0, 24), "theta_dot": (-8.0, 8.0, 20)})
 
@@ -157,12 +157,11 @@ def test_ddpg_curves_and_maps_on_the_cluster_are_the_serial_ones(tmp_path, clust
     before = torch.get_num_threads()
     torch.set_num_threads(1)  # the tasks' thread count
     try:
-        serial = analyze_continuous(runs, progress=False, tolerance=0.2, chunk=2)
+        serial = analyze(runs, progress=False, tolerance=0.2, chunk=2)
     finally:
         torch.set_num_threads(before)
     counting = Counting(cluster)
-    distributed = analyze_continuous(runs, progress=False, tolerance=0.2, chunk=2,
-                                     client=counting)
+    distributed = analyze(runs, progress=False, tolerance=0.2, chunk=2, client=counting)
     assert sorted(counting.submitted) == ["_curves_task"] * 4 + ["_maps_task"] * 4
     assert_same(serial, distributed)
     assert distributed["run_map_pairs"].values.tolist() == [4, 5, 4, 5]

@@ -386,7 +386,7 @@ def test_policy_maps_count_checkpoint_moves_per_cell_like_a_hand_computation(tmp
                                       drift=0.15))
     grid = vol.StateGrid.for_run(run)
     assert grid.fixed == {"v_x": pytest.approx(run.task_spec.reference_state[2])}
-    maps = cont.policy_maps(run, grid, chunk=2)  # the pieces paired across chunks
+    maps = vol.policy_maps(run, grid, chunk=2)  # the pieces paired across chunks
     states = torch.from_numpy(grid.states().reshape(-1, 3).astype(np.float32))
     actions, spreads = [], []
     with torch.no_grad():
@@ -428,11 +428,45 @@ def test_run_curves_stream_the_records_in_chunks_like_the_whole(toy):
                                rtol=1e-6)
 
 
+@pytest.mark.parametrize("chunk", [2, 3])
+def test_a_non_finite_checkpoint_is_out_of_the_moves_and_of_their_pairs(tmp_path, chunk):
+    # one rule for both kinds: the pairs touching a NaN checkpoint are neither moves nor pairs
+    # (they used to count as pairs that did not move); chunk 2 puts the NaN checkpoint first
+    # in its chunk, chunk 3 last: the pair across the chunk boundary touches it either way
+    path = write_ddpg_run(tmp_path, members=3, updates=10, checkpoint_every=2, drift=0.15)
+    clean = vol.policy_maps(vol.open_run(path), chunk=chunk)
+    w = zarr.open_array(path / "checkpoints.zarr" / "actor_w2", mode="r+")
+    values = w[:]
+    values[2] = np.nan  # checkpoint row 2: update 4 of the checkpoints 0, 2, 4, 6, 8, 9
+    w[:] = values
+    run = vol.open_run(path)
+    maps = vol.policy_maps(run, chunk=chunk)
+    assert clean.attrs["pairs"] == 5 and maps.attrs["pairs"] == 3
+    assert maps.attrs["non_finite_updates"].tolist() == [4]
+    grid = vol.StateGrid.for_run(run)
+    states = torch.from_numpy(grid.states().reshape(-1, 3).astype(np.float32))
+    with torch.no_grad():
+        actions = np.stack([actor_reference(weights_at(run, int(u)))(states).numpy()
+                            for u in run.weight_updates])
+    change = np.linalg.norm(np.diff(actions, axis=0), axis=-1)
+    kept = [0, 3, 4]  # the pairs (0, 2), (6, 8), (8, 9)
+    moves = (change[kept] > cont.default_tolerance(LOW, HIGH)).sum(0).reshape(grid.shape)
+    np.testing.assert_array_equal(maps["moves"].values, moves)
+    np.testing.assert_allclose(maps["move_fraction"].values, moves / 3)
+    np.testing.assert_allclose(maps["mean_action_change"].values,
+                               change[kept].mean(0).reshape(grid.shape), rtol=1e-4, atol=1e-5)
+    ds = vol.analyze(run, progress=False, chunk=chunk)
+    notes = json.loads(ds.attrs["notes"])
+    assert any("at 1 of the window's 6 updates (update 4;" in n and "over the 3 pairs left of 5"
+               in n for n in notes), notes
+    assert ds["run_map_pairs"].values.tolist() == [3]
+
+
 def test_analyze_continuous_averages_reruns_and_leaves_one_critic_undefined(tmp_path):
     runs = [write_ddpg_run(tmp_path, members=m, seed=s, updates=6 + s, checkpoint_every=2)
             for m in (1, 3) for s in (0, 1)]
     opened = vol.open_runs(tmp_path)
-    ds = cont_analysis.analyze_continuous(opened, progress=False, tolerance=0.2)
+    ds = vol.analyze(opened, progress=False, tolerance=0.2)
     assert ds["ensemble_size"].values.tolist() == [1, 3]
     assert ds["update"].values.tolist() == list(range(7))  # the union; seed 0 lacks update 6
     sizes = ds["run_ensemble_size"].values

@@ -232,16 +232,15 @@ def test_the_cli_exits_2_naming_the_run_and_check_summary_name_it(tmp_path, caps
 
 def test_analyze_names_non_finite_ddpg_updates_and_leaves_them_out(tmp_path):
     import volatility as vol
-    from volatility.stats import continuous_analysis as cont_analysis
 
     run = write_ddpg_run(tmp_path, members=3, updates=9)
-    before = cont_analysis.analyze_continuous(vol.open_run(run), progress=False, tolerance=0.2)
+    before = vol.analyze(vol.open_run(run), progress=False, tolerance=0.2)
     q = zarr.open_array(run / "decisions.zarr" / "critic_q", mode="r+")
     values = q[:]
     values[3] = np.nan
     values[6, 1] = np.inf
     q[:] = values
-    ds = cont_analysis.analyze_continuous(vol.open_run(run), progress=False, tolerance=0.2)
+    ds = vol.analyze(vol.open_run(run), progress=False, tolerance=0.2)
     notes = json.loads(ds.attrs["notes"])
     assert any("not finite (NaN or inf) at 2 of its 9 analysed updates (update 3, 6" in n
                for n in notes), notes

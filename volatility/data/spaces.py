@@ -48,6 +48,8 @@ class DecisionSpace:
     records: ClassVar[tuple[str, ...]]
     """The arrays a decision record of this space holds (``decisions.zarr``), the first
     required."""
+    window: ClassVar[str]
+    """The analysis window of these runs when none is given (``volatility analyze``)."""
 
     @classmethod
     def from_meta(cls, meta: Mapping[str, Any]) -> DecisionSpace:
@@ -71,6 +73,7 @@ class Discrete(DecisionSpace):
 
     kind: ClassVar[str] = "discrete"
     records: ClassVar[tuple[str, ...]] = ("greedy", "q")
+    window: ClassVar[str] = "solved"
 
     @classmethod
     def from_meta(cls, meta: Mapping[str, Any]) -> Discrete:
@@ -99,6 +102,7 @@ class Box(DecisionSpace):
 
     kind: ClassVar[str] = "box"
     records: ClassVar[tuple[str, ...]] = ("action", "critic_q")
+    window: ClassVar[str] = "all"
 
     @classmethod
     def from_meta(cls, meta: Mapping[str, Any]) -> Box:

@@ -105,7 +105,7 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     input and when the analysis cannot be computed or written; nothing is written then.
 
     A folder of DDPG (box-action) runs gets the continuous-action analysis instead
-    (:func:`volatility.stats.continuous_analysis.analyze_continuous`; ``tolerance``: a move's
+    (:func:`~volatility.stats.analysis.analyze` takes the box path; ``tolerance``: a move's
     tolerance in action units, default 0.05 of the action range): :data:`CONTINUOUS_FILES`.
     A folder that mixes DDPG and discrete-action runs is refused.
 
@@ -227,8 +227,10 @@ def _check_cluster(workers: int | None, scheduler: str | None) -> None:
 def _continuous_kind(runs, root: Path) -> bool:
     """Whether the runs are DDPG (box-action) runs; a folder mixing them with discrete-action
     runs is a one-line UsageError."""
-    boxes = [run for run in runs if run.is_continuous]
-    others = [run for run in runs if not run.is_continuous]
+    from volatility.data.spaces import Box
+
+    boxes = [run for run in runs if isinstance(run.decision_space, Box)]
+    others = [run for run in runs if not isinstance(run.decision_space, Box)]
     if boxes and others:
         raise UsageError(f"{root} mixes {len(boxes)} DDPG (box-action) run(s), such as "
                          f"{boxes[0].name}, with {len(others)} discrete-action run(s), such as "
@@ -241,10 +243,8 @@ def _analyze_continuous(runs, root: Path, out: Path, grid, fixed, window, thread
                         command, device, tolerance, given_root, given, workers=None,
                         scheduler=None) -> Analysis:
     """:func:`analyze_folder` for DDPG runs: checks, then the continuous-action analysis
-    (:func:`volatility.stats.continuous_analysis.analyze_continuous`) written as a whole."""
+    (:func:`volatility.stats.analysis.analyze`'s box path) written as a whole."""
     import math
-
-    import torch
 
     from agents.core.cluster import ClusterError
     from volatility.data.outputs import output_lock
@@ -252,7 +252,7 @@ def _analyze_continuous(runs, root: Path, out: Path, grid, fixed, window, thread
     from volatility.report.continuous import continuous_figures, continuous_notes
     from volatility.report.figures import draw_training_figures
     from volatility.report.provenance import quoted_command
-    from volatility.stats.continuous_analysis import analyze_continuous
+    from volatility.stats.analysis import analyze
 
     window = "all" if window is None else window
     if tolerance is not None and not (math.isfinite(tolerance) and tolerance >= 0):
@@ -274,22 +274,15 @@ def _analyze_continuous(runs, root: Path, out: Path, grid, fixed, window, thread
             argv += ["--window", window_spec(window)]
         command = quoted_command(argv + ([] if progress else ["--no-progress"]))
     with output_lock(out):
-        before = torch.get_num_threads()
-        cluster = workers is not None or scheduler is not None
         try:
-            if threads is not None and not cluster:
-                torch.set_num_threads(threads)
-            ds = analyze_continuous(runs, state_grid, window, tolerance, progress,
-                                    device=device, workers=workers, scheduler=scheduler,
-                                    threads=threads)
+            ds = analyze(runs, state_grid, window, progress, tolerance=tolerance, device=device,
+                         threads=threads, workers=workers, scheduler=scheduler)
         except (RunError, ValueError) as error:
             raise UsageError(str(error)) from None
         except ClusterError as error:
             raise UsageError(str(error)) from None
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
-        finally:
-            torch.set_num_threads(before)
         try:
             training = (draw_training_figures(runs, "png") if _any_evaluations(runs)
                         else _no_training_figures(len(runs), "Figures 4 and 5"))

@@ -1,8 +1,11 @@
-"""The Figure 6 / Figure 7 numbers: per ensemble size, means over reruns of Q and volatility.
+"""The analysis of a folder of runs, of every kind: per ensemble size, means over reruns of the
+decision-space volatility (Figures 6 and 7 for discrete actions).
 
-:func:`analyze` streams every run's window of updates through :func:`iter_q_values` a chunk at a
-time, and measures it with the public metric functions (the same ones a notebook calls), so
-memory stays at one chunk however long the runs.
+:func:`analyze` is the one entry: it takes the runs' decision space
+(:attr:`~volatility.data.runs.Run.decision_space`, one for all the runs) and goes the way
+:data:`ANALYSES` names for it. Both stream each run's window of updates a chunk at a time
+through the measuring engine (:func:`volatility.stats.measure.measure_piece`), so memory stays at
+one chunk however long the runs.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 import xarray as xr
 
 from volatility.data.grid import StateGrid
+from volatility.data.records import printable
 from volatility.data.runs import Run, RunCollection, open_runs
 from volatility.data.windows import (
     SOLVED_MIN_STEP,
@@ -37,9 +41,9 @@ from volatility.stats.measure import (
     sparse_weights_note,
 )
 
-__all__ = ["analyze", "RunVolatility", "analyze_run", "records_grid_problem", "WindowPiece",
-           "measure_piece", "WindowPiece", "WindowPlan", "plan_window", "left_out_entry",
-           "sparse_weights_note"]
+__all__ = ["analyze", "analyze_continuous", "ANALYSES", "RunVolatility", "analyze_run",
+           "records_grid_problem", "measure_piece", "WindowPiece", "WindowPlan", "plan_window",
+           "left_out_entry", "sparse_weights_note"]
 
 
 def _as_runs(runs: RunCollection | Iterable[Run] | Run | str | Path
@@ -54,6 +58,19 @@ def _as_runs(runs: RunCollection | Iterable[Run] | Run | str | Path
     if not out:
         raise ValueError("no runs to analyse")
     return out, skipped
+
+
+def _one_space(runs: list[Run]):
+    """The runs' decision space: one kind for all of them (else a one-line ValueError)."""
+    kinds: dict[str, Run] = {}
+    for run in runs:
+        kinds.setdefault(run.decision_space.kind, run)
+    if len(kinds) > 1:
+        (a, first), (b, other) = list(kinds.items())[:2]
+        raise ValueError(f"the runs mix {a} actions ({printable(first.name)}) and {b} actions "
+                         f"({printable(other.name)}): move each kind into a folder of its own "
+                         "and analyse each folder separately")
+    return runs[0].decision_space
 
 
 def _check_comparable(runs: list[Run]) -> None:
@@ -72,26 +89,37 @@ def _check_comparable(runs: list[Run]) -> None:
 
 
 def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
-            grid: StateGrid | None = None, window: Window = "solved", progress: bool = True,
+            grid: StateGrid | None = None, window: Window | None = None, progress: bool = True,
             min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
             threads: int | None = None, device: str | None = None,
-            source: str = "auto", *, client=None, workers: int | None = None,
-            scheduler: str | None = None, task_updates: int | None = None) -> xr.Dataset:
-    """Decision-space volatility per ensemble size, averaged over reruns (Figures 6 and 7).
+            source: str = "auto", *, tolerance: float | None = None, client=None,
+            workers: int | None = None, scheduler: str | None = None,
+            task_updates: int | None = None) -> xr.Dataset:
+    """Decision-space volatility per ensemble size, averaged over reruns, for runs of any kind.
+
+    The runs' decision space (one for all; a mix is a ValueError) chooses the path
+    (:data:`ANALYSES`): discrete actions give Figures 6 and 7's numbers (below); box actions
+    (DDPG, SB3's SAC/TD3) the continuous-action analysis
+    (:func:`volatility.stats.continuous_analysis.analyze_box`: per-update curves on the probe
+    states and maps over ``grid``; ``min_step``, ``source`` and ``task_updates`` do not apply).
 
     Args:
         runs: a :class:`RunCollection`, runs, or a folder of runs (a local path, or a URL
             :func:`~volatility.data.runs.open_runs` reads).
-        grid: the states (default :class:`StateGrid()`).
-        window: ``"solved"`` (Figure 6d protocol), ``"all"``, ``(step_a, step_b)`` or ``"A:B"``.
-            Runs without the window (never solved, or too short) are left out and listed in
-            the ``left_out`` attribute.
+        grid: the states (default :class:`StateGrid()`; for box runs the task's grid).
+        window: ``"solved"`` (Figure 6d protocol), ``"all"``, ``(step_a, step_b)`` or ``"A:B"``;
+            ``None``: the space's default (:attr:`~volatility.data.spaces.DecisionSpace.window`,
+            ``solved`` for discrete actions, ``all`` for box actions). Runs without the window
+            (never solved, or too short) are left out and listed in the ``left_out``
+            attribute.
         progress: show a progress bar over runs (over tasks on a cluster).
         min_step: the ``solved`` window starts at training step >= this too.
         chunk: updates evaluated at once (default: about 128 MiB of Q-values).
         threads: Q-evaluation worker threads (default ``torch.get_num_threads()``; 1 per task
             on a cluster).
         device: the torch device Q is evaluated on (default the CPU; ``"cuda"`` on a GPU).
+        tolerance: box actions: a move's tolerance in action units (``None``: the box's
+            :meth:`~volatility.data.spaces.Box.default_tolerance`); refused for discrete ones.
         source: where decisions come from (:func:`analyze_run`): ``auto`` (a run's decision
             records where they were made on ``grid``, every update of the window; else the
             weights), ``weights`` or ``records``.
@@ -112,9 +140,45 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
 
     Returns:
         A Dataset, dims ``ensemble_size``, ``action``, the grid's two axes, ``run`` and
-        ``window_update``; its variables are described in ``docs/analysis.md``.
+        ``window_update`` (box runs: ``ensemble_size``, ``run``, ``update``, ``action_dim`` and
+        the grid's two); its variables are described in ``docs/analysis.md``.
     """
     all_runs, skipped = _as_runs(runs)
+    space = _one_space(all_runs)
+    window = space.window if window is None else window
+    return ANALYSES[space.kind](
+        all_runs, skipped, grid, window, progress, min_step=min_step, chunk=chunk,
+        threads=threads, device=device, source=source, tolerance=tolerance, client=client,
+        workers=workers, scheduler=scheduler, task_updates=task_updates)
+
+
+def _analyze_box(all_runs: list[Run], skipped: list[str], grid, window, progress, *,
+                 tolerance, chunk, threads, device, client, workers, scheduler,
+                 **_discrete) -> xr.Dataset:
+    """:func:`analyze`'s box path (:func:`~volatility.stats.continuous_analysis.analyze_box`);
+    the serial path evaluates with ``threads`` torch threads where given."""
+    import torch
+
+    from volatility.stats.continuous_analysis import analyze_box
+
+    before = torch.get_num_threads()
+    cluster = client is not None or workers is not None or scheduler is not None
+    try:
+        if threads is not None and not cluster:
+            torch.set_num_threads(threads)
+        return analyze_box(all_runs, skipped, grid, window, tolerance, progress, chunk, device,
+                           client=client, workers=workers, scheduler=scheduler, threads=threads)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _analyze_discrete(all_runs: list[Run], skipped: list[str], grid, window, progress, *,
+                      min_step, chunk, threads, device, source, tolerance, client, workers,
+                      scheduler, task_updates) -> xr.Dataset:
+    """:func:`analyze`'s discrete path: Figures 6 and 7's numbers."""
+    if tolerance is not None:
+        raise ValueError("a tolerance applies to box (continuous) actions only; these runs "
+                         "have discrete actions: leave it out")
     grid = grid or StateGrid(state_variables=all_runs[0].state_variables)
     for run in all_runs:
         grid.check(run.state_variables)
@@ -151,3 +215,18 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         raise EmptyWindowError(f"none of the {len(all_runs)} runs has the window "
                                f"{window_spec(window)!r} ({reasons}); {fix}")
     return assemble(all_runs, measured, left_out, grid, window, min_step, skipped)
+
+
+ANALYSES = {"discrete": _analyze_discrete, "box": _analyze_box}
+"""The way :func:`analyze` goes, by the runs' ``action_space.kind``."""
+
+
+def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGrid | None = None,
+                       window: Window = "all", tolerance: float | None = None,
+                       progress: bool = True, chunk: int | None = None,
+                       device: str | None = None, **options) -> xr.Dataset:
+    """:func:`analyze` of box-action runs, under its former name and argument order (kept for
+    notebooks): ``analyze(runs, grid, window, progress, chunk=chunk, device=device,
+    tolerance=tolerance, **options)``."""
+    return analyze(runs, grid, window, progress, chunk=chunk, device=device,
+                   tolerance=tolerance, **options)

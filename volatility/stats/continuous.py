@@ -28,11 +28,12 @@ import xarray as xr
 from volatility.data.grid import StateGrid
 from volatility.data.records import RunError
 from volatility.data.runs import Run
+from volatility.stats.decide import Measures
 from volatility.stats.qvalues import Updates, analysis_device, resolve_updates
 
 __all__ = ["TOLERANCE_FRACTION", "default_tolerance", "action_change", "moves",
            "moved_fraction", "critic_std", "critic_range", "critic_disagreement",
-           "probe_policy", "iter_policy_values", "policy_maps", "ACTION_DIM"]
+           "probe_policy", "iter_policy_values", "BoxMeasures", "ACTION_DIM"]
 
 TOLERANCE_FRACTION = 0.05
 """The default tolerance of a move, as a fraction of the action range (the mean width of the
@@ -309,75 +310,53 @@ def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates
                               coords, {})
 
 
-def policy_maps(run: Run, grid: StateGrid | None = None, updates: Updates = None,
-                tolerance: float | None = None, chunk: int | None = None,
-                device: str | None = None, progress=None) -> xr.Dataset:
-    """The per-cell maps of a run over ``grid``, from its checkpoints (default every kept row).
+class BoxMeasures(Measures):
+    """Box actions (:class:`volatility.data.spaces.Box`) for the measuring engine
+    (:func:`volatility.stats.measure.measure_piece`): the values are the actor's action and each
+    critic's Q(s, pi(s)) (:func:`iter_policy_values`); the decision is the action, a change a
+    move ``||a_k - a_(k-1)||`` beyond the tolerance (its mean over the pairs is
+    ``action_change``), the agreement the critics' std (:func:`critic_std`, per cell over the
+    updates where it is defined); the last update leaves ``final_action``,
+    ``final_critic_std`` and ``final_value`` (``decision_model.combine`` over the critics)."""
 
-    Returns a Dataset over the grid's two dims: ``moves`` (checkpoint-to-checkpoint moves of
-    the action larger than ``tolerance``, int64; default :func:`default_tolerance`),
-    ``move_fraction`` (moves / checkpoint pairs), ``mean_action_change`` (mean of
-    :func:`action_change` over the pairs), ``mean_critic_std`` (mean of :func:`critic_std` over
-    the checkpoints; NaN for one critic), and at the last checkpoint ``final_action
-    (action_dim, ...)``, ``final_critic_std`` and ``final_value`` (the crowd's combined
-    Q(s, pi(s)), ``decision_model.combine``). Attrs ``pairs``, ``tolerance``, ``final_update``.
-    ``progress``: a tqdm bar advanced by each chunk's updates.
-    """
-    model = _model(run)
-    grid = grid or StateGrid.for_run(run)
-    index = resolve_updates(run, updates if updates is not None else run.weight_updates)
-    if len(index) < 2:
-        raise ValueError(f"{run.name} has {len(index)} checkpoint(s) to map, and a move needs "
-                         "two: train it longer")
-    tol = _tolerance(xr.DataArray(0.0, attrs=_attrs(run)), tolerance)
-    cells = grid.shape
-    moved = np.zeros(cells, dtype=np.int64)
-    change_sum = np.zeros(cells)
-    change_count = np.zeros(cells, dtype=np.int64)
-    spread_sum = np.zeros(cells)
-    spread_count = np.zeros(cells, dtype=np.int64)
-    previous = last = None
-    for part in iter_policy_values(run, grid, index, chunk, device):
-        actions = part["action"]
-        if previous is not None:
-            actions = xr.concat([previous, actions], dim="update")
-        changes = action_change(actions).isel(update=slice(1 if previous is not None else 0,
-                                                           None))
-        values = changes.transpose("update", *grid.dims).values
-        finite = np.isfinite(values)
-        moved += (values > tol).sum(0)
-        change_sum += np.where(finite, values, 0).sum(0)
-        change_count += finite.sum(0)
-        spread = critic_std(part["critic_q"]).transpose("update", *grid.dims).values
-        spread_sum += np.nansum(spread, 0)
-        spread_count += np.isfinite(spread).sum(0)
-        previous = part["action"].isel(update=[-1])
-        last = part.isel(update=-1)
-        if progress is not None:
-            progress.update(part.sizes["update"])
-    pairs = len(index) - 1
-    template = xr.DataArray(np.zeros(cells), dims=grid.dims, coords=_grid_coords(grid))
-    q_last = torch.from_numpy(np.asarray(last["critic_q"].values))
-    data = {
-        "moves": template.copy(data=moved).assign_attrs(
-            long_name=f"checkpoint-to-checkpoint moves larger than {tol:g}"),
-        "move_fraction": template.copy(data=moved / pairs).assign_attrs(
-            long_name="fraction of checkpoint pairs moving the action beyond the tolerance"),
-        "mean_action_change": template.copy(
-            data=change_sum / np.where(change_count > 0, change_count, np.nan)).assign_attrs(
-            long_name="mean ||a_k - a_(k-1)|| between consecutive checkpoints"),
-        "mean_critic_std": template.copy(
-            data=spread_sum / np.where(spread_count > 0, spread_count, np.nan)).assign_attrs(
-            long_name="mean over checkpoints of the std over critics of Q_i(s, pi(s))"),
-        "final_action": last["action"].transpose(ACTION_DIM, *grid.dims).drop_vars(
-            ["update", "step"]).astype(np.float64).assign_attrs(
-            long_name="the actor's action at the last checkpoint"),
-        "final_critic_std": critic_std(last["critic_q"]).transpose(*grid.dims).drop_vars(
-            ["update", "step"]),
-        "final_value": template.copy(data=model.combined(q_last, 0).numpy().astype(
-            np.float64)).assign_attrs(long_name=f"{model.combine} over critics of "
-                                                "Q_i(s, pi(s)) at the last checkpoint"),
-    }
-    return xr.Dataset(data, attrs={**_attrs(run), "tolerance": tol, "pairs": pairs,
-                                   "final_update": int(index[-1]), "grid": grid.spec,
-                                   "fixed": grid.fixed_spec})
+    values_name = ("the actor's action or a critic's Q(s, pi(s)) is", "critic std",
+                   "final action")
+
+    def __init__(self, run: Run, tolerance: float | None = None):
+        self.model = _model(run)
+        self.tolerance = _tolerance(xr.DataArray(0.0, attrs=_attrs(run)), tolerance)
+
+    def chunks(self, run, grid, index, chunk, threads, device):
+        return iter_policy_values(run, grid, index, chunk, device)
+
+    def finite(self, values):
+        ok = np.ones(values.sizes["update"], dtype=bool)
+        for name in ("action", "critic_q"):
+            ordered = values[name].transpose("update", ...).values
+            ok &= np.isfinite(ordered.reshape(len(ordered), -1)).all(1)
+        return ok
+
+    def decide(self, values):
+        return values["action"]
+
+    def compare(self, decisions):
+        ordered = decisions.transpose("update", ACTION_DIM, ...)
+        values = ordered.values.astype(np.float64)
+        change = np.sqrt(np.sum((values[1:] - values[:-1]) ** 2, axis=1))
+        return (change > self.tolerance, ordered.isel({"update": 0, ACTION_DIM: 0}, drop=True),
+                {"action_change": change})
+
+    def agreement(self, values, decisions, ok):
+        spread = critic_std(values["critic_q"]).transpose("update", ...).values
+        if not ok.all():
+            spread = spread[ok]
+        return np.nansum(spread, 0), np.isfinite(spread).sum(0)
+
+    def mean_agreement(self, total, count):
+        return total / np.where(count > 0, count, np.nan)
+
+    def final(self, values):
+        last = values.isel(update=-1)
+        q_last = torch.from_numpy(np.asarray(last["critic_q"].values))
+        return {"action": last["action"], "critic_std": critic_std(last["critic_q"]),
+                "value": self.model.combined(q_last, 0).numpy().astype(np.float64)}

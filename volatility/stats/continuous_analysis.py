@@ -4,14 +4,14 @@ for box-action runs (``docs/analysis.md``, "DDPG runs: continuous-action volatil
 Per run, :func:`run_curves` streams the decision records (every recorded update on the probe
 states) a chunk at a time through the pure functions of :mod:`volatility.stats.continuous`, and
 :func:`~volatility.stats.continuous.policy_maps` evaluates every kept checkpoint over the grid;
-:func:`analyze_continuous` averages them over the reruns of each ensemble size.
+:func:`analyze_box` averages them over the reruns of each ensemble size (the box path of
+:func:`volatility.stats.analysis.analyze`).
 """
 
 from __future__ import annotations
 
 import json
 import warnings
-from collections.abc import Iterable
 
 import numpy as np
 import xarray as xr
@@ -19,7 +19,7 @@ import xarray as xr
 from volatility import __version__
 from volatility.data.grid import StateGrid
 from volatility.data.records import printable
-from volatility.data.runs import Run, RunCollection
+from volatility.data.runs import Run
 from volatility.data.windows import (
     EmptyWindowError,
     NeverSolvedError,
@@ -27,17 +27,21 @@ from volatility.data.windows import (
     window_spec,
 )
 from volatility.progress import progress_bar
+from volatility.stats.assemble import grid_coords
 from volatility.stats.continuous import (
     ACTION_DIM,
+    BoxMeasures,
     action_change,
     critic_disagreement,
     default_tolerance,
     moved_fraction,
-    policy_maps,
     probe_policy,
 )
+from volatility.stats.measure import RunVolatility
+from volatility.stats.qvalues import Updates, resolve_updates
 
-__all__ = ["run_curves", "analyze_continuous", "CURVES", "record_updates", "map_updates"]
+__all__ = ["run_curves", "analyze_box", "policy_maps", "CURVES", "record_updates",
+           "map_updates"]
 
 CURVES = ("action_change", "moved_fraction", "critic_std", "critic_range")
 """The per-update curves (each a mean over the probe states, or a fraction of them)."""
@@ -74,6 +78,73 @@ def map_updates(run: Run, window="all") -> np.ndarray:
     index = np.asarray(run.weight_updates, dtype=np.int64)
     chosen = _window_updates(run, window)
     return index if chosen is None else index[np.isin(index, chosen)]
+
+
+def policy_maps(run: Run, grid: StateGrid | None = None, updates: Updates = None,
+                tolerance: float | None = None, chunk: int | None = None,
+                device: str | None = None, progress=None) -> xr.Dataset:
+    """The per-cell maps of a run over ``grid``, from its checkpoints (default every kept row):
+    the measuring engine's (:class:`~volatility.stats.measure.RunVolatility` with
+    :class:`~volatility.stats.continuous.BoxMeasures`) as a Dataset.
+
+    Over the grid's two dims: ``moves`` (checkpoint-to-checkpoint moves of the action larger
+    than ``tolerance``, int64; default the box's default tolerance), ``move_fraction`` (moves /
+    checkpoint pairs counted), ``mean_action_change`` (mean ``||a_k - a_(k-1)||`` over the
+    pairs), ``mean_critic_std`` (mean of the critics' std over the checkpoints; NaN for one
+    critic), and at the last checkpoint ``final_action (action_dim, ...)``,
+    ``final_critic_std`` and ``final_value`` (the crowd's combined Q(s, pi(s)),
+    ``decision_model.combine``). A checkpoint whose action or critic values are not finite
+    somewhere is left out, and so are the pairs touching it (out of the moves and of the
+    pairs they are over; attrs ``non_finite_updates``). Attrs ``pairs``, ``tolerance``,
+    ``final_update``. ``progress``: a tqdm bar advanced by each chunk's updates.
+    """
+    grid = grid or StateGrid.for_run(run)
+    index = resolve_updates(run, updates if updates is not None else run.weight_updates)
+    if len(index) < 2:
+        raise ValueError(f"{run.name} has {len(index)} checkpoint(s) to map, and a move needs "
+                         "two: train it longer")
+    measures = BoxMeasures(run, tolerance)
+    tol = measures.tolerance
+    measured = RunVolatility(run, index, grid, chunk, None, device, tolerance=tol,
+                             progress=progress)
+    template = xr.DataArray(np.zeros(grid.shape), dims=grid.dims, coords=grid_coords(grid))
+    final = measured.final
+
+    def cells(values) -> xr.DataArray:
+        return template.copy(data=np.asarray(values))
+
+    data = {
+        "moves": cells(measured.decision_changes.transpose(*grid.dims).values).assign_attrs(
+            long_name=f"checkpoint-to-checkpoint moves larger than {tol:g}"),
+        "move_fraction": cells(measured.change_fraction.transpose(*grid.dims).values
+                               ).assign_attrs(long_name="fraction of checkpoint pairs moving "
+                                                        "the action beyond the tolerance"),
+        "mean_action_change": cells(measured.pair_means.get(
+            "action_change", np.full(grid.shape, np.nan))).assign_attrs(
+            long_name="mean ||a_k - a_(k-1)|| between consecutive checkpoints"),
+        "mean_critic_std": cells(measured.agreement).assign_attrs(
+            long_name="mean over checkpoints of the std over critics of Q_i(s, pi(s))"),
+        "final_action": final["action"].transpose(ACTION_DIM, *grid.dims).drop_vars(
+            ["update", "step"]).astype(np.float64).assign_attrs(
+            long_name="the actor's action at the last checkpoint"),
+        "final_critic_std": final["critic_std"].transpose(*grid.dims).drop_vars(
+            ["update", "step"]),
+        "final_value": cells(final["value"]).assign_attrs(
+            long_name=f"{measures.model.combine} over critics of Q_i(s, pi(s)) at the last "
+                      "checkpoint"),
+    }
+    return xr.Dataset(data, attrs={**_run_attrs(run), "tolerance": tol,
+                                   "pairs": measured.pairs, "final_update": int(index[-1]),
+                                   "grid": grid.spec, "fixed": grid.fixed_spec,
+                                   "non_finite_updates": measured.non_finite,
+                                   "notes": measured.notes})
+
+
+def _run_attrs(run: Run) -> dict:
+    model = run.decision_model
+    return {"run": run.name, "ensemble_size": run.ensemble_size, "seed": run.seed,
+            "tolerance": default_tolerance(model.action_low, model.action_high),
+            "action_low": list(model.action_low), "action_high": list(model.action_high)}
 
 
 def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | None = None,
@@ -146,22 +217,7 @@ def _non_finite_note(name: str, curves: xr.Dataset) -> str | None:
             "changes into and out of them")
 
 
-def _as_runs(runs) -> tuple[list[Run], list[str]]:
-    if isinstance(runs, Run):
-        return [runs], []
-    skipped = runs.skipped_notes if isinstance(runs, RunCollection) else []
-    out = list(runs)
-    if not out:
-        raise ValueError("no runs to analyse")
-    return out, skipped
-
-
 def _check(runs: list[Run]) -> None:
-    odd = [r.name for r in runs if not r.is_continuous or not hasattr(r.decision_model,
-                                                                       "policy_values")]
-    if odd:
-        raise ValueError(f"{printable(odd[0])} is not a DDPG (box-action) run; the continuous "
-                         "analysis takes DDPG runs only: analyse the others separately")
     boxes = {(r.decision_model.action_low, r.decision_model.action_high) for r in runs}
     if len(boxes) > 1 or len({tuple(r.state_variables) for r in runs}) > 1:
         raise ValueError("the runs have different action boxes or state variables; analyse "
@@ -179,36 +235,24 @@ def _check(runs: list[Run]) -> None:
                          "configuration; analyse each configuration's folder separately")
 
 
-def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGrid | None = None,
-                       window="all", tolerance: float | None = None, progress: bool = True,
-                       chunk: int | None = None, device: str | None = None, *, client=None,
-                       workers: int | None = None, scheduler: str | None = None,
-                       threads: int | None = None) -> xr.Dataset:
-    """Continuous-action volatility per ensemble size, averaged over reruns (DDPG runs).
+def analyze_box(all_runs: list[Run], skipped: list[str], grid: StateGrid | None = None,
+                window="all", tolerance: float | None = None, progress: bool = True,
+                chunk: int | None = None, device: str | None = None, *, client=None,
+                workers: int | None = None, scheduler: str | None = None,
+                threads: int | None = None) -> xr.Dataset:
+    """:func:`volatility.stats.analysis.analyze` of box-action runs (``all_runs``, every one
+    of them :class:`~volatility.data.spaces.Box`; ``skipped``: the notes of the folders not
+    read): per-update curves on each run's probe states from its decision records
+    (:func:`run_curves`) and maps over ``grid`` from every kept checkpoint of the window
+    (:func:`policy_maps`), averaged over the reruns of each ensemble size.
 
-    Args:
-        runs: DDPG runs (a :class:`RunCollection` or a list).
-        grid: the maps' grid (default the task's: ``task.grid`` through ``task.reference_state``).
-        window: ``all`` (default), ``solved`` (from each run's first solving evaluation) or
-            training steps ``A:B``; runs without it are left out (attrs ``left_out``).
-        tolerance: a move's tolerance in action units (default
-            :func:`~volatility.stats.continuous.default_tolerance` of the runs' box).
-        progress: a progress bar over the updates read and the checkpoints evaluated.
-        chunk: checkpoints evaluated at once on the grid; device: the torch device of that.
-        client: a :class:`distributed.Client`: each run's curves and its maps are two tasks
-            on its cluster, each opening the run itself (from its location: the workers must
-            see it); the Dataset is assembled here by the same code as the serial path, so it
-            is the same, array for array. ``workers``/``scheduler`` instead: a LocalCluster of
-            that many single-threaded processes, or an existing scheduler, for this call
-            (:func:`agents.core.cluster.cluster_client`).
-        threads: torch threads of a cluster task (default 1); the serial path uses torch's
-            own setting.
-
-    Returns:
-        A Dataset; dims ``ensemble_size``, ``run``, ``update``, ``action_dim`` and the grid's
-        two; its variables are described in ``docs/analysis.md`` ("DDPG runs").
-    """
-    all_runs, skipped = _as_runs(runs)
+    ``window``: ``all``, ``solved`` (from each run's first solving evaluation) or training
+    steps ``A:B``; ``tolerance``: a move's, in action units (default the box's
+    :meth:`~volatility.data.spaces.Box.default_tolerance`); ``chunk``: checkpoints evaluated
+    at once; on a cluster (``client``, ``workers`` or ``scheduler``) each run's curves and its
+    maps are two tasks, ``threads`` torch threads each (default 1), and the Dataset is the
+    serial one, array for array. Its variables are described in ``docs/analysis.md`` ("DDPG
+    runs")."""
     _check(all_runs)
     first = all_runs[0]
     grid = grid or StateGrid.for_run(first)
@@ -397,6 +441,7 @@ def _assemble(all_runs, measured, curves, maps, grid, window, tol, left_out, ski
     }
     notes = [printable(r.note) for r in all_runs if r.note] + list(skipped)
     notes += [n for n in (_non_finite_note(r.name, c) for r, c in zip(measured, curves)) if n]
+    notes += [note for m in maps for note in m.attrs.get("notes", [])]
     if 1 in sizes:
         notes.append("N_e = 1 (plain DDPG) has one critic: its critic disagreement is "
                      "undefined (NaN)")

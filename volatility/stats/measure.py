@@ -7,6 +7,7 @@ path (:mod:`volatility.stats.cluster_analysis`) measures the pieces on workers."
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import xarray as xr
@@ -22,92 +23,110 @@ from volatility.data.windows import (
     with_weights,
 )
 from volatility.stats.assemble import grid_coords
-from volatility.stats.metrics import (
-    SOURCES,
-    decision_changes,
-    ensemble_decision,
-    majority_size,
-    policy_churn,
-    recorded_decisions,
-)
+from volatility.stats.continuous import BoxMeasures
+from volatility.stats.decide import DiscreteMeasures, Measures
+from volatility.stats.metrics import SOURCES, recorded_decisions
 from volatility.stats.qvalues import iter_q_values
 
-__all__ = ["RunVolatility", "analyze_run", "records_grid_problem", "WindowPiece",
-           "measure_piece", "WindowPlan", "plan_window", "left_out_entry", "sparse_weights_note"]
+__all__ = ["RunVolatility", "Totals", "MEASURES", "measures_of", "analyze_run",
+           "records_grid_problem", "WindowPiece", "measure_piece", "WindowPlan", "plan_window",
+           "left_out_entry", "sparse_weights_note"]
 
 
 class RunVolatility:
     """One run's window, measured: what :func:`analyze` averages over reruns.
 
-    Updates whose Q values on the grid are not all finite (NaN or inf anywhere: diverged or
-    damaged weights) have no defined decisions: they are listed in :attr:`non_finite` and
-    :attr:`notes`, the update pairs that touch them are left out of the decision changes (the
-    change fraction divides by the pairs counted) and have NaN churn, and the updates are left
-    out of the majority size. ``q_final`` is the last update's, whatever it holds.
+    The same for every decision space (the per-space parts are a :class:`Measures`:
+    :class:`DiscreteMeasures`, :class:`volatility.stats.continuous.BoxMeasures`):
+    :attr:`decision_changes` (per cell, the update pairs whose decision changed),
+    :attr:`change_fraction` (over the pairs counted), :attr:`agreement` (the crowd's agreement
+    per cell, a mean over the updates: the majority size, or the critics' std), :attr:`churn`
+    (per pair, the fraction of cells changed), :attr:`pair_means` (per-pair values a space
+    accumulates, e.g. the mean action change) and :attr:`final` (what the last update leaves:
+    ``q_final``, or the final action and value).
+
+    Updates whose evaluated values on the grid are not all finite (NaN or inf anywhere:
+    diverged or damaged weights) have no defined decisions: they are listed in
+    :attr:`non_finite` and :attr:`notes`, the update pairs that touch them are left out of the
+    decision changes and of their denominator (the change fraction divides by the pairs
+    counted) and have NaN churn, and the updates are left out of the agreement. The final
+    values are the last update's, whatever they hold.
 
     :meth:`from_records` measures the same from a run's decision records on its probe grid,
     every update of the window (:attr:`source` says which: ``weights`` or ``records``).
     """
 
     source = "weights"
-    """Where the decisions came from: ``weights`` (Q on the grid) or ``records``."""
+    """Where the decisions came from: ``weights`` (evaluated on the grid) or ``records``."""
 
     def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
-                 threads: int | None = None, device: str | None = None):
-        self._finish(run, index, [measure_piece(run, index, grid, chunk, threads, device)])
+                 threads: int | None = None, device: str | None = None, *,
+                 tolerance: float | None = None, progress=None):
+        measures = measures_of(run, tolerance)
+        self._finish(run, index, [measure_piece(run, index, grid, chunk, threads, device,
+                                                measures=measures, progress=progress)],
+                     measures)
 
     @classmethod
-    def from_pieces(cls, run: Run, index: np.ndarray, pieces: list[WindowPiece]
-                    ) -> RunVolatility:
+    def from_pieces(cls, run: Run, index: np.ndarray, pieces: list[WindowPiece],
+                    tolerance: float | None = None) -> RunVolatility:
         """The window ``index`` measured from its :class:`WindowPiece` s (consecutive pieces of
         ``index``, in order: :func:`measure_piece`, perhaps on other machines). Each pair of
         neighbouring pieces is paired across their boundary, so the result is the one
         ``RunVolatility(run, index, ...)`` computes in one pass, array for array."""
         self = cls.__new__(cls)
-        self._finish(run, index, pieces)
+        self._finish(run, index, pieces, measures_of(run, tolerance))
         return self
 
-    def _finish(self, run: Run, index: np.ndarray, pieces: list[WindowPiece]) -> None:
+    @property
+    def majority_size(self) -> xr.DataArray:
+        """The agreement of a discrete crowd: members voting with the decision, per cell."""
+        return self.agreement
+
+    @property
+    def q_final(self) -> xr.DataArray:
+        """Q at the window's last update, mean over members (discrete runs)."""
+        return self.final["q_final"]
+
+    def _finish(self, run: Run, index: np.ndarray, pieces: list[WindowPiece],
+                measures: Measures) -> None:
         """Merge ``pieces`` (covering ``index`` in order) into this run's measures."""
         self.run = run
         self.updates = index
         self.steps = run.steps[index]
         changes = None
-        agree = None
+        totals = Totals()
         churn: list[np.ndarray] = []
-        pairs = 0
-        finite_updates = 0
         bad: list[np.ndarray] = []
         previous: WindowPiece | None = None
         for piece in pieces:
             if previous is not None:  # the pair across the boundary of two pieces
-                counted, pair_churn, counted_pairs = _count_pairs(
-                    xr.concat([previous.last, piece.first], dim="update"),
-                    np.array([previous.last_ok, piece.first_ok]))
-                changes = counted if changes is None else changes + counted
-                churn.append(pair_churn)
-                pairs += counted_pairs
-            if piece.changes is not None:
-                changes = piece.changes if changes is None else changes + piece.changes
+                across = Totals()
+                churn.append(across.count_pairs(
+                    measures, xr.concat([previous.last, piece.first], dim="update"),
+                    np.array([previous.last_ok, piece.first_ok])))
+                totals.add(across)
             churn.extend(piece.churn)
-            pairs += piece.pairs
-            agree = piece.agree if agree is None else agree + piece.agree
-            finite_updates += piece.finite_updates
+            totals.add(piece.totals)
             if piece.non_finite.size:
                 bad.append(piece.non_finite)
             previous = piece
         n = len(index)
+        changes = totals.changes
+        pairs = totals.pairs
         self.non_finite = np.concatenate(bad) if bad else np.zeros(0, dtype=np.int64)
-        """The window's updates whose Q is not finite somewhere on the grid."""
+        """The window's updates whose evaluated values are not finite somewhere on the grid."""
         self.pairs = pairs
         """The update pairs counted in :attr:`decision_changes` (``n - 1`` when all finite)."""
         self.decision_changes: xr.DataArray = changes
         self.change_fraction: xr.DataArray = changes / pairs if pairs else changes * np.nan
-        self.majority_size: xr.DataArray = (agree / finite_updates if finite_updates
-                                            else agree * np.nan)
+        self.agreement = measures.mean_agreement(totals.agree, totals.agree_count)
+        self.pair_means = {name: total / pairs if pairs else total * np.nan
+                           for name, total in totals.pair_sums.items()}
         self.churn = np.concatenate(churn)
-        self.q_final: xr.DataArray = pieces[-1].q_last
-        self.notes: list[str] = [self._non_finite_note(n)] if self.non_finite.size else []
+        self.final: dict = pieces[-1].final
+        self.notes: list[str] = ([self._non_finite_note(n, measures.values_name)]
+                                 if self.non_finite.size else [])
 
     @classmethod
     def from_records(cls, run: Run, index: np.ndarray, grid: StateGrid,
@@ -141,14 +160,15 @@ class RunVolatility:
         self.decision_changes = template.copy(data=changes.reshape(grid.shape)).rename(
             "decision_changes").assign_attrs(long_name="decision changes along update")
         self.change_fraction = self.decision_changes / self.pairs
-        self.majority_size = template.copy(data=(agree / n).reshape(grid.shape)).rename(
+        self.agreement = template.copy(data=(agree / n).reshape(grid.shape)).rename(
             "majority_size")
+        self.pair_means = {}
         self.churn = np.concatenate(churn)
         kept = run.weight_updates
         with_weights = index[np.isin(index, kept)]
         last = int(with_weights[-1]) if with_weights.size else int(kept[kept <= index[-1]][-1])
         q = next(iter_q_values(run, grid, [last], chunk, threads, device))
-        self.q_final = q.isel(update=-1).mean("member")
+        self.final = {"q_final": q.isel(update=-1).mean("member")}
         where = ("the window's last update" if last == index[-1] else
                  "the last update of the window with weights" if with_weights.size else
                  "the last update with weights before the window ends")
@@ -162,17 +182,78 @@ class RunVolatility:
                               f"at update {last}, the final Q surface")
         return self
 
-    def _non_finite_note(self, n: int) -> str:
+    def _non_finite_note(self, n: int, what: tuple[str, str, str]) -> str:
+        values, agreement, final = what
         bad = self.non_finite
         shown = ", ".join(str(int(u)) for u in bad[:5]) + (", ..." if bad.size > 5 else "")
-        last = (" The final Q surface is the last update's, which is one of them (NaN or inf)."
+        last = (f" The {final} is the last update's, which is one of them (NaN or inf)."
                 if bad[-1] == self.updates[-1] else "")
-        return (f"{printable(self.run.name)}: Q is not finite (NaN or inf) on the grid at "
+        return (f"{printable(self.run.name)}: {values} not finite (NaN or inf) on the grid at "
                 f"{bad.size} of the window's {n} updates (update {shown}; diverged or damaged "
                 f"weights): their decisions are undefined, so they are left out of the "
-                f"majority size, and the update pairs touching them are left out of the "
+                f"{agreement}, and the update pairs touching them are left out of the "
                 f"decision changes (the change fraction is over the {self.pairs} pairs left of "
                 f"{n - 1}) and have no churn.{last}")
+
+
+MEASURES: dict[str, type[Measures]] = {"discrete": DiscreteMeasures, "box": BoxMeasures}
+"""The measuring engine's per-space parts, by ``action_space.kind``."""
+
+
+def measures_of(run: Run, tolerance: float | None = None) -> Measures:
+    """The :class:`Measures` of ``run``'s decision space (``tolerance``: a box's move)."""
+    return MEASURES[run.decision_space.kind](run, tolerance)
+
+
+class Totals:
+    """Counts that merge exactly: the decision changes per cell and the pairs they are over,
+    per-pair sums, and the agreement's total and count."""
+
+    def __init__(self):
+        self.changes: xr.DataArray | None = None
+        self.pairs = 0
+        self.pair_sums: dict[str, np.ndarray] = {}
+        self.agree: Any = None
+        self.agree_count: Any = 0
+
+    def add(self, other: Totals) -> None:
+        """Add ``other``'s counts to these."""
+        if other.changes is not None:
+            self.changes = (other.changes if self.changes is None
+                            else self.changes + other.changes)
+        self.pairs += other.pairs
+        for name, total in other.pair_sums.items():
+            self.pair_sums[name] = (total if name not in self.pair_sums
+                                    else self.pair_sums[name] + total)
+        if other.agree is not None:
+            self.agree = other.agree if self.agree is None else self.agree + other.agree
+            self.agree_count = self.agree_count + other.agree_count
+
+    def count_pairs(self, measures: Measures, decisions: xr.DataArray, ok: np.ndarray
+                    ) -> np.ndarray:
+        """Count the consecutive pairs along ``update`` of ``decisions`` (``ok``: which
+        updates are finite) whose updates are both finite; returns the churn per pair (NaN for
+        a pair with a non-finite update)."""
+        changed, template, per_pair = measures.compare(decisions)
+        valid = ok[1:] & ok[:-1]
+        every = bool(valid.all())
+        counted = (changed if every else changed[valid]).sum(axis=0).astype(np.int64)
+        changes = template.copy(data=counted).rename("decision_changes")
+        changes.attrs = {"long_name": "decision changes along update"}
+        self.add_changes(changes, int(valid.sum()))
+        for name, values in per_pair.items():
+            kept = values if every else values[valid]
+            total = np.where(np.isfinite(kept), kept, 0).sum(0)
+            self.pair_sums[name] = (total if name not in self.pair_sums
+                                    else self.pair_sums[name] + total)
+        churn = changed.reshape(changed.shape[0], -1).mean(axis=1)
+        churn[~valid] = np.nan
+        return churn
+
+    def add_changes(self, changes: xr.DataArray, pairs: int) -> None:
+        """Add decision changes over ``pairs`` pairs."""
+        self.changes = changes if self.changes is None else self.changes + changes
+        self.pairs += pairs
 
 
 @dataclass
@@ -182,108 +263,64 @@ class WindowPiece:
     them). Everything in it is a count or a per-pair value, so pieces merge exactly."""
 
     first: xr.DataArray
-    """The ensemble decision at the piece's first update (``update`` of length 1)."""
+    """The decision at the piece's first update (``update`` of length 1)."""
     first_ok: bool
-    """Whether Q is finite everywhere at the first update."""
+    """Whether the first update is finite everywhere."""
     last: xr.DataArray
-    """The ensemble decision at the piece's last update (``update`` of length 1)."""
+    """The decision at the piece's last update (``update`` of length 1)."""
     last_ok: bool
-    """Whether Q is finite everywhere at the last update."""
-    changes: xr.DataArray | None
-    """Decision changes per cell over the pairs inside the piece (``None``: one update)."""
-    pairs: int
-    """The pairs inside the piece counted in :attr:`changes`."""
+    """Whether the last update is finite everywhere."""
+    totals: Totals
+    """The changes over the pairs inside the piece and the agreement over its updates."""
     churn: list[np.ndarray]
     """The churn of every pair inside the piece (NaN: a pair with a non-finite update)."""
-    agree: xr.DataArray
-    """The majority size per cell summed over the piece's finite updates."""
-    finite_updates: int
-    """The piece's updates whose Q is finite everywhere."""
     non_finite: np.ndarray
-    """The piece's updates whose Q is not finite somewhere."""
-    q_last: xr.DataArray
-    """Q at the piece's last update, mean over members (``action`` and the grid's dims)."""
+    """The piece's updates that are not finite somewhere."""
+    final: dict
+    """What the piece's last update leaves (:meth:`Measures.final`)."""
 
 
 def measure_piece(run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
-                  threads: int | None = None, device: str | None = None) -> WindowPiece:
+                  threads: int | None = None, device: str | None = None, *,
+                  measures: Measures | None = None, tolerance: float | None = None,
+                  progress=None) -> WindowPiece:
     """Measure the consecutive updates ``index`` (a piece of a window, or all of it) of
-    ``run`` on ``grid``, streaming Q a chunk at a time (:func:`iter_q_values`): the
-    :class:`WindowPiece` that :meth:`RunVolatility.from_pieces` pairs with its neighbours."""
-    changes = None
-    agree = None
+    ``run`` on ``grid``, streaming the evaluated values a chunk at a time (``measures``,
+    default the run's space's: :func:`measures_of`): the :class:`WindowPiece` that
+    :meth:`RunVolatility.from_pieces` pairs with its neighbours. ``progress``: a bar advanced
+    by each chunk's updates."""
+    measures = measures or measures_of(run, tolerance)
+    totals = Totals()
     churn: list[np.ndarray] = []
     previous = None  # the last decision of the previous chunk, to pair across chunks
     previous_ok = np.ones(0, dtype=bool)
-    first = first_ok = last_q = None
-    finite_updates = 0
-    pairs = 0
+    first = first_ok = last = None
     bad: list[np.ndarray] = []
-    for q in iter_q_values(run, grid, index, chunk, threads, device):
-        ok = _finite_updates(q)
-        decisions = ensemble_decision(q)
+    for values in measures.chunks(run, grid, index, chunk, threads, device):
+        ok = measures.finite(values)
+        decisions = measures.decide(values)
         if first is None:
             first, first_ok = decisions.isel(update=[0]), bool(ok[0])
-        size = majority_size(q, decisions)
-        size = size.sum("update") if ok.all() else size.isel(update=ok).sum("update")
-        agree = size if agree is None else agree + size
-        finite_updates += int(ok.sum())
+        agree, count = measures.agreement(values, decisions, ok)
+        totals.agree = agree if totals.agree is None else totals.agree + agree
+        totals.agree_count = totals.agree_count + count
         if not ok.all():
-            bad.append(q["update"].values[~ok])
+            bad.append(values["update"].values[~ok])
         if previous is not None:
             decisions = xr.concat([previous, decisions], dim="update")
         ok = np.concatenate([previous_ok, ok])
         if decisions.sizes["update"] >= 2:
-            counted, pair_churn, counted_pairs = _count_pairs(decisions, ok)
-            churn.append(pair_churn)
-            pairs += counted_pairs
-            changes = counted if changes is None else changes + counted
+            churn.append(totals.count_pairs(measures, decisions, ok))
         previous = decisions.isel(update=[-1])
         previous_ok = ok[-1:]
-        last_q = q.isel(update=-1)
+        last = values
+        if progress is not None:
+            progress.update(values.sizes["update"])
     return WindowPiece(first=first, first_ok=first_ok, last=previous,
-                       last_ok=bool(previous_ok[0]), changes=changes, pairs=pairs, churn=churn,
-                       agree=agree, finite_updates=finite_updates,
+                       last_ok=bool(previous_ok[0]), totals=totals, churn=churn,
                        non_finite=(np.concatenate(bad) if bad
                                    else np.zeros(0, dtype=np.int64)),
-                       q_last=last_q.mean("member"))
-
-
-def _count_pairs(decisions: xr.DataArray, ok: np.ndarray
-                 ) -> tuple[xr.DataArray, np.ndarray, int]:
-    """The decision changes per cell, the churn per pair and the pairs counted along
-    ``update`` of ``decisions`` (``ok``: which updates have finite Q)."""
-    if ok.all():
-        return (decision_changes(decisions), policy_churn(decisions).values,
-                decisions.sizes["update"] - 1)
-    counted, pair_churn, valid = _changes_between_finite(decisions, ok)
-    return counted, pair_churn, int(valid.sum())
-
-
-def _finite_updates(q: xr.DataArray) -> np.ndarray:
-    """Per update of ``q``: whether every Q value (all members, actions and cells) is finite."""
-    values = q.transpose("update", ...).values
-    return np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1)
-
-
-def _changes_between_finite(decisions: xr.DataArray, ok: np.ndarray
-                            ) -> tuple[xr.DataArray, np.ndarray, np.ndarray]:
-    """Decision changes over the consecutive pairs of finite updates only.
-
-    Returns the changes per cell (as :func:`decision_changes`), the churn per pair (NaN for a
-    pair with a non-finite update) and which pairs were counted.
-    """
-    ordered = decisions.transpose("update", ...)
-    values = ordered.values
-    valid = ok[1:] & ok[:-1]
-    changed = values[1:] != values[:-1]
-    counted = changed[valid].sum(axis=0).astype(np.int64)
-    template = ordered.isel(update=0, drop=True)
-    per_pair = changed.reshape(changed.shape[0], -1).mean(axis=1)
-    per_pair[~valid] = np.nan
-    changes = template.copy(data=counted).rename("decision_changes")
-    changes.attrs = {"long_name": "decision changes along update"}
-    return changes, per_pair, valid
+                       final=measures.final(last))
 
 
 def records_grid_problem(run: Run, grid: StateGrid, index: np.ndarray | None = None

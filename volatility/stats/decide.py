@@ -1,0 +1,101 @@
+"""The per-space parts of the measuring engine (:func:`volatility.stats.measure.measure_piece`):
+:class:`Measures`, what a decision is from the values evaluated on a grid, when it changed, what
+the crowd's agreement is and what the last update leaves; :class:`DiscreteMeasures` for discrete
+actions (the box's is :class:`volatility.stats.continuous.BoxMeasures`)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from volatility.data.grid import StateGrid
+from volatility.data.runs import Run
+from volatility.stats.metrics import ensemble_decision, majority_size
+from volatility.stats.qvalues import iter_q_values
+
+__all__ = ["Measures", "DiscreteMeasures"]
+
+
+class Measures:
+    """The per-space parts of the measuring engine (:func:`measure_piece`): what a decision
+    is from the evaluated values, when it changed, what the crowd's agreement is, and what the
+    last update leaves. One subclass per decision space, in :data:`MEASURES`."""
+
+    values_name: tuple[str, str, str] = ("Q is", "agreement", "final values")
+    """The note's words: the values evaluated, the agreement, the final values."""
+
+    def chunks(self, run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None,
+               threads: int | None, device: str | None) -> Iterator[Any]:
+        """The evaluated values of ``index`` on ``grid``, a chunk of updates at a time."""
+        raise NotImplementedError
+
+    def finite(self, values: Any) -> np.ndarray:
+        """Per update of a chunk: whether everything that decides is finite on every cell."""
+        raise NotImplementedError
+
+    def decide(self, values: Any) -> xr.DataArray:
+        """The decisions of a chunk (along ``update``)."""
+        raise NotImplementedError
+
+    def compare(self, decisions: xr.DataArray
+                ) -> tuple[np.ndarray, xr.DataArray, dict[str, np.ndarray]]:
+        """Along ``update``: per pair and cell whether the decision changed (bool, ``update``
+        first), a per-cell template (no ``update``), and per-pair values summed over the
+        counted pairs (:attr:`RunVolatility.pair_means`)."""
+        raise NotImplementedError
+
+    def agreement(self, values: Any, decisions: xr.DataArray, ok: np.ndarray
+                  ) -> tuple[Any, Any]:
+        """The crowd's agreement summed over the chunk's finite updates ``ok``, and what it
+        is divided by."""
+        raise NotImplementedError
+
+    def mean_agreement(self, total: Any, count: Any) -> Any:
+        """The agreement's mean over the window's finite updates."""
+        raise NotImplementedError
+
+    def final(self, values: Any) -> dict:
+        """What the last update of a chunk leaves (the window's final surfaces)."""
+        raise NotImplementedError
+
+
+class DiscreteMeasures(Measures):
+    """Discrete actions: Q per member and action; the decision is the members' vote
+    (:func:`~volatility.stats.metrics.ensemble_decision`), a change a different action, the
+    agreement the majority size; the last update leaves ``q_final`` (mean over members)."""
+
+    values_name = ("Q is", "majority size", "final Q surface")
+
+    def __init__(self, run: Run | None = None, tolerance: float | None = None):
+        if tolerance is not None:
+            raise ValueError("a tolerance applies to box (continuous) actions only; these runs "
+                             "have discrete actions: leave it out")
+
+    def chunks(self, run, grid, index, chunk, threads, device):
+        return iter_q_values(run, grid, index, chunk, threads, device)
+
+    def finite(self, values):
+        ordered = values.transpose("update", ...).values
+        return np.isfinite(ordered.reshape(ordered.shape[0], -1)).all(axis=1)
+
+    def decide(self, values):
+        return ensemble_decision(values)
+
+    def compare(self, decisions):
+        ordered = decisions.transpose("update", ...)
+        values = ordered.values
+        return values[1:] != values[:-1], ordered.isel(update=0, drop=True), {}
+
+    def agreement(self, values, decisions, ok):
+        size = majority_size(values, decisions)
+        size = size.sum("update") if ok.all() else size.isel(update=ok).sum("update")
+        return size, int(ok.sum())
+
+    def mean_agreement(self, total, count):
+        return total / count if count else total * np.nan
+
+    def final(self, values):
+        return {"q_final": values.isel(update=-1).mean("member")}
