@@ -59,12 +59,11 @@ def task_bytes(sizes, seeds: int, steps: int, workers: int) -> dict:
 
     from agents.algorithms.crowdq import CrowdQConfig
     from agents.core.sweep import default_group_size, sweep_groups
-    from agents.tasks.swingup import SwingUpPhysics
 
     configs = [CrowdQConfig(ensemble_size=n, total_steps=steps) for n in sizes]
     groups = sweep_groups("swingup", configs, range(seeds), "/tmp/runs",
                           group_size=default_group_size(seeds, workers),
-                          task_options={"physics": SwingUpPhysics()})
+                          task_options={})
     options = {"resume": False, "force": False, "flush_every": 10, "threads": 1,
                "device": "cpu", "started": "2026-12-15T00:00:00+00:00"}
     sent = [len(cloudpickle.dumps((g, options, "volatility-sweep-" + "0" * 32, 0)))

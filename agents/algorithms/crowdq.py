@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -84,7 +84,7 @@ class CrowdQConfig(EpisodeSchedule):
     scg_iterations: int = 20
     """SCG iterations per replay: the paper says 5, the authors' later code 20 (see
     docs/reproduction.md for the measurement that chose the default)."""
-    scg_rule: str = "nabney"
+    scg_rule: Literal["nabney", "moller"] = "nabney"
     """SCG scale-update rule: ``nabney`` (NETLAB, the authors' code) or ``moller``."""
     gamma: float = 0.9
     """Discount factor."""
@@ -102,7 +102,7 @@ class CrowdQConfig(EpisodeSchedule):
     """An evaluation return at or above this counts as solved."""
     hidden: tuple[int, ...] = (20,)
     """Hidden layer sizes of each member (tanh units)."""
-    sampling: str = "transitions"
+    sampling: Literal["transitions", "sequences"] = "transitions"
     """``transitions``: uniform transitions (the authors' code); ``sequences``: whole stored
     ``steps_per_episode``-step sequences (the paper's Algorithm 1)."""
 

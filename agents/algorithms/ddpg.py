@@ -30,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -70,18 +70,21 @@ class DDPGConfig:
     """N_e: critics (1 = plain DDPG)."""
     total_steps: int = 1_000_000
     """Training steps of a run; training stops at the end of the first episode that reaches it."""
-    schedule: str = "episode"
+    schedule: Literal["episode", "step"] = "episode"
     """``episode``: ``updates_per_episode`` updates after each episode (the authors');
     ``step``: one update after every step (Lillicrap's)."""
     updates_per_episode: int = 100
+    """Optimiser updates after each episode (the ``episode`` schedule)."""
     batch_size: int = 128
     """Transitions each critic (and the actor) samples per update (the authors'; Lillicrap 64)."""
     actor_learning_rate: float = 1e-3
     """Adam's step size for the actor (the authors'; Lillicrap 1e-4)."""
     critic_learning_rate: float = 1e-3
+    """Adam's step size for the critics."""
     critic_weight_decay: float = 1e-2
     """L2 penalty on the critics' weights (Lillicrap's), added to their gradients."""
     gamma: float = 0.99
+    """Discount factor."""
     tau: float = 1e-3
     """Polyak rate of the target networks."""
     hidden: tuple[int, int] = PAPER_HIDDEN
@@ -90,11 +93,12 @@ class DDPGConfig:
     """Ornstein-Uhlenbeck exploration noise (in units of half the action range), reset every
     episode."""
     replay_capacity: int = 1_000_000
-    combine: str = "mean"
+    """Transitions the replay holds (the oldest are overwritten)."""
+    combine: Literal["mean", "median"] = "mean"
     """How the actor combines the critics: ``mean`` (the authors') or ``median``."""
     warmup_steps: int = 2000
     """Steps (whole episodes) before the first update."""
-    warmup_policy: str = "actor"
+    warmup_policy: Literal["actor", "uniform"] = "actor"
     """How the warm-up acts: ``actor`` (the initial actor with the noise, as the authors' first
     episodes act) or ``uniform`` (uniformly random actions over the bounds, as SB3's
     ``learning_starts`` and TD3's start steps)."""
@@ -104,6 +108,7 @@ class DDPGConfig:
     """Evaluate the deterministic actor after every this many episodes."""
     solved_threshold: float = 300.0
     checkpoint_every: int = 1000
+    """Keep the full weights every this many updates (decision records after every one)."""
 
     def __post_init__(self) -> None:
         check_finite_fields(self)  # inf and nan are refused as settings
@@ -235,11 +240,6 @@ class CrowdDDPG:
     def replay_size(self) -> int:
         """Transitions the replay holds."""
         return self.replay.size
-
-    def _sample(self) -> dict[str, Tensor]:
-        """``M + 1`` minibatches ``[M + 1, B, ...]``: one per critic, then the actor's."""
-        m, b = self.config.ensemble_size, self.config.batch_size
-        return self.replay.sample(self.sample_rng, (m + 1, b))
 
     # -- acting ----------------------------------------------------------------------------------
 
@@ -373,7 +373,7 @@ class CrowdDDPG:
         squared TD error (mean over critics) and the actor's loss, before the update."""
         cfg = self.config
         m = cfg.ensemble_size
-        batch = self._sample()
+        batch = self.replay.sample(self.sample_rng, (m + 1, cfg.batch_size))  # critics', actor's
         with torch.no_grad():
             nxt = batch["next_state"][:m]
             target_action = self._target_actor(nxt)

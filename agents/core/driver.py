@@ -4,13 +4,15 @@
 task and streams every update, transition and record into one run directory per seed
 (:mod:`agents.core.store`), flushing every ``flush_every`` episodes and at the end; it locks the
 runs, decides what to do with runs already there (:func:`plan_runs`), stops gracefully on
-Ctrl-C / SIGTERM and resumes bit-identically. :func:`train_swingup`, :func:`train_pixels` and
-:func:`train_ddpg` are the three learners through it.
+Ctrl-C / SIGTERM and resumes bit-identically. :func:`train_group` and :func:`plan_group`
+train and plan any algorithm of the registry (:mod:`agents.core.registry`) through it;
+:func:`train_swingup`, :func:`train_pixels` and :func:`train_ddpg` are the built-in three.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as dt
 import json
 import signal
@@ -24,10 +26,10 @@ from typing import Any
 
 import torch
 
-from agents.algorithms.crowdq import CrowdQConfig, crowdq_for
 from agents.core.divergence import Diverged, check_records, stop_diverged
 from agents.core.learner import Learner
 from agents.core.plan import Plan, flat_settings, plan_runs, run_settings
+from agents.core.registry import algorithm
 from agents.core.store import (
     FORMAT,
     WRITTEN_VERSION,
@@ -38,14 +40,12 @@ from agents.core.store import (
     run_name,
 )
 from agents.tasks import TaskSpec
-from agents.tasks import get as get_task
 from agents.tasks.swingup import SwingUpPhysics, SwingUpTask
 
-__all__ = ["train", "train_swingup", "plan_runs", "plan_group", "Plan", "flat_settings",
-           "run_settings", "EpisodeProgress", "run_metadata", "check_device", "swingup_task",
-           "TASK", "ALGORITHM", "train_pixels", "plan_pixel_group", "pixels_task",
-           "PIXELS_TASK", "PIXELS_ALGORITHM", "train_ddpg", "plan_ddpg", "gym_task",
-           "DDPG_ALGORITHM", "run_names", "pixel_names", "ddpg_paths"]
+__all__ = ["train", "train_group", "plan_group", "group_paths", "plan_runs", "Plan",
+           "flat_settings", "run_settings", "EpisodeProgress", "run_metadata", "check_device",
+           "swingup_task", "run_names", "TASK", "ALGORITHM", "train_swingup", "train_pixels",
+           "train_ddpg", "plan_ddpg"]
 
 TASK = "swingup"
 ALGORITHM = "crowdq"
@@ -126,59 +126,113 @@ def _solved_so_far(writer: RunGroupWriter) -> list[bool]:
     return out
 
 
-def run_names(config: CrowdQConfig, seeds: Sequence[int]) -> list[str]:
-    """The run directory names of ``seeds`` of a swing-up ``config``."""
-    return [run_name(TASK, ALGORITHM, config.ensemble_size, s) for s in seeds]
-
-
-def swingup_task(config: CrowdQConfig, physics: SwingUpPhysics | None = None) -> SwingUpTask:
+def swingup_task(config: Any, physics: SwingUpPhysics | None = None) -> SwingUpTask:
     """The swing-up under ``physics`` (default: :class:`SwingUpPhysics`'s), evaluated as
     ``config`` says (its ``evaluation_steps`` and ``solved_threshold``)."""
     return SwingUpTask(physics, evaluation_steps=config.evaluation_steps,
                        solved_threshold=config.solved_threshold)
 
 
-def plan_group(config: CrowdQConfig, seeds: Sequence[int], out: Path, *,
-               physics: SwingUpPhysics | None = None, resume: bool = False,
-               force: bool = False, decode: bool = True) -> Plan:
-    """:func:`plan_runs` for :func:`train_swingup`'s runs of ``config`` in ``out``."""
-    paths = [Path(out) / n for n in run_names(config, seeds)]
-    return plan_runs(config, swingup_task(config, physics), seeds, paths, resume=resume,
-                     force=force, decode=decode)
+def run_names(config: Any, seeds: Sequence[int]) -> list[str]:
+    """The run directory names of ``seeds`` of a swing-up ``config``."""
+    return [run_name(TASK, ALGORITHM, config.ensemble_size, s) for s in seeds]
 
 
-def train_swingup(
-    config: CrowdQConfig,
+def group_paths(kind: str, config: Any, seeds: Sequence[int], out: Path,
+                settings: dict[str, Any] | None = None) -> list[Path]:
+    """The run directories the algorithm ``kind`` (:func:`agents.core.registry.algorithm`)
+    writes for ``seeds`` of ``config`` on the task of ``settings`` in ``out``."""
+    spec = algorithm(kind)
+    task = spec.make_task(config, settings)
+    return [Path(out) / n for n in spec.run_names(task, config, seeds)]
+
+
+def plan_group(kind: str, config: Any, seeds: Sequence[int], out: Path, *,
+               settings: dict[str, Any] | None = None, resume: bool = False,
+               force: bool = False, decode: bool = True) -> list[Plan]:
+    """:func:`plan_runs` for each lockstep group :func:`train_group` would train (one for an
+    algorithm whose seeds train in lockstep, one per seed otherwise), changing nothing."""
+    spec = algorithm(kind)
+    plans = []
+    for chunk in spec.chunks(seeds):
+        task = spec.make_task(config, settings)
+        paths = [Path(out) / n for n in spec.run_names(task, config, chunk)]
+        plans.append(plan_runs(config, task, chunk, paths, resume=resume, force=force,
+                               decode=decode))
+    return plans
+
+
+def train_group(
+    kind: str,
+    config: Any,
     seeds: Sequence[int],
     out: Path,
     *,
-    physics: SwingUpPhysics | None = None,
-    probe_states: Any = None,
-    record_q: bool = False,
+    settings: dict[str, Any] | None = None,
     device: str | torch.device = "cpu",
     resume: bool = False,
     force: bool = False,
     flush_every: int = 10,
     threads: int | None = None,
     on_episode: Callable[[EpisodeProgress], None] | None = None,
+    on_seed: Callable[[int], None] | None = None,
     stop_after_episodes: int | None = None,
     on_flush: Callable[[list[Path]], None] | None = None,
+    **options: Any,
 ) -> list[Path]:
-    """Train ``seeds`` of ``config`` in lockstep on the swing-up under ``physics`` (default
-    :class:`SwingUpPhysics`'s) into ``out/<run name>/``; return the run dirs.
-
-    ``probe_states [P, 4]`` keeps decision records (each member's greedy action there after
-    every update; with ``record_q`` its Q of every action too). ``device`` runs the networks
-    and updates on a torch device (the simulator stays on the CPU). The rest is :func:`train`.
-    """
+    """Train ``seeds`` of ``config`` with the registered algorithm ``kind``
+    (:func:`agents.core.registry.algorithm`) on its task with ``settings`` (run.json
+    ``task.settings``; ``None``: the task's defaults) into ``out/<run name>/``; return the run
+    dirs. Seeds train in lockstep, or one after another where the algorithm says so
+    (``on_seed(seed)`` is then called as each starts; each builds its own task). ``device``
+    runs the networks and updates (simulators stay on the CPU); ``options`` go to the
+    learner's factory. The rest is :func:`train`."""
+    spec = algorithm(kind)
     device = check_device(device)
-    task = swingup_task(config, physics)
-    learner = crowdq_for(task, config, list(seeds), device,
-                         probe_states=probe_states, record_q=record_q)
-    return train(learner, task, out, run_names(config, seeds), algorithm=ALGORITHM,
-                 resume=resume, force=force, flush_every=flush_every, threads=threads,
-                 on_episode=on_episode, stop_after_episodes=stop_after_episodes,
-                 on_flush=on_flush)
+    if threads is not None:  # before the learner is built (a pixel learner renders its grid)
+        torch.set_num_threads(threads)
+    if not spec.lockstep:  # a task it cannot train is refused before the first seed
+        spec.make_task(config, settings)
+    paths: list[Path] = []
+    for chunk in spec.chunks(seeds):
+        if on_seed is not None and not spec.lockstep:
+            on_seed(chunk[0])
+        task = spec.make_task(config, settings)  # each group chooses its own grid, reference
+        learner = spec.learner(task, config, chunk, device, **options)
+        paths += train(learner, task, out, spec.run_names(task, config, chunk),
+                       algorithm=spec.algorithm, resume=resume, force=force,
+                       flush_every=flush_every, threads=threads, on_episode=on_episode,
+                       stop_after_episodes=stop_after_episodes, on_flush=on_flush)
+    return paths
+
+
+def train_swingup(config: Any, seeds: Sequence[int], out: Path, *,
+                  physics: SwingUpPhysics | None = None, probe_states: Any = None,
+                  record_q: bool = False, **options: Any) -> list[Path]:
+    """:func:`train_group` of ``swingup`` (crowd Q-learning by SCG) under ``physics``
+    (default :class:`SwingUpPhysics`'s). ``probe_states [P, 4]`` keeps decision records (each
+    member's greedy action there after every update; with ``record_q`` its Q of every action
+    too)."""
+    settings = None if physics is None else dataclasses.asdict(physics)
+    return train_group("swingup", config, seeds, out, settings=settings,
+                       probe_states=probe_states, record_q=record_q, **options)
+
+
+def train_pixels(config: Any, seeds: Sequence[int], out: Path, **options: Any) -> list[Path]:
+    """:func:`train_group` of ``swingup-pixels`` (the crowd DQN from frames; ``settings``:
+    the physics and the screen)."""
+    return train_group("swingup-pixels", config, seeds, out, **options)
+
+
+def train_ddpg(config: Any, seeds: Sequence[int], out: Path, **options: Any) -> list[Path]:
+    """:func:`train_group` of ``ddpg`` (a crowd of critics on the gym Box task of
+    ``settings``; default BipedalWalker-v3), one seed after another."""
+    return train_group("ddpg", config, seeds, out, **options)
+
+
+def plan_ddpg(config: Any, seeds: Sequence[int], out: Path, **options: Any) -> list[Plan]:
+    """:func:`plan_group` of ``ddpg`` (one plan per seed)."""
+    return plan_group("ddpg", config, seeds, out, **options)
 
 
 def train(
@@ -367,132 +421,3 @@ def _graceful_stop():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-
-
-# --- the pixel crowd DQN ------------------------------------------------------------------------
-
-PIXELS_TASK = "swingup-pixels"
-PIXELS_ALGORITHM = "crowddqn"
-
-
-def pixels_task(config: Any, settings: dict[str, Any] | None = None) -> TaskSpec:
-    """The swing-up from pixels with ``settings`` (run.json ``task.settings``: the physics and
-    the screen; ``None``: the task's defaults), evaluated as ``config`` says."""
-    task = get_task(PIXELS_TASK, settings)
-    task.evaluation_steps = int(config.evaluation_steps)
-    task.solved_threshold = float(config.solved_threshold)
-    return task
-
-
-def pixel_names(config: Any, seeds: Sequence[int]) -> list[str]:
-    """The run directory names of ``seeds`` of a pixel ``config``."""
-    return [run_name(PIXELS_TASK, PIXELS_ALGORITHM, config.ensemble_size, s) for s in seeds]
-
-
-def plan_pixel_group(config: Any, seeds: Sequence[int], out: Path, *,
-                     settings: dict[str, Any] | None = None, resume: bool = False,
-                     force: bool = False, decode: bool = True) -> Plan:
-    """:func:`plan_runs` for :func:`train_pixels`'s runs of ``config`` in ``out``."""
-    paths = [Path(out) / n for n in pixel_names(config, seeds)]
-    return plan_runs(config, pixels_task(config, settings), seeds, paths, resume=resume,
-                     force=force, decode=decode)
-
-
-def train_pixels(
-    config: Any,
-    seeds: Sequence[int],
-    out: Path,
-    *,
-    settings: dict[str, Any] | None = None,
-    device: str | torch.device = "cpu",
-    resume: bool = False,
-    force: bool = False,
-    flush_every: int = 10,
-    threads: int | None = None,
-    on_episode: Callable[[EpisodeProgress], None] | None = None,
-    stop_after_episodes: int | None = None,
-    on_flush: Callable[[list[Path]], None] | None = None,
-) -> list[Path]:
-    """Train ``seeds`` of a :class:`agents.algorithms.crowddqn.CrowdDQNConfig` in lockstep on
-    the swing-up from pixels (task ``settings``: physics and screen) into ``out/<run name>/``;
-    return the run dirs. ``device`` runs the renderer, the networks and the updates (the
-    simulator stays on the CPU). The rest is :func:`train`."""
-    from agents.algorithms.crowddqn import crowddqn_for
-
-    device = check_device(device)
-    if threads is not None:  # before the learner is built: it renders its probe grid
-        torch.set_num_threads(threads)
-    task = pixels_task(config, settings)
-    learner = crowddqn_for(task, config, list(seeds), device)
-    return train(learner, task, out, pixel_names(config, seeds), algorithm=PIXELS_ALGORITHM,
-                 resume=resume, force=force, flush_every=flush_every, threads=threads,
-                 on_episode=on_episode, stop_after_episodes=stop_after_episodes,
-                 on_flush=on_flush)
-
-
-# --- DDPG with a crowd of critics -----------------------------------------------------------------
-
-DDPG_ALGORITHM = "ddpg"
-
-
-def gym_task(config: Any, settings: dict[str, Any] | None = None) -> TaskSpec:
-    """The gym Box task of ``settings`` (run.json ``task.settings``: ``env_id``, ``kwargs``,
-    ``evaluation_steps``, ``exploration_cap``; ``None``: BipedalWalker-v3), solved as ``config``
-    says; a one-line ``ValueError`` for an environment DDPG cannot train."""
-    task = get_task("gym", settings)
-    task.solved_threshold = float(config.solved_threshold)
-    return task
-
-
-def ddpg_paths(task: TaskSpec, config: Any, seeds: Sequence[int], out: Path) -> list[Path]:
-    """The run directories of ``seeds`` of a DDPG ``config`` on ``task`` in ``out``."""
-    return [Path(out) / run_name(task.slug, DDPG_ALGORITHM, config.ensemble_size, s)
-            for s in seeds]
-
-
-def plan_ddpg(config: Any, seeds: Sequence[int], out: Path, *,
-              settings: dict[str, Any] | None = None, resume: bool = False,
-              force: bool = False, decode: bool = True) -> list[Plan]:
-    """:func:`plan_runs` for each seed of :func:`train_ddpg` (every seed is its own group)."""
-    task = gym_task(config, settings)
-    return [plan_runs(config, task, [s], [p], resume=resume, force=force, decode=decode)
-            for s, p in zip(seeds, ddpg_paths(task, config, seeds, out))]
-
-
-def train_ddpg(
-    config: Any,
-    seeds: Sequence[int],
-    out: Path,
-    *,
-    settings: dict[str, Any] | None = None,
-    device: str | torch.device = "cpu",
-    resume: bool = False,
-    force: bool = False,
-    flush_every: int = 10,
-    threads: int | None = None,
-    on_episode: Callable[[EpisodeProgress], None] | None = None,
-    on_seed: Callable[[int], None] | None = None,
-    stop_after_episodes: int | None = None,
-    on_flush: Callable[[list[Path]], None] | None = None,
-) -> list[Path]:
-    """Train a :class:`agents.algorithms.ddpg.DDPGConfig` on the gym task of ``settings`` into
-    ``out/<env>-ddpg-e<N>-s<seed>/``, one seed after another (each its own group: episodes
-    have their own lengths); return the run dirs. ``on_seed(seed)`` is called as each starts.
-    The rest is :func:`train`."""
-    from agents.algorithms.ddpg import ddpg_for
-
-    device = check_device(device)
-    if threads is not None:
-        torch.set_num_threads(threads)
-    task = gym_task(config, settings)
-    paths = []
-    for seed, path in zip(seeds, ddpg_paths(task, config, seeds, out)):
-        if on_seed is not None:
-            on_seed(seed)
-        seed_task = gym_task(config, settings)  # each run chooses its own grid and reference
-        learner = ddpg_for(seed_task, config, seed, device)
-        paths += train(learner, seed_task, out, [path.name], algorithm=DDPG_ALGORITHM,
-                       resume=resume, force=force, flush_every=flush_every, threads=threads,
-                       on_episode=on_episode, stop_after_episodes=stop_after_episodes,
-                 on_flush=on_flush)
-    return paths

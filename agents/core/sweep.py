@@ -31,11 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Group", "sweep_groups", "run_group", "run_sweep", "TRAINERS", "group_paths",
-           "default_group_size", "staged", "group_names"]
-
-TRAINERS = ("swingup", "swingup-pixels", "ddpg")
-"""The words of ``volatility train``: which trainer of :mod:`agents.core.driver` a group uses."""
+__all__ = ["Group", "sweep_groups", "run_group", "run_sweep", "group_paths",
+           "default_group_size", "staged", "group_names", "plan_group"]
 
 
 @dataclass(frozen=True)
@@ -43,7 +40,7 @@ class Group:
     """One task of a sweep: a configuration and the seeds trained with it in lockstep."""
 
     kind: str
-    """``swingup``, ``swingup-pixels`` or ``ddpg`` (:data:`TRAINERS`)."""
+    """The algorithm's word (:func:`agents.core.registry.algorithm`: ``swingup``...)."""
     config: Any
     """The learner's config (its ``ensemble_size`` and ``total_steps`` among others)."""
     seeds: tuple[int, ...]
@@ -52,7 +49,8 @@ class Group:
     (``s3://bucket/runs``: each task trains into a staging copy and pushes every flush,
     :mod:`agents.core.remote`)."""
     task_options: dict[str, Any] = field(default_factory=dict)
-    """The trainer's task keyword: ``physics`` (swingup) or ``settings`` (the others)."""
+    """:func:`agents.core.driver.train_group`'s task keyword ``settings`` (run.json
+    ``task.settings``; absent: the task's defaults)."""
 
     @property
     def cost(self) -> float:
@@ -78,25 +76,10 @@ def _driver():
     return driver
 
 
-def trainer_of(kind: str) -> Callable[..., list[Path]]:
-    """The driver's training function for ``kind`` (``train_swingup``, ``train_pixels``,
-    ``train_ddpg``)."""
-    driver = _driver()
-    return {"swingup": driver.train_swingup, "swingup-pixels": driver.train_pixels,
-            "ddpg": driver.train_ddpg}[kind]
-
-
 def group_paths(kind: str, config: Any, seeds: Sequence[int], out: str | Path,
                 task_options: dict[str, Any]) -> list[Path]:
     """The run directories ``kind``'s trainer writes for ``seeds`` of ``config`` in ``out``."""
-    driver = _driver()
-    out = Path(out)
-    if kind == "swingup":
-        return [out / n for n in driver.run_names(config, seeds)]
-    if kind == "swingup-pixels":
-        return [out / n for n in driver.pixel_names(config, seeds)]
-    task = driver.gym_task(config, task_options.get("settings"))
-    return driver.ddpg_paths(task, config, seeds, out)
+    return _driver().group_paths(kind, config, seeds, Path(out), **task_options)
 
 
 def group_names(group: Group) -> list[str]:
@@ -157,22 +140,24 @@ def sweep_groups(kind: str, configs: Sequence[Any], seeds: Sequence[int], out: s
                  group_size: int | None = None, task_options: dict[str, Any] | None = None,
                  resume: bool = False) -> list[Group]:
     """The groups of a sweep: each configuration's ``seeds`` in chunks of ``group_size``
-    (default: all in one group; ``ddpg``: always one seed per group, its episodes have their own
-    lengths). With ``resume``, seeds whose runs exist keep the group they were started with
-    (its seeds must all be among ``seeds``; :func:`agents.core.driver.plan_runs` refuses
-    otherwise)."""
+    (default: all in one group; an algorithm whose seeds do not train in lockstep, ``ddpg``:
+    always one seed per group, its episodes have their own lengths). With ``resume``, seeds
+    whose runs exist keep the group they were started with (its seeds must all be among
+    ``seeds``; :func:`agents.core.driver.plan_runs` refuses otherwise)."""
+    from agents.core.registry import algorithm
     from agents.core.remote import is_url
 
+    lockstep = algorithm(kind).lockstep
     task_options = dict(task_options or {})
     seeds = [int(s) for s in seeds]
     out = str(out).rstrip("/") if is_url(out) else str(Path(out).absolute())
-    size = 1 if kind == "ddpg" else (group_size or len(seeds))
+    size = (group_size or len(seeds)) if lockstep else 1
     if size < 1:
         raise ValueError(f"seeds per group must be >= 1, got {size}")
     groups = []
     for config in configs:
         left = list(seeds)
-        if resume and kind != "ddpg":
+        if resume and lockstep:
             paths = group_paths(kind, config, seeds, out, task_options)
             for seed, path in zip(seeds, paths):
                 stored = _stored_group(path)
@@ -191,11 +176,9 @@ def plan_group(group: Group, *, resume: bool, force: bool, decode: bool = False)
     A check before a sweep starts, so that no group trains when another would be refused; its
     integrity check is the quick form unless ``decode`` (every chunk is decoded by the trainer
     itself, under the locks, before it changes anything)."""
-    driver = _driver()
-    plan = {"swingup": driver.plan_group, "swingup-pixels": driver.plan_pixel_group,
-            "ddpg": driver.plan_ddpg}[group.kind]
-    return plan(group.config, list(group.seeds), Path(group.out), resume=resume, force=force,
-                decode=decode, **group.task_options)
+    return _driver().plan_group(group.kind, group.config, list(group.seeds), Path(group.out),
+                                resume=resume, force=force, decode=decode,
+                                **group.task_options)
 
 
 def _created_by_sweep(paths: Sequence[Path], started: str | None) -> bool:
@@ -234,10 +217,10 @@ def run_group(group: Group, *, resume: bool = False, force: bool = False, flush_
         paths = group_paths(group.kind, group.config, group.seeds, out, group.task_options)
         if (force or not resume) and _created_by_sweep(paths, started):
             resume, force = True, False
-        trained = trainer_of(group.kind)(group.config, list(group.seeds), out,
-                                         resume=resume, force=force, flush_every=flush_every,
-                                         threads=threads, device=device, on_episode=on_episode,
-                                         on_flush=_chain(on_flush, push), **group.task_options)
+        trained = _driver().train_group(
+            group.kind, group.config, list(group.seeds), out, resume=resume, force=force,
+            flush_every=flush_every, threads=threads, device=device, on_episode=on_episode,
+            on_flush=_chain(on_flush, push), **group.task_options)
         if push is not None:
             # A staging copy killed after its last flush but before that push ("ahead"), then
             # resumed: training has nothing left to do and flushes nothing, so push here.

@@ -14,7 +14,8 @@ from typing import Any
 
 from volatility.errors import UsageError
 
-__all__ = ["parse_seeds", "TrainingOption", "TRAINING_OPTIONS", "TRAIN_FLAGS",
+__all__ = ["parse_seeds", "TrainingOption", "TASK_OPTIONS",
+           "training_options", "config_options", "task_options", "field_docs",
            "add_training_options", "options_for", "parse_screen", "show_screen",
            "parse_kwargs", "show_kwargs", "finite_float"]
 
@@ -69,8 +70,9 @@ class TrainingOption:
     type: Any
     help: str
     choices: tuple[Any, ...] | None = None
-    tasks: tuple[str, ...] = ("swingup", "swingup-pixels")
-    """The tasks whose learners have the setting."""
+    tasks: tuple[str, ...] = ()
+    """The ``volatility train`` words whose algorithms have the setting (in
+    :data:`TASK_OPTIONS`: the :mod:`agents.tasks` ids whose settings hold it)."""
     show: Any = None
     """The flag's text of a stored value (default ``str``), where they differ."""
 
@@ -110,11 +112,6 @@ def show_screen(value: Any) -> str:
     return f"{screen.width}x{screen.height}"
 
 
-LOW = ("swingup",)
-PIXELS = ("swingup-pixels",)
-DDPG = ("ddpg",)
-
-
 def parse_kwargs(text: str) -> dict[str, Any]:
     """``'{"hardcore": true}'`` -> the environment's keyword arguments (``--env-kwargs``)."""
     import json
@@ -135,102 +132,140 @@ def show_kwargs(value: Any) -> str:
 
     return json.dumps(value, sort_keys=True)
 
-TRAINING_OPTIONS: tuple[TrainingOption, ...] = (
-    TrainingOption("--scg-iterations", "scg_iterations", int,
-                   "swingup: SCG iterations per replay (default: CrowdQConfig's)", tasks=LOW),
-    TrainingOption("--scg-rule", "scg_rule", str, "swingup: SCG scale update (default nabney)",
-                   ("nabney", "moller"), tasks=LOW),
+SWINGUPS = ("swingup", "swingup-pixels")
+GYM = ("gym",)
+
+TASK_OPTIONS: tuple[TrainingOption, ...] = (
     TrainingOption("--restitution", "task.restitution", float,
-                   "wall restitution, 0..1 (default 0.5; 1 is elastic)"),
+                   "wall restitution, 0..1 (default 0.5; 1 is elastic)", tasks=SWINGUPS),
     TrainingOption("--physics-version", "task.version", int,
                    "simulator version: 1 (wall impacts only, as runs made before versions) or 2 "
-                   "(exact resting contact on a wall; the default)", (1, 2)),
-    TrainingOption("--sampling", "sampling", str,
-                   "swingup: replay sampling (default transitions)",
-                   ("transitions", "sequences"), tasks=LOW),
-    TrainingOption("--epsilon", "epsilon", float, "exploration rate (0.1)"),
-    TrainingOption("--steps-per-episode", "steps_per_episode", int,
-                   "steps between replay rounds (default 1000)"),
+                   "(exact resting contact on a wall; the default)", (1, 2), tasks=SWINGUPS),
     TrainingOption("--screen", "task.screen", parse_screen,
-                   "swingup-pixels: frame size WIDTHxHEIGHT (default 64x24; the authors' "
-                   "screen was 84x84)", tasks=PIXELS, show=show_screen),
+                   "frame size WIDTHxHEIGHT (default 64x24; the authors' screen was 84x84)",
+                   tasks=("swingup-pixels",), show=show_screen),
     TrainingOption("--push-force", "task.force", float,
-                   "swingup-pixels: push force in N (default 0.2, the authors' pixel "
-                   "variant; the low-dimensional task uses 0.15)", tasks=PIXELS),
-    TrainingOption("--batch-size", "batch_size", int,
-                   "swingup-pixels, ddpg: transitions each member samples per replay (pixels) or "
-                   "each critic and the actor per update (ddpg); default 128", tasks=PIXELS + DDPG),
-    TrainingOption("--adam-steps", "adam_steps", int,
-                   "swingup-pixels: Adam updates per replay (default 20)", tasks=PIXELS),
-    TrainingOption("--replays-per-episode", "replays_per_episode", int,
-                   "swingup-pixels: replays after each episode (default 5)", tasks=PIXELS),
-    TrainingOption("--learning-rate", "learning_rate", float,
-                   "swingup-pixels: Adam's step size (default 1e-3)", tasks=PIXELS),
-    TrainingOption("--evaluation-every", "evaluation_every", int,
-                   "swingup-pixels, ddpg: episodes between evaluations (default 5)",
-                   tasks=PIXELS + DDPG),
-    TrainingOption("--checkpoint-every", "checkpoint_every", int,
-                   "swingup-pixels, ddpg: keep the full weights every this many updates "
-                   "(default 1000; the decision records are kept after every update)",
-                   tasks=PIXELS + DDPG),
+                   "push force in N (default 0.2, the authors' pixel variant; the "
+                   "low-dimensional task uses 0.15)", tasks=("swingup-pixels",)),
     TrainingOption("--env", "task.env_id", str,
-                   "ddpg: the gymnasium id of an environment with Box observations and Box "
-                   "actions (default BipedalWalker-v3)", tasks=DDPG),
+                   "the gymnasium id of an environment with Box observations and Box actions "
+                   "(default BipedalWalker-v3)", tasks=GYM),
     TrainingOption("--env-kwargs", "task.kwargs", parse_kwargs,
-                   "ddpg: the environment's keyword arguments as JSON, e.g. "
-                   "'{\"hardcore\": true}'", tasks=DDPG, show=show_kwargs),
+                   "the environment's keyword arguments as JSON, e.g. '{\"hardcore\": true}'",
+                   tasks=GYM, show=show_kwargs),
     TrainingOption("--evaluation-steps", "task.evaluation_steps", int,
-                   "ddpg: steps of an evaluation episode (default: 2000 for BipedalWalker, the "
-                   "paper's; other environments their own time limit)",
-                   tasks=DDPG),
+                   "steps of an evaluation episode (default: 2000 for BipedalWalker, the "
+                   "paper's; other environments their own time limit)", tasks=GYM),
     TrainingOption("--exploration-cap", "task.exploration_cap", int,
-                   "ddpg: steps after which an exploration episode is cut (default 1600, "
-                   "the authors')", tasks=DDPG),
-    TrainingOption("--schedule", "schedule", str,
-                   "ddpg: episode (--updates-per-episode updates after each episode, the "
-                   "authors'; the default) or step (one update per step, Lillicrap's)",
-                   ("episode", "step"), tasks=DDPG),
-    TrainingOption("--updates-per-episode", "updates_per_episode", int,
-                   "ddpg: optimiser updates after each episode (default 100)", tasks=DDPG),
-    TrainingOption("--actor-learning-rate", "actor_learning_rate", float,
-                   "ddpg: the actor's Adam step size (default 1e-3, the authors'; Lillicrap "
-                   "1e-4)", tasks=DDPG),
-    TrainingOption("--critic-learning-rate", "critic_learning_rate", float,
-                   "ddpg: the critics' Adam step size (default 1e-3)", tasks=DDPG),
-    TrainingOption("--critic-weight-decay", "critic_weight_decay", float,
-                   "ddpg: L2 penalty on the critics' weights (default 1e-2, Lillicrap's)",
-                   tasks=DDPG),
-    TrainingOption("--tau", "tau", float, "ddpg: Polyak rate of the targets (default 1e-3)",
-                   tasks=DDPG),
-    TrainingOption("--gamma", "gamma", float, "ddpg: discount factor (default 0.99)",
-                   tasks=DDPG),
-    TrainingOption("--combine", "combine", str,
-                   "ddpg: how the actor combines the critics' Q (default mean, the authors')",
-                   ("mean", "median"), tasks=DDPG),
-    TrainingOption("--ou-sigma", "ou_sigma", float,
-                   "ddpg: Ornstein-Uhlenbeck noise scale (default 0.2; theta 0.15)", tasks=DDPG),
-    TrainingOption("--warmup-steps", "warmup_steps", int,
-                   "ddpg: steps of the initial actor before the first update; the probe states "
-                   "are drawn from them (default 2000)", tasks=DDPG),
-    TrainingOption("--warmup-policy", "warmup_policy", str,
-                   "ddpg: the warm-up's actions: actor (the initial actor with the noise, the "
-                   "default) or uniform (random over the bounds)", ("actor", "uniform"),
-                   tasks=DDPG),
-    TrainingOption("--probe-size", "probe_size", int,
-                   "ddpg: probe states of the decision records (default 128)", tasks=DDPG),
-    TrainingOption("--replay-capacity", "replay_capacity", int,
-                   "ddpg: transitions the replay holds (default 1e6)", tasks=DDPG),
+                   "steps after which an exploration episode is cut (default 1600, the "
+                   "authors')", tasks=GYM),
 )
-"""In the order ``volatility train --help`` lists them (besides ``--ensemble-size`` and
-``--steps``)."""
+"""The flags of a task's settings (run.json ``task.settings``), by :mod:`agents.tasks` id in
+``tasks``: a task's settings are not a learner's, so they are listed here rather than derived
+from a config dataclass."""
 
-TRAIN_FLAGS = {o.setting: o.flag for o in TRAINING_OPTIONS if "swingup" in o.tasks}
-"""Setting name -> flag, of the low-dimensional task (:func:`options_for` gives any task's)."""
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass's fields (the string literal after each field,
+    as Sphinx reads them), on one line each; its bases' too."""
+    import ast
+    import inspect
+    import textwrap
+
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        try:
+            body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        except (OSError, TypeError, IndexError, AttributeError, SyntaxError):
+            continue
+        for node, after in zip(body, body[1:]):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                    and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                    and isinstance(after.value.value, str)):
+                docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _field_type(hint: Any) -> tuple[Any, tuple[Any, ...] | None]:
+    """A flag's argument type and choices from a field's annotation (``Literal[...]``: its
+    values are the choices)."""
+    import typing
+
+    if typing.get_origin(hint) is typing.Literal:
+        values = typing.get_args(hint)
+        return type(values[0]), tuple(values)
+    return hint, None
+
+
+def _default_text(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def config_options() -> list[TrainingOption]:
+    """The flags of the registered algorithms' config fields (:attr:`AlgorithmSpec.flags
+    <agents.core.registry.AlgorithmSpec.flags>`): ``--field-name``, its type and choices from
+    the annotation, its help the field's docstring and default, for each algorithm that has it;
+    a flag several algorithms share is one option."""
+    import dataclasses
+    import typing
+
+    from agents.core.registry import algorithms
+
+    found: dict[str, dict[str, Any]] = {}
+    for spec in algorithms().values():
+        hints = typing.get_type_hints(spec.config)
+        docs = field_docs(spec.config)
+        for item in spec.flag_fields():
+            kind, choices = _field_type(hints[item.name])
+            default = item.default if item.default is not dataclasses.MISSING else None
+            doc = docs.get(item.name, item.name.replace("_", " ")).rstrip(".")
+            if kind is not bool:
+                doc += f" (default {_default_text(default)})"
+            entry = found.setdefault(item.name, {"type": kind, "choices": choices, "helps": {}})
+            entry["helps"].setdefault(doc, []).append(spec.word)
+    options = []
+    for name, entry in found.items():
+        helps = "; ".join(f"{', '.join(words)}: {doc}" for doc, words in entry["helps"].items())
+        words = tuple(w for ws in entry["helps"].values() for w in ws)
+        options.append(TrainingOption("--" + name.replace("_", "-"), name, entry["type"],
+                                      helps.replace("``", "").replace("%", "%%"),
+                                      entry["choices"], tasks=words))
+    return options
+
+
+def task_options() -> list[TrainingOption]:
+    """:data:`TASK_OPTIONS` with their ``tasks`` as the words of the algorithms that train on
+    those tasks (an option no registered algorithm takes is left out)."""
+    import dataclasses
+
+    from agents.core.registry import algorithms
+
+    out = []
+    for option in TASK_OPTIONS:
+        words = tuple(s.word for s in algorithms().values() if s.task in option.tasks)
+        if words:
+            out.append(dataclasses.replace(option, tasks=words,
+                                           help=f"{', '.join(words)}: {option.help}"))
+    return out
+
+
+def training_options() -> list[TrainingOption]:
+    """Every setting of a training run that ``volatility train`` takes as a flag (besides
+    ``--ensemble-size`` and ``--steps``): the tasks' settings (the environment is named
+    first), then the algorithms' config fields, in the order ``volatility train --help`` lists
+    them."""
+    return [*task_options(), *config_options()]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "TRAINING_OPTIONS":  # computed: an algorithm registered later has its flags
+        return tuple(training_options())
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def options_for(task: str) -> dict[str, TrainingOption]:
     """Setting name -> option, of the options ``volatility train TASK`` takes."""
-    return {o.setting: o for o in TRAINING_OPTIONS if task in o.tasks}
+    return {o.setting: o for o in training_options() if task in o.tasks}
 
 
 def finite_float(text: str) -> float:
@@ -246,9 +281,13 @@ def finite_float(text: str) -> float:
 
 
 def add_training_options(parser: argparse.ArgumentParser) -> None:
-    """Add every :data:`TRAINING_OPTIONS` flag to ``parser`` (default ``None``: not given; a
-    float flag must be finite)."""
-    for option in TRAINING_OPTIONS:
+    """Add every :func:`training_options` flag to ``parser`` (default ``None``: not given; a
+    float flag must be finite; a ``bool`` field is a switch)."""
+    for option in training_options():
+        if option.type is bool:
+            parser.add_argument(option.flag, action="store_true", default=None,
+                                help=option.help)
+            continue
         kind = finite_float if option.type is float else option.type
         parser.add_argument(option.flag, type=kind, default=None, help=option.help,
                             choices=list(option.choices) if option.choices else None)

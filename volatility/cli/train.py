@@ -11,34 +11,16 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from agents.algorithms.crowddqn import CrowdDQNConfig
-from agents.algorithms.crowdq import CrowdQConfig
-from agents.algorithms.ddpg import DDPGConfig
-from agents.core.driver import (
-    EpisodeProgress,
-    check_device,
-    train_ddpg,
-    train_pixels,
-    train_swingup,
-)
+from agents.core.driver import EpisodeProgress, check_device, train_group
+from agents.core.registry import AlgorithmSpec, algorithm, algorithms
 from agents.core.store import RunStoreError
 from agents.core.sweep import default_group_size, group_names, run_sweep, staged, sweep_groups
 from agents.core.sweep import plan_group as plan_sweep_group
-from agents.tasks.swingup import SwingUpPhysics
 from volatility.cli.allow import add_allow_flag, env_modules
-from volatility.cli.flags import (
-    TRAINING_OPTIONS,
-    add_training_options,
-    output_path,
-    parse_seeds,
-)
+from volatility.cli.flags import add_training_options, output_path, parse_seeds, training_options
 from volatility.cli.train_memory import allocation_failure, check_training_memory
 from volatility.data.records import printable
 from volatility.errors import UsageError
-
-CONFIGS = {"swingup": CrowdQConfig, "swingup-pixels": CrowdDQNConfig, "ddpg": DDPGConfig}
-"""What ``volatility train`` trains: each word's learner configuration (crowd Q-learning by SCG;
-the crowd DQN from pixels; DDPG with a crowd of critics on a gymnasium Box environment)."""
 
 MAX_THREADS = 256
 """The most torch threads ``--threads`` accepts (far more crashes torch's thread pool)."""
@@ -47,29 +29,26 @@ MAX_THREADS = 256
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``train`` subcommand to ``subparsers`` (of
     :func:`volatility.cli.main.build_parser`)."""
+    specs = algorithms()
+    words = list(specs)
     train = subparsers.add_parser(
         "train",
         help="train crowd ensembles (one run directory per ensemble size and seed)",
         description="Train crowd ensembles: every ensemble size in turn, every optimiser update "
-        "checkpointed into OUT. swingup: the low-dimensional crowd Q-learner (SCG; all seeds of "
-        "a size in lockstep); swingup-pixels: the crowd DQN from two grey frames (shared "
-        "convolutional trunk, Adam; decisions on a probe grid after every update, full weights "
-        "every --checkpoint-every updates); ddpg: DDPG with a crowd of critics on a gymnasium "
-        "environment with Box actions (--env, default BipedalWalker-v3; one seed after "
-        "another; the actor's action and every critic's Q on a probe set after every update, "
-        "full weights every --checkpoint-every updates).",
+        "checkpointed into OUT. " + "; ".join(f"{w}: {s.summary}" for w, s in specs.items())
+        + ". Each algorithm's flags are named by the algorithms they apply to.",
     )
-    train.add_argument("task", choices=list(CONFIGS),
-                       help="what to train: swingup (low-dimensional), swingup-pixels (from "
-                       "frames) or ddpg (a crowd of critics; the environment by --env)")
+    train.add_argument("task", choices=words,
+                       help=f"what to train: {', '.join(words)} (the registered algorithms, "
+                       "agents.core.registry)")
     train.add_argument("--ensemble-size", type=int, nargs="+", default=[10], metavar="N",
                        help="ensemble sizes N_e, trained one after another (default 10)")
     train.add_argument("--seeds", nargs="+", default=["0"], metavar="S",
                        help="seeds: a range 0-29, a list 0,1,2 or several values (default 0)")
+    budgets = ", ".join(f"{w} {s.config().total_steps}" for w, s in specs.items())
     train.add_argument("--steps", type=int, default=None,
-                       help="training steps per run (default: swingup 300000, swingup-pixels "
-                       "1500000, ddpg 1000000, the paper's budgets; ddpg stops at the end of the "
-                       "episode that reaches it)")
+                       help=f"training steps per run (default: {budgets}, the paper's budgets; "
+                       "ddpg stops at the end of the episode that reaches it)")
     train.add_argument("--out", default="runs", type=output_path,
                        help="folder of run directories (default runs), or a URL such as "
                        "s3://bucket/runs (trained into a local staging copy, pushed after every "
@@ -78,9 +57,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                        help="continue unfinished runs from their last flush (bit-identical)")
     train.add_argument("--force", action="store_true", help="replace existing runs")
     add_training_options(train)
-    train.add_argument("--record-q", action="store_true",
-                       help="swingup-pixels: record every member's Q of every action on the "
-                       "probe grid after every update too (float16), not only the greedy actions")
     train.add_argument("--flush-every", type=int, default=10,
                        help="episodes between flushes to disk (default 10)")
     train.add_argument("--threads", type=int, default=None,
@@ -109,88 +85,41 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _check_task_options(args: argparse.Namespace) -> None:
     """Refuse options of another task's learner (``--scg-iterations`` for swingup-pixels...)."""
     task = getattr(args, "task", "swingup")
-    for option in TRAINING_OPTIONS:
+    for option in training_options():
         if task not in option.tasks and getattr(args, option.dest, None) is not None:
             raise UsageError(f"{option.flag} does not apply to {task} (it is a setting of "
                              f"{' and '.join(option.tasks)})")
-    if task != "swingup-pixels" and getattr(args, "record_q", False):
-        raise UsageError(f"--record-q does not apply to {task} (its runs keep every update's "
-                         "weights)")
 
 
 def config_from_args(args: argparse.Namespace, ensemble_size: int):
-    """The task's learner config (:class:`CrowdQConfig` for swingup, :class:`CrowdDQNConfig` for
-    swingup-pixels) with the command line's overrides; UsageError if invalid."""
-    task = getattr(args, "task", "swingup")
+    """The task's learner config (its algorithm's config dataclass,
+    :attr:`agents.core.registry.AlgorithmSpec.config`) with the command line's overrides;
+    UsageError if invalid."""
+    spec = algorithm(getattr(args, "task", "swingup"))
     _check_task_options(args)
-    overrides = {"ensemble_size": ensemble_size,
-                 "total_steps": args.steps if args.steps is not None
-                 else (300_000 if task == "swingup" else None)}
-    for option in TRAINING_OPTIONS:
-        if task in option.tasks and not option.setting.startswith("task."):
+    overrides = {"ensemble_size": ensemble_size, "total_steps": args.steps}
+    for option in training_options():
+        if spec.word in option.tasks and not option.setting.startswith("task."):
             overrides[option.setting] = getattr(args, option.dest, None)
-    if getattr(args, "record_q", False):
-        overrides["record_q"] = True
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    if task != "swingup":
-        try:
-            return CONFIGS[task](**overrides)
-        except ValueError as error:
-            raise UsageError(f"invalid option: {error}") from None
-    if overrides.get("sampling") == "sequences":
-        # A sequence replay draws one whole stored episode: the batch is the episode.
-        overrides["batch_size"] = overrides.get("steps_per_episode",
-                                                CrowdQConfig.steps_per_episode)
     try:
-        return CrowdQConfig(**overrides)
+        return spec.build_config({k: v for k, v in overrides.items() if v is not None})
     except ValueError as error:
         raise UsageError(f"invalid option: {error}") from None
 
 
-def gym_settings(args: argparse.Namespace) -> dict:
-    """The gym task's settings (``env_id``, ``kwargs``, ``evaluation_steps``,
-    ``exploration_cap``) from ``--env``, ``--env-kwargs``, ``--evaluation-steps`` and
-    ``--exploration-cap``; UsageError for an environment DDPG cannot train (a discrete-action
-    one, an unknown id) or a malformed value."""
-    import agents.tasks
-
-    given = {"env_id": args.env, "kwargs": args.env_kwargs,
-             "evaluation_steps": args.evaluation_steps, "exploration_cap": args.exploration_cap}
+def task_settings(args: argparse.Namespace, spec: AlgorithmSpec) -> dict:
+    """The settings of ``spec``'s task (run.json ``task.settings``) with the command line's
+    task flags (``--restitution``, ``--screen``, ``--env``...); UsageError for settings the
+    task refuses (an environment DDPG cannot train, a malformed value)."""
+    options = [o for o in training_options()
+               if spec.word in o.tasks and o.setting.startswith("task.")]
+    given = {o.setting[len("task."):]: getattr(args, o.dest, None) for o in options}
+    given = {k: dict(v) if isinstance(v, dict) else v for k, v in given.items() if v is not None}
     try:
-        return agents.tasks.get("gym", {k: v for k, v in given.items()
-                                        if v is not None}).settings()
+        return spec.task_settings(given)
     except (TypeError, ValueError) as error:
-        raise UsageError(f"--env: {error}") from None
-
-
-def physics_from_args(args: argparse.Namespace) -> SwingUpPhysics:
-    """The swing-up's :class:`SwingUpPhysics` (the task's settings) with the command line's
-    ``--restitution`` and ``--physics-version``; UsageError if invalid."""
-    overrides = {"restitution": args.restitution, "version": args.physics_version}
-    try:
-        return dataclasses.replace(SwingUpPhysics(),
-                                   **{k: v for k, v in overrides.items() if v is not None})
-    except ValueError as error:
-        raise UsageError(f"invalid option: {error}") from None
-
-
-def pixel_settings(args: argparse.Namespace) -> dict:
-    """The swing-up-from-pixels task's settings (physics and screen) with the command line's
-    ``--push-force``, ``--restitution``, ``--physics-version`` and ``--screen``; UsageError if
-    invalid."""
-    import agents.tasks
-
-    settings = agents.tasks.get("swingup-pixels").settings()
-    for key, value in (("force", args.push_force), ("restitution", args.restitution),
-                       ("version", args.physics_version)):
-        if value is not None:
-            settings[key] = value
-    if args.screen is not None:
-        settings["screen"] = dict(args.screen)  # the window fitted to this size
-    try:
-        return agents.tasks.get("swingup-pixels", settings).settings()
-    except (TypeError, ValueError) as error:
-        raise UsageError(f"invalid option: {error}") from None
+        where = "--env" if any(o.flag == "--env" for o in options) else "invalid option"
+        raise UsageError(f"{where}: {error}") from None
 
 
 def check_out(out: Path) -> None:
@@ -242,14 +171,11 @@ def _run_training(args: argparse.Namespace) -> int:
     out = Path(args.out) if remote_url is None else remote_url
     if remote_url is None:
         check_out(out)
-    settings = gym_settings(args) if args.task == "ddpg" else None  # the env first: it names
-    configs = [config_from_args(args, n) for n in sizes]        # the worse problem
-    if args.task == "ddpg":
-        task_options, trainer = {"settings": settings}, train_ddpg
-    elif args.task == "swingup-pixels":
-        task_options, trainer = {"settings": pixel_settings(args)}, train_pixels
-    else:
-        task_options, trainer = {"physics": physics_from_args(args)}, train_swingup
+    spec = algorithm(args.task)
+    _check_task_options(args)
+    settings = task_settings(args, spec)  # the task first: an env it cannot train is the
+    configs = [config_from_args(args, n) for n in sizes]  # worse problem
+    task_options = {"settings": settings}
     workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
     distributed = workers is not None or scheduler is not None
     if workers is not None and scheduler is not None:
@@ -262,8 +188,8 @@ def _run_training(args: argparse.Namespace) -> int:
         raise UsageError(f"--seeds-per-group must be >= 1, got {group_size}")
     if distributed and args.threads is None:
         args.threads = 1  # one task per single-threaded worker process
-    if args.task == "ddpg" and args.threads is None:
-        args.threads = 1  # small matmuls and a Python environment: one thread is fastest
+    if args.threads is None:
+        args.threads = spec.threads  # ddpg's: one (small matmuls and a Python environment)
     with contextlib.ExitStack() as stack:
         client = None
         if scheduler is not None:  # its size sets the default chunk
@@ -272,7 +198,7 @@ def _run_training(args: argparse.Namespace) -> int:
             group_size = default_group_size(
                 len(seeds), workers if client is None else _worker_count(client))
         check_training_memory(args.task, configs, min(group_size or len(seeds), len(seeds)),
-                              task_options.get("settings"))
+                              settings)
         local = out if remote_url is None else _pull_for_planning(
             remote_url, args.task, configs, seeds, task_options, force=args.force)
         groups = sweep_groups(args.task, configs, seeds, local, group_size=group_size,
@@ -295,7 +221,7 @@ def _run_training(args: argparse.Namespace) -> int:
             _train_on_cluster(client, groups, configs, out, str(device), options,
                               progress=not args.no_progress)
         else:
-            _train_serially(groups, configs, out, device, options, trainer,
+            _train_serially(groups, configs, out, device, options, spec,
                             progress=not args.no_progress)
     return 0
 
@@ -368,7 +294,7 @@ def _worker_count(client) -> int:
         return 1
 
 
-def _train_serially(groups, configs, out, device, options, trainer, *, progress: bool) -> None:
+def _train_serially(groups, configs, out, device, options, spec, *, progress: bool) -> None:
     """Every group in this process, one after another, each with its progress bar."""
     for config in configs:
         started = time.perf_counter()
@@ -378,7 +304,7 @@ def _train_serially(groups, configs, out, device, options, trainer, *, progress:
                 with staged(group, force=options["force"]) as (folder, push):
                     paths += train_with_progress(config, list(group.seeds), folder,
                                                  device=device, progress=progress,
-                                                 trainer=trainer, on_flush=push, **options,
+                                                 kind=spec.word, on_flush=push, **options,
                                                  **group.task_options)
             except RunStoreError as error:
                 raise UsageError(str(error)) from None
@@ -432,15 +358,16 @@ def _train_on_cluster(client, groups, configs, out, device, options, *, progress
 
 
 def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
-                        trainer=train_swingup, **options) -> list:
-    """``trainer`` (:func:`agents.core.driver.train_swingup` or
-    :func:`agents.core.driver.train_pixels`) with a progress bar (steps, steps/s, solved seeds,
-    the range of the latest evaluation returns)."""
+                        kind: str = "swingup", **options) -> list:
+    """:func:`agents.core.driver.train_group` of the algorithm ``kind`` with a progress bar
+    (steps, steps/s, solved seeds, the range of the latest evaluation returns; a bar per seed
+    where seeds train one after another)."""
+    lockstep = algorithm(kind).lockstep
     bar = tqdm(total=config.total_steps, unit="step", unit_scale=True, dynamic_ncols=True,
                desc=f"N_e={config.ensemble_size} x {len(seeds)} seeds", disable=not progress)
 
     def show(p: EpisodeProgress) -> None:
-        if trainer is not train_ddpg and bar.n == 0 and p.step > config.steps_per_episode:
+        if lockstep and bar.n == 0 and p.step > config.steps_per_episode:
             # A resumed run: start the bar where it left off, so the rate counts only new steps.
             bar.n = bar.initial = p.step - config.steps_per_episode
         bar.update(min(p.step, config.total_steps) - bar.n)
@@ -451,7 +378,7 @@ def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
             post["flush"] = f"{p.flush_seconds:.2f}s"
         bar.set_postfix(post, refresh=False)
 
-    if trainer is train_ddpg:  # one seed after another: a bar per seed
+    if not lockstep:  # one seed after another: a bar per seed
         def next_seed(seed: int) -> None:
             bar.reset(total=config.total_steps)
             bar.set_postfix({}, refresh=False)
@@ -459,6 +386,6 @@ def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
 
         options["on_seed"] = next_seed
     try:
-        return trainer(config, seeds, out, on_episode=show, **options)
+        return train_group(kind, config, seeds, out, on_episode=show, **options)
     finally:
         bar.close()

@@ -30,54 +30,20 @@ def physical_memory() -> int | None:
         return None
 
 
-def _mlp_parameters(sizes: Sequence[int]) -> int:
-    return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
-
-
 def training_bytes(task: str, config: Any, seeds: int, settings: dict | None = None) -> int:
     """A lower bound on the bytes one group of ``seeds`` seeds of ``config`` holds while it
-    trains ``task`` (``settings``: the task's, for swingup-pixels and ddpg)."""
-    import agents.tasks
+    trains the algorithm ``task`` (``settings``: its task's): the algorithm's own estimate
+    (:attr:`agents.core.registry.AlgorithmSpec.memory`), 0 where it gives none."""
+    from agents.core.registry import algorithm
 
-    members = int(config.ensemble_size)
-    if task == "swingup":  # float64 weights and their gradient, per seed and member
-        state = agents.tasks.get("swingup").state_dim
-        return seeds * members * _mlp_parameters([state + 1, *config.hidden, 1]) * 8 * 2
-    if task == "swingup-pixels":  # float32 heads and Adam's two moments; the frames
-        from agents.core.convnets import conv_output_shape
-
-        spec = agents.tasks.get("swingup-pixels", settings)
-        channels, height, width = (int(v) for v in spec.observation_shape)
-        try:
-            c, rows, cols = conv_output_shape(height, width, config.conv)
-        except ValueError:
-            return 0  # refused where the network is built, with its own message
-        actions = len(spec.action_values)
-        head = _mlp_parameters([c * rows * cols, *config.hidden, actions])
-        probes = 1
-        for _, _, points in spec.grid.values():
-            probes *= int(points)
-        frames = (probes + seeds + int(config.batch_size)) * channels * height * width * 4
-        return seeds * members * head * 4 * 3 + frames
-    if task == "ddpg":  # the critics and Adam's moments; the replay and a batch (float32)
-        spec = agents.tasks.get("gym", settings)
-        state, action = int(spec.state_dim), int(spec.action_dim)
-        critics = _mlp_parameters([state + action, *config.hidden, 1])
-        capacity = min(int(config.replay_capacity),
-                       int(config.total_steps) + int(spec.exploration_steps))
-        replay = capacity * (2 * state + action + 2) * 4
-        batch = int(config.batch_size) * (2 * state + action + 2 + members * sum(config.hidden)) * 4
-        return members * critics * 4 * 3 + replay + batch
-    return 0
+    memory = algorithm(task).memory
+    return 0 if memory is None else int(memory(config, seeds, settings))
 
 
 def _flags(task: str) -> str:
-    return {"swingup": "a smaller --ensemble-size, or fewer seeds per group with "
-                       "--seeds-per-group",
-            "swingup-pixels": "a smaller --ensemble-size, --screen or --batch-size, or fewer "
-                              "seeds per group with --seeds-per-group",
-            "ddpg": "a smaller --ensemble-size, --batch-size or --replay-capacity, or fewer "
-                    "--steps"}[task]
+    from agents.core.registry import algorithm
+
+    return algorithm(task).smaller
 
 
 def check_training_memory(task: str, configs: Sequence[Any], group_seeds: int,

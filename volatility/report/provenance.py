@@ -16,7 +16,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 __all__ = ["analysis_command", "quoted_command", "train_commands", "training_provenance",
-           "seed_ranges", "TRAIN_WORDS"]
+           "seed_ranges"]
 
 
 def quoted_command(argv: Iterable[object], what: str = "this analysis's command line") -> str:
@@ -69,30 +69,6 @@ def seed_ranges(seeds) -> str:
     return ",".join(parts)
 
 
-def _learners() -> dict[tuple[str, str], tuple[type, str]]:
-    """(task, algorithm) -> (the learner's config class, the Python function that trains it
-    with settings ``volatility train`` has no flag for), for the runs ``volatility train``
-    writes."""
-    from agents.algorithms.crowddqn import CrowdDQNConfig
-    from agents.algorithms.crowdq import CrowdQConfig
-    from agents.algorithms.ddpg import DDPGConfig
-    from agents.core.driver import (
-        ALGORITHM,
-        DDPG_ALGORITHM,
-        PIXELS_ALGORITHM,
-        PIXELS_TASK,
-        TASK,
-    )
-
-    return {(TASK, ALGORITHM): (CrowdQConfig, "agents.core.driver.train_swingup"),
-            (PIXELS_TASK, PIXELS_ALGORITHM): (CrowdDQNConfig, "agents.core.driver.train_pixels"),
-            ("gym", DDPG_ALGORITHM): (DDPGConfig, "agents.core.driver.train_ddpg")}
-
-
-TRAIN_WORDS = {"gym": "ddpg"}
-"""The ``volatility train`` word of a task whose word is not its id (a gym task trains DDPG)."""
-
-
 def _setting(config: dict, task_settings: dict, name: str) -> object:
     """The value of a dotted setting (``batch_size``, ``task.screen``) of a run, unflattened."""
     if name.startswith("task."):
@@ -104,15 +80,16 @@ def train_commands(runs) -> list[str]:
     """The ``volatility train`` command of each configuration (and folder) of ``runs``, or a
     comment line where ``volatility train`` cannot write such runs.
 
-    ``volatility train TASK`` writes the runs of ``swingup`` (crowdq) and ``swingup-pixels``
-    (crowddqn); ``volatility train ddpg --env ID`` those of the task ``gym`` (ddpg). A flag is
+    ``volatility train WORD`` writes the runs of each registered algorithm
+    (:func:`agents.core.registry.algorithm_of_run` finds it from the run's task id and
+    algorithm: ``swingup`` crowdq, ``swingup-pixels`` crowddqn, ``ddpg --env ID`` the task
+    ``gym``'s ddpg). A flag is
     given for every setting (the learner's ``config`` and the task's settings, as
     :func:`agents.core.driver.run_settings` names them) that differs from the learner's
     default config and the task's default settings and that ``volatility train TASK``
     has a flag for (:func:`volatility.cli.flags.options_for`); settings that differ and have
-    none follow the command in a comment (train those with the driver's Python function,
-    :func:`agents.core.driver.train_swingup`, :func:`~agents.core.driver.train_pixels` or
-    :func:`~agents.core.driver.train_ddpg`).
+    none follow the command in a comment (train those with the algorithm's Python function,
+    :attr:`agents.core.registry.AlgorithmSpec.python`).
 
     The lines are safe to paste into a shell: every value from run.json or a path is quoted
     (:func:`volatility.report.page.shell_join`); a command with a value holding a control character
@@ -120,10 +97,10 @@ def train_commands(runs) -> list[str]:
     """
     import agents.tasks
     from agents.core.driver import run_settings
+    from agents.core.registry import algorithm_of_run
     from volatility.cli.flags import options_for
     from volatility.report.page import shell_comment, shell_join
 
-    learners = _learners()
     lines: list[str] = []
     for label, members in runs.groups.items():
         by_parent: dict[Path, list] = {}
@@ -133,28 +110,22 @@ def train_commands(runs) -> list[str]:
             first = group[0]
             seeds = seed_ranges(r.seed for r in group)
             where = f"{label} (seeds {seeds}, in {parent})"
-            learner = learners.get((first.task, first.algorithm))
-            if learner is None:
+            spec = algorithm_of_run(first.task, first.algorithm)
+            if spec is None:
                 lines.append(shell_comment(f"{where}: written by another tool (algorithm "
                                            f"{first.algorithm}, task {first.task}), not by "
                                            "volatility train"))
                 continue
-            config_class, function = learner
-            defaults = config_class().to_dict()
+            defaults = spec.config().to_dict()
             default_task = agents.tasks.get(first.task).settings()
             default = run_settings(defaults, default_task)
             config = first.config
             task_settings = dict(first.task_spec.settings)
-            word = TRAIN_WORDS.get(first.task, first.task)
-            options = options_for(word)
-            argv = ["volatility", "train", word, "--ensemble-size",
+            options = options_for(spec.word)
+            argv = ["volatility", "train", spec.word, "--ensemble-size",
                     str(first.ensemble_size), "--seeds", seeds, "--steps",
                     str(config.get("total_steps", defaults["total_steps"]))]
             flagged = {"seed", "ensemble_size", "total_steps", *options}
-            if "record_q" in defaults:  # a switch of its own (--record-q)
-                flagged.add("record_q")
-                if config.get("record_q"):
-                    argv.append("--record-q")
             unflagged = []
             for key, value in run_settings(config, task_settings).items():
                 if key in flagged or any(key.startswith(f"{o}.") for o in options):
@@ -165,6 +136,9 @@ def train_commands(runs) -> list[str]:
                 value = _setting(config, task_settings, name)
                 if value is None or (value == _setting(defaults, default_task, name)
                                      and name != "task.env_id"):  # the env is always named
+                    continue
+                if option.type is bool:  # a switch: given where true
+                    argv += [option.flag] if value else []
                     continue
                 argv += _option(option.flag, option.show(value) if option.show else value)
             argv += _option("--out", parent)
@@ -178,7 +152,7 @@ def train_commands(runs) -> list[str]:
             if unflagged:
                 lines.append(shell_comment(f"  {label} also sets {', '.join(unflagged)}: "
                                            "volatility train has no flag for these (use "
-                                           f"{function})"))
+                                           f"{spec.python})"))
     return lines
 
 
