@@ -1,5 +1,6 @@
-"""Figures 4a, 4b and 5 of DDPG runs (`volatility plot`), from hand-made evaluation records in
-the run format: returns and solving against training episodes, and the solutions Figure 5 draws."""
+"""Figures 4a, 4b and 5 (`volatility plot`: volatility.stats.episodes, volatility.plots.episodes)
+from hand-made evaluation records in the run format: returns and solving against training
+episodes, the solutions Figure 5 draws, and the figures chosen by what the records hold."""
 
 import json
 from pathlib import Path
@@ -13,9 +14,9 @@ import pytest  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from volatility.cli.main import main  # noqa: E402
-from volatility.plots import ddpg as dp  # noqa: E402
-from volatility.report.figures import draw_training_figures  # noqa: E402
-from volatility.stats import ddpg as td  # noqa: E402
+from volatility.plots import episodes as dp  # noqa: E402
+from volatility.report.figures import FIGURE_SETS, draw_training_figures, figure_set  # noqa: E402, E501
+from volatility.stats import episodes as td  # noqa: E402
 
 NAMES = ["hull_angle", "hull_angular_velocity", "hull_velocity_x", "hull_velocity_y",
          "hip1_angle", "hip1_speed", "knee1_angle", "knee1_speed", "leg1_contact",
@@ -201,7 +202,8 @@ def test_plot_options_and_refusals(runs, tmp_path, capsys):
         "counts": {"evaluations": 1, "evaluation_bytes": len(line)}}))
     assert main(["plot", str(runs), "--out", str(tmp_path / "mix"), "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "mix 4 DDPG run(s)" in err and "with 1 other(s)" in err and len(err.splitlines()) == 1
+    assert "mix 4 run(s) with the episodes figures" in err and "with 1 other(s) (steps)" in err
+    assert len(err.splitlines()) == 1
     assert not (tmp_path / "mix").exists()
 
 
@@ -217,3 +219,28 @@ def test_solved_comes_from_the_records_or_the_threshold(tmp_path):
     assert curves["first_solve_episode"].values.tolist() == [-1, 10]
     assert curves["solved_threshold"].values.tolist() == [300.0, 300.0]
     assert curves["solution_episode"].values.tolist() == [10]
+
+
+def test_the_figures_are_chosen_by_what_the_records_hold_not_the_algorithm(tmp_path, capsys):
+    """A learner of another name whose evaluations hold episodes and their rewards gets Figures
+    4a, 4b and 5; a run called DDPG whose records hold no rewards gets the step figures."""
+    other = tmp_path / "other"
+    for seed in (0, 1):
+        run = write_run(other, 2, seed, [record(2, seed, e, 100.0 * e) for e in EPISODES])
+        meta = json.loads((run / "run.json").read_text())
+        meta.update(algorithm="my-own-learner", decision_model={"kind": "mlp"},
+                    action_space={"kind": "discrete", "values": [0.0, 1.0]})
+        (run / "run.json").write_text(json.dumps(meta))
+    assert figure_set(other) is FIGURE_SETS[0] and FIGURE_SETS[0].name == "episodes"
+    assert main(["plot", str(other), "--out", str(tmp_path / "a"), "--no-progress",
+                 "--solutions-after", "0"]) == 0
+    assert {"fig4a.png", "fig4b.png", "fig5.png"} <= {p.name for p in (tmp_path / "a").iterdir()}
+    plain = tmp_path / "plain"
+    for seed in (0, 1):  # algorithm "ddpg", decision model "ddpg", but no rewards recorded
+        write_run(plain, 2, seed, [{k: v for k, v in record(2, seed, e, 10.0 * e).items()
+                                    if k != "rewards"} for e in EPISODES])
+    write_run(plain, 3, 0, [])  # no evaluation yet: goes with the others
+    assert figure_set(plain).name == "steps"
+    assert main(["plot", str(plain), "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    capsys.readouterr()
+    assert {"fig1a.png", "fig1b.png", "fig2.png"} <= {p.name for p in (tmp_path / "b").iterdir()}

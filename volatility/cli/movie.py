@@ -5,11 +5,11 @@ windows found before anything is computed; the movie is written beside its desti
 renamed into place, while this process holds the writer lock of the destination's folder (the
 one ``analyze`` and ``plot`` hold), so a second writer of that folder is refused in one line.
 
-A DDPG run gets :func:`volatility.plots.walker_movie.walker_movie` instead: one evaluation
-episode re-simulated from its checkpoint, the walker beside its action and critic-spread traces.
-A discrete-action run of a gymnasium environment (task ``gym-discrete``: Stable-Baselines3 DQN
-runs) gets :func:`volatility.plots.gym_movie.gym_movie`: one greedy episode, the environment's
-frame beside the decision map with the agent's path.
+The run's canvas (:func:`volatility.plots.movies.canvas_of`: from how its task is driven and its
+decision space) says which options apply: a gymnasium run with box actions (DDPG, SB3 SAC/TD3)
+gets one evaluation episode re-simulated from its checkpoint, the walker beside its action and
+critic-spread traces; one with discrete actions (SB3 DQN) one greedy episode, the environment's
+frame beside the decision map with the agent's path; other options are refused in one line.
 """
 
 from __future__ import annotations
@@ -32,11 +32,12 @@ MAX_FRAMES = 2000
 STEPS, FPS = 120, 15.0
 """The default frames and frame rate of a swing-up movie (a DDPG run's: the whole evaluation
 episode, at the environment's rate)."""
-WALKER_ONLY = {"compare": "--compare", "window": "--window", "grid": "--grid",
-               "fixed": "--fixed", "vmax": "--vmax"}
-"""Options of the decision-map movies that a DDPG run's movie has no use for."""
-GYM_UNUSED = {"compare": "--compare", "window": "--window", "vmax": "--vmax"}
-"""Options that a gym-discrete run's movie has no use for."""
+FLAGS = {"compare": ("compare", "--compare"), "window": ("window", "--window"),
+         "grid": ("grid", "--grid"), "fixed": ("grid", "--fixed"), "vmax": ("vmax", "--vmax"),
+         "decisions": ("decisions", "--decisions"), "slice": ("slice", "--slice fixed"),
+         "evaluation": ("evaluation", "--evaluation")}
+"""Flags given (not at their defaults) -> the option of :func:`volatility.movie` they set and
+how they are named; a canvas without that option refuses them."""
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -204,15 +205,15 @@ def run_movie(args: argparse.Namespace) -> int:
 
 
 def _run_movie(args: argparse.Namespace) -> int:
-    from volatility.data.grid import StateGrid
+    import sys
+    import warnings
+
     from volatility.data.outputs import clean_stale, output_lock
     from volatility.data.records import RunError
     from volatility.data.runs import open_run
-    from volatility.data.windows import EmptyWindowError, NeverSolvedError, parse_window
-    from volatility.plots.movies import movie
-    from volatility.plots.video import MovieWriteError
-    from volatility.stats.ddpg import is_ddpg
-    from volatility.stats.slices import SLICE_GRID
+    from volatility.data.windows import parse_window
+    from volatility.plots.movies import canvas_of, movie
+    from volatility.stats.rollout import ResimulationWarning
 
     _check(args)
     window = None
@@ -223,180 +224,104 @@ def _run_movie(args: argparse.Namespace) -> int:
             raise UsageError(f"--window: {error}") from None
     try:
         first = open_run(args.run)
-    except RunError as error:
+        canvas = canvas_of(first)
+    except (RunError, ValueError) as error:
         raise UsageError(str(error)) from None
-    if is_ddpg(first.meta):
-        return _walker_movie(args, first)
-    if first.task == "gym-discrete":
-        return _gym_movie(args, first)
-    if args.evaluation is not None:
-        raise UsageError("--evaluation chooses the evaluation episode of a DDPG run's movie; "
-                         f"{first.name} is not a DDPG run: choose its checkpoint with --update")
-    args.steps = STEPS if args.steps is None else args.steps
-    args.fps = FPS if args.fps is None else args.fps
+    given = [flag for key, (option, flag) in FLAGS.items()
+             if option not in canvas.OPTIONS and getattr(args, key) not in (None, False, "follow")]
+    if given:
+        raise UsageError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply "
+                         f"to the movie of {first.name} ({canvas.DESCRIPTION}): {canvas.CHOOSE}")
+    if args.evaluation is not None and args.update != "last":
+        raise UsageError("give --evaluation or --update, not both: each chooses the episode")
     try:
         runs = [first, *(open_run(p) for p in args.compare or [])]
     except RunError as error:
         raise UsageError(str(error)) from None
     out, fmt = _destination(args, runs)
-    grid = None
-    if args.grid or args.fixed or args.decisions or args.slice == "fixed":
-        following = args.slice == "follow" and not args.decisions
-        default = SLICE_GRID if following else None
-        try:
-            grid = StateGrid.parse(args.grid or default, args.fixed, runs[0].state_variables)
-        except ValueError as error:
-            raise UsageError(f"--grid/--fixed: {error}") from None
+    try:
+        grid = canvas.grid_from_flags(runs[0], args.grid, args.fixed, args.slice, args.decisions)
+    except ValueError as error:
+        raise UsageError(f"--grid/--fixed: {error}") from None
     info: dict = {}
-    with output_lock(out.parent):  # the folder's lock, as analyze and plot hold it
+    with output_lock(out.parent), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResimulationWarning)
         clean_stale(out.parent)  # what killed writers left there (a movie's temporary file)
-        try:
+        with _movie_faults(runs, out, window):
             path = movie(runs[0], out, runs[1:] or None, steps=args.steps,
                          update=args.update if args.update == "last" else int(args.update),
-                         window=window, slice=args.slice, grid=grid, vmax=args.vmax,
-                         decisions=args.decisions, every=args.every, fps=args.fps, format=fmt,
-                         width=args.width, threads=args.threads,
+                         evaluation=args.evaluation, window=window, slice=args.slice,
+                         grid=grid, vmax=args.vmax, decisions=args.decisions, every=args.every,
+                         fps=args.fps, format=fmt, width=args.width, threads=args.threads,
                          progress=not args.no_progress, info=info)
-        except NeverSolvedError as error:
-            raise UsageError(f"{error}: choose --window all or --window A:B") from None
-        except EmptyWindowError as error:
-            raise UsageError(_empty_window(error, runs, window)) from None
-        except MovieWriteError as error:  # only writing the file says "cannot write"
-            raise UsageError(_write_failure(out, error)) from None
-        except (RunError, ValueError) as error:
-            raise UsageError(str(error)) from None
-        except OSError as error:  # anything else is reading: a run's store
-            names = ", ".join(str(r.path) for r in runs)
-            raise UsageError(f"cannot read {names} ({error.strerror or error}): a read error; "
-                             "nothing was written") from None
-    print(printable(f"wrote {path}: {info['frames']} frames, {fmt}"))
-    if args.decisions:
-        spans = ", ".join(f"{r.name} updates {a}-{b}" for r, (a, b) in zip(runs, info["updates"]))
-        print(printable(f"decision maps of {spans} (every {args.every})"))
-    else:
-        for run, ret, top in zip(runs, info["returns"], info["max_change_fraction"]):
-            print(printable(f"  {run.name}: return over the {args.steps} steps {ret:+.0f}, "
-                            f"highest change fraction {top:.3f}"))
-        print(printable(f"colour scale 0..{info['vmax']:.4g} (window {info['window']})"))
-    return 0
-
-
-def _gym_movie(args: argparse.Namespace, run: Any) -> int:
-    """``volatility movie`` of a gym-discrete run: one greedy episode beside its decision
-    map."""
-    from volatility.data.grid import StateGrid
-    from volatility.data.outputs import clean_stale, output_lock
-    from volatility.plots.gym_movie import gym_movie
-
-    given = [flag for key, flag in GYM_UNUSED.items() if getattr(args, key) is not None]
-    given += ["--decisions"] if args.decisions else []
-    if given:
-        raise UsageError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply "
-                         f"to the movie of {run.name} (a gym-discrete run: the environment "
-                         "beside the greedy decision map); choose the episode with --update "
-                         "or --evaluation, the slice with --slice, --grid and --fixed")
-    if args.evaluation is not None and args.update != "last":
-        raise UsageError("give --evaluation or --update, not both: each chooses the episode")
-    grid = None
-    if args.grid or args.fixed:
-        try:
-            grid = StateGrid.parse(args.grid, args.fixed, run.state_variables,
-                                   task=run.task_spec)
-        except ValueError as error:
-            raise UsageError(f"--grid/--fixed: {error}") from None
-    out, fmt = _destination(args, [run])
-    info: dict = {}
-    with _torch_threads(args.threads), output_lock(out.parent):
-        clean_stale(out.parent)
-        with _movie_faults(run, out):
-            path = gym_movie(run, out, args.update if args.update == "last"
-                             else int(args.update), evaluation=args.evaluation,
-                             steps=args.steps, every=args.every, slice=args.slice,
-                             grid=grid, fps=args.fps, format=fmt, width=args.width,
-                             progress=not args.no_progress, info=info)
-    episode = info["episode"]
-    recorded = episode.attrs["recorded_return"]
-    versus = "" if recorded != recorded else f", recorded {recorded:+.2f}"
-    print(printable(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}"))
-    print(printable(f"  {run.name}: update {episode.attrs['update']}, env seed "
-                    f"{episode.attrs['env_seed']}: return {episode.attrs['return']:+.2f} over "
-                    f"{episode.sizes['time'] - 1} steps{versus}"))
-    return 0
-
-
-def _walker_movie(args: argparse.Namespace, run: Any) -> int:
-    """``volatility movie`` of a DDPG run: one evaluation episode re-simulated."""
-    import warnings
-
-    from volatility.data.outputs import clean_stale, output_lock
-    from volatility.plots.walker_movie import ResimulationWarning, walker_movie
-
-    given = [flag for key, flag in WALKER_ONLY.items() if getattr(args, key) is not None]
-    given += ["--decisions"] if args.decisions else []
-    given += ["--slice fixed"] if args.slice != "follow" else []
-    if given:
-        raise UsageError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply "
-                         f"to a DDPG run's movie ({run.name}: the walker beside its action "
-                         "and critic-spread traces); choose the episode with --evaluation or "
-                         "--update, the frames with --steps and --every")
-    update = None if args.update == "last" else int(args.update)
-    if update is not None and args.evaluation is not None:
-        raise UsageError("give --evaluation or --update, not both: each chooses the episode")
-    out, fmt = _destination(args, [run])
-    info: dict = {}
-    with _torch_threads(args.threads), output_lock(out.parent), \
-            warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ResimulationWarning)
-        clean_stale(out.parent)
-        with _movie_faults(run, out):
-            path = walker_movie(run, out, args.evaluation, update=update, steps=args.steps,
-                                every=args.every, fps=args.fps, format=fmt,
-                                width=args.width, progress=not args.no_progress, info=info)
-    episode = info["episode"]
-    print(printable(f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}"))
-    print(printable(f"  {run.name}: evaluation {episode.attrs['evaluation']} (episode "
-                    f"{episode.attrs['episode']}, update {episode.attrs['update']}, env seed "
-                    f"{episode.attrs['env_seed']}): re-simulated return {info['return']:+.2f} "
-                    f"over {episode.sizes['time']} steps, recorded "
-                    f"{info['recorded_return']:+.2f}"))
-    import sys
-
+    for line in LINES[canvas.__name__](runs, args, info, path, fmt):
+        print(printable(line))
     for warning in caught:
         if issubclass(warning.category, ResimulationWarning):
             print(printable(f"warning: {warning.message}"), file=sys.stderr)
     return 0
 
 
+def _map_lines(runs: list, args: argparse.Namespace, info: dict, path: Path, fmt: str) -> list:
+    """What a swing-up movie drew."""
+    lines = [f"wrote {path}: {info['frames']} frames, {fmt}"]
+    if args.decisions:
+        spans = ", ".join(f"{r.name} updates {a}-{b}" for r, (a, b) in zip(runs, info["updates"]))
+        return [*lines, f"decision maps of {spans} (every {args.every})"]
+    steps = STEPS if args.steps is None else args.steps
+    for run, ret, top in zip(runs, info["returns"], info["max_change_fraction"]):
+        lines.append(f"  {run.name}: return over the {steps} steps {ret:+.0f}, highest change "
+                     f"fraction {top:.3f}")
+    return [*lines, f"colour scale 0..{info['vmax']:.4g} (window {info['window']})"]
+
+
+def _gym_lines(runs: list, args: argparse.Namespace, info: dict, path: Path, fmt: str) -> list:
+    """What the movie of a gymnasium run with discrete actions drew."""
+    (run,), episode = runs, info["episode"]
+    recorded = episode.attrs["recorded_return"]
+    versus = "" if recorded != recorded else f", recorded {recorded:+.2f}"
+    return [f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}",
+            f"  {run.name}: update {episode.attrs['update']}, env seed "
+            f"{episode.attrs['env_seed']}: return {episode.attrs['return']:+.2f} over "
+            f"{episode.sizes['time'] - 1} steps{versus}"]
+
+
+def _walker_lines(runs: list, args: argparse.Namespace, info: dict, path: Path, fmt: str
+                  ) -> list:
+    """What the movie of a gymnasium run with box actions drew."""
+    (run,), episode = runs, info["episode"]
+    return [f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}",
+            f"  {run.name}: evaluation {episode.attrs['evaluation']} (episode "
+            f"{episode.attrs['episode']}, update {episode.attrs['update']}, env seed "
+            f"{episode.attrs['env_seed']}): re-simulated return {info['return']:+.2f} over "
+            f"{episode.sizes['time'] - 1} steps, recorded {info['recorded_return']:+.2f}"]
+
+
+LINES = {"volatility.plots.canvases.swingup": _map_lines,
+         "volatility.plots.canvases.gym_env": _gym_lines,
+         "volatility.plots.canvases.walker": _walker_lines}
+"""What ``volatility movie`` prints, by the canvas that drew the movie."""
+
+
 @contextlib.contextmanager
-def _torch_threads(threads: int | None):
-    """torch on ``threads`` threads for the block (``None``: unchanged), restored after."""
-    if threads is None:
-        yield
-        return
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-@contextlib.contextmanager
-def _movie_faults(run: Any, out: Path):
-    """A one-run movie's faults (a gym env's, a DDPG walker's) as one-line UsageErrors: writing
-    the file says "cannot write", a run or an option its message, any other OSError is a read
-    error."""
+def _movie_faults(runs: list, out: Path, window: Any):
+    """A movie's faults as one-line UsageErrors: writing the file says "cannot write", a run or
+    an option its message, any other OSError is a read error of the runs."""
     from volatility.data.records import RunError
+    from volatility.data.windows import EmptyWindowError, NeverSolvedError
     from volatility.plots.video import MovieWriteError
 
     try:
         yield
-    except MovieWriteError as error:
+    except NeverSolvedError as error:
+        raise UsageError(f"{error}: choose --window all or --window A:B") from None
+    except EmptyWindowError as error:
+        raise UsageError(_empty_window(error, runs, window)) from None
+    except MovieWriteError as error:  # only writing the file says "cannot write"
         raise UsageError(_write_failure(out, error)) from None
     except (RunError, ValueError) as error:
         raise UsageError(str(error)) from None
-    except OSError as error:
-        raise UsageError(f"cannot read {run.path} ({error.strerror or error}): a read "
-                         "error; nothing was written") from None
+    except OSError as error:  # anything else is reading: a run's store
+        names = ", ".join(str(r.path) for r in runs)
+        raise UsageError(f"cannot read {names} ({error.strerror or error}): a read error; "
+                         "nothing was written") from None

@@ -1,9 +1,11 @@
 """``volatility plot RUNS``: the paper's Figures 1 and 2 and a forgetting table from evaluations.
 
 Pixel runs (task ``swingup-pixels``) give Figures 3 and 4b instead of 1a and 1b
-(:func:`volatility.report.figures.paper_names`); DDPG runs give Figures 4a, 4b and 5 against
-training episodes (:func:`volatility.report.figures.draw_ddpg_figures`); runs of several tasks
-in one folder, or DDPG runs beside others, are refused.
+(:func:`volatility.report.figures.paper_names`); runs whose evaluation records hold each
+episode's rewards (DDPG, SB3 TD3/SAC) give Figures 4a, 4b and 5 against training episodes
+(:func:`volatility.report.figures.draw_episode_figures`): the figures are chosen by what the
+records hold (:func:`volatility.report.figures.figure_set`). Runs of several tasks in one
+folder, or runs whose records choose different figures, are refused.
 
 A thin layer over :func:`volatility.report.figures.draw_training_figures`. Only
 ``evaluation.jsonl`` and ``run.json`` are read, so runs without checkpoints plot too. Everything
@@ -27,7 +29,7 @@ from volatility.errors import UsageError
 from volatility.report.figures import FORMATS, SMOOTH, TrainingFigures
 
 SOLUTIONS_AFTER = 1000
-""":data:`volatility.stats.ddpg.SOLUTIONS_AFTER` (here too, so ``--help`` imports less)."""
+""":data:`volatility.stats.episodes.SOLUTIONS_AFTER` (here too, so ``--help`` imports less)."""
 
 __all__ = ["add_parser", "run_plot"]
 
@@ -40,7 +42,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     plot = subparsers.add_parser(
         "plot",
         help="the training figures of the runs below a folder: Figures 1a, 1b and 2 (pixel "
-        "runs: 3 and 4b; DDPG runs: 4a, 4b and 5), forgetting",
+        "runs: 3 and 4b; runs evaluated per episode with its rewards, as DDPG's: 4a, 4b and "
+        "5), forgetting",
         description="From the evaluation records alone (no checkpoints needed), write into "
         "RUNS/analysis/ (or --out): fig1a (mean evaluation return per ensemble size with a 95% "
         "bootstrap band), fig1b (fraction of runs solved against training steps), fig2 (a few "
@@ -48,8 +51,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "forgetting (the fraction of post-solve evaluations below half the threshold) and "
         "forgetting.md (the table printed at the end). Runs of the pixel swing-up "
         "(swingup-pixels) give fig3 and fig4b (the paper's Figures 3 and 4b) in place of "
-        "fig1a and fig1b, and runs (the runs drawn) in place of fig2. DDPG runs (the "
-        "bipedal walker) give fig4a (mean evaluation return per ensemble size against training "
+        "fig1a and fig1b, and runs (the runs drawn) in place of fig2. Runs whose evaluation "
+        "records hold each episode's rewards (DDPG on the bipedal walker, SB3 TD3/SAC) give "
+        "fig4a (mean evaluation return per ensemble size against training "
         "episodes), fig4b (fraction of runs solved against episodes) and fig5 (per ensemble "
         "size, the histogram of the reward per step of 10 solutions found after "
         "--solutions-after episodes, drawn with default_rng(--choice-seed)) in place of fig1a "
@@ -62,8 +66,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     plot.add_argument("--format", choices=FORMATS, default="png",
                       help="figure file format (default png)")
     plot.add_argument("--choice-seed", type=int, default=2019, metavar="SEED",
-                      help="seed of numpy's default_rng that draws Figure 2's runs (and, for "
-                      "DDPG runs, Figure 5's solutions; default 2019)")
+                      help="seed of numpy's default_rng that draws Figure 2's runs (and, with "
+                      "the episode figures, Figure 5's solutions; default 2019)")
     plot.add_argument("--runs-per-size", type=int, default=4, metavar="N",
                       help="runs drawn per ensemble size for Figure 2 (default 4)")
     plot.add_argument("--smooth", type=int, default=SMOOTH, metavar="EVALS",
@@ -71,9 +75,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                       f"averaging (default {SMOOTH}; 1: none)")
     plot.add_argument("--solutions-after", type=int, default=SOLUTIONS_AFTER,
                       metavar="EPISODES",
-                      help="DDPG runs, Figure 5: the solutions drawn are solved evaluations "
-                      f"after this many training episodes (default {SOLUTIONS_AFTER}, as in the "
-                      "paper; lower it for shorter runs)")
+                      help="the episode figures' Figure 5: the solutions drawn are solved "
+                      f"evaluations after this many training episodes (default "
+                      f"{SOLUTIONS_AFTER}, as in the paper; lower it for shorter runs)")
     plot.add_argument("--no-progress", action="store_true",
                       help="no progress bar while reading the runs")
     plot.set_defaults(handler=run_plot)
@@ -83,9 +87,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run_plot(args: argparse.Namespace) -> int:
     """Run ``volatility plot`` (``args`` from a parser built with :func:`add_parser`)."""
     from volatility.data.records import RunError
-    from volatility.report.figures import draw_ddpg_figures, draw_training_figures
-    from volatility.stats.curves import curves_task, evaluation_curves
-    from volatility.stats.ddpg import ddpg_runs
+    from volatility.report.figures import figure_set
 
     root = Path(args.runs)
     out = Path(args.out) if args.out else root / "analysis"
@@ -106,16 +108,11 @@ def run_plot(args: argparse.Namespace) -> int:
 
     with output_lock(out):
         try:
-            if ddpg_runs(root):  # refuses DDPG runs beside others in one line
-                drawn = draw_ddpg_figures(root, args.format, args.choice_seed,
-                                          args.runs_per_size, smooth=args.smooth,
-                                          solutions_after=args.solutions_after,
-                                          progress=not args.no_progress)
-            else:
-                curves = evaluation_curves(root, progress=not args.no_progress)
-                curves_task(curves)  # one task per folder: refuses a mix in one line
-                drawn = draw_training_figures(curves, args.format, args.choice_seed,
-                                              args.runs_per_size, smooth=args.smooth)
+            chosen = figure_set(root)  # by what the records hold; refuses a mix in one line
+            options = {"solutions_after": args.solutions_after}
+            drawn = chosen.draw(root, args.format, args.choice_seed, args.runs_per_size,
+                                smooth=args.smooth, progress=not args.no_progress,
+                                **{k: v for k, v in options.items() if k in chosen.options})
         except (RunError, ValueError) as error:
             raise UsageError(str(error)) from None
         _write(out, drawn)

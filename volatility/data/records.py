@@ -38,7 +38,7 @@ from agents.core.text import printable  # the one function every printed name pa
 __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
            "evaluation_dataset", "solved_threshold", "printable", "cannot_read",
            "damaged_message", "check_command", "one_line", "GuardedArray", "guarded",
-           "location", "store_exists", "zarr_source", "check_damage"]
+           "location", "store_exists", "zarr_source", "check_damage", "first_record"]
 
 STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 """A folder holding one of these looks like a run, with or without its run.json."""
@@ -419,6 +419,47 @@ def read_records(run_dir: Path, kind: str, meta: dict[str, Any] | None = None) -
     if not all(isinstance(r, dict) for r in records):
         raise RunError(f"{where} has a line that is not a JSON object; the run cannot be read")
     return records
+
+
+FIRST_READ = 1 << 16
+"""Bytes :func:`first_record` reads at first (doubled until the first record's line ends)."""
+
+
+def first_record(run_dir: Path, kind: str, meta: dict[str, Any] | None = None
+                 ) -> dict[str, Any] | None:
+    """The first record of ``training.jsonl`` or ``evaluation.jsonl`` (``None``: none yet),
+    read without the rest of the file: what a run's records hold, cheaply. Within the counts of
+    ``run.json``, as :func:`read_records`, whose errors it raises."""
+    meta = meta or read_meta(run_dir)
+    n_bytes = meta["counts"].get(f"{kind}_bytes")
+    if n_bytes == 0 or (kind == "evaluation" and meta["counts"].get("evaluations") == 0):
+        return None
+    path = location(run_dir) / f"{kind}.jsonl"
+    size = FIRST_READ
+    while True:
+        want = size if n_bytes is None else min(size, int(n_bytes))
+        try:
+            data = _read_prefix(path, want)
+        except OSError:  # missing or unreadable: read_records says what is wrong
+            records = read_records(run_dir, kind, meta)
+            return records[0] if records else None
+        ended = len(data) < want or want == n_bytes
+        lines = data.splitlines(keepends=True)
+        if lines and not ended and not lines[-1].endswith(b"\n"):
+            lines = lines[:-1]  # cut off by the read: not complete yet
+        done = [line for line in lines if line.strip()]
+        if done:
+            try:
+                record = json.loads(done[0])
+            except ValueError:
+                record = None
+            if not isinstance(record, dict):  # read_records names the fault
+                records = read_records(run_dir, kind, meta)
+                return records[0] if records else None
+            return record
+        if ended:
+            return None
+        size *= 2
 
 
 def solved_threshold(meta: dict[str, Any]) -> float:

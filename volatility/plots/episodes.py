@@ -1,16 +1,17 @@
-"""The paper's Figures 4 and 5 (DDPG with a crowd of critics on the bipedal walker).
+"""The paper's Figures 4 and 5 (returns, solving and rewards per training episode: DDPG with a
+crowd of critics on the bipedal walker, or any run whose evaluations hold episodes' rewards).
 
-The numbers come from :mod:`volatility.stats.ddpg`; ``runs`` is what its functions take (a
-folder of DDPG runs, a RunCollection, Runs, or the Dataset of
-:func:`~volatility.stats.ddpg.episode_curves`: read once, plot many times)::
+The numbers come from :mod:`volatility.stats.episodes`; ``runs`` is what its functions take (a
+folder of runs, a RunCollection, Runs, or the Dataset of
+:func:`~volatility.stats.episodes.episode_curves`: read once, plot many times)::
 
-    from volatility.plots import ddpg as dp
-    from volatility.stats import ddpg as td
+    from volatility.plots import episodes as pe
+    from volatility.stats import episodes as te
 
-    curves = td.episode_curves("runs/biped")       # solutions after episode 1000
-    dp.plot_episode_returns(curves)                # Figure 4a
-    dp.plot_episode_solved(curves)                 # Figure 4b
-    dp.plot_reward_histograms(curves)              # Figure 5: one panel per ensemble size
+    curves = te.episode_curves("runs/biped")       # solutions after episode 1000
+    pe.plot_episode_returns(curves)                # Figure 4a
+    pe.plot_episode_solved(curves)                 # Figure 4b
+    pe.plot_reward_histograms(curves)              # Figure 5: one panel per ensemble size
 
 Each ensemble size has the colour :func:`volatility.plots.training.size_colors` gives it in
 every figure. Plot functions take optional axes and return them; with axes given no pyplot
@@ -28,7 +29,7 @@ from matplotlib.axes import Axes
 
 from volatility.plots.axes import axes_or_new
 from volatility.plots.training import draw_bands, draw_solved, size_colors
-from volatility.stats.ddpg import (
+from volatility.stats.episodes import (
     BINS,
     CHOICE_SEED,
     SOLUTIONS_DRAWN,
@@ -63,7 +64,7 @@ def plot_episode_returns(runs: Any, ax: Axes | None = None, ci: float = 0.95,
                          n_boot: int = 1000, seed: int = 0, smooth: int = 1) -> Axes:
     """Figure 4a: the mean evaluation return over runs against training episodes, per
     ensemble size, with the percentile bootstrap band of
-    :func:`~volatility.stats.ddpg.episode_learning_curves` and the solved threshold dashed."""
+    :func:`~volatility.stats.episodes.episode_learning_curves` and the solved threshold dashed."""
     curves = episode_curves(runs)
     stats = episode_learning_curves(curves, ci, n_boot, seed, smooth)
     ax = axes_or_new(ax, (7.0, 4.5))
@@ -127,7 +128,7 @@ def plot_reward_histograms(runs: Any, axes: Sequence[Axes] | None = None,
                            bins: int = BINS) -> list[Axes]:
     """Figure 5: per ensemble size (one panel each, sizes ascending), the histogram of the
     reward per step over every step of ``n`` solutions drawn with ``default_rng(seed)``
-    (:func:`~volatility.stats.ddpg.reward_histograms`): the share of the steps in each bin,
+    (:func:`~volatility.stats.episodes.reward_histograms`): the share of the steps in each bin,
     on one set of bins; the mean reward per step dashed. A size without solutions says so.
     ``runs`` may also be the Dataset of ``reward_histograms``. ``axes``: one per size (default:
     a new row). The first axes get ``histograms`` (that Dataset).

@@ -4,9 +4,12 @@
   :func:`draw_training_figures` reads the evaluation records once and draws Figures 1a, 1b, 2
   and the forgetting chart with :mod:`volatility.plots.training`, and the forgetting table
   (``forgetting.md``) with :mod:`volatility.stats.curves`; :func:`write_training_figures`
-  writes them into a folder. DDPG runs (:func:`volatility.stats.ddpg.is_ddpg`) get the
-  paper's Figures 4a, 4b and 5 in place of 1a and 1b (:func:`draw_ddpg_figures`, drawn with
-  :mod:`volatility.plots.ddpg`), beside the runs drawn and the forgetting chart and table.
+  writes them into a folder. Which figures a folder gets is chosen by what its evaluation
+  records hold, from the table :data:`FIGURE_SETS` (:func:`figure_set`): runs whose records
+  hold each episode's rewards (:data:`EPISODE_FIELDS`: DDPG, SB3
+  TD3/SAC) get the paper's Figures 4a, 4b and 5 in place of 1a and 1b
+  (:func:`draw_episode_figures`, drawn with :mod:`volatility.plots.episodes`), beside the runs
+  drawn and the forgetting chart and table.
 * The analysis figures (``volatility analyze``'s fig6a-d, fig7a-b and churn):
   :func:`analysis_figures` draws them from the analysis Dataset with :mod:`volatility.plots.maps`;
   :func:`figure_sizes` says which ensemble sizes Figures 6 and 7 show.
@@ -15,6 +18,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,16 +26,21 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import xarray as xr
 
-__all__ = ["TrainingFigures", "draw_training_figures", "draw_ddpg_figures",
-           "write_training_figures", "save_figures", "paper_names", "DDPG_FIGURE_NAMES",
-           "analysis_figures", "figure_sizes", "FORMATS", "FIGURE_NAMES", "TABLE", "DPI",
-           "SMOOTH"]
+__all__ = ["TrainingFigures", "draw_training_figures", "draw_episode_figures", "draw_step_figures",
+           "write_training_figures", "save_figures", "paper_names", "EPISODE_FIGURE_NAMES",
+           "EPISODE_FIELDS", "FigureSet", "FIGURE_SETS", "figure_set", "analysis_figures",
+           "figure_sizes", "FORMATS", "FIGURE_NAMES", "TABLE", "DPI", "SMOOTH"]
 
 FORMATS = ("png", "pdf", "svg")
 FIGURE_NAMES = ("fig1a", "fig1b", "fig2", "forgetting")
 """The training figures, each written as ``<name>.<format>``; ``forgetting.md`` comes with them."""
-DDPG_FIGURE_NAMES = ("fig4a", "fig4b", "fig5", "runs", "forgetting")
-"""The training figures of DDPG runs (:func:`draw_ddpg_figures`), with ``forgetting.md``."""
+EPISODE_FIGURE_NAMES = ("fig4a", "fig4b", "fig5", "runs", "forgetting")
+"""The training figures of runs whose evaluations hold episodes' rewards
+(:func:`draw_episode_figures`), with ``forgetting.md``."""
+EPISODE_FIELDS = ("episode", "rewards")
+"""What a run's evaluation records hold for the episode figures: the training ``episode`` each
+was made at and ``rewards``, the reward of each step of the evaluation episode (Figure 5's
+histograms are over them). DDPG and the SB3 TD3/SAC/DDPG recordings write them."""
 TABLE = "forgetting.md"
 DPI = 120
 """The resolution every figure file is saved at."""
@@ -68,23 +77,29 @@ class TrainingFigures:
 
 def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4,
                           *, smooth: int = SMOOTH, progress: bool = False) -> TrainingFigures:
-    """Read the runs once and draw every training figure (no pyplot; safe on any backend).
-
-    DDPG runs given as a folder, a RunCollection or Runs get :func:`draw_ddpg_figures` (with
-    its defaults for Figure 5). Raises :class:`volatility.data.records.RunError` or
-    ``ValueError`` on bad input.
+    """Read the runs once and draw every training figure (no pyplot; safe on any backend): the
+    figures of :func:`figure_set` (with their defaults for the options only a set has).
+    Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
     """
     import xarray as xr
+
+    if not isinstance(runs, (str, Path, xr.Dataset)):
+        runs = list(runs)  # read twice below: an iterator would be spent
+    return figure_set(runs).draw(runs, fmt, choice_seed, n, smooth=smooth, progress=progress)
+
+
+def draw_step_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4, *,
+                      smooth: int = SMOOTH, progress: bool = False) -> TrainingFigures:
+    """The training figures against training steps (no pyplot; safe on any backend): Figures
+    1a, 1b, 2 (under the paper's names for the task, :func:`paper_names`), the forgetting chart
+    and ``forgetting.md``; ``runs`` may be :func:`volatility.stats.curves.evaluation_curves`'
+    Dataset. Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
+    """
     from matplotlib.figure import Figure
 
     from volatility.plots import training as tp
     from volatility.stats import curves as tc
-    from volatility.stats.ddpg import ddpg_runs
 
-    if not isinstance(runs, (str, Path, xr.Dataset)):
-        runs = list(runs)  # read twice below: an iterator would be spent
-    if not isinstance(runs, xr.Dataset) and ddpg_runs(runs):
-        return draw_ddpg_figures(runs, fmt, choice_seed, n, smooth=smooth, progress=progress)
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
     if n < 1:
@@ -134,22 +149,24 @@ def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, 
     return paper_names(drawn, tc.curves_task(curves), fmt)
 
 
-def draw_ddpg_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4, *,
-                      smooth: int = SMOOTH, solutions_after: int | None = None,
-                      solutions: int | None = None, progress: bool = False) -> TrainingFigures:
-    """The training figures of DDPG runs (no pyplot; safe on any backend): ``fig4a`` (mean
+def draw_episode_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4, *,
+                         smooth: int = SMOOTH, solutions_after: int | None = None,
+                         solutions: int | None = None, progress: bool = False
+                         ) -> TrainingFigures:
+    """The training figures against training episodes, of runs whose evaluation records hold
+    each episode's rewards (no pyplot; safe on any backend): ``fig4a`` (mean
     evaluation return per ensemble size against training episodes, bootstrap band; ``smooth``
     as Figure 1a's), ``fig4b`` (fraction of runs solved against episodes), ``fig5`` (per
     size, the histogram of the reward per step of ``solutions`` solutions, default 10, found
     after ``solutions_after`` training episodes, default 1000, drawn with
     ``default_rng(choice_seed)``), ``runs`` (``n`` runs drawn per size, against steps, as
-    Figure 2), ``forgetting`` and ``forgetting.md``; :data:`DDPG_FIGURE_NAMES`.
+    Figure 2), ``forgetting`` and ``forgetting.md``; :data:`EPISODE_FIGURE_NAMES`.
     Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
     """
     from matplotlib.figure import Figure
 
-    from volatility.plots import ddpg as dp
-    from volatility.stats import ddpg as td
+    from volatility.plots import episodes as dp
+    from volatility.stats import episodes as td
     from volatility.stats.curves import evaluation_curves
 
     after = td.SOLUTIONS_AFTER if solutions_after is None else int(solutions_after)
@@ -161,8 +178,8 @@ def draw_ddpg_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: i
         raise ValueError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
     curves = td.episode_curves(runs, after, progress=progress)
     # Figure 2's runs drawn and the forgetting chart and table, as for every learner
-    base = draw_training_figures(evaluation_curves(runs, progress=progress), fmt, choice_seed,
-                                 n, smooth=smooth)
+    base = draw_step_figures(evaluation_curves(runs, progress=progress), fmt, choice_seed, n,
+                             smooth=smooth)
     figures, captions = {}, {}
     figure = Figure(figsize=(7.5, 4.6), layout="constrained")
     dp.plot_episode_returns(curves, ax=figure.add_subplot(), smooth=smooth)
@@ -218,6 +235,59 @@ def draw_ddpg_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: i
     base_notes = [note.replace("Figure 2", "the runs-drawn figure") for note in base.notes]
     return TrainingFigures(figures, dict(base.texts), captions, dict(base.chosen), base.table,
                            base_notes + notes, chosen_solutions)
+
+
+@dataclass(frozen=True)
+class FigureSet:
+    """One set of training figures and what chooses it: the fields a run's evaluation records
+    hold (its first record; every field of :attr:`fields`)."""
+
+    name: str
+    fields: tuple[str, ...]
+    """The evaluation-record fields a run needs for these figures (``()``: any run)."""
+    files: tuple[str, ...]
+    """The figure files, without the format (``forgetting.md`` comes with every set)."""
+    draw: Callable[..., TrainingFigures]
+    """``draw(runs, fmt, choice_seed, n, *, smooth, progress, **options)``."""
+    options: tuple[str, ...] = ()
+    """The keyword options of :attr:`draw` beyond those every set takes."""
+
+
+FIGURE_SETS = (
+    FigureSet("episodes", EPISODE_FIELDS, EPISODE_FIGURE_NAMES, draw_episode_figures,
+              ("solutions_after", "solutions")),
+    FigureSet("steps", (), FIGURE_NAMES, draw_step_figures),
+)
+"""The sets of training figures, the first whose :attr:`FigureSet.fields` a run's evaluation
+records hold chosen (:func:`figure_set`): the episode axis where the records hold each
+episode's rewards, else the step axis (whose files :func:`paper_names` may rename)."""
+
+
+def figure_set(runs: Any) -> FigureSet:
+    """The :data:`FIGURE_SETS` entry of the runs (a folder, a RunCollection, Runs; a Dataset of
+    :func:`volatility.stats.curves.evaluation_curves` is the step set's), chosen by what their
+    first evaluation records hold; runs without a record yet go with the others. Runs whose
+    records choose different sets are a one-line ``ValueError`` (plot them one folder each).
+    """
+    import xarray as xr
+
+    from volatility.stats.episodes import record_fields
+
+    if isinstance(runs, xr.Dataset):
+        return FIGURE_SETS[-1]
+    chosen: dict[str, list[str]] = {}
+    for name, fields in record_fields(runs):
+        if fields is not None:
+            entry = next(s for s in FIGURE_SETS if set(s.fields) <= fields)
+            chosen.setdefault(entry.name, []).append(name)
+    if len(chosen) > 1:
+        (first, names), *rest = sorted(chosen.items(), key=lambda kv: -len(kv[1]))
+        others = sum(len(v) for _, v in rest)
+        raise ValueError(f"the runs mix {len(names)} run(s) with the {first} figures ({names[0]}"
+                         f", ...) with {others} other(s) ({', '.join(k for k, _ in rest)}), "
+                         "whose figures differ: plot each kind of run on its own (one folder "
+                         "each)")
+    return next((s for s in FIGURE_SETS if s.name in chosen), FIGURE_SETS[-1])
 
 
 def paper_names(drawn: TrainingFigures, task: str, fmt: str) -> TrainingFigures:

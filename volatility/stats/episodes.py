@@ -1,20 +1,22 @@
-"""The numbers of the paper's Figures 4 and 5 (DDPG on the bipedal walker), from evaluations.
+"""The numbers of the paper's Figures 4 and 5 (returns, solving and rewards per training episode).
 
-A DDPG run (``run.json`` ``algorithm`` ``"ddpg"`` or ``decision_model.kind`` ``"ddpg"``,
-:func:`is_ddpg`) evaluates its deterministic actor for a whole episode every few training
-episodes; each record of ``evaluation.jsonl`` holds the ``episode``, ``return``, ``solved``
-(return >= the threshold, 300 for BipedalWalker), ``length``, ``distance`` and ``rewards``, the
-reward of every step (``docs/run-format.md``). Everything here reads those records (never the
-checkpoints), once per run, into the Dataset of :func:`episode_curves`::
+Runs whose evaluation records hold each step's reward (DDPG runs, and the SB3 TD3/SAC/DDPG
+recordings, evaluate their deterministic actor for a whole episode every few training
+episodes) get these figures: the choice is made by what the records hold
+(:func:`record_fields`; the table :data:`volatility.report.figures.FIGURE_SETS`), never by the
+algorithm's name. Each record of ``evaluation.jsonl`` holds the ``episode``, ``return``,
+``solved`` (return >= the threshold, 300 for BipedalWalker), ``length``, ``distance`` and
+``rewards``, the reward of every step (``docs/run-format.md``). Everything here reads those
+records (never the checkpoints), once per run, into the Dataset of :func:`episode_curves`::
 
-    from volatility.stats import ddpg as td
+    from volatility.stats import episodes as te
 
-    curves = td.episode_curves("runs/biped")      # (run, episode) returns; the solutions
-    td.episode_learning_curves(curves)            # Figure 4a: mean and bootstrap band per N_e
-    td.episode_solved_fraction(curves)            # Figure 4b: fraction of runs solved
-    td.reward_histograms(curves)                  # Figure 5: reward per step of 10 solutions
+    curves = te.episode_curves("runs/biped")      # (run, episode) returns; the solutions
+    te.episode_learning_curves(curves)            # Figure 4a: mean and bootstrap band per N_e
+    te.episode_solved_fraction(curves)            # Figure 4b: fraction of runs solved
+    te.reward_histograms(curves)                  # Figure 5: reward per step of 10 solutions
 
-:mod:`volatility.plots.ddpg` draws them.
+:mod:`volatility.plots.episodes` draws them.
 
 Definitions:
 
@@ -45,12 +47,19 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from volatility.data.records import RunError, find_runs, printable, read_meta, read_records
+from volatility.data.records import (
+    RunError,
+    find_runs,
+    first_record,
+    printable,
+    read_meta,
+    read_records,
+)
 from volatility.stats.curves import ensemble_sizes, learning_curves
 
 __all__ = [
-    "is_ddpg",
-    "ddpg_runs",
+    "run_sources",
+    "record_fields",
     "episode_curves",
     "episode_learning_curves",
     "episode_solved_fraction",
@@ -73,15 +82,7 @@ BINS = 50
 """Figure 5's histogram bins, shared by every ensemble size."""
 
 
-def is_ddpg(meta: dict[str, Any]) -> bool:
-    """Whether a ``run.json`` (parsed) is a DDPG run: ``algorithm`` ``"ddpg"`` or decision
-    model kind ``"ddpg"``."""
-    model = meta.get("decision_model")
-    kind = model.get("kind") if isinstance(model, dict) else None
-    return str(meta.get("algorithm", "")).lower() == "ddpg" or kind == "ddpg"
-
-
-def _sources(runs: Any, skipped: list | None = None) -> list[tuple[Path, dict[str, Any]]]:
+def run_sources(runs: Any, skipped: list | None = None) -> list[tuple[Path, dict[str, Any]]]:
     """(run directory, run.json) of every run: from a folder (the folders it holds that could
     not be read go to ``skipped``), or from Run objects."""
     if isinstance(runs, (str, Path)):
@@ -99,21 +100,14 @@ def _sources(runs: Any, skipped: list | None = None) -> list[tuple[Path, dict[st
     return [(run.path, run.meta) for run in given]
 
 
-def ddpg_runs(runs: Any) -> bool:
-    """Whether the runs (a folder, a RunCollection or Runs) are DDPG runs: True when all are,
-    False when none is; a mix is a ``ValueError`` (their figures differ)."""
-    if isinstance(runs, xr.Dataset):
-        return "solution" in runs.dims
-    sources = _sources(runs)
-    flags = [is_ddpg(meta) for _, meta in sources]
-    if all(flags):
-        return bool(flags)
-    if not any(flags):
-        return False
-    names = [p.name for (p, _), f in zip(sources, flags) if f]
-    raise ValueError(f"the runs mix {len(names)} DDPG run(s) ({names[0]}, ...) with "
-                     f"{len(flags) - len(names)} other(s), whose figures differ: plot each kind "
-                     "of run on its own (one folder each)")
+def record_fields(runs: Any) -> list[tuple[str, frozenset[str] | None]]:
+    """(run name, the fields of its first evaluation record) of every run (a folder, a
+    RunCollection or Runs); ``None`` for a run without an evaluation record yet."""
+    out = []
+    for path, meta in run_sources(runs):
+        record = first_record(path, "evaluation", meta)
+        out.append((path.name, None if record is None else frozenset(record)))
+    return out
 
 
 def _threshold(meta: dict[str, Any]) -> float:
@@ -179,7 +173,7 @@ def _read(path: Path, meta: dict[str, Any], after: int) -> dict[str, Any]:
 
 def episode_curves(runs: Any, solutions_after: int = SOLUTIONS_AFTER,
                    progress: bool = False) -> xr.Dataset:
-    """Every DDPG run's evaluation returns on one training-episode axis, and its solutions.
+    """Every run's evaluation returns on one training-episode axis, and its solutions.
 
     ``runs``: a folder of runs (or one run directory), a RunCollection or Runs; the Dataset of
     this function is returned as it is. Dims ``(run, episode)``: ``return`` (NaN where a run
@@ -202,7 +196,7 @@ def episode_curves(runs: Any, solutions_after: int = SOLUTIONS_AFTER,
     if solutions_after < 0:
         raise ValueError(f"solutions_after must be 0 or more episodes, got {solutions_after}")
     skipped: list = []
-    sources = _sources(runs, skipped)
+    sources = run_sources(runs, skipped)
     if progress:
         from volatility.progress import progress_bar
 
