@@ -115,7 +115,7 @@ def _cnn(run: Run) -> None:
 def _weights_update(run: Run, update: int | str) -> int:
     """The update whose weights are read: ``update`` (resolved), which must have them; "last"
     takes the last update with weights."""
-    from volatility.stats.trajectory import resolve_update
+    from volatility.stats.rollout import resolve_update
 
     index = resolve_update(run, update)
     if run.has_weights([index]):
@@ -182,7 +182,7 @@ def rotating_time(theta_dot: np.ndarray) -> int:
 def _frame_pair(run: Run, task: Any, update: int, state: Any, time: int | None
                 ) -> tuple[np.ndarray, str]:
     """The frame pair ``[1, 2, H, W]`` and the words that say where it comes from."""
-    from volatility.stats.trajectory import trajectory
+    from volatility.stats.rollout import trajectory
 
     names = list(run.state_variables)
     if state is not None:
@@ -264,7 +264,7 @@ def plot_features(run: RunLike, update: int | str = "last", state: Any = None,
     """
     from matplotlib.figure import Figure
 
-    from volatility.stats.trajectory import task_of
+    from volatility.stats.rollout import task_of
 
     run = _open(run)
     _cnn(run)

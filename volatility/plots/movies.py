@@ -1,508 +1,134 @@
-"""Movies of the agent's path through its decision space (the paper's Figures 8 and 9).
+"""Movies of a run: one composer, a canvas per task (the paper's Figures 8 and 9 for the
+swing-up).
 
-A movie rolls the greedy ensemble of one checkpoint out from the start state (the evaluation
-protocol) and draws one frame per time step: the 2-D slice of state space through the agent's
-current state (``theta x theta_dot`` by default, the other variables at the agent's values),
-coloured by the fraction of updates in the window at which the ensemble's decision there
-changed, with a red dot at the agent and a drawing of the cart-pole beneath::
+:func:`movie` opens the runs, picks the canvas of the first one from how its task is driven and
+its decision space (:data:`MOVIES`: :func:`volatility.stats.rollout.driver` x
+``run.decision_space.kind``), lets the canvas compute and draw its frames, and writes them
+(:mod:`volatility.plots.video`)::
 
     import volatility as vol
 
     path = vol.movie("runs/swingup-crowdq-e1-s3", compare="runs/swingup-crowdq-e20-s3",
                      out="fig8-9.mp4")            # side by side, one colour scale
     frames = vol.movie_frames("runs/swingup-crowdq-e20-s3", steps=30)   # [30, H, W, 3] uint8
-    traj = vol.trajectory(run, steps=120)                               # the states, as xarray
-    maps = vol.slice_change_fraction(run, traj_states)                  # (frame, theta_dot, theta)
+    vol.movie("runs/sb3/cartpole-v1-sb3-dqn-e1-s0")       # CartPole beside its decision map
+    vol.movie("runs/biped/bipedalwalker-v3-ddpg-e10-s0")  # the walker beside its traces
+    traj = vol.trajectory(run, steps=120)                 # the rollout alone, as xarray
 
-``decisions=True`` animates instead how the decision map over a fixed slice evolves during
-training (one frame per update, or every ``every``-th). The change maps of all frames are
-computed together, a chunk of updates at a time, by :mod:`volatility.stats.slices` (a compiled
-kernel for the swing-up's network shape, the decision model's general evaluation for any
-other). ``--slice fixed`` defaults to the run's analysis grid (64 x 64), computed once.
-Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF;
-every frame size is a multiple of 16. A pixel run's movie (task ``swingup-pixels``) also shows,
-beneath the cart-pole, the two grey frames the agent saw at each time step, enlarged by whole
-pixels (:mod:`volatility.plots.features`); a low-dimensional run's frames are as before.
+The canvases (:mod:`volatility.plots.canvases`): ``swingup`` (a simulator task with discrete
+actions: the agent's path over its decision-change map beside the cart-pole, the frames a
+pixel agent saw; or, ``decisions=True``, the decision map during training), ``gym_env`` (a
+gymnasium environment with discrete actions: its picture beside the greedy decision map) and
+``walker`` (a gymnasium environment with box actions: its picture beside the action and
+critic-spread traces). Each takes the options in its ``OPTIONS``; another option given is a
+one-line ``ValueError``. Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p)
+or GIF; both sides of a frame are multiples of 16.
 
 A movie has at most :data:`MAX_FRAMES` frames. Failures say which side failed: reading a run
-(a damaged or unreadable store) raises :class:`~volatility.data.records.RunError` naming it; writing
-the file (no space left, an unwritable folder, ffmpeg failing) raises :class:`MovieWriteError`,
-an ``OSError``, and leaves any earlier file at the destination as it was.
+(a damaged or unreadable store) raises :class:`~volatility.data.records.RunError` naming it;
+writing the file (no space left, an unwritable folder, ffmpeg failing) raises
+:class:`~volatility.plots.video.MovieWriteError`, an ``OSError``, and leaves any earlier file
+at the destination as it was.
 """
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numpy as np
-import xarray as xr
 
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run, open_run
-from volatility.data.windows import (
-    SOLVED_MIN_STEP,
-    Window,
-    select_window,
-    window_spec,
-    with_weights,
-)
-from volatility.plots.features import enlarge, is_pixel_task, seen_frames, seen_scale
-from volatility.plots.video import FORMATS, write_atomically
-from volatility.stats.qvalues import iter_q_values
-from volatility.stats.slices import SLICE_GRID, read_steps, reading, slice_change_fraction
-from volatility.stats.slices import slice_grid as _slice_grid
-from volatility.stats.trajectory import resolve_update, task_of, trajectory
+from volatility.data.windows import SOLVED_MIN_STEP, Window
+from volatility.plots.video import FORMATS, check_fps, write_atomically
 
-__all__ = ["movie_frames", "movie", "default_output", "MAX_FRAMES"]
+__all__ = ["movie_frames", "movie", "default_output", "canvas_of", "MOVIES", "MAX_FRAMES"]
 
 MAX_FRAMES = 2000
-"""The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
-2000 updates of a decisions movie. Every frame of a slice that follows the agent costs a whole
-slice analysis of the window (120 frames of a 20-member run: about a minute on two cores), so
-more would run for hours; a decisions movie of a longer run takes ``every``."""
-DPI = 100
+"""The most frames a movie may have (one evaluation episode of 2000 steps, or 2000 updates)."""
+MOVIES: dict[tuple[str, str], str] = {
+    ("simulator", "discrete"): "volatility.plots.canvases.swingup",
+    ("environment", "discrete"): "volatility.plots.canvases.gym_env",
+    ("environment", "box"): "volatility.plots.canvases.walker",
+}
+"""The canvas module of a run, by (how its task is driven, its decision space's kind)."""
+DEFAULTS: dict[str, Any] = {"compare": None, "steps": None, "update": "last",
+                            "evaluation": None, "window": None, "slice": "follow",
+                            "grid": None, "vmax": None, "decisions": False, "every": 1,
+                            "width": None, "min_step": SOLVED_MIN_STEP}
+"""The options of :func:`movie` a canvas may take, at their defaults (a default is "not
+given")."""
 
 RunLike = Run | str | os.PathLike
-
-
-_END = object()
-
-
-def _read_stream(run: Run, items) -> Iterator:
-    """``items``, each one produced inside :func:`~volatility.stats.slices.reading` (lazy reads
-    of the run's store)."""
-    iterator = iter(items)
-    while True:
-        with reading(run):
-            item = next(iterator, _END)
-        if item is _END:
-            return
-        yield item
 
 
 def _open(run: RunLike) -> Run:
     return run if isinstance(run, Run) else open_run(run)
 
 
-# --- drawing ----------------------------------------------------------------------------------
+def _runs(run: RunLike, compare: RunLike | Sequence[RunLike] | None) -> list[Run]:
+    others = [] if compare is None else compare if isinstance(compare, (list, tuple)) \
+        else [compare]
+    return [_open(r) for r in [run, *others]]
 
 
-def _size(width: int | None, panels: int, extra: int = 0) -> tuple[int, int]:
-    """Frame width and height in pixels, both multiples of 16 (``extra``: base pixels added
-    at the bottom, for the frames a pixel agent saw)."""
-    if width is None:
-        width = 560 * panels + 112
-    width = max(320, int(round(width / 16)) * 16)
-    height = int(round(width / (560 * panels + 112) * (640 + extra) / 16)) * 16
-    return width, max(224, height)
+def canvas_of(run: RunLike) -> ModuleType:
+    """The canvas module that draws ``run``'s movie (:data:`MOVIES`); a ValueError where no
+    canvas draws its kind of task and actions."""
+    from volatility.stats.rollout import driver
+
+    run = _open(run)
+    key = (driver(run), run.decision_space.kind)
+    if key not in MOVIES:
+        raise ValueError(f"{run.name}: no movie draws a {key[0]} task with {key[1]} actions")
+    return importlib.import_module(MOVIES[key])
 
 
-_SEEN_MARGIN = 34
-"""Base pixels above and below the row of the frames a pixel agent saw (for their titles)."""
+@contextlib.contextmanager
+def torch_threads(threads: int | None):
+    """torch on ``threads`` threads for the block (``None``: unchanged), restored after."""
+    if threads is None:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
-_ACTION_COLOURS = {-1.0: "#3b6fb6", 0.0: "#bdbdbd", 1.0: "#e08a2c"}
-_SYMBOLS = {"x": "x", "x_dot": "ẋ", "theta": "θ", "theta_dot": "θ̇"}
+def _frames(canvas: ModuleType, runs: list[Run], threads: int | None, progress: bool,
+            options: dict[str, Any]) -> tuple[Iterator[np.ndarray], int, dict]:
+    """The canvas's frames (behind a progress bar), their count and what it drew."""
+    from volatility.progress import progress_bar
 
-
-def _state_text(run: Run, state: np.ndarray) -> str:
-    parts = []
-    for name, value in zip(run.state_variables, state):
-        unit = run.task_spec.units.get(name, "")
-        parts.append(f"{_SYMBOLS.get(name, name)} = {value:+.2f} {unit}".rstrip())
-    return ", ".join(parts)
-
-
-def wrapped(run: Run, name: str, value: float) -> float:
-    """``value`` of state variable ``name`` wrapped into its range, where the task wraps it
-    (the swing-up's theta into [-pi, pi))."""
-    bounds = run.task_spec.wrap.get(name)
-    if not bounds:
-        return value
-    low, high = bounds
-    return (value - low) % (high - low) + low
-
-
-class _Canvas:
-    """One figure, redrawn in place for every frame (much faster than a figure per frame).
-
-    Per run shown, a map (top) and a small axes beneath it (the cart-pole, or the evaluation
-    curve); with ``colourbar``, one colour bar right of the maps, shared by all of them. With
-    ``seen`` (per panel, the ``(H, W)`` of a pixel agent's input frames, or ``None``), a row
-    beneath holds the two frames it saw (:attr:`seen_axes`), each enlarged by a whole factor
-    (:attr:`seen_scales`) that fits the panel.
-    """
-
-    def __init__(self, panels: int, width: int | None, colourbar: bool, below: str = "cart",
-                 seen: Sequence[tuple[int, int] | None] | None = None):
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-
-        # Lay out at the default size in "base pixels", then scale the dpi: text and lines
-        # keep their proportions at any width.
-        w = 560 * panels + 112
-        left, gap = 85, 95
-        right = 110 if colourbar else 30
-        panel = (w - left - right - gap * (panels - 1)) / panels
-        fitted = [None if s is None else seen_scale(s, panel) for s in (seen or [None] * panels)]
-        self.seen_scales = [f[0] if f else 1 for f in fitted]
-        sizes = [f[1] for f in fitted if f]
-        extra = -(-(max(s[0] for s in sizes) + _SEEN_MARGIN) // 16) * 16 if sizes else 0
-        self.width, self.height = _size(width, panels, extra)
-        h = 640 + extra
-        dpi = DPI * self.width / w
-        self.figure = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)
-        FigureCanvasAgg(self.figure)
-        curve = below == "curve"
-        top = h - (115 if curve else 95)
-        map_bottom = (255 if curve else 215) + extra
-        low, low_height = (55, 125) if curve else (4, 120)
-        low += extra
-        self.maps, self.carts, self.seen_axes = [], [], []
-        for p in range(panels):
-            x0 = (left + p * (panel + gap)) / w
-            self.maps.append(self.figure.add_axes(
-                (x0, map_bottom / h, panel / w, (top - map_bottom) / h)))
-            self.carts.append(self.figure.add_axes((x0, low / h, panel / w, low_height / h)))
-            if fitted[p] is not None:
-                fh, fw = fitted[p][1]
-                space = (panel - 2 * fw) // 3  # whole pixels: a frame pixel is scale pixels
-                self.seen_axes.append([self.figure.add_axes(
-                    ((left + p * (panel + gap) + space + c * (fw + space)) / w, 6 / h,
-                     fw / w, fh / h)) for c in range(2)])
-            else:
-                self.seen_axes.append(None)
-        self.colourbar_axes = self.figure.add_axes(
-            ((w - right + 20) / w, map_bottom / h, 16 / w, (top - map_bottom) / h)
-        ) if colourbar else None
-        self.title = self.figure.suptitle("", fontsize=12, y=1 - 12 / h, va="top")
-
-    def animate(self, artists: list) -> None:
-        """Draw everything but ``artists`` once; frames then redraw only those (blitting)."""
-        self.artists = [*artists, self.title]
-        for artist in self.artists:
-            artist.set_animated(True)
-        canvas = self.figure.canvas
-        canvas.draw()
-        self.background = canvas.copy_from_bbox(self.figure.bbox)
-
-    def frame(self) -> np.ndarray:
-        canvas = self.figure.canvas
-        canvas.restore_region(self.background)
-        for artist in self.artists:
-            self.figure.draw_artist(artist)
-        image = np.asarray(canvas.buffer_rgba())[..., :3]
-        return np.ascontiguousarray(image[: self.height, : self.width])
-
-
-class _FollowMovie:
-    """Frames of runs rolled out side by side over their (moving or fixed) change maps."""
-
-    def __init__(self, runs: list[Run], paths: list[xr.Dataset], maps: list[xr.DataArray],
-                 grid: StateGrid, vmax: float, width: int | None, follow: bool):
-        self.runs, self.paths, self.maps, self.grid = runs, paths, maps, grid
-        self.tasks = [task_of(run) for run in runs]
-        # A pixel run's input frames at every time step (none for low-dimensional runs).
-        self.seen = [seen_frames(task, np.stack([p[v].values for v in r.state_variables],
-                                                axis=-1)) if is_pixel_task(task) else None
-                     for task, r, p in zip(self.tasks, runs, paths)]
-        self.canvas = _Canvas(len(runs), width, colourbar=True,
-                              seen=[None if f is None else f.shape[-2:] for f in self.seen])
-        self.scales = self.canvas.seen_scales
-        first, second = grid.names
-        lo1, hi1 = grid.coords[first][[0, -1]]
-        lo2, hi2 = grid.coords[second][[0, -1]]
-        self.images, self.dots, self.cart_images, self.labels = [], [], [], []
-        self.seen_images: list = []
-        for k, (run, ax, change) in enumerate(zip(runs, self.canvas.maps, maps)):
-            image = ax.imshow(change.values[0], origin="lower", extent=(lo1, hi1, lo2, hi2),
-                              aspect="auto", cmap="viridis", vmin=0.0, vmax=vmax,
-                              interpolation="nearest")
-            dot = ax.scatter([0], [0], s=70, c="red", edgecolors="white", linewidths=1.2,
-                             zorder=3)
-            ax.set_xlabel(grid.label(first))
-            ax.set_ylabel(grid.label(second))
-            size = "single Q-learner" if run.ensemble_size == 1 else "ensemble"
-            ax.set_title(f"N_e = {run.ensemble_size} ({size}), seed {run.seed}\nupdate "
-                         f"{paths[k].attrs['update']}, window {change.attrs['window']} "
-                         f"({change.attrs['window_updates']} updates)", fontsize=9)
-            cart_ax = self.canvas.carts[k]
-            cart_ax.set_axis_off()
-            # The state goes above the drawing, not over the map (where it hid the dot).
-            # (1 + 20/120: a gap, so an upright pole does not touch it)
-            label = cart_ax.text(0.5, 1 + 20 / 120, "", transform=cart_ax.transAxes,
-                                 va="bottom", ha="center", fontsize=8)
-            cart = cart_ax.imshow(self._cart(k, 0))
-            self.images.append(image)
-            self.dots.append(dot)
-            self.cart_images.append(cart)
-            self.labels.append(label)
-            self._seen_images(k)
-        bar = self.canvas.figure.colorbar(self.images[0], cax=self.canvas.colourbar_axes)
-        bar.set_label("fraction of updates in the window at which the decision changed",
-                      fontsize=8)
-        fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
-        self.where = ("slice through the agent's state" if follow
-                      else f"fixed slice ({fixed or 'defaults'})")
-        self.canvas.animate([*self.images, *self.dots, *self.labels, *self.cart_images,
-                             *self.seen_images])
-
-    def _seen_images(self, k: int) -> None:
-        """The two input frames of a pixel run ``k`` (previous, current), enlarged."""
-        axes = self.canvas.seen_axes[k]
-        if axes is None:
-            return
-        h, w = self.seen[k].shape[-2:]
-        for c, ax in enumerate(axes):
-            ax.set_axis_off()  # no spine over the frame's edge pixels
-            what = "previous state" if c == 0 else "state"
-            ax.set_title(f"input frame {c + 1}: {what} ({w} x {h} px, x{self.scales[k]})",
-                         fontsize=7, pad=3)
-            self.seen_images.append(ax.imshow(self._seen(k, 0, c), interpolation="nearest",
-                                              aspect="auto"))
-
-    def _seen(self, k: int, t: int, c: int) -> np.ndarray:
-        """Frame ``c`` of time ``t``, enlarged, as RGB: its grey levels exactly, no colour map."""
-        return np.repeat(enlarge(self.seen[k][t, c], self.scales[k])[..., None], 3, axis=-1)
-
-    def _cart(self, k: int, t: int) -> np.ndarray:
-        state = [float(self.paths[k][v].values[t]) for v in self.runs[k].state_variables]
-        return self.tasks[k].render(np.asarray(state), width=320, height=128)[0]
-
-    def __len__(self) -> int:
-        return min(p.sizes["time"] for p in self.paths)
-
-    def draw(self, t: int) -> np.ndarray:
-        first, second = self.grid.names
-        for k, run in enumerate(self.runs):
-            path = self.paths[k]
-            change = self.maps[k]
-            self.images[k].set_data(change.values[min(t, change.sizes["frame"] - 1)])
-            x = wrapped(run, first, float(path[first].values[t]))
-            y = wrapped(run, second, float(path[second].values[t]))
-            lo1, hi1 = self.grid.coords[first][[0, -1]]
-            lo2, hi2 = self.grid.coords[second][[0, -1]]
-            self.dots[k].set_offsets([[min(max(x, lo1), hi1), min(max(y, lo2), hi2)]])
-            state = np.array([path[v].values[t] for v in run.state_variables])
-            rewards = path["reward"].values[1:t + 1]
-            self.labels[k].set_text(f"{_state_text(run, state)};  return so far "
-                                    f"{np.nansum(rewards):+.0f}")
-            self.cart_images[k].set_data(self._cart(k, t))
-        images = iter(self.seen_images)
-        for k in range(len(self.runs)):
-            if self.seen[k] is not None:
-                for c in range(2):
-                    next(images).set_data(self._seen(k, t, c))
-        seconds = t * self.tasks[0].control_dt
-        self.canvas.title.set_text(f"time step {t} ({seconds:.2f} s) — {self.where}")
-        return self.canvas.frame()
-
-
-class _DecisionMovie:
-    """Frames of the ensemble decision map over a fixed slice, one per chosen update."""
-
-    def __init__(self, runs: list[Run], grid: StateGrid, updates: list[np.ndarray],
-                 width: int | None, threads: int | None, progress: bool):
-        from matplotlib.colors import ListedColormap
-
-        self.runs, self.grid, self.updates = runs, grid, updates
-        self.threads, self.progress = threads, progress
-        self.canvas = _Canvas(len(runs), width, colourbar=False, below="curve")
-        self.actions = [float(a) for a in runs[0].actions]
-        colours = [_ACTION_COLOURS.get(a, "#777777") for a in self.actions]
-        self.cmap = ListedColormap(colours)
-        first, second = grid.names
-        lo1, hi1 = grid.coords[first][[0, -1]]
-        lo2, hi2 = grid.coords[second][[0, -1]]
-        self.images, self.labels, self.markers = [], [], []
-        n2, n1 = grid.shape
-        for k, (run, ax) in enumerate(zip(runs, self.canvas.maps)):
-            image = ax.imshow(np.zeros((n2, n1, 4)), origin="lower",
-                              extent=(lo1, hi1, lo2, hi2), aspect="auto",
-                              interpolation="nearest")
-            ax.set_xlabel(grid.label(first))
-            ax.set_ylabel(grid.label(second))
-            ax.set_title(f"N_e = {run.ensemble_size}, seed {run.seed}", fontsize=9)
-            self.images.append(image)
-            self.labels.append(ax.text(0.01, 0.99, "", transform=ax.transAxes, va="top",
-                                       fontsize=8, color="black",
-                                       bbox={"facecolor": "white", "alpha": 0.7, "pad": 2,
-                                             "edgecolor": "none"}))
-            curve = self.canvas.carts[k]
-            evaluations = run.evaluations
-            curve.plot(evaluations["step"].values, evaluations["return"].values, lw=0.8,
-                       color="0.3")
-            curve.axhline(run.solved_threshold, ls="--", lw=0.6, color="0.5")
-            curve.set_xlabel("training steps", fontsize=8)
-            curve.set_ylabel("eval. return", fontsize=8)
-            curve.tick_params(labelsize=7)
-            self.markers.append(curve.axvline(0, color="red", lw=1))
-        from matplotlib.patches import Patch
-
-        handles = [Patch(color=c, label=f"push {a:+g}" if a else "no push")
-                   for a, c in zip(self.actions, colours)]
-        self.canvas.figure.legend(handles=handles, ncol=len(handles), loc="upper center",
-                                  bbox_to_anchor=(0.5, 1 - 40 / 640),
-                                  fontsize=8, frameon=False,
-                                  title="ensemble decision (lighter: smaller majority)",
-                                  title_fontsize=8)
-        fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
-        self.where = f"slice at {fixed}" if fixed else "slice"
-        self._stream = [self._decisions(run, u) for run, u in zip(runs, updates)]
-        self.canvas.animate([*self.images, *self.labels, *self.markers])
-
-    def _decisions(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
-        from volatility.stats.metrics import ensemble_decision, majority_size
-
-        for q in _read_stream(run, iter_q_values(run, self.grid, updates,
-                                                 threads=self.threads)):
-            decision = ensemble_decision(q)
-            majority = majority_size(q, decision).values / run.ensemble_size
-            action_index = np.searchsorted(np.asarray(self.actions), decision.values)
-            for u, d, m in zip(q["update"].values, action_index, majority):
-                rgba = self.cmap(d)
-                light = 1.0 - (np.clip(m, 0.0, 1.0) - 1.0 / len(self.actions)) / (
-                    1.0 - 1.0 / len(self.actions))
-                rgba[..., :3] += (1.0 - rgba[..., :3]) * 0.7 * light[..., None]
-                yield int(u), rgba
-
-    def __len__(self) -> int:
-        return min(len(u) for u in self.updates)
-
-    def draw(self, t: int) -> np.ndarray:
-        for k, run in enumerate(self.runs):
-            update, rgba = next(self._stream[k])
-            self.images[k].set_data(rgba)
-            step = int(run.steps[update])
-            evaluations = run.evaluations
-            at = evaluations["update"].values <= update
-            text = f"update {update}, step {step}"
-            if at.any():
-                text += f"\nlast evaluation return {evaluations['return'].values[at][-1]:+.0f}"
-            self.labels[k].set_text(text)
-            self.markers[k].set_xdata([step, step])
-        self.canvas.title.set_text(f"ensemble decisions during training — {self.where}")
-        return self.canvas.frame()
-
-
-# --- the public functions ---------------------------------------------------------------------
-
-
-def _memory_bytes(runs: list[Run], grid: StateGrid, frames: int, decisions: bool) -> int:
-    """An upper estimate of a movie's memory: the maps of the frames computed (``frames``
-    slices of ``grid``) or, for a decisions movie, one chunk of Q per run as in an analysis."""
-    from volatility.stats.qvalues import grid_working_set_bytes
-
-    cells = int(np.prod(grid.shape))
-    if decisions:
-        return sum(grid_working_set_bytes(cells, r.ensemble_size, len(r.actions),
-                                          state_variables=len(r.state_variables),
-                                          figures=False) for r in runs)
-    per_cell = 4 + 1 + 8 + 8 * len(runs)  # counts, previous decisions, a fraction; maps kept
-    if not all(r.decision_model.fast_slices for r in runs):  # every frame's slice states
-        per_cell += 12 * len(runs[0].state_variables) + 4 * max(r.ensemble_size for r in runs)
-    return frames * cells * per_cell + cells * 40  # and the drawing's image per panel
-
-
-def _check_memory(runs: list[Run], grid: StateGrid, frames: int, decisions: bool) -> None:
-    """ValueError (one line) if the movie's working set exceeds the memory budget of the
-    analysis (:func:`volatility.stats.qvalues.memory_budget_bytes`)."""
-    from volatility.stats.qvalues import MEMORY_ENV, memory_budget_bytes
-
-    need, budget = _memory_bytes(runs, grid, frames, decisions), memory_budget_bytes()
-    if need > budget:
-        n2, n1 = grid.shape
-        what = f"{n1} x {n2} points" + (f" over {frames} frames" if frames > 1 else "")
-        fewer = ", or fewer --steps" if frames > 1 else ""
-        raise ValueError(f"a movie slice of {what} needs about {need / 2**30:.1f} GiB of "
-                         f"memory, over the budget of {budget / 2**30:g} GiB: give a coarser "
-                         f"--grid{fewer} (or set {MEMORY_ENV} to the GiB this machine can "
-                         "spare)")
-
-
-def _frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None, *, steps: int,
-            update: int | str, window: Window | None, slice: str, grid, vmax: float | None,
-            decisions: bool, every: int, width: int | None, threads: int | None,
-            progress: bool, min_step: int = SOLVED_MIN_STEP
-            ) -> tuple[Iterator[np.ndarray], int, dict]:
-    runs = [_open(run)]
-    if compare is not None:
-        others = compare if isinstance(compare, (list, tuple)) else [compare]
-        runs += [_open(r) for r in others]
-    if slice not in ("follow", "fixed"):
-        raise ValueError(f"slice {slice!r}: use 'follow' (through the agent's state) or 'fixed'")
-    if every < 1:
-        raise ValueError(f"every must be at least 1, got {every}")
-    for other in runs[1:]:
-        if tuple(other.state_variables) != tuple(runs[0].state_variables) or \
-                tuple(other.actions) != tuple(runs[0].actions):
-            raise ValueError(f"{other.name} and {runs[0].name} differ in their state variables "
-                             "or actions, so their maps cannot share axes")
-    if not decisions and steps > MAX_FRAMES:
-        raise ValueError(f"steps {steps}: a movie has at most {MAX_FRAMES} frames (one "
-                         "evaluation episode); every frame of a following slice costs a slice "
-                         "analysis, so give fewer --steps")
-    # A following slice defaults to the coarse SLICE_GRID; the others to the analysis grid.
-    grid = _slice_grid(runs[0], grid, SLICE_GRID if slice == "follow" and not decisions else "")
-    _check_memory(runs, grid, 1 if decisions or slice == "fixed" else steps, decisions)
-    for r in runs:
-        read_steps(r)
-    if decisions:
-        window = "all" if window is None else window
-        chosen = [with_weights(r, select_window(r, window, min_step), window)[::every]
-                  for r in runs]
-        if len(runs) > 1:  # compare the same stage of training
-            n = min(len(c) for c in chosen)
-            chosen = [c[:n] for c in chosen]
-        if len(chosen[0]) > MAX_FRAMES:
-            a, b = int(chosen[0][0]), int(chosen[0][-1])
-            fewer = -(-len(chosen[0]) * every // MAX_FRAMES)
-            raise ValueError(f"the decisions movie would have {len(chosen[0])} frames (updates "
-                             f"{a}-{b}, every {every}), more than the {MAX_FRAMES} a movie may "
-                             f"have: give --every {fewer} or more, or a shorter --window")
-        movie = _DecisionMovie(runs, grid, chosen, width, threads, progress)
-        info = {"window": window if isinstance(window, str) else window_spec(window),
-                "updates": [[int(c[0]), int(c[-1])] for c in chosen]}
-    else:
-        if steps < 1:
-            raise ValueError(f"steps must be at least 1, got {steps}")
-        window = "solved" if window is None else window
-        # Index the windows first: a run without one fails before any rollout or kernel.
-        for r in runs:
-            resolve_update(r, update)
-            select_window(r, window, min_step)
-        # ``steps`` frames, the start state first (a rollout has at least one step).
-        paths = [trajectory(r, update, max(1, steps - 1)).isel(time=np.arange(steps))
-                 for r in runs]
-        maps = []
-        for r, p in zip(runs, paths):
-            if slice == "follow":
-                states = np.stack([p[v].values for v in r.state_variables], axis=-1)
-            else:
-                states = np.array([[grid.fixed.get(v, 0.0) for v in r.state_variables]])
-            maps.append(slice_change_fraction(r, states, grid, window, min_step=min_step,
-                                              threads=threads, progress=progress))
-        limit = vmax if vmax is not None else max(float(m.max()) for m in maps)
-        limit = limit if limit > 0 else 1.0
-        movie = _FollowMovie(runs, paths, maps, grid, limit, width, slice == "follow")
-        info = {"vmax": limit, "returns": [p.attrs["return"] for p in paths],
-                "window": maps[0].attrs["window"],
-                "max_change_fraction": [float(m.max()) for m in maps]}
-
-    def frames() -> Iterator[np.ndarray]:
-        from volatility.progress import progress_bar
-
-        for t in progress_bar(range(len(movie)), enabled=progress, desc="drawing frames",
-                              unit="frame", leave=False, dynamic_ncols=True):
-            yield movie.draw(t)
-
-    return frames(), len(movie), info
+    compare = runs[1:] or None
+    given = {k: v for k, v in {**options, "compare": compare}.items() if v != DEFAULTS[k]}
+    unused = sorted(set(given) - canvas.OPTIONS)
+    if unused:
+        raise ValueError(f"{', '.join(unused)} {'does' if len(unused) == 1 else 'do'} not apply "
+                         f"to the movie of {runs[0].name} ({canvas.DESCRIPTION})")
+    taken = {k: v for k, v in options.items() if k in canvas.OPTIONS}
+    if "threads" in canvas.OPTIONS:
+        taken.update(threads=threads, progress=progress)
+    stream, count, info = canvas.frames(runs, **taken)
+    bar = progress_bar(stream, enabled=progress, total=count, desc="drawing frames",
+                       unit="frame", leave=False, dynamic_ncols=True)
+    return iter(bar), count, info
 
 
 def movie_frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None = None, *,
-                 steps: int = 120, update: int | str = "last", window: Window | None = None,
+                 steps: int | None = None, update: int | str = "last",
+                 evaluation: int | None = None, window: Window | None = None,
                  slice: str = "follow", grid: StateGrid | str | None = None,
                  vmax: float | None = None, decisions: bool = False, every: int = 1,
                  width: int | None = None, min_step: int = SOLVED_MIN_STEP,
@@ -513,18 +139,22 @@ def movie_frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None = Non
     ``IPython.display.Video(vol.movie(...))`` for the whole movie; :func:`write_movie` writes
     frames you have to a file. The arguments are :func:`movie`'s.
     """
-    stream, count, _ = _frames(run, compare, steps=steps, update=update, window=window,
-                               slice=slice, grid=grid, vmax=vmax, decisions=decisions,
-                               every=every, width=width, threads=threads, progress=progress,
-                               min_step=min_step)
-    return np.stack(list(stream)) if count else np.zeros((0, 16, 16, 3), dtype=np.uint8)
+    options = dict(steps=steps, update=update, evaluation=evaluation, window=window,
+                   slice=slice, grid=grid, vmax=vmax, decisions=decisions, every=every,
+                   width=width, min_step=min_step)
+    runs = _runs(run, compare)
+    canvas = canvas_of(runs[0])
+    with torch_threads(None if "threads" in canvas.OPTIONS else threads):
+        stream, count, _ = _frames(canvas, runs, threads, progress, options)
+        return np.stack(list(stream)) if count else np.zeros((0, 16, 16, 3), dtype=np.uint8)
 
 
 def movie(run: RunLike, out: str | os.PathLike | None = None,
-          compare: RunLike | Sequence[RunLike] | None = None, *, steps: int = 120,
-          update: int | str = "last", window: Window | None = None, slice: str = "follow",
+          compare: RunLike | Sequence[RunLike] | None = None, *, steps: int | None = None,
+          update: int | str = "last", evaluation: int | None = None,
+          window: Window | None = None, slice: str = "follow",
           grid: StateGrid | str | None = None, vmax: float | None = None,
-          decisions: bool = False, every: int = 1, fps: float = 15.0,
+          decisions: bool = False, every: int = 1, fps: float | None = None,
           format: str | None = None, width: int | None = None,
           min_step: int = SOLVED_MIN_STEP, threads: int | None = None, progress: bool = False,
           info: dict | None = None) -> Path:
@@ -536,8 +166,12 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
             ``movie-<run>[-vs-<other>].mp4`` (``decisions-...`` with ``decisions``).
         compare: another run (or a list), drawn beside ``run`` on the same colour scale.
         steps: frames: time steps of the rollout from the start state (the first is the start
-            state).
-        update: the checkpoint whose greedy ensemble acts: ``"last"`` or an index.
+            state; default 120); a gymnasium run's: at most this many steps of its episode
+            (default all).
+        update: the checkpoint whose greedy ensemble acts: ``"last"`` or an index; a box-action
+            run's: the last evaluation of that update.
+        evaluation: a gymnasium run's evaluation record re-simulated (its index in
+            ``evaluation.jsonl``; default the last one whose weights are kept).
         window: the updates whose decision changes colour the map: ``"solved"`` (default),
             ``"all"`` or ``(step_a, step_b)``; with ``decisions``, the updates animated
             (default ``"all"``).
@@ -549,36 +183,46 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
         vmax: the top of the colour scale (default: the highest change fraction of any frame
             of any run shown).
         decisions: animate the decision map over training updates instead of a rollout.
-        every: with ``decisions``, draw every ``every``-th update.
-        fps: frames per second of the file.
+        every: with ``decisions``, draw every ``every``-th update; a gymnasium run's movie,
+            every ``every``-th time step.
+        fps: frames per second of the file (default 15; a gymnasium run's: the
+            environment's over ``every``, real time).
         format: ``"mp4"`` (H.264, yuv420p) or ``"gif"``; default from ``out``'s suffix.
         width: frame width in pixels (rounded to a multiple of 16); the height follows.
         min_step: the ``solved`` window starts no earlier than this training step (1e5).
         threads: compute threads (default torch's).
         progress: progress bars for the computation and the drawing.
-        info: a dict that, if given, receives what was drawn (colour scale, returns, window).
+        info: a dict that, if given, receives what was drawn (``frames``, ``fps``; colour
+            scale, returns, window; a gymnasium run's ``episode``, its rollout).
 
     Returns:
         The path written. The file is written beside its destination and renamed into place,
         so an interrupted call leaves no partial movie.
     """
-    first = _open(run)
+    first, *others = _runs(run, compare)
+    canvas = canvas_of(first)
     fmt = (format or (Path(out).suffix.lstrip(".").lower() if out else "mp4")) or "mp4"
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
-    others = [] if compare is None else [_open(r) for r in (
-        compare if isinstance(compare, (list, tuple)) else [compare])]
+    if fps is not None:
+        check_fps(fps)
     path = Path(out) if out is not None else default_output(first, others, decisions, fmt)
     if path.suffix.lower() != f".{fmt}":
         path = path.with_name(path.name + f".{fmt}")
-    stream, count, details = _frames(first, others or None, steps=steps, update=update,
-                                     window=window, slice=slice, grid=grid, vmax=vmax,
-                                     decisions=decisions, every=every, width=width,
-                                     threads=threads, progress=progress, min_step=min_step)
+    options = dict(steps=steps, update=update, evaluation=evaluation, window=window,
+                   slice=slice, grid=grid, vmax=vmax, decisions=decisions, every=every,
+                   width=width, min_step=min_step)
+    with torch_threads(None if "threads" in canvas.OPTIONS else threads):
+        stream, count, details = _frames(canvas, [first, *others], threads, progress, options)
+        rate = fps if fps is not None else details.get("fps", FPS)
+        write_atomically(path, fmt, stream, rate)
     if info is not None:
-        info.update(details, frames=count)
-    write_atomically(path, fmt, stream, fps)
+        info.update(details, frames=count, fps=rate)
     return path
+
+
+FPS = 15.0
+"""The frame rate of a movie whose canvas has none of its own (the swing-up's)."""
 
 
 def default_output(run: Run, compare: Sequence[Run] = (), decisions: bool = False,

@@ -1,44 +1,86 @@
-"""Rollouts: the greedy ensemble of one checkpoint driven through its task's simulator.
+"""Rollouts: the acting checkpoint of a run driven through its task, one API for every movie.
 
-The task comes from the run (``run.json`` ``task``: its id and settings) through the task
-registry of :mod:`agents.tasks`, so a rollout uses the very simulation and evaluation protocol
-the run was trained and evaluated with.
+:func:`rollout` takes the task from the run (``run.json`` ``task``: its id and settings) through
+the task registry of :mod:`agents.tasks`, and its decisions from the run's decision model and
+decision space (:attr:`volatility.data.runs.Run.decision_space`): a :class:`Discrete` run acts by
+the vote of its members' greedy actions (training's rule), a :class:`Box` run by its actor (the
+decision model's forward pass, one state at a time as the learner acts). Two drivers:
+
+* a simulator task (the swing-up, from states or from pixels): the evaluation protocol of
+  training (the task's ``evaluate``) from its start state, for ``steps`` steps;
+* a gymnasium task (``gym-discrete``, ``gym``): the environment reset with an evaluation
+  record's ``env_seed`` (:func:`choose_evaluation`), so the episode is that evaluation
+  re-simulated; where the re-simulated rewards differ from the record's, a one-line
+  :class:`ResimulationWarning`. :func:`replay_frames` renders the environment's pictures of an
+  episode, replaying its actions (``frames=True`` keeps them in the Dataset).
+
+Every rollout is one :class:`xarray.Dataset` along ``time`` (``0`` = the start state; ``t`` is
+the state before the ``t``-th action; ``T + 1`` entries for ``T`` actions)::
+
+    import volatility as vol
+    from volatility.stats.rollout import rollout
+
+    episode = rollout(run)                      # state (time, variable), action, reward, ...
+    episode = rollout(walker_run, evaluation=-1, frames=True)   # and frame (time, row, ...)
+    path = vol.trajectory(run, steps=120)      # the swing-up's, one variable per state variable
+
+Nothing here imports matplotlib.
 """
 
 from __future__ import annotations
 
+import math
 import os
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import torch
 import xarray as xr
 
-from agents.algorithms.crowdq import vote
-from volatility.data.records import RunError
+from agents.core.voting import vote
+from volatility.data.records import RunError, printable, read_records
 from volatility.data.runs import Run, open_run
+from volatility.data.spaces import Box, Discrete
 from volatility.stats.slices import read_steps, reading
 
-__all__ = ["trajectory", "task_of", "resolve_update"]
+__all__ = ["rollout", "replay_frames", "trajectory", "driver", "decider", "task_of",
+           "resolve_update", "choose_evaluation", "ResimulationWarning", "DECIDERS", "DRIVERS",
+           "RETURN_RTOL", "REWARD_ATOL"]
 
 RunLike = Run | str | os.PathLike
+RETURN_RTOL = 1e-9
+REWARD_ATOL = 2e-6
+"""A re-simulated episode matches its record when its return is the record's within
+``RETURN_RTOL`` (relative, at least 1e-9 absolute) and every step's reward the record's (rounded
+to 6 decimals) within ``REWARD_ATOL``, over the same number of steps."""
+
+
+class ResimulationWarning(UserWarning):
+    """The re-simulated evaluation episode does not reproduce its record (one line)."""
+
+
+def _open(run: RunLike) -> Run:
+    return run if isinstance(run, Run) else open_run(run)
 
 
 def task_of(run: Run):
     """The run's task from the task registry (:func:`agents.tasks.get`), with its stored
     settings (the swing-up: the physics, its version included); a RunError where this version
-    does not know the task or cannot read its settings."""
+    does not know the task, cannot read its settings or cannot make its environment."""
     import agents.tasks
 
     settings = dict(run.task_spec.settings)
     try:
         return agents.tasks.get(run.task, settings)
     except (TypeError, ValueError) as error:
-        raise RunError(f"{run.path / 'run.json'}: its task {run.task!r} cannot be simulated "
-                       f"({error}); rollouts and movies need a task this version knows (or "
-                       "a newer crowd-volatility)") from None
+        raise RunError(f"{printable(str(run.path / 'run.json'))}: its task {run.task!r} cannot "
+                       f"be simulated ({error}); rollouts and movies need a task this version "
+                       "knows (or a newer crowd-volatility)") from None
 
 
-def resolve_update(run: Run, update: int | str) -> int:
+def resolve_update(run: Run, update: int | str | None) -> int:
     """``"last"`` or an update index (negative from the end) -> the update index; ValueError
     naming the run's range otherwise."""
     n = run.complete_updates
@@ -55,45 +97,375 @@ def resolve_update(run: Run, update: int | str) -> int:
     return value % n
 
 
+def choose_evaluation(run: Run, evaluation: int | None = None,
+                      update: int | None = None) -> tuple[int, dict[str, Any]]:
+    """The evaluation record to re-simulate and its index in ``evaluation.jsonl``: the one at
+    index ``evaluation`` (negative counts from the end), or the last one of checkpoint
+    ``update``; by default the last one whose update has a checkpoint row (its weights kept).
+    ``ValueError`` (one line) when there is none such."""
+    records = read_records(run.path, "evaluation", run.meta)
+    count = run.meta["counts"].get("evaluations")
+    if count is not None:
+        records = records[: int(count)]
+    if not records:
+        raise ValueError(f"{run.name} has no evaluation record yet: wait for its first "
+                         "evaluation (every few episodes), or train it longer")
+    if update is not None:
+        if evaluation is not None:
+            raise ValueError("give an evaluation index or an update, not both")
+        updates = [int(r.get("update", -1)) for r in records]
+        if int(update) not in updates:
+            shown = ", ".join(map(str, updates[:8])) + (", ..." if len(updates) > 8 else "")
+            raise ValueError(f"{run.name} has no evaluation of update {update}; its "
+                             f"evaluations are of updates {shown}")
+        index = len(updates) - 1 - updates[::-1].index(int(update))
+        return index, records[index]
+    if evaluation is None:
+        kept = [i for i, r in enumerate(records)
+                if 0 <= int(r.get("update", -1)) < run.complete_updates
+                and run.has_weights([int(r["update"])])]
+        if not kept:
+            raise ValueError(f"{run.name} has no evaluation whose weights are kept yet (rows "
+                             f"every {run.checkpoint_every} updates and at every flush): "
+                             "train it longer")
+        return kept[-1], records[kept[-1]]
+    index = int(evaluation)
+    if not -len(records) <= index < len(records):
+        raise ValueError(f"evaluation {index}: {run.name} has {len(records)} evaluation "
+                         f"records (0..{len(records) - 1}, or -1 for the last)")
+    return index % len(records), records[index]
+
+
+# --- decisions, from the decision space -------------------------------------------------------
+
+
+class _Vote:
+    """A :class:`Discrete` run's decision: the vote of the members' greedy actions of ``net``
+    (``net(states) -> Q [member, ..., action]``) at states ``[n, S]`` (torch or NumPy)."""
+
+    strict = False
+    """An episode without a record whose weights are kept acts by the nearest kept
+    checkpoint, on a seed derived from the run's (SB3 recordings keep few)."""
+
+    def __init__(self, run: Run, net: Any):
+        self.net, self.values = net, np.asarray(run.actions, dtype=np.float64)
+        self.frames = getattr(net, "takes_frames", False)  # a cnn takes a pixel task's frames
+
+    def __call__(self, observed: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(action index [n], Q [member, n, action])``."""
+        if isinstance(observed, torch.Tensor) and not self.frames:
+            observed = observed.to(torch.float32)
+        q = self.net(observed)
+        return vote(torch.as_tensor(q).movedim(0, -2)).numpy(), np.asarray(q)
+
+    def env_action(self, index: np.ndarray) -> Any:
+        """What the environment is given: the action index."""
+        return int(index[0])
+
+    def variables(self, taken: list, values: list, states: np.ndarray) -> dict:
+        """The decision's variables of the Dataset along the ``len(states)`` times: the
+        action, its index (-1 where none was taken) and Q (NaN where it was not evaluated)."""
+        n = len(states)
+        index = np.asarray([int(i[0]) for i in taken] + [-1] * (n - len(taken)), np.int64)
+        action = np.where(index >= 0, self.values[np.maximum(index, 0)], np.nan)
+        q = np.asarray(np.stack([v[:, 0] for v in values]), dtype=np.float32)
+        q = np.concatenate([q, np.full((n - len(q), *q.shape[1:]), np.nan, np.float32)])
+        return {"action": ("time", action), "action_index": ("time", index),
+                "q": (("time", "member", "action_value"), q)}
+
+    def coords(self) -> dict:
+        return {"action_value": list(self.values)}
+
+
+class _Actor:
+    """A :class:`Box` run's decision: its actor, the decision model's forward pass on the
+    checkpoint's stored weights, one state at a time (a 2-D ``addmm`` per layer, as the learner
+    acts); the critics' ``Q_i(s, pi(s))`` along the whole episode afterwards."""
+
+    strict = True
+    """Only an evaluation whose checkpoint row is kept is re-simulated (a RunError else), for
+    its record's length."""
+
+    def __init__(self, run: Run, net: Any):
+        model = net.model
+        n = len(model.actor_parameters)
+        self.net, self.model = net, model
+        self.layers = [(net.params[2 * k], net.params[2 * k + 1]) for k in range(n // 2)]
+
+    def __call__(self, observed: Any) -> tuple[np.ndarray, None]:
+        with torch.inference_mode():
+            x = torch.as_tensor(np.asarray(observed), dtype=torch.float32).reshape(1, -1)
+            return self.model.actor_forward(self.layers, x)[0].numpy(), None
+
+    def env_action(self, action: np.ndarray) -> Any:
+        """What the environment is given: the action vector."""
+        return action
+
+    def variables(self, taken: list, values: list, states: np.ndarray) -> dict:
+        """The action and the critics' values at the ``len(taken)`` states acted on, and at the
+        last state (evaluated by itself, so the acting states' values are as before)."""
+        dim = self.model.action_dim
+        actions = np.concatenate([np.stack(taken) if taken else np.zeros((0, dim), np.float32),
+                                  np.full((1, dim), np.nan, np.float32)])
+        with torch.inference_mode():
+            q = np.concatenate([np.asarray(self.net(states[: len(taken)]), dtype=np.float64),
+                                np.asarray(self.net(states[len(taken):]), dtype=np.float64)],
+                               axis=1)  # [member, time]
+        combined = q.mean(0) if self.model.combine == "mean" else np.median(q, 0)
+        return {"action": (("time", "action_dim"), actions),
+                "critic_q": (("member", "time"), q),
+                "critic_spread": ("time", q.std(0)), "value": ("time", combined)}
+
+    def coords(self) -> dict:
+        return {"action_dim": list(self.model.action_names)}
+
+
+DECIDERS: dict[type, Callable[[Run, Any], Any]] = {Discrete: _Vote, Box: _Actor}
+"""How a run of each decision space decides, by the space's class."""
+
+
+def decider(run: Run, net: Any) -> Any:
+    """The run's decision rule over checkpoint networks ``net`` (:data:`DECIDERS`)."""
+    return DECIDERS[type(run.decision_space)](run, net)
+
+
 # --- the rollout ------------------------------------------------------------------------------
 
 
-def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr.Dataset:
-    """The greedy ensemble of checkpoint ``update`` driven from the start state for ``steps``.
+DRIVERS = ("simulator", "environment")
+"""How a task is driven: its own simulator's evaluation protocol, or a gymnasium environment
+stepped one action at a time."""
 
-    The evaluation protocol of training (the task's ``evaluate``, with the run's task settings,
-    and the training vote over members); a pixel task's policy sees the frames it renders, and a
-    cnn run's networks evaluate them as they come. Returns a Dataset along ``time`` (0 = the start
-    state, ``steps + 1`` entries) with one variable per state variable, ``action`` (the action
-    taken at that time; NaN at the last) and ``reward`` (received on arriving; NaN at 0);
-    attrs ``run``, ``update``, ``step`` and ``return`` (the sum of the rewards).
+
+def driver(run: RunLike) -> str:
+    """How :func:`rollout` drives the run's task: ``"environment"`` for a gymnasium task (one
+    made with ``make``), else ``"simulator"``."""
+    return _driver(task_of(_open(run)))
+
+
+def _driver(task: Any) -> str:
+    from agents.tasks.gym_env import GymEnvTask
+
+    return DRIVERS[isinstance(task, GymEnvTask)]
+
+
+def rollout(run: RunLike, update: int | str | None = "last", *, evaluation: int | None = None,
+            steps: int | None = None, frames: bool = False, warn: bool = True) -> xr.Dataset:
+    """Drive the acting checkpoint of ``run`` through its task (module docstring).
+
+    Args:
+        run: a run or its directory.
+        update: the acting checkpoint, ``"last"`` or an index (a gymnasium task: the last
+            evaluation of that checkpoint re-simulated).
+        evaluation: a gymnasium task: the evaluation record re-simulated (its index; default
+            the last one whose weights are kept).
+        steps: at most this many actions (default: a simulator's evaluation length; a
+            gymnasium task's record's length, or its evaluation length).
+        frames: a gymnasium task: also the environment's picture at every state (``frame``).
+        warn: a re-simulation that does not reproduce its record is a
+            :class:`ResimulationWarning` (it is always in ``attrs["mismatch"]``).
+
+    Returns:
+        ``state (time, variable)``, ``reward`` (received on arriving; NaN at 0), ``action``
+        (taken at that time; NaN at the last) and the decision's values: a discrete run's
+        ``action_index`` and every member's ``q (time, member, action_value)``; a box run's
+        ``action (time, action_dim)``, ``critic_q (member, time)``, ``critic_spread`` and
+        ``value`` (the crowd's). Attrs ``run``, ``update``, ``step``, ``return``,
+        ``ensemble_size``, ``seed``; a gymnasium task's also ``env_id``, ``env_seed``,
+        ``evaluation`` (-1: none), ``episode``, ``recorded_return`` (NaN: none), ``fps``,
+        ``matches`` and ``mismatch``.
     """
-    run = open_run(run) if not isinstance(run, Run) else run
-    if steps < 1:
+    run = _open(run)
+    if steps is not None and steps < 1:
         raise ValueError(f"steps must be at least 1, got {steps}")
     task = task_of(run)
+    if _driver(task) == "environment":
+        return _episode(run, task, update, evaluation, steps, frames, warn)
+    return _simulate(run, task, update, 120 if steps is None else steps)
+
+
+def _simulate(run: Run, task: Any, update: int | str | None, steps: int) -> xr.Dataset:
+    """A simulator task: its evaluation protocol from its start state."""
     read_steps(run)
     index = resolve_update(run, update)
     with reading(run):
-        net = run.network(index)
-    actions_taken: list[float] = []
-    values = torch.tensor(run.actions, dtype=torch.float64)
-
-    frames = getattr(net, "takes_frames", False)  # a cnn: a pixel task's policy gets frames
+        decide = decider(run, run.network(index))
+    taken: list = []
+    values: list = []
+    actions = torch.tensor(run.actions, dtype=torch.float64)
 
     def policy(observed: torch.Tensor) -> torch.Tensor:
-        q = net(observed if frames else observed.to(torch.float32))  # [member, n, action]
-        chosen = values[vote(q.movedim(0, -2))]
-        actions_taken.append(float(chosen[0]))
-        return chosen
+        chosen, q = decide(observed)
+        taken.append(chosen)
+        values.append(q)
+        return actions[torch.as_tensor(chosen)]
 
     result = task.evaluate(policy, 1, steps, record_states=True)
     states = result.states[:, 0].numpy()
     rewards = np.asarray(task.rewards(states[1:]), dtype=np.float64)
-    data = {name: ("time", states[:, k]) for k, name in enumerate(run.state_variables)}
-    data["action"] = ("time", np.append(actions_taken, np.nan))
-    data["reward"] = ("time", np.concatenate([[np.nan], rewards]))
-    return xr.Dataset(data, coords={"time": np.arange(steps + 1)},
-                      attrs={"run": run.name, "update": index, "step": int(run.steps[index]),
-                             "return": float(result.returns[0]), "ensemble_size":
-                             run.ensemble_size, "seed": run.seed})
+    variables = decide.variables(taken, values, states)  # the last state: no Q evaluated
+    return xr.Dataset(
+        {"state": (("time", "variable"), states),
+         "reward": ("time", np.concatenate([[np.nan], rewards])), **variables},
+        coords={"time": np.arange(steps + 1), "variable": list(run.state_variables),
+                **decide.coords()},
+        attrs={"run": run.name, "update": index, "step": int(run.steps[index]),
+               "return": float(result.returns[0]), "ensemble_size": run.ensemble_size,
+               "seed": run.seed})
+
+
+def _choose(run: Run, update: int | str | None, evaluation: int | None
+            ) -> tuple[int, int, dict]:
+    """``(checkpoint, env seed, record)`` of a gymnasium episode: an evaluation record's; a
+    :class:`Box` run's record must have its checkpoint row (else a RunError); a
+    :class:`Discrete` run's acts by the nearest kept checkpoint at or before, and without a
+    record (none kept yet, no --evaluation) by the last, on a seed derived from the run's."""
+    chosen = None if update in ("last", None) else int(update)
+    strict = DECIDERS[type(run.decision_space)].strict
+    try:
+        index, record = choose_evaluation(run, evaluation, chosen)
+    except ValueError:
+        if evaluation is not None or strict:
+            raise
+        seed = int(np.random.SeedSequence([run.seed, 13, 99]).generate_state(1)[0])
+        index, record = resolve_update(run, "last" if chosen is None else chosen), {}
+    else:
+        if record.get("env_seed") is None:
+            raise RunError(f"{run.name}: evaluation {index} has no env_seed, so its episode "
+                           "cannot be re-simulated")
+        seed, record = int(record["env_seed"]), {**record, "index": index}
+        index = int(record.get("update", -1))
+    if strict and not (0 <= index < run.complete_updates and run.has_weights([index])):
+        raise RunError(f"{run.name}: evaluation {record['index']} is of update {index}, which "
+                       f"has no checkpoint row (weights are kept every {run.checkpoint_every} "
+                       "updates), so it cannot be re-simulated: choose another --evaluation")
+    if not run.has_weights([index]):
+        kept = run.weight_updates
+        index = int(kept[kept <= index][-1]) if (kept <= index).any() else int(kept[0])
+    return index, seed, record
+
+
+def _make(run: Run, task: Any, render: bool = False) -> Any:
+    try:
+        return task.make(max_episode_steps=task.evaluation_steps,
+                         render_mode="rgb_array" if render else None)
+    except ValueError as error:
+        raise RunError(f"{printable(run.name)}: its environment cannot be made "
+                       f"({error})") from None
+
+
+def _episode(run: Run, task: Any, update: int | str | None, evaluation: int | None,
+             steps: int | None, frames: bool, warn: bool) -> xr.Dataset:
+    """A gymnasium task: one episode from an evaluation record's seed."""
+    index, seed, record = _choose(run, update, evaluation)
+    decide = decider(run, run.network(index))
+    limit = task.evaluation_steps  # a strict rule re-simulates its record's length
+    if decide.strict and record.get("length", record.get("rewards")) is not None:
+        limit = int(record.get("length", len(record.get("rewards") or [])))
+    limit = limit if steps is None else min(limit, int(steps))
+    env = _make(run, task, render=frames)
+    states, taken, values, rewards, pictures = [], [], [], [np.nan], []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one state at a time: a second thread only waits for a core
+    try:
+        observation, _ = env.reset(seed=seed)
+        fps = float(env.metadata.get("render_fps") or task.default_fps)
+        for t in range(limit + 1):
+            states.append(np.asarray(observation, dtype=np.float32))
+            pictures += [np.asarray(env.render(), dtype=np.uint8)] if frames else []
+            chosen, q = decide(states[-1][None])
+            values.append(q)
+            if t == limit:
+                break
+            taken.append(chosen)
+            observation, reward, terminated, truncated, _ = env.step(decide.env_action(chosen))
+            rewards.append(float(reward))
+            if terminated or truncated:
+                states.append(np.asarray(observation, dtype=np.float32))
+                pictures += [np.asarray(env.render(), dtype=np.uint8)] if frames else []
+                values.append(decide(states[-1][None])[1])
+                break
+    finally:
+        torch.set_num_threads(threads)
+        env.close()
+    states_a = np.stack(states)
+    variables = decide.variables(taken, values, states_a)
+    rewards_a = np.asarray(rewards, dtype=np.float64)
+    ret = float(np.sum(rewards_a[1:], dtype=np.float64))
+    mismatch = _mismatch(run, record, rewards_a[1:], ret, limit) if record else ""
+    if mismatch and warn:
+        warnings.warn(printable(mismatch), ResimulationWarning, stacklevel=3)
+    data = {"state": (("time", "variable"), states_a), "reward": ("time", rewards_a),
+            **variables}
+    if frames:
+        data["frame"] = (("time", "row", "column", "rgb"), np.stack(pictures))
+    return xr.Dataset(
+        data, coords={"time": np.arange(len(states)), "variable": list(run.state_variables),
+                      "member": np.arange(run.ensemble_size), **decide.coords()},
+        attrs={"run": run.name, "update": index, "step": int(run.steps[index]),
+               "env_id": task.env_id, "env_seed": seed, "return": ret,
+               "recorded_return": float(record["return"]) if record else math.nan,
+               "evaluation": int(record["index"]) if record else -1,
+               "episode": int(record.get("episode", -1)), "fps": fps,
+               "matches": int(not mismatch), "mismatch": mismatch,
+               "ensemble_size": run.ensemble_size, "seed": run.seed})
+
+
+def _mismatch(run: Run, record: dict[str, Any], rewards: np.ndarray, ret: float,
+              limit: int) -> str:
+    """'' when the re-simulation reproduces the record (its first ``limit`` steps where the
+    rollout was cut short), else the one-line warning."""
+    length = int(record.get("length", len(record.get("rewards") or []) or rewards.size))
+    recorded = np.asarray(record.get("rewards") or [], dtype=np.float64)
+    cut = limit < length
+    if cut:  # cut short: the first steps' rewards alone
+        recorded, length = recorded[:limit], limit
+    want = float(ret) if cut else float(record["return"])
+    close = math.isclose(ret, want, rel_tol=RETURN_RTOL, abs_tol=1e-9)
+    n = min(recorded.size, rewards.size)
+    off = np.flatnonzero(np.abs(np.round(rewards[:n], 6) - recorded[:n]) > REWARD_ATOL)
+    same_length = rewards.size == length
+    if close and same_length and (recorded.size == 0 or (off.size == 0
+                                                         and n == recorded.size)):
+        return ""
+    first = (f"; the rewards first differ at step {int(off[0])}" if off.size else "")
+    return (f"{run.name}: the re-simulated evaluation (episode {record.get('episode')}, update "
+            f"{record.get('update')}, env seed {record.get('env_seed')}) does not reproduce its "
+            f"record: return {ret:.6f} over {rewards.size} steps, recorded {want:.6f} over "
+            f"{record.get('length')}{first}; the movie shows the re-simulation")
+
+
+def replay_frames(run: RunLike, episode: xr.Dataset, times: Iterable[int]) -> Iterator[np.ndarray]:
+    """The environment's pictures (``rgb_array``) of a gymnasium episode of :func:`rollout` at
+    ``times`` (ascending), made again by replaying its actions from its seed: one picture at a
+    time, never the whole episode in memory."""
+    run = _open(run)
+    task = task_of(run)
+    decide = DECIDERS[type(run.decision_space)]
+    taken = episode["action_index" if decide is _Vote else "action"].values
+    wanted = sorted(set(int(t) for t in times))
+    env = _make(run, task, render=True)
+    try:
+        env.reset(seed=int(episode.attrs["env_seed"]))
+        for t in range(wanted[-1] + 1 if wanted else 0):
+            if t in wanted:
+                yield np.asarray(env.render(), dtype=np.uint8)
+            if t < wanted[-1]:
+                env.step(int(taken[t]) if decide is _Vote else taken[t])
+    finally:
+        env.close()
+
+
+def trajectory(run: RunLike, update: int | str = "last", steps: int = 120) -> xr.Dataset:
+    """The swing-up's :func:`rollout` as one variable per state variable: along ``time`` (0 =
+    the start state, ``steps + 1`` entries) the state variables, ``action`` (the action taken
+    at that time; NaN at the last) and ``reward`` (received on arriving; NaN at 0); attrs
+    ``run``, ``update``, ``step`` and ``return`` (the sum of the rewards)."""
+    if steps < 1:
+        raise ValueError(f"steps must be at least 1, got {steps}")
+    episode = rollout(run, update, steps=steps)
+    data = {str(name): ("time", episode["state"].values[:, k])
+            for k, name in enumerate(episode["variable"].values)}
+    data["action"] = ("time", episode["action"].values)
+    data["reward"] = ("time", episode["reward"].values)
+    return xr.Dataset(data, coords={"time": episode["time"].values}, attrs=episode.attrs)

@@ -189,11 +189,14 @@ class ActorCriticsModel(DecisionModel):
     def actor_forward(self, layers: Sequence[tuple[torch.Tensor, torch.Tensor]],
                       states: torch.Tensor) -> torch.Tensor:
         """The actions of ``U`` actors (``[(w [U, in, out], b [U, out]), ...]``) at states
-        ``[P, S]`` -> ``[U, P, action_dim]`` float32, within the action bounds."""
+        ``[P, S]`` -> ``[U, P, action_dim]`` float32, within the action bounds. One actor as
+        stored (``w [in, out]``, ``b [out]``) -> ``[P, action_dim]``, a 2-D ``addmm`` per layer
+        as the learner acts, so a rollout re-simulates the learner's actions bit for bit."""
         act = _ACTIVATIONS[self.actor_activation]
         x = states.to(torch.float32)
         for k, (w, b) in enumerate(layers):
-            z = torch.matmul(x, w) + b.unsqueeze(-2)  # [P, in] @ [U, in, out] -> [U, P, out]
+            z = torch.addmm(b, x, w) if w.ndim == 2 else \
+                torch.matmul(x, w) + b.unsqueeze(-2)  # [P, in] @ [U, in, out] -> [U, P, out]
             x = act(z) if k < len(layers) - 1 else _OUTPUTS[self.actor_output](z)
         low = torch.tensor(self.action_low, dtype=torch.float32, device=x.device)
         high = torch.tensor(self.action_high, dtype=torch.float32, device=x.device)

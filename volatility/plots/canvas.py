@@ -1,0 +1,108 @@
+"""What every movie's canvas shares: one off-screen figure redrawn in place (blitting), its
+size in pixels, the colours of actions, and the map panel (a 2-D slice of states with a red
+dot at the agent).
+
+A canvas lays its figure out in "base pixels" (its default size) and scales the dpi to the
+width asked for, so text and lines keep their proportions at any width; both sides of a frame
+are multiples of 16 (an MP4's macro blocks). Per task, :mod:`volatility.plots.canvases` holds
+the pictures drawn beside the map (the cart-pole, the environment's own picture, the walker's
+traces); :mod:`volatility.plots.movies` composes them into a movie.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = ["Blitter", "frame_size", "action_colours", "MapPanel", "DPI", "SIGNED_COLOURS"]
+
+DPI = 100
+"""Dots per inch of a canvas at its base size."""
+SIGNED_COLOURS = {-1.0: "#3b6fb6", 0.0: "#bdbdbd", 1.0: "#e08a2c"}
+"""The colours of the actions -1, 0 and +1 (push left, none, right)."""
+PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+           "#7f7f7f", "#bcbd22", "#17becf")
+"""The colours of other actions, in the order of their index."""
+
+
+def frame_size(width: int | None, base: tuple[int, int], min_height: int = 160
+               ) -> tuple[int, int]:
+    """Frame width and height in pixels for a canvas of ``base`` (width, height) base pixels:
+    ``width`` rounded to a multiple of 16 (at least 320; default the base width), the height in
+    proportion, a multiple of 16 too."""
+    base_w, base_h = base
+    width = base_w if width is None else max(320, int(round(width / 16)) * 16)
+    height = max(min_height, int(round(width * base_h / base_w / 16)) * 16)
+    return width, height
+
+
+def action_colours(actions: Sequence[float], other: str | None = None) -> list[str]:
+    """One colour per action: :data:`SIGNED_COLOURS` where every action is -1, 0 or +1; else
+    ``other`` for each action that is not (or, without ``other``, the :data:`PALETTE`)."""
+    actions = [float(a) for a in actions]
+    if other is not None:
+        return [SIGNED_COLOURS.get(a, other) for a in actions]
+    if set(actions) <= set(SIGNED_COLOURS):
+        return [SIGNED_COLOURS[a] for a in actions]
+    return [PALETTE[k % len(PALETTE)] for k in range(len(actions))]
+
+
+class Blitter:
+    """One Agg figure of ``width`` x ``height`` pixels laid out on ``base_width`` base pixels:
+    :meth:`animate` draws everything but the artists that change once, :meth:`frame` redraws
+    only those (much faster than a figure per frame)."""
+
+    def __init__(self, width: int, height: int, base_width: float):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.width, self.height = width, height
+        dpi = DPI * width / base_width
+        self.figure = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
+        FigureCanvasAgg(self.figure)
+        self.artists: list = []
+
+    def animate(self, artists: list) -> None:
+        """Draw everything but ``artists`` once; frames then redraw only those (blitting)."""
+        self.artists = list(artists)
+        for artist in self.artists:
+            artist.set_animated(True)
+        canvas = self.figure.canvas
+        canvas.draw()
+        self.background = canvas.copy_from_bbox(self.figure.bbox)
+
+    def frame(self) -> np.ndarray:
+        """The current frame, uint8 ``[height, width, 3]``."""
+        canvas = self.figure.canvas
+        canvas.restore_region(self.background)
+        for artist in self.artists:
+            self.figure.draw_artist(artist)
+        image = np.asarray(canvas.buffer_rgba())[..., :3]
+        return np.ascontiguousarray(image[: self.height, : self.width])
+
+
+class MapPanel:
+    """The map of a movie: an image over a 2-D slice of states (``extent`` ``(x0, x1, y0,
+    y1)``), a red dot at the agent (kept inside the slice) and, with ``path``, the line of
+    its states so far."""
+
+    def __init__(self, ax, extent: tuple[float, float, float, float], image: np.ndarray, *,
+                 dot_size: float, path: bool = False, **imshow):
+        self.ax, self.extent = ax, extent
+        self.image = ax.imshow(image, origin="lower", extent=extent, aspect="auto",
+                               interpolation="nearest", **imshow)
+        self.path = ax.plot([], [], color="white", lw=1.4, alpha=0.9)[0] if path else None
+        self.dot = ax.scatter([0], [0], s=dot_size, c="red", edgecolors="white",
+                              linewidths=1.2, zorder=3)
+
+    @property
+    def artists(self) -> list:
+        """What changes from frame to frame."""
+        return [self.image, *([self.path] if self.path is not None else []), self.dot]
+
+    def show(self, data: np.ndarray, x: float, y: float) -> None:
+        """Show ``data`` with the dot at ``(x, y)`` (clamped into the slice)."""
+        lo1, hi1, lo2, hi2 = self.extent
+        self.image.set_data(data)
+        self.dot.set_offsets([[min(max(x, lo1), hi1), min(max(y, lo2), hi2)]])

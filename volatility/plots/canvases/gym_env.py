@@ -1,0 +1,193 @@
+"""The movie of a discrete-action run on a gymnasium environment: the environment's own
+picture beside the decision map, with the agent's path over it.
+
+For runs of the task ``gym-discrete`` (Stable-Baselines3 DQN runs recorded by
+:mod:`agents.sb3` on CartPole-v1 and the like). One episode is rolled out
+(:func:`volatility.stats.rollout.rollout`: the greedy vote of a kept checkpoint, from an
+evaluation record's ``env_seed``, so the episode is that evaluation re-simulated). Each frame
+shows, left, the environment's frame at time step ``t`` and, right, the greedy decision over a
+2-D slice of states (the run's default grid: CartPole's ``theta`` x ``theta_dot``), coloured by
+action, with the path of the agent's states so far projected on the slice and a red dot at the
+agent. ``slice="follow"`` (the default) passes every frame's slice through the agent's current
+state (the variables off the grid at the agent's values; a 32 x 32 grid); ``"fixed"`` draws one
+slice at the grid's fixed values (the task's: the cart at rest in the middle).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import xarray as xr
+
+from volatility.data.grid import StateGrid
+from volatility.data.runs import Run
+from volatility.plots.canvas import (
+    SIGNED_COLOURS,
+    Blitter,
+    MapPanel,
+    action_colours,
+    frame_size,
+)
+from volatility.stats.rollout import decider, rollout
+
+__all__ = ["frames", "BASE_SIZE", "FOLLOW_POINTS", "MAX_FRAMES", "OPTIONS", "DESCRIPTION", "CHOOSE",
+           "grid_from_flags"]
+
+BASE_SIZE = (1216, 480)
+"""The default frame size in pixels (width, height); another ``width`` scales everything."""
+FOLLOW_POINTS = 32
+"""Points per axis of a slice that follows the agent (every frame is a slice of its own)."""
+MAX_FRAMES = 2000
+"""The most frames a movie may have."""
+STATES_PER_BLOCK = 1 << 16
+"""States evaluated at once when the maps of many frames are computed."""
+OPTIONS = frozenset({"steps", "update", "evaluation", "slice", "grid", "every", "width"})
+"""The options of :func:`volatility.plots.movies.movie` this movie takes."""
+DESCRIPTION = "the environment beside the greedy decision map"
+CHOOSE = ("choose the episode with --update or --evaluation, the slice with --slice, --grid and "
+          "--fixed")
+"""What to give instead of the options this movie does not take."""
+
+
+def grid_from_flags(run: Run, grid: str | None, fixed: str | None, slice: str,
+                    decisions: bool) -> StateGrid | None:
+    """The slice of ``--grid``/``--fixed`` (``None``: the run's grid)."""
+    if not (grid or fixed):
+        return None
+    return StateGrid.parse(grid, fixed, run.state_variables, task=run.task_spec)
+
+
+def _slice_grid(run: Run, grid: StateGrid | str | None, follow: bool) -> StateGrid:
+    if isinstance(grid, StateGrid):
+        grid.check(run.state_variables)
+        return grid
+    if isinstance(grid, str) and grid.strip():
+        return StateGrid.parse(grid, None, run.state_variables, task=run.task_spec)
+    base = StateGrid.for_run(run)
+    if not follow:
+        return base
+    axes = {name: (lo, hi, FOLLOW_POINTS) for name, (lo, hi, _) in base.axes.items()}
+    return StateGrid.for_run(run, axes, base.fixed)
+
+
+def _decision_maps(run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
+                   times: np.ndarray) -> np.ndarray:
+    """The ensemble's decision index over ``grid`` at each of ``times`` ``[T, n2, n1]`` (one
+    map repeated for a fixed slice)."""
+    decide = decider(run, run.network(int(episode.attrs["update"])))
+    base = grid.states().astype(np.float32)  # [n2, n1, S]
+    if not follow:
+        one = decide(base)[0]
+        return np.broadcast_to(one, (len(times), *one.shape))
+    first, second = grid.names
+    keep = [k for k, v in enumerate(run.state_variables) if v not in (first, second)]
+    states = episode["state"].values[times]  # [T, S]
+    out = np.empty((len(times), *grid.shape), dtype=np.int64)
+    cells = int(np.prod(grid.shape))
+    block = max(1, STATES_PER_BLOCK // cells)
+    for t0 in range(0, len(times), block):
+        chunk = np.repeat(base[None], min(block, len(times) - t0), axis=0)
+        chunk[..., keep] = states[t0:t0 + block, None, None, keep]
+        out[t0:t0 + block] = decide(chunk)[0]
+    return out
+
+
+class _GymCanvas(Blitter):
+    """One figure redrawn in place per frame (blitting): the environment left, the map right."""
+
+    def __init__(self, run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
+                 width: int | None, action_name: str):
+        from matplotlib.colors import ListedColormap
+        from matplotlib.patches import Patch
+
+        base_w, base_h = BASE_SIZE
+        super().__init__(*frame_size(width, BASE_SIZE), base_w)
+        self.run, self.episode, self.grid = run, episode, grid
+        frame = episode["frame"].values[0]
+        fh, fw = frame.shape[:2]
+        scale = min(560 / fw, 380 / fh)
+        w, h = fw * scale, fh * scale
+        env_ax = self.figure.add_axes((24 / base_w, (30 + (380 - h) / 2) / base_h,
+                                       w / base_w, h / base_h))
+        env_ax.set_axis_off()
+        self.env_image = env_ax.imshow(frame, interpolation="nearest", aspect="auto")
+        size = "single Q-network" if run.ensemble_size == 1 else "ensemble"
+        env_ax.set_title(f"{episode.attrs['env_id']}: N_e = {run.ensemble_size} ({size}), seed "
+                         f"{run.seed}, update {episode.attrs['update']} (step "
+                         f"{episode.attrs['step']}), env seed {episode.attrs['env_seed']}",
+                         fontsize=8)
+        first, second = grid.names
+        (lo1, hi1, _), (lo2, hi2, _) = grid.axes[first], grid.axes[second]
+        self.map_ax = self.figure.add_axes((700 / base_w, 70 / base_h, 430 / base_w,
+                                            340 / base_h))
+        actions = tuple(float(a) for a in run.actions)
+        self.cmap = ListedColormap(action_colours(actions))
+        self.panel = MapPanel(self.map_ax, (lo1, hi1, lo2, hi2), np.zeros(grid.shape),
+                              dot_size=60, path=True, cmap=self.cmap, vmin=-0.5,
+                              vmax=len(actions) - 0.5)
+        self.map_ax.set_xlim(lo1, hi1)
+        self.map_ax.set_ylim(lo2, hi2)
+        self.map_ax.set_xlabel(grid.label(first), fontsize=9)
+        self.map_ax.set_ylabel(grid.label(second), fontsize=9)
+        self.map_ax.tick_params(labelsize=8)
+        fixed = ", ".join(f"{v} = {x:g}" for v, x in grid.fixed.items())
+        where = ("slice through the agent's state" if follow
+                 else f"fixed slice ({fixed or 'defaults'})")
+        self.map_ax.set_title(f"greedy decision, {where}", fontsize=9)
+        signed = set(actions) <= set(SIGNED_COLOURS)
+        handles = [Patch(color=c, label=f"{action_name} {a:+g}" if signed
+                         else f"{action_name} {a:g}")
+                   for a, c in zip(actions, action_colours(actions))]
+        self.map_ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12),
+                           ncol=min(len(handles), 5), fontsize=8, frameon=False)
+        self.text = self.figure.text(24 / base_w, 12 / base_h, "", fontsize=8, ha="left",
+                                     va="bottom")
+        self.title = self.figure.suptitle("", fontsize=11, y=1 - 8 / base_h, va="top")
+        self.first = run.state_variables.index(first)
+        self.second = run.state_variables.index(second)
+        self.animate([self.env_image, *self.panel.artists, self.text, self.title])
+
+    def draw(self, t: int, decisions: np.ndarray, fps: float) -> np.ndarray:
+        episode = self.episode
+        states = episode["state"].values
+        self.env_image.set_data(episode["frame"].values[t])
+        xs, ys = states[: t + 1, self.first], states[: t + 1, self.second]
+        self.panel.path.set_data(xs, ys)
+        self.panel.show(decisions, xs[-1], ys[-1])
+        q = episode["q"].values[t].mean(0)
+        actions = episode["action_value"].values
+        shown = ", ".join(f"{a:+g}: {v:.2f}" for a, v in zip(actions, q))
+        so_far = float(np.nansum(episode["reward"].values[1:t + 1]))
+        variables = ", ".join(f"{n} = {v:+.3f}" for n, v in
+                              zip(self.run.state_variables, states[t]))
+        self.text.set_text(f"{variables}\nQ ({shown}); return so far {so_far:+.0f}")
+        self.title.set_text(f"time step {t} ({t / fps:.2f} s)")
+        return self.frame()
+
+
+def frames(runs: list[Run], *, update: int | str = "last", evaluation: int | None = None,
+           steps: int | None = None, every: int = 1, slice: str = "follow",
+           grid: StateGrid | str | None = None, width: int | None = None
+           ) -> tuple[Iterator[np.ndarray], int, dict]:
+    """The frames of the movie of one greedy episode of ``runs[0]``, their count and what was
+    drawn (``episode``, the rollout; ``fps``, the environment's rate over ``every``)."""
+    (run,) = runs
+    if slice not in ("follow", "fixed"):
+        raise ValueError(f"slice {slice!r}: use 'follow' (through the agent's state) or 'fixed'")
+    if every < 1:
+        raise ValueError(f"every must be at least 1, got {every}")
+    if steps is not None and not 1 <= steps <= MAX_FRAMES:
+        raise ValueError(f"steps must lie in 1..{MAX_FRAMES}, got {steps}")
+    follow = slice == "follow"
+    chosen = _slice_grid(run, grid, follow)
+    episode = rollout(run, update, evaluation=evaluation, steps=steps, frames=True)
+    times = np.arange(0, episode.sizes["time"], every)
+    if len(times) > MAX_FRAMES:
+        raise ValueError(f"the movie would have {len(times)} frames, more than {MAX_FRAMES}: "
+                         f"give --every {-(-episode.sizes['time'] // MAX_FRAMES)} or --steps")
+    maps = _decision_maps(run, episode, chosen, follow, times)
+    action_name = str(run.action_space.get("name") or "action")
+    canvas = _GymCanvas(run, episode, chosen, follow, width, action_name)
+    stream = (canvas.draw(int(t), maps[k], episode.attrs["fps"]) for k, t in enumerate(times))
+    return stream, len(times), {"episode": episode, "fps": episode.attrs["fps"] / every}
