@@ -4,7 +4,9 @@ an existing cluster's scheduler.
 Training (:mod:`agents.core.sweep`) and analysis (``volatility analyze --workers``) both get
 their client here, so ``--workers N`` and ``--scheduler ADDRESS`` mean the same everywhere.
 dask.distributed is the engine: its scheduler places the tasks, restarts a killed worker and
-retries the task that worker held (``distributed.scheduler.allowed-failures``, default 3).
+retries the task that worker held (``distributed.scheduler.allowed-failures``, default 3). It
+is an optional extra (``pip install -e ".[distributed]"``), imported only here and in the
+tasks a cluster runs: without it ``--workers``/``--scheduler`` are :data:`MISSING`, one line.
 """
 
 from __future__ import annotations
@@ -14,7 +16,12 @@ import logging
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["ClusterError", "cluster_client", "WORKER_ENV"]
+__all__ = ["ClusterError", "cluster_client", "WORKER_ENV", "MISSING"]
+
+MISSING = ("--workers/--scheduler need dask.distributed, an optional extra: pip install -e "
+           "'.[distributed]' (or pip install 'crowd-volatility[distributed]')")
+"""The one line said where dask.distributed is not installed (the ``distributed`` extra of
+``pyproject.toml``; nothing on one machine needs it)."""
 
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
               "NUMBA_NUM_THREADS": "1"}
@@ -47,8 +54,7 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, *,
     try:
         import distributed
     except ImportError:
-        raise ClusterError("--workers/--scheduler need dask.distributed: pip install "
-                           "'dask[distributed]'") from None
+        raise ClusterError(MISSING) from None
     if scheduler is not None:
         try:
             client = distributed.Client(scheduler, **({} if timeout is None
