@@ -89,7 +89,7 @@ def test_an_allocation_that_fails_anyway_is_one_line(capsys, tmp_path, monkeypat
         raise RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: "
                            "can't allocate memory: you tried to allocate 80000000000 bytes.")
 
-    monkeypatch.setattr(train, "train_swingup", fail)
+    monkeypatch.setattr(train, "train_group", fail)
     err = refused(capsys, ["train", "swingup", "--steps", 400, "--out", tmp_path / "out",
                            "--threads", 1, "--no-progress"])
     assert "out of memory" in err and "--ensemble-size" in err

@@ -196,8 +196,11 @@ def test_resume_after_a_stop_and_extension_are_bit_identical(tmp_path):
     short = dataclasses.replace(SMALL, total_steps=400)
     train_ddpg(short, [0], tmp_path / "split", settings=settings, flush_every=2,
                stop_after_episodes=1)
-    assert json.loads((tmp_path / "split" / whole.name / "run.json").read_text())["status"] \
-        == "running"
+    stopped = tmp_path / "split" / whole.name / "run.json"
+    meta = json.loads(stopped.read_text())
+    assert meta["status"] == "running"
+    meta["decision_model"]["kind"] = "ddpg"  # as runs were written before the kind's rename
+    stopped.write_text(json.dumps(meta, indent=1))
     train_ddpg(short, [0], tmp_path / "split", settings=settings, flush_every=2, resume=True)
     (split,) = train_ddpg(SMALL, [0], tmp_path / "split", settings=settings, flush_every=2,
                           resume=True)  # extended to the longer budget
@@ -215,7 +218,8 @@ def test_run_json_declares_the_ddpg_model_box_actions_and_records(tmp_path):
     assert meta["action_space"] == {"kind": "box", "low": [-1.0] * 4, "high": [1.0] * 4,
                                     "names": ["hip1", "knee1", "hip2", "knee2"]}
     model = meta["decision_model"]
-    assert model["kind"] == "ddpg" and model["critic"]["layers"] == [[24, 16], [20, 12], [12, 1]]
+    assert model["kind"] == "actor-critics"  # one actor, N critics: not one algorithm's name
+    assert model["critic"]["layers"] == [[24, 16], [20, 12], [12, 1]]
     assert meta["decision_records"]["records"] == ["action", "critic_q"]
     assert len(meta["task"]["reference_state"]) == 24 and meta["task"]["fixed"] == "reference"
     checkpoints = zarr.open_group(str(path / "checkpoints.zarr"), mode="r")

@@ -246,7 +246,7 @@ def test_actor_critic_records_on_pendulum(algorithm, tmp_path):
     run = vol.open_run(record.path)
     name = algorithm.lower()
     assert run.name == f"pendulum-v1-sb3-{name}-e2-s0" and run.ensemble_size == 2
-    assert run.meta["decision_model"]["kind"] == "ddpg"
+    assert run.meta["decision_model"]["kind"] == "actor-critics"
     assert run.complete_updates == model._n_updates + 1 == 201
     records = run.decision_records
     probe = records["probe_state"].values

@@ -548,9 +548,10 @@ class CrowdDDPG:
         }
 
     def decision_model(self) -> dict[str, Any]:
-        """run.json ``decision_model`` (kind ``ddpg``): the actor and the critics."""
-        return {"kind": "ddpg", "actor": self.actor.describe(), "critic": self.critics.describe(),
-                "combine": self.config.combine, "shared": list(self.actor.names),
+        """run.json ``decision_model`` (kind ``actor-critics``): the actor and the critics."""
+        return {"kind": "actor-critics", "actor": self.actor.describe(),
+                "critic": self.critics.describe(), "combine": self.config.combine,
+                "shared": list(self.actor.names),
                 "parameters": [*self.actor.names, *self.critics.names], "output": "q"}
 
     def decision_records(self) -> dict[str, Any]:

@@ -78,9 +78,22 @@ def _stored(path: Path, meta: dict[str, Any], config_class: type) -> tuple[Any, 
     return stored, {"id": task["id"], "settings": settings}
 
 
+MODEL_ALIASES = {"ddpg": "actor-critics"}
+"""Old names of decision-model kinds (run.json ``decision_model.kind``): a run written under the
+old name resumes under the new one."""
+
+
+def _as_json(model: Any) -> dict[str, Any]:
+    """A decision model as JSON would give it back, its kind under its current name."""
+    model = json.loads(json.dumps(model)) if isinstance(model, dict) else {}
+    if model.get("kind") in MODEL_ALIASES:
+        model["kind"] = MODEL_ALIASES[model["kind"]]
+    return model
+
+
 def _model_key(model: Any) -> tuple[Any, Any]:
     """``(kind, parameters)`` of a decision model, as JSON would give them back."""
-    model = json.loads(json.dumps(model)) if isinstance(model, dict) else {}
+    model = _as_json(model)
     return model.get("kind"), model.get("parameters")
 
 
@@ -133,8 +146,7 @@ def model_difference(stored: Any, learner: dict[str, Any]) -> str | None:
     """The first key (dotted) of the learner's decision model whose value ``stored`` (a run's
     ``decision_model``) does not hold, as JSON gives both back; ``None`` where all agree (keys
     only the stored model has, which a reader may add, are not compared)."""
-    stored = json.loads(json.dumps(stored)) if isinstance(stored, dict) else {}
-    learner = json.loads(json.dumps(learner))
+    stored, learner = _as_json(stored), _as_json(learner)
 
     def first(a: Any, b: Any, where: str) -> str | None:
         if isinstance(b, dict):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["AlgorithmSpec", "register_algorithm", "unregister_algorithm", "algorithm",
-           "algorithms", "algorithm_of_run", "load_algorithm_module"]
+           "algorithms", "algorithm_of_run"]
 
 
 @dataclass(frozen=True)
@@ -167,12 +167,3 @@ def algorithm_of_run(task: str, name: str) -> AlgorithmSpec | None:
     (run.json ``task.id`` and ``algorithm``), or ``None`` (another tool wrote them)."""
     return next((s for s in algorithms().values() if (s.task, s.algorithm) == (task, name)),
                 None)
-
-
-def load_algorithm_module(name: str) -> None:
-    """Import the module ``name`` (``package.module``) so that it registers its algorithms; a
-    one-line ``ValueError`` where it cannot be imported."""
-    try:
-        importlib.import_module(name)
-    except ImportError as error:
-        raise ValueError(f"cannot import the algorithm module {name!r}: {error}") from None

@@ -22,8 +22,8 @@ environment (``n_envs == 1``) and without ``VecNormalize``:
   ``checkpoint_every`` gradient steps and at every flush. ``weights="auto"`` (the default) is
   ``every`` while the network has at most :data:`AUTO_MAX_PARAMETERS` parameters (SB3's default
   64-64 network on CartPole-v1: 4 610), else ``probe``.
-* **TD3, SAC, DDPG** (Box actions): the actor and every critic as decision model kind ``ddpg``;
-  after every gradient step the actor's deterministic action and each critic's
+* **TD3, SAC, DDPG** (Box actions): the actor and every critic as decision model kind
+  ``actor-critics``; after every gradient step the actor's deterministic action and each critic's
   ``Q_i(s, pi(s))`` on a probe set of ``probe_size`` states visited before the first update,
   and the full weights every ``checkpoint_every`` gradient steps and at every flush (every step
   with ``weights="every"``, or ``"auto"`` and at most :data:`AUTO_MAX_PARAMETERS` parameters).

@@ -1,5 +1,5 @@
 """The networks of an SB3 model as a run stores them: the DQN's ``q_net`` (decision model
-kind ``mlp``) and a TD3, DDPG or SAC model's actor and critics (kind ``ddpg``)."""
+kind ``mlp``) and a TD3, DDPG or SAC model's actor and critics (kind ``actor-critics``)."""
 
 from __future__ import annotations
 
@@ -108,12 +108,13 @@ class DQNNets:
 
 
 class ActorCriticNets:
-    """A TD3, DDPG or SAC model's actor and critics as the run stores them (kind ``ddpg``).
+    """A TD3, DDPG or SAC model's actor and critics as the run stores them (kind
+    ``actor-critics``).
 
     The actor's arrays are SB3's, transposed to ``[fan_in, fan_out]``. SB3's critics see the
     action scaled to [-1, 1]; the stored first critic layer takes it in the environment's units
     instead (the scaling folded into ``critic_w0``'s action rows and ``critic_b0``), so the
-    ``ddpg`` decision model evaluates ``Q_i(s, pi(s))`` with the action it reports.
+    ``actor-critics`` decision model evaluates ``Q_i(s, pi(s))`` with the action it reports.
     """
 
     def __init__(self, model: Any, algorithm: str):
@@ -123,8 +124,8 @@ class ActorCriticNets:
         if algorithm == "sac":
             if getattr(model, "use_sde", False):
                 raise SB3RecordError("SAC with use_sde=True clips its mean before the tanh, "
-                                     "which the ddpg decision model cannot express: train "
-                                     "with use_sde=False to record it")
+                                     "which the actor-critics decision model cannot express: "
+                                     "train with use_sde=False to record it")
             hidden, act = ([], "relu") if not list(actor.latent_pi) else sequential(
                 actor.latent_pi, "the SAC actor's latent_pi", trailing=True)
             from torch import nn
@@ -226,10 +227,10 @@ class ActorCriticNets:
         return out
 
     def decision_model(self) -> dict[str, Any]:
-        """run.json ``decision_model`` (kind ``ddpg``)."""
+        """run.json ``decision_model`` (kind ``actor-critics``)."""
         combine = "median" if self.members == 2 else "mean"
         return {
-            "kind": "ddpg",
+            "kind": "actor-critics",
             "actor": {"layers": self._layers(self.actor_linears),
                       "activation": self.actor_activation, "output": "tanh",
                       "parameters": self.actor_names, "action_low": self.low.tolist(),
