@@ -162,7 +162,7 @@ def test_ddpg_curves_and_maps_on_the_cluster_are_the_serial_ones(tmp_path, clust
         torch.set_num_threads(before)
     counting = Counting(cluster)
     distributed = analyze(runs, progress=False, tolerance=0.2, chunk=2, client=counting)
-    assert sorted(counting.submitted) == ["_curves_task"] * 4 + ["_maps_task"] * 4
+    assert sorted(counting.submitted) == ["_curves_task"] * 4 + ["_piece_task"] * 4
     assert_same(serial, distributed)
     assert distributed["run_map_pairs"].values.tolist() == [4, 5, 4, 5]
 

@@ -278,7 +278,7 @@ def weights_at(run, update):
 
 def test_the_model_reproduces_the_torch_nn_records_at_every_checkpoint(toy):
     run = vol.open_run(toy)
-    assert run.decision_model.kind == "actor-critics" and run.is_continuous
+    assert run.decision_model.kind == "actor-critics" and run.decision_space.kind == "box"
     assert run.weight_updates.tolist() == [0, 3, 6]
     evaluated = cont.probe_policy(run, source="weights")
     recorded = cont.probe_policy(run, source="records")

@@ -188,11 +188,6 @@ class Run:
         return space_of(self.meta["action_space"])
 
     @property
-    def is_continuous(self) -> bool:
-        """Whether the run's actions are a box (continuous, e.g. DDPG's), not discrete."""
-        return self.meta["action_space"].get("kind") == "box"
-
-    @property
     def actions(self) -> tuple[float, ...]:
         """The discrete action values (``action_space.values``; empty for box actions)."""
         return tuple(float(a) for a in self.meta["action_space"].get("values", ()))
@@ -264,8 +259,9 @@ class Run:
         none: ``greedy (update, member, probe)`` int8 (each member's greedy action index),
         ``q (update, member, action, probe)`` float16 where recorded, and ``probe_state
         (probe, variable)``; coordinates ``update`` and ``step``. A box-action run
-        (:attr:`is_continuous`, DDPG) records ``action (update, action_dim, probe)`` and
-        ``critic_q (update, member, probe)`` float32 instead of ``greedy``."""
+        (:attr:`decision_space` a :class:`~volatility.data.spaces.Box`, DDPG) records ``action
+        (update, action_dim, probe)`` and ``critic_q (update, member, probe)`` float32 instead
+        of ``greedy`` (:meth:`~volatility.data.spaces.DecisionSpace.required_records`)."""
         spec = self.meta.get("decision_records")
         if not spec:
             return None
@@ -275,10 +271,7 @@ class Run:
                            "restore the store from a copy, or retrain the run")
         ds = self._open_store(name, int(self.meta["counts"]["decisions"]))
         probe = spec.get("probe", "probe_state")
-        wanted = ["greedy"]
-        if self.is_continuous:  # box actions: the actor's action, each critic's Q(s, pi(s))
-            wanted = [r for r in ("action", "critic_q")
-                      if r == "action" or r in spec.get("records", ["critic_q"])]
+        wanted = self.decision_space.required_records(spec.get("records"))
         for array in (*wanted, probe):
             if array not in ds:
                 raise RunError(f"{printable(self.path / name)} lacks {array!r} (see "

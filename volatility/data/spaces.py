@@ -60,6 +60,11 @@ class DecisionSpace:
         """Per state: whether the decision ``after`` differs from ``before`` (bool)."""
         raise NotImplementedError
 
+    def required_records(self, listed: Sequence[str] | None) -> list[str]:
+        """The arrays a decision record store must hold, given ``decision_records.records``
+        (``None``: not listed): the first of :attr:`records` always."""
+        return [self.records[0]]
+
 
 @dataclass(frozen=True)
 class Discrete(DecisionSpace):
@@ -134,6 +139,11 @@ class Box(DecisionSpace):
 
     def changed(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
         return self.distance(before, after) > self.move_tolerance
+
+    def required_records(self, listed: Sequence[str] | None) -> list[str]:
+        """The action, and each critic's Q(s, pi(s)) unless the listed records leave it out."""
+        return [r for r in self.records
+                if r == "action" or r in (["critic_q"] if listed is None else listed)]
 
 
 def default_tolerance(low: Sequence[float], high: Sequence[float],

@@ -15,6 +15,7 @@ the commands that reproduce them. Bad input and faults raise
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,8 @@ import xarray as xr
 from volatility.errors import UsageError
 from volatility.report.figures import DPI
 
-__all__ = ["analyze_folder", "Analysis", "FILES", "TRAINING_FILES", "REPORT", "CONTINUOUS_FILES"]
+__all__ = ["analyze_folder", "Analysis", "Kind", "KINDS", "FILES", "TRAINING_FILES", "REPORT",
+           "CONTINUOUS_FILES"]
 
 TRAINING_FILES = ("fig1a.png", "fig1b.png", "fig2.png", "forgetting.png", "forgetting.md")
 """The training figures (``volatility plot``'s files), drawn from the evaluation records."""
@@ -67,22 +69,14 @@ class Analysis:
     files: list[str] = field(default_factory=lambda: list(FILES))
     """The files written into ``out`` (the training figures only where runs have evaluations)."""
     kind: str = "discrete"
-    """``discrete`` (Figures 6 and 7) or ``continuous`` (DDPG runs, :data:`CONTINUOUS_FILES`)."""
+    """The runs' ``action_space.kind``: ``discrete`` (Figures 6 and 7) or ``box`` (DDPG runs,
+    :data:`CONTINUOUS_FILES`); :data:`KINDS` says what differs."""
 
     def report(self, movies: dict[str, str] | None = None):
-        """The page again (:func:`~volatility.report.analysis_page.analysis_report`, or
-        :func:`~volatility.report.continuous.continuous_report` for DDPG runs), with ``movies``
-        (file -> caption; discrete runs)."""
-        from volatility.report.analysis_page import analysis_report
-
-        if self.kind == "continuous":
-            from volatility.report.continuous import continuous_report
-
-            return continuous_report(self.out, self.ds, self.runs, self.command,
-                                     self.training_figures, root=self.root)
-
-        return analysis_report(self.out, self.ds, self.runs, self.command,
-                               self.training_figures, root=self.root, movies=movies)
+        """The page again (:attr:`Kind.page`: :func:`~volatility.report.analysis_page.
+        analysis_report`, or :func:`~volatility.report.continuous.continuous_report` for box
+        runs), with ``movies`` (file -> caption; discrete runs)."""
+        return KINDS[self.kind].page(self, movies)
 
 
 def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str | None = None,
@@ -120,8 +114,7 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     from volatility.data.records import RunError
     from volatility.data.runs import open_runs
     from volatility.data.windows import parse_window, window_spec
-    from volatility.report.figures import draw_training_figures, figure_sizes
-    from volatility.report.provenance import analysis_command
+    from volatility.report.figures import draw_training_figures
     from volatility.stats.analysis import analyze
 
     given_root, given = root, out
@@ -153,21 +146,18 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
         runs = open_runs(root)
     except RunError as error:
         raise UsageError(str(error)) from None
-    if _continuous_kind(runs, root):
-        return _analyze_continuous(runs, root, out, grid, fixed, parsed, threads, progress,
-                                   command, device, tolerance, given_root, given, workers,
-                                   scheduler)
-    if tolerance is not None:
-        raise UsageError("--tolerance applies to DDPG (box-action) runs only; the runs below "
-                         f"{root} have discrete actions: leave it out")
+    space = _one_space(runs, root)
+    kind = KINDS[space.kind]
+    tolerance = _tolerance(tolerance, space, root)
     if window is None:
-        window = parsed = "solved"
+        window = parsed = space.window
     if command is None:
-        command = analysis_command(given_root, out=given, grid=grid, fixed=fixed, window=window,
-                                   threads=threads, progress=progress, device=device)
+        command = _command(given_root, given, grid, fixed, threads, device, tolerance,
+                           kind.shown_window(window, parsed), space.window, progress)
     state_grid = _grid(grid, fixed, runs)
-    estimate = _check_memory(state_grid, runs)
-    _check_windows(runs, parsed, root)
+    estimate = kind.memory(state_grid, runs)
+    if kind.check_windows:
+        _check_windows(runs, parsed, root)
     _check_output(out, root, runs)
 
     from volatility.data.outputs import output_lock
@@ -175,37 +165,81 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     with output_lock(out):  # one writer per output folder, from the computing on
         try:
             ds = analyze(runs, state_grid, parsed, progress=progress, threads=threads,
-                         device=device, workers=workers, scheduler=scheduler)
-        except (RunError, ValueError) as error:
-            raise UsageError(str(error)) from None
-        except ClusterError as error:
+                         device=device, tolerance=tolerance, workers=workers,
+                         scheduler=scheduler)
+        except (RunError, ValueError, ClusterError) as error:
             raise UsageError(str(error)) from None
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
 
         try:
             training = (draw_training_figures(runs, "png") if _any_evaluations(runs)
-                        else _no_training_figures(len(runs)))
+                        else _no_training_figures(len(runs), kind.training))
         except (RunError, ValueError) as error:
             raise UsageError(f"the training figures: {error}") from None
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
-        small, large, figure_notes = figure_sizes(ds)
+        small, large, figure_notes = kind.sizes(ds)
         images = {k: v for k, v in training.captions.items() if k in training.figures}
-        from volatility.report.analysis_page import analysis_notes
-
-        notes = analysis_notes(ds) + figure_notes + list(training.notes)
+        notes = kind.notes(ds) + figure_notes + list(training.notes)
         # The training figures under the names the runs' task gives them (fig3 and fig4b for
-        # pixel runs), where the low-dimensional ones stand in FILES.
-        files = [f for f in FILES if f not in TRAINING_FILES]
+        # pixel runs), where the low-dimensional ones stand in the kind's files.
+        files = [f for f in kind.files if f not in TRAINING_FILES]
         files[1:1] = training.files
         written = Analysis(out, ds, runs, images, command, root, small, large,
-                           dict(training.chosen), notes, files)
+                           dict(training.chosen), notes, files, space.kind)
         try:
-            _write(out, ds, small, large, written.report(), training)
+            _write(out, ds, small, large, written.report(), training,
+                   kind.figures(ds, small, large))
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
     return written
+
+
+def _one_space(runs, root):
+    """The runs' decision space; a folder mixing kinds is a one-line UsageError."""
+    kinds: dict[str, list] = {}
+    for run in runs:
+        kinds.setdefault(run.decision_space.kind, []).append(run)
+    if len(kinds) > 1:
+        (a, these), (b, those) = sorted(kinds.items(), key=lambda item: KINDS[item[0]].label)[:2]
+        raise UsageError(f"{root} mixes {len(these)} {KINDS[a].label} run(s), such as "
+                         f"{these[0].name}, with {len(those)} {KINDS[b].label} run(s), such as "
+                         f"{those[0].name}: move the {KINDS[a].label.split(' (')[0]} runs into a "
+                         "folder of their own and analyse each folder separately")
+    return runs.runs[0].decision_space
+
+
+def _tolerance(tolerance, space, root):
+    """``--tolerance``: a finite number >= 0 for box actions; refused for the others."""
+    import math
+
+    if tolerance is None:
+        return None
+    if space.kind != "box":
+        raise UsageError("--tolerance applies to DDPG (box-action) runs only; the runs below "
+                         f"{root} have discrete actions: leave it out")
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise UsageError(f"--tolerance must be a finite number >= 0 (action units), got "
+                         f"{tolerance}")
+    return tolerance
+
+
+def _command(root, out, grid, fixed, threads, device, tolerance, window: str, default: str,
+             progress: bool) -> str:
+    """The ``volatility analyze`` command of these options, each only where it is not the
+    default (``default``: the space's window)."""
+    from volatility.report.provenance import quoted_command
+
+    argv = ["analyze", str(root)]
+    for flag, value in (("--out", out), ("--grid", grid), ("--fixed", fixed),
+                        ("--threads", threads), ("--device", device),
+                        ("--tolerance", tolerance)):
+        if value is not None:
+            argv += [flag, str(value)]
+    if window != default:
+        argv += ["--window", window]
+    return quoted_command(argv + ([] if progress else ["--no-progress"]))
 
 
 def _is_url(location) -> bool:
@@ -222,82 +256,6 @@ def _check_cluster(workers: int | None, scheduler: str | None) -> None:
         raise UsageError(f"--workers must be at least 1, got {workers}")
     if scheduler is not None and not str(scheduler).strip():
         raise UsageError("--scheduler needs an address, such as tcp://host:8786")
-
-
-def _continuous_kind(runs, root: Path) -> bool:
-    """Whether the runs are DDPG (box-action) runs; a folder mixing them with discrete-action
-    runs is a one-line UsageError."""
-    from volatility.data.spaces import Box
-
-    boxes = [run for run in runs if isinstance(run.decision_space, Box)]
-    others = [run for run in runs if not isinstance(run.decision_space, Box)]
-    if boxes and others:
-        raise UsageError(f"{root} mixes {len(boxes)} DDPG (box-action) run(s), such as "
-                         f"{boxes[0].name}, with {len(others)} discrete-action run(s), such as "
-                         f"{others[0].name}: move the DDPG runs into a folder of their own and "
-                         "analyse each folder separately")
-    return bool(boxes)
-
-
-def _analyze_continuous(runs, root: Path, out: Path, grid, fixed, window, threads, progress,
-                        command, device, tolerance, given_root, given, workers=None,
-                        scheduler=None) -> Analysis:
-    """:func:`analyze_folder` for DDPG runs: checks, then the continuous-action analysis
-    (:func:`volatility.stats.analysis.analyze`'s box path) written as a whole."""
-    import math
-
-    from agents.core.cluster import ClusterError
-    from volatility.data.outputs import output_lock
-    from volatility.data.records import RunError
-    from volatility.report.continuous import continuous_figures, continuous_notes
-    from volatility.report.figures import draw_training_figures
-    from volatility.report.provenance import quoted_command
-    from volatility.stats.analysis import analyze
-
-    window = "all" if window is None else window
-    if tolerance is not None and not (math.isfinite(tolerance) and tolerance >= 0):
-        raise UsageError(f"--tolerance must be a finite number >= 0 (action units), got "
-                         f"{tolerance}")
-    state_grid = _grid(grid, fixed, runs)
-    estimate = _check_continuous_memory(state_grid, runs)
-    _check_output(out, root, runs)
-    if command is None:
-        from volatility.data.windows import window_spec
-
-        argv = ["analyze", str(given_root)]
-        for flag, value in (("--out", given), ("--grid", grid), ("--fixed", fixed),
-                            ("--threads", threads), ("--device", device),
-                            ("--tolerance", tolerance)):
-            if value is not None:
-                argv += [flag, str(value)]
-        if window != "all":
-            argv += ["--window", window_spec(window)]
-        command = quoted_command(argv + ([] if progress else ["--no-progress"]))
-    with output_lock(out):
-        try:
-            ds = analyze(runs, state_grid, window, progress, tolerance=tolerance, device=device,
-                         threads=threads, workers=workers, scheduler=scheduler)
-        except (RunError, ValueError) as error:
-            raise UsageError(str(error)) from None
-        except ClusterError as error:
-            raise UsageError(str(error)) from None
-        except MemoryError:
-            raise UsageError(_out_of_memory(estimate)) from None
-        try:
-            training = (draw_training_figures(runs, "png") if _any_evaluations(runs)
-                        else _no_training_figures(len(runs), "Figures 4 and 5"))
-        except (RunError, ValueError) as error:
-            raise UsageError(f"the training figures: {error}") from None
-        images = {k: v for k, v in training.captions.items() if k in training.figures}
-        files = [CONTINUOUS_FILES[0], *training.files, *CONTINUOUS_FILES[1:]]
-        written = Analysis(out, ds, runs, images, command, root,
-                           notes=continuous_notes(ds) + list(training.notes), files=files,
-                           kind="continuous")
-        try:
-            _write(out, ds, 1, 1, written.report(), training, continuous_figures(ds))
-        except MemoryError:
-            raise UsageError(_out_of_memory(estimate)) from None
-    return written
 
 
 def _check_continuous_memory(grid, runs) -> int:
@@ -518,3 +476,99 @@ def _write_netcdf(ds: xr.Dataset, path: Path, out: Path) -> None:
             raise
         raise UsageError(f"cannot write the analysis into {out} (volatility.nc: {reason}); "
                          "nothing was written: free some space or choose another --out") from None
+
+
+# --- what differs per decision space: data, by action_space.kind --------------------------------
+
+
+@dataclass(frozen=True)
+class Kind:
+    """What :func:`analyze_folder` writes for runs of one decision space."""
+
+    label: str
+    """The runs, in a message."""
+    files: tuple[str, ...]
+    """The files written (the training figures where the runs' task names them)."""
+    training: str
+    """The training figures that runs without evaluation records lack (the note's words)."""
+    check_windows: bool
+    """Whether a window that leaves no run is refused before computing."""
+    memory: Callable[[Any, Any], int]
+    """The memory check of a grid for the runs (the estimate in bytes)."""
+    shown_window: Callable[[Any, Any], str]
+    """The window as the page's command shows it, from the given and the parsed one."""
+    sizes: Callable[[xr.Dataset], tuple[int, int, list[str]]]
+    """The ensemble sizes of the page's figures, and their notes."""
+    notes: Callable[[xr.Dataset], list[str]]
+    """The analysis's notes (runs left out, the Dataset's notes)."""
+    figures: Callable[[xr.Dataset, int, int], dict]
+    """The analysis figures: file -> matplotlib Figure."""
+    page: Callable[[Analysis, Any], Any]
+    """The page (:class:`volatility.report.page.Report`) of an :class:`Analysis`, with movies."""
+
+
+def _discrete_sizes(ds):
+    from volatility.report.figures import figure_sizes
+
+    return figure_sizes(ds)
+
+
+def _discrete_notes(ds):
+    from volatility.report.analysis_page import analysis_notes
+
+    return analysis_notes(ds)
+
+
+def _discrete_figures(ds, small, large):
+    from volatility.report.figures import analysis_figures
+
+    return analysis_figures(ds, small, large)
+
+
+def _discrete_page(analysis: Analysis, movies):
+    from volatility.report.analysis_page import analysis_report
+
+    return analysis_report(analysis.out, analysis.ds, analysis.runs, analysis.command,
+                           analysis.training_figures, root=analysis.root, movies=movies)
+
+
+def _box_notes(ds):
+    from volatility.report.continuous import continuous_notes
+
+    return continuous_notes(ds)
+
+
+def _box_figures(ds, small, large):
+    from volatility.report.continuous import continuous_figures
+
+    return continuous_figures(ds)
+
+
+def _box_page(analysis: Analysis, movies):
+    from volatility.report.continuous import continuous_report
+
+    return continuous_report(analysis.out, analysis.ds, analysis.runs, analysis.command,
+                             analysis.training_figures, root=analysis.root)
+
+
+def _spec(window, parsed) -> str:
+    from volatility.data.windows import window_spec
+
+    return window if isinstance(window, str) else window_spec(window)
+
+
+def _parsed_spec(window, parsed) -> str:
+    from volatility.data.windows import window_spec
+
+    return window_spec(parsed)
+
+
+KINDS: dict[str, Kind] = {
+    "discrete": Kind("discrete-action", FILES, "Figures 1 and 2, forgetting", True,
+                     _check_memory, _spec, _discrete_sizes, _discrete_notes,
+                     _discrete_figures, _discrete_page),
+    "box": Kind("DDPG (box-action)", CONTINUOUS_FILES, "Figures 4 and 5", False,
+                _check_continuous_memory, _parsed_spec, lambda ds: (1, 1, []), _box_notes,
+                _box_figures, _box_page),
+}
+"""What :func:`analyze_folder` does per decision space, by ``action_space.kind``."""

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-__all__ = ["analysis_report", "format_summary", "summary_rows", "analysis_notes",
+__all__ = ["analysis_report", "page_root", "page_start", "page_end", "format_summary",
+           "summary_rows", "analysis_notes",
            "SUMMARY_HEADER", "CAPTIONS"]
 
 
@@ -61,11 +62,9 @@ def format_summary(ds: xr.Dataset) -> str:
     window's update pairs); *max change fraction*: the highest cell of any single run (the
     paper's "just over 47%"); *mean churn*: ``churn_mean``.
     """
-    header, rows = summary_rows(ds)
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
-    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows]
-    return "\n".join(lines)
+    from volatility.report.page import format_table
+
+    return format_table(*summary_rows(ds))
 
 
 def analysis_notes(ds: xr.Dataset) -> list[str]:
@@ -126,33 +125,21 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
     the folder it is written into.
     """
     from volatility.report.figures import figure_sizes
-    from volatility.report.page import Report
-    from volatility.report.provenance import seed_ranges, train_commands, training_provenance
 
-    if root is None:
-        root = os.path.commonpath([str(r.path.parent) for r in runs])
+    root, groups = page_root(runs, root)
     small, large, figure_notes = figure_sizes(ds)
 
     def analysed(size: int) -> int:
         return int(ds["runs_analyzed"].sel(ensemble_size=size))
 
-    groups = "; ".join(f"{label}: {len(members)} run{'s' * (len(members) != 1)}, seeds "
-                       f"{seed_ranges(r.seed for r in members)}"
-                       for label, members in runs.groups.items())
     fixed = ds.attrs.get("fixed") or "none"
-    report = Report(
-        title=f"Decision-space volatility: {root}",
-        intro=f"{len(runs)} runs below {root} ({groups}).\n\nGrid {ds.attrs['grid']} (the "
-              f"other state variables fixed: {fixed}); window {ds.attrs['window']}. Figure 6 "
-              f"shows N_e = {small}, Figure 7 N_e = {large}; every figure is a mean over the "
-              f"analysed reruns of one ensemble size. Written by volatility analyze "
-              f"into {out}.")
-    report.link("volatility.nc", description="holds every number here (the analysis Dataset; "
-                "xarray.open_dataset reads it).")
-    if extra_figures:
-        report.section("Training", text="Figures of the training runs.")
-        for name, caption in extra_figures.items():
-            report.figure(name, caption=caption)
+    report = page_start(
+        f"Decision-space volatility: {root}",
+        f"{len(runs)} runs below {root} ({groups}).\n\nGrid {ds.attrs['grid']} (the "
+        f"other state variables fixed: {fixed}); window {ds.attrs['window']}. Figure 6 "
+        f"shows N_e = {small}, Figure 7 N_e = {large}; every figure is a mean over the "
+        f"analysed reruns of one ensemble size. Written by volatility analyze "
+        f"into {out}.", extra_figures)
     report.section(f"Figure 6: N_e = {small}",
                    text=f"Q and the decisions of N_e = {small} ({analysed(small)} runs "
                         "analysed).")
@@ -181,20 +168,56 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
                    "updates and the reruns (the same number as the mean change fraction, counted "
                    "per update pair).")
     report.table(header, rows)
-    report.section("Notes")
-    notes = analysis_notes(ds) + figure_notes
-    if notes:
-        report.bullets(notes)
-    else:
-        report.text("None: every run was complete and analysed.")
     try:
         where = f"paths as given, from {os.getcwd()}"
     except OSError:  # the working folder was removed
         where = "paths as given"
-    report.section("Commands", text=f"This analysis ({where}):")
+    return page_end(report, analysis_notes(ds) + figure_notes, f"This analysis ({where}):",
+                    command, "The runs, one command per configuration (the seeds of a command "
+                    "train side by side, each with its own random streams):", runs)
+
+
+def page_root(runs, root: Path | str | None) -> tuple[Path | str, str]:
+    """The runs folder of a page (default: the folder holding every run) and its groups in
+    words (label: runs, seeds)."""
+    from volatility.report.provenance import seed_ranges
+
+    if root is None:
+        root = os.path.commonpath([str(r.path.parent) for r in runs])
+    return root, "; ".join(f"{label}: {len(members)} run{'s' * (len(members) != 1)}, seeds "
+                           f"{seed_ranges(r.seed for r in members)}"
+                           for label, members in runs.groups.items())
+
+
+def page_start(title: str, intro: str, extra_figures: dict[str, str] | None):
+    """An analysis page's beginning: the title, the intro, the link to ``volatility.nc`` and
+    the "Training" section of ``extra_figures`` (file -> caption)."""
+    from volatility.report.page import Report
+
+    report = Report(title=title, intro=intro)
+    report.link("volatility.nc", description="holds every number here (the analysis Dataset; "
+                "xarray.open_dataset reads it).")
+    if extra_figures:
+        report.section("Training", text="Figures of the training runs.")
+        for name, caption in extra_figures.items():
+            report.figure(name, caption=caption)
+    return report
+
+
+def page_end(report, notes: list[str], this: str, command: str, trained: str, runs):
+    """An analysis page's end: the notes, then the commands (``this``: the words before the
+    analysis's ``command``; ``trained``: before the runs' training commands) and what trained
+    the runs."""
+    from volatility.report.provenance import train_commands, training_provenance
+
+    report.section("Notes")
+    if notes:
+        report.bullets(notes)
+    else:
+        report.text("None: every run was complete and analysed.")
+    report.section("Commands", text=this)
     report.commands([command])
-    report.text("The runs, one command per configuration (the seeds of a command train side by "
-                "side, each with its own random streams):")
+    report.text(trained)
     report.commands(train_commands(runs))
     report.text("What trained them (run.json versions and group):")
     report.bullets(training_provenance(runs))

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import warnings
 from pathlib import Path
 
@@ -88,11 +87,9 @@ def continuous_summary_rows(ds: xr.Dataset) -> tuple[tuple[str, ...], list[tuple
 def format_continuous_summary(ds: xr.Dataset) -> str:
     """The table ``volatility analyze`` prints for DDPG runs (``-``: undefined, such as the
     critic spread of N_e = 1)."""
-    header, rows = continuous_summary_rows(ds)
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
-    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows]
-    return "\n".join(lines)
+    from volatility.report.page import format_table
+
+    return format_table(*continuous_summary_rows(ds))
 
 
 def continuous_notes(ds: xr.Dataset) -> list[str]:
@@ -242,29 +239,18 @@ def continuous_report(out: Path, ds: xr.Dataset, runs, command: str,
     """The ``index.html`` of a DDPG analysis (a :class:`volatility.report.page.Report`; nothing
     is written here): the curves, the maps, the table, the notes and the commands.
     ``extra_figures`` (file -> caption) go into a "Training" section first."""
-    from volatility.report.page import Report
-    from volatility.report.provenance import seed_ranges, train_commands, training_provenance
+    from volatility.report.analysis_page import page_end, page_root, page_start
 
-    if root is None:
-        root = os.path.commonpath([str(r.path.parent) for r in runs])
-    groups = "; ".join(f"{label}: {len(members)} run{'s' * (len(members) != 1)}, seeds "
-                       f"{seed_ranges(r.seed for r in members)}"
-                       for label, members in runs.groups.items())
-    report = Report(
-        title=f"Continuous-action volatility: {root}",
-        intro=f"{len(runs)} DDPG runs below {root} ({groups}).\n\nPer-update curves on each "
-              f"run's probe states (its decision records), window {ds.attrs['window']}; maps "
-              f"over the grid {ds.attrs['grid']} (the other state variables fixed: "
-              f"{ds.attrs.get('fixed') or 'none'}) from every kept checkpoint. A move is an "
-              f"action change larger than {float(ds.attrs['tolerance']):g} (action units). "
-              f"Every figure is a mean over the analysed reruns of one ensemble size. Written "
-              f"by volatility analyze into {out}.")
-    report.link("volatility.nc", description="holds every number here (the analysis Dataset; "
-                "xarray.open_dataset reads it).")
-    if extra_figures:
-        report.section("Training", text="Figures of the training runs.")
-        for name, caption in extra_figures.items():
-            report.figure(name, caption=caption)
+    root, groups = page_root(runs, root)
+    report = page_start(
+        f"Continuous-action volatility: {root}",
+        f"{len(runs)} DDPG runs below {root} ({groups}).\n\nPer-update curves on each "
+        f"run's probe states (its decision records), window {ds.attrs['window']}; maps "
+        f"over the grid {ds.attrs['grid']} (the other state variables fixed: "
+        f"{ds.attrs.get('fixed') or 'none'}) from every kept checkpoint. A move is an "
+        f"action change larger than {float(ds.attrs['tolerance']):g} (action units). "
+        f"Every figure is a mean over the analysed reruns of one ensemble size. Written "
+        f"by volatility analyze into {out}.", extra_figures)
     report.section("How the actions move", text="Per optimiser update, on the probe states.")
     for name in CONTINUOUS_FIGURES[:3]:
         report.figure(name, caption=CONTINUOUS_CAPTIONS[name])
@@ -276,16 +262,5 @@ def continuous_report(out: Path, ds: xr.Dataset, runs, command: str,
                    "it: means over each run's updates, then over the reruns; '-' where "
                    "undefined (the critic spread of a single critic).")
     report.table(header, rows)
-    report.section("Notes")
-    notes = continuous_notes(ds)
-    if notes:
-        report.bullets(notes)
-    else:
-        report.text("None: every run was complete and analysed.")
-    report.section("Commands", text="This analysis:")
-    report.commands([command])
-    report.text("The runs, one command per configuration:")
-    report.commands(train_commands(runs))
-    report.text("What trained them (run.json versions and group):")
-    report.bullets(training_provenance(runs))
-    return report
+    return page_end(report, continuous_notes(ds), "This analysis:", command,
+                    "The runs, one command per configuration:", runs)

@@ -32,7 +32,7 @@ from urllib.parse import quote, unquote
 
 from agents.core.text import printable
 
-__all__ = ["Report", "referenced_files", "VIDEO_TYPES", "shell_quote", "shell_join",
+__all__ = ["Report", "format_table", "referenced_files", "VIDEO_TYPES", "shell_quote", "shell_join",
            "shell_comment", "unsafe_in_shell"]
 
 VIDEO_TYPES = {".mp4": "video/mp4", ".webm": "video/webm"}
@@ -327,6 +327,14 @@ class Report:
         if ref not in self._files:
             self._files.append(ref)
         return ref
+
+
+def format_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
+    """A table as ``volatility analyze`` prints it: right-aligned columns, two spaces apart."""
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows]
+    return "\n".join(lines)
 
 
 def _figure(body: str, caption: str | None) -> str:

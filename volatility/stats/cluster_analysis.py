@@ -18,17 +18,19 @@ from volatility.data.runs import Run
 from volatility.data.windows import EmptyWindowError, NeverSolvedError, Window
 from volatility.progress import progress_bar
 from volatility.stats.measure import (
+    Measures,
     RunVolatility,
     WindowPiece,
     WindowPlan,
     left_out_entry,
     measure_piece,
+    measures_of,
     plan_window,
     sparse_weights_note,
 )
 
 __all__ = ["TASK_EVALUATIONS", "ClusterTaskError", "location_of", "on_worker", "on_client",
-           "measure_on_cluster", "gather"]
+           "measure_on_cluster", "submit_window", "window_from_pieces", "gather"]
 
 
 TASK_EVALUATIONS = 1 << 27
@@ -87,14 +89,15 @@ def on_client():
 
 
 def _piece_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chunk, threads,
-                device) -> WindowPiece:
+                device, tolerance=None) -> WindowPiece:
     """A cluster task: :func:`measure_piece` of the updates ``index`` of the run at
     ``location`` (opened here, on the worker)."""
     from volatility.data.runs import open_run
 
     with on_worker(threads):
         run = open_run(location)
-        return measure_piece(run, index, _worker_grid(run, parts), chunk, threads, device)
+        return measure_piece(run, index, _worker_grid(run, parts), chunk, threads, device,
+                             tolerance=tolerance)
 
 
 def _records_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chunk, threads,
@@ -118,16 +121,40 @@ def _note_task(location: str, index: np.ndarray, kept: np.ndarray) -> str:
         return sparse_weights_note(open_run(location), index, kept)
 
 
-def _task_updates(run: Run, grid: StateGrid, chunk: int | None, task_updates: int | None
-                  ) -> int:
-    """The updates of one piece of ``run``'s window: ``task_updates`` (default about
-    :data:`TASK_EVALUATIONS` Q values) rounded up to whole chunks of :func:`iter_q_values`."""
-    from volatility.stats.qvalues import chunk_updates
-
-    values = run.ensemble_size * max(1, len(run.actions)) * int(np.prod(grid.shape))
-    size = chunk_updates(4 * values, chunk, run)
+def _task_updates(measures: Measures, run: Run, grid: StateGrid, chunk: int | None,
+                  task_updates: int | None, updates: int) -> int:
+    """The updates of one piece of ``run``'s window of ``updates``: ``task_updates`` (default
+    about :data:`TASK_EVALUATIONS` values) rounded up to whole chunks; the whole window where
+    the space's pieces do not merge exactly (:attr:`Measures.exact_pieces`)."""
+    if not measures.exact_pieces:
+        return max(1, updates)
+    values = measures.values_per_update(run, grid)
+    size = measures.chunk_updates(run, grid, chunk)
     wanted = task_updates if task_updates is not None else max(1, TASK_EVALUATIONS // values)
     return size * max(1, -(-int(wanted) // size))
+
+
+def submit_window(client, tasks: list, i: int, run: Run, kept: np.ndarray, grid: StateGrid,
+                  chunk, threads, device, task_updates: int | None = None,
+                  tolerance: float | None = None) -> None:
+    """Submit the measuring of ``run``'s updates ``kept`` as tasks on ``client``'s cluster,
+    one per piece (:func:`measure_piece` on a worker), appending ``(future, i, "piece", k)``
+    to ``tasks`` (:func:`gather`; :func:`window_from_pieces` merges them)."""
+    where = location_of(run)
+    priority = run.ensemble_size * len(kept)  # the largest first: a short tail
+    size = _task_updates(measures_of(run, tolerance), run, grid, chunk, task_updates, len(kept))
+    for k, start in enumerate(range(0, len(kept), size)):
+        tasks.append((client.submit(_piece_task, where, kept[start:start + size],
+                                    _grid_parts(grid), chunk, threads, device, tolerance,
+                                    pure=False, priority=priority), i, "piece", k))
+
+
+def window_from_pieces(run: Run, kept: np.ndarray, mine: dict,
+                       tolerance: float | None = None) -> RunVolatility:
+    """The :class:`RunVolatility` of ``run``'s updates ``kept`` from its gathered pieces
+    (``mine``: :func:`gather`'s results of the run)."""
+    pieces = [mine["piece"][k] for k in sorted(mine["piece"])]
+    return RunVolatility.from_pieces(run, kept, pieces, tolerance)
 
 
 def measure_on_cluster(client, all_runs: list[Run], grid: StateGrid, window: Window,
@@ -154,11 +181,8 @@ def measure_on_cluster(client, all_runs: list[Run], grid: StateGrid, window: Win
                                         threads, device, pure=False, priority=priority),
                           i, "records", 0))
             continue
-        size = _task_updates(run, grid, chunk, task_updates)
-        for k, start in enumerate(range(0, len(plan.kept), size)):
-            tasks.append((client.submit(_piece_task, where, plan.kept[start:start + size],
-                                        parts, chunk, threads, device, pure=False,
-                                        priority=priority), i, "piece", k))
+        submit_window(client, tasks, i, run, plan.kept, grid, chunk, threads, device,
+                      task_updates)
         if plan.sparse:
             tasks.append((client.submit(_note_task, where, plan.index, plan.kept, pure=False,
                                         priority=priority), i, "note", 0))
@@ -171,8 +195,7 @@ def measure_on_cluster(client, all_runs: list[Run], grid: StateGrid, window: Win
         if planned[i].records:
             measured.append(_attach(run, mine["records"][0]))
             continue
-        pieces = [mine["piece"][k] for k in sorted(mine["piece"])]
-        one = RunVolatility.from_pieces(run, planned[i].kept, pieces)
+        one = window_from_pieces(run, planned[i].kept, mine)
         if planned[i].sparse:
             one.notes.append(mine["note"][0])
         measured.append(one)

@@ -19,7 +19,7 @@ checkpoints at a time) and :func:`policy_maps` (the per-cell maps over the check
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 
 import numpy as np
 import torch
@@ -28,20 +28,15 @@ import xarray as xr
 from volatility.data.grid import StateGrid
 from volatility.data.records import RunError
 from volatility.data.runs import Run
+from volatility.data.spaces import TOLERANCE_FRACTION, default_tolerance
 from volatility.stats.decide import Measures
 from volatility.stats.qvalues import Updates, analysis_device, resolve_updates
 
 __all__ = ["TOLERANCE_FRACTION", "default_tolerance", "action_change", "moves",
            "moved_fraction", "critic_std", "critic_range", "critic_disagreement",
-           "probe_policy", "iter_policy_values", "BoxMeasures", "ACTION_DIM"]
+           "probe_policy", "iter_policy_values", "policy_chunk", "policy_attrs", "BoxMeasures",
+           "ACTION_DIM"]
 
-TOLERANCE_FRACTION = 0.05
-"""The default tolerance of a move, as a fraction of the action range (the mean width of the
-action components): 0.1 for BipedalWalker's [-1, 1]^4. Why: far above float32 noise and a
-small fraction of what training does to an action anyway (the Ornstein-Uhlenbeck exploration
-noise of Lillicrap et al., theta 0.15 and sigma 0.2, has a stationary standard deviation of about
-0.37 per component), while a discrete decision change, its analogue, moves the swing-up's force
-by at least half its range; smaller moves are drift, not a changed decision."""
 ACTION_DIM = "action_dim"
 """The dimension of the action components (``decisions.zarr`` ``action``)."""
 
@@ -51,17 +46,6 @@ def _check_dims(x: xr.DataArray, *dims: str) -> None:
     if missing:
         raise ValueError(f"expected a DataArray with dimensions {', '.join(dims)}; it lacks "
                          f"{', '.join(missing)} (it has {', '.join(map(str, x.dims))})")
-
-
-def default_tolerance(low: Sequence[float], high: Sequence[float],
-                      fraction: float = TOLERANCE_FRACTION) -> float:
-    """The default move tolerance of a box ``[low, high]``: ``fraction`` of the mean width of
-    its components (:data:`TOLERANCE_FRACTION`)."""
-    width = np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)
-    if width.size == 0 or not np.isfinite(width).all():
-        raise ValueError(f"no finite action range to take a tolerance from ({low} .. {high}); "
-                         "give the tolerance")
-    return float(fraction * width.mean())
 
 
 def action_change(actions: xr.DataArray, dim: str = "update") -> xr.DataArray:
@@ -176,7 +160,9 @@ def _model(run: Run):
     return model
 
 
-def _attrs(run: Run) -> dict:
+def policy_attrs(run: Run) -> dict:
+    """The attrs of a run's policy values: its name, ensemble size, seed, default tolerance
+    and action bounds."""
     model = _model(run)
     return {"run": run.name, "ensemble_size": run.ensemble_size, "seed": run.seed,
             "tolerance": default_tolerance(model.action_low, model.action_high),
@@ -201,12 +187,12 @@ def _policy_dataset(run: Run, index, steps, action, q, dims: tuple[str, ...],
               "member": ("member", np.arange(q.shape[1])), **state_dims, **extra}
     return xr.Dataset(
         {"action": (("update", ACTION_DIM, *dims), action,
-                    {"long_name": "the actor's action", "tolerance": _attrs(run)["tolerance"],
+                    {"long_name": "the actor's action", "tolerance": policy_attrs(run)["tolerance"],
                      "action_low": list(model.action_low),
                      "action_high": list(model.action_high)}),
          "critic_q": (("update", "member", *dims), q,
                       {"long_name": "each critic's Q(s, pi(s))"})},
-        coords=coords, attrs=_attrs(run))
+        coords=coords, attrs=policy_attrs(run))
 
 
 def probe_policy(run: Run, updates: Updates = None, *, source: str = "auto",
@@ -275,6 +261,20 @@ def _grid_coords(grid: StateGrid) -> dict:
             for name, values in grid.coords.items()}
 
 
+def policy_chunk(run: Run, grid: StateGrid, chunk: int | None = None) -> int:
+    """The checkpoints :func:`iter_policy_values` evaluates at once: ``chunk``, else about 256
+    MiB of weights and at most 128 MiB of values."""
+    from volatility.stats.qvalues import CHUNK_BYTES, WEIGHT_CHUNK_BYTES
+
+    n2, n1 = grid.shape
+    per_update = 4 * (_model(run).action_dim + run.ensemble_size) * n2 * n1
+    size = int(chunk) if chunk else max(1, min(WEIGHT_CHUNK_BYTES // max(1, run.update_bytes),
+                                               CHUNK_BYTES // per_update))
+    if size < 1:
+        raise ValueError("chunk must be >= 1 update")
+    return size
+
+
 def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
                        chunk: int | None = None, device: str | None = None
                        ) -> Iterator[xr.Dataset]:
@@ -283,8 +283,6 @@ def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates
     :func:`probe_policy`'s with the grid's two dims instead of ``probe``. ``updates``: default
     every kept checkpoint; ``chunk``: updates per piece (default about 256 MiB of weights and at
     most 128 MiB of values)."""
-    from volatility.stats.qvalues import CHUNK_BYTES, WEIGHT_CHUNK_BYTES
-
     model = _model(run)
     grid = grid or StateGrid.for_run(run)
     grid.check(run.state_variables)
@@ -293,11 +291,7 @@ def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates
     n2, n1 = grid.shape
     states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
                           dtype=torch.float32, device=dev)
-    per_update = 4 * (model.action_dim + run.ensemble_size) * n2 * n1
-    size = int(chunk) if chunk else max(1, min(WEIGHT_CHUNK_BYTES // max(1, run.update_bytes),
-                                               CHUNK_BYTES // per_update))
-    if size < 1:
-        raise ValueError("chunk must be >= 1 update")
+    size = policy_chunk(run, grid, chunk)
     coords = _grid_coords(grid)
     for start in range(0, len(index), size):
         part = index[start:start + size]
@@ -321,10 +315,17 @@ class BoxMeasures(Measures):
 
     values_name = ("the actor's action or a critic's Q(s, pi(s)) is", "critic std",
                    "final action")
+    exact_pieces = False  # the mean action change and critic std are float sums
+
+    def values_per_update(self, run, grid):
+        return (self.model.action_dim + run.ensemble_size) * int(np.prod(grid.shape))
+
+    def chunk_updates(self, run, grid, chunk):
+        return policy_chunk(run, grid, chunk)
 
     def __init__(self, run: Run, tolerance: float | None = None):
         self.model = _model(run)
-        self.tolerance = _tolerance(xr.DataArray(0.0, attrs=_attrs(run)), tolerance)
+        self.tolerance = _tolerance(xr.DataArray(0.0, attrs=policy_attrs(run)), tolerance)
 
     def chunks(self, run, grid, index, chunk, threads, device):
         return iter_policy_values(run, grid, index, chunk, device)

@@ -35,12 +35,13 @@ from volatility.stats.continuous import (
     critic_disagreement,
     default_tolerance,
     moved_fraction,
+    policy_attrs,
     probe_policy,
 )
 from volatility.stats.measure import RunVolatility
 from volatility.stats.qvalues import Updates, resolve_updates
 
-__all__ = ["run_curves", "analyze_box", "policy_maps", "CURVES", "record_updates",
+__all__ = ["run_curves", "analyze_box", "policy_maps", "maps_dataset", "CURVES", "record_updates",
            "map_updates"]
 
 CURVES = ("action_change", "moved_fraction", "critic_std", "critic_range")
@@ -104,9 +105,15 @@ def policy_maps(run: Run, grid: StateGrid | None = None, updates: Updates = None
         raise ValueError(f"{run.name} has {len(index)} checkpoint(s) to map, and a move needs "
                          "two: train it longer")
     measures = BoxMeasures(run, tolerance)
+    return maps_dataset(run, grid, index, RunVolatility(
+        run, index, grid, chunk, None, device, tolerance=measures.tolerance, progress=progress),
+        measures)
+
+
+def maps_dataset(run: Run, grid: StateGrid, index: np.ndarray, measured: RunVolatility,
+                 measures: BoxMeasures) -> xr.Dataset:
+    """:func:`policy_maps`'s Dataset of the checkpoints ``index`` measured by the engine."""
     tol = measures.tolerance
-    measured = RunVolatility(run, index, grid, chunk, None, device, tolerance=tol,
-                             progress=progress)
     template = xr.DataArray(np.zeros(grid.shape), dims=grid.dims, coords=grid_coords(grid))
     final = measured.final
 
@@ -133,18 +140,11 @@ def policy_maps(run: Run, grid: StateGrid | None = None, updates: Updates = None
             long_name=f"{measures.model.combine} over critics of Q_i(s, pi(s)) at the last "
                       "checkpoint"),
     }
-    return xr.Dataset(data, attrs={**_run_attrs(run), "tolerance": tol,
+    return xr.Dataset(data, attrs={**policy_attrs(run), "tolerance": tol,
                                    "pairs": measured.pairs, "final_update": int(index[-1]),
                                    "grid": grid.spec, "fixed": grid.fixed_spec,
                                    "non_finite_updates": measured.non_finite,
                                    "notes": measured.notes})
-
-
-def _run_attrs(run: Run) -> dict:
-    model = run.decision_model
-    return {"run": run.name, "ensemble_size": run.ensemble_size, "seed": run.seed,
-            "tolerance": default_tolerance(model.action_low, model.action_high),
-            "action_low": list(model.action_low), "action_high": list(model.action_high)}
 
 
 def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | None = None,
@@ -302,30 +302,21 @@ def _curves_task(location: str, updates: np.ndarray, tolerance: float) -> xr.Dat
         return run_curves(open_run(location), updates, tolerance)
 
 
-def _maps_task(location: str, parts: tuple[dict, dict], kept: np.ndarray, tolerance: float,
-               chunk, device, threads) -> xr.Dataset:
-    """A cluster task: :func:`~volatility.stats.continuous.policy_maps` of the run at
-    ``location`` over the grid of ``parts`` (its axes and fixed values)."""
-    from volatility.data.runs import open_run
-    from volatility.stats.cluster_analysis import on_worker
-
-    with on_worker(threads):
-        run = open_run(location)
-        axes, fixed = parts
-        grid = StateGrid(axes, fixed, run.state_variables, task=run.task_spec)
-        return policy_maps(run, grid, kept, tolerance, chunk, device)
-
-
 def _on_cluster(client, workers, scheduler, chosen, grid: StateGrid, tol: float, chunk, device,
                 threads, progress: bool) -> tuple[list[xr.Dataset], list[xr.Dataset]]:
     """The runs' curves and maps as two tasks per run on a cluster (``client``, else one of
     :func:`agents.core.cluster.cluster_client`), in the order of ``chosen``."""
     import contextlib
 
-    from volatility.stats.cluster_analysis import gather, location_of, on_client
+    from volatility.stats.cluster_analysis import (
+        gather,
+        location_of,
+        on_client,
+        submit_window,
+        window_from_pieces,
+    )
 
     threads = 1 if threads is None else threads
-    parts = (dict(grid.axes), dict(grid.fixed))
     with contextlib.ExitStack() as stack:
         if client is None:
             from agents.core.cluster import cluster_client
@@ -334,15 +325,14 @@ def _on_cluster(client, workers, scheduler, chosen, grid: StateGrid, tol: float,
         stack.enter_context(on_client())
         tasks = []
         for i, (run, records, kept) in enumerate(chosen):
-            where = location_of(run)
-            tasks.append((client.submit(_maps_task, where, parts, kept, tol, chunk, device,
-                                        threads, pure=False, priority=run.ensemble_size
-                                        * len(kept)), i, "maps", 0))
-            tasks.append((client.submit(_curves_task, where, records, tol, pure=False), i,
-                          "curves", 0))
+            submit_window(client, tasks, i, run, kept, grid, chunk, threads, device,
+                          tolerance=tol)
+            tasks.append((client.submit(_curves_task, location_of(run), records, tol,
+                                        pure=False), i, "curves", 0))
         results = gather(client, tasks, [run for run, _, _ in chosen], progress)
-    return ([results[i]["curves"][0] for i in range(len(chosen))],
-            [results[i]["maps"][0] for i in range(len(chosen))])
+    maps = [maps_dataset(run, grid, kept, window_from_pieces(run, kept, results[i], tol),
+                         BoxMeasures(run, tol)) for i, (run, _, kept) in enumerate(chosen)]
+    return [results[i]["curves"][0] for i in range(len(chosen))], maps
 
 
 def _mean(stack: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:

@@ -14,7 +14,7 @@ import xarray as xr
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run
 from volatility.stats.metrics import ensemble_decision, majority_size
-from volatility.stats.qvalues import iter_q_values
+from volatility.stats.qvalues import chunk_updates, iter_q_values
 
 __all__ = ["Measures", "DiscreteMeasures"]
 
@@ -26,6 +26,18 @@ class Measures:
 
     values_name: tuple[str, str, str] = ("Q is", "agreement", "final values")
     """The note's words: the values evaluated, the agreement, the final values."""
+    exact_pieces: bool = True
+    """Whether pieces of a window measured apart merge into the one-pass result bit for bit
+    (integer counts do; float sums only in one pass): else a cluster measures a run's window
+    as one task."""
+
+    def values_per_update(self, run: Run, grid: StateGrid) -> int:
+        """How many values one update evaluates on ``grid``."""
+        raise NotImplementedError
+
+    def chunk_updates(self, run: Run, grid: StateGrid, chunk: int | None) -> int:
+        """The updates of one chunk of :meth:`chunks` (``chunk`` if given)."""
+        raise NotImplementedError
 
     def chunks(self, run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None,
                threads: int | None, device: str | None) -> Iterator[Any]:
@@ -73,6 +85,12 @@ class DiscreteMeasures(Measures):
         if tolerance is not None:
             raise ValueError("a tolerance applies to box (continuous) actions only; these runs "
                              "have discrete actions: leave it out")
+
+    def values_per_update(self, run, grid):
+        return run.ensemble_size * max(1, len(run.actions)) * int(np.prod(grid.shape))
+
+    def chunk_updates(self, run, grid, chunk):
+        return chunk_updates(4 * self.values_per_update(run, grid), chunk, run)
 
     def chunks(self, run, grid, index, chunk, threads, device):
         return iter_q_values(run, grid, index, chunk, threads, device)

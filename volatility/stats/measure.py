@@ -28,7 +28,7 @@ from volatility.stats.decide import DiscreteMeasures, Measures
 from volatility.stats.metrics import SOURCES, recorded_decisions
 from volatility.stats.qvalues import iter_q_values
 
-__all__ = ["RunVolatility", "Totals", "MEASURES", "measures_of", "analyze_run",
+__all__ = ["Measures", "RunVolatility", "Totals", "MEASURES", "measures_of", "analyze_run",
            "records_grid_problem", "WindowPiece", "measure_piece", "WindowPlan", "plan_window",
            "left_out_entry", "sparse_weights_note"]
 
