@@ -375,3 +375,24 @@ def test_migrate_refuses_a_run_being_written(tmp_path):
         with pytest.raises(Exception, match="lock|being written|another"):
             migrate_run(path)
     assert json.loads((path / "run.json").read_text())["format_version"] == 1
+
+
+def test_task_settings_are_checked_where_the_task_registry_says_it_reads_them_offline(
+        tmp_path, monkeypatch):
+    """records.check_meta asks the task registry (TaskSpec.settings_offline), not a list of
+    task ids: settings the swing-up cannot read are a format fault; a task that reads its
+    settings only when it makes its environment is not checked here."""
+    from agents.tasks import task_class
+    from agents.tasks.swingup.task import SwingUpTask
+    from volatility.data.records import RunError, read_meta
+
+    path = write_run(tmp_path / "run")
+    meta = json.loads((path / "run.json").read_text())
+    meta["task"]["settings"]["gravity"] = "strong"  # not a number: the physics cannot read it
+    (path / "run.json").write_text(json.dumps(meta))
+    assert task_class("swingup") is SwingUpTask and SwingUpTask.settings_offline
+    assert not task_class("gym").settings_offline
+    with pytest.raises(RunError, match="task.settings cannot be read by the task 'swingup'"):
+        read_meta(path)
+    monkeypatch.setattr(SwingUpTask, "settings_offline", False)
+    assert read_meta(path)["task"]["settings"]["gravity"] == "strong"

@@ -8,7 +8,7 @@ from typing import Any
 
 from agents.tasks.spec import StateVariable, TaskSpec
 
-__all__ = ["StateVariable", "TaskSpec", "get", "known_tasks"]
+__all__ = ["StateVariable", "TaskSpec", "get", "known_tasks", "task_class"]
 
 _REGISTRY: dict[str, str] = {
     "swingup": "agents.tasks.swingup.task:SwingUpTask",
@@ -25,10 +25,17 @@ def known_tasks() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-def get(task_id: str, settings: dict[str, Any] | None = None) -> TaskSpec:
-    """The task ``task_id`` with its ``settings`` (run.json ``task.settings``; ``None``: the
-    task's defaults). An unknown id is a one-line ``ValueError`` naming the known ones."""
+def task_class(task_id: str) -> type[TaskSpec]:
+    """The class of task ``task_id`` (its module imported; no environment made): what the task
+    is without its settings (``TaskSpec`` class attributes). An unknown id is a one-line
+    ``ValueError`` naming the known ones."""
     if task_id not in _REGISTRY:
         raise ValueError(f"unknown task {task_id!r}; known tasks: {', '.join(_REGISTRY)}")
     module, name = _REGISTRY[task_id].split(":")
-    return getattr(importlib.import_module(module), name).from_settings(settings)
+    return getattr(importlib.import_module(module), name)
+
+
+def get(task_id: str, settings: dict[str, Any] | None = None) -> TaskSpec:
+    """The task ``task_id`` with its ``settings`` (run.json ``task.settings``; ``None``: the
+    task's defaults). An unknown id is a one-line ``ValueError`` naming the known ones."""
+    return task_class(task_id).from_settings(settings)

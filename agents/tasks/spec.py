@@ -58,6 +58,10 @@ class TaskSpec:
     """Steps of one evaluation."""
     solved_threshold: float = 0.0
     """An evaluation return at or above this counts as solved."""
+    settings_offline: bool = False
+    """Whether :meth:`from_settings` reads ``task.settings`` without making anything outside
+    this project (no gymnasium environment), so every reader of run.json checks them when it
+    reads the file; a gymnasium task's settings are checked when its environment is made."""
 
     @property
     def state_names(self) -> tuple[str, ...]:

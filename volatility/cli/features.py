@@ -123,7 +123,7 @@ def run_features(args: argparse.Namespace) -> int:
                          f"{args.time}")
     try:
         run = open_run(args.run)
-        if run.decision_model.kind != "cnn":
+        if not run.decision_model.feature_maps:
             raise UsageError(f"{run.name} is not a pixel run: its decision model is "
                              f"{run.decision_model.kind!r}, and feature maps need a "
                              "convolutional one (cnn: the runs of swingup-pixels)")

@@ -128,19 +128,19 @@ def check_meta(meta: Any, path: Path) -> dict[str, Any]:
     return meta
 
 
-SIMULATED_TASKS = ("swingup", "swingup-pixels")
-"""Tasks whose ``task.settings`` this project reads itself (physics constants, the screen), so
-every reader can check them when it reads ``run.json`` (gymnasium tasks' settings are checked
-when their environment is made)."""
-
-
 def _check_simulated_task(meta: dict[str, Any], path: Path) -> None:
     """Refuse ``task.settings`` the run's own task cannot read, as a format fault: ``check``
-    then calls the run unreadable, as every reader that builds the task would refuse it."""
-    task = meta.get("task")
-    if not isinstance(task, dict) or task.get("id") not in SIMULATED_TASKS:
-        return
+    then calls the run unreadable, as every reader that builds the task would refuse it. Only
+    tasks that read their settings offline (``TaskSpec.settings_offline`` in the task registry:
+    the swing-up's physics constants, its pixel screen) are checked here; a gymnasium task's
+    settings are checked when its environment is made."""
     from agents.tasks import get as get_task
+    from agents.tasks import known_tasks, task_class
+
+    task = meta.get("task")
+    task_id = task.get("id") if isinstance(task, dict) else None
+    if task_id not in known_tasks() or not task_class(task_id).settings_offline:
+        return
 
     try:
         get_task(task["id"], task.get("settings") or {})

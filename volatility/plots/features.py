@@ -106,7 +106,7 @@ def _open(run: RunLike) -> Run:
 
 def _cnn(run: Run) -> None:
     kind = run.decision_model.kind
-    if kind != "cnn":
+    if not run.decision_model.feature_maps:
         raise RunError(f"{run.name} is not a pixel run: its decision model is {kind!r}, and "
                        "feature maps need a convolutional one ('cnn', the runs of "
                        "swingup-pixels)")

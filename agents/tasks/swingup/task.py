@@ -52,6 +52,7 @@ class SwingUpTask(TaskSpec):
     fixed = {"x": 0.0, "x_dot": 0.0}
     reference_state = None
     start_state = START_STATE
+    settings_offline = True  # the physics constants (and the pixel task's screen)
 
     def __init__(self, physics: SwingUpPhysics | None = None, *,
                  evaluation_steps: int = EVALUATION_STEPS,

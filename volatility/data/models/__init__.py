@@ -22,7 +22,7 @@ import torch
 from volatility.data.records import RunError
 
 __all__ = ["DecisionModel", "register", "model_for", "model_from_meta", "known_kinds", "ALIASES",
-           "canonical_kind"]
+           "canonical_kind", "check_space"]
 
 _REGISTRY: dict[str, Any] = {}
 _BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn",
@@ -57,6 +57,11 @@ class DecisionModel:
     """Whether :meth:`grid_values` is offered (a fast path over regular 2-D grids)."""
     fast_slices: bool = False
     """Whether :meth:`slice_changes` is offered (fused decision changes over many slices)."""
+    space: str = ""
+    """The ``action_space.kind`` of run.json this model reads (:func:`check_space`)."""
+    feature_maps: bool = False
+    """Whether the model has convolutional feature maps to draw (its networks' ``features``;
+    ``volatility features``)."""
 
     def values(self, params: Sequence[torch.Tensor], states: torch.Tensor) -> torch.Tensor:
         """Values of networks ``[N, ...]`` at states ``[P, S]`` -> ``[N, action, P]`` float32."""
@@ -111,6 +116,16 @@ def register(kind: str) -> Callable[[type], type]:
         return cls
 
     return add
+
+
+def check_space(model: Any, meta: dict[str, Any], where: Path | str) -> None:
+    """Refuse, in one :class:`RunError`, a run whose ``action_space`` is not of the kind the
+    decision model class ``model`` reads (its :attr:`DecisionModel.space`)."""
+    space = meta.get("action_space") or {}
+    if space.get("kind") != model.space:
+        raise RunError(f"{where}: the {model.kind} decision model needs a {model.space} "
+                       f"action_space, got kind {space.get('kind')!r}; analyse the run with the "
+                       "program that wrote it")
 
 
 def known_kinds() -> tuple[str, ...]:

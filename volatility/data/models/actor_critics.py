@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from volatility.data.models import DecisionModel, register
+from volatility.data.models import DecisionModel, check_space, register
 from volatility.data.records import RunError
 
 __all__ = ["ActorCriticsModel", "ActorCriticsNetworks", "BLOCK_FLOATS", "COMBINES"]
@@ -62,6 +62,8 @@ def _layers(spec: Any) -> tuple[tuple[int, int], ...]:
 class ActorCriticsModel(DecisionModel):
     """A run's actor and critics (``decision_model`` of kind ``actor-critics``), checked, ready to
     evaluate the actor's action and every critic's Q(s, pi(s)) at states."""
+
+    space = "box"
 
     def __init__(self, *, actor_layers: Sequence[tuple[int, int]],
                  critic_layers: Sequence[tuple[int, int]], actor_parameters: Sequence[str],
@@ -110,11 +112,8 @@ class ActorCriticsModel(DecisionModel):
                             "docs/run-format.md, 'decision_model', kind actor-critics); fix the "
                             "writer or the file")
 
+        check_space(cls, meta, where)
         space = meta.get("action_space") or {}
-        if space.get("kind") != "box":
-            raise RunError(f"{where}: an actor-critics decision model needs a box action_space, "
-                           f"got kind {space.get('kind')!r}; analyse the run with the program "
-                           "that wrote it")
         state_variables = [v["name"] for v in (meta.get("task") or {}).get("state", [])]
         try:
             actor, critic = dict(net["actor"]), dict(net["critic"])

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from volatility.data.models import DecisionModel, register
+from volatility.data.models import DecisionModel, check_space, register
 from volatility.data.records import RunError
 
 __all__ = ["ConvNetSpec", "ConvNetworks", "conv_features", "BLOCK_FLOATS", "FRAME_CACHE_BYTES"]
@@ -65,6 +65,9 @@ def _act(name: str, x: torch.Tensor) -> torch.Tensor:
 class ConvNetSpec(DecisionModel):
     """A run's convolutional crowd (``decision_model`` of kind ``cnn``), checked, ready to
     evaluate on states (rendered through the run's task) or on frames."""
+
+    space = "discrete"
+    feature_maps = True
 
     def __init__(self, *, conv: Sequence[tuple[str, str, int]], dense: Sequence[tuple[str, str]],
                  conv_activation: str, dense_activation: str, parameter_names: Sequence[str],
@@ -127,11 +130,8 @@ class ConvNetSpec(DecisionModel):
                             "docs/run-format.md, 'decision_model', kind cnn); fix the writer or "
                             "the file")
 
+        check_space(cls, meta, where)
         space = meta.get("action_space") or {}
-        if space.get("kind") != "discrete":
-            raise RunError(f"{where}: a cnn decision model needs a discrete action_space, got "
-                           f"kind {space.get('kind')!r}; analyse the run with the program that "
-                           "wrote it")
         try:
             conv = [(c["weights"], c["bias"], int(c.get("stride", 1))) for c in net["conv"]]
             dense = [(w, b) for w, b in net["dense"]]

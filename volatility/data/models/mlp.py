@@ -36,7 +36,7 @@ import torch
 
 from agents.core.format import upgrade_meta
 from agents.core.nets import ACTIVATIONS, mlp_forward
-from volatility.data.models import DecisionModel, register
+from volatility.data.models import DecisionModel, check_space, register
 from volatility.data.records import RunError
 
 __all__ = ["NetworkSpec", "MemberNetworks", "network_inputs", "BLOCK_BYTES"]
@@ -54,6 +54,8 @@ def _activation_names() -> tuple[str, ...]:
 @dataclass(frozen=True)
 class NetworkSpec(DecisionModel):
     """A run's MLP description (``run.json`` ``decision_model``), checked and ready to evaluate."""
+
+    space = "discrete"
 
     layers: tuple[tuple[int, int], ...]
     activation: str
@@ -109,11 +111,8 @@ class NetworkSpec(DecisionModel):
 
         if not isinstance(net, dict):
             raise bad("is not an object")
+        check_space(cls, meta, where)
         space = meta.get("action_space") or {}
-        if space.get("kind") != "discrete":
-            raise RunError(f"{where}: an mlp decision model needs a discrete action_space, got "
-                           f"kind {space.get('kind')!r}; analyse the run with the program that "
-                           "wrote it")
         try:
             layers = tuple((int(a), int(b)) for a, b in net["layers"])
             actions = tuple(float(a) for a in space["values"])
