@@ -23,7 +23,7 @@ from conftest import train_tiny_runs  # noqa: E402
 
 import volatility as vol  # noqa: E402
 from volatility.data.outputs import output_lock  # noqa: E402
-from volatility.plots import movies as movie_module  # noqa: E402
+from volatility.plots.canvases import swingup as movie_module  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 RUN = "swingup-crowdq-e1-s0"

@@ -16,8 +16,8 @@ from PIL import Image  # noqa: E402
 import volatility as vol  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
 from volatility.data.models.mlp_kernel import tanh_approx  # noqa: E402
-from volatility.plots import movies as movie_module  # noqa: E402
 from volatility.plots import video as video_module  # noqa: E402
+from volatility.plots.canvases import swingup  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 
@@ -120,8 +120,8 @@ def test_a_compared_pair_shares_one_colour_scale(single, crowd, tmp_path):
                               vmax=0.5)
     assert frames.shape[0] == 3 and frames.dtype == np.uint8
     # Both panels are drawn with the same normalisation: the canvas keeps one norm per image.
-    stream, count, details = movie_module._frames(
-        single, crowd, steps=2, update="last", window="all", slice="follow", grid=GRID,
+    stream, count, details = swingup.frames(
+        [single, crowd], steps=2, update="last", window="all", slice="follow", grid=GRID,
         vmax=None, decisions=False, every=1, width=None, threads=1, progress=False)
     assert count == 2 and details["vmax"] == pytest.approx(max(details["max_change_fraction"]))
 

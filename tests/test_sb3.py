@@ -150,9 +150,7 @@ def test_analyze_and_movie_work_on_a_dqn_run(cartpole, capsys):
                  "--no-progress"])
     assert code == 0, capsys.readouterr().err
     assert movie.stat().st_size > 5_000
-    from volatility.plots.gym_movie import gym_movie_frames
-
-    frames = gym_movie_frames(cartpole["path"], steps=3, slice="fixed", width=640)
+    frames = vol.movie_frames(cartpole["path"], steps=3, slice="fixed", width=640)
     assert frames.shape[0] == 4 and frames.shape[1] % 16 == 0 and frames.shape[2] == 640
     capsys.readouterr()
     code = main(["movie", str(cartpole["path"]), "--compare", str(cartpole["path"])])

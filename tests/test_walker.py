@@ -1,5 +1,6 @@
-"""`volatility movie` of a DDPG run: an evaluation episode re-simulated from its checkpoint
-(it must reproduce the record), the walker beside its action and critic-spread traces."""
+"""`volatility movie` of a box-action (DDPG) run, volatility/plots/canvases/walker.py: an
+evaluation episode re-simulated from its checkpoint by the rollout (it must reproduce the
+record), the walker beside its action and critic-spread traces."""
 
 import json
 import shutil
@@ -20,7 +21,8 @@ import volatility as vol  # noqa: E402
 from agents.algorithms.ddpg import DDPGConfig  # noqa: E402
 from agents.core.driver import train_ddpg  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
-from volatility.plots import walker_movie as wm  # noqa: E402
+from volatility.plots.canvases.walker import BASE_SIZE  # noqa: E402
+from volatility.stats.rollout import ResimulationWarning, rollout  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -54,14 +56,14 @@ def test_the_re_simulation_reproduces_every_evaluation_record(crowd, runs):
     assert len(evaluations) >= 4 and evaluations[-1]["update"] > 0
     for index, record in enumerate(evaluations):
         with warnings.catch_warnings():
-            warnings.simplefilter("error", wm.ResimulationWarning)
-            episode = wm.walker_episode(crowd, index)
+            warnings.simplefilter("error", ResimulationWarning)
+            episode = rollout(crowd, evaluation=index)
         assert episode.attrs["matches"] and episode.attrs["mismatch"] == ""
         assert episode.attrs["return"] == record["return"]  # bit for bit, on the CPU
-        assert episode.sizes["time"] == record["length"]
-        np.testing.assert_allclose(np.round(episode["reward"].values, 6), record["rewards"],
+        assert episode.sizes["time"] == record["length"] + 1  # the last state too
+        np.testing.assert_allclose(np.round(episode["reward"].values[1:], 6), record["rewards"],
                                    atol=1e-9)
-    last = wm.walker_episode(crowd)  # the default: the last evaluation
+    last = rollout(crowd)  # the default: the last evaluation
     assert last.attrs["evaluation"] == len(evaluations) - 1
     assert last.attrs["update"] == evaluations[-1]["update"]
     # the critic spread is the spread of the decision model's critics at the states visited
@@ -69,7 +71,7 @@ def test_the_re_simulation_reproduces_every_evaluation_record(crowd, runs):
     np.testing.assert_allclose(last["critic_spread"].values, q.std(0), rtol=1e-5, atol=1e-7)
     assert last.sizes["member"] == 3 and list(last["action_dim"].values) == [
         "hip1", "knee1", "hip2", "knee2"]
-    single = wm.walker_episode(runs / "bipedalwalker-v3-ddpg-e1-s0")
+    single = rollout(runs / "bipedalwalker-v3-ddpg-e1-s0")
     assert single.attrs["matches"] and not single["critic_spread"].values.any()
 
 
@@ -87,8 +89,8 @@ def test_a_record_the_re_simulation_misses_is_warned_about_in_one_line(crowd, tm
     meta = json.loads((copy / "run.json").read_text())
     meta["counts"]["evaluation_bytes"] = len(text.encode())
     (copy / "run.json").write_text(json.dumps(meta))
-    with pytest.warns(wm.ResimulationWarning) as caught:
-        episode = wm.walker_episode(copy)
+    with pytest.warns(ResimulationWarning) as caught:
+        episode = rollout(copy)
     message = str(caught[0].message)
     assert not episode.attrs["matches"] and "\n" not in message
     assert "does not reproduce its record" in message and "first differ at step 3" in message
@@ -99,11 +101,11 @@ def test_a_record_the_re_simulation_misses_is_warned_about_in_one_line(crowd, tm
 
 
 def test_frames_show_the_walker_beside_the_traces(crowd):
-    frames = wm.walker_movie_frames(crowd, steps=7, every=3)  # time steps 0, 3, 6
-    assert frames.shape == (3, *wm.BASE_SIZE[::-1], 3) and frames.dtype == np.uint8
+    frames = vol.movie_frames(crowd, steps=7, every=3)  # time steps 0, 3, 6
+    assert frames.shape == (3, *BASE_SIZE[::-1], 3) and frames.dtype == np.uint8
     assert frames.shape[1] % 16 == 0 and frames.shape[2] % 16 == 0
     # the walker is the environment's own picture, pixel for pixel, at the re-simulated state
-    episode = wm.walker_episode(crowd)
+    episode = rollout(crowd)
     env = gym.make("BipedalWalker-v3", render_mode="rgb_array", max_episode_steps=60)
     env.reset(seed=episode.attrs["env_seed"])
     env.render()  # as the movie did for its first frame (the lidar drawn turns per render)
@@ -116,7 +118,7 @@ def test_frames_show_the_walker_beside_the_traces(crowd):
              if np.array_equal(frames[1, y:y + h, x:x + w], picture)]
     assert len(found) == 1
     assert not np.array_equal(frames[0], frames[1])  # the cursor and the walker moved
-    small = wm.walker_movie_frames(crowd, steps=2, width=810)
+    small = vol.movie_frames(crowd, steps=2, width=810)
     assert small.shape == (2, 320, 816, 3)  # rounded to multiples of 16
 
 
@@ -136,7 +138,7 @@ def test_volatility_movie_of_a_ddpg_run(crowd, tmp_path, capsys):
     reader.close()
     assert len(frames) == 5 and frames[0].shape == (480, 1216, 3)
     for argv, message in (
-            (["--compare", str(crowd.path)], "--compare does not apply to a DDPG run's movie"),
+            (["--compare", str(crowd.path)], "--compare does not apply to the movie of"),
             (["--evaluation", "99"], f"has {len(evaluations)} evaluation records"),
             (["--update", "3"], "has no evaluation of update 3"),
             (["--evaluation", "0", "--update", str(update)], "give --evaluation or --update")):

@@ -1,4 +1,4 @@
-"""Writing movie files: H.264 MP4 through imageio's ffmpeg binary, or GIF through pillow.
+"""Writing movie files: H.264 MP4 through imageio's ffmpeg plugin, or GIF through pillow.
 
 Every file is written beside its destination and renamed into place, so an interrupted or
 failed write leaves any earlier file as it was. A failure to write (no space left, an unwritable
@@ -9,6 +9,7 @@ error while the frames are produced (reading a run) is a
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import math
 import os
@@ -127,71 +128,91 @@ def _one_line(text: str) -> str:
     return lines[-1] if lines else "unknown error"
 
 
-def _write_mp4(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
-    """H.264 (yuv420p, crf 10) through ffmpeg, whose messages are collected, not shown: a
-    failure (ffmpeg's exit status, a closed pipe) is one MovieWriteError."""
-    import itertools
-    import subprocess
-    import threading
-    from fractions import Fraction
+MP4_SETTINGS = {"codec": "libx264", "pixelformat": "yuv420p", "quality": None,
+                "output_params": ["-crf", "10"], "macro_block_size": 16}
+"""The encoder settings of an MP4 (imageio's ffmpeg plugin): H.264, yuv420p, constant rate
+factor 10 (near lossless: the maps' cells keep their colours), sides multiples of 16."""
 
-    import imageio_ffmpeg
+
+def _write_mp4(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
+    """H.264 through imageio's ffmpeg plugin (:data:`MP4_SETTINGS`). ffmpeg's messages are
+    collected in its report file (``FFREPORT``, errors only), not shown; any of them, or a
+    closed pipe, is one MovieWriteError (imageio itself does not look at ffmpeg's exit
+    status: a full disk would pass unnoticed)."""
+    import tempfile
+
+    import imageio.v2 as iio
 
     frames = iter(frames)
     first = next(frames, None)
     if first is None:
         raise ValueError("no frames to write")
-    height, width = first.shape[:2]
-    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-f", "rawvideo", "-vcodec", "rawvideo",
-               "-s", f"{width}x{height}", "-pix_fmt", "rgb24",
-               "-r", str(Fraction(fps).limit_denominator()), "-i", "-", "-an",
-               "-vcodec", "libx264", "-pix_fmt", "yuv420p", "-crf", "10", "-v", "error",
-               str(path)]
-    try:
-        process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                   stderr=subprocess.PIPE)
-    except OSError as error:
-        raise MovieWriteError(error.errno, f"cannot start ffmpeg ({error.strerror or error})",
-                              str(path)) from None
-    messages = bytearray()
-
-    def collect() -> None:
-        for line in process.stderr:
-            if len(messages) < 1 << 16:
-                messages.extend(line)
-
-    collector = threading.Thread(target=collect, daemon=True)
-    collector.start()
-    closed = False
-    try:
-        for frame in itertools.chain([first], frames):  # reading errors propagate as they are
-            try:
-                process.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).data)
-            except OSError:  # ffmpeg quit (its messages say why)
-                closed = True
-                break
+    with tempfile.TemporaryDirectory(prefix="volatility-ffmpeg-") as folder:
+        report = Path(folder) / "ffmpeg.log"
+        settings = {**MP4_SETTINGS, "output_params": list(MP4_SETTINGS["output_params"])}
+        writer = iio.get_writer(path, format="FFMPEG", mode="I", fps=fps,
+                                ffmpeg_log_level="quiet", **settings)
+        failure = ""
         try:
-            process.stdin.close()
-        except OSError:
-            closed = True
-        status = process.wait()
-    except BaseException:
-        process.kill()
-        process.wait()
-        raise
+            with _environ("FFREPORT", f"file={_escaped(report)}:level=16"):
+                failure = _append(writer, first)  # ffmpeg starts with the first frame
+            for frame in frames if not failure else ():  # reading errors propagate as they are
+                failure = _append(writer, frame)
+                if failure:
+                    break
+        finally:
+            writer.close()  # waits for ffmpeg to finish the file
+        messages = _report(report)
+    if messages or failure:
+        raise _ffmpeg_failure(messages or failure, path)
+
+
+def _append(writer, frame: np.ndarray) -> str:
+    """Give ffmpeg one frame: '' or, where it quit (its report says why) or did not start,
+    what the pipe said."""
+    try:
+        writer.append_data(np.ascontiguousarray(frame, dtype=np.uint8))
+    except OSError as error:
+        return _one_line(str(error).split("FFMPEG COMMAND")[0]) or "ffmpeg quit"
+    return ""
+
+
+@contextlib.contextmanager
+def _environ(name: str, value: str):
+    """``os.environ[name] = value`` for the block (a process ffmpeg started meanwhile reads
+    it), restored after."""
+    before = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
     finally:
-        collector.join(timeout=10)
-    if status != 0 or closed:
-        raise _ffmpeg_failure(messages.decode(errors="replace"), status, path)
+        if before is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = before
 
 
-def _ffmpeg_failure(messages: str, status: int, path: Path) -> MovieWriteError:
+def _escaped(path: Path) -> str:
+    """``path`` as a value in ``FFREPORT`` (its ``:`` and ``\\`` escaped)."""
+    return str(path).replace("\\", "\\\\").replace(":", "\\:").replace("'", "\\'")
+
+
+def _report(report: Path) -> str:
+    """ffmpeg's messages in its report, without the command line it starts with."""
+    try:
+        lines = report.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    if lines and lines[0].startswith("Command line"):
+        lines = lines[2:]
+    return "\n".join(line for line in lines if line.strip())
+
+
+def _ffmpeg_failure(messages: str, path: Path) -> MovieWriteError:
     for number in (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EIO):
         if os.strerror(number) in messages:
             return MovieWriteError(number, os.strerror(number), str(path))
-    return MovieWriteError(errno.EIO, f"ffmpeg failed (exit status {status}: "
-                           f"{_one_line(messages) if messages.strip() else 'no message'})",
-                           str(path))
+    return MovieWriteError(errno.EIO, f"ffmpeg failed ({_one_line(messages)})", str(path))
 
 
 def _write_gif(path: Path, frames: Iterator[np.ndarray], fps: float) -> None:
