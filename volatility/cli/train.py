@@ -172,7 +172,6 @@ def _run_training(args: argparse.Namespace) -> int:
     if remote_url is None:
         check_out(out)
     spec = algorithm(args.task)
-    _check_task_options(args)
     settings = task_settings(args, spec)  # the task first: an env it cannot train is the
     configs = [config_from_args(args, n) for n in sizes]  # worse problem
     task_options = {"settings": settings}
