@@ -17,6 +17,7 @@ from __future__ import annotations
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from importlib import import_module
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +77,8 @@ class Analysis:
         """The page again (:attr:`Kind.page`: :func:`~volatility.report.analysis_page.
         analysis_report`, or :func:`~volatility.report.continuous.continuous_report` for box
         runs), with ``movies`` (file -> caption; discrete runs)."""
-        return KINDS[self.kind].page(self, movies)
+        return KINDS[self.kind].page(self.out, self.ds, self.runs, self.command,
+                                     self.training_figures, self.root, movies)
 
 
 def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str | None = None,
@@ -152,8 +154,10 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     if window is None:
         window = parsed = space.window
     if command is None:
+        shown = parsed if kind.parsed_window or not isinstance(window, str) else window
         command = _command(given_root, given, grid, fixed, threads, device, tolerance,
-                           kind.shown_window(window, parsed), space.window, progress)
+                           shown if isinstance(shown, str) else window_spec(shown),
+                           space.window, progress)
     state_grid = _grid(grid, fixed, runs)
     estimate = kind.memory(state_grid, runs)
     if kind.check_windows:
@@ -481,6 +485,14 @@ def _write_netcdf(ds: xr.Dataset, path: Path, out: Path) -> None:
 # --- what differs per decision space: data, by action_space.kind --------------------------------
 
 
+def _lazy(name: str) -> Callable:
+    """The function ``module:function``, imported on the first call (``--help`` stays light)."""
+    def call(*args):
+        module, function = name.split(":")
+        return getattr(import_module(module), function)(*args)
+    return call
+
+
 @dataclass(frozen=True)
 class Kind:
     """What :func:`analyze_folder` writes for runs of one decision space."""
@@ -495,80 +507,30 @@ class Kind:
     """Whether a window that leaves no run is refused before computing."""
     memory: Callable[[Any, Any], int]
     """The memory check of a grid for the runs (the estimate in bytes)."""
-    shown_window: Callable[[Any, Any], str]
-    """The window as the page's command shows it, from the given and the parsed one."""
+    parsed_window: bool
+    """Whether the page's command shows the parsed window (else the one given)."""
     sizes: Callable[[xr.Dataset], tuple[int, int, list[str]]]
     """The ensemble sizes of the page's figures, and their notes."""
     notes: Callable[[xr.Dataset], list[str]]
     """The analysis's notes (runs left out, the Dataset's notes)."""
     figures: Callable[[xr.Dataset, int, int], dict]
     """The analysis figures: file -> matplotlib Figure."""
-    page: Callable[[Analysis, Any], Any]
-    """The page (:class:`volatility.report.page.Report`) of an :class:`Analysis`, with movies."""
-
-
-def _discrete_sizes(ds):
-    from volatility.report.figures import figure_sizes
-
-    return figure_sizes(ds)
-
-
-def _discrete_notes(ds):
-    from volatility.report.analysis_page import analysis_notes
-
-    return analysis_notes(ds)
-
-
-def _discrete_figures(ds, small, large):
-    from volatility.report.figures import analysis_figures
-
-    return analysis_figures(ds, small, large)
-
-
-def _discrete_page(analysis: Analysis, movies):
-    from volatility.report.analysis_page import analysis_report
-
-    return analysis_report(analysis.out, analysis.ds, analysis.runs, analysis.command,
-                           analysis.training_figures, root=analysis.root, movies=movies)
-
-
-def _box_notes(ds):
-    from volatility.report.continuous import continuous_notes
-
-    return continuous_notes(ds)
-
-
-def _box_figures(ds, small, large):
-    from volatility.report.continuous import continuous_figures
-
-    return continuous_figures(ds)
-
-
-def _box_page(analysis: Analysis, movies):
-    from volatility.report.continuous import continuous_report
-
-    return continuous_report(analysis.out, analysis.ds, analysis.runs, analysis.command,
-                             analysis.training_figures, root=analysis.root)
-
-
-def _spec(window, parsed) -> str:
-    from volatility.data.windows import window_spec
-
-    return window if isinstance(window, str) else window_spec(window)
-
-
-def _parsed_spec(window, parsed) -> str:
-    from volatility.data.windows import window_spec
-
-    return window_spec(parsed)
+    page: Callable[..., Any]
+    """The page (a :class:`volatility.report.page.Report`): ``(out, ds, runs, command,
+    training_figures, root, movies)``."""
 
 
 KINDS: dict[str, Kind] = {
     "discrete": Kind("discrete-action", FILES, "Figures 1 and 2, forgetting", True,
-                     _check_memory, _spec, _discrete_sizes, _discrete_notes,
-                     _discrete_figures, _discrete_page),
+                     _check_memory, False, _lazy("volatility.report.figures:figure_sizes"),
+                     _lazy("volatility.report.analysis_page:analysis_notes"),
+                     _lazy("volatility.report.figures:analysis_figures"),
+                     _lazy("volatility.report.analysis_page:analysis_report")),
     "box": Kind("DDPG (box-action)", CONTINUOUS_FILES, "Figures 4 and 5", False,
-                _check_continuous_memory, _parsed_spec, lambda ds: (1, 1, []), _box_notes,
-                _box_figures, _box_page),
+                _check_continuous_memory, True, lambda ds: (1, 1, []),
+                _lazy("volatility.report.continuous:continuous_notes"),
+                lambda ds, small, large: _lazy(
+                    "volatility.report.continuous:continuous_figures")(ds),
+                _lazy("volatility.report.continuous:continuous_report")),
 }
 """What :func:`analyze_folder` does per decision space, by ``action_space.kind``."""

@@ -110,7 +110,7 @@ def _alt(name: str, size: int) -> str:
 
 
 def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
-                    extra_figures: dict[str, str] | None = None, *,
+                    extra_figures: dict[str, str] | None = None,
                     root: Path | str | None = None, movies: dict[str, str] | None = None):
     """The page ``volatility analyze`` writes as ``out/index.html``
     (a :class:`volatility.report.page.Report`; nothing is written here).

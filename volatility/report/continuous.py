@@ -234,11 +234,13 @@ def continuous_figures(ds: xr.Dataset) -> dict:
 
 
 def continuous_report(out: Path, ds: xr.Dataset, runs, command: str,
-                      extra_figures: dict[str, str] | None = None, *,
-                      root: Path | str | None = None):
+                      extra_figures: dict[str, str] | None = None,
+                      root: Path | str | None = None, movies: dict[str, str] | None = None):
     """The ``index.html`` of a DDPG analysis (a :class:`volatility.report.page.Report`; nothing
     is written here): the curves, the maps, the table, the notes and the commands.
-    ``extra_figures`` (file -> caption) go into a "Training" section first."""
+    ``extra_figures`` (file -> caption) go into a "Training" section first; ``movies``: none
+    are shown on this page yet (the arguments of
+    :func:`~volatility.report.analysis_page.analysis_report`)."""
     from volatility.report.analysis_page import page_end, page_root, page_start
 
     root, groups = page_root(runs, root)
