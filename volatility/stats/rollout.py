@@ -158,9 +158,13 @@ class _Vote:
         q = self.net(observed)
         return vote(torch.as_tensor(q).movedim(0, -2)).numpy(), np.asarray(q)
 
-    def env_action(self, index: np.ndarray) -> Any:
+    replayed = "action_index"
+    """The variable of an episode whose entries are given to the environment again."""
+
+    @staticmethod
+    def env_action(index: Any) -> Any:
         """What the environment is given: the action index."""
-        return int(index[0])
+        return int(np.asarray(index).reshape(-1)[0])
 
     def variables(self, taken: list, values: list, states: np.ndarray) -> dict:
         """The decision's variables of the Dataset along the ``len(states)`` times: the
@@ -197,7 +201,11 @@ class _Actor:
             x = torch.as_tensor(np.asarray(observed), dtype=torch.float32).reshape(1, -1)
             return self.model.actor_forward(self.layers, x)[0].numpy(), None
 
-    def env_action(self, action: np.ndarray) -> Any:
+    replayed = "action"
+    """The variable of an episode whose entries are given to the environment again."""
+
+    @staticmethod
+    def env_action(action: Any) -> Any:
         """What the environment is given: the action vector."""
         return action
 
@@ -442,7 +450,7 @@ def replay_frames(run: RunLike, episode: xr.Dataset, times: Iterable[int]) -> It
     run = _open(run)
     task = task_of(run)
     decide = DECIDERS[type(run.decision_space)]
-    taken = episode["action_index" if decide is _Vote else "action"].values
+    taken = episode[decide.replayed].values
     wanted = sorted(set(int(t) for t in times))
     env = _make(run, task, render=True)
     try:
@@ -451,7 +459,7 @@ def replay_frames(run: RunLike, episode: xr.Dataset, times: Iterable[int]) -> It
             if t in wanted:
                 yield np.asarray(env.render(), dtype=np.uint8)
             if t < wanted[-1]:
-                env.step(int(taken[t]) if decide is _Vote else taken[t])
+                env.step(decide.env_action(taken[t]))
     finally:
         env.close()
 
