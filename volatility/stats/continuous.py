@@ -35,6 +35,7 @@ from volatility.stats.qvalues import Updates, analysis_device, resolve_updates
 __all__ = ["TOLERANCE_FRACTION", "default_tolerance", "action_change", "moves",
            "moved_fraction", "critic_std", "critic_range", "critic_disagreement",
            "probe_policy", "iter_policy_values", "policy_chunk", "policy_attrs", "BoxMeasures",
+           "BoxRecordMeasures", "NO_MEAN",
            "ACTION_DIM"]
 
 ACTION_DIM = "action_dim"
@@ -361,3 +362,39 @@ class BoxMeasures(Measures):
         q_last = torch.from_numpy(np.asarray(last["critic_q"].values))
         return {"action": last["action"], "critic_std": critic_std(last["critic_q"]),
                 "value": self.model.combined(q_last, 0).numpy().astype(np.float64)}
+
+
+class BoxRecordMeasures(BoxMeasures):
+    """:class:`BoxMeasures` over a run's decision records on its probe states
+    (:func:`probe_policy`, ``records``; ``chunk``: updates read at once), keeping the
+    per-update curves of :data:`volatility.stats.continuous_analysis.CURVES`: the mean action
+    change over the probe states (pair curve ``action_change``), the critics' std and range
+    (``critic_std``, ``critic_range``) and the training ``step``; the moved fraction is the
+    engine's churn. A non-finite update is NaN in them, and so are the pairs touching it."""
+
+    def chunks(self, run, grid, index, chunk, threads, device):
+        for start in range(0, len(index), chunk):
+            yield probe_policy(run, index[start:start + chunk], source="records")
+
+    def update_curves(self, values, ok):
+        import warnings
+
+        with warnings.catch_warnings():  # all-NaN slices: one critic
+            warnings.simplefilter("ignore", RuntimeWarning)
+            spread = critic_disagreement(values["critic_q"]).mean("probe")
+        curves = {name: spread[name].values for name in ("critic_std", "critic_range")}
+        for name in curves:
+            curves[name][~ok] = NO_MEAN
+        return {**curves, "step": values["step"].values}
+
+    def pair_curves(self, per_pair, valid):
+        change = xr.DataArray(per_pair["action_change"], dims=("update", "probe"))
+        mean = change.mean("probe").values
+        mean[~valid] = NO_MEAN
+        return {"action_change": mean}
+
+
+with np.errstate(invalid="ignore"):
+    NO_MEAN = np.divide(np.float64(0.0), np.float64(0.0))
+    """A mean over no values, as a NaN-skipping mean gives it (0 / 0, this machine's NaN): a
+    curve's value where nothing is defined, the same bits as the means over all-NaN values."""

@@ -30,13 +30,11 @@ from volatility.progress import progress_bar
 from volatility.stats.assemble import grid_coords
 from volatility.stats.continuous import (
     ACTION_DIM,
+    NO_MEAN,
     BoxMeasures,
-    action_change,
-    critic_disagreement,
+    BoxRecordMeasures,
     default_tolerance,
-    moved_fraction,
     policy_attrs,
-    probe_policy,
 )
 from volatility.stats.measure import RunVolatility
 from volatility.stats.qvalues import Updates, resolve_updates
@@ -160,48 +158,22 @@ def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | N
     records = run.decision_records
     per_update = 4 * records.sizes["probe"] * (run.ensemble_size + records.sizes[ACTION_DIM])
     size = int(chunk) if chunk else max(1, RECORD_CHUNK_BYTES // per_update)
-    out = {name: np.full(len(index), np.nan) for name in CURVES}
-    steps = np.zeros(len(index), dtype=np.int64)
-    previous = None
-    tol = None
-    finite = np.ones(len(index), dtype=bool)  # records finite everywhere (else left out)
-    for start in range(0, len(index), size):
-        part = probe_policy(run, index[start:start + size], source="records")
-        tol = part.attrs["tolerance"] if tolerance is None else float(tolerance)
-        ok = np.ones(part.sizes["update"], dtype=bool)
-        for name in ("action", "critic_q"):
-            values = part[name].transpose("update", ...).values
-            ok &= np.isfinite(values.reshape(len(values), -1)).all(1)
-        finite[start:start + part.sizes["update"]] = ok
-        mask = xr.DataArray(ok, dims="update")  # non-finite updates: NaN, left out
-        part = part.assign(action=part["action"].where(mask),
-                           critic_q=part["critic_q"].where(mask))
-        actions = part["action"]
-        if previous is not None:
-            actions = xr.concat([previous, actions], dim="update")
-        changes = action_change(actions)
-        if previous is not None:
-            changes = changes.isel(update=slice(1, None))
-        here = slice(start, start + part.sizes["update"])
-        with warnings.catch_warnings():  # all-NaN slices: the first update, one critic
-            warnings.simplefilter("ignore", RuntimeWarning)
-            out["action_change"][here] = changes.mean("probe").values
-            out["moved_fraction"][here] = moved_fraction(changes, tol).values
-            spread = critic_disagreement(part["critic_q"]).mean("probe")
-        out["critic_std"][here] = spread["critic_std"].values
-        out["critic_range"][here] = spread["critic_range"].values
-        steps[here] = part["step"].values
-        previous = part["action"].isel(update=[-1])
-        if progress is not None:
-            progress.update(part.sizes["update"])
+    measures = BoxRecordMeasures(run, tolerance)
+    measured = RunVolatility(run, index, None, size, progress=progress, measures=measures)
+    out = {"action_change": np.concatenate([[NO_MEAN], measured.curves["action_change"]]),
+           "moved_fraction": np.concatenate([[np.nan], measured.churn]),
+           "critic_std": measured.curves["critic_std"].astype(np.float64),
+           "critic_range": measured.curves["critic_range"].astype(np.float64)}
+    steps = measured.curves["step"].astype(np.int64)
+    tol = measures.tolerance
     long = {"action_change": "mean over probe states of ||a_k - a_(k-1)||",
             "moved_fraction": "fraction of probe states whose action moved beyond the tolerance",
             "critic_std": "mean over probe states of the std over critics of Q_i(s, pi(s))",
             "critic_range": "mean over probe states of max - min over critics of Q_i(s, pi(s))"}
     return xr.Dataset({name: ("update", out[name], {"long_name": long[name]}) for name in CURVES},
                       coords={"update": index, "step": ("update", steps)},
-                      attrs={"run": run.name, "tolerance": tol if tol is not None else np.nan,
-                             "non_finite_updates": index[~finite]})
+                      attrs={"run": run.name, "tolerance": tol,
+                             "non_finite_updates": measured.non_finite})
 
 
 def _non_finite_note(name: str, curves: xr.Dataset) -> str | None:

@@ -73,6 +73,17 @@ class Measures:
         """What the last update of a chunk leaves (the window's final surfaces)."""
         raise NotImplementedError
 
+    def update_curves(self, values: Any, ok: np.ndarray) -> dict[str, np.ndarray]:
+        """Per update of a chunk, the curves this space keeps (:attr:`RunVolatility.curves`;
+        none by default)."""
+        return {}
+
+    def pair_curves(self, per_pair: dict[str, np.ndarray], valid: np.ndarray
+                    ) -> dict[str, np.ndarray]:
+        """Per pair, the curves this space keeps from :meth:`compare`'s per-pair values
+        (``valid``: the pairs counted; none by default)."""
+        return {}
+
 
 class DiscreteMeasures(Measures):
     """Discrete actions: Q per member and action; the decision is the members' vote

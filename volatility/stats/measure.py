@@ -61,8 +61,9 @@ class RunVolatility:
 
     def __init__(self, run: Run, index: np.ndarray, grid: StateGrid, chunk: int | None = None,
                  threads: int | None = None, device: str | None = None, *,
-                 tolerance: float | None = None, progress=None):
-        measures = measures_of(run, tolerance)
+                 tolerance: float | None = None, progress=None,
+                 measures: Measures | None = None):
+        measures = measures or measures_of(run, tolerance)
         self._finish(run, index, [measure_piece(run, index, grid, chunk, threads, device,
                                                 measures=measures, progress=progress)],
                      measures)
@@ -79,6 +80,11 @@ class RunVolatility:
         return self
 
     @property
+    def steps(self) -> np.ndarray:
+        """The training step of each update of the window."""
+        return self.run.steps[self.updates]
+
+    @property
     def majority_size(self) -> xr.DataArray:
         """The agreement of a discrete crowd: members voting with the decision, per cell."""
         return self.agreement
@@ -93,20 +99,23 @@ class RunVolatility:
         """Merge ``pieces`` (covering ``index`` in order) into this run's measures."""
         self.run = run
         self.updates = index
-        self.steps = run.steps[index]
         changes = None
         totals = Totals()
         churn: list[np.ndarray] = []
+        curves: dict[str, list[np.ndarray]] = {}
         bad: list[np.ndarray] = []
         previous: WindowPiece | None = None
         for piece in pieces:
             if previous is not None:  # the pair across the boundary of two pieces
                 across = Totals()
-                churn.append(across.count_pairs(
+                pair, pair_curves = across.count_pairs(
                     measures, xr.concat([previous.last, piece.first], dim="update"),
-                    np.array([previous.last_ok, piece.first_ok])))
+                    np.array([previous.last_ok, piece.first_ok]))
+                churn.append(pair)
+                extend(curves, {name: [v] for name, v in pair_curves.items()})
                 totals.add(across)
             churn.extend(piece.churn)
+            extend(curves, piece.curves)
             totals.add(piece.totals)
             if piece.non_finite.size:
                 bad.append(piece.non_finite)
@@ -123,7 +132,9 @@ class RunVolatility:
         self.agreement = measures.mean_agreement(totals.agree, totals.agree_count)
         self.pair_means = {name: total / pairs if pairs else total * np.nan
                            for name, total in totals.pair_sums.items()}
-        self.churn = np.concatenate(churn)
+        self.churn = np.concatenate(churn) if churn else np.zeros(0)
+        self.curves = {name: np.concatenate(parts) for name, parts in curves.items()}
+        """The space's curves (:meth:`Measures.update_curves`, :meth:`Measures.pair_curves`)."""
         self.final: dict = pieces[-1].final
         self.notes: list[str] = ([self._non_finite_note(n, measures.values_name)]
                                  if self.non_finite.size else [])
@@ -140,7 +151,7 @@ class RunVolatility:
         which)."""
         self = cls.__new__(cls)
         self.source = "records"
-        self.run, self.updates, self.steps = run, index, run.steps[index]
+        self.run, self.updates, self.curves = run, index, {}
         cells = int(np.prod(grid.shape))
         changes = np.zeros(cells, dtype=np.int64)
         agree = np.zeros(cells, dtype=np.int64)
@@ -230,10 +241,10 @@ class Totals:
             self.agree_count = self.agree_count + other.agree_count
 
     def count_pairs(self, measures: Measures, decisions: xr.DataArray, ok: np.ndarray
-                    ) -> np.ndarray:
+                    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Count the consecutive pairs along ``update`` of ``decisions`` (``ok``: which
         updates are finite) whose updates are both finite; returns the churn per pair (NaN for
-        a pair with a non-finite update)."""
+        a pair with a non-finite update) and the space's pair curves."""
         changed, template, per_pair = measures.compare(decisions)
         valid = ok[1:] & ok[:-1]
         every = bool(valid.all())
@@ -248,7 +259,7 @@ class Totals:
                                     else self.pair_sums[name] + total)
         churn = changed.reshape(changed.shape[0], -1).mean(axis=1)
         churn[~valid] = np.nan
-        return churn
+        return churn, measures.pair_curves(per_pair, valid)
 
     def add_changes(self, changes: xr.DataArray, pairs: int) -> None:
         """Add decision changes over ``pairs`` pairs."""
@@ -276,6 +287,8 @@ class WindowPiece:
     """The churn of every pair inside the piece (NaN: a pair with a non-finite update)."""
     non_finite: np.ndarray
     """The piece's updates that are not finite somewhere."""
+    curves: dict[str, list[np.ndarray]]
+    """The space's curves over the piece (:attr:`RunVolatility.curves`), in parts."""
     final: dict
     """What the piece's last update leaves (:meth:`Measures.final`)."""
 
@@ -296,8 +309,10 @@ def measure_piece(run: Run, index: np.ndarray, grid: StateGrid, chunk: int | Non
     previous_ok = np.ones(0, dtype=bool)
     first = first_ok = last = None
     bad: list[np.ndarray] = []
+    curves: dict[str, list[np.ndarray]] = {}
     for values in measures.chunks(run, grid, index, chunk, threads, device):
         ok = measures.finite(values)
+        extend(curves, {name: [v] for name, v in measures.update_curves(values, ok).items()})
         decisions = measures.decide(values)
         if first is None:
             first, first_ok = decisions.isel(update=[0]), bool(ok[0])
@@ -310,7 +325,9 @@ def measure_piece(run: Run, index: np.ndarray, grid: StateGrid, chunk: int | Non
             decisions = xr.concat([previous, decisions], dim="update")
         ok = np.concatenate([previous_ok, ok])
         if decisions.sizes["update"] >= 2:
-            churn.append(totals.count_pairs(measures, decisions, ok))
+            pair, pair_curves = totals.count_pairs(measures, decisions, ok)
+            churn.append(pair)
+            extend(curves, {name: [v] for name, v in pair_curves.items()})
         previous = decisions.isel(update=[-1])
         previous_ok = ok[-1:]
         last = values
@@ -320,7 +337,13 @@ def measure_piece(run: Run, index: np.ndarray, grid: StateGrid, chunk: int | Non
                        last_ok=bool(previous_ok[0]), totals=totals, churn=churn,
                        non_finite=(np.concatenate(bad) if bad
                                    else np.zeros(0, dtype=np.int64)),
-                       final=measures.final(last))
+                       curves=curves, final=measures.final(last))
+
+
+def extend(curves: dict[str, list[np.ndarray]], more: dict[str, list[np.ndarray]]) -> None:
+    """Append the parts ``more`` to the curves' parts, name by name."""
+    for name, parts in more.items():
+        curves.setdefault(name, []).extend(parts)
 
 
 def records_grid_problem(run: Run, grid: StateGrid, index: np.ndarray | None = None
