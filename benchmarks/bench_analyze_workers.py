@@ -5,7 +5,7 @@ Each trial is a fresh child process running the whole command (``volatility anal
 --out TMP``; for ``--workers`` the cluster's start and close are part of it); the modes are
 interleaved (serial, workers, serial, workers, ...) so that a change in the machine's load
 falls on both. Reported per mode: the whole command's wall time, the analysis' part of it
-(``vol.analyze``, or ``analyze_continuous`` for DDPG runs: cluster start included, figures and
+(``vol.analyze``, for every kind of run: cluster start included, figures and
 page excluded), analysed runs per second of the analysis, and the ratio of the workers' time to
 the serial one (< 1: faster). The two volatility.nc files are compared (every variable, bit for
 bit, and the attributes): ``identical`` must be true.
@@ -46,8 +46,7 @@ def child(args: argparse.Namespace) -> None:
     """One trial (in this fresh process): the whole command, with the analysis timed inside."""
     import torch
 
-    import volatility.stats.analysis as discrete
-    import volatility.stats.continuous_analysis as continuous
+    import volatility.stats.analysis as analysis
     from volatility.cli.main import main as volatility
 
     spent: dict[str, float] = {}
@@ -61,8 +60,7 @@ def child(args: argparse.Namespace) -> None:
                 spent["analysis_s"] = time.perf_counter() - start
         return wrapper
 
-    discrete.analyze = timed(discrete.analyze)
-    continuous.analyze_continuous = timed(continuous.analyze_continuous)
+    analysis.analyze = timed(analysis.analyze)  # the one entry, for every kind of run
     argv = ["analyze", str(args.folder), "--out", str(args.out), "--no-progress"]
     if args.window:
         argv += ["--window", args.window]

@@ -428,6 +428,23 @@ def test_run_curves_stream_the_records_in_chunks_like_the_whole(toy):
                                rtol=1e-6)
 
 
+def test_vol_analyze_takes_every_space_and_refuses_a_mix_in_one_line(tmp_path):
+    # vol.analyze is the one entry: a box run goes the box way (it used to reach iter_q_values
+    # with no actions); the runs' spaces must agree; a tolerance is the box's alone
+    from conftest import train_tiny_runs
+
+    box = vol.open_run(write_ddpg_run(tmp_path / "box", members=3, updates=6))
+    ds = vol.analyze(box, progress=False)
+    assert ds.attrs["kind"] == "continuous" and ds.attrs["window"] == "all"
+    assert ds.attrs["tolerance"] == pytest.approx(cont.default_tolerance(LOW, HIGH))
+    assert vol.analyze(box, progress=False, tolerance=0.2).attrs["tolerance"] == 0.2
+    discrete = vol.open_runs(train_tiny_runs(tmp_path / "discrete", sizes=(1,), seeds=(0,)))
+    with pytest.raises(ValueError, match=r"mix box actions .* and discrete actions"):
+        vol.analyze([box, *discrete], progress=False)
+    with pytest.raises(ValueError, match="tolerance applies to box"):
+        vol.analyze(discrete, window="all", progress=False, tolerance=0.2)
+
+
 @pytest.mark.parametrize("chunk", [2, 3])
 def test_a_non_finite_checkpoint_is_out_of_the_moves_and_of_their_pairs(tmp_path, chunk):
     # one rule for both kinds: the pairs touching a NaN checkpoint are neither moves nor pairs

@@ -220,7 +220,7 @@ def _tolerance(tolerance, space, root):
 
     if tolerance is None:
         return None
-    if space.kind != "box":
+    if not KINDS[space.kind].tolerance:
         raise UsageError("--tolerance applies to DDPG (box-action) runs only; the runs below "
                          f"{root} have discrete actions: leave it out")
     if not (math.isfinite(tolerance) and tolerance >= 0):
@@ -505,6 +505,8 @@ class Kind:
     """The training figures that runs without evaluation records lack (the note's words)."""
     check_windows: bool
     """Whether a window that leaves no run is refused before computing."""
+    tolerance: bool
+    """Whether a decision's change has a tolerance (``--tolerance``)."""
     memory: Callable[[Any, Any], int]
     """The memory check of a grid for the runs (the estimate in bytes)."""
     parsed_window: bool
@@ -521,12 +523,12 @@ class Kind:
 
 
 KINDS: dict[str, Kind] = {
-    "discrete": Kind("discrete-action", FILES, "Figures 1 and 2, forgetting", True,
+    "discrete": Kind("discrete-action", FILES, "Figures 1 and 2, forgetting", True, False,
                      _check_memory, False, _lazy("volatility.report.figures:figure_sizes"),
                      _lazy("volatility.report.analysis_page:analysis_notes"),
                      _lazy("volatility.report.figures:analysis_figures"),
                      _lazy("volatility.report.analysis_page:analysis_report")),
-    "box": Kind("DDPG (box-action)", CONTINUOUS_FILES, "Figures 4 and 5", False,
+    "box": Kind("DDPG (box-action)", CONTINUOUS_FILES, "Figures 4 and 5", False, True,
                 _check_continuous_memory, True, lambda ds: (1, 1, []),
                 _lazy("volatility.report.continuous:continuous_notes"),
                 lambda ds, small, large: _lazy(
