@@ -1,7 +1,8 @@
 """The per-space parts of the measuring engine (:func:`volatility.stats.measure.measure_piece`):
 :class:`Measures`, what a decision is from the values evaluated on a grid, when it changed, what
 the crowd's agreement is and what the last update leaves; :class:`DiscreteMeasures` for discrete
-actions (the box's is :class:`volatility.stats.continuous.BoxMeasures`)."""
+actions, :class:`DiscreteRecordMeasures` from their decision records (the box's are
+:class:`volatility.stats.continuous.BoxMeasures` and ``BoxRecordMeasures``)."""
 
 from __future__ import annotations
 
@@ -13,10 +14,10 @@ import xarray as xr
 
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run
-from volatility.stats.metrics import ensemble_decision, majority_size
+from volatility.stats.metrics import ensemble_decision, majority_size, recorded_decisions
 from volatility.stats.qvalues import chunk_updates, iter_q_values
 
-__all__ = ["Measures", "DiscreteMeasures"]
+__all__ = ["Measures", "DiscreteMeasures", "DiscreteRecordMeasures"]
 
 
 class Measures:
@@ -128,3 +129,42 @@ class DiscreteMeasures(Measures):
 
     def final(self, values):
         return {"q_final": values.isel(update=-1).mean("member")}
+
+
+class DiscreteRecordMeasures(DiscreteMeasures):
+    """:class:`DiscreteMeasures` over a run's decision records on their grid ``grid`` (the probe
+    states are its cells): the decision is the recorded vote and the agreement the members'
+    recorded greedy actions that match it
+    (:func:`~volatility.stats.metrics.recorded_decisions`, about 32 MiB at a time); records are
+    finite, and they leave no final Q (:meth:`RunVolatility.from_records` evaluates it)."""
+
+    def __init__(self, grid: StateGrid):
+        self.grid = grid
+        self.coords = {name: (name, values, {"units": grid.units(name), "long_name": name})
+                       for name, values in grid.coords.items()}
+
+    def chunks(self, run, grid, index, chunk, threads, device):
+        shape, dims = self.grid.shape, self.grid.dims
+        for updates, _, greedy, decision in recorded_decisions(run, index):
+            c = len(updates)
+            yield xr.Dataset({"greedy": (("update", "member", *dims),
+                                         greedy.reshape(c, greedy.shape[1], *shape)),
+                              "decision": (("update", *dims), decision.reshape(c, *shape))},
+                             coords={"update": updates, **self.coords})
+
+    def finite(self, values):
+        return np.ones(values.sizes["update"], dtype=bool)
+
+    def decide(self, values):
+        return values["decision"]
+
+    def agreement(self, values, decisions, ok):
+        greedy, decision = values["greedy"].values, values["decision"].values
+        return (greedy == decision[:, None]).sum(axis=(0, 1)), len(ok)
+
+    def mean_agreement(self, total, count):
+        return xr.DataArray(total / count, dims=self.grid.dims, coords=self.coords,
+                            name="majority_size")
+
+    def final(self, values):
+        return {}

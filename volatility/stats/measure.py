@@ -22,10 +22,9 @@ from volatility.data.windows import (
     select_window,
     with_weights,
 )
-from volatility.stats.assemble import grid_coords
 from volatility.stats.continuous import BoxMeasures
-from volatility.stats.decide import DiscreteMeasures, Measures
-from volatility.stats.metrics import SOURCES, recorded_decisions
+from volatility.stats.decide import DiscreteMeasures, DiscreteRecordMeasures, Measures
+from volatility.stats.metrics import SOURCES
 from volatility.stats.qvalues import iter_q_values
 
 __all__ = ["Measures", "RunVolatility", "Totals", "MEASURES", "measures_of", "analyze_run",
@@ -149,37 +148,14 @@ class RunVolatility:
         being the recorded vote (:func:`volatility.stats.metrics.recorded_decisions`);
         ``q_final`` from the last update of the window whose weights are kept (a note says
         which)."""
-        self = cls.__new__(cls)
+        self = cls(run, index, grid, measures=DiscreteRecordMeasures(grid))
         self.source = "records"
-        self.run, self.updates, self.curves = run, index, {}
-        cells = int(np.prod(grid.shape))
-        changes = np.zeros(cells, dtype=np.int64)
-        agree = np.zeros(cells, dtype=np.int64)
-        churn: list[np.ndarray] = []
-        previous = None
-        for _, _, greedy, decision in recorded_decisions(run, index):
-            agree += (greedy == decision[:, None, :]).sum(axis=(0, 1))
-            sequence = decision if previous is None else np.concatenate([previous, decision])
-            changed = sequence[1:] != sequence[:-1]
-            changes += changed.sum(0)
-            churn.append(changed.mean(1))
-            previous = decision[-1:]
         n = len(index)
-        template = xr.DataArray(np.zeros(grid.shape), dims=grid.dims, coords=grid_coords(grid))
-        self.non_finite = np.zeros(0, dtype=np.int64)
-        self.pairs = n - 1
-        self.decision_changes = template.copy(data=changes.reshape(grid.shape)).rename(
-            "decision_changes").assign_attrs(long_name="decision changes along update")
-        self.change_fraction = self.decision_changes / self.pairs
-        self.agreement = template.copy(data=(agree / n).reshape(grid.shape)).rename(
-            "majority_size")
-        self.pair_means = {}
-        self.churn = np.concatenate(churn)
         kept = run.weight_updates
         with_weights = index[np.isin(index, kept)]
         last = int(with_weights[-1]) if with_weights.size else int(kept[kept <= index[-1]][-1])
-        q = next(iter_q_values(run, grid, [last], chunk, threads, device))
-        self.final = {"q_final": q.isel(update=-1).mean("member")}
+        self.final = DiscreteMeasures().final(
+            next(iter_q_values(run, grid, [last], chunk, threads, device)))
         where = ("the window's last update" if last == index[-1] else
                  "the last update of the window with weights" if with_weights.size else
                  "the last update with weights before the window ends")
