@@ -190,8 +190,9 @@ def test_train_commands_flag_what_train_can_set_and_name_the_rest(runs, tmp_path
         (run / "run.json").write_text(json.dumps(meta))
     edit_meta(other / "swingup-crowdq-e3-s1", algorithm="dqn")
     lines = train_commands(vol.open_runs(tmp_path / "runs"))
+    # the task's settings first, then the learner's, each in its declared order
     assert lines[0] == (f"volatility train swingup --ensemble-size 1 --seeds 0-1 --steps 600 "
-                        f"--scg-iterations 2 --restitution 1.0 --epsilon 0.05 "
+                        f"--restitution 1.0 --scg-iterations 2 --epsilon 0.05 "
                         f"--steps-per-episode 200 --out {mine}")
     assert "task.gravity=9.81" in lines[1] and "restitution" not in lines[1]
     assert lines[2].startswith("# swingup-dqn-e3 (seeds 1, in ") and "another tool" in lines[2]

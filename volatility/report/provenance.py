@@ -89,7 +89,9 @@ def train_commands(runs) -> list[str]:
     default config and the task's default settings and that ``volatility train TASK``
     has a flag for (:func:`volatility.cli.flags.options_for`); settings that differ and have
     none follow the command in a comment (train those with the algorithm's Python function,
-    :attr:`agents.core.registry.AlgorithmSpec.python`).
+    :attr:`agents.core.registry.AlgorithmSpec.python`). The flags come in the order
+    ``volatility train`` declares them: the task's settings first, then the learner's config
+    fields in the order of its dataclass.
 
     The lines are safe to paste into a shell: every value from run.json or a path is quoted
     (:func:`volatility.report.page.shell_join`); a command with a value holding a control character
