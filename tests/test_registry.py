@@ -154,3 +154,48 @@ def test_memory_estimates_come_from_the_registry():
     assert training_bytes("swingup", config, 3) == 3 * 4 * ((5 + 1) * 20 + 21) * 16
     assert training_bytes("swingup", config, 3) == algorithm("swingup").memory(config, 3, None)
     torch.manual_seed(0)  # nothing random above
+
+
+def _installed(root, value: str):
+    """A distribution installed on a PYTHONPATH folder ``root`` declaring one algorithm entry
+    point (what ``pip install`` of a package with that pyproject entry leaves)."""
+    info = root / "toy_descent-0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-descent\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[crowd_volatility.algorithms]\ndescent = {value}\n")
+    return root
+
+
+def _shell(root, *argv: str):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tests = Path(__file__).parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), str(tests)])}
+    return subprocess.run([sys.executable, "-m", "volatility", *map(str, argv)],
+                          capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_an_installed_entry_point_makes_an_algorithm_trainable_from_a_shell(tmp_path):
+    # a fresh process (a shell's volatility train, a dask worker) knows the toy by its entry
+    # point alone: this file registers nothing there
+    root = _installed(tmp_path / "site", "test_registry:DESCENT")
+    out = tmp_path / "runs"
+    done = _shell(root, *TRAIN, "--steps", "100", "--out", out)
+    assert done.returncode == 0, done.stderr
+    meta = json.loads((out / "swingup-descentq-e2-s0" / "run.json").read_text())
+    assert meta["algorithm"] == "descentq" and meta["status"] == "complete"
+    assert _shell(root, "check", out).returncode == 0
+
+
+def test_a_broken_entry_point_is_one_warning_line_and_the_rest_works(tmp_path):
+    root = _installed(tmp_path / "site", "no_such_module_here:SPEC")
+    done = _shell(root, "train", "--help")
+    assert done.returncode == 0 and "--ensemble-size" in done.stdout
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("volatility: warning: the algorithm entry "
+                                                   "point descent = no_such_module_here:SPEC "
+                                                   "cannot be loaded")
+    assert "uninstall" in lines[0] and "Traceback" not in done.stderr

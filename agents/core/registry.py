@@ -13,20 +13,30 @@ algorithm up here rather than switching on its name.
 
 Adding an algorithm is one module (its config dataclass and learner, :mod:`agents.core.learner`)
 plus one :func:`register_algorithm` call; the built-in three are registered by
-:mod:`agents.algorithms`. Outside the package, ``volatility train --algorithm-module MODULE``
-imports a module that registers its own.
+:mod:`agents.algorithms`. Outside the package, an installed distribution makes its algorithm
+known to every process (``volatility train`` from a shell, the workers of ``--workers``) by an
+entry point in the group :data:`ENTRY_POINTS`, naming its spec (or a function that registers
+specs), in its ``pyproject.toml``::
+
+    [project.entry-points."crowd_volatility.algorithms"]
+    descent = "my_package.descent:DESCENT"
+
+Entry points are read from what is installed, never from a run folder: a run.json naming an
+algorithm imports nothing.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.metadata
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["AlgorithmSpec", "register_algorithm", "unregister_algorithm", "algorithm",
-           "algorithms", "algorithm_of_run"]
+           "algorithms", "algorithm_of_run", "ENTRY_POINTS", "AlgorithmPluginWarning"]
 
 
 @dataclass(frozen=True)
@@ -117,14 +127,44 @@ class AlgorithmSpec:
         return [fields[name] for name in self.flags]
 
 
+ENTRY_POINTS = "crowd_volatility.algorithms"
+"""The entry-point group of installed distributions' algorithms: each names an
+:class:`AlgorithmSpec` or a function (no arguments) that registers specs."""
+
 _SPECS: dict[str, AlgorithmSpec] = {}
 _BUILTINS_LOADED = [False]
+
+
+class AlgorithmPluginWarning(UserWarning):
+    """An installed algorithm's entry point that cannot be loaded or is not a spec: it is
+    left out (every other algorithm and command still works)."""
 
 
 def _builtins() -> None:
     if not _BUILTINS_LOADED[0]:
         _BUILTINS_LOADED[0] = True
         importlib.import_module("agents.algorithms")  # registers the built-in algorithms
+        for point in importlib.metadata.entry_points(group=ENTRY_POINTS):
+            _load(point)
+
+
+def _load(point: importlib.metadata.EntryPoint) -> None:
+    """Register what one installed entry point names."""
+    where = f"the algorithm entry point {point.name} = {point.value}"
+    fix = "fix or uninstall the distribution that declares it; it is left out"
+    try:
+        found = point.load()
+        if isinstance(found, AlgorithmSpec):
+            register_algorithm(found)
+        elif callable(found):
+            found()
+        else:
+            problem = (f"names a {type(found).__name__}, not an AlgorithmSpec or a function "
+                       "that registers one")
+            warnings.warn(f"{where} {problem}: {fix}", AlgorithmPluginWarning, stacklevel=3)
+    except Exception as error:  # an installed plugin's own fault, whatever it raises
+        warnings.warn(f"{where} cannot be loaded ({type(error).__name__}: {error}): {fix}",
+                      AlgorithmPluginWarning, stacklevel=3)
 
 
 def register_algorithm(spec: AlgorithmSpec, *, replace: bool = False) -> AlgorithmSpec:

@@ -185,6 +185,26 @@ def _safe_streams() -> None:
             pass
 
 
+def _plugin_warnings_in_one_line() -> None:
+    """Show an installed algorithm plugin's fault (``AlgorithmPluginWarning``) as one line
+    ``volatility: warning: ...``; every other warning as Python shows it."""
+    import warnings
+
+    from agents.core.registry import AlgorithmPluginWarning
+    from agents.core.text import printable
+
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, AlgorithmPluginWarning):
+            print(f"volatility: warning: {printable(str(message))}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    if getattr(shown, "__name__", "") != "show":
+        warnings.showwarning = show
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``volatility`` console script.
 
@@ -196,6 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from agents.core.layout import quiet_missing_metadata
 
     quiet_missing_metadata()
+    _plugin_warnings_in_one_line()
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, as given
