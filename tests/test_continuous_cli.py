@@ -21,10 +21,10 @@ from test_continuous import write_ddpg_run  # noqa: E402
 import volatility as vol  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
 from volatility.report.analysis import CONTINUOUS_FILES  # noqa: E402
-from volatility.report.continuous import CONTINUOUS_FIGURES  # noqa: E402
-from volatility.stats import continuous as cont  # noqa: E402
+from volatility.stats import box as cont  # noqa: E402
 
 torch.set_num_threads(1)
+CONTINUOUS_FIGURES = [name for name in CONTINUOUS_FILES if name.endswith(".png")]
 
 TINY = ["--steps", "300", "--warmup-steps", "100", "--updates-per-episode", "5",
         "--probe-size", "16", "--checkpoint-every", "4", "--evaluation-every", "1",

@@ -100,39 +100,18 @@ def run_analyze(args: argparse.Namespace) -> int:
 def print_analysis(analysis: Any) -> None:
     """Print what :func:`~volatility.report.analysis.analyze_folder` wrote (an
     :class:`~volatility.report.analysis.Analysis`): the files, the grid and window, the summary
-    table, Figure 2's seeds and the notes."""
+    table, Figure 2's seeds (discrete runs) and the notes."""
     from volatility.data.records import printable
+    from volatility.report.analysis_page import PAGES, format_summary, summary_line
 
     ds = analysis.ds
     print(printable(f"wrote {analysis.out}: {', '.join(analysis.files)}"))
-    PRINTERS[analysis.kind](analysis, ds, printable)
-    _print_notes(analysis.notes)
-
-
-def _print_discrete(analysis: Any, ds, printable) -> None:
-    from volatility.report.analysis_page import format_summary
-
-    print(printable(f"grid {ds.attrs['grid']} (fixed {ds.attrs['fixed'] or 'none'}), window "
-                    f"{ds.attrs['window']}; Figure 6 from N_e = {analysis.small}, Figure 7 "
-                    f"from N_e = {analysis.large}"))
-    print(printable(format_summary(ds), lines=True))
-    for size, seeds in analysis.chosen.items():
+    print(printable(summary_line(ds, analysis.kind, analysis.small, analysis.large)))
+    print(printable(format_summary(ds, analysis.kind), lines=True))
+    for size, seeds in analysis.chosen.items() if PAGES[analysis.kind].seeds else ():
         print(f"Figure 2: N_e = {size} seeds {', '.join(map(str, seeds))} (drawn with "
               "default_rng(2019))")
-
-
-def _print_box(analysis: Any, ds, printable) -> None:
-    from volatility.report.continuous import format_continuous_summary
-
-    print(printable(f"DDPG runs: curves on the probe states, window {ds.attrs['window']}; "
-                    f"maps over the grid {ds.attrs['grid']} (fixed "
-                    f"{ds.attrs['fixed'] or 'none'}) from every kept checkpoint; a move is "
-                    f"a change larger than {ds.attrs['tolerance']:g}"))
-    print(printable(format_continuous_summary(ds), lines=True))
-
-
-PRINTERS = {"discrete": _print_discrete, "box": _print_box}
-"""What :func:`print_analysis` prints after the files, by the runs' ``action_space.kind``."""
+    _print_notes(analysis.notes)
 
 
 def _print_notes(notes) -> None:

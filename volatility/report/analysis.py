@@ -17,7 +17,6 @@ from __future__ import annotations
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from importlib import import_module
 from pathlib import Path
 from typing import Any
 
@@ -74,11 +73,12 @@ class Analysis:
     :data:`CONTINUOUS_FILES`); :data:`KINDS` says what differs."""
 
     def report(self, movies: dict[str, str] | None = None):
-        """The page again (:attr:`Kind.page`: :func:`~volatility.report.analysis_page.
-        analysis_report`, or :func:`~volatility.report.continuous.continuous_report` for box
-        runs), with ``movies`` (file -> caption; discrete runs)."""
-        return KINDS[self.kind].page(self.out, self.ds, self.runs, self.command,
-                                     self.training_figures, self.root, movies)
+        """The page again (:func:`~volatility.report.analysis_page.analysis_report`), with
+        ``movies`` (file -> caption; discrete runs)."""
+        from volatility.report.analysis_page import analysis_report
+
+        return analysis_report(self.out, self.ds, self.runs, self.command,
+                               self.training_figures, self.root, movies, self.kind)
 
 
 def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str | None = None,
@@ -116,6 +116,7 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
     from volatility.data.records import RunError
     from volatility.data.runs import open_runs
     from volatility.data.windows import parse_window, window_spec
+    from volatility.report.analysis_page import PAGES, analysis_notes
     from volatility.report.figures import draw_training_figures
     from volatility.stats.analysis import analyze
 
@@ -159,7 +160,7 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
                            shown if isinstance(shown, str) else window_spec(shown),
                            space.window, progress)
     state_grid = _grid(grid, fixed, runs)
-    estimate = kind.memory(state_grid, runs)
+    estimate = _check_memory(state_grid, runs, kind)
     if kind.check_windows:
         _check_windows(runs, parsed, root)
     _check_output(out, root, runs)
@@ -183,9 +184,10 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
             raise UsageError(f"the training figures: {error}") from None
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
-        small, large, figure_notes = kind.sizes(ds)
+        page = PAGES[space.kind]
+        small, large, figure_notes = page.figure_sizes(ds)
         images = {k: v for k, v in training.captions.items() if k in training.figures}
-        notes = kind.notes(ds) + figure_notes + list(training.notes)
+        notes = analysis_notes(ds) + figure_notes + list(training.notes)
         # The training figures under the names the runs' task gives them (fig3 and fig4b for
         # pixel runs), where the low-dimensional ones stand in the kind's files.
         files = [f for f in kind.files if f not in TRAINING_FILES]
@@ -193,8 +195,7 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
         written = Analysis(out, ds, runs, images, command, root, small, large,
                            dict(training.chosen), notes, files, space.kind)
         try:
-            _write(out, ds, small, large, written.report(), training,
-                   kind.figures(ds, small, large))
+            _write(out, ds, written.report(), training, page.draw(ds, small, large))
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
     return written
@@ -260,26 +261,6 @@ def _check_cluster(workers: int | None, scheduler: str | None) -> None:
         raise UsageError(f"--workers must be at least 1, got {workers}")
     if scheduler is not None and not str(scheduler).strip():
         raise UsageError("--scheduler needs an address, such as tcp://host:8786")
-
-
-def _check_continuous_memory(grid, runs) -> int:
-    """Refuse a grid whose maps exceed the memory budget (one update's actions and critic
-    values over the grid, and a dozen maps per run); return the estimate."""
-    from volatility.stats.qvalues import format_bytes, memory_budget_bytes
-
-    cells = int(grid.shape[0]) * int(grid.shape[1])
-    width = max(run.ensemble_size + run.decision_model.action_dim for run in runs)
-    estimate = cells * (3 * 4 * width + 8 * 12 * (len(runs) + 1)) + (64 << 20)
-    try:
-        budget = memory_budget_bytes()
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    if estimate > budget:
-        raise UsageError(f"--grid: the {grid.shape[1]} x {grid.shape[0]} grid needs about "
-                         f"{format_bytes(estimate)} for the maps of {len(runs)} runs, over the "
-                         f"budget of {format_bytes(budget)}: use a smaller --grid, or raise "
-                         "VOLATILITY_MEMORY_GIB")
-    return estimate
 
 
 def _any_evaluations(runs) -> bool:
@@ -359,24 +340,21 @@ def _check_windows(runs, window, root: Path) -> None:
                      f"runs{left}: {why}; choose another --window, e.g. all")
 
 
-def _check_memory(grid, runs) -> int:
-    """Refuse a grid whose working set exceeds the memory budget; return the estimate."""
-    from volatility.stats.qvalues import check_grid_budget
+def _check_memory(grid, runs, kind: Kind) -> int:
+    """Refuse a grid whose working set (:attr:`Kind.estimate`) exceeds the memory budget;
+    return the estimate."""
+    from volatility.stats.qvalues import format_bytes, memory_budget_bytes
 
-    members = max(run.ensemble_size for run in runs)
-    actions = max(len(run.actions) for run in runs)
-    hidden = _hidden(runs)
     try:
-        return check_grid_budget(grid, members, actions, runs=len(runs), hidden=hidden,
-                                 sizes=len({run.ensemble_size for run in runs}),
-                                 updates=max(run.complete_updates for run in runs))
+        estimate, budget = kind.estimate(grid, runs), memory_budget_bytes()
     except ValueError as error:
         raise UsageError(f"--grid: {error}") from None
-
-
-def _hidden(runs) -> int:
-    """The widest hidden layer of the runs that take the general (matmul) Q path, else 0."""
-    return max((run.decision_model.hidden_width() for run in runs), default=0)
+    if estimate > budget:
+        raise UsageError(f"--grid: the {grid.shape[1]} x {grid.shape[0]} grid needs about "
+                         f"{format_bytes(estimate)} for {len(runs)} runs, over the budget of "
+                         f"{format_bytes(budget)}: use a smaller --grid, or raise "
+                         "VOLATILITY_MEMORY_GIB")
+    return estimate
 
 
 def _out_of_memory(estimate: int) -> str:
@@ -425,32 +403,26 @@ def _check_output(out: Path, root: Path | None = None, runs=None) -> None:
 # --- the files ---------------------------------------------------------------------------------
 
 
-def _write(out: Path, ds: xr.Dataset, small: int, large: int, report=None,
-           training=None, figures: dict | None = None) -> None:
+def _write(out: Path, ds: xr.Dataset, report, training, figures: dict) -> None:
     """Write everything into a temporary folder beside ``out``, then swap it into place.
 
     ``report`` (a :class:`volatility.report.page.Report`) is written last into the temporary folder,
     which checks that every file it shows is there; the folder replaces ``out`` as a whole
     (:func:`volatility.data.outputs.staged_folder`), so ``out/index.html`` never references a file
-    that is not in ``out``, and ``out`` never mixes old and new files.
+    that is not in ``out``, and ``out`` never mixes old and new files. ``figures`` (file ->
+    Figure) and ``training`` (:class:`volatility.report.figures.TrainingFigures`) are drawn
+    before anything touches the disk.
     """
     from volatility.data.outputs import staged_folder
-    from volatility.report.figures import analysis_figures
+    from volatility.report.figures import save_figures
 
-    if figures is None:  # drawn before anything touches the disk
-        figures = analysis_figures(ds, small, large)
     try:
         with staged_folder(out) as staging:
             _write_netcdf(ds, staging / "volatility.nc", out)
             for name, figure in figures.items():
                 figure.savefig(staging / name, dpi=DPI)
-            if training is not None:  # volatility.report.figures.TrainingFigures
-                for name, figure in training.figures.items():
-                    figure.savefig(staging / name, dpi=DPI)
-                for name, text in training.texts.items():
-                    (staging / name).write_text(text)
-            if report is not None:
-                report.write(staging, REPORT)
+            save_figures(training, staging)
+            report.write(staging, REPORT)
     except OSError as error:
         raise UsageError(f"cannot write the analysis into {out} ({error.strerror or error}); "
                          "nothing was written: free some space or choose another --out") from None
@@ -485,17 +457,31 @@ def _write_netcdf(ds: xr.Dataset, path: Path, out: Path) -> None:
 # --- what differs per decision space: data, by action_space.kind --------------------------------
 
 
-def _lazy(name: str) -> Callable:
-    """The function ``module:function``, imported on the first call (``--help`` stays light)."""
-    def call(*args):
-        module, function = name.split(":")
-        return getattr(import_module(module), function)(*args)
-    return call
+def _box_estimate(grid, runs) -> int:
+    """The box maps' working set: one update's actions and critic values over the grid, and a
+    dozen maps per run."""
+    cells = int(grid.shape[0]) * int(grid.shape[1])
+    width = max(run.ensemble_size + run.decision_model.action_dim for run in runs)
+    return cells * (3 * 4 * width + 8 * 12 * (len(runs) + 1)) + (64 << 20)
+
+
+def _q_estimate(grid, runs) -> int:
+    """Q over the grid (:func:`volatility.stats.qvalues.check_grid_budget`, which refuses a grid
+    over the budget naming the largest that fits)."""
+    from volatility.stats.qvalues import check_grid_budget
+
+    return check_grid_budget(grid, max(run.ensemble_size for run in runs),
+                             max(len(run.actions) for run in runs), runs=len(runs),
+                             hidden=max((r.decision_model.hidden_width() for r in runs),
+                                        default=0),
+                             sizes=len({run.ensemble_size for run in runs}),
+                             updates=max(run.complete_updates for run in runs))
 
 
 @dataclass(frozen=True)
 class Kind:
-    """What :func:`analyze_folder` writes for runs of one decision space."""
+    """What :func:`analyze_folder` does for runs of one decision space (the page's part:
+    :data:`volatility.report.analysis_page.PAGES`)."""
 
     label: str
     """The runs, in a message."""
@@ -507,32 +493,16 @@ class Kind:
     """Whether a window that leaves no run is refused before computing."""
     tolerance: bool
     """Whether a decision's change has a tolerance (``--tolerance``)."""
-    memory: Callable[[Any, Any], int]
-    """The memory check of a grid for the runs (the estimate in bytes)."""
+    estimate: Callable[[Any, Any], int]
+    """The memory a grid needs for the runs, in bytes (:func:`_check_memory`)."""
     parsed_window: bool
     """Whether the page's command shows the parsed window (else the one given)."""
-    sizes: Callable[[xr.Dataset], tuple[int, int, list[str]]]
-    """The ensemble sizes of the page's figures, and their notes."""
-    notes: Callable[[xr.Dataset], list[str]]
-    """The analysis's notes (runs left out, the Dataset's notes)."""
-    figures: Callable[[xr.Dataset, int, int], dict]
-    """The analysis figures: file -> matplotlib Figure."""
-    page: Callable[..., Any]
-    """The page (a :class:`volatility.report.page.Report`): ``(out, ds, runs, command,
-    training_figures, root, movies)``."""
 
 
 KINDS: dict[str, Kind] = {
     "discrete": Kind("discrete-action", FILES, "Figures 1 and 2, forgetting", True, False,
-                     _check_memory, False, _lazy("volatility.report.figures:figure_sizes"),
-                     _lazy("volatility.report.analysis_page:analysis_notes"),
-                     _lazy("volatility.report.figures:analysis_figures"),
-                     _lazy("volatility.report.analysis_page:analysis_report")),
+                     _q_estimate, False),
     "box": Kind("DDPG (box-action)", CONTINUOUS_FILES, "Figures 4 and 5", False, True,
-                _check_continuous_memory, True, lambda ds: (1, 1, []),
-                _lazy("volatility.report.continuous:continuous_notes"),
-                lambda ds, small, large: _lazy(
-                    "volatility.report.continuous:continuous_figures")(ds),
-                _lazy("volatility.report.continuous:continuous_report")),
+                _box_estimate, True),
 }
 """What :func:`analyze_folder` does per decision space, by ``action_space.kind``."""
