@@ -74,12 +74,8 @@ def unsafe_in_shell(text: object) -> str | None:
     ``\\x1b``, ``\\u202e``...), or ``None`` when there is none."""
     for char in str(text):
         if unicodedata.category(char) in _UNSAFE_CATEGORIES:
-            return _escaped(char)
+            return printable(char)
     return None
-
-
-def _escaped(char: str) -> str:
-    return printable(char)
 
 
 def shell_quote(value: object) -> str:
@@ -88,7 +84,7 @@ def shell_quote(value: object) -> str:
     text = str(value)
     char = unsafe_in_shell(text)
     if char:
-        raise ValueError(f"{_shown(text)} holds the control character {char}")
+        raise ValueError(f"{printable(text)} holds the control character {char}")
     return shlex.quote(text)
 
 
@@ -101,11 +97,7 @@ def shell_join(argv: Iterable[object]) -> str:
 def shell_comment(text: object) -> str:
     """``# text`` as one comment line: every character :func:`unsafe_in_shell` finds is written
     as an escape (``\\n``...), so the comment cannot end early and start a command."""
-    return "# " + _shown(text)
-
-
-def _shown(text: object) -> str:
-    return printable(text)
+    return "# " + printable(text)
 
 
 def _escape(text: object, lines: bool = False) -> str:
