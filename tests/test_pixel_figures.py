@@ -22,8 +22,8 @@ import volatility as vol  # noqa: E402
 from agents.algorithms.crowddqn import CrowdDQNConfig  # noqa: E402
 from agents.core.driver import train_pixels  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
-from volatility.plots import movies as movie_module  # noqa: E402
 from volatility.plots import training as tp  # noqa: E402
+from volatility.plots.canvases import swingup as movie_module  # noqa: E402
 from volatility.plots.features import enlarge, rotating_time, seen_frames  # noqa: E402
 from volatility.report.figures import draw_training_figures, save_figures  # noqa: E402
 from volatility.stats import curves as tc  # noqa: E402

@@ -21,7 +21,7 @@ import volatility as vol  # noqa: E402
 from agents.algorithms.ddpg import DDPGConfig  # noqa: E402
 from agents.core.driver import train_ddpg  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
-from volatility.plots.canvases.walker import BASE_SIZE  # noqa: E402
+from volatility.plots.canvas import GYM_SIZE  # noqa: E402
 from volatility.stats.rollout import ResimulationWarning, rollout  # noqa: E402
 
 torch.set_num_threads(1)
@@ -102,7 +102,7 @@ def test_a_record_the_re_simulation_misses_is_warned_about_in_one_line(crowd, tm
 
 def test_frames_show_the_walker_beside_the_traces(crowd):
     frames = vol.movie_frames(crowd, steps=7, every=3)  # time steps 0, 3, 6
-    assert frames.shape == (3, *BASE_SIZE[::-1], 3) and frames.dtype == np.uint8
+    assert frames.shape == (3, *GYM_SIZE[::-1], 3) and frames.dtype == np.uint8
     assert frames.shape[1] % 16 == 0 and frames.shape[2] % 16 == 0
     # the walker is the environment's own picture, pixel for pixel, at the re-simulated state
     episode = rollout(crowd)

@@ -240,7 +240,8 @@ def _run_movie(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     out, fmt = _destination(args, runs)
     try:
-        grid = canvas.grid_from_flags(runs[0], args.grid, args.fixed, args.slice, args.decisions)
+        flags = getattr(canvas, "grid_from_flags", None)  # a canvas that draws a slice
+        grid = flags and flags(runs[0], args.grid, args.fixed, args.slice, args.decisions)
     except ValueError as error:
         raise UsageError(f"--grid/--fixed: {error}") from None
     info: dict = {}

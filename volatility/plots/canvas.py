@@ -15,8 +15,18 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["Blitter", "frame_size", "action_colours", "MapPanel", "DPI", "SIGNED_COLOURS"]
+__all__ = ["Blitter", "frame_size", "action_colours", "MapPanel", "DPI", "SIGNED_COLOURS",
+           "MAX_FRAMES", "GYM_SIZE", "slice_words"]
 
+MAX_FRAMES = 2000
+"""The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
+2000 updates of a decisions movie. Every frame of a swing-up slice that follows the agent costs
+a whole slice analysis of the window (120 frames of a 20-member run: about a minute on two
+cores), so more would run for hours; a longer episode or run takes ``every``."""
+GYM_SIZE = (1216, 480)
+"""The default frame size in pixels (width, height) of a gymnasium run's movie: the
+environment's picture (the walker at its own 600 x 400 pixels) beside its map or traces.
+Another ``width`` scales everything."""
 DPI = 100
 """Dots per inch of a canvas at its base size."""
 SIGNED_COLOURS = {-1.0: "#3b6fb6", 0.0: "#bdbdbd", 1.0: "#e08a2c"}
@@ -46,6 +56,14 @@ def action_colours(actions: Sequence[float], other: str | None = None) -> list[s
     if set(actions) <= set(SIGNED_COLOURS):
         return [SIGNED_COLOURS[a] for a in actions]
     return [PALETTE[k % len(PALETTE)] for k in range(len(actions))]
+
+
+def slice_words(grid, follow: bool, symbols: dict[str, str] | None = None) -> str:
+    """How a movie names its slice: through the agent's state, or fixed at ``grid``'s values
+    (each variable written as in ``symbols``)."""
+    fixed = ", ".join(f"{(symbols or {}).get(v, v)} = {x:g}" for v, x in grid.fixed.items())
+    return ("slice through the agent's state" if follow
+            else f"fixed slice ({fixed or 'defaults'})")
 
 
 class Blitter:
@@ -84,25 +102,35 @@ class Blitter:
 
 class MapPanel:
     """The map of a movie: an image over a 2-D slice of states (``extent`` ``(x0, x1, y0,
-    y1)``), a red dot at the agent (kept inside the slice) and, with ``path``, the line of
-    its states so far."""
+    y1)``), a red dot at the agent (kept inside the slice; none with ``dot_size`` ``None``)
+    and, with ``path``, the line of its states so far."""
 
     def __init__(self, ax, extent: tuple[float, float, float, float], image: np.ndarray, *,
-                 dot_size: float, path: bool = False, **imshow):
+                 dot_size: float | None, path: bool = False, **imshow):
         self.ax, self.extent = ax, extent
         self.image = ax.imshow(image, origin="lower", extent=extent, aspect="auto",
                                interpolation="nearest", **imshow)
         self.path = ax.plot([], [], color="white", lw=1.4, alpha=0.9)[0] if path else None
-        self.dot = ax.scatter([0], [0], s=dot_size, c="red", edgecolors="white",
-                              linewidths=1.2, zorder=3)
+        self.dot = None if dot_size is None else ax.scatter(
+            [0], [0], s=dot_size, c="red", edgecolors="white", linewidths=1.2, zorder=3)
+
+    @classmethod
+    def over(cls, ax, grid, image: np.ndarray, **options) -> MapPanel:
+        """The panel over ``grid``'s slice (its first two axes, labelled on ``ax``)."""
+        first, second = grid.names
+        extent = (*grid.coords[first][[0, -1]], *grid.coords[second][[0, -1]])
+        ax.set_xlabel(grid.label(first))
+        ax.set_ylabel(grid.label(second))
+        return cls(ax, extent, image, **options)
 
     @property
     def artists(self) -> list:
         """What changes from frame to frame."""
-        return [self.image, *([self.path] if self.path is not None else []), self.dot]
+        return [a for a in (self.image, self.path, self.dot) if a is not None]
 
-    def show(self, data: np.ndarray, x: float, y: float) -> None:
+    def show(self, data: np.ndarray, x: float | None = None, y: float | None = None) -> None:
         """Show ``data`` with the dot at ``(x, y)`` (clamped into the slice)."""
         lo1, hi1, lo2, hi2 = self.extent
         self.image.set_data(data)
-        self.dot.set_offsets([[min(max(x, lo1), hi1), min(max(y, lo2), hi2)]])
+        if self.dot is not None:
+            self.dot.set_offsets([[min(max(x, lo1), hi1), min(max(y, lo2), hi2)]])

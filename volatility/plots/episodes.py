@@ -23,12 +23,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 import xarray as xr
 from matplotlib.axes import Axes
 
-from volatility.plots.axes import axes_or_new
-from volatility.plots.training import draw_bands, draw_solved, size_colors
+from volatility.plots.training import draw_learning_curves, draw_solved, size_colors
 from volatility.stats.episodes import (
     BINS,
     CHOICE_SEED,
@@ -44,20 +42,9 @@ __all__ = ["plot_episode_returns", "plot_episode_solved", "plot_reward_histogram
            "reward_panel_title"]
 
 
-def _runs_text(n: int) -> str:
-    return f"{n} run{'s' if n != 1 else ''}"
-
-
 def _heading(curves: xr.Dataset, number: str) -> str:
     title = env_title(curves)
     return f"Fig. {number}: {title}\n" if title else f"Fig. {number}: "
-
-
-def _thresholds(curves: xr.Dataset, ax: Axes) -> None:
-    values = np.unique(curves["solved_threshold"].values)
-    for value in values[np.isfinite(values)]:
-        ax.axhline(value, color="0.3", ls="--", lw=1, zorder=1,
-                   label=f"solved threshold ({value:g})")
 
 
 def plot_episode_returns(runs: Any, ax: Axes | None = None, ci: float = 0.95,
@@ -67,39 +54,16 @@ def plot_episode_returns(runs: Any, ax: Axes | None = None, ci: float = 0.95,
     :func:`~volatility.stats.episodes.episode_learning_curves` and the solved threshold dashed."""
     curves = episode_curves(runs)
     stats = episode_learning_curves(curves, ci, n_boot, seed, smooth)
-    ax = axes_or_new(ax, (7.0, 4.5))
-    episodes = stats["episode"].values
-    draw_bands(ax, stats, episodes)
-    _thresholds(curves, ax)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("evaluation return")
-    ax.set_xlim(0, max(int(episodes.max()), 1))
-    smoothing = f"\nrolling mean over {smooth} evaluations per run" if smooth > 1 else ""
-    ax.set_title(f"{_heading(curves, '4a')}mean evaluation return over runs, {100 * ci:g}% "
-                 f"bootstrap band{smoothing}", fontsize="medium")
-    ax.legend(fontsize="small", loc="lower right")
-    ax.grid(True, alpha=0.3)
-    return ax
+    return draw_learning_curves(ax, curves, stats, "episode", _heading(curves, "4a"), ci,
+                                smooth)
 
 
 def plot_episode_solved(runs: Any, ax: Axes | None = None) -> Axes:
     """Figure 4b: the fraction of runs that have solved (an evaluation ``solved``: return >=
     the threshold) by each training episode, per ensemble size."""
     curves = episode_curves(runs)
-    fraction = episode_solved_fraction(curves)
-    ax = axes_or_new(ax, (7.0, 4.5))
-    episodes = draw_solved(ax, fraction, curves, "episode")
-    ax.set_ylim(0, 1.02)
-    ax.set_xlim(0, max(int(episodes.max()), 1))
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("fraction of runs solved")
-    threshold = curves.attrs.get("solved_threshold")
-    what = f"{threshold:g}" if threshold is not None else "the threshold"
-    ax.set_title(f"{_heading(curves, '4b')}fraction of runs solved (an evaluation return "
-                 f">= {what}) by each episode", fontsize="medium")
-    ax.legend(fontsize="small", loc="lower right")
-    ax.grid(True, alpha=0.3)
-    return ax
+    return draw_solved(ax, episode_solved_fraction(curves), curves, "episode",
+                       _heading(curves, "4b"))
 
 
 def reward_panel_title(histograms: xr.Dataset, size: int) -> str:

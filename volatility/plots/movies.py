@@ -46,12 +46,11 @@ import numpy as np
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run, open_run
 from volatility.data.windows import SOLVED_MIN_STEP, Window
-from volatility.plots.video import FORMATS, check_fps, write_atomically
+from volatility.plots.canvas import MAX_FRAMES
+from volatility.plots.video import movie_destination, write_atomically
 
 __all__ = ["movie_frames", "movie", "default_output", "canvas_of", "MOVIES", "MAX_FRAMES"]
 
-MAX_FRAMES = 2000
-"""The most frames a movie may have (one evaluation episode of 2000 steps, or 2000 updates)."""
 MOVIES: dict[tuple[str, str], str] = {
     ("simulator", "discrete"): "volatility.plots.canvases.swingup",
     ("environment", "discrete"): "volatility.plots.canvases.gym_env",
@@ -106,11 +105,20 @@ def torch_threads(threads: int | None):
         torch.set_num_threads(before)
 
 
-def _frames(canvas: ModuleType, runs: list[Run], threads: int | None, progress: bool,
-            options: dict[str, Any]) -> tuple[Iterator[np.ndarray], int, dict]:
-    """The canvas's frames (behind a progress bar), their count and what it drew."""
+@contextlib.contextmanager
+def _frames(runs: list[Run], threads: int | None, progress: bool, options: dict[str, Any]
+            ) -> Iterator[tuple[Iterator[np.ndarray], int, dict]]:
+    """The frames of the canvas of ``runs[0]`` (behind a progress bar), their count and what it
+    drew, computed on ``threads`` torch threads (where the canvas takes none itself)."""
     from volatility.progress import progress_bar
 
+    canvas = canvas_of(runs[0])
+
+    if options["slice"] not in ("follow", "fixed"):
+        raise ValueError(f"slice {options['slice']!r}: use 'follow' (through the agent's state) "
+                         "or 'fixed'")
+    if options["every"] < 1:
+        raise ValueError(f"every must be at least 1, got {options['every']}")
     compare = runs[1:] or None
     given = {k: v for k, v in {**options, "compare": compare}.items() if v != DEFAULTS[k]}
     unused = sorted(set(given) - canvas.OPTIONS)
@@ -120,10 +128,10 @@ def _frames(canvas: ModuleType, runs: list[Run], threads: int | None, progress: 
     taken = {k: v for k, v in options.items() if k in canvas.OPTIONS}
     if "threads" in canvas.OPTIONS:
         taken.update(threads=threads, progress=progress)
-    stream, count, info = canvas.frames(runs, **taken)
-    bar = progress_bar(stream, enabled=progress, total=count, desc="drawing frames",
-                       unit="frame", leave=False, dynamic_ncols=True)
-    return iter(bar), count, info
+    with torch_threads(None if "threads" in canvas.OPTIONS else threads):
+        stream, count, info = canvas.frames(runs, **taken)
+        yield iter(progress_bar(stream, enabled=progress, total=count, desc="drawing frames",
+                                unit="frame", leave=False, dynamic_ncols=True)), count, info
 
 
 def movie_frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None = None, *,
@@ -142,10 +150,7 @@ def movie_frames(run: RunLike, compare: RunLike | Sequence[RunLike] | None = Non
     options = dict(steps=steps, update=update, evaluation=evaluation, window=window,
                    slice=slice, grid=grid, vmax=vmax, decisions=decisions, every=every,
                    width=width, min_step=min_step)
-    runs = _runs(run, compare)
-    canvas = canvas_of(runs[0])
-    with torch_threads(None if "threads" in canvas.OPTIONS else threads):
-        stream, count, _ = _frames(canvas, runs, threads, progress, options)
+    with _frames(_runs(run, compare), threads, progress, options) as (stream, count, _):
         return np.stack(list(stream)) if count else np.zeros((0, 16, 16, 3), dtype=np.uint8)
 
 
@@ -200,20 +205,13 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
         so an interrupted call leaves no partial movie.
     """
     first, *others = _runs(run, compare)
-    canvas = canvas_of(first)
-    fmt = (format or (Path(out).suffix.lstrip(".").lower() if out else "mp4")) or "mp4"
-    if fmt not in FORMATS:
-        raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
-    if fps is not None:
-        check_fps(fps)
-    path = Path(out) if out is not None else default_output(first, others, decisions, fmt)
-    if path.suffix.lower() != f".{fmt}":
-        path = path.with_name(path.name + f".{fmt}")
+    canvas_of(first)  # a run no canvas draws is refused before the file's name is checked
+    path, fmt = movie_destination(out, lambda f: default_output(first, others, decisions, f),
+                                  format, fps)
     options = dict(steps=steps, update=update, evaluation=evaluation, window=window,
                    slice=slice, grid=grid, vmax=vmax, decisions=decisions, every=every,
                    width=width, min_step=min_step)
-    with torch_threads(None if "threads" in canvas.OPTIONS else threads):
-        stream, count, details = _frames(canvas, [first, *others], threads, progress, options)
+    with _frames([first, *others], threads, progress, options) as (stream, count, details):
         rate = fps if fps is not None else details.get("fps", FPS)
         write_atomically(path, fmt, stream, rate)
     if info is not None:

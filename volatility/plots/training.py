@@ -52,7 +52,7 @@ __all__ = [
     "plot_runs",
     "plot_forgetting",
     "size_colors",
-    "draw_bands",
+    "draw_learning_curves",
     "draw_solved",
     "figure_numbers",
     "COLORMAP",
@@ -125,10 +125,14 @@ def _runs_text(n: int) -> str:
     return f"{n} run{'s' if n != 1 else ''}"
 
 
-def draw_bands(ax: Axes, stats: Any, x: np.ndarray) -> None:
-    """Per ensemble size of ``stats`` (``mean``, ``low``, ``high``, ``runs`` over
-    ``ensemble_size`` and the x dim), the mean line and its band against ``x``, where finite,
-    labelled with the number of runs (Figures 1a, 3 and 4a)."""
+def draw_learning_curves(ax: Axes | None, curves: Any, stats: Any, dim: str, heading: str,
+                         ci: float, smooth: int) -> Axes:
+    """Figures 1a, 3 and 4a on ``ax`` (default new axes): per ensemble size of ``stats``
+    (``mean``, ``low``, ``high``, ``runs`` over ``ensemble_size`` and ``dim``, ``step`` or
+    ``episode``) the mean line and its band, where finite, labelled with the number of runs;
+    the solved thresholds of ``curves`` dashed; ``heading`` begins the title."""
+    ax = axes_or_new(ax, (7.0, 4.5))
+    x = stats[dim].values
     colors = size_colors(stats["ensemble_size"].values)
     for size in stats["ensemble_size"].values:
         row = stats.sel(ensemble_size=size)
@@ -138,6 +142,16 @@ def draw_bands(ax: Axes, stats: Any, x: np.ndarray) -> None:
                         color=color, alpha=0.18, lw=0)
         ax.plot(x[has], row["mean"].values[has], color=color, lw=1.1,
                 label=f"N_e = {int(size)} ({_runs_text(int(row['runs']))})")
+    _thresholds(curves, ax)
+    ax.set_xlabel(f"training {dim}s")
+    ax.set_ylabel("evaluation return")
+    ax.set_xlim(0, max(x.max(), 1))
+    smoothing = f"\nrolling mean over {smooth} evaluations per run" if smooth > 1 else ""
+    ax.set_title(f"{heading}mean evaluation return over runs, {100 * ci:g}% bootstrap "
+                 f"band{smoothing}", fontsize="medium")
+    ax.legend(fontsize="small", loc="lower right")
+    ax.grid(True, alpha=0.3)
+    return ax
 
 
 def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
@@ -150,25 +164,16 @@ def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
     """
     curves = evaluation_curves(runs)
     stats = learning_curves(curves, ci, n_boot, seed, smooth)
+    return draw_learning_curves(ax, curves, stats, "step", _heading(curves, "learning"), ci,
+                                smooth)
+
+
+def draw_solved(ax: Axes | None, fraction: Any, curves: Any, dim: str, heading: str) -> Axes:
+    """Figures 1b and 4b on ``ax`` (default new axes): per ensemble size, the fraction of runs
+    solved by each ``dim`` value (``step`` or ``episode``) as a step line from 0, later sizes
+    drawn thinner, so lines that coincide (at 1, say) all stay visible; ``heading`` begins the
+    title."""
     ax = axes_or_new(ax, (7.0, 4.5))
-    steps = stats["step"].values
-    draw_bands(ax, stats, steps)
-    _thresholds(curves, ax)
-    ax.set_xlabel("training steps")
-    ax.set_ylabel("evaluation return")
-    ax.set_xlim(0, steps.max())
-    smoothing = f"\nrolling mean over {smooth} evaluations per run" if smooth > 1 else ""
-    ax.set_title(f"{_heading(curves, 'learning')}mean evaluation return over runs, "
-                 f"{100 * ci:g}% bootstrap band{smoothing}", fontsize="medium")
-    ax.legend(fontsize="small", loc="lower right")
-    ax.grid(True, alpha=0.3)
-    return ax
-
-
-def draw_solved(ax: Axes, fraction: Any, curves: Any, dim: str) -> np.ndarray:
-    """Per ensemble size, the fraction of runs solved by each ``dim`` value (``step`` or
-    ``episode``) as a step line from 0 (Figures 1b and 4b); later sizes drawn thinner, so lines
-    that coincide (at 1, say) all stay visible. Returns the x values drawn."""
     colors = size_colors(fraction["ensemble_size"].values)
     x = np.concatenate([[0], fraction[dim].values])
     n_sizes = fraction.sizes["ensemble_size"]
@@ -178,26 +183,24 @@ def draw_solved(ax: Axes, fraction: Any, curves: Any, dim: str) -> np.ndarray:
         ax.plot(x, values, drawstyle="steps-post", color=colors[int(size)],
                 lw=1.2 + 1.6 * (n_sizes - 1 - k) / max(n_sizes - 1, 1),
                 label=f"N_e = {int(size)} ({_runs_text(n)})")
-    return x
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(0, max(x.max(), 1))
+    ax.set_xlabel(f"training {dim}s")
+    ax.set_ylabel("fraction of runs solved")
+    threshold = curves.attrs.get("solved_threshold")
+    what = f"{threshold:g}" if threshold is not None else "the threshold"
+    ax.set_title(f"{heading}fraction of runs solved (an evaluation return >= {what}) by each "
+                 f"{dim}", fontsize="medium")
+    ax.legend(fontsize="small", loc="lower right")
+    ax.grid(True, alpha=0.3)
+    return ax
 
 
 def plot_solved_fraction(runs: Any, ax: Axes | None = None) -> Axes:
     """Figure 1b: the fraction of runs that have solved against training steps, per size."""
     curves = evaluation_curves(runs)
-    fraction = solved_fraction(curves)
-    ax = axes_or_new(ax, (7.0, 4.5))
-    steps = draw_solved(ax, fraction, curves, "step")
-    ax.set_ylim(0, 1.02)
-    ax.set_xlim(0, steps.max())
-    ax.set_xlabel("training steps")
-    ax.set_ylabel("fraction of runs solved")
-    threshold = curves.attrs.get("solved_threshold")
-    what = f"{threshold:g}" if threshold is not None else "the threshold"
-    ax.set_title(f"{_heading(curves, 'solved')}fraction of runs solved (an evaluation return "
-                 f">= {what}) by each step", fontsize="medium")
-    ax.legend(fontsize="small", loc="lower right")
-    ax.grid(True, alpha=0.3)
-    return ax
+    return draw_solved(ax, solved_fraction(curves), curves, "step",
+                       _heading(curves, "solved"))
 
 
 def plot_runs(runs: Any, ensemble_size: int | None = None, n: int = 4, seed: int = 2019,

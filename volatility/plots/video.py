@@ -13,7 +13,7 @@ import contextlib
 import errno
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -48,19 +48,17 @@ class MovieWriteError(OSError):
     nothing was written and an earlier file at the destination is unchanged."""
 
 
-def movie_destination(out: str | os.PathLike | None, run_path: Path, format: str | None,
-                      fps: float | None) -> tuple[Path, str]:
-    """``(path, format)`` of a one-run movie: ``out`` (its suffix added where it lacks the
-    format's), else ``analysis/movie-<run>.<format>`` beside the run at ``run_path``; the
-    format from ``format`` or ``out``'s suffix (default mp4). A ``ValueError`` for an unknown
-    format or an ``fps`` that is not a positive number."""
+def movie_destination(out: str | os.PathLike | None, default: Callable[[str], Path],
+                      format: str | None, fps: float | None) -> tuple[Path, str]:
+    """``(path, format)`` of a movie: ``out`` (its suffix added where it lacks the format's),
+    else ``default(format)``; the format from ``format`` or ``out``'s suffix (default mp4). A
+    ``ValueError`` for an unknown format or an ``fps`` that is not a positive number."""
     fmt = (format or (Path(out).suffix.lstrip(".").lower() if out else "mp4")) or "mp4"
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
     if fps is not None:
         check_fps(fps)
-    path = Path(out) if out is not None else (run_path.absolute().parent / "analysis"
-                                              / f"movie-{run_path.name}.{fmt}")
+    path = Path(out) if out is not None else default(fmt)
     if path.suffix.lower() != f".{fmt}":
         path = path.with_name(path.name + f".{fmt}")
     return path, fmt

@@ -40,6 +40,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,8 @@ __all__ = [
     "format_forgetting",
     "figure2_sizes",
     "ensemble_sizes",
+    "record_curves",
+    "solved_by",
     "checked_size",
     "rolling_mean",
     "task_title",
@@ -180,35 +183,15 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
             "lowest_post_solve_return": float(np.nanmin(after)) if after.size else math.nan,
             "last_step": int(step.max()) if step.size else -1,
         })
-    rows.sort(key=lambda r: (r["ensemble_size"], r["seed"], r["name"]))
-    steps = np.unique(np.concatenate([r["step"] for r in rows]))
-    if steps.size == 0:
-        raise RunError(f"none of the {len(rows)} runs has an evaluation record yet: wait for "
-                       "their first flush, or point at runs that have trained")
-    returns = np.full((len(rows), steps.size), np.nan)
-    for i, r in enumerate(rows):
-        # the last record wins where a step repeats
-        returns[i, np.searchsorted(steps, r["step"])] = r["return"]
-
-    def per_run(key: str, dtype: Any) -> tuple[str, np.ndarray]:
-        return ("run", np.array([r[key] for r in rows], dtype=dtype))
-
-    thresholds = np.array([r["threshold"] for r in rows])
+    data, coords, per_run = record_curves(rows, "step", "first_solve_step")
     ds = xr.Dataset(
-        {"return": (("run", "step"), returns),
-         "first_solve_step": per_run("first_solve_step", np.int64),
-         "solved_threshold": ("run", thresholds),
-         "evaluations": ("run", np.array([r["step"].size for r in rows], dtype=np.int64)),
-         "post_solve_evaluations": per_run("post_solve_evaluations", np.int64),
+        {**data, "post_solve_evaluations": per_run("post_solve_evaluations", np.int64),
          "forgetting_events": per_run("forgetting_events", np.int64),
          "lowest_post_solve_return": per_run("lowest_post_solve_return", np.float64),
          "last_step": per_run("last_step", np.int64)},
-        coords={"run": [r["name"] for r in rows], "step": steps,
-                "ensemble_size": per_run("ensemble_size", np.int64),
-                "seed": per_run("seed", np.int64),
-                "status": ("run", np.array([r["status"] for r in rows], dtype=str)),
-                "task": ("run", np.array([r["task"] for r in rows], dtype=str))},
+        coords={**coords, "task": ("run", np.array([r["task"] for r in rows], dtype=str))},
     )
+    thresholds = data["solved_threshold"][1]
     if np.unique(thresholds).size == 1:
         ds.attrs["solved_threshold"] = float(thresholds[0])
     tasks = {r["task"] for r in rows}
@@ -219,6 +202,38 @@ def evaluation_curves(runs: Any, progress: bool = False) -> xr.Dataset:
     ds["return"].attrs["long_name"] = "evaluation return"
     ds["step"].attrs["long_name"] = "training steps"
     return ds
+
+
+def record_curves(rows: list[dict], dim: str, first: str
+                  ) -> tuple[dict, dict, Callable[[str, Any], tuple[str, np.ndarray]]]:
+    """What every Dataset of evaluation curves shares, from ``rows`` (one dict per run: its
+    ``name``, ``status``, ``ensemble_size``, ``seed``, ``threshold``, ``first`` (its first
+    solve, -1: none) and the ``dim`` values of its evaluations with their ``return``), which
+    are sorted by ensemble size, seed and name (in place): the variables ``return`` (run,
+    ``dim``; NaN where a run has none, the last record winning where a value repeats),
+    ``first_solve_<dim>``, ``solved_threshold`` and ``evaluations``; the coords ``run``,
+    ``dim``, ``ensemble_size``, ``seed`` and ``status``; and ``per_run(key, dtype)``, a row
+    key as a variable along ``run``. A RunError where no run has an evaluation yet."""
+    rows.sort(key=lambda r: (r["ensemble_size"], r["seed"], r["name"]))
+    axis = np.unique(np.concatenate([r[dim] for r in rows]))
+    if axis.size == 0:
+        raise RunError(f"none of the {len(rows)} runs has an evaluation record yet: wait for "
+                       "their first flush, or point at runs that have trained")
+    returns = np.full((len(rows), axis.size), np.nan)
+    for i, r in enumerate(rows):  # the last record wins where a value repeats
+        returns[i, np.searchsorted(axis, r[dim])] = r["return"]
+
+    def per_run(key: str, dtype: Any) -> tuple[str, np.ndarray]:
+        return ("run", np.array([r[key] for r in rows], dtype=dtype))
+
+    data = {"return": (("run", dim), returns), f"first_solve_{dim}": per_run(first, np.int64),
+            "solved_threshold": ("run", np.array([r["threshold"] for r in rows])),
+            "evaluations": ("run", np.array([r[dim].size for r in rows], dtype=np.int64))}
+    coords = {"run": [r["name"] for r in rows], dim: axis,
+              "ensemble_size": per_run("ensemble_size", np.int64),
+              "seed": per_run("seed", np.int64),
+              "status": ("run", np.array([r["status"] for r in rows], dtype=str))}
+    return data, coords, per_run
 
 
 def task_title(task: str) -> str:
@@ -344,17 +359,20 @@ def solved_fraction(runs: Any) -> xr.DataArray:
 
     A run has solved by step S when its first-solve step is not -1 and is <= S.
     """
-    curves = evaluation_curves(runs)
+    return solved_by(evaluation_curves(runs), "step")
+
+
+def solved_by(curves: xr.Dataset, dim: str) -> xr.DataArray:
+    """(ensemble_size, ``dim``) the fraction of a size's runs of ``curves`` solved by each
+    ``dim`` value: their ``first_solve_<dim>`` not -1 and <= it (Figures 1b and 4b)."""
     sizes = ensemble_sizes(curves)
-    steps = curves["step"].values
-    out = np.zeros((len(sizes), steps.size))
+    x = curves[dim].values
+    out = np.zeros((len(sizes), x.size))
     for k, size in enumerate(sizes):
-        first = _of_size(curves, size)["first_solve_step"].values
-        solved = (first[:, None] >= 0) & (first[:, None] <= steps[None, :])
-        out[k] = solved.mean(axis=0)
-    return xr.DataArray(out, dims=("ensemble_size", "step"),
-                        coords={"ensemble_size": sizes, "step": steps}, name="solved_fraction",
-                        attrs={"long_name": "fraction of runs solved"})
+        first = _of_size(curves, size)[f"first_solve_{dim}"].values
+        out[k] = ((first[:, None] >= 0) & (first[:, None] <= x[None, :])).mean(axis=0)
+    return xr.DataArray(out, dims=("ensemble_size", dim), coords={"ensemble_size": sizes, dim: x},
+                        name="solved_fraction", attrs={"long_name": "fraction of runs solved"})
 
 
 def choose_runs(runs: Any, ensemble_size: int, n: int = 4, seed: int = 2019) -> list[str]:

@@ -55,7 +55,7 @@ from volatility.data.records import (
     read_meta,
     read_records,
 )
-from volatility.stats.curves import ensemble_sizes, learning_curves
+from volatility.stats.curves import ensemble_sizes, learning_curves, record_curves, solved_by
 
 __all__ = [
     "run_sources",
@@ -208,34 +208,19 @@ def episode_curves(runs: Any, solutions_after: int = SOLUTIONS_AFTER,
     if len(set(names)) != len(names):  # runs gathered from several folders share names
         for r in rows:
             r["name"] = str(r["path"])
-    rows.sort(key=lambda r: (r["ensemble_size"], r["seed"], r["name"]))
-    episodes = np.unique(np.concatenate([r["episode"] for r in rows]))
-    if episodes.size == 0:
-        raise RunError(f"none of the {len(rows)} runs has an evaluation record yet: wait for "
-                       "their first flush, or point at runs that have trained")
-    returns = np.full((len(rows), episodes.size), np.nan)
-    for i, r in enumerate(rows):  # the last record wins where an episode repeats
-        returns[i, np.searchsorted(episodes, r["episode"])] = r["return"]
+    data, coords, per_run = record_curves(rows, "episode", "first")
     solutions = [(r, s) for r in rows for s in r["solutions"]]
     longest = max((s["rewards"].size for _, s in solutions), default=0)
     rewards = np.full((len(solutions), longest), np.nan, dtype=np.float32)
     for k, (_, s) in enumerate(solutions):
         rewards[k, : s["rewards"].size] = s["rewards"]
 
-    def per_run(key: str, dtype: Any) -> tuple[str, np.ndarray]:
-        return ("run", np.array([r[key] for r in rows], dtype=dtype))
-
     def per_solution(key: str, dtype: Any, of_run: bool = False) -> tuple[str, np.ndarray]:
         values = [(r if of_run else s)[key] for r, s in solutions]
         return ("solution", np.array(values, dtype=dtype))
 
-    thresholds = np.array([r["threshold"] for r in rows])
     ds = xr.Dataset(
-        {"return": (("run", "episode"), returns),
-         "first_solve_episode": per_run("first", np.int64),
-         "solved_threshold": ("run", thresholds),
-         "evaluations": ("run", np.array([r["episode"].size for r in rows], dtype=np.int64)),
-         "last_episode": ("run", np.array([r["episode"].max() if r["episode"].size else -1
+        {**data, "last_episode": ("run", np.array([r["episode"].max() if r["episode"].size else -1
                                            for r in rows], dtype=np.int64)),
          "solutions": ("run", np.array([len(r["solutions"]) for r in rows], dtype=np.int64)),
          "solution_return": per_solution("return", np.float64),
@@ -243,11 +228,7 @@ def episode_curves(runs: Any, solutions_after: int = SOLUTIONS_AFTER,
          "solution_distance": per_solution("distance", np.float64),
          "solution_update": per_solution("update", np.int64),
          "rewards": (("solution", "time"), rewards)},
-        coords={"run": [r["name"] for r in rows], "episode": episodes,
-                "ensemble_size": per_run("ensemble_size", np.int64),
-                "seed": per_run("seed", np.int64),
-                "status": ("run", np.array([r["status"] for r in rows], dtype=str)),
-                "env_id": ("run", np.array([r["env_id"] for r in rows], dtype=str)),
+        coords={**coords, "env_id": ("run", np.array([r["env_id"] for r in rows], dtype=str)),
                 "solution_run": ("solution", np.array([r["name"] for r, _ in solutions],
                                                       dtype=object).astype(str)
                                  if solutions else np.array([], dtype=str)),
@@ -257,6 +238,7 @@ def episode_curves(runs: Any, solutions_after: int = SOLUTIONS_AFTER,
         attrs={"solutions_after": int(solutions_after),
                "unrewarded": int(sum(r["unrewarded"] for r in rows))},
     )
+    thresholds = data["solved_threshold"][1]
     if np.unique(thresholds).size == 1:
         ds.attrs["solved_threshold"] = float(thresholds[0])
     if skipped:  # folders below the root that could not be read (JSON list of notes)
@@ -277,10 +259,6 @@ def env_title(curves: xr.Dataset) -> str:
     return f"bipedal walker ({env})" if env.lower().startswith("bipedalwalker") else env
 
 
-def _of_size(curves: xr.Dataset, size: int) -> xr.Dataset:
-    return curves.isel(run=np.flatnonzero(curves["ensemble_size"].values == size))
-
-
 def episode_learning_curves(runs: Any, ci: float = 0.95, n_boot: int = 1000, seed: int = 0,
                             smooth: int = 1) -> xr.Dataset:
     """Figure 4a's numbers: per ensemble size and training episode, the mean evaluation return
@@ -297,16 +275,7 @@ def episode_learning_curves(runs: Any, ci: float = 0.95, n_boot: int = 1000, see
 def episode_solved_fraction(runs: Any) -> xr.DataArray:
     """Figure 4b's numbers: (ensemble_size, episode) the fraction of a size's runs solved by the
     episode (first-solve episode not -1 and <= the episode)."""
-    curves = episode_curves(runs)
-    sizes = ensemble_sizes(curves)
-    episodes = curves["episode"].values
-    out = np.zeros((len(sizes), episodes.size))
-    for k, size in enumerate(sizes):
-        first = _of_size(curves, size)["first_solve_episode"].values
-        out[k] = ((first[:, None] >= 0) & (first[:, None] <= episodes[None, :])).mean(axis=0)
-    return xr.DataArray(out, dims=("ensemble_size", "episode"),
-                        coords={"ensemble_size": sizes, "episode": episodes},
-                        name="solved_fraction", attrs={"long_name": "fraction of runs solved"})
+    return solved_by(episode_curves(runs), "episode")
 
 
 def choose_solutions(runs: Any, ensemble_size: int, n: int = SOLUTIONS_DRAWN,

@@ -310,16 +310,23 @@ def _simulate(run: Run, task: Any, update: int | str | None, steps: int) -> xr.D
 
     result = task.evaluate(policy, 1, steps, record_states=True)
     states = result.states[:, 0].numpy()
-    rewards = np.asarray(task.rewards(states[1:]), dtype=np.float64)
-    variables = decide.variables(taken, values, states)  # the last state: no Q evaluated
+    rewards = np.concatenate([[np.nan], np.asarray(task.rewards(states[1:]), dtype=np.float64)])
+    return _dataset(run, decide, index, states, rewards, taken, values,
+                    float(result.returns[0]))
+
+
+def _dataset(run: Run, decide: Any, index: int, states: np.ndarray, rewards: np.ndarray,
+             taken: list, values: list, ret: float, **attrs: Any) -> xr.Dataset:
+    """A rollout of checkpoint ``index`` as a Dataset along ``time``: ``states`` ``[T + 1,
+    S]``, ``rewards`` (NaN at 0), the decisions ``taken`` and their ``values`` (the decision
+    rule's variables); attrs the run's, the checkpoint's, the return ``ret`` and ``attrs``."""
     return xr.Dataset(
-        {"state": (("time", "variable"), states),
-         "reward": ("time", np.concatenate([[np.nan], rewards])), **variables},
-        coords={"time": np.arange(steps + 1), "variable": list(run.state_variables),
-                **decide.coords()},
-        attrs={"run": run.name, "update": index, "step": int(run.steps[index]),
-               "return": float(result.returns[0]), "ensemble_size": run.ensemble_size,
-               "seed": run.seed})
+        {"state": (("time", "variable"), states), "reward": ("time", rewards),
+         **decide.variables(taken, values, states)},
+        coords={"time": np.arange(len(states)), "variable": list(run.state_variables),
+                "member": np.arange(run.ensemble_size), **decide.coords()},
+        attrs={"run": run.name, "update": index, "step": int(run.steps[index]), "return": ret,
+               **attrs, "ensemble_size": run.ensemble_size, "seed": run.seed})
 
 
 def _choose(run: Run, update: int | str | None, evaluation: int | None
@@ -396,27 +403,20 @@ def _episode(run: Run, task: Any, update: int | str | None, evaluation: int | No
     finally:
         torch.set_num_threads(threads)
         env.close()
-    states_a = np.stack(states)
-    variables = decide.variables(taken, values, states_a)
     rewards_a = np.asarray(rewards, dtype=np.float64)
     ret = float(np.sum(rewards_a[1:], dtype=np.float64))
     mismatch = _mismatch(run, record, rewards_a[1:], ret, limit) if record else ""
     if mismatch and warn:
         warnings.warn(printable(mismatch), ResimulationWarning, stacklevel=3)
-    data = {"state": (("time", "variable"), states_a), "reward": ("time", rewards_a),
-            **variables}
+    episode = _dataset(run, decide, index, np.stack(states), rewards_a, taken, values, ret,
+                       env_id=task.env_id, env_seed=seed,
+                       recorded_return=float(record["return"]) if record else math.nan,
+                       evaluation=int(record["index"]) if record else -1,
+                       episode=int(record.get("episode", -1)), fps=fps,
+                       matches=int(not mismatch), mismatch=mismatch)
     if frames:
-        data["frame"] = (("time", "row", "column", "rgb"), np.stack(pictures))
-    return xr.Dataset(
-        data, coords={"time": np.arange(len(states)), "variable": list(run.state_variables),
-                      "member": np.arange(run.ensemble_size), **decide.coords()},
-        attrs={"run": run.name, "update": index, "step": int(run.steps[index]),
-               "env_id": task.env_id, "env_seed": seed, "return": ret,
-               "recorded_return": float(record["return"]) if record else math.nan,
-               "evaluation": int(record["index"]) if record else -1,
-               "episode": int(record.get("episode", -1)), "fps": fps,
-               "matches": int(not mismatch), "mismatch": mismatch,
-               "ensemble_size": run.ensemble_size, "seed": run.seed})
+        episode["frame"] = (("time", "row", "column", "rgb"), np.stack(pictures))
+    return episode
 
 
 def _mismatch(run: Run, record: dict[str, Any], rewards: np.ndarray, ret: float,

@@ -23,23 +23,21 @@ import xarray as xr
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run
 from volatility.plots.canvas import (
+    GYM_SIZE,
+    MAX_FRAMES,
     SIGNED_COLOURS,
     Blitter,
     MapPanel,
     action_colours,
     frame_size,
+    slice_words,
 )
 from volatility.stats.rollout import decider, rollout
 
-__all__ = ["frames", "BASE_SIZE", "FOLLOW_POINTS", "MAX_FRAMES", "OPTIONS", "DESCRIPTION", "CHOOSE",
-           "grid_from_flags"]
+__all__ = ["frames", "FOLLOW_POINTS", "OPTIONS", "DESCRIPTION", "CHOOSE", "grid_from_flags"]
 
-BASE_SIZE = (1216, 480)
-"""The default frame size in pixels (width, height); another ``width`` scales everything."""
 FOLLOW_POINTS = 32
 """Points per axis of a slice that follows the agent (every frame is a slice of its own)."""
-MAX_FRAMES = 2000
-"""The most frames a movie may have."""
 STATES_PER_BLOCK = 1 << 16
 """States evaluated at once when the maps of many frames are computed."""
 OPTIONS = frozenset({"steps", "update", "evaluation", "slice", "grid", "every", "width"})
@@ -101,8 +99,8 @@ class _GymCanvas(Blitter):
         from matplotlib.colors import ListedColormap
         from matplotlib.patches import Patch
 
-        base_w, base_h = BASE_SIZE
-        super().__init__(*frame_size(width, BASE_SIZE), base_w)
+        base_w, base_h = GYM_SIZE
+        super().__init__(*frame_size(width, GYM_SIZE), base_w)
         self.run, self.episode, self.grid = run, episode, grid
         frame = episode["frame"].values[0]
         fh, fw = frame.shape[:2]
@@ -131,10 +129,7 @@ class _GymCanvas(Blitter):
         self.map_ax.set_xlabel(grid.label(first), fontsize=9)
         self.map_ax.set_ylabel(grid.label(second), fontsize=9)
         self.map_ax.tick_params(labelsize=8)
-        fixed = ", ".join(f"{v} = {x:g}" for v, x in grid.fixed.items())
-        where = ("slice through the agent's state" if follow
-                 else f"fixed slice ({fixed or 'defaults'})")
-        self.map_ax.set_title(f"greedy decision, {where}", fontsize=9)
+        self.map_ax.set_title(f"greedy decision, {slice_words(grid, follow)}", fontsize=9)
         signed = set(actions) <= set(SIGNED_COLOURS)
         handles = [Patch(color=c, label=f"{action_name} {a:+g}" if signed
                          else f"{action_name} {a:g}")
@@ -173,10 +168,6 @@ def frames(runs: list[Run], *, update: int | str = "last", evaluation: int | Non
     """The frames of the movie of one greedy episode of ``runs[0]``, their count and what was
     drawn (``episode``, the rollout; ``fps``, the environment's rate over ``every``)."""
     (run,) = runs
-    if slice not in ("follow", "fixed"):
-        raise ValueError(f"slice {slice!r}: use 'follow' (through the agent's state) or 'fixed'")
-    if every < 1:
-        raise ValueError(f"every must be at least 1, got {every}")
     if steps is not None and not 1 <= steps <= MAX_FRAMES:
         raise ValueError(f"steps must lie in 1..{MAX_FRAMES}, got {steps}")
     follow = slice == "follow"

@@ -29,21 +29,23 @@ from volatility.data.windows import (
     window_spec,
     with_weights,
 )
-from volatility.plots.canvas import Blitter, MapPanel, action_colours
+from volatility.plots.canvas import (
+    MAX_FRAMES,
+    Blitter,
+    MapPanel,
+    action_colours,
+    frame_size,
+    slice_words,
+)
 from volatility.plots.features import enlarge, is_pixel_task, seen_frames, seen_scale
 from volatility.stats.qvalues import iter_q_values
 from volatility.stats.rollout import resolve_update, task_of, trajectory
 from volatility.stats.slices import SLICE_GRID, read_steps, reading, slice_change_fraction
 from volatility.stats.slices import slice_grid as _slice_grid
 
-__all__ = ["frames", "wrapped", "STEPS", "FPS", "MAX_FRAMES", "OPTIONS", "DESCRIPTION", "CHOOSE",
+__all__ = ["frames", "wrapped", "STEPS", "FPS", "OPTIONS", "DESCRIPTION", "CHOOSE",
            "grid_from_flags"]
 
-MAX_FRAMES = 2000
-"""The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
-2000 updates of a decisions movie. Every frame of a slice that follows the agent costs a whole
-slice analysis of the window (120 frames of a 20-member run: about a minute on two cores), so
-more would run for hours; a decisions movie of a longer run takes ``every``."""
 STEPS, FPS = 120, 15.0
 """The default frames (time steps, as in the paper) and frame rate."""
 OPTIONS = frozenset({"compare", "steps", "update", "window", "slice", "grid", "vmax",
@@ -81,16 +83,6 @@ def _read_stream(run: Run, items) -> Iterator:
 
 
 # --- drawing ----------------------------------------------------------------------------------
-
-
-def _size(width: int | None, panels: int, extra: int = 0) -> tuple[int, int]:
-    """Frame width and height in pixels, both multiples of 16 (``extra``: base pixels added
-    at the bottom, for the frames a pixel agent saw)."""
-    if width is None:
-        width = 560 * panels + 112
-    width = max(320, int(round(width / 16)) * 16)
-    height = int(round(width / (560 * panels + 112) * (640 + extra) / 16)) * 16
-    return width, max(224, height)
 
 
 _SEEN_MARGIN = 34
@@ -140,8 +132,8 @@ class _Canvas(Blitter):
         self.seen_scales = [f[0] if f else 1 for f in fitted]
         sizes = [f[1] for f in fitted if f]
         extra = -(-(max(s[0] for s in sizes) + _SEEN_MARGIN) // 16) * 16 if sizes else 0
-        super().__init__(*_size(width, panels, extra), w)
         h = 640 + extra
+        super().__init__(*frame_size(width, (w, h), min_height=224), w)
         curve = below == "curve"
         top = h - (115 if curve else 95)
         map_bottom = (255 if curve else 215) + extra
@@ -185,16 +177,11 @@ class _FollowMovie:
         self.canvas = _Canvas(len(runs), width, colourbar=True,
                               seen=[None if f is None else f.shape[-2:] for f in self.seen])
         self.scales = self.canvas.seen_scales
-        first, second = grid.names
-        lo1, hi1 = grid.coords[first][[0, -1]]
-        lo2, hi2 = grid.coords[second][[0, -1]]
         self.panels, self.cart_images, self.labels = [], [], []
         self.seen_images: list = []
         for k, (run, ax, change) in enumerate(zip(runs, self.canvas.maps, maps)):
-            panel = MapPanel(ax, (lo1, hi1, lo2, hi2), change.values[0], dot_size=70,
-                             cmap="viridis", vmin=0.0, vmax=vmax)
-            ax.set_xlabel(grid.label(first))
-            ax.set_ylabel(grid.label(second))
+            panel = MapPanel.over(ax, grid, change.values[0], dot_size=70, cmap="viridis",
+                                  vmin=0.0, vmax=vmax)
             size = "single Q-learner" if run.ensemble_size == 1 else "ensemble"
             ax.set_title(f"N_e = {run.ensemble_size} ({size}), seed {run.seed}\nupdate "
                          f"{paths[k].attrs['update']}, window {change.attrs['window']} "
@@ -214,9 +201,7 @@ class _FollowMovie:
                                           cax=self.canvas.colourbar_axes)
         bar.set_label("fraction of updates in the window at which the decision changed",
                       fontsize=8)
-        fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
-        self.where = ("slice through the agent's state" if follow
-                      else f"fixed slice ({fixed or 'defaults'})")
+        self.where = slice_words(grid, follow, _SYMBOLS)
         self.canvas.animate([*(p.image for p in self.panels), *(p.dot for p in self.panels),
                              *self.labels, *self.cart_images, *self.seen_images])
 
@@ -281,17 +266,9 @@ class _DecisionMovie:
         self.actions = [float(a) for a in runs[0].actions]
         colours = action_colours(self.actions, other="#777777")
         self.cmap = ListedColormap(colours)
-        first, second = grid.names
-        lo1, hi1 = grid.coords[first][[0, -1]]
-        lo2, hi2 = grid.coords[second][[0, -1]]
         self.images, self.labels, self.markers = [], [], []
-        n2, n1 = grid.shape
         for k, (run, ax) in enumerate(zip(runs, self.canvas.maps)):
-            image = ax.imshow(np.zeros((n2, n1, 4)), origin="lower",
-                              extent=(lo1, hi1, lo2, hi2), aspect="auto",
-                              interpolation="nearest")
-            ax.set_xlabel(grid.label(first))
-            ax.set_ylabel(grid.label(second))
+            image = MapPanel.over(ax, grid, np.zeros((*grid.shape, 4)), dot_size=None).image
             ax.set_title(f"N_e = {run.ensemble_size}, seed {run.seed}", fontsize=9)
             self.images.append(image)
             self.labels.append(ax.text(0.01, 0.99, "", transform=ax.transAxes, va="top",
@@ -399,10 +376,6 @@ def frames(runs: list[Run], *, steps: int | None = None, update: int | str = "la
     drawn (the arguments are :func:`volatility.plots.movies.movie`'s; ``steps`` default
     :data:`STEPS`)."""
     steps = STEPS if steps is None else steps
-    if slice not in ("follow", "fixed"):
-        raise ValueError(f"slice {slice!r}: use 'follow' (through the agent's state) or 'fixed'")
-    if every < 1:
-        raise ValueError(f"every must be at least 1, got {every}")
     for other in runs[1:]:
         if tuple(other.state_variables) != tuple(runs[0].state_variables) or \
                 tuple(other.actions) != tuple(runs[0].actions):

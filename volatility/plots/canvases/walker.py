@@ -21,28 +21,16 @@ import numpy as np
 import xarray as xr
 
 from volatility.data.runs import Run
-from volatility.plots.canvas import Blitter, frame_size
+from volatility.plots.canvas import GYM_SIZE, MAX_FRAMES, Blitter, frame_size
 from volatility.stats.rollout import replay_frames, rollout
 
-__all__ = ["frames", "MAX_FRAMES", "BASE_SIZE", "OPTIONS", "DESCRIPTION", "CHOOSE",
-           "grid_from_flags"]
+__all__ = ["frames", "OPTIONS", "DESCRIPTION", "CHOOSE"]
 
-MAX_FRAMES = 2000
-"""The most frames a walker movie may have (one 2000-step evaluation episode)."""
-BASE_SIZE = (1216, 480)
-"""The default frame size in pixels (width, height): the walker at its own 600 x 400 pixels
-beside the traces. Another ``width`` scales everything."""
 OPTIONS = frozenset({"steps", "update", "evaluation", "every", "width"})
 """The options of :func:`volatility.plots.movies.movie` this movie takes."""
 DESCRIPTION = "the walker beside its action and critic-spread traces"
 CHOOSE = "choose the episode with --evaluation or --update, the frames with --steps and --every"
 """What to give instead of the options this movie does not take."""
-
-
-def grid_from_flags(run: Run, grid: str | None, fixed: str | None, slice: str,
-                    decisions: bool) -> None:
-    """No slice: this movie draws none."""
-    return None
 
 
 # --- drawing ----------------------------------------------------------------------------------
@@ -57,8 +45,8 @@ class _WalkerCanvas(Blitter):
     def __init__(self, episode: xr.Dataset, first_image: np.ndarray, width: int | None):
         """``episode``: a :func:`~volatility.stats.rollout.rollout` of a box run; its traces
         span the states acted on (all but the last)."""
-        base_w, base_h = BASE_SIZE
-        super().__init__(*frame_size(width, BASE_SIZE), base_w)
+        base_w, base_h = GYM_SIZE
+        super().__init__(*frame_size(width, GYM_SIZE), base_w)
         self.rewards = episode["reward"].values[1:]  # the reward of each action
         self.episode = episode = episode.isel(time=slice(0, -1))
         image_h, image_w = first_image.shape[:2]
@@ -143,8 +131,6 @@ def frames(runs: list[Run], *, evaluation: int | None = None, update: int | None
     count and what was drawn (``episode``, the rollout; ``fps``, the environment's rate over
     ``every``; ``return``, ``recorded_return`` and ``mismatch``)."""
     (run,) = runs
-    if every < 1:
-        raise ValueError(f"every must be at least 1, got {every}")
     if steps is not None and steps < 1:
         raise ValueError(f"steps must be at least 1, got {steps}")
     episode = rollout(run, "last" if update is None else update, evaluation=evaluation)
