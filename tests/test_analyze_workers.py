@@ -18,16 +18,17 @@ import test_pixel_analysis as pixels  # noqa: E402
 import torch  # noqa: E402
 import xarray as xr  # noqa: E402
 import zarr  # noqa: E402
-from test_continuous import write_ddpg_run  # noqa: E402
+from test_box import write_ddpg_run  # noqa: E402
 
 import agents.tasks  # noqa: E402
 import volatility as vol  # noqa: E402
 from agents.core.cluster import cluster_client  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
 from volatility.data.records import RunError  # noqa: E402
-from volatility.stats import (
-    analysis,  # noqa: E402
-    cluster_analysis,  # noqa: E402
+from volatility.stats import (  # noqa: E402
+    analysis,
+    cluster_analysis,
+    discrete,
 )
 from volatility.stats.analysis import analyze  # noqa: E402
 
@@ -229,18 +230,19 @@ def test_the_task_bodies_give_the_serial_measures_of_records_and_sparse_weights(
     serial = analysis.analyze_run(run, window="all")
     plan = analysis.plan_window(run, grid, "all", 0, "auto")
     assert plan.records and serial.source == "records"
-    parts = cluster_analysis._grid_parts(grid)
-    state = cluster_analysis._records_task(where, plan.index, parts, None, 1, None)
-    again = cluster_analysis._attach(run, state)
+    parts = cluster_analysis.grid_parts(grid)
+    state = discrete._records_task(where, plan.index, parts, None, 1, None)
+    space = discrete.DiscreteAnalysis([run], grid, None, 0, "auto")
+    again = space.from_tasks(run, plan, {"records": {0: state}})
     other = vol.StateGrid.for_run(run, {"theta": (-3.0, 3.0, 5), "theta_dot": (-8.0, 8.0, 4)})
     sparse = analysis.analyze_run(run, other, window="all")
     plan = analysis.plan_window(run, other, "all", 0, "auto")
     assert plan.sparse and plan.kept.tolist() == [0, 4, 8, 9, 12]
-    parts = cluster_analysis._grid_parts(other)
+    parts = cluster_analysis.grid_parts(other)
     pieces = [cluster_analysis._piece_task(where, plan.kept[a:a + 2], parts, 1,
                                    1, None) for a in (0, 2, 4)]
     merged = analysis.RunVolatility.from_pieces(run, plan.kept, pieces)
-    merged.notes.append(cluster_analysis._note_task(where, plan.index, plan.kept))
+    merged.notes.append(discrete._note_task(where, plan.index, plan.kept))
     for one, two in ((serial, again), (sparse, merged)):
         for name in ("decision_changes", "change_fraction", "majority_size", "q_final"):
             np.testing.assert_array_equal(getattr(one, name).values, getattr(two, name).values)

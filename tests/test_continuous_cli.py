@@ -16,7 +16,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 import xarray as xr  # noqa: E402
 from conftest import train_tiny_runs, tree  # noqa: E402
-from test_continuous import write_ddpg_run  # noqa: E402
+from test_box import write_ddpg_run  # noqa: E402
 
 import volatility as vol  # noqa: E402
 from volatility.cli.main import main  # noqa: E402

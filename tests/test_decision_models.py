@@ -181,7 +181,7 @@ def test_analyze_measures_a_sparse_run_on_its_kept_weights_and_its_records(tmp_p
 
 @pytest.mark.parametrize("kind", ["actor-critics", "ddpg"])
 def test_actor_critics_opens_under_its_name_and_its_old_name_ddpg(tmp_path, kind):
-    from test_continuous import write_ddpg_run
+    from test_box import write_ddpg_run
 
     from volatility.data.models import ALIASES, canonical_kind
     from volatility.data.models.actor_critics import ActorCriticsModel

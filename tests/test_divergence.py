@@ -29,7 +29,7 @@ from agents.optim import SCG
 from volatility.cli.main import main
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_continuous import write_ddpg_run  # noqa: E402
+from test_box import write_ddpg_run  # noqa: E402
 
 torch.set_num_threads(1)
 

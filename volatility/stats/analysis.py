@@ -10,10 +10,9 @@ one chunk however long the runs.
 
 from __future__ import annotations
 
-import contextlib
-import json
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import xarray as xr
 
@@ -29,16 +28,22 @@ from volatility.data.windows import (
 )
 from volatility.progress import progress_bar
 from volatility.stats.assemble import assemble
-from volatility.stats.measure import (
-    RunVolatility,
-    WindowPiece,
+from volatility.stats.box import BoxAnalysis
+from volatility.stats.cluster_analysis import cluster, gather
+from volatility.stats.discrete import (
+    DiscreteAnalysis,
     WindowPlan,
     analyze_run,
-    left_out_entry,
-    measure_piece,
     plan_window,
     records_grid_problem,
     sparse_weights_note,
+)
+from volatility.stats.measure import (
+    RunVolatility,
+    SpaceAnalysis,
+    WindowPiece,
+    left_out_entry,
+    measure_piece,
 )
 
 __all__ = ["analyze", "analyze_continuous", "ANALYSES", "RunVolatility", "analyze_run",
@@ -73,21 +78,6 @@ def _one_space(runs: list[Run]):
     return runs[0].decision_space
 
 
-def _check_comparable(runs: list[Run]) -> None:
-    """One configuration per ensemble size, one action set: else the means would mix things."""
-    configs: dict[int, set] = {}
-    for run in runs:
-        config = {k: v for k, v in run.config.items() if k not in ("seed", "ensemble_size")}
-        key = (run.algorithm, run.task, json.dumps(config, sort_keys=True, default=str))
-        configs.setdefault(run.ensemble_size, set()).add(key)
-    mixed = [size for size, keys in configs.items() if len(keys) > 1]
-    if mixed:
-        raise ValueError(f"the runs with ensemble size {mixed[0]} come from more than one "
-                         "configuration; analyse each configuration's folder separately")
-    if len({run.actions for run in runs}) > 1:
-        raise ValueError("the runs have different action sets; analyse them separately")
-
-
 def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
             grid: StateGrid | None = None, window: Window | None = None, progress: bool = True,
             min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
@@ -98,10 +88,11 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
     """Decision-space volatility per ensemble size, averaged over reruns, for runs of any kind.
 
     The runs' decision space (one for all; a mix is a ValueError) chooses the path
-    (:data:`ANALYSES`): discrete actions give Figures 6 and 7's numbers (below); box actions
-    (DDPG, SB3's SAC/TD3) the continuous-action analysis
-    (:func:`volatility.stats.continuous_analysis.analyze_box`: per-update curves on the probe
-    states and maps over ``grid``; ``min_step``, ``source`` and ``task_updates`` do not apply).
+    (:data:`ANALYSES`, one flow for all): discrete actions give Figures 6 and 7's numbers
+    (:class:`~volatility.stats.discrete.DiscreteAnalysis`); box actions (DDPG, SB3's SAC/TD3)
+    the continuous-action analysis (:class:`~volatility.stats.box.BoxAnalysis`: per-update
+    curves on the probe states and maps over ``grid``; ``min_step``, ``source`` and
+    ``task_updates`` do not apply).
 
     Args:
         runs: a :class:`RunCollection`, runs, or a folder of runs (a local path, or a URL
@@ -144,81 +135,47 @@ def analyze(runs: RunCollection | Iterable[Run] | Run | str | Path,
         the grid's two); its variables are described in ``docs/analysis.md``.
     """
     all_runs, skipped = _as_runs(runs)
-    space = _one_space(all_runs)
-    window = space.window if window is None else window
-    return ANALYSES[space.kind](
-        all_runs, skipped, grid, window, progress, min_step=min_step, chunk=chunk,
-        threads=threads, device=device, source=source, tolerance=tolerance, client=client,
-        workers=workers, scheduler=scheduler, task_updates=task_updates)
-
-
-def _analyze_box(all_runs: list[Run], skipped: list[str], grid, window, progress, *,
-                 tolerance, chunk, threads, device, client, workers, scheduler,
-                 **_discrete) -> xr.Dataset:
-    """:func:`analyze`'s box path (:func:`~volatility.stats.continuous_analysis.analyze_box`);
-    the serial path evaluates with ``threads`` torch threads where given."""
-    import torch
-
-    from volatility.stats.continuous_analysis import analyze_box
-
-    before = torch.get_num_threads()
-    cluster = client is not None or workers is not None or scheduler is not None
-    try:
-        if threads is not None and not cluster:
-            torch.set_num_threads(threads)
-        return analyze_box(all_runs, skipped, grid, window, tolerance, progress, chunk, device,
-                           client=client, workers=workers, scheduler=scheduler, threads=threads)
-    finally:
-        torch.set_num_threads(before)
-
-
-def _analyze_discrete(all_runs: list[Run], skipped: list[str], grid, window, progress, *,
-                      min_step, chunk, threads, device, source, tolerance, client, workers,
-                      scheduler, task_updates) -> xr.Dataset:
-    """:func:`analyze`'s discrete path: Figures 6 and 7's numbers."""
-    if tolerance is not None:
-        raise ValueError("a tolerance applies to box (continuous) actions only; these runs "
-                         "have discrete actions: leave it out")
-    grid = grid or StateGrid(state_variables=all_runs[0].state_variables)
-    for run in all_runs:
-        grid.check(run.state_variables)
-    _check_comparable(all_runs)
+    kind = _one_space(all_runs)
+    window = kind.window if window is None else window
+    space = ANALYSES[kind.kind](all_runs, grid, tolerance, min_step, source)
     if task_updates is not None and task_updates < 1:
         raise ValueError(f"task_updates must be >= 1, got {task_updates}")
-
-    measured: list[RunVolatility] = []
+    planned: list[tuple[Run, Any]] = []
     left_out: list[dict] = []
-    if client is not None or workers is not None or scheduler is not None:
-        with contextlib.ExitStack() as stack:
-            if client is None:
-                from agents.core.cluster import cluster_client
-
-                client = stack.enter_context(cluster_client(workers, scheduler))
-            from volatility.stats.cluster_analysis import measure_on_cluster, on_client
-
-            stack.enter_context(on_client())  # after the client, which sets itself as default
-            measured, left_out = measure_on_cluster(client, all_runs, grid, window, min_step,
-                                                     chunk, threads, device, source, progress,
-                                                     task_updates)
-    else:
-        for run in progress_bar(all_runs, enabled=progress, desc="analyze", unit="run"):
-            try:
-                measured.append(analyze_run(run, grid, window, min_step, chunk, threads,
-                                            device, source))
-            except (NeverSolvedError, EmptyWindowError) as error:
-                left_out.append(left_out_entry(run, error))
-    if not measured:
+    for run in all_runs:
+        try:
+            planned.append((run, space.plan(run, window)))
+        except (NeverSolvedError, EmptyWindowError) as error:
+            left_out.append(left_out_entry(run, error))
+    if not planned:
         reasons = " or ".join(sorted({item["reason"] for item in left_out}))
         fix = ("choose another --window, e.g. all"
                if max(run.complete_updates for run in all_runs) >= 2 else
                "they hold fewer than two complete updates, so train them longer")
         raise EmptyWindowError(f"none of the {len(all_runs)} runs has the window "
                                f"{window_spec(window)!r} ({reasons}); {fix}")
-    return assemble(all_runs, measured, left_out, grid, window, min_step, skipped)
+    if client is not None or workers is not None or scheduler is not None:
+        threads = 1 if threads is None else threads
+        tasks: list = []  # (future, run, kind, piece)
+        with cluster(client, workers, scheduler) as on:
+            for i, (run, plan) in enumerate(planned):
+                space.submit(on, tasks, i, run, plan, chunk, threads, device, task_updates)
+            results = gather(on, tasks, [run for run, _ in planned], progress)
+        measured = [space.from_tasks(run, plan, results[i])
+                    for i, (run, plan) in enumerate(planned)]
+    else:
+        bar = progress_bar(None, enabled=progress, desc="analyze", unit=space.unit,
+                           total=sum(space.work(plan) for _, plan in planned))
+        try:
+            measured = [space.measure(run, plan, chunk, threads, device, bar)
+                        for run, plan in planned]
+        finally:
+            bar.close()
+    return assemble(space, all_runs, measured, left_out, window, skipped)
 
 
-ANALYSES = {"discrete": _analyze_discrete, "box": _analyze_box}
-"""The way :func:`analyze` goes, by the runs' ``action_space.kind``."""
+ANALYSES: dict[str, type[SpaceAnalysis]] = {"discrete": DiscreteAnalysis, "box": BoxAnalysis}
+"""What :func:`analyze` does for each decision space, by the runs' ``action_space.kind``."""
 
 
 def analyze_continuous(runs: RunCollection | Iterable[Run] | Run, grid: StateGrid | None = None,

@@ -1,22 +1,28 @@
-"""The reduction of :func:`volatility.stats.analysis.analyze`: measured runs
-(:class:`~volatility.stats.analysis.RunVolatility`) into the per-ensemble-size Dataset
-(``volatility.nc``), the same code for the serial and the cluster path."""
+"""The one reduction of :func:`volatility.stats.analysis.analyze`, for every decision space:
+measured runs into the per-ensemble-size Dataset (``volatility.nc``), the same code for the
+serial and the cluster path. What is shared is here (the ensemble sizes, the grid, the runs'
+coordinates and counts, the attrs); each space's variables are a function of :data:`VARIABLES`."""
 
 from __future__ import annotations
 
 import json
+import warnings
 from typing import Any
 
 import numpy as np
 import xarray as xr
 
 from volatility import __version__
-from volatility.data.grid import StateGrid
 from volatility.data.records import printable
 from volatility.data.runs import Run
 from volatility.data.windows import Window, first_solved_update, window_spec
+from volatility.stats.box import ACTION_DIM, CURVES
+from volatility.stats.measure import SpaceAnalysis
+from volatility.stats.qvalues import grid_coords
 
-__all__ = ["assemble", "per_run_variables", "mean_churn", "grid_coords"]
+__all__ = ["assemble", "over_reruns", "mean_churn", "grid_coords", "VARIABLES",
+           "discrete_variables", "box_variables", "per_run_variables", "NOTES",
+           "discrete_notes", "box_notes"]
 
 
 def mean_churn(churn: np.ndarray) -> float:
@@ -25,19 +31,70 @@ def mean_churn(churn: np.ndarray) -> float:
     return float(finite.mean()) if finite.size else float("nan")
 
 
-def grid_coords(grid: StateGrid) -> dict:
-    return {name: (name, values, {"units": grid.units(name), "long_name": name})
-            for name, values in grid.coords.items()}
+def over_reruns(data: dict, name: str, dims: tuple[str, ...], values: list, runs: list[Run],
+                sizes: list[int], mean, shape: tuple[int, ...], attrs: dict,
+                run_name: str | None = None, run_attrs: dict | None = None) -> None:
+    """Put into ``data`` one variable of every space: ``name`` over ``("ensemble_size",
+    *dims)``, the ``mean(values of a size's reruns, shape)`` of each of ``sizes`` (``shape``:
+    an empty size's), and, given ``run_name``, the ``values`` of the ``runs`` stacked over
+    ``run``."""
+    if run_name is not None:
+        data[run_name] = (("run", *dims), np.stack(values), run_attrs)
+    data[name] = (("ensemble_size", *dims), np.stack([mean(
+        [v for v, r in zip(values, runs) if r.ensemble_size == s], shape) for s in sizes]), attrs)
 
 
-def assemble(all_runs: list[Run], measured: list[Any], left_out: list[dict],
-              grid: StateGrid, window: Window, min_step: int,
-              skipped: list[str] = ()) -> xr.Dataset:
+def assemble(space: SpaceAnalysis, all_runs: list[Run], measured: list[Any],
+             left_out: list[dict], window: Window, skipped: list[str] = ()) -> xr.Dataset:
+    """The Dataset of the runs ``measured`` (each with its ``run``) out of ``all_runs``:
+    ``space``'s variables over ``ensemble_size``, the grid's two dims and ``run``, the runs
+    found and averaged per size, and the attrs ``window``, ``grid``, ``fixed``,
+    ``state_variables``, ``left_out`` (``left_out``: the runs without the window), ``notes``
+    and ``crowd_volatility_version``."""
+    grid = space.grid
     sizes = sorted({r.ensemble_size for r in all_runs})
+    runs = [m.run for m in measured]
+    data, coords, attrs = VARIABLES[space.kind](space, all_runs, measured, sizes)
+    notes = [printable(r.note) for r in all_runs if r.note]
+    notes += NOTES[space.kind](all_runs, measured, list(skipped))
+    data["runs_total"] = (("ensemble_size",), np.array(
+        [sum(r.ensemble_size == s for r in all_runs) for s in sizes], dtype=np.int64),
+        {"long_name": "runs found"})
+    data["runs_analyzed"] = (("ensemble_size",), np.array(
+        [sum(r.ensemble_size == s for r in runs) for s in sizes], dtype=np.int64),
+        {"long_name": "runs with the window, averaged here"})
+    coords = {
+        "ensemble_size": ("ensemble_size", np.array(sizes, dtype=np.int64)),
+        **coords, **grid_coords(grid),
+        "run": ("run", np.arange(len(runs), dtype=np.int64)),
+        "run_name": ("run", np.array([printable(r.name) for r in runs], dtype=object)),
+        "seed": ("run", np.array([r.seed for r in runs], dtype=np.int64)),
+        "run_ensemble_size": ("run", np.array([r.ensemble_size for r in runs], dtype=np.int64)),
+    }
+    attrs = {"title": space.title, **attrs, "window": window_spec(window),
+             "grid": grid.spec, "fixed": grid.fixed_spec,
+             "state_variables": ",".join(grid.state_variables),
+             "left_out": json.dumps(left_out),
+             "notes": json.dumps(notes),
+             "crowd_volatility_version": __version__}
+    return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def _mean(stack: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    if not stack:
+        return np.full(shape, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(np.stack(stack), axis=0)
+
+
+def discrete_variables(space, all_runs: list[Run], measured: list, sizes: list[int]
+                       ) -> tuple[dict, dict, dict]:
+    """The discrete runs' variables (:class:`~volatility.stats.discrete.DiscreteAnalysis`):
+    Figures 6 and 7's maps and churn, per run and averaged over reruns."""
+    grid = space.grid
     cells = grid.dims
-    coords = {"ensemble_size": ("ensemble_size", np.array(sizes, dtype=np.int64)),
-              "action": ("action", measured[0].q_final["action"].values),
-              **grid_coords(grid)}
+    coords = {"action": ("action", measured[0].q_final["action"].values)}
     n_actions = coords["action"][1].size
     shape = grid.shape
 
@@ -47,7 +104,8 @@ def assemble(all_runs: list[Run], measured: list[Any], left_out: list[dict],
     q_final, q_surface, changes, fraction, agree, churn = [], [], [], [], [], []
     for size in sizes:
         group = [m for m in measured if m.run.ensemble_size == size]
-        finals = [m.q_final.transpose("action", *cells).values.astype(np.float64) for m in group]
+        finals = [m.q_final.transpose("action", *cells).values.astype(np.float64)
+                  for m in group]
         q_final.append(per_size(finals, (n_actions, *shape)))
         q_surface.append(per_size([f.max(0) for f in finals], shape))
         changes.append(per_size([m.decision_changes.transpose(*cells).values for m in group],
@@ -70,55 +128,32 @@ def assemble(all_runs: list[Run], measured: list[Any], left_out: list[dict],
                                        f"Q(a={coords['action'][1][-1]}) (final, mean over "
                                        "members, then reruns)"}),
         "decision_changes": (("ensemble_size", *cells), np.array(changes),
-                             {"long_name": "decision changes in the window (mean over reruns)"}),
+                             {"long_name": "decision changes in the window (mean over "
+                                           "reruns)"}),
         "change_fraction": (("ensemble_size", *cells), np.array(fraction),
                             {"long_name": "fraction of the window's update pairs changing the "
                                           "decision (mean over reruns)"}),
         "majority_size": (("ensemble_size", *cells), np.array(agree),
-                          {"long_name": "members agreeing with the ensemble decision (mean over "
-                                        "the window's updates, then reruns)"}),
+                          {"long_name": "members agreeing with the ensemble decision "
+                                        "(mean over the window's updates, then reruns)"}),
         "churn_mean": (("ensemble_size",), np.array(churn),
-                       {"long_name": "policy churn on the grid (mean over the window's updates, "
-                                     "then reruns)"}),
-        "runs_total": (("ensemble_size",),
-                       np.array([sum(r.ensemble_size == s for r in all_runs) for s in sizes],
-                                dtype=np.int64), {"long_name": "runs found"}),
-        "runs_analyzed": (("ensemble_size",),
-                          np.array([sum(m.run.ensemble_size == s for m in measured)
-                                    for s in sizes], dtype=np.int64),
-                          {"long_name": "runs with the window, averaged here"}),
+                       {"long_name": "policy churn on the grid (mean over the window's "
+                                     "updates, then reruns)"}),
         "runs_solved": (("ensemble_size",),
-                        np.array([sum(r.ensemble_size == s and first_solved_update(r) is not None
-                                      for r in all_runs) for s in sizes], dtype=np.int64),
+                        np.array([sum(r.ensemble_size == s
+                                          and first_solved_update(r) is not None
+                                          for r in all_runs) for s in sizes],
+                                 dtype=np.int64),
                         {"long_name": "runs with a solving evaluation"}),
     }
     data.update(per_run_variables(measured, cells))
-    run_coords = {
-        "run": ("run", np.arange(len(measured), dtype=np.int64)),
-        "run_name": ("run", np.array([printable(m.run.name) for m in measured], dtype=object)),
-        "seed": ("run", np.array([m.run.seed for m in measured], dtype=np.int64)),
-        "run_ensemble_size": ("run", np.array([m.run.ensemble_size for m in measured],
-                                              dtype=np.int64)),
-        "window_update": ("window_update",
-                          np.arange(1, max(len(m.churn) for m in measured) + 1, dtype=np.int64)),
-    }
-    notes = ([printable(r.note) for r in all_runs if r.note]
-             + [note for m in measured for note in m.notes] + list(skipped))
-    attrs = {
-        "title": "decision-space volatility (Elliott & Anderson, Figures 6 and 7)",
-        "window": window_spec(window),
-        "min_step": int(min_step),
-        "grid": grid.spec,
-        "fixed": grid.fixed_spec,
-        "state_variables": ",".join(grid.state_variables),
-        "left_out": json.dumps(left_out),
-        "notes": json.dumps(notes),
-        "crowd_volatility_version": __version__,
-    }
-    return xr.Dataset(data, coords={**coords, **run_coords}, attrs=attrs)
+    coords["window_update"] = ("window_update", np.arange(
+        1, max(len(m.churn) for m in measured) + 1, dtype=np.int64))
+    return data, coords, {"min_step": int(space.min_step)}
 
 
-def per_run_variables(measured: list[Any], cells: tuple[str, ...]) -> dict:
+def per_run_variables(measured: list, cells: tuple[str, ...]) -> dict:
+    """The ``run_*`` variables of the discrete runs ``measured``."""
     width = max(len(m.churn) for m in measured)
     churn = np.full((len(measured), width), np.nan)
     churn_step = np.full((len(measured), width), -1, dtype=np.int64)
@@ -164,3 +199,97 @@ def per_run_variables(measured: list[Any], cells: tuple[str, ...]) -> dict:
                                     {"long_name": "checkpoint of the first solving evaluation "
                                                   "(-1: never)"}),
     }
+
+
+def box_variables(space, all_runs: list[Run], measured: list, sizes: list[int]
+                  ) -> tuple[dict, dict, dict]:
+    """The box runs' variables (:class:`~volatility.stats.box.BoxAnalysis`): per-update curves,
+    per-run means, maps and final actions, each per run and averaged over reruns."""
+    cells, shape = space.grid.dims, space.grid.shape
+    curves, maps, runs = ([m.curves for m in measured], [m.maps for m in measured],
+                          [m.run for m in measured])
+    updates = np.unique(np.concatenate([c["update"].values for c in curves]))
+    per_run = {name: np.full((len(runs), len(updates)), np.nan, dtype=np.float32)
+               for name in CURVES}
+    run_step = np.full((len(runs), len(updates)), -1, dtype=np.int64)
+    for i, c in enumerate(curves):
+        at = np.searchsorted(updates, c["update"].values)
+        for name in CURVES:
+            per_run[name][i, at] = c[name].values
+        run_step[i, at] = c["step"].values
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        run_means = {name: np.nanmean(per_run[name], axis=1) for name in CURVES}
+    model = runs[0].decision_model
+    data: dict = {"run_step": (("run", "update"), run_step, {
+        "long_name": "training step of each update (-1: not analysed)"})}
+    for name in CURVES:
+        over_reruns(data, name, ("update",), list(per_run[name]), runs, sizes, _mean,
+                    (len(updates),), {"long_name": f"{curves[0][name].attrs['long_name']} "
+                                                   "(mean over reruns)"},
+                    f"run_{name}", dict(curves[0][name].attrs))
+        over_reruns(data, f"mean_{name}", (), list(run_means[name]), runs, sizes, _mean, (),
+                    {"long_name": f"{name}: mean over updates, then reruns"},
+                    f"run_mean_{name}", {"long_name": f"{name} (mean over the run's updates)"})
+    for name in ("moves", "move_fraction", "mean_action_change", "mean_critic_std",
+                 "final_critic_std", "final_value"):
+        over_reruns(data, f"map_{name}", cells,
+                    [m[name].transpose(*cells).values for m in maps], runs, sizes, _mean,
+                    shape, {"long_name": f"{maps[0][name].attrs.get('long_name', name)} "
+                                         "(mean over reruns)"},
+                    f"run_map_{name}", dict(maps[0][name].attrs))
+    final = "the actor's action at the last checkpoint"
+    over_reruns(data, "final_action", (ACTION_DIM, *cells),
+                [m["final_action"].transpose(ACTION_DIM, *cells).values for m in maps], runs,
+                sizes, _mean, (model.action_dim, *shape),
+                {"long_name": f"{final} (mean over reruns)"}, "run_final_action",
+                {"long_name": final})
+    for name, key, long_name in (("run_map_pairs", "pairs", "checkpoint pairs of the maps"),
+                                 ("run_final_update", "final_update",
+                                  "the maps' last checkpoint")):
+        data[name] = (("run",), np.array([m.attrs[key] for m in maps], dtype=np.int64),
+                      {"long_name": long_name})
+    coords = {"update": ("update", updates.astype(np.int64)),
+              ACTION_DIM: (ACTION_DIM, np.array(model.action_names, dtype=object))}
+    return data, coords, {
+        "kind": "continuous", "tolerance": space.tolerance,
+        "action_low": list(model.action_low), "action_high": list(model.action_high),
+        "combine": model.combine}
+
+
+VARIABLES = {"discrete": discrete_variables, "box": box_variables}
+"""Each decision space's variables of ``volatility.nc`` (by ``action_space.kind``): a function
+``(space, all_runs, measured, sizes) -> (data, coords, attrs)``."""
+
+
+def discrete_notes(all_runs: list[Run], measured: list, skipped: list[str]) -> list[str]:
+    """The discrete runs' notes after the runs' own: the measured runs', the folders skipped."""
+    return [note for m in measured for note in m.notes] + skipped
+
+
+def _non_finite_note(name: str, curves: xr.Dataset) -> str | None:
+    """The note naming a run's updates whose decision records are not finite."""
+    bad = np.asarray(curves.attrs.get("non_finite_updates", []), dtype=np.int64)
+    if not bad.size:
+        return None
+    shown = ", ".join(str(int(u)) for u in bad[:5]) + (", ..." if bad.size > 5 else "")
+    return (f"{printable(name)}: the decision records are not finite (NaN or inf) at "
+            f"{bad.size} of its {curves.sizes['update']} analysed updates (update {shown}; "
+            "diverged or damaged weights): they are left out of the per-update curves and their "
+            "means (action change, moved fraction, critic spread), and so are the action "
+            "changes into and out of them")
+
+
+def box_notes(all_runs: list[Run], measured: list, skipped: list[str]) -> list[str]:
+    """The box runs' notes after the runs' own: the folders skipped, the non-finite decision
+    records and maps, and the one critic of N_e = 1."""
+    notes = skipped + [n for n in (_non_finite_note(m.run.name, m.curves) for m in measured) if n]
+    notes += [note for m in measured for note in m.maps.attrs.get("notes", [])]
+    if 1 in {r.ensemble_size for r in all_runs}:
+        notes.append("N_e = 1 (plain DDPG) has one critic: its critic disagreement is "
+                     "undefined (NaN)")
+    return notes
+
+
+NOTES = {"discrete": discrete_notes, "box": box_notes}
+"""Each decision space's notes of ``volatility.nc`` after the runs' own notes."""

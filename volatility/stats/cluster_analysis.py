@@ -1,7 +1,10 @@
-"""``volatility analyze`` on a dask.distributed cluster: the tasks (one per run, and per piece
-of a long window), what a worker runs (it opens its run itself, from its location), and how the
-client gathers the pieces back into :class:`~volatility.stats.analysis.RunVolatility` objects,
-which :func:`volatility.stats.analysis.analyze` then reduces with the serial path's code.
+"""``volatility analyze`` on a dask.distributed cluster: the client (:func:`cluster`), the
+tasks of a window's pieces (:func:`submit_window`; each space submits its own others, through
+:meth:`~volatility.stats.measure.SpaceAnalysis.submit`), what a worker runs (it opens its run
+itself, from its location), and how the client gathers the results (:func:`gather`) and merges
+the pieces back into :class:`~volatility.stats.measure.RunVolatility` objects
+(:func:`window_from_pieces`), which :func:`volatility.stats.analysis.analyze` then reduces with
+the serial path's code.
 """
 
 from __future__ import annotations
@@ -15,22 +18,18 @@ import numpy as np
 from volatility.data.grid import StateGrid
 from volatility.data.records import RunError, printable
 from volatility.data.runs import Run
-from volatility.data.windows import EmptyWindowError, NeverSolvedError, Window
 from volatility.progress import progress_bar
 from volatility.stats.measure import (
     Measures,
     RunVolatility,
     WindowPiece,
-    WindowPlan,
-    left_out_entry,
     measure_piece,
     measures_of,
-    plan_window,
-    sparse_weights_note,
 )
+from volatility.stats.qvalues import torch_threads
 
 __all__ = ["TASK_EVALUATIONS", "ClusterTaskError", "location_of", "on_worker", "on_client",
-           "measure_on_cluster", "submit_window", "window_from_pieces", "gather"]
+           "cluster", "submit_window", "window_from_pieces", "gather", "grid_parts", "worker_grid"]
 
 
 TASK_EVALUATIONS = 1 << 27
@@ -51,13 +50,14 @@ def location_of(run: Run) -> str:
     return where if "://" in where else str(Path(where).absolute())
 
 
-def _grid_parts(grid: StateGrid) -> tuple[dict, dict]:
+def grid_parts(grid: StateGrid) -> tuple[dict, dict]:
     """The grid's axes and fixed values: what a worker rebuilds it from over its run's task
     (a grid carries the client's task view, which does not pickle)."""
     return dict(grid.axes), dict(grid.fixed)
 
 
-def _worker_grid(run: Run, parts: tuple[dict, dict]) -> StateGrid:
+def worker_grid(run: Run, parts: tuple[dict, dict]) -> StateGrid:
+    """The grid of :func:`grid_parts` again, on a worker, over ``run``'s task."""
     axes, fixed = parts
     return StateGrid(axes, fixed, run.state_variables)
 
@@ -68,16 +68,9 @@ def on_worker(threads: int | None = None):
     in the task's own thread, not submitted back to the cluster (a single-threaded worker
     waiting on its own cluster would wait forever); torch uses ``threads`` threads."""
     import dask
-    import torch
 
-    before = torch.get_num_threads()
-    with dask.config.set(scheduler="synchronous"):
-        if threads is not None:
-            torch.set_num_threads(int(threads))
-        try:
-            yield
-        finally:
-            torch.set_num_threads(before)
+    with dask.config.set(scheduler="synchronous"), torch_threads(threads):
+        yield
 
 
 def on_client():
@@ -96,29 +89,8 @@ def _piece_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chun
 
     with on_worker(threads):
         run = open_run(location)
-        return measure_piece(run, index, _worker_grid(run, parts), chunk, threads, device,
+        return measure_piece(run, index, worker_grid(run, parts), chunk, threads, device,
                              tolerance=tolerance)
-
-
-def _records_task(location: str, index: np.ndarray, parts: tuple[dict, dict], chunk, threads,
-                  device) -> dict:
-    """A cluster task: :meth:`RunVolatility.from_records`, without its run (the client's is
-    put back)."""
-    from volatility.data.runs import open_run
-
-    with on_worker(threads):
-        run = open_run(location)
-        measured = RunVolatility.from_records(run, index, _worker_grid(run, parts), chunk,
-                                              threads, device)
-    return {k: v for k, v in vars(measured).items() if k != "run"}
-
-
-def _note_task(location: str, index: np.ndarray, kept: np.ndarray) -> str:
-    """A cluster task: the note of a run that keeps weights every k > 1 updates."""
-    from volatility.data.runs import open_run
-
-    with on_worker():
-        return sparse_weights_note(open_run(location), index, kept)
 
 
 def _task_updates(measures: Measures, run: Run, grid: StateGrid, chunk: int | None,
@@ -145,7 +117,7 @@ def submit_window(client, tasks: list, i: int, run: Run, kept: np.ndarray, grid:
     size = _task_updates(measures_of(run, tolerance), run, grid, chunk, task_updates, len(kept))
     for k, start in enumerate(range(0, len(kept), size)):
         tasks.append((client.submit(_piece_task, where, kept[start:start + size],
-                                    _grid_parts(grid), chunk, threads, device, tolerance,
+                                    grid_parts(grid), chunk, threads, device, tolerance,
                                     pure=False, priority=priority), i, "piece", k))
 
 
@@ -157,57 +129,18 @@ def window_from_pieces(run: Run, kept: np.ndarray, mine: dict,
     return RunVolatility.from_pieces(run, kept, pieces, tolerance)
 
 
-def measure_on_cluster(client, all_runs: list[Run], grid: StateGrid, window: Window,
-                        min_step: int, chunk, threads, device, source: str, progress: bool,
-                        task_updates: int | None) -> tuple[list[RunVolatility], list[dict]]:
-    """:func:`analyze`'s loop over runs as tasks on ``client``'s cluster: the windows are
-    chosen here (:func:`plan_window`, as the serial path does), every run or piece of a window is
-    measured on a worker and the pieces are merged here (:meth:`RunVolatility.from_pieces`)."""
-    threads = 1 if threads is None else threads
-    parts = _grid_parts(grid)
-    planned: dict[int, WindowPlan] = {}
-    left_out: list[dict] = []
-    tasks: list[tuple[Any, int, str, int]] = []  # (future, run, kind, piece)
-    for i, run in enumerate(all_runs):
-        try:
-            plan = planned[i] = plan_window(run, grid, window, min_step, source)
-        except (NeverSolvedError, EmptyWindowError) as error:
-            left_out.append(left_out_entry(run, error))
-            continue
-        where = location_of(run)
-        priority = run.ensemble_size * len(plan.kept)  # the largest first: a short tail
-        if plan.records:
-            tasks.append((client.submit(_records_task, where, plan.index, parts, chunk,
-                                        threads, device, pure=False, priority=priority),
-                          i, "records", 0))
-            continue
-        submit_window(client, tasks, i, run, plan.kept, grid, chunk, threads, device,
-                      task_updates)
-        if plan.sparse:
-            tasks.append((client.submit(_note_task, where, plan.index, plan.kept, pure=False,
-                                        priority=priority), i, "note", 0))
-    results = gather(client, tasks, all_runs, progress)
-    measured = []
-    for i, run in enumerate(all_runs):
-        if i not in planned:
-            continue
-        mine = results[i]
-        if planned[i].records:
-            measured.append(_attach(run, mine["records"][0]))
-            continue
-        one = window_from_pieces(run, planned[i].kept, mine)
-        if planned[i].sparse:
-            one.notes.append(mine["note"][0])
-        measured.append(one)
-    return measured, left_out
+@contextlib.contextmanager
+def cluster(client=None, workers: int | None = None, scheduler: str | None = None):
+    """``client``, else one of :func:`agents.core.cluster.cluster_client` (``workers`` local
+    processes, or the ``scheduler``'s cluster) for the block; the client's own reads of dask
+    arrays stay here meanwhile (:func:`on_client`)."""
+    with contextlib.ExitStack() as stack:
+        if client is None:
+            from agents.core.cluster import cluster_client
 
-
-def _attach(run: Run, state: dict) -> RunVolatility:
-    """A :class:`RunVolatility` from a worker's attributes and the client's ``run``."""
-    measured = RunVolatility.__new__(RunVolatility)
-    vars(measured).update(state)
-    measured.run = run
-    return measured
+            client = stack.enter_context(cluster_client(workers, scheduler))
+        stack.enter_context(on_client())  # after the client, which sets itself as default
+        yield client
 
 
 def gather(client, tasks: list, all_runs: list[Run], progress: bool) -> dict:

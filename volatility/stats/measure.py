@@ -1,12 +1,16 @@
 """One run's window measured: :class:`RunVolatility` (decision changes, change fraction,
 majority size, churn, the final Q surface) from its weights or decision records, piece by piece
-(:func:`measure_piece`, :meth:`RunVolatility.from_pieces`), and which updates a window holds
-(:func:`plan_window`). :mod:`volatility.stats.analysis` averages these over reruns; the cluster
-path (:mod:`volatility.stats.cluster_analysis`) measures the pieces on workers."""
+(:func:`measure_piece`, :meth:`RunVolatility.from_pieces`) through a space's :class:`Measures`,
+and what a space's analysis of a folder is made of (:class:`SpaceAnalysis`).
+:mod:`volatility.stats.analysis` runs it for every space; the cluster path
+(:mod:`volatility.stats.cluster_analysis`) measures the pieces on workers."""
 
 from __future__ import annotations
 
+import json
+from collections.abc import Iterator
 from dataclasses import dataclass
+from importlib import import_module
 from typing import Any
 
 import numpy as np
@@ -15,28 +19,83 @@ import xarray as xr
 from volatility.data.grid import StateGrid
 from volatility.data.records import printable
 from volatility.data.runs import Run
-from volatility.data.windows import (
-    SOLVED_MIN_STEP,
-    NeverSolvedError,
-    Window,
-    select_window,
-    with_weights,
-)
-from volatility.stats.continuous import BoxMeasures
-from volatility.stats.decide import DiscreteMeasures, DiscreteRecordMeasures, Measures
-from volatility.stats.metrics import SOURCES
-from volatility.stats.qvalues import iter_q_values
+from volatility.data.windows import NeverSolvedError
 
-__all__ = ["Measures", "RunVolatility", "Totals", "MEASURES", "measures_of", "analyze_run",
-           "records_grid_problem", "WindowPiece", "measure_piece", "WindowPlan", "plan_window",
-           "left_out_entry", "sparse_weights_note"]
+__all__ = ["Measures", "RunVolatility", "Totals", "MEASURES", "measures_of", "WindowPiece",
+           "measure_piece", "left_out_entry", "SpaceAnalysis", "check_configs"]
+
+
+class Measures:
+    """The per-space parts of the measuring engine (:func:`measure_piece`): what a decision
+    is from the evaluated values, when it changed, what the crowd's agreement is, and what the
+    last update leaves. One subclass per decision space, in :data:`MEASURES`."""
+
+    values_name: tuple[str, str, str] = ("Q is", "agreement", "final values")
+    """The note's words: the values evaluated, the agreement, the final values."""
+    exact_pieces: bool = True
+    """Whether pieces of a window measured apart merge into the one-pass result bit for bit
+    (integer counts do; float sums only in one pass): else a cluster measures a run's window
+    as one task."""
+
+    def values_per_update(self, run: Run, grid: StateGrid) -> int:
+        """How many values one update evaluates on ``grid``."""
+        raise NotImplementedError
+
+    def chunk_updates(self, run: Run, grid: StateGrid, chunk: int | None) -> int:
+        """The updates of one chunk of :meth:`chunks` (``chunk`` if given)."""
+        raise NotImplementedError
+
+    def chunks(self, run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None,
+               threads: int | None, device: str | None) -> Iterator[Any]:
+        """The evaluated values of ``index`` on ``grid``, a chunk of updates at a time."""
+        raise NotImplementedError
+
+    def finite(self, values: Any) -> np.ndarray:
+        """Per update of a chunk: whether everything that decides is finite on every cell."""
+        raise NotImplementedError
+
+    def decide(self, values: Any) -> xr.DataArray:
+        """The decisions of a chunk (along ``update``)."""
+        raise NotImplementedError
+
+    def compare(self, decisions: xr.DataArray
+                ) -> tuple[np.ndarray, xr.DataArray, dict[str, np.ndarray]]:
+        """Along ``update``: per pair and cell whether the decision changed (bool, ``update``
+        first), a per-cell template (no ``update``), and per-pair values summed over the
+        counted pairs (:attr:`RunVolatility.pair_means`)."""
+        raise NotImplementedError
+
+    def agreement(self, values: Any, decisions: xr.DataArray, ok: np.ndarray
+                  ) -> tuple[Any, Any]:
+        """The crowd's agreement summed over the chunk's finite updates ``ok``, and what it
+        is divided by."""
+        raise NotImplementedError
+
+    def mean_agreement(self, total: Any, count: Any) -> Any:
+        """The agreement's mean over the window's finite updates."""
+        raise NotImplementedError
+
+    def final(self, values: Any) -> dict:
+        """What the last update of a chunk leaves (the window's final surfaces)."""
+        raise NotImplementedError
+
+    def update_curves(self, values: Any, ok: np.ndarray) -> dict[str, np.ndarray]:
+        """Per update of a chunk, the curves this space keeps (:attr:`RunVolatility.curves`;
+        none by default)."""
+        return {}
+
+    def pair_curves(self, per_pair: dict[str, np.ndarray], valid: np.ndarray
+                    ) -> dict[str, np.ndarray]:
+        """Per pair, the curves this space keeps from :meth:`compare`'s per-pair values
+        (``valid``: the pairs counted; none by default)."""
+        return {}
 
 
 class RunVolatility:
     """One run's window, measured: what :func:`analyze` averages over reruns.
 
     The same for every decision space (the per-space parts are a :class:`Measures`:
-    :class:`DiscreteMeasures`, :class:`volatility.stats.continuous.BoxMeasures`):
+    :class:`volatility.stats.discrete.DiscreteMeasures`, :class:`volatility.stats.box.BoxMeasures`):
     :attr:`decision_changes` (per cell, the update pairs whose decision changed),
     :attr:`change_fraction` (over the pairs counted), :attr:`agreement` (the crowd's agreement
     per cell, a mean over the updates: the majority size, or the critics' std), :attr:`churn`
@@ -51,8 +110,9 @@ class RunVolatility:
     counted) and have NaN churn, and the updates are left out of the agreement. The final
     values are the last update's, whatever they hold.
 
-    :meth:`from_records` measures the same from a run's decision records on its probe grid,
-    every update of the window (:attr:`source` says which: ``weights`` or ``records``).
+    :func:`volatility.stats.discrete.from_records` measures the same from a run's decision
+    records on its probe grid, every update of the window (:attr:`source` says which:
+    ``weights`` or ``records``).
     """
 
     source = "weights"
@@ -138,37 +198,6 @@ class RunVolatility:
         self.notes: list[str] = ([self._non_finite_note(n, measures.values_name)]
                                  if self.non_finite.size else [])
 
-    @classmethod
-    def from_records(cls, run: Run, index: np.ndarray, grid: StateGrid,
-                     chunk: int | None = None, threads: int | None = None,
-                     device: str | None = None) -> RunVolatility:
-        """The window ``index`` measured from the run's decision records on ``grid`` (its
-        records' grid: :func:`records_grid_problem` is ``None``): decision changes, change
-        fraction, majority size and churn over every update of the window, the decision
-        being the recorded vote (:func:`volatility.stats.metrics.recorded_decisions`);
-        ``q_final`` from the last update of the window whose weights are kept (a note says
-        which)."""
-        self = cls(run, index, grid, measures=DiscreteRecordMeasures(grid))
-        self.source = "records"
-        n = len(index)
-        kept = run.weight_updates
-        with_weights = index[np.isin(index, kept)]
-        last = int(with_weights[-1]) if with_weights.size else int(kept[kept <= index[-1]][-1])
-        self.final = DiscreteMeasures().final(
-            next(iter_q_values(run, grid, [last], chunk, threads, device)))
-        where = ("the window's last update" if last == index[-1] else
-                 "the last update of the window with weights" if with_weights.size else
-                 "the last update with weights before the window ends")
-        self.notes = [f"{printable(run.name)}: decision changes, majority size and churn over "
-                      f"all {n} updates of the window from its decision records on its probe "
-                      f"grid (the learner's recorded vote); the final Q surface is update "
-                      f"{last}'s (step {int(run.steps[last])}), {where}, evaluated from its "
-                      "weights"]
-        if not np.isfinite(self.q_final.values).all():
-            self.notes.append(f"{printable(run.name)}: Q is not finite (NaN or inf) on the grid "
-                              f"at update {last}, the final Q surface")
-        return self
-
     def _non_finite_note(self, n: int, what: tuple[str, str, str]) -> str:
         values, agreement, final = what
         bad = self.non_finite
@@ -183,13 +212,16 @@ class RunVolatility:
                 f"{n - 1}) and have no churn.{last}")
 
 
-MEASURES: dict[str, type[Measures]] = {"discrete": DiscreteMeasures, "box": BoxMeasures}
-"""The measuring engine's per-space parts, by ``action_space.kind``."""
+MEASURES: dict[str, str] = {"discrete": "volatility.stats.discrete:DiscreteMeasures",
+                            "box": "volatility.stats.box:BoxMeasures"}
+"""The measuring engine's per-space parts, by ``action_space.kind``: ``module:class`` of a
+:class:`Measures` (each space's module builds on this engine, so it is named, not imported)."""
 
 
 def measures_of(run: Run, tolerance: float | None = None) -> Measures:
     """The :class:`Measures` of ``run``'s decision space (``tolerance``: a box's move)."""
-    return MEASURES[run.decision_space.kind](run, tolerance)
+    module, name = MEASURES[run.decision_space.kind].split(":")
+    return getattr(import_module(module), name)(run, tolerance)
 
 
 class Totals:
@@ -322,102 +354,63 @@ def extend(curves: dict[str, list[np.ndarray]], more: dict[str, list[np.ndarray]
         curves.setdefault(name, []).extend(parts)
 
 
-def records_grid_problem(run: Run, grid: StateGrid, index: np.ndarray | None = None
-                         ) -> str | None:
-    """Why ``run``'s decision records cannot give its maps on ``grid`` (at the updates
-    ``index``), or ``None`` when they can: the run declares its records' grid
-    (``decision_records.grid``), it is ``grid``, the probe states are its states, and every
-    update asked for has a record."""
-    if run.decision_records is None:
-        return f"{run.name} keeps no decision records"
-    recorded = StateGrid.of_records(run)
-    if recorded is None:
-        return f"{run.name}'s decision records declare no grid (decision_records.grid)"
-    if not grid.same_as(recorded):
-        return (f"the grid {grid.spec} ({grid.fixed_spec}) is not {run.name}'s records' grid "
-                f"{recorded.spec} ({recorded.fixed_spec})")
-    probe = np.asarray(run.decision_records["probe_state"].values, dtype=np.float32)
-    states = grid.states().reshape(-1, len(grid.state_variables)).astype(np.float32)
-    if probe.shape != states.shape or not np.array_equal(probe, states):
-        return (f"{run.name}'s probe states are not the states of the grid its records "
-                "declare")
-    if index is not None:
-        recorded_updates = np.asarray(run.decision_records["update"].values, dtype=np.int64)
-        missing = ~np.isin(index, recorded_updates)
-        if missing.any():
-            return (f"update {int(index[missing][0])} of {run.name}'s window has no decision "
-                    "record")
-    return None
+class SpaceAnalysis:
+    """What :func:`volatility.stats.analysis.analyze` does for one decision space; the flow is
+    one for all: the runs checked and the grid chosen (the constructor), each run's window
+    planned (:meth:`plan`; NeverSolvedError/EmptyWindowError leave the run out), measured here
+    (:meth:`measure`) or as cluster tasks (:meth:`submit`, then :meth:`from_tasks`), and the
+    measured runs assembled into ``volatility.nc`` by
+    :func:`volatility.stats.assemble.assemble` from this space's variables and notes
+    (:data:`volatility.stats.assemble.VARIABLES`) and :attr:`title`. One subclass per space,
+    in :data:`volatility.stats.analysis.ANALYSES`."""
+
+    kind = ""
+    """The ``action_space.kind`` analysed."""
+    title = ""
+    """The Dataset's ``title``."""
+    unit = "run"
+    """What the serial progress bar counts (:meth:`work` of each plan)."""
+    grid: StateGrid
+
+    def __init__(self, runs: list[Run], grid: StateGrid | None, tolerance: float | None,
+                 min_step: int, source: str):
+        raise NotImplementedError
+
+    def plan(self, run: Run, window) -> Any:
+        """Which updates of ``run`` the window holds, and where they are read from."""
+        raise NotImplementedError
+
+    def work(self, plan: Any) -> int:
+        """The progress bar's steps of measuring ``plan``."""
+        return 1
+
+    def measure(self, run: Run, plan: Any, chunk, threads, device, bar) -> Any:
+        """One run's window measured here (``bar`` advanced by :meth:`work`)."""
+        raise NotImplementedError
+
+    def submit(self, client, tasks: list, i: int, run: Run, plan: Any, chunk, threads, device,
+               task_updates: int | None) -> None:
+        """The tasks measuring ``run``'s window on ``client``'s cluster, appended to ``tasks``
+        as ``(future, i, kind, piece)`` (:func:`volatility.stats.cluster_analysis.gather`)."""
+        raise NotImplementedError
+
+    def from_tasks(self, run: Run, plan: Any, mine: dict) -> Any:
+        """One run's window from its gathered task results ``mine``."""
+        raise NotImplementedError
 
 
-@dataclass(frozen=True)
-class WindowPlan:
-    """How one run's window is measured: from its decision records (every update of
-    ``index``), or from its weights at the updates ``kept`` (``sparse``: fewer than ``index``,
-    a run keeping weights every k > 1 updates)."""
-
-    index: np.ndarray
-    records: bool
-    kept: np.ndarray
-    sparse: bool
-
-
-def plan_window(run: Run, grid: StateGrid, window: Window, min_step: int,
-                source: str) -> WindowPlan:
-    """The window of ``run`` and where its decisions come from (raises
-    :class:`NeverSolvedError`/:class:`EmptyWindowError`; ValueError for ``source``)."""
-    if source not in SOURCES:
-        raise ValueError(f"source {source!r}: use one of {', '.join(SOURCES)}")
-    index = select_window(run, window, min_step)
-    if source != "weights":
-        problem = records_grid_problem(run, grid, index)
-        if problem is None:
-            return WindowPlan(index, True, index, False)
-        if source == "records":
-            raise ValueError(f"{problem}: its decision records cannot give the maps (use "
-                             "source='weights', or the records' grid)")
-    kept = with_weights(run, index, window)
-    return WindowPlan(index, False, kept, kept is not index)
-
-
-def analyze_run(run: Run, grid: StateGrid | None = None, window: Window = "solved",
-                min_step: int = SOLVED_MIN_STEP, chunk: int | None = None,
-                threads: int | None = None, device: str | None = None,
-                source: str = "auto") -> RunVolatility:
-    """Measure one run's window (raises :class:`NeverSolvedError`/:class:`EmptyWindowError`).
-
-    ``source``: ``auto`` reads the decisions from the run's decision records when they were
-    made on ``grid`` (``decision_records.grid``, the default grid of such a run: every update of
-    the window, :meth:`RunVolatility.from_records`), else from the weights; ``weights`` or
-    ``records`` choose (``records`` raises ValueError where they cannot serve). On the weights
-    path, a run that keeps its weights only every ``checkpoint_every`` > 1 updates is measured
-    on the grid at the window's updates that have weights; its decision records, where it keeps
-    them, give the change fraction on its probe states over every update of the window (a
-    note)."""
-    grid = grid or StateGrid(state_variables=run.state_variables)
-    plan = plan_window(run, grid, window, min_step, source)
-    if plan.records:
-        return RunVolatility.from_records(run, plan.index, grid, chunk, threads, device)
-    measured = RunVolatility(run, plan.kept, grid, chunk, threads, device)
-    if plan.sparse:
-        measured.notes.append(sparse_weights_note(run, plan.index, plan.kept))
-    return measured
-
-
-def sparse_weights_note(run: Run, index: np.ndarray, kept: np.ndarray) -> str:
-    """What the grid maps of a run with sparse weights are, and what its records say."""
-    from volatility.stats.metrics import change_fraction, probe_decisions
-
-    note = (f"{printable(run.name)} keeps weights every {run.checkpoint_every} updates: its grid "
-            f"maps use the {kept.size} of the window's {index.size} updates that have them "
-            f"(decisions {run.checkpoint_every} updates apart)")
-    if run.decision_records is None:
-        return note + "; it keeps no decision records"
-    probe = probe_decisions(run, index, source="records")
-    fraction = float(change_fraction(probe["decision"]).mean())
-    return (note + f"; on its {probe.sizes['state']} probe states its decision records give a "
-            f"mean change fraction of {fraction:.4f} over all {index.size} updates "
-            "(vol.probe_decisions)")
+def check_configs(runs: list[Run], key, ignore: tuple[str, ...]) -> None:
+    """One configuration per ensemble size (``key(run, config)`` of the run's config without
+    ``ignore``), else the means over reruns would mix them: a one-line ValueError."""
+    configs: dict[int, set] = {}
+    for run in runs:
+        config = {k: v for k, v in run.config.items() if k not in ignore}
+        configs.setdefault(run.ensemble_size, set()).add(key(run, json.dumps(
+            config, sort_keys=True, default=str)))
+    mixed = [size for size, keys in configs.items() if len(keys) > 1]
+    if mixed:
+        raise ValueError(f"the runs with ensemble size {mixed[0]} come from more than one "
+                         "configuration; analyse each configuration's folder separately")
 
 
 def left_out_entry(run: Run, error: Exception) -> dict:

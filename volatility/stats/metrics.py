@@ -27,6 +27,9 @@ from volatility.data.runs import Run
 from volatility.stats.qvalues import Updates, q_values_at_states, resolve_updates
 
 __all__ = [
+    "check_dims",
+    "record_rows",
+    "read_records",
     "greedy_actions",
     "probe_decisions",
     "recorded_decisions",
@@ -47,7 +50,8 @@ _VOTE_BLOCK = 1 << 22
 # --- decisions --------------------------------------------------------------------------------
 
 
-def _check_dims(q: xr.DataArray, *dims: str) -> None:
+def check_dims(q: xr.DataArray, *dims: str) -> None:
+    """ValueError unless ``q`` has every dimension of ``dims``."""
     missing = [d for d in dims if d not in q.dims]
     if missing:
         raise ValueError(f"expected a DataArray with dimensions {', '.join(dims)}; it lacks "
@@ -97,7 +101,7 @@ def greedy_actions(q: xr.DataArray | Run, states: np.ndarray | None = None,
             return probe_decisions(run, updates, source=source)["greedy_action"]
         values = q_values_at_states(run, states, updates)
         return greedy_actions(values)
-    _check_dims(q, "action")
+    check_dims(q, "action")
     index = _greedy(q)
     return index.copy(data=_action_values(q)[index.values]).rename("greedy_action").assign_attrs(
         long_name="greedy action")
@@ -133,7 +137,7 @@ def _probe_coords(run: Run, index: np.ndarray, steps: np.ndarray, probe: np.ndar
     return coords
 
 
-def _record_rows(run: Run, index: np.ndarray) -> np.ndarray:
+def record_rows(run: Run, index: np.ndarray) -> np.ndarray:
     """The rows of ``decisions.zarr`` holding the updates ``index`` (ValueError if one has
     none)."""
     kept = np.asarray(run.decision_records["update"].values, dtype=np.int64)
@@ -146,15 +150,22 @@ def _record_rows(run: Run, index: np.ndarray) -> np.ndarray:
     return rows
 
 
+def read_records(run: Run, index: np.ndarray, rows: np.ndarray | None = None) -> xr.Dataset:
+    """The decision records of the updates ``index`` (at ``rows``, default
+    :func:`record_rows`): a plain zarr slice where the rows are consecutive. Every space's
+    probe reader reads through it (:func:`probe_decisions`,
+    :func:`volatility.stats.box.probe_policy`)."""
+    rows = record_rows(run, index) if rows is None else rows
+    selection: slice | np.ndarray = rows
+    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+        selection = slice(int(rows[0]), int(rows[0]) + rows.size)
+    return run.decision_records.isel(update=selection)
+
+
 def _from_records(run: Run, index: np.ndarray, rows: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Recorded greedy indices ``[U, M, P]``, steps ``[U]`` and decision indices ``[U, P]``."""
-    records = run.decision_records
-    rows = _record_rows(run, index) if rows is None else rows
-    selection: slice | np.ndarray = rows
-    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
-        selection = slice(int(rows[0]), int(rows[0]) + rows.size)  # a plain zarr slice
-    part = records.isel(update=selection)
+    part = read_records(run, index, rows)
     greedy = np.asarray(part["greedy"].values, dtype=np.int64)
     steps = np.asarray(part["step"].values, dtype=np.int64)
     if "decision" in part:  # the vote as the learner cast it
@@ -183,7 +194,7 @@ def recorded_decisions(run: Run, updates: Updates = None, chunk: int | None = No
         index = np.asarray(records["update"].values, dtype=np.int64)
     else:
         index = resolve_updates(run, updates)
-    rows = _record_rows(run, index)
+    rows = record_rows(run, index)
     per_update = 8 * records.sizes["probe"] * (run.ensemble_size + 1)
     size = int(chunk) if chunk else max(1, (32 << 20) // per_update)
     for start in range(0, len(index), size):
@@ -271,7 +282,7 @@ def ensemble_decision(q: xr.DataArray) -> xr.DataArray:
     (:func:`agents.algorithms.crowdq.vote`).
     ``member`` and ``action`` dimensions removed.
     """
-    _check_dims(q, "member", "action")
+    check_dims(q, "member", "action")
     ordered = q.transpose(..., "member", "action")
     index = _decision_index(ordered)
     return _result(_without(ordered, "member", "action"), _action_values(q)[index], "decision",
@@ -283,7 +294,7 @@ def majority_size(q: xr.DataArray, decision: xr.DataArray | None = None) -> xr.D
 
     ``decision`` is :func:`ensemble_decision` of ``q`` when already at hand (saves a vote).
     """
-    _check_dims(q, "member", "action")
+    check_dims(q, "member", "action")
     if decision is None:
         decision = ensemble_decision(q)
     greedy = _greedy(q)
@@ -301,7 +312,7 @@ def majority_size(q: xr.DataArray, decision: xr.DataArray | None = None) -> xr.D
 
 def _changed(decisions: xr.DataArray, dim: str) -> xr.DataArray:
     """Whether each element differs from the previous one along ``dim`` (from the second on)."""
-    _check_dims(decisions, dim)
+    check_dims(decisions, dim)
     n = decisions.sizes[dim]
     if n < 2:
         raise ValueError(f"need at least two entries along {dim!r} to see a change, got {n}")

@@ -14,6 +14,7 @@ import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,7 +25,8 @@ from volatility.data.runs import Run
 
 __all__ = ["q_values", "iter_q_values", "q_values_at_states", "resolve_updates", "Updates",
            "CHUNK_BYTES", "uses_fast_grid", "grid_working_set_bytes", "check_grid_budget",
-           "memory_budget_bytes", "MEMORY_BUDGET_GIB", "MEMORY_ENV"]
+           "memory_budget_bytes", "MEMORY_BUDGET_GIB", "MEMORY_ENV", "model_chunks", "grid_coords",
+           "chunk_updates", "analysis_device", "torch_threads"]
 
 Updates = int | slice | Sequence[int] | np.ndarray | None
 CHUNK_BYTES = 128 << 20
@@ -198,6 +200,18 @@ def uses_fast_grid(run: Run) -> bool:
 
 
 @contextmanager
+def torch_threads(threads: int | None):
+    """torch on ``threads`` threads for the block (``None``: as it is), restored after."""
+    before = torch.get_num_threads()
+    try:
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextmanager
 def _worker_pool(workers: int) -> Iterator[ThreadPoolExecutor | None]:
     """``workers`` threads that each run torch on one intra-op thread (``None`` for one worker).
 
@@ -234,21 +248,28 @@ def analysis_device(device: str | torch.device | None) -> torch.device:
     return chosen
 
 
-def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None,
-                 threads: int | None, device: str | torch.device | None = None
-                 ) -> Iterator[tuple[int, int, torch.Tensor]]:
-    """``(start, stop, q)`` for consecutive pieces of ``index``; ``q`` is ``[c, M, A, n2, n1]``
-    (on the CPU). On a GPU every chunk goes through the decision model's general path."""
+def model_chunks(run: Run, index: np.ndarray, size: int, states: np.ndarray | None = None,
+                 threads: int | None = None, device: str | torch.device | None = None,
+                 evaluate: str = "update_values", grid: StateGrid | None = None
+                 ) -> Iterator[tuple[int, int, Any]]:
+    """``(start, stop, values)`` for consecutive pieces of ``size`` updates of ``index``: the
+    decision model's ``evaluate`` (``update_values``: Q; the actor and critics'
+    ``policy_values``: a tuple) at ``states`` ``[P, S]`` (default the cells of ``grid``), on
+    the CPU. The one streaming of a decision model's values: every space's
+    (:func:`iter_q_values`, :func:`q_values_at_states`,
+    :func:`volatility.stats.box.iter_policy_values`, ``probe_policy``). Q over a grid of a
+    model with ``fast_grid``, on the CPU, takes the fast path, the networks split between
+    ``threads`` workers (``[c * M, A, n2, n1]`` then)."""
     device = analysis_device(device)
-    grid.check(run.state_variables)
+    if grid is not None:
+        grid.check(run.state_variables)
+        states = grid.states().reshape(-1, len(run.state_variables))
     model = run.decision_model
-    members, n_actions = run.ensemble_size, len(run.actions)
-    n2, n1 = grid.shape
-    size = chunk_updates(4 * members * n_actions * n2 * n1, chunk, run)
-    fast = uses_fast_grid(run) and device.type == "cpu"
+    members = run.ensemble_size
+    fast = (grid is not None and evaluate == "update_values" and uses_fast_grid(run)
+            and device.type == "cpu")
     # float32, as the probe states of decision records are stored (a cnn renders from these)
-    states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
-                          dtype=torch.float32, device=device)
+    states = torch.tensor(np.asarray(states), dtype=torch.float32, device=device)
     workers = torch.get_num_threads() if threads is None else int(threads)
     if workers < 1:
         raise ValueError("threads must be >= 1")
@@ -258,24 +279,43 @@ def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None
             c = stop - start
             if not fast:  # the members' shared arrays (a cnn's trunk) once per update
                 params = run.parameters(index[start:stop], broadcast=False)
-                q = model.update_values([p.to(device) for p in params], states).cpu()
+                out = getattr(model, evaluate)([p.to(device) for p in params], states)
+                yield start, stop, (tuple(v.cpu() for v in out) if isinstance(out, tuple)
+                                    else out.cpu())
+                continue
+            params = run.parameters(index[start:stop])
+            flat = [p.reshape(c * p.shape[1], *p.shape[2:]) for p in params]
+            q = torch.empty(c * members, len(run.actions), *grid.shape, dtype=torch.float32)
+            bounds = np.linspace(0, c * members, min(workers, c * members) + 1).astype(int)
+            pieces = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+            def piece(ab: tuple[int, int], flat=flat, q=q) -> None:
+                a, b = ab
+                model.grid_values([p[a:b] for p in flat], grid, q[a:b])
+
+            if pool is None:
+                for ab in pieces:
+                    piece(ab)
             else:
-                params = run.parameters(index[start:stop])
-                flat = [p.reshape(c * p.shape[1], *p.shape[2:]) for p in params]
-                q = torch.empty(c * members, n_actions, n2, n1, dtype=torch.float32)
-                bounds = np.linspace(0, c * members, min(workers, c * members) + 1).astype(int)
-                pieces = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+                list(pool.map(piece, pieces))
+            yield start, stop, q
 
-                def piece(ab: tuple[int, int], flat=flat, q=q) -> None:
-                    a, b = ab
-                    model.grid_values([p[a:b] for p in flat], grid, q[a:b])
 
-                if pool is None:
-                    for ab in pieces:
-                        piece(ab)
-                else:
-                    list(pool.map(piece, pieces))
-            yield start, stop, q.reshape(c, members, n_actions, n2, n1)
+def _grid_chunks(run: Run, grid: StateGrid, index: np.ndarray, chunk: int | None,
+                 threads: int | None, device: str | torch.device | None = None
+                 ) -> Iterator[tuple[int, int, torch.Tensor]]:
+    """Q's :func:`model_chunks`, ``chunk`` updates at a time (default about
+    :data:`CHUNK_BYTES`)."""
+    n2, n1 = grid.shape
+    size = chunk_updates(4 * run.ensemble_size * len(run.actions) * n2 * n1, chunk, run)
+    for start, stop, q in model_chunks(run, index, size, None, threads, device, grid=grid):
+        yield start, stop, q.reshape(stop - start, run.ensemble_size, len(run.actions), n2, n1)
+
+
+def grid_coords(grid: StateGrid) -> dict:
+    """The coordinates of a grid's two axes (values, units, long names)."""
+    return {name: (name, values, {"units": grid.units(name), "long_name": name})
+            for name, values in grid.coords.items()}
 
 
 # --- the public functions ---------------------------------------------------------------------
@@ -287,9 +327,8 @@ def _grid_coords(run: Run, grid: StateGrid, index: np.ndarray) -> dict:
         "step": ("update", run.steps[index]),
         "member": ("member", np.arange(run.ensemble_size)),
         "action": ("action", _action_coord(run.actions)),
+        **grid_coords(grid),
     }
-    for name, values in grid.coords.items():
-        coords[name] = (name, values, {"units": grid.units(name), "long_name": name})
     return coords
 
 
@@ -356,14 +395,10 @@ def q_values_at_states(run: Run, states: np.ndarray, updates: Updates = None,
         raise ValueError(f"states must be [n, {len(run.state_variables)}] "
                          f"({', '.join(run.state_variables)}), got {tuple(states_t.shape)}")
     index = resolve_updates(run, updates)
-    model = run.decision_model
     members, n_actions, n_states = run.ensemble_size, len(run.actions), states_t.shape[0]
     size = chunk_updates(4 * members * n_actions * n_states, chunk, run)
     out = np.empty((len(index), members, n_actions, n_states), dtype=np.float32)
-    for start in range(0, len(index), size):
-        stop = min(start + size, len(index))
-        params = run.parameters(index[start:stop], broadcast=False)
-        q = model.update_values(params, states_t)
+    for start, stop, q in model_chunks(run, index, size, states_t.numpy()):
         out[start:stop] = q.reshape(stop - start, members, n_actions, n_states).numpy()
     coords = {"update": index, "step": ("update", run.steps[index]),
               "member": np.arange(members), "action": _action_coord(run.actions),

@@ -20,8 +20,7 @@ from torch import nn
 import volatility as vol
 from agents.core.integrity import check_run
 from volatility.data.records import RunError
-from volatility.stats import continuous as cont
-from volatility.stats import continuous_analysis as cont_analysis
+from volatility.stats import box as vb
 
 torch.set_num_threads(1)
 
@@ -222,7 +221,7 @@ def test_action_change_is_the_euclidean_norm_of_consecutive_differences():
     # update x action_dim x probe: probe 0 moves (3, 4) then (0, 0); probe 1 moves (1, 0), (0, 2)
     actions = da([[[0, 1], [0, 1]], [[3, 2], [4, 1]], [[3, 2], [4, 3]]],
                  ("update", "action_dim", "probe"), update=[5, 6, 7])
-    change = cont.action_change(actions)
+    change = vb.action_change(actions)
     assert change.dims == ("update", "probe")
     assert change["update"].values.tolist() == [5, 6, 7]
     assert np.isnan(change.values[0]).all()  # the first update has no predecessor
@@ -230,39 +229,39 @@ def test_action_change_is_the_euclidean_norm_of_consecutive_differences():
     # any order of the dimensions, any state dims (a grid's two)
     grid = actions.rename(probe="x").expand_dims(y=2).transpose("x", "action_dim", "y",
                                                                 "update")
-    np.testing.assert_allclose(cont.action_change(grid).transpose("update", "y", "x").values[1:,
+    np.testing.assert_allclose(vb.action_change(grid).transpose("update", "y", "x").values[1:,
                                0], [[5.0, 1.0], [0.0, 2.0]])
 
 
 def test_moves_and_moved_fraction_count_changes_strictly_above_the_tolerance():
     changes = da([[np.nan, np.nan, np.nan], [0.5, 0.1, 0.2], [0.05, np.nan, 0.3]],
                  ("update", "probe"), update=[0, 1, 2])
-    fraction = cont.moved_fraction(changes, tolerance=0.1)
+    fraction = vb.moved_fraction(changes, tolerance=0.1)
     assert np.isnan(fraction.values[0])                    # no finite change at update 0
     np.testing.assert_allclose(fraction.values[1:], [2 / 3, 1 / 2])  # 0.1 is not above 0.1
-    assert cont.moves(changes, 0.1).values.tolist() == [1, 0, 2]
-    assert cont.moves(changes, 0.0).values.tolist() == [2, 1, 2]
+    assert vb.moves(changes, 0.1).values.tolist() == [1, 0, 2]
+    assert vb.moves(changes, 0.0).values.tolist() == [2, 1, 2]
     changes.attrs["tolerance"] = 0.25                        # the default the records carry
-    assert cont.moves(changes).values.tolist() == [1, 0, 1]
+    assert vb.moves(changes).values.tolist() == [1, 0, 1]
     with pytest.raises(ValueError, match="give the tolerance"):
-        cont.moved_fraction(changes.assign_attrs(tolerance=None).drop_attrs())
+        vb.moved_fraction(changes.assign_attrs(tolerance=None).drop_attrs())
     with pytest.raises(ValueError, match=">= 0"):
-        cont.moves(changes, -1.0)
+        vb.moves(changes, -1.0)
 
 
 def test_default_tolerance_is_five_percent_of_the_mean_action_range():
-    assert cont.default_tolerance([-1] * 4, [1] * 4) == pytest.approx(0.1)  # BipedalWalker
-    assert cont.default_tolerance(LOW, HIGH) == pytest.approx(0.05 * 3)
-    assert cont.TOLERANCE_FRACTION == 0.05
+    assert vb.default_tolerance([-1] * 4, [1] * 4) == pytest.approx(0.1)  # BipedalWalker
+    assert vb.default_tolerance(LOW, HIGH) == pytest.approx(0.05 * 3)
+    assert vb.TOLERANCE_FRACTION == 0.05
 
 
 def test_critic_disagreement_is_the_population_std_and_range_over_critics():
     q = da([[[1, 10], [3, 10], [5, 13]]], ("update", "member", "probe"))
-    spread = cont.critic_disagreement(q)
+    spread = vb.critic_disagreement(q)
     np.testing.assert_allclose(spread["critic_std"].values, [[np.sqrt(8 / 3), np.sqrt(2)]])
     np.testing.assert_allclose(spread["critic_range"].values, [[4.0, 3.0]])
     assert spread["critic_std"].dims == ("update", "probe")
-    single = cont.critic_disagreement(q.isel(member=[0]))  # N_e = 1: undefined, NaN
+    single = vb.critic_disagreement(q.isel(member=[0]))  # N_e = 1: undefined, NaN
     assert np.isnan(single["critic_std"].values).all()
     assert np.isnan(single["critic_range"].values).all()
     assert single["critic_std"].dims == ("update", "probe")
@@ -280,8 +279,8 @@ def test_the_model_reproduces_the_torch_nn_records_at_every_checkpoint(toy):
     run = vol.open_run(toy)
     assert run.decision_model.kind == "actor-critics" and run.decision_space.kind == "box"
     assert run.weight_updates.tolist() == [0, 3, 6]
-    evaluated = cont.probe_policy(run, source="weights")
-    recorded = cont.probe_policy(run, source="records")
+    evaluated = vb.probe_policy(run, source="weights")
+    recorded = vb.probe_policy(run, source="records")
     assert recorded.sizes == {"update": 7, "action_dim": 2, "probe": 6, "member": 3}
     at = recorded.sel(update=evaluated["update"].values)
     np.testing.assert_allclose(evaluated["action"].values, at["action"].values, atol=1e-5)
@@ -361,7 +360,7 @@ def test_records_are_named_xarray_sliced_to_the_counts(tmp_path):
     assert records.sizes["update"] == 5 and records["action"].dtype == np.float32
     assert run.steps.tolist() == [50, 60, 70, 80, 90]  # from the records (weights every 3)
     assert run.weight_updates.tolist() == [0, 3]
-    assert cont.probe_policy(run)["update"].values.tolist() == [0, 1, 2, 3, 4]
+    assert vb.probe_policy(run)["update"].values.tolist() == [0, 1, 2, 3, 4]
     assert run.actions == ()
 
 
@@ -398,7 +397,7 @@ def test_policy_maps_count_checkpoint_moves_per_cell_like_a_hand_computation(tmp
             spreads.append(q.numpy().std(0))
     actions = np.stack(actions)
     change = np.linalg.norm(np.diff(actions, axis=0), axis=-1)  # [pairs, cells]
-    tol = cont.default_tolerance(LOW, HIGH)
+    tol = vb.default_tolerance(LOW, HIGH)
     shape = grid.shape
     assert maps.attrs["pairs"] == len(run.weight_updates) - 1 == 5
     np.testing.assert_array_equal(maps["moves"].values, (change > tol).sum(0).reshape(shape))
@@ -415,10 +414,10 @@ def test_policy_maps_count_checkpoint_moves_per_cell_like_a_hand_computation(tmp
 
 def test_run_curves_stream_the_records_in_chunks_like_the_whole(toy):
     run = vol.open_run(toy)
-    whole = cont_analysis.run_curves(run, tolerance=0.3)
-    pieces = cont_analysis.run_curves(run, tolerance=0.3, chunk=2)
+    whole = vb.run_curves(run, tolerance=0.3)
+    pieces = vb.run_curves(run, tolerance=0.3, chunk=2)
     xr.testing.assert_allclose(whole, pieces)
-    records = cont.probe_policy(run)
+    records = vb.probe_policy(run)
     change = np.linalg.norm(np.diff(records["action"].values, axis=0), axis=1)  # [U-1, P]
     np.testing.assert_allclose(whole["action_change"].values[1:], change.mean(1), rtol=1e-6)
     np.testing.assert_allclose(whole["moved_fraction"].values[1:], (change > 0.3).mean(1))
@@ -436,7 +435,7 @@ def test_vol_analyze_takes_every_space_and_refuses_a_mix_in_one_line(tmp_path):
     box = vol.open_run(write_ddpg_run(tmp_path / "box", members=3, updates=6))
     ds = vol.analyze(box, progress=False)
     assert ds.attrs["kind"] == "continuous" and ds.attrs["window"] == "all"
-    assert ds.attrs["tolerance"] == pytest.approx(cont.default_tolerance(LOW, HIGH))
+    assert ds.attrs["tolerance"] == pytest.approx(vb.default_tolerance(LOW, HIGH))
     assert vol.analyze(box, progress=False, tolerance=0.2).attrs["tolerance"] == 0.2
     discrete = vol.open_runs(train_tiny_runs(tmp_path / "discrete", sizes=(1,), seeds=(0,)))
     with pytest.raises(ValueError, match=r"mix box actions .* and discrete actions"):
@@ -467,7 +466,7 @@ def test_a_non_finite_checkpoint_is_out_of_the_moves_and_of_their_pairs(tmp_path
                             for u in run.weight_updates])
     change = np.linalg.norm(np.diff(actions, axis=0), axis=-1)
     kept = [0, 3, 4]  # the pairs (0, 2), (6, 8), (8, 9)
-    moves = (change[kept] > cont.default_tolerance(LOW, HIGH)).sum(0).reshape(grid.shape)
+    moves = (change[kept] > vb.default_tolerance(LOW, HIGH)).sum(0).reshape(grid.shape)
     np.testing.assert_array_equal(maps["moves"].values, moves)
     np.testing.assert_allclose(maps["move_fraction"].values, moves / 3)
     np.testing.assert_allclose(maps["mean_action_change"].values,
@@ -487,7 +486,7 @@ def test_analyze_continuous_averages_reruns_and_leaves_one_critic_undefined(tmp_
     assert ds["ensemble_size"].values.tolist() == [1, 3]
     assert ds["update"].values.tolist() == list(range(7))  # the union; seed 0 lacks update 6
     sizes = ds["run_ensemble_size"].values
-    for name in cont_analysis.CURVES:
+    for name in vb.CURVES:
         per_run = ds[f"run_mean_{name}"].values
         for k, size in enumerate((1, 3)):
             np.testing.assert_allclose(ds[f"mean_{name}"].values[k], per_run[sizes == size].mean(),

@@ -1,7 +1,8 @@
-"""Continuous-action volatility: how a DDPG actor's actions and its critics' values move.
+"""The box decision space (:class:`volatility.data.spaces.Box`): how an actor's actions and its
+critics' values move, and the measures of the analysis of box-action runs.
 
-The continuous analogues of :mod:`volatility.stats.metrics` (``docs/analysis.md``, "DDPG runs"),
-pure functions on DataArrays with named dimensions:
+The box analogues of :mod:`volatility.stats.metrics` (``docs/analysis.md``, "DDPG runs"), pure
+functions on DataArrays with named dimensions:
 
 * action change: per update and state, ``||a_k - a_{k-1}||_2`` over ``action_dim`` (NaN for
   the first update of the sequence: it has no predecessor), :func:`action_change`;
@@ -14,39 +15,52 @@ pure functions on DataArrays with named dimensions:
 
 Reading them from a run: :func:`probe_policy` (the decision records on the probe states, or
 the weights there), :func:`iter_policy_values` (the actor and critics over a grid, a chunk of
-checkpoints at a time) and :func:`policy_maps` (the per-cell maps over the checkpoints).
+checkpoints at a time), :func:`run_curves` (per recorded update on the probe states) and
+:func:`policy_maps` (the per-cell maps over the checkpoints); :class:`BoxMeasures` and
+:class:`BoxRecordMeasures` are the measuring engine's parts of this space.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import xarray as xr
 
 from volatility.data.grid import StateGrid
-from volatility.data.records import RunError
-from volatility.data.runs import Run
+from volatility.data.records import RunError, printable
+from volatility.data.runs import Run, open_run
 from volatility.data.spaces import TOLERANCE_FRACTION, default_tolerance
-from volatility.stats.decide import Measures
-from volatility.stats.qvalues import Updates, analysis_device, resolve_updates
+from volatility.data.windows import select_window
+from volatility.stats.cluster_analysis import (
+    location_of,
+    on_worker,
+    submit_window,
+    window_from_pieces,
+)
+from volatility.stats.measure import Measures, RunVolatility, SpaceAnalysis, check_configs
+from volatility.stats.metrics import check_dims, read_records
+from volatility.stats.qvalues import (
+    Updates,
+    chunk_updates,
+    grid_coords,
+    model_chunks,
+    resolve_updates,
+    torch_threads,
+)
 
 __all__ = ["TOLERANCE_FRACTION", "default_tolerance", "action_change", "moves",
            "moved_fraction", "critic_std", "critic_range", "critic_disagreement",
            "probe_policy", "iter_policy_values", "policy_chunk", "policy_attrs", "BoxMeasures",
            "BoxRecordMeasures", "NO_MEAN",
-           "ACTION_DIM"]
+           "ACTION_DIM", "CURVES", "run_curves", "policy_maps", "maps_dataset", "record_updates",
+           "map_updates", "check_box_runs", "BoxRun", "BoxAnalysis"]
 
 ACTION_DIM = "action_dim"
 """The dimension of the action components (``decisions.zarr`` ``action``)."""
-
-
-def _check_dims(x: xr.DataArray, *dims: str) -> None:
-    missing = [d for d in dims if d not in x.dims]
-    if missing:
-        raise ValueError(f"expected a DataArray with dimensions {', '.join(dims)}; it lacks "
-                         f"{', '.join(missing)} (it has {', '.join(map(str, x.dims))})")
 
 
 def action_change(actions: xr.DataArray, dim: str = "update") -> xr.DataArray:
@@ -55,7 +69,7 @@ def action_change(actions: xr.DataArray, dim: str = "update") -> xr.DataArray:
     ``actions`` has dims ``dim`` and ``action_dim`` (and any states: ``probe``, or a grid's
     two axes). The first entry along ``dim`` has no predecessor: NaN. Float64; coordinates
     kept; attrs ``tolerance`` carried over (the default of :func:`moved_fraction`)."""
-    _check_dims(actions, dim, ACTION_DIM)
+    check_dims(actions, dim, ACTION_DIM)
     ordered = actions.transpose(dim, ACTION_DIM, ...)
     values = ordered.values.astype(np.float64)
     out = np.full((values.shape[0], *values.shape[2:]), np.nan)
@@ -75,7 +89,7 @@ def _tolerance(changes: xr.DataArray, tolerance: float | None) -> float:
         tolerance = changes.attrs.get("tolerance")
         if tolerance is None:
             raise ValueError("give the tolerance (in action units): these changes carry no "
-                             "default (volatility.stats.continuous.default_tolerance(low, high))")
+                             "default (volatility.stats.box.default_tolerance(low, high))")
     tolerance = float(tolerance)
     if not np.isfinite(tolerance) or tolerance < 0:
         raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance}")
@@ -88,7 +102,7 @@ def moves(changes: xr.DataArray, tolerance: float | None = None,
     (the analogue of :func:`volatility.stats.metrics.decision_changes`). ``changes`` from
     :func:`action_change`; ``tolerance`` in action units (default its ``tolerance`` attr). NaN
     changes (the first entry, non-finite actions) never count. Int64."""
-    _check_dims(changes, dim)
+    check_dims(changes, dim)
     tol = _tolerance(changes, tolerance)
     out = (changes > tol).sum(dim).astype(np.int64)
     out.attrs = {"long_name": f"moves larger than {tol:g} along {dim}", "tolerance": tol}
@@ -105,7 +119,7 @@ def moved_fraction(changes: xr.DataArray, tolerance: float | None = None,
     ``tolerance`` attr (:func:`probe_policy` sets :func:`default_tolerance` of the run's box).
     The fraction is over the states with a finite change: NaN for the first entry and where no
     change is finite."""
-    _check_dims(changes, dim)
+    check_dims(changes, dim)
     tol = _tolerance(changes, tolerance)
     others = [d for d in changes.dims if d != dim]
     finite = np.isfinite(changes)
@@ -118,7 +132,7 @@ def moved_fraction(changes: xr.DataArray, tolerance: float | None = None,
 
 
 def _spread(q: xr.DataArray, dim: str, how: str) -> xr.DataArray:
-    _check_dims(q, dim)
+    check_dims(q, dim)
     if q.sizes[dim] < 2:  # one critic: no crowd to disagree; NaN, not a perfect agreement
         out = xr.full_like(q.isel({dim: 0}, drop=True), np.nan, dtype=np.float64)
     elif how == "std":
@@ -170,15 +184,6 @@ def policy_attrs(run: Run) -> dict:
             "action_low": list(model.action_low), "action_high": list(model.action_high)}
 
 
-def _record_rows(records: xr.Dataset, index: np.ndarray) -> np.ndarray:
-    kept = np.asarray(records["update"].values, dtype=np.int64)
-    rows = np.searchsorted(kept, index)
-    absent = (rows >= len(kept)) | (kept[np.minimum(rows, len(kept) - 1)] != index)
-    if absent.any():
-        raise ValueError(f"update {int(index[absent][0])} has no decision record")
-    return rows
-
-
 def _policy_dataset(run: Run, index, steps, action, q, dims: tuple[str, ...],
                     state_dims: dict, extra: dict) -> xr.Dataset:
     model = _model(run)
@@ -208,7 +213,7 @@ def probe_policy(run: Run, updates: Updates = None, *, source: str = "auto",
     ``update``, ``step``, ``action_dim`` (the components' names) and the probe states'
     variables along ``probe``; attrs ``tolerance`` (:func:`default_tolerance` of the run's
     box), ``action_low``, ``action_high``."""
-    model = _model(run)
+    _model(run)
     records = run.decision_records
     if source not in ("auto", "weights", "records"):
         raise ValueError(f"source {source!r}: use auto, weights or records")
@@ -222,10 +227,7 @@ def probe_policy(run: Run, updates: Updates = None, *, source: str = "auto",
     if source == "records":
         index = (np.asarray(records["update"].values, dtype=np.int64) if updates is None
                  else resolve_updates(run, updates))
-        rows = _record_rows(records, index)
-        contiguous = rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size))
-        part = records.isel(update=slice(int(rows[0]), int(rows[0]) + rows.size)
-                            if contiguous else rows)  # a plain zarr slice where it can
+        part = read_records(run, index)
         action = np.asarray(part["action"].transpose("update", ACTION_DIM, "probe").values,
                             dtype=np.float32)
         if "critic_q" in part:
@@ -236,10 +238,9 @@ def probe_policy(run: Run, updates: Updates = None, *, source: str = "auto",
         steps = part["step"].values
     else:
         index = resolve_updates(run, updates if updates is not None else run.weight_updates)
-        dev = analysis_device(device)
-        params = [p.to(dev) for p in run.parameters(index, broadcast=False)]
-        action_t, q_t = model.policy_values(params, torch.from_numpy(probe).to(dev))
-        action, q = action_t.cpu().numpy(), q_t.cpu().numpy()
+        _, _, (action, q) = next(model_chunks(run, index, len(index), probe, 1, device,
+                                              "policy_values"))
+        action, q = action.numpy(), q.numpy()
         steps = _steps(run, index)
     ds = _policy_dataset(run, index, steps, action, q, ("probe",),
                          {"probe": np.arange(probe.shape[0])}, extra)
@@ -257,23 +258,12 @@ def _steps(run: Run, index: np.ndarray) -> np.ndarray:
         return np.asarray(run.checkpoints["step"].values[rows], dtype=np.int64)
 
 
-def _grid_coords(grid: StateGrid) -> dict:
-    return {name: (name, values, {"units": grid.units(name), "long_name": name})
-            for name, values in grid.coords.items()}
-
-
 def policy_chunk(run: Run, grid: StateGrid, chunk: int | None = None) -> int:
     """The checkpoints :func:`iter_policy_values` evaluates at once: ``chunk``, else about 256
-    MiB of weights and at most 128 MiB of values."""
-    from volatility.stats.qvalues import CHUNK_BYTES, WEIGHT_CHUNK_BYTES
-
-    n2, n1 = grid.shape
-    per_update = 4 * (_model(run).action_dim + run.ensemble_size) * n2 * n1
-    size = int(chunk) if chunk else max(1, min(WEIGHT_CHUNK_BYTES // max(1, run.update_bytes),
-                                               CHUNK_BYTES // per_update))
-    if size < 1:
-        raise ValueError("chunk must be >= 1 update")
-    return size
+    MiB of weights and at most 128 MiB of values
+    (:func:`~volatility.stats.qvalues.chunk_updates`)."""
+    per_update = 4 * (_model(run).action_dim + run.ensemble_size) * int(np.prod(grid.shape))
+    return chunk_updates(per_update, chunk, run)
 
 
 def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates = None,
@@ -283,26 +273,165 @@ def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates
     grid through its reference state), a chunk of checkpoints at a time: Datasets as
     :func:`probe_policy`'s with the grid's two dims instead of ``probe``. ``updates``: default
     every kept checkpoint; ``chunk``: updates per piece (default about 256 MiB of weights and at
-    most 128 MiB of values)."""
+    most 128 MiB of values). The streaming is Q's
+    (:func:`~volatility.stats.qvalues.model_chunks`)."""
     model = _model(run)
     grid = grid or StateGrid.for_run(run)
-    grid.check(run.state_variables)
     index = resolve_updates(run, updates if updates is not None else run.weight_updates)
-    dev = analysis_device(device)
     n2, n1 = grid.shape
-    states = torch.tensor(grid.states().reshape(-1, len(run.state_variables)),
-                          dtype=torch.float32, device=dev)
-    size = policy_chunk(run, grid, chunk)
-    coords = _grid_coords(grid)
-    for start in range(0, len(index), size):
-        part = index[start:start + size]
-        params = [p.to(dev) for p in run.parameters(part, broadcast=False)]
-        action, q = model.policy_values(params, states)
-        c = len(part)
+    coords = grid_coords(grid)
+    for start, stop, (action, q) in model_chunks(run, index, policy_chunk(run, grid, chunk), None,
+                                                 1, device, "policy_values", grid):
+        part, c = index[start:stop], stop - start
         yield _policy_dataset(run, part, _steps(run, part),
-                              action.cpu().numpy().reshape(c, model.action_dim, n2, n1),
-                              q.cpu().numpy().reshape(c, q.shape[1], n2, n1), grid.dims,
-                              coords, {})
+                              action.numpy().reshape(c, model.action_dim, n2, n1),
+                              q.numpy().reshape(c, q.shape[1], n2, n1), grid.dims, coords, {})
+
+
+CURVES = ("action_change", "moved_fraction", "critic_std", "critic_range")
+"""The per-update curves (each a mean over the probe states, or a fraction of them)."""
+RECORD_CHUNK_BYTES = 32 << 20
+"""Decision records read at once (float32 actions and critic values)."""
+
+
+def _window_updates(run: Run, window) -> np.ndarray | None:
+    """The updates of ``window`` (``None`` for all); raises Never/EmptyWindowError."""
+    return None if window in (None, "all") else select_window(run, window, min_step=0)
+
+
+def record_updates(run: Run, window="all") -> np.ndarray:
+    """The recorded updates of the window (``all``, ``solved``: from the first solving
+    evaluation on, or training steps ``A:B``)."""
+    records = run.decision_records
+    if records is None:
+        raise ValueError(f"{printable(run.name)} keeps no decision records (decisions.zarr), "
+                         "which the continuous analysis reads its per-update curves from: "
+                         "retrain it with decision records")
+    index = np.asarray(records["update"].values, dtype=np.int64)
+    chosen = _window_updates(run, window)
+    return index if chosen is None else index[np.isin(index, chosen)]
+
+
+def map_updates(run: Run, window="all") -> np.ndarray:
+    """The kept checkpoints (weights) of the window."""
+    index = np.asarray(run.weight_updates, dtype=np.int64)
+    chosen = _window_updates(run, window)
+    return index if chosen is None else index[np.isin(index, chosen)]
+
+
+def policy_maps(run: Run, grid: StateGrid | None = None, updates: Updates = None,
+                tolerance: float | None = None, chunk: int | None = None,
+                device: str | None = None, progress=None) -> xr.Dataset:
+    """The per-cell maps of a run over ``grid``, from its checkpoints (default every kept row):
+    the measuring engine's (:class:`~volatility.stats.measure.RunVolatility` with
+    :class:`BoxMeasures`) as a Dataset.
+
+    Over the grid's two dims: ``moves`` (checkpoint-to-checkpoint moves of the action larger
+    than ``tolerance``, int64; default the box's default tolerance), ``move_fraction`` (moves /
+    checkpoint pairs counted), ``mean_action_change`` (mean ``||a_k - a_(k-1)||`` over the
+    pairs), ``mean_critic_std`` (mean of the critics' std over the checkpoints; NaN for one
+    critic), and at the last checkpoint ``final_action (action_dim, ...)``,
+    ``final_critic_std`` and ``final_value`` (the crowd's combined Q(s, pi(s)),
+    ``decision_model.combine``). A checkpoint whose action or critic values are not finite
+    somewhere is left out, and so are the pairs touching it (out of the moves and of the
+    pairs they are over; attrs ``non_finite_updates``). Attrs ``pairs``, ``tolerance``,
+    ``final_update``. ``progress``: a tqdm bar advanced by each chunk's updates.
+    """
+    grid = grid or StateGrid.for_run(run)
+    index = resolve_updates(run, updates if updates is not None else run.weight_updates)
+    if len(index) < 2:
+        raise ValueError(f"{run.name} has {len(index)} checkpoint(s) to map, and a move needs "
+                         "two: train it longer")
+    measures = BoxMeasures(run, tolerance)
+    return maps_dataset(run, grid, index, RunVolatility(
+        run, index, grid, chunk, None, device, tolerance=measures.tolerance, progress=progress),
+        measures)
+
+
+def maps_dataset(run: Run, grid: StateGrid, index: np.ndarray, measured: RunVolatility,
+                 measures: BoxMeasures) -> xr.Dataset:
+    """:func:`policy_maps`'s Dataset of the checkpoints ``index`` measured by the engine."""
+    tol = measures.tolerance
+    template = xr.DataArray(np.zeros(grid.shape), dims=grid.dims, coords=grid_coords(grid))
+    final = measured.final
+
+    def cells(values) -> xr.DataArray:
+        return template.copy(data=np.asarray(values))
+
+    data = {
+        "moves": cells(measured.decision_changes.transpose(*grid.dims).values).assign_attrs(
+            long_name=f"checkpoint-to-checkpoint moves larger than {tol:g}"),
+        "move_fraction": cells(measured.change_fraction.transpose(*grid.dims).values
+                               ).assign_attrs(long_name="fraction of checkpoint pairs moving "
+                                                        "the action beyond the tolerance"),
+        "mean_action_change": cells(measured.pair_means.get(
+            "action_change", np.full(grid.shape, np.nan))).assign_attrs(
+            long_name="mean ||a_k - a_(k-1)|| between consecutive checkpoints"),
+        "mean_critic_std": cells(measured.agreement).assign_attrs(
+            long_name="mean over checkpoints of the std over critics of Q_i(s, pi(s))"),
+        "final_action": final["action"].transpose(ACTION_DIM, *grid.dims).drop_vars(
+            ["update", "step"]).astype(np.float64).assign_attrs(
+            long_name="the actor's action at the last checkpoint"),
+        "final_critic_std": final["critic_std"].transpose(*grid.dims).drop_vars(
+            ["update", "step"]),
+        "final_value": cells(final["value"]).assign_attrs(
+            long_name=f"{measures.model.combine} over critics of Q_i(s, pi(s)) at the last "
+                      "checkpoint"),
+    }
+    return xr.Dataset(data, attrs={**policy_attrs(run), "tolerance": tol,
+                                   "pairs": measured.pairs, "final_update": int(index[-1]),
+                                   "grid": grid.spec, "fixed": grid.fixed_spec,
+                                   "non_finite_updates": measured.non_finite,
+                                   "notes": measured.notes})
+
+
+def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | None = None,
+               chunk: int | None = None, progress=None) -> xr.Dataset:
+    """Per recorded update (default all) of ``run``, on its probe states: the mean action
+    change, the moved fraction (beyond ``tolerance``, default the run's
+    :func:`default_tolerance`), and the mean critic std and range.
+
+    The records are read ``chunk`` updates at a time (default about 32 MiB), the last action of
+    a chunk paired with the next chunk's first. Returns a Dataset along ``update`` (coordinate
+    ``step``) of :data:`CURVES`, float64; the first update's changes are NaN."""
+    index = record_updates(run) if updates is None else np.asarray(updates, dtype=np.int64)
+    records = run.decision_records
+    per_update = 4 * records.sizes["probe"] * (run.ensemble_size + records.sizes[ACTION_DIM])
+    size = int(chunk) if chunk else max(1, RECORD_CHUNK_BYTES // per_update)
+    measures = BoxRecordMeasures(run, tolerance)
+    measured = RunVolatility(run, index, None, size, progress=progress, measures=measures)
+    out = {"action_change": np.concatenate([[NO_MEAN], measured.curves["action_change"]]),
+           "moved_fraction": np.concatenate([[np.nan], measured.churn]),
+           "critic_std": measured.curves["critic_std"].astype(np.float64),
+           "critic_range": measured.curves["critic_range"].astype(np.float64)}
+    steps = measured.curves["step"].astype(np.int64)
+    tol = measures.tolerance
+    long = {"action_change": "mean over probe states of ||a_k - a_(k-1)||",
+            "moved_fraction": "fraction of probe states whose action moved beyond the tolerance",
+            "critic_std": "mean over probe states of the std over critics of Q_i(s, pi(s))",
+            "critic_range": "mean over probe states of max - min over critics of Q_i(s, pi(s))"}
+    return xr.Dataset({name: ("update", out[name], {"long_name": long[name]}) for name in CURVES},
+                      coords={"update": index, "step": ("update", steps)},
+                      attrs={"run": run.name, "tolerance": tol,
+                             "non_finite_updates": measured.non_finite})
+
+
+def check_box_runs(runs: list[Run]) -> None:
+    """One action box and one set of state variables for all the runs, and one configuration
+    per ensemble size (the budget is not the learner: runs being extended to more steps still
+    compare); else a one-line ValueError."""
+    boxes = {(r.decision_model.action_low, r.decision_model.action_high) for r in runs}
+    if len(boxes) > 1 or len({tuple(r.state_variables) for r in runs}) > 1:
+        raise ValueError("the runs have different action boxes or state variables; analyse "
+                         "them separately")
+    check_configs(runs, lambda run, config: (run.algorithm, run.task_spec.env_id, config),
+                  ("seed", "ensemble_size", "total_steps"))
+
+
+def _curves_task(location: str, updates: np.ndarray, tolerance: float) -> xr.Dataset:
+    """A cluster task: :func:`run_curves` of the run at ``location`` (opened on the worker)."""
+    with on_worker():
+        return run_curves(open_run(location), updates, tolerance)
 
 
 class BoxMeasures(Measures):
@@ -367,7 +496,7 @@ class BoxMeasures(Measures):
 class BoxRecordMeasures(BoxMeasures):
     """:class:`BoxMeasures` over a run's decision records on its probe states
     (:func:`probe_policy`, ``records``; ``chunk``: updates read at once), keeping the
-    per-update curves of :data:`volatility.stats.continuous_analysis.CURVES`: the mean action
+    per-update curves of :data:`CURVES`: the mean action
     change over the probe states (pair curve ``action_change``), the critics' std and range
     (``critic_std``, ``critic_range``) and the training ``step``; the moved fraction is the
     engine's churn. A non-finite update is NaN in them, and so are the pairs touching it."""
@@ -377,7 +506,6 @@ class BoxRecordMeasures(BoxMeasures):
             yield probe_policy(run, index[start:start + chunk], source="records")
 
     def update_curves(self, values, ok):
-        import warnings
 
         with warnings.catch_warnings():  # all-NaN slices: one critic
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -398,3 +526,64 @@ with np.errstate(invalid="ignore"):
     NO_MEAN = np.divide(np.float64(0.0), np.float64(0.0))
     """A mean over no values, as a NaN-skipping mean gives it (0 / 0, this machine's NaN): a
     curve's value where nothing is defined, the same bits as the means over all-NaN values."""
+
+
+@dataclass
+class BoxRun:
+    """One box run's window, measured: its per-update curves (:func:`run_curves`) and its maps
+    (:func:`policy_maps`)."""
+
+    run: Run
+    curves: xr.Dataset
+    maps: xr.Dataset
+
+
+class BoxAnalysis(SpaceAnalysis):
+    """The analysis of box-action runs (the :class:`~volatility.stats.measure.SpaceAnalysis` of
+    :class:`~volatility.data.spaces.Box`): per run, the per-update curves on its probe states
+    from its decision records (:func:`run_curves`, every recorded update of the window) and the
+    maps over the grid (default the task's) from every kept checkpoint of the window
+    (:func:`policy_maps`), averaged over the reruns of each ensemble size; ``tolerance``: a
+    move's, in action units (default the box's
+    :meth:`~volatility.data.spaces.Box.default_tolerance`). On a cluster each run's curves and
+    its maps are two tasks. Its variables: ``docs/analysis.md`` ("DDPG runs")."""
+
+    kind = "box"
+    title = "continuous-action volatility (DDPG runs)"
+    unit = "update"
+
+    def __init__(self, runs, grid, tolerance, min_step, source):
+        check_box_runs(runs)
+        self.grid = grid or StateGrid.for_run(runs[0])
+        for run in runs:
+            self.grid.check(run.state_variables)
+        self.tolerance = BoxMeasures(runs[0], tolerance).tolerance
+
+    def plan(self, run, window):
+        records, kept = record_updates(run, window), map_updates(run, window)
+        if len(kept) < 2:
+            raise ValueError(f"{printable(run.name)} has {len(kept)} checkpoint(s) in the "
+                             f"window, and a map of moves needs two: train it longer (weights "
+                             f"are kept every {run.checkpoint_every} updates) or widen --window")
+        return records, kept
+
+    def work(self, plan):
+        return len(plan[0]) + len(plan[1])
+
+    def measure(self, run, plan, chunk, threads, device, bar):
+        with torch_threads(threads):
+            return BoxRun(run, run_curves(run, plan[0], self.tolerance, progress=bar),
+                          policy_maps(run, self.grid, plan[1], self.tolerance, chunk, device,
+                                      progress=bar))
+
+    def submit(self, client, tasks, i, run, plan, chunk, threads, device, task_updates):
+        submit_window(client, tasks, i, run, plan[1], self.grid, chunk, threads, device,
+                      tolerance=self.tolerance)
+        tasks.append((client.submit(_curves_task, location_of(run), plan[0], self.tolerance,
+                                    pure=False), i, "curves", 0))
+
+    def from_tasks(self, run, plan, mine):
+        kept = plan[1]
+        measured = window_from_pieces(run, kept, mine, self.tolerance)
+        return BoxRun(run, mine["curves"][0], maps_dataset(
+            run, self.grid, kept, measured, BoxMeasures(run, self.tolerance)))
