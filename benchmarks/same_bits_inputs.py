@@ -1,4 +1,4 @@
-"""Make the same small inputs and outputs of every run kind with one source tree, for a before/after.
+"""Make the same small inputs and outputs of every run kind with one tree, for a before/after.
 
     PYTHONPATH=/tmp/old python benchmarks/same_bits_inputs.py /tmp/before   # the old tree
     python benchmarks/same_bits_inputs.py /tmp/after                        # this tree
