@@ -40,8 +40,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "damaged or unreadable, 2 when RUNS does not exist, cannot be read or holds no run.",
     )
     check.add_argument("runs", help="a run directory or a folder of runs")
-    check.add_argument("--no-progress", action="store_true",
-                       help=f"no progress bar (shown from {PROGRESS_FROM} runs on)")
+    from volatility.cli.flags import add_shared_options
+
+    add_shared_options(check, no_progress=f"no progress bar (shown from {PROGRESS_FROM} runs on)")
     check.set_defaults(handler=run_check)
     return check
 

@@ -88,18 +88,23 @@ def _train(out: Path, sizes: Sequence[int], seeds: Sequence[int], train_steps: i
     return paths
 
 
-def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
-    """The analysis window (``solved`` unless no run has it: then ``all``) and a note why."""
+def _has_window(*runs, window: str) -> bool:
     from volatility.data.windows import EmptyWindowError, NeverSolvedError, select_window
 
+    try:
+        for run in runs:
+            select_window(run, window)
+    except (NeverSolvedError, EmptyWindowError):
+        return False
+    return True
+
+
+def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
+    """The analysis window (``solved`` unless no run has it: then ``all``) and a note why."""
     if window is not None:
         return window, None
-    for run in runs:
-        try:
-            select_window(run, "solved")
-            return "solved", None
-        except (NeverSolvedError, EmptyWindowError):
-            continue
+    if any(_has_window(run, window="solved") for run in runs):
+        return "solved", None
     return "all", (f"no run has a 'solved' window, at least two updates from the first solve "
                    f"and training step {SOLVED_MIN_STEP:g} on: the analysis and the movie use "
                    "all updates, --window all")
@@ -107,21 +112,10 @@ def _choose_window(runs, window: str | None) -> tuple[str, str | None]:
 
 def _movie_pair(runs, sizes: Sequence[int], window: str):
     """The N_e = small and N_e = large runs of one seed that both have the movie's window."""
-    from volatility.data.windows import EmptyWindowError, NeverSolvedError, select_window
-
     by_size = runs.by_ensemble_size
     small, large = by_size.get(min(sizes), []), by_size.get(max(sizes), [])
-    for a in small:
-        for b in large:
-            if a.seed != b.seed:
-                continue
-            try:
-                select_window(a, window)
-                select_window(b, window)
-            except (NeverSolvedError, EmptyWindowError):
-                continue
-            return a, b
-    return None
+    return next(((a, b) for a in small for b in large
+                 if a.seed == b.seed and _has_window(a, b, window=window)), None)
 
 
 def run_demo(out: Path = Path("runs/demo"), carts: int = 30, steps: int = EVALUATION_STEPS,

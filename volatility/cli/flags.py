@@ -8,6 +8,9 @@ from the stored settings through it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -17,7 +20,7 @@ from volatility.errors import UsageError
 __all__ = ["parse_seeds", "TrainingOption", "TASK_OPTIONS",
            "training_options", "config_options", "task_options", "field_docs",
            "add_training_options", "options_for", "parse_screen", "show_screen",
-           "parse_kwargs", "show_kwargs", "finite_float"]
+           "parse_kwargs", "show_kwargs", "finite_float", "SHARED_OPTIONS", "add_shared_options"]
 
 
 MAX_SEEDS = 100_000
@@ -114,8 +117,6 @@ def show_screen(value: Any) -> str:
 
 def parse_kwargs(text: str) -> dict[str, Any]:
     """``'{"hardcore": true}'`` -> the environment's keyword arguments (``--env-kwargs``)."""
-    import json
-
     try:
         value = json.loads(text)
     except json.JSONDecodeError:
@@ -128,8 +129,6 @@ def parse_kwargs(text: str) -> dict[str, Any]:
 
 def show_kwargs(value: Any) -> str:
     """Stored environment keyword arguments as ``--env-kwargs`` reads them."""
-    import json
-
     return json.dumps(value, sort_keys=True)
 
 SWINGUPS = ("swingup", "swingup-pixels")
@@ -189,12 +188,14 @@ def field_docs(cls: type) -> dict[str, str]:
 def _field_type(hint: Any) -> tuple[Any, tuple[Any, ...] | None]:
     """A flag's argument type and choices from a field's annotation (``Literal[...]``: its
     values are the choices)."""
-    import typing
-
     if typing.get_origin(hint) is typing.Literal:
         values = typing.get_args(hint)
         return type(values[0]), tuple(values)
     return hint, None
+
+
+NAMES = ("Adam", "Polyak", "Ornstein")
+"""Words a field's docstring may start with that keep their capital after ``"ddpg: "``."""
 
 
 def _default_text(value: Any) -> str:
@@ -206,9 +207,6 @@ def config_options() -> list[TrainingOption]:
     <agents.core.registry.AlgorithmSpec.flags>`): ``--field-name``, its type and choices from
     the annotation, its help the field's docstring and default, for each algorithm that has it;
     a flag several algorithms share is one option."""
-    import dataclasses
-    import typing
-
     from agents.core.registry import algorithms
 
     found: dict[str, dict[str, Any]] = {}
@@ -219,6 +217,8 @@ def config_options() -> list[TrainingOption]:
             kind, choices = _field_type(hints[item.name])
             default = item.default if item.default is not dataclasses.MISSING else None
             doc = docs.get(item.name, item.name.replace("_", " ")).rstrip(".")
+            if doc[1:2].islower() and not doc.startswith(NAMES):  # "ddpg: discount factor"
+                doc = doc[0].lower() + doc[1:]  # (not SCG, Adam's)
             if kind is not bool:
                 doc += f" (default {_default_text(default)})"
             entry = found.setdefault(item.name, {"type": kind, "choices": choices, "helps": {}})
@@ -236,8 +236,6 @@ def config_options() -> list[TrainingOption]:
 def task_options() -> list[TrainingOption]:
     """:data:`TASK_OPTIONS` with their ``tasks`` as the words of the algorithms that train on
     those tasks (an option no registered algorithm takes is left out)."""
-    import dataclasses
-
     from agents.core.registry import algorithms
 
     out = []
@@ -291,3 +289,26 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
         kind = finite_float if option.type is float else option.type
         parser.add_argument(option.flag, type=kind, default=None, help=option.help,
                             choices=list(option.choices) if option.choices else None)
+
+
+SHARED_OPTIONS: dict[str, dict[str, Any]] = {
+    "out": {"type": output_path, "default": None},
+    "threads": {"type": int, "default": None, "metavar": "N"},
+    "device": {"default": None},
+    "workers": {"type": int, "default": None, "metavar": "N"},
+    "scheduler": {"default": None, "metavar": "ADDRESS"},
+    "window": {"default": None, "metavar": "solved|all|A:B"},
+    "no_progress": {"action": "store_true"},
+}
+"""The options several subcommands take, by destination: their type, default and metavar (the
+help is the subcommand's: what the option means there)."""
+
+
+def add_shared_options(parser: argparse.ArgumentParser, **helps: str | tuple[str, Any]) -> None:
+    """Add the :data:`SHARED_OPTIONS` named, in the order given, each with its help
+    (``threads="torch threads"``) or its help and another default (``out=("...", "runs")``)."""
+    for dest, help in helps.items():
+        settings = dict(SHARED_OPTIONS[dest])
+        if isinstance(help, tuple):
+            help, settings["default"] = help
+        parser.add_argument("--" + dest.replace("_", "-"), help=help, **settings)

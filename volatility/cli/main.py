@@ -125,10 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
         "1.01e5 steps, or none solved) are analysed over all their updates, and the demo says "
         "so.",
     )
-    from volatility.cli.flags import output_path
+    from volatility.cli.flags import add_shared_options
 
-    demo.add_argument("--out", default="runs/demo", type=output_path,
-                      help="output folder (default runs/demo)")
+    add_shared_options(demo, out=("output folder (default runs/demo)", "runs/demo"))
     demo.add_argument("--steps", type=int, default=200_000,
                       help="training steps per run (default 200000; the 'solved' window of "
                       "the analysis starts at step 1e5, so shorter runs are analysed over all "
@@ -137,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="seeds (default 0-3)")
     demo.add_argument("--fresh", action="store_true",
                       help="retrain the runs instead of reusing those in OUT/runs")
-    demo.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_shared_options(demo, no_progress="no progress bars")
     demo.set_defaults(handler=_demo)
     return parser
 

@@ -17,7 +17,12 @@ from agents.core.store import RunStoreError
 from agents.core.sweep import default_group_size, group_names, run_sweep, staged, sweep_groups
 from agents.core.sweep import plan_group as plan_sweep_group
 from volatility.cli.allow import add_allow_flag, env_modules
-from volatility.cli.flags import add_training_options, output_path, parse_seeds, training_options
+from volatility.cli.flags import (
+    add_shared_options,
+    add_training_options,
+    parse_seeds,
+    training_options,
+)
 from volatility.cli.train_memory import allocation_failure, check_training_memory
 from volatility.data.records import printable
 from volatility.errors import UsageError
@@ -49,34 +54,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     train.add_argument("--steps", type=int, default=None,
                        help=f"training steps per run (default: {budgets}, the paper's budgets; "
                        "ddpg stops at the end of the episode that reaches it)")
-    train.add_argument("--out", default="runs", type=output_path,
-                       help="folder of run directories (default runs), or a URL such as "
-                       "s3://bucket/runs (trained into a local staging copy, pushed after every "
-                       "flush: docs/object-storage.md)")
+    add_shared_options(train, out=("folder of run directories (default runs), or a URL such as "
+                                    "s3://bucket/runs (trained into a local staging copy, pushed "
+                                    "after every flush: docs/object-storage.md)", "runs"))
     train.add_argument("--resume", action="store_true",
                        help="continue unfinished runs from their last flush (bit-identical)")
     train.add_argument("--force", action="store_true", help="replace existing runs")
     add_training_options(train)
     train.add_argument("--flush-every", type=int, default=10,
                        help="episodes between flushes to disk (default 10)")
-    train.add_argument("--threads", type=int, default=None,
-                       help="torch threads (default: torch's choice, usually the core count)")
-    train.add_argument("--device", default="cpu",
-                       help="torch device of the networks and updates: cpu (default) or cuda "
-                       "(the simulator runs on the CPU)")
-    train.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="train on a local dask.distributed cluster of N worker processes, "
-                       "one lockstep group (ensemble size x seed chunk) per task, one torch "
-                       "thread each unless --threads (docs/distributed.md)")
-    train.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="train on an existing dask cluster (tcp://host:8786); its workers "
-                       "must see --out")
+    add_shared_options(
+        train, threads="torch threads (default: torch's choice, usually the core count)",
+        device=("torch device of the networks and updates: cpu (default) or cuda (the "
+                "simulator runs on the CPU)", "cpu"),
+        workers="train on a local dask.distributed cluster of N worker processes, one lockstep "
+        "group (ensemble size x seed chunk) per task, one torch thread each unless --threads "
+        "(docs/distributed.md)",
+        scheduler="train on an existing dask cluster (tcp://host:8786); its workers must see "
+        "--out")
     train.add_argument("--seeds-per-group", type=int, default=None, metavar="K",
                        help="seeds trained in lockstep per group (task): default all of them, "
                        "or an even share per worker with --workers/--scheduler; runs being "
                        "resumed keep the group they were started in. Like --threads, the "
                        "group is part of what makes the bits")
-    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_shared_options(train, no_progress="no progress bar")
     add_allow_flag(train)
     train.set_defaults(handler=run_training)
     return train
@@ -91,16 +92,20 @@ def _check_task_options(args: argparse.Namespace) -> None:
                              f"{' and '.join(option.tasks)})")
 
 
+def _given(args: argparse.Namespace, spec: AlgorithmSpec, task: bool) -> dict:
+    """Setting -> value (``None``: not given) of ``spec``'s task (or config) options."""
+    return {o.setting.removeprefix("task."): getattr(args, o.dest, None) for o in
+            training_options() if spec.word in o.tasks and o.setting.startswith("task.") == task}
+
+
 def config_from_args(args: argparse.Namespace, ensemble_size: int):
     """The task's learner config (its algorithm's config dataclass,
     :attr:`agents.core.registry.AlgorithmSpec.config`) with the command line's overrides;
     UsageError if invalid."""
     spec = algorithm(getattr(args, "task", "swingup"))
     _check_task_options(args)
-    overrides = {"ensemble_size": ensemble_size, "total_steps": args.steps}
-    for option in training_options():
-        if spec.word in option.tasks and not option.setting.startswith("task."):
-            overrides[option.setting] = getattr(args, option.dest, None)
+    overrides = {"ensemble_size": ensemble_size, "total_steps": args.steps,
+                 **_given(args, spec, task=False)}
     try:
         return spec.build_config({k: v for k, v in overrides.items() if v is not None})
     except ValueError as error:
@@ -111,14 +116,12 @@ def task_settings(args: argparse.Namespace, spec: AlgorithmSpec) -> dict:
     """The settings of ``spec``'s task (run.json ``task.settings``) with the command line's
     task flags (``--restitution``, ``--screen``, ``--env``...); UsageError for settings the
     task refuses (an environment DDPG cannot train, a malformed value)."""
-    options = [o for o in training_options()
-               if spec.word in o.tasks and o.setting.startswith("task.")]
-    given = {o.setting[len("task."):]: getattr(args, o.dest, None) for o in options}
+    given = _given(args, spec, task=True)
+    where = "--env" if "env_id" in given else "invalid option"
     given = {k: dict(v) if isinstance(v, dict) else v for k, v in given.items() if v is not None}
     try:
         return spec.task_settings(given)
     except (TypeError, ValueError) as error:
-        where = "--env" if any(o.flag == "--env" for o in options) else "invalid option"
         raise UsageError(f"{where}: {error}") from None
 
 
@@ -243,25 +246,19 @@ def _pull_for_planning(url: str, kind: str, configs, seeds, task_options, *, for
         raise UsageError(str(error)) from None
 
 
+@contextlib.contextmanager
 def _client(workers, scheduler):
+    """:func:`agents.core.cluster.cluster_client`, its faults as one-line UsageErrors."""
     from agents.core.cluster import ClusterError, cluster_client
 
-    @contextlib.contextmanager
-    def checked():
-        try:
-            manager = cluster_client(workers, scheduler)
-            client = manager.__enter__()
-        except ClusterError as error:
-            raise UsageError(str(error)) from None
-        try:
-            yield client
-        except BaseException:
-            if not manager.__exit__(*sys.exc_info()):
-                raise
-        else:
-            manager.__exit__(None, None, None)
-
-    return checked()
+    try:
+        manager = cluster_client(workers, scheduler)
+        client = manager.__enter__()
+    except ClusterError as error:
+        raise UsageError(str(error)) from None
+    with contextlib.ExitStack() as stack:
+        stack.push(manager.__exit__)
+        yield client
 
 
 @contextlib.contextmanager

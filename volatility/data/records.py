@@ -38,7 +38,8 @@ from agents.core.text import printable  # the one function every printed name pa
 __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_records",
            "evaluation_dataset", "solved_threshold", "printable", "cannot_read",
            "damaged_message", "check_command", "one_line", "GuardedArray", "guarded",
-           "location", "store_exists", "zarr_source", "check_damage", "first_record"]
+           "location", "store_exists", "zarr_source", "check_damage", "first_record",
+           "record_columns", "COUNTED"]
 
 STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 """A folder holding one of these looks like a run, with or without its run.json."""
@@ -69,14 +70,19 @@ def _remote_errors() -> Iterator[None]:
         raise RunError(str(error)) from None
 
 
+def _remote(function: str, *args: Any, **options: Any) -> Any:
+    """``agents.core.remote.<function>(*args, **options)``, its faults as :class:`RunError`."""
+    from agents.core import remote
+
+    with _remote_errors():
+        return getattr(remote, function)(*args, **options)
+
+
 def store_exists(store: Path | UrlPath) -> bool:
     """Whether the zarr store ``store`` (a run's ``checkpoints.zarr``, ...) is there."""
     if isinstance(store, UrlPath):
-        from agents.core import remote
-
-        with _remote_errors():
-            return remote.object_exists(store / "zarr.json") or \
-                remote.object_exists(store / ".zgroup")
+        return _remote("object_exists", store / "zarr.json") or \
+            _remote("object_exists", store / ".zgroup")
     return store.is_dir()
 
 
@@ -84,10 +90,7 @@ def zarr_source(store: Path | UrlPath) -> Any:
     """What ``xarray.open_zarr`` opens for the store ``store``: the path itself, or a zarr
     ``FsspecStore`` for a URL (nothing is downloaded whole)."""
     if isinstance(store, UrlPath):
-        from agents.core import remote
-
-        with _remote_errors():
-            return remote.zarr_store(store)
+        return _remote("zarr_store", store)
     return store
 
 
@@ -96,10 +99,7 @@ def check_damage(run_dir: Path | UrlPath, meta: dict[str, Any], *,
     """:func:`agents.core.integrity.check_run` of a local run, or
     :func:`agents.core.remote.check_remote_run` of one at a URL."""
     if isinstance(run_dir, UrlPath):
-        from agents.core import remote
-
-        with _remote_errors():
-            return remote.check_remote_run(run_dir, meta, decode=decode)
+        return _remote("check_remote_run", run_dir, meta, decode=decode)
     from agents.core.integrity import check_run
 
     return check_run(run_dir, meta, decode=decode)
@@ -168,9 +168,16 @@ def read_meta(run_dir: Path) -> dict[str, Any]:
     may be a URL (:func:`location`).
     """
     run_dir = location(run_dir)
-    if isinstance(run_dir, UrlPath):
-        return _read_remote_meta(run_dir)
     path = run_dir / "run.json"
+    if isinstance(run_dir, UrlPath):
+        try:
+            return _parse_meta(_remote("read_bytes", path), path)
+        except FileNotFoundError:
+            if _remote("list_folder", run_dir) is None:
+                raise RunError(f"{run_dir} does not exist (nothing is stored below it): give "
+                               "the URL of a run (a folder holding run.json)") from None
+            raise RunError(f"{run_dir} has no run.json, so it is not a run (see "
+                           "docs/run-format.md)") from None
     found = _stat(run_dir)
     if found is None or not stat.S_ISDIR(found.st_mode):
         raise RunError(f"{printable(run_dir)} does not exist or is not a folder")
@@ -182,23 +189,6 @@ def read_meta(run_dir: Path) -> dict[str, Any]:
         text = path.read_bytes()
     except OSError as error:
         raise RunError(cannot_read(path, error)) from None
-    return _parse_meta(text, path)
-
-
-def _read_remote_meta(run_dir: UrlPath) -> dict[str, Any]:
-    """:func:`read_meta` of a run at a URL."""
-    from agents.core import remote
-
-    path = run_dir / "run.json"
-    with _remote_errors():
-        try:
-            text = remote.read_bytes(path)
-        except FileNotFoundError:
-            if remote.list_folder(run_dir) is None:
-                raise RunError(f"{run_dir} does not exist (nothing is stored below it): give "
-                               "the URL of a run (a folder holding run.json)") from None
-            raise RunError(f"{run_dir} has no run.json, so it is not a run (see "
-                           "docs/run-format.md)") from None
     return _parse_meta(text, path)
 
 
@@ -304,11 +294,19 @@ def find_runs(root: Path, skipped: list[Skipped] | None = None, *,
         subfolders[:] = kept
     if root_error:
         raise RunError(cannot_read(root, root_error[0]))
+    return _found(root, sorted(path for _, path in runs.values()), notes, skipped, empty_ok)
+
+
+def _found(root: Path | UrlPath, runs: list, notes: list[Skipped],
+           skipped: list[Skipped] | None, empty_ok: bool) -> list:
+    """The end of :func:`find_runs`' walks: ``notes`` added to ``skipped`` (or the unreadable
+    ones warned about), and a RunError when no run was found (unless ``empty_ok`` and there are
+    notes)."""
     unreadable = [s for s in notes if s.unreadable]
     if skipped is not None:
         skipped.extend(notes)
     elif unreadable:
-        warnings.warn(printable("; ".join(map(str, unreadable))), stacklevel=2)
+        warnings.warn(printable("; ".join(map(str, unreadable))), stacklevel=4)
     if not runs and not (empty_ok and notes):
         if unreadable:
             more = f" (and {len(unreadable) - 1} more)" if len(unreadable) > 1 else ""
@@ -317,7 +315,7 @@ def find_runs(root: Path, skipped: list[Skipped] | None = None, *,
         why = (f"; {links[0]}" if links else "")
         raise RunError(f"no runs below {printable(root)} (no run.json found{why}): train some "
                        "with 'volatility train' or point at the right folder")
-    return sorted(path for _, path in runs.values())
+    return runs
 
 
 def _find_remote_runs(root: UrlPath, skipped: list[Skipped] | None,
@@ -326,12 +324,9 @@ def _find_remote_runs(root: UrlPath, skipped: list[Skipped] | None,
     concurrently); a run's own folders are not listed."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from agents.core import remote
-
     def listing(folder: UrlPath) -> tuple[set[str], set[str]] | None | RunError:
         try:
-            with _remote_errors():
-                return remote.list_folder(folder)
+            return _remote("list_folder", folder)
         except RunError as error:
             return error
 
@@ -367,26 +362,13 @@ def _find_remote_runs(root: UrlPath, skipped: list[Skipped] | None,
                     continue
                 below += [folder / name for name in sorted(folders)]
             level = list(zip(below, pool.map(listing, below)))
-    if skipped is not None:
-        skipped.extend(notes)
-    elif notes:
-        warnings.warn(printable("; ".join(map(str, notes))), stacklevel=3)
-    if not runs and not (empty_ok and notes):
-        if notes:
-            more = f" (and {len(notes) - 1} more)" if len(notes) > 1 else ""
-            raise RunError(f"no readable runs below {root}: {notes[0]}{more}")
-        raise RunError(f"no runs below {root} (no run.json found): train some with "
-                       "'volatility train' or point at the right folder")
-    return sorted(runs)
+    return _found(root, sorted(runs), notes, skipped, empty_ok)
 
 
 def _read_prefix(path: Path | UrlPath, n_bytes: int | None) -> bytes:
     """The first ``n_bytes`` of a file or object (all of it for ``None``)."""
     if isinstance(path, UrlPath):
-        from agents.core import remote
-
-        with _remote_errors():
-            return remote.read_bytes(path, n_bytes)
+        return _remote("read_bytes", path, n_bytes)
     with path.open("rb") as f:
         return f.read() if n_bytes is None else f.read(n_bytes)
 
@@ -467,6 +449,30 @@ def solved_threshold(meta: dict[str, Any]) -> float:
     return float(meta["config"].get("solved_threshold", math.inf))
 
 
+COUNTED = {"training": "episodes", "evaluation": "evaluations"}
+"""The ``run.json`` count of each kind of records."""
+
+
+def record_columns(run_dir: Path, kind: str, meta: dict[str, Any], floats: Sequence[str] = (),
+                   ints: Sequence[str] = ()) -> tuple[list[dict], dict[str, np.ndarray]]:
+    """The records of ``kind`` (:func:`read_records`, up to the count :data:`COUNTED`) and
+    their columns: ``floats`` as float64 (NaN where missing or null), ``ints`` as int64 (-1
+    where missing); a value of the wrong type is a RunError."""
+    records = read_records(run_dir, kind, meta)
+    count = meta["counts"].get(COUNTED[kind])
+    if count is not None:
+        records = records[: int(count)]
+    try:
+        columns = {k: np.array([np.nan if r.get(k) is None else float(r[k]) for r in records],
+                               dtype=np.float64) for k in floats}
+        columns.update({k: np.array([r.get(k, -1) for r in records], dtype=np.int64)
+                        for k in ints})
+    except (TypeError, ValueError, OverflowError) as error:
+        raise RunError(f"{printable(location(run_dir) / f'{kind}.jsonl')} has a record with a "
+                       f"value of the wrong type ({error}); see docs/run-format.md") from None
+    return records, columns
+
+
 def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.Dataset:
     """Evaluation records along ``evaluation``: ``return``, ``first_up_step``, ``solved``.
 
@@ -475,24 +481,12 @@ def evaluation_dataset(run_dir: Path, meta: dict[str, Any] | None = None) -> xr.
     """
     run_dir = location(run_dir)
     meta = meta or read_meta(run_dir)
-    records = read_records(run_dir, "evaluation", meta)
-    count = meta["counts"].get("evaluations")
-    if count is not None:
-        records = records[: int(count)]
     threshold = solved_threshold(meta)
-
-    def ints(key: str) -> np.ndarray:
-        return np.array([r.get(key, -1) for r in records], dtype=np.int64)
-
-    try:
-        returns = np.array([np.nan if r.get("return") is None else float(r["return"])
-                            for r in records], dtype=np.float64)
-        solved = np.array([bool(r["solved"]) if "solved" in r else ret >= threshold
-                           for r, ret in zip(records, returns)], dtype=bool)
-        columns = {key: ints(key) for key in ("first_up_step", "step", "update", "episode")}
-    except (TypeError, ValueError, OverflowError) as error:
-        raise RunError(f"{printable(run_dir / 'evaluation.jsonl')} has a record with a "
-                       f"value of the wrong type ({error}); see docs/run-format.md") from None
+    records, columns = record_columns(run_dir, "evaluation", meta, ("return",),
+                                      ("first_up_step", "step", "update", "episode"))
+    returns = columns["return"]
+    solved = np.array([bool(r["solved"]) if "solved" in r else ret >= threshold
+                       for r, ret in zip(records, returns)], dtype=bool)
     return xr.Dataset(
         {"return": ("evaluation", returns),
          "first_up_step": ("evaluation", columns["first_up_step"]),

@@ -25,7 +25,6 @@ import torch
 import xarray as xr
 
 from agents.core.format import upgrade_meta
-from agents.core.integrity import check_run
 from agents.core.remote import UrlPath
 from volatility.data.models import DecisionModel, model_from_meta
 from volatility.data.models.mlp import MemberNetworks, NetworkSpec
@@ -43,7 +42,7 @@ from volatility.data.records import (
     one_line,
     printable,
     read_meta,
-    read_records,
+    record_columns,
     solved_threshold,
     store_exists,
     zarr_source,
@@ -57,6 +56,11 @@ __all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "TaskView", 
 
 def _as_ints(values: Sequence[Any] | np.ndarray) -> np.ndarray:
     return np.asarray(values, dtype=np.int64)
+
+
+def _meta_field(key: str, kind: type, doc: str | None = None) -> property:
+    """A read-only :class:`Run` property: ``kind(run.json[key])``."""
+    return property(lambda run: kind(run.meta[key]), doc=doc or f"``run.json`` ``{key}``.")
 
 
 class Run:
@@ -95,9 +99,7 @@ class Run:
         task's settings, such as the swing-up's physics, are :attr:`task_spec` ``.settings``)."""
         return dict(self.meta["config"])
 
-    @property
-    def algorithm(self) -> str:
-        return str(self.meta["algorithm"])
+    algorithm = _meta_field("algorithm", str)
 
     @property
     def task(self) -> str:
@@ -110,28 +112,13 @@ class Run:
         [-1.0, 0.0, 1.0], ...}``."""
         return json.loads(json.dumps(self.meta["action_space"]))
 
-    @property
-    def checkpoint_every(self) -> int:
-        """Full weights are kept for updates 0, k, 2k, ... (and the last of each flush)."""
-        return int(self.meta["checkpoint_every"])
-
-    @property
-    def ensemble_size(self) -> int:
-        return int(self.meta["ensemble_size"])
-
-    @property
-    def seed(self) -> int:
-        return int(self.meta["seed"])
-
-    @property
-    def status(self) -> str:
-        """``running``, ``complete``, ``failed`` or ``diverged``."""
-        return str(self.meta["status"])
-
-    @property
-    def complete_updates(self) -> int:
-        """Checkpoints that are complete (update 0, the initial weights, included)."""
-        return int(self.meta["complete_updates"])
+    checkpoint_every = _meta_field("checkpoint_every", int, "Full weights are kept for updates "
+                                   "0, k, 2k, ... (and the last of each flush).")
+    ensemble_size = _meta_field("ensemble_size", int)
+    seed = _meta_field("seed", int)
+    status = _meta_field("status", str, "``running``, ``complete``, ``failed`` or ``diverged``.")
+    complete_updates = _meta_field("complete_updates", int, "Checkpoints that are complete "
+                                   "(update 0, the initial weights, included).")
 
     @property
     def is_complete(self) -> bool:
@@ -202,11 +189,14 @@ class Run:
 
     # -- data ----------------------------------------------------------------------------------
 
-    def _open_store(self, name: str, rows: int) -> xr.Dataset:
-        """A store of the run sliced to ``rows`` along ``update``, its reads guarded."""
+    def _open_zarr(self, name: str, missing: str) -> xr.Dataset:
+        """The run's store ``name``, opened lazily; a RunError if it is not there (``missing``
+        ends the message: why that matters, and the fix) or does not open."""
         store = self.path / name
+        if not store_exists(store):
+            raise RunError(f"{self.path} has no {name}{missing}")
         try:
-            ds = xr.open_zarr(zarr_source(store), consolidated=None)
+            return xr.open_zarr(zarr_source(store), consolidated=None)
         except RunError:
             raise
         except Exception as error:  # zarr raises many kinds; all mean the same to a reader
@@ -214,6 +204,11 @@ class Run:
                            f"{one_line(error)}); the store is damaged: run "
                            f"`{check_command(self.path)}`, then retrain the run or restore "
                            "the store from a copy") from None
+
+    def _open_store(self, name: str, rows: int, missing: str) -> xr.Dataset:
+        """A store of the run sliced to ``rows`` along ``update``, its reads guarded."""
+        store = self.path / name
+        ds = self._open_zarr(name, missing)
         held = ds.sizes.get("update", 0)
         if held < rows:
             raise RunError(f"{store} holds {held} rows but run.json counts {rows}: the store "
@@ -234,15 +229,14 @@ class Run:
         With ``checkpoint_every`` k > 1 the rows are updates 0, k, 2k, ... (and the last of
         each flush): the ``update`` coordinate gives each row's optimiser-update index.
         """
-        store = self.path / "checkpoints.zarr"
-        if not store_exists(store):
-            raise RunError(f"{self.path} has no checkpoints.zarr, so its networks cannot be "
-                           "read; retrain the run or copy the store back")
-        ds = self._open_store("checkpoints.zarr", int(self.meta["counts"]["checkpoints"]))
+        ds = self._open_store("checkpoints.zarr", int(self.meta["counts"]["checkpoints"]),
+                              ", so its networks cannot be read; retrain the run or copy the "
+                              "store back")
         missing = [n for n in self.decision_model.parameters if n not in ds]
         if missing:
-            raise RunError(f"{store} lacks the arrays {', '.join(missing)} named in run.json; "
-                           "the store does not belong to this run.json")
+            raise RunError(f"{self.path / 'checkpoints.zarr'} lacks the arrays "
+                           f"{', '.join(missing)} named in run.json; the store does not belong "
+                           "to this run.json")
         return ds
 
     @cached_property
@@ -266,10 +260,9 @@ class Run:
         if not spec:
             return None
         name = spec.get("store", "decisions.zarr")
-        if not store_exists(self.path / name):
-            raise RunError(f"{self.path} has no {name} but run.json declares decision records; "
-                           "restore the store from a copy, or retrain the run")
-        ds = self._open_store(name, int(self.meta["counts"]["decisions"]))
+        ds = self._open_store(name, int(self.meta["counts"]["decisions"]), " but run.json "
+                              "declares decision records; restore the store from a copy, or "
+                              "retrain the run")
         probe = spec.get("probe", "probe_state")
         wanted = self.decision_space.required_records(spec.get("records"))
         for array in (*wanted, probe):
@@ -297,19 +290,10 @@ class Run:
     @cached_property
     def replay(self) -> xr.Dataset:
         """The replay memory, lazily: ``state``, ``action``, ``reward``, ``next_state``."""
-        store = self.path / "replay.zarr"
-        if not store_exists(store):
-            raise RunError(f"{self.path} has no replay.zarr, so visited states are unknown; "
-                           "analyse the grid only, or retrain the run")
-        try:
-            ds = xr.open_zarr(zarr_source(store), consolidated=None)
-        except RunError:
-            raise
-        except Exception as error:
-            raise RunError(f"{printable(store)} cannot be opened ({type(error).__name__}); the "
-                           f"store is damaged: run `{check_command(self.path)}`") from None
+        ds = self._open_zarr("replay.zarr", ", so visited states are unknown; analyse the grid "
+                             "only, or retrain the run")
         n = self.meta["counts"].get("transitions", ds.sizes.get("transition", 0))
-        return guarded(ds.isel(transition=slice(0, int(n))), store, self.path)
+        return guarded(ds.isel(transition=slice(0, int(n))), self.path / "replay.zarr", self.path)
 
     @cached_property
     def evaluations(self) -> xr.Dataset:
@@ -322,23 +306,11 @@ class Run:
     @cached_property
     def training(self) -> xr.Dataset:
         """Training records along ``episode``: ``step``, ``return``, ``td_error``."""
-        records = read_records(self.path, "training", self.meta)
-        count = self.meta["counts"].get("episodes")
-        if count is not None:
-            records = records[: int(count)]
-
-        def floats(key: str) -> np.ndarray:
-            return np.array([np.nan if r.get(key) is None else float(r[key]) for r in records],
-                            dtype=np.float64)
-
-        try:
-            episodes = _as_ints([r.get("episode", i + 1) for i, r in enumerate(records)])
-            data = {"step": ("episode", _as_ints([r.get("step", -1) for r in records])),
-                    "return": ("episode", floats("return")),
-                    "td_error": ("episode", floats("td_error"))}
-        except (TypeError, ValueError, OverflowError) as error:
-            raise RunError(f"{printable(self.path / 'training.jsonl')} has a record with a "
-                           f"value of the wrong type ({error}); see docs/run-format.md") from None
+        records, columns = record_columns(self.path, "training", self.meta,
+                                          ("return", "td_error"), ("step", "episode"))
+        numbered = np.array(["episode" in r for r in records], dtype=bool)
+        episodes = np.where(numbered, columns.pop("episode"), np.arange(1, len(records) + 1))
+        data = {k: ("episode", columns[k]) for k in ("step", "return", "td_error")}
         return xr.Dataset(data, coords={"episode": episodes}, attrs={"run": self.name})
 
     def update_at(self, step: int) -> int:
@@ -411,10 +383,10 @@ class Run:
         """The networks of every member at checkpoint ``update`` (negative counts from the end):
         a :class:`MemberNetworks` for ``mlp`` runs, ``net(states) -> Q [member, ..., action]``;
         for ``cnn`` runs a :class:`volatility.data.models.cnn.ConvNetworks`, which also takes
-        the frames a pixel task's policy gets; for ``ddpg`` runs a
-        :class:`volatility.data.models.ddpg.DDPGNetworks` (``net.act(states)``, ``net(states)
-        -> Q_i(s, pi(s))``). The run's last update, when its weights are not kept, is the last
-        kept one."""
+        the frames a pixel task's policy gets; for ``actor-critics`` runs an
+        :class:`volatility.data.models.actor_critics.ActorCriticsNetworks` (``net.act(states)``,
+        ``net(states) -> Q_i(s, pi(s))``). The run's last update, when its weights are not
+        kept, is the last kept one."""
         n = self.complete_updates
         if not -n <= update < n:
             raise IndexError(f"update {update} is outside 0..{n - 1}")
@@ -426,9 +398,6 @@ class Run:
         else:
             row = int(np.searchsorted(self.weight_updates, update))
             step = int(self.checkpoints["step"].values[row])
-        if isinstance(self.decision_model, NetworkSpec):
-            params = [p[0] for p in self.parameters([update])]
-            return MemberNetworks(self.decision_model, params, update, step)
         params = [p[0] for p in self.parameters([update], broadcast=False)]
         try:
             return self.decision_model.networks(params, update, step)
@@ -451,41 +420,25 @@ def open_run(path: str | Path) -> Run:
     RunError when it is read.
     """
     path = location(path)
-    if isinstance(path, UrlPath):
-        return _open_remote_run(path)
-    try:
-        exists = path.exists()
-    except OSError as error:
-        raise RunError(cannot_read(path, error)) from None
-    if not exists:
-        raise RunError(f"{printable(path)} does not exist: give the path of a run directory (a "
-                       "folder holding run.json)")
+    if not isinstance(path, UrlPath):
+        try:
+            exists = path.exists()
+        except OSError as error:
+            raise RunError(cannot_read(path, error)) from None
+        if not exists:
+            raise RunError(f"{printable(path)} does not exist: give the path of a run directory "
+                           "(a folder holding run.json)")
     meta = read_meta(path)
     if meta["complete_updates"] < 1:
         raise RunError(f"{printable(path)} has zero complete updates (nothing flushed yet): wait "
                        "for its first flush, or resume/retrain it")
-    if not (path / "checkpoints.zarr").is_dir():
+    if not store_exists(path / "checkpoints.zarr"):
         raise RunError(f"{printable(path)} has no checkpoints.zarr, so its networks cannot be "
                        "read; retrain the run or copy the store back")
     try:
-        damage = check_run(path, meta, decode=False)
+        damage = check_damage(path, meta, decode=False)
     except OSError as error:
         raise RunError(cannot_read(Path(error.filename or path), error)) from None
-    if damage:
-        raise RunError(damaged_message(path, damage))
-    return Run(path, meta)
-
-
-def _open_remote_run(path: UrlPath) -> Run:
-    """:func:`open_run` of a run at a URL: the same checks, over one listing of its objects."""
-    meta = read_meta(path)
-    if meta["complete_updates"] < 1:
-        raise RunError(f"{path} has zero complete updates (nothing flushed yet): wait for its "
-                       "first flush, or resume/retrain it")
-    if not store_exists(path / "checkpoints.zarr"):
-        raise RunError(f"{path} has no checkpoints.zarr, so its networks cannot be read; "
-                       "retrain the run or copy the store back")
-    damage = check_damage(path, meta, decode=False)
     if damage:
         raise RunError(damaged_message(path, damage))
     return Run(path, meta)

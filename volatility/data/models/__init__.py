@@ -21,8 +21,8 @@ import torch
 
 from volatility.data.records import RunError
 
-__all__ = ["DecisionModel", "register", "model_for", "model_from_meta", "known_kinds", "ALIASES",
-           "canonical_kind", "check_space"]
+__all__ = ["DecisionModel", "Networks", "register", "model_for", "model_from_meta", "known_kinds",
+           "ALIASES", "canonical_kind", "check_space", "format_fault"]
 
 _REGISTRY: dict[str, Any] = {}
 _BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn",
@@ -118,14 +118,45 @@ def register(kind: str) -> Callable[[type], type]:
     return add
 
 
-def check_space(model: Any, meta: dict[str, Any], where: Path | str) -> None:
-    """Refuse, in one :class:`RunError`, a run whose ``action_space`` is not of the kind the
+class Networks:
+    """One checkpoint's networks (the base of each kind's :meth:`DecisionModel.networks`): the
+    model, the arrays as stored (float32, no update dimension), the update and training step."""
+
+    def __init__(self, model: DecisionModel, params: Sequence[Any], update: int = -1,
+                 step: int = -1):
+        self.model = self.spec = model
+        self.params = [torch.as_tensor(p, dtype=torch.float32) for p in params]
+        self.update, self.step = update, step
+
+    @property
+    def members(self) -> int:
+        """The ensemble size (the leading dimension of an array that is not shared)."""
+        own = (p for n, p in zip(self.model.parameters, self.params) if n not in self.model.shared)
+        return int(next(own).shape[0])
+
+    def __repr__(self) -> str:
+        shape = getattr(self, "_shape", lambda: "")()
+        return (f"{type(self).__name__}(update={self.update}, step={self.step}, "
+                f"members={self.members}, {shape})")
+
+
+def format_fault(where: Path | str, kind: str | None = None) -> Callable[[str], RunError]:
+    """``bad(problem)``: the one-line :class:`RunError` of a run.json ``decision_model`` (of
+    ``kind``, named in the pointer to the format) that breaks the format."""
+    section = "'decision_model'" + (f", kind {kind}" if kind else "")
+    return lambda problem: RunError(f"{where}: run.json 'decision_model' {problem} (see "
+                                    f"docs/run-format.md, {section}); fix the writer or the file")
+
+
+def check_space(model: Any, meta: dict[str, Any], where: Path | str) -> dict[str, Any]:
+    """The run's ``action_space``; refused, in one :class:`RunError`, unless of the kind the
     decision model class ``model`` reads (its :attr:`DecisionModel.space`)."""
     space = meta.get("action_space") or {}
     if space.get("kind") != model.space:
         raise RunError(f"{where}: the {model.kind} decision model needs a {model.space} "
                        f"action_space, got kind {space.get('kind')!r}; analyse the run with the "
                        "program that wrote it")
+    return space
 
 
 def known_kinds() -> tuple[str, ...]:

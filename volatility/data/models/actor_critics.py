@@ -39,8 +39,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from volatility.data.models import DecisionModel, check_space, register
-from volatility.data.records import RunError
+from agents.core.nets import ACTIVATIONS
+from volatility.data.models import DecisionModel, Networks, check_space, format_fault, register
 
 __all__ = ["ActorCriticsModel", "ActorCriticsNetworks", "BLOCK_FLOATS", "COMBINES"]
 
@@ -50,8 +50,7 @@ widest layer: blocks bound the memory of a large grid whatever its size."""
 COMBINES = ("mean", "median")
 """How the crowd combines its critics (``decision_model.combine``)."""
 
-_ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "identity": lambda x: x}
-_OUTPUTS = {"tanh": torch.tanh, "identity": lambda x: x}
+_OUTPUTS = {"tanh": torch.tanh, "identity": ACTIVATIONS["identity"]}
 
 
 def _layers(spec: Any) -> tuple[tuple[int, int], ...]:
@@ -106,14 +105,8 @@ class ActorCriticsModel(DecisionModel):
         """Parse and check a version-2 run.json's ``decision_model``; raise :class:`RunError`
         naming the problem."""
         net = meta.get("decision_model")
-
-        def bad(problem: str) -> RunError:
-            return RunError(f"{where}: run.json 'decision_model' {problem} (see "
-                            "docs/run-format.md, 'decision_model', kind actor-critics); fix the "
-                            "writer or the file")
-
-        check_space(cls, meta, where)
-        space = meta.get("action_space") or {}
+        bad = format_fault(where, "actor-critics")
+        space = check_space(cls, meta, where)
         state_variables = [v["name"] for v in (meta.get("task") or {}).get("state", [])]
         try:
             actor, critic = dict(net["actor"]), dict(net["critic"])
@@ -131,7 +124,7 @@ class ActorCriticsModel(DecisionModel):
                 raise bad(f"has an {what} without layers or with an empty one")
             if len(names) != 2 * len(layers):
                 raise bad(f"lists {len(names)} {what} parameters for {len(layers)} layers")
-        for key, table, default in (("activation", _ACTIVATIONS, "relu"),
+        for key, table, default in (("activation", ACTIVATIONS, "relu"),
                                     ("output", _OUTPUTS, "tanh")):
             for part in ((actor, critic) if key == "activation" else (actor,)):
                 if part.get(key, default) not in table:
@@ -191,7 +184,7 @@ class ActorCriticsModel(DecisionModel):
         ``[P, S]`` -> ``[U, P, action_dim]`` float32, within the action bounds. One actor as
         stored (``w [in, out]``, ``b [out]``) -> ``[P, action_dim]``, a 2-D ``addmm`` per layer
         as the learner acts, so a rollout re-simulates the learner's actions bit for bit."""
-        act = _ACTIVATIONS[self.actor_activation]
+        act = ACTIVATIONS[self.actor_activation]
         x = states.to(torch.float32)
         for k, (w, b) in enumerate(layers):
             z = torch.addmm(b, x, w) if w.ndim == 2 else \
@@ -207,7 +200,7 @@ class ActorCriticsModel(DecisionModel):
                        states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Q of ``U x M`` critics (``[(w [U, M, in, out], b [U, M, out]), ...]``) at states
         ``[P, S]`` and the actions ``[U, P, action_dim]`` of each update -> ``[U, M, P]``."""
-        act = _ACTIVATIONS[self.critic_activation]
+        act = ACTIVATIONS[self.critic_activation]
         n_updates, members = layers[0][0].shape[:2]
         n_action = actions.shape[-1]
         x = states.to(torch.float32)
@@ -296,22 +289,10 @@ class ActorCriticsModel(DecisionModel):
         return ActorCriticsNetworks(self, params, update, step)
 
 
-class ActorCriticsNetworks:
+class ActorCriticsNetworks(Networks):
     """One checkpoint's actor and critics: ``net.act(states) -> action [..., action_dim]``,
     ``net(states) -> Q_i(s, pi(s)) [member, ...]``, ``net.value(states)`` the crowd's combined
-    value. States ``[..., S]``; NumPy in gives NumPy out."""
-
-    def __init__(self, model: ActorCriticsModel, params: Sequence[torch.Tensor], update: int = -1,
-                 step: int = -1):
-        self.model = model
-        self.params = [torch.as_tensor(p, dtype=torch.float32) for p in params]
-        self.update = update
-        self.step = step
-
-    @property
-    def members(self) -> int:
-        """The number of critics."""
-        return int(self.params[len(self.model.actor_parameters)].shape[0])
+    value. States ``[..., S]``; NumPy in gives NumPy out; :attr:`members` counts the critics."""
 
     def evaluate(self, x: Any) -> tuple[Any, Any]:
         """``(action [..., action_dim], q [member, ...])`` at states ``x [..., S]``."""
@@ -341,6 +322,5 @@ class ActorCriticsNetworks:
         combined = self.model.combined(torch.as_tensor(q), 0)
         return combined.numpy() if isinstance(q, np.ndarray) else combined
 
-    def __repr__(self) -> str:
-        return (f"ActorCriticsNetworks(update={self.update}, step={self.step}, "
-                f"critics={self.members}, actor={[list(x) for x in self.model.actor_layers]})")
+    def _shape(self) -> str:
+        return f"actor={[list(x) for x in self.model.actor_layers]}"

@@ -39,7 +39,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from volatility.data.models import DecisionModel, check_space, register
+from agents.core.nets import ACTIVATIONS
+from volatility.data.models import DecisionModel, Networks, check_space, format_fault, register
 from volatility.data.records import RunError
 
 __all__ = ["ConvNetSpec", "ConvNetworks", "conv_features", "BLOCK_FLOATS", "FRAME_CACHE_BYTES"]
@@ -51,14 +52,7 @@ arithmetic (each parallel call waits for its threads)."""
 FRAME_CACHE_BYTES = 64 << 20
 """States whose frames take at most this are rendered once and kept (a grid, a probe set)."""
 
-_ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "identity": lambda x: x}
-_IN_PLACE = {"relu": torch.relu_, "tanh": torch.tanh_, "identity": lambda x: x}
-"""The same activations, overwriting a fresh intermediate (the same values, no allocation)."""
 _LAST = torch.channels_last
-
-
-def _act(name: str, x: torch.Tensor) -> torch.Tensor:
-    return _ACTIVATIONS[name](x)
 
 
 @register("cnn")
@@ -114,24 +108,15 @@ class ConvNetSpec(DecisionModel):
         """Per grid state and action, the float32 values the general path keeps beyond Q: the
         grid's rendered frames (uint8), kept while a grid is analysed; the activations are
         bounded by :data:`BLOCK_FLOATS` whatever the grid."""
-        screen = self.screen
-        pixels = int(screen.get("width", 84)) * int(screen.get("height", 84))
-        frames = int(self.observation.get("frames", 2))
-        return max(1, math.ceil(frames * pixels / (4 * 3 * max(1, len(self.actions)))))
+        return max(1, math.ceil(self.frame_bytes / (4 * 3 * max(1, len(self.actions)))))
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], where: Path | str) -> ConvNetSpec:
         """Parse and check a version-2 run.json's ``decision_model``; raise :class:`RunError`
         naming the problem."""
         net = meta.get("decision_model")
-
-        def bad(problem: str) -> RunError:
-            return RunError(f"{where}: run.json 'decision_model' {problem} (see "
-                            "docs/run-format.md, 'decision_model', kind cnn); fix the writer or "
-                            "the file")
-
-        check_space(cls, meta, where)
-        space = meta.get("action_space") or {}
+        bad = format_fault(where, "cnn")
+        space = check_space(cls, meta, where)
         try:
             conv = [(c["weights"], c["bias"], int(c.get("stride", 1))) for c in net["conv"]]
             dense = [(w, b) for w, b in net["dense"]]
@@ -148,9 +133,9 @@ class ConvNetSpec(DecisionModel):
         if any(s < 1 for _, _, s in conv):
             raise bad("has a stride below 1")
         for key in ("conv_activation", "dense_activation"):
-            if net.get(key, "relu" if key == "conv_activation" else "tanh") not in _ACTIVATIONS:
+            if net.get(key, "relu" if key == "conv_activation" else "tanh") not in ACTIVATIONS:
                 raise bad(f"has {key} {net.get(key)!r}; this reader knows "
-                          f"{', '.join(_ACTIVATIONS)}")
+                          f"{', '.join(ACTIVATIONS)}")
         used = [n for c in conv for n in c[:2]] + [n for pair in dense for n in pair]
         if not all(isinstance(n, str) for n in [*names, *used, *shared]):
             raise bad("names a parameter that is not a string")
@@ -338,7 +323,7 @@ class ConvNetSpec(DecisionModel):
         x = x.permute(0, 3, 1, 2)
         for w, b, stride, groups in layers:
             x = F.conv2d(x, w, b, stride=stride, groups=groups)
-            x = _IN_PLACE[self.conv_activation](x)
+            x = ACTIVATIONS[self.conv_activation](x, out=x)  # in place: no allocation
         n_frames = x.shape[0]
         # (channel, row, column) per update, as the dense layers read them
         return x.reshape(n_frames, n_updates, -1).transpose(0, 1)  # [U, P, F]
@@ -356,7 +341,7 @@ class ConvNetSpec(DecisionModel):
         z = torch.add(z, b, out=z.new_empty(n_updates, members, n_frames, fan_out))
         z = z.view(n_updates * members, n_frames, fan_out)
         for w, b in rest:
-            z = _IN_PLACE[self.dense_activation](z)
+            z = ACTIVATIONS[self.dense_activation](z, out=z)
             z = torch.baddbmm(b, z, w)
         return z.view(n_updates, members, n_frames, -1).transpose(2, 3)
 
@@ -419,12 +404,13 @@ def conv_features(spec: ConvNetSpec, params: Sequence[torch.Tensor] | Mapping[st
     out = []
     with torch.no_grad():
         for (w, b), (_, _, stride) in zip(spec._conv_at, spec.conv):
-            x = _act(spec.conv_activation, F.conv2d(x, tensors[w], tensors[b], stride=stride))
+            x = F.conv2d(x, tensors[w], tensors[b], stride=stride)
+            x = ACTIVATIONS[spec.conv_activation](x)
             out.append(x)
     return out
 
 
-class ConvNetworks:
+class ConvNetworks(Networks):
     """One checkpoint's networks (all members): ``net(x) -> Q [member, ..., action]``.
 
     ``x`` is frames ``[n, C, H, W]`` (uint8 grey levels, or floats on the same 0..255 scale:
@@ -434,18 +420,6 @@ class ConvNetworks:
 
     takes_frames = True
     """The policy of a pixel task's rollout gets frames; pass them as they come."""
-
-    def __init__(self, spec: ConvNetSpec, params: Sequence[torch.Tensor], update: int = -1,
-                 step: int = -1):
-        self.spec = spec
-        self.params = [torch.as_tensor(p, dtype=torch.float32) for p in params]
-        self.update = update
-        self.step = step
-
-    @property
-    def members(self) -> int:
-        """The ensemble size."""
-        return int(self.params[self.spec._dense_at[0][0]].shape[0])
 
     def _stacked(self) -> list[torch.Tensor]:
         return [p[None] for p in self.params]  # one update: trunk [1, ...], heads [1, M, ...]
@@ -472,6 +446,5 @@ class ConvNetworks:
         """:func:`conv_features` of this checkpoint's trunk."""
         return conv_features(self.spec, self.params, frames)
 
-    def __repr__(self) -> str:
-        return (f"ConvNetworks(update={self.update}, step={self.step}, members={self.members}, "
-                f"conv={[c[0] for c in self.spec.conv]})")
+    def _shape(self) -> str:
+        return f"conv={[c[0] for c in self.spec.conv]}"

@@ -36,8 +36,7 @@ import torch
 
 from agents.core.format import upgrade_meta
 from agents.core.nets import ACTIVATIONS, mlp_forward
-from volatility.data.models import DecisionModel, check_space, register
-from volatility.data.records import RunError
+from volatility.data.models import DecisionModel, Networks, check_space, format_fault, register
 
 __all__ = ["NetworkSpec", "MemberNetworks", "network_inputs", "BLOCK_BYTES"]
 
@@ -104,15 +103,10 @@ class NetworkSpec(DecisionModel):
         meta = upgrade_meta(meta)
         net = meta.get("decision_model")
         state_variables = tuple(v["name"] for v in meta["task"]["state"])
-
-        def bad(problem: str) -> RunError:
-            return RunError(f"{where}: run.json 'decision_model' {problem} (see "
-                            "docs/run-format.md, 'decision_model'); fix the writer or the file")
-
+        bad = format_fault(where)
         if not isinstance(net, dict):
             raise bad("is not an object")
-        check_space(cls, meta, where)
-        space = meta.get("action_space") or {}
+        space = check_space(cls, meta, where)
         try:
             layers = tuple((int(a), int(b)) for a, b in net["layers"])
             actions = tuple(float(a) for a in space["values"])
@@ -165,6 +159,11 @@ class NetworkSpec(DecisionModel):
             action_scale=scales[-1] if action_input else 1.0,
             actions=actions, state_variables=state_variables,
         )
+
+    def networks(self, params: Sequence[torch.Tensor], update: int = -1,
+                 step: int = -1) -> MemberNetworks:
+        """One update's networks (``[member, ...]`` arrays)."""
+        return MemberNetworks(self, params, update, step)
 
     # -- the general path ----------------------------------------------------------------------
 
@@ -322,25 +321,13 @@ def network_inputs(spec: NetworkSpec, states: torch.Tensor) -> torch.Tensor:
     return out
 
 
-class MemberNetworks:
+class MemberNetworks(Networks):
     """One checkpoint's networks (all members): ``net(states [..., S]) -> Q [member, ..., action]``.
 
     ``params`` are ``[w0, b0, w1, b1, ...]`` with a leading ``member`` dimension (float32).
     NumPy states give a NumPy result, tensors a tensor. This is the plain, general evaluation;
     :func:`volatility.q_values` is the fast one over grids.
     """
-
-    def __init__(self, spec: NetworkSpec, params: Sequence[torch.Tensor], update: int = -1,
-                 step: int = -1):
-        self.spec = spec
-        self.params = [torch.as_tensor(p, dtype=torch.float32) for p in params]
-        self.update = update
-        self.step = step
-
-    @property
-    def members(self) -> int:
-        """The ensemble size."""
-        return int(self.params[0].shape[0])
 
     def __call__(self, states: Any) -> Any:
         as_numpy = not isinstance(states, torch.Tensor)
@@ -353,6 +340,5 @@ class MemberNetworks:
         q = q.movedim(-2, -1).reshape(*q.shape[:-2], *batch, q.shape[-2])  # [member, ..., A]
         return q.numpy() if as_numpy else q
 
-    def __repr__(self) -> str:
-        return (f"MemberNetworks(update={self.update}, step={self.step}, members={self.members}, "
-                f"layers={list(self.spec.layers)})")
+    def _shape(self) -> str:
+        return f"layers={list(self.spec.layers)}"
