@@ -171,7 +171,7 @@ def _model(run: Run):
     model = run.decision_model
     if not hasattr(model, "policy_values"):
         raise ValueError(f"{run.name}'s decision model is {model.kind!r}; the continuous-action "
-                         "analysis needs an actor and critics (kind ddpg)")
+                         "analysis needs an actor and critics (kind actor-critics)")
     return model
 
 
