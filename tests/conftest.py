@@ -1,12 +1,20 @@
-"""Shared test helpers: tiny real runs, a file-tree listing, figures closed after each test."""
+"""Shared test helpers: tiny real runs (and the fixtures several test modules train them in,
+once per module), a file-tree listing, run.json edits, figures closed after each test."""
 
+import json
+import shutil
 import sys
 from pathlib import Path
 
 import pytest
+import xarray as xr
+from pixel_helpers import tiny_config
 
+import volatility as vol
 from agents.algorithms.crowdq import CrowdQConfig
-from agents.core.driver import train_swingup
+from agents.core.driver import train_pixels, train_swingup
+
+ANALYSIS_GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
 
 
 def train_tiny_runs(root: Path, sizes=(1, 3), seeds=(0, 1), **config) -> Path:
@@ -19,6 +27,63 @@ def train_tiny_runs(root: Path, sizes=(1, 3), seeds=(0, 1), **config) -> Path:
     for size in sizes:
         train_swingup(CrowdQConfig(ensemble_size=size, **settings), list(seeds), root, threads=1)
     return root
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory):
+    """Two tiny real runs (N_e = 2, seeds 0 and 1) from the training code, about 3 s; read only."""
+    root = tmp_path_factory.mktemp("trained")
+    config = CrowdQConfig(ensemble_size=2, total_steps=600, steps_per_episode=200,
+                          replays_per_episode=2, batch_size=32, scg_iterations=2,
+                          evaluation_steps=50)
+    train_swingup(config, [0, 1], root, threads=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    """Tiny real runs, N_e = 1 and 3, seeds 0 and 1; every evaluation 'solves' (7 updates)."""
+    return train_tiny_runs(tmp_path_factory.mktemp("runs"))
+
+
+@pytest.fixture(scope="module")
+def dataset(runs, tmp_path_factory) -> xr.Dataset:
+    """The analysis of ``runs``, as read back from netCDF (what the plots must work with)."""
+    grid = vol.StateGrid.parse(ANALYSIS_GRID)
+    path = tmp_path_factory.mktemp("nc") / "volatility.nc"
+    vol.analyze(runs, grid, window="all", progress=False, threads=1).to_netcdf(path)
+    with xr.open_dataset(path) as ds:
+        return ds.load()
+
+
+@pytest.fixture(scope="module")
+def pixel_runs(tmp_path_factory) -> Path:
+    """Tiny pixel crowd DQN runs (``pixel_helpers.tiny_config``), N_e = 1 and 3, seed 0."""
+    root = tmp_path_factory.mktemp("pixels")
+    for size in (1, 3):
+        train_pixels(tiny_config(ensemble_size=size), [0], root, threads=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def low_dim(tmp_path_factory) -> Path:
+    """One tiny low-dimensional swing-up run, N_e = 1, seed 0."""
+    return train_tiny_runs(tmp_path_factory.mktemp("low"), sizes=(1,), seeds=(0,))
+
+
+def copy_runs(runs: Path, dest: Path, pattern: str = "*") -> Path:
+    """Copies of the runs in ``runs`` whose names match ``pattern``, into ``dest``."""
+    for run in sorted(runs.glob(pattern)):
+        if (run / "run.json").is_file():
+            shutil.copytree(run, dest / run.name)
+    return dest
+
+
+def edit_meta(run: Path, **changes) -> None:
+    """Set fields of ``run``'s run.json (an edit a test makes on purpose)."""
+    meta = json.loads((run / "run.json").read_text())
+    meta.update(changes)
+    (run / "run.json").write_text(json.dumps(meta))
 
 
 def tree(root: Path) -> list[str]:

@@ -190,7 +190,7 @@ def test_a_failed_read_is_a_read_error_naming_the_run(runs, tmp_path, raised):
     # The chunk read fails after the run was opened and checked (a disk error, a chunk damaged
     # meanwhile): reading the weights raises what zarr or the OS raises.
     code = ("import volatility.data.runs as r\n"
-            "def fail(self, updates):\n"
+            "def fail(self, updates, **options):\n"
             f"    raise {raised}\n"
             "r.Run.parameters = fail")
     for extra in (["--steps", "3"], ["--decisions"]):

@@ -2,7 +2,7 @@
 
 Each notebook is executed by a fresh ``python3`` kernel in ``notebooks/`` (so relative paths
 behave as in Jupyter), with ``VOLATILITY_RUNS`` pointing at runs trained here: N_e = 1 and 3,
-seeds 0 and 1, 7 updates each, every evaluation 'solving' (as in ``tests/test_analyze_cli.py``).
+seeds 0 and 1, 7 updates each, every evaluation 'solving' (as in ``tests/test_cli_analyze.py``).
 The notebooks are stored without outputs; the executed copies stay in memory.
 """
 
@@ -10,6 +10,7 @@ import base64
 import json
 import os
 import re
+import shutil
 import time
 from pathlib import Path
 
@@ -19,17 +20,11 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-from conftest import train_tiny_runs  # noqa: E402
+
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 TIMEOUT = 300  # seconds per cell; a whole notebook takes 10-20 s here
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> Path:
-    """Tiny real runs, N_e = 1 and 3, seeds 0 and 1; every evaluation 'solves' (7 updates)."""
-    return train_tiny_runs(tmp_path_factory.mktemp("runs"))
 
 
 def execute(name: str, runs: Path) -> tuple:
@@ -135,3 +130,29 @@ def test_sb3(tmp_path, monkeypatch):
     found = re.search(r"largest difference from model\.q_net: (\S+)", printed)
     assert found and float(found.group(1)) <= 1e-5, printed[:300]
     assert "500 update pairs; highest change fraction" in printed
+
+
+# --- the pixel notebook -----------------------------------------------------------------------
+
+
+def test_the_pixel_notebook_is_saved_empty_and_runs(pixel_runs, tmp_path):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    folder = Path(__file__).resolve().parents[1] / "notebooks"
+    notebook = nbformat.read(folder / "03_pixels.ipynb", as_version=4)
+    nbformat.validate(notebook)
+    code = [c for c in notebook.cells if c.cell_type == "code"]
+    assert code and all(not c.outputs and c.execution_count is None for c in code)
+    assert "VOLATILITY_RUNS" in code[0].source
+    runs = tmp_path / "runs"  # a copy: the notebook may write beside the runs
+    shutil.copytree(pixel_runs, runs)
+    client = nbclient.NotebookClient(notebook, timeout=120, kernel_name="python3",
+                                     resources={"metadata": {"path": str(folder)}})
+    client.execute(env={**os.environ, "VOLATILITY_RUNS": str(runs),
+                        "VOLATILITY_MOVIE_STEPS": "2"})
+    outputs = [o for c in notebook.cells if c.cell_type == "code" for o in c.outputs]
+    pngs = [o for o in outputs if "image/png" in o.get("data", {})]
+    assert len(pngs) >= 4  # Figures 3, 4b, 10 and the movie's stills
+    text = "".join(o.get("text", "") for o in outputs)
+    assert "task 'swingup-pixels'" in text and "(2, " in text

@@ -2,6 +2,9 @@
 decision space (the vote of a discrete crowd; a box run's actor through the decision model's
 own forward pass), and the movie composer picking its canvas from the same two facts."""
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -94,3 +97,31 @@ def test_one_decider_per_space_one_canvas_per_kind_and_other_options_refused(swi
     with pytest.raises(ValueError, match="evaluation does not apply to the movie of"):
         vol.movie_frames(swingup, evaluation=0, slice="fixed", decisions=True, every=1,
                          steps=2, window="all")
+
+
+# --- the swing-up rollout against what training evaluated -----------------------------------
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    """Tiny real runs, N_e = 1 and 5, seed 0; every evaluation 'solves' (9 updates)."""
+    return train_tiny_runs(tmp_path_factory.mktemp("runs"), sizes=(1, 5), seeds=(0,),
+                           total_steps=800, batch_size=64, scg_iterations=3,
+                           evaluation_steps=60)
+
+
+@pytest.fixture(scope="module")
+def crowd(runs):
+    return vol.open_run(runs / "swingup-crowdq-e5-s0")
+
+
+def test_the_rollout_is_the_agent_that_training_evaluated(crowd):
+    records = [json.loads(line) for line in
+               (crowd.path / "evaluation.jsonl").read_text().splitlines()]
+    last = records[-1]
+    path = vol.trajectory(crowd, update=last["update"], steps=crowd.config["evaluation_steps"])
+    assert path.attrs["return"] == last["return"]
+    assert path.sizes["time"] == crowd.config["evaluation_steps"] + 1
+    np.testing.assert_array_equal(path["theta"].values[0], np.pi)  # the start state: hanging
+    assert np.nansum(path["reward"].values) == last["return"]
+    assert set(np.unique(path["action"].values[:-1])) <= {-1.0, 0.0, 1.0}

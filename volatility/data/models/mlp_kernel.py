@@ -14,7 +14,7 @@ materialising any Q-value array.
 a scalar library call): ``x P(x^2) / Q(x^2)`` with ``x`` clipped to [-9, 9], fitted (minimax,
 Lawson iterations) for this module. In float32 its largest error is 3.5e-7 against 5.5e-8 for
 ``torch.tanh``; decisions can differ from the torch path only where two actions' Q-values lie
-within about 1e-5 of each other (tests/test_movie.py measures the agreement).
+within about 1e-5 of each other (tests/test_slices.py measures the agreement).
 
 The machine code is cached beside this file like the simulator's (``agents.tasks.swingup.physics``).
 """

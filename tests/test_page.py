@@ -1,4 +1,4 @@
-"""volatility.report.page: a static page that escapes its text and shows only files beside it."""
+"""report/page.py: the self-contained HTML page, its files, escaping and atomic writes."""
 
 import os
 from datetime import datetime, timezone
@@ -161,21 +161,3 @@ def test_referenced_files_reads_src_and_href_and_skips_anchors():
 def test_table_rows_must_match_the_header():
     with pytest.raises(ValueError, match="row 1 has 1 cells for 2 columns"):
         Report("x").table(["a", "b"], [[1, 2], [3]])
-
-
-def test_provenance_reads_informational_fields_of_any_type(tmp_path):
-    """(issue 22, found by the fuzz harness) run.json ``versions`` and ``group`` are not checked
-    by the format; a list or a string there is shown as unknown ('?'), not a traceback."""
-    import json
-
-    from conftest import train_tiny_runs
-
-    from volatility.data.runs import open_runs
-    from volatility.report.provenance import training_provenance
-
-    root = train_tiny_runs(tmp_path / "runs", sizes=(1,), seeds=(0,))
-    path = next(root.iterdir()) / "run.json"
-    meta = json.loads(path.read_text())
-    path.write_text(json.dumps({**meta, "versions": [12680442], "group": "x"}))
-    (line,) = training_provenance(open_runs(root))
-    assert "crowd-volatility ?, commit ?, ? torch thread(s)" in line

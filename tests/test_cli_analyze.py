@@ -1,7 +1,6 @@
-"""`volatility analyze`: every file from tiny real runs, bad inputs, and the plot functions."""
+"""`volatility analyze`: every file from tiny real runs, the page and its commands, bad inputs."""
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,48 +9,15 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import xarray as xr  # noqa: E402
-from conftest import train_tiny_runs, tree  # noqa: E402
+from conftest import copy_runs, edit_meta, tree  # noqa: E402
 
-import volatility as vol  # noqa: E402
 from volatility.cli.main import main  # noqa: E402
-from volatility.plots import maps as plots  # noqa: E402
-from volatility.report.analysis import FILES, TRAINING_FILES  # noqa: E402
-from volatility.report.figures import analysis_figures  # noqa: E402
+from volatility.report.analysis import FILES  # noqa: E402
 
 GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
 QUICK = ["--window", "all", "--grid", GRID, "--no-progress", "--threads", "1"]
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> Path:
-    """Tiny real runs, N_e = 1 and 3, seeds 0 and 1; every evaluation 'solves' (7 updates)."""
-    return train_tiny_runs(tmp_path_factory.mktemp("runs"))
-
-
-@pytest.fixture(scope="module")
-def dataset(runs, tmp_path_factory) -> xr.Dataset:
-    """The analysis of ``runs``, as read back from netCDF (what the plots must work with)."""
-    grid = vol.StateGrid.parse(GRID)
-    path = tmp_path_factory.mktemp("nc") / "volatility.nc"
-    vol.analyze(runs, grid, window="all", progress=False, threads=1).to_netcdf(path)
-    with xr.open_dataset(path) as ds:
-        return ds.load()
-
-
-def copy_runs(runs: Path, dest: Path, pattern: str = "*") -> Path:
-    for run in sorted(runs.glob(pattern)):
-        if (run / "run.json").is_file():
-            shutil.copytree(run, dest / run.name)
-    return dest
-
-
-def edit_meta(run: Path, **changes) -> None:
-    meta = json.loads((run / "run.json").read_text())
-    meta.update(changes)
-    (run / "run.json").write_text(json.dumps(meta))
 
 
 # --- the command on real runs -----------------------------------------------------------------
@@ -166,39 +132,6 @@ def test_the_command_line_is_rebuilt_when_analyze_is_called_from_python(runs, tm
     assert command_line(spaced) == "volatility analyze 'my runs' --fixed x=1"
 
 
-def test_the_page_takes_extra_figures_before_figure_6(runs, dataset, tmp_path):
-    from volatility.report.analysis_page import analysis_report
-
-    report = analysis_report(tmp_path, dataset, vol.open_runs(runs), "volatility analyze x",
-                             extra_figures={"fig1.png": "Figure 1"})
-    text = report.render()
-    assert text.index("Training") < text.index("Figure 6: N_e") and "Figure 1" in text
-    assert report.files[:2] == ["volatility.nc", "fig1.png"]
-
-
-def test_train_commands_flag_what_train_can_set_and_name_the_rest(runs, tmp_path):
-    from volatility.report.provenance import seed_ranges, train_commands
-
-    assert seed_ranges([8, 0, 1, 2, 5, 7]) == "0-2,5,7-8" and seed_ranges([3]) == "3"
-    mine = copy_runs(runs, tmp_path / "runs" / "mine", "*e1*")
-    other = copy_runs(runs, tmp_path / "runs" / "other", "*e3-s1")
-    for run in mine.iterdir():
-        meta = json.loads((run / "run.json").read_text())
-        meta["task"]["settings"]["restitution"] = 1.0
-        meta["task"]["settings"]["gravity"] = 9.81
-        meta["config"]["epsilon"] = 0.05
-        (run / "run.json").write_text(json.dumps(meta))
-    edit_meta(other / "swingup-crowdq-e3-s1", algorithm="dqn")
-    lines = train_commands(vol.open_runs(tmp_path / "runs"))
-    # the task's settings first, then the learner's, each in its declared order
-    assert lines[0] == (f"volatility train swingup --ensemble-size 1 --seeds 0-1 --steps 600 "
-                        f"--restitution 1.0 --scg-iterations 2 --epsilon 0.05 "
-                        f"--steps-per-episode 200 --out {mine}")
-    assert "task.gravity=9.81" in lines[1] and "restitution" not in lines[1]
-    assert lines[2].startswith("# swingup-dqn-e3 (seeds 1, in ") and "another tool" in lines[2]
-    assert len(lines) == 3
-
-
 # --- bad input: one line, exit status 2, nothing written --------------------------------------
 
 
@@ -295,62 +228,6 @@ def test_help_names_every_option(capsys):
     text = capsys.readouterr().out
     for option in ("--out", "--grid", "--fixed", "--window", "--threads", "--no-progress"):
         assert option in text
-
-
-# --- the plot functions -----------------------------------------------------------------------
-
-
-def labelled(ax) -> bool:
-    return bool(ax.get_xlabel()) and bool(ax.get_ylabel()) and bool(ax.get_title())
-
-
-@pytest.mark.parametrize("plot, kwargs", [
-    (plots.plot_q_surface, {}),
-    (plots.plot_q_difference, {}),
-    (plots.plot_decision_changes, {}),
-    (plots.plot_decision_changes, {"ensemble_size": 3, "vmax": 4.0}),
-    (plots.plot_majority_size, {}),
-    (plots.plot_majority_size, {"fraction": True}),
-    (plots.plot_churn, {"log": True, "smooth": 2}),
-    (plots.plot_churn, {"log": "auto"}),
-])
-def test_every_plot_returns_labelled_axes(dataset, plot, kwargs):
-    ax = plot(dataset, **kwargs)
-    assert labelled(ax)
-    if plot is not plots.plot_churn:
-        assert ax.get_xlabel() == "theta (rad)" and ax.get_ylabel() == "theta_dot (rad/s)"
-        assert "N_e = " in ax.get_title() and "window all" in ax.get_title()
-        colorbar = ax.collections[0].colorbar
-        assert colorbar is not None and colorbar.ax.get_ylabel()
-
-
-def test_q_per_action_is_one_panel_per_action_on_one_scale(dataset):
-    axes = plots.plot_q_per_action(dataset)
-    assert isinstance(axes, np.ndarray) and axes.size == 3
-    assert [ax.get_title() for ax in axes] == ["a = -1", "a = 0", "a = +1"]
-    assert all(labelled(ax) for ax in axes)
-    assert len({ax.collections[0].get_clim() for ax in axes}) == 1
-
-
-def test_q_difference_is_centred_at_zero_and_sizes_default_sensibly(dataset):
-    low, high = plots.plot_q_difference(dataset).collections[0].get_clim()
-    assert low == -high
-    assert "N_e = 1" in plots.plot_q_surface(dataset).get_title()
-    assert "N_e = 3" in plots.plot_majority_size(dataset).get_title()
-    assert plots.plot_majority_size(dataset).collections[0].get_clim() == (0.0, 3.0)
-    with pytest.raises(ValueError, match="no ensemble size 7"):
-        plots.plot_q_surface(dataset, 7)
-
-
-def test_figures_6d_and_7b_share_one_colour_scale(dataset):
-    figures = analysis_figures(dataset, 1, 3)
-    assert sorted(figures) == sorted(f for f in FILES
-                                     if f.endswith(".png") and f not in TRAINING_FILES)
-    six_d = figures["fig6d.png"].axes[0].collections[0].get_clim()
-    seven_b = figures["fig7b.png"].axes[0].collections[0].get_clim()
-    expected = plots.decision_changes_limit(dataset, 1, 3)
-    assert six_d == seven_b == (0.0, expected)
-    assert expected == max(float(dataset["decision_changes"].max()), 1.0)
 
 
 def test_a_failure_while_writing_leaves_nothing_behind(runs, tmp_path, capsys, monkeypatch):

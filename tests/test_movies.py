@@ -1,0 +1,113 @@
+"""plots/movies.py: movies (Figures 8, 9) of tiny real swing-up runs: their frames, shared colour
+scales, fixed slices, decisions, interrupted writes."""
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import imageio.v2 as imageio  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from conftest import train_tiny_runs  # noqa: E402
+from PIL import Image  # noqa: E402
+
+import volatility as vol  # noqa: E402
+from volatility.plots import video as video_module  # noqa: E402
+from volatility.plots.canvases import swingup  # noqa: E402
+
+GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    """Tiny real runs, N_e = 1 and 5, seed 0; every evaluation 'solves' (9 updates)."""
+    return train_tiny_runs(tmp_path_factory.mktemp("runs"), sizes=(1, 5), seeds=(0,),
+                           total_steps=800, batch_size=64, scg_iterations=3,
+                           evaluation_steps=60)
+
+
+@pytest.fixture(scope="module")
+def single(runs):
+    return vol.open_run(runs / "swingup-crowdq-e1-s0")
+
+
+@pytest.fixture(scope="module")
+def crowd(runs):
+    return vol.open_run(runs / "swingup-crowdq-e5-s0")
+
+
+def exact_change_fraction(run, state, grid_spec=GRID, window="all"):
+    """The analysis path (torch, q_values -> vote -> change_fraction) on the slice at ``state``."""
+    fixed = {v: float(x) for v, x in zip(run.state_variables, state)
+             if v not in ("theta", "theta_dot")}
+    grid = vol.StateGrid.parse(grid_spec, ",".join(f"{k}={v!r}" for k, v in fixed.items()))
+    q = vol.q_values(run, grid, updates=vol.select_window(run, window), threads=1)
+    return vol.change_fraction(vol.ensemble_decision(q)).values
+
+
+def test_an_mp4_movie_has_the_frames_asked_for_and_sizes_divisible_by_16(single, tmp_path):
+    info = {}
+    path = vol.movie(single, tmp_path / "m.mp4", steps=17, window="all", grid=GRID,
+                     threads=1, info=info)
+    reader = imageio.get_reader(str(path), format="FFMPEG")
+    try:
+        assert reader.count_frames() == 17
+        width, height = reader.get_meta_data()["size"]
+        first = reader.get_data(0)
+    finally:
+        reader.close()
+    assert width % 16 == 0 and height % 16 == 0
+    assert first.shape == (height, width, 3)
+    assert info["frames"] == 17
+    assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
+
+
+def test_a_compared_pair_shares_one_colour_scale(single, crowd, tmp_path):
+    info = {}
+    path = vol.movie(single, tmp_path / "pair.gif", compare=crowd, steps=6, window="all",
+                     grid=GRID, threads=1, width=800, info=info)
+    with Image.open(path) as gif:
+        assert gif.n_frames == 6
+        assert gif.size[0] == 800 and gif.size[0] % 16 == 0 and gif.size[1] % 16 == 0
+    tops = info["max_change_fraction"]
+    assert info["vmax"] == pytest.approx(max(tops))
+    frames = vol.movie_frames(single, crowd, steps=3, window="all", grid=GRID, threads=1,
+                              vmax=0.5)
+    assert frames.shape[0] == 3 and frames.dtype == np.uint8
+    # Both panels are drawn with the same normalisation: the canvas keeps one norm per image.
+    stream, count, details = swingup.frames(
+        [single, crowd], steps=2, update="last", window="all", slice="follow", grid=GRID,
+        vmax=None, decisions=False, every=1, width=None, threads=1, progress=False)
+    assert count == 2 and details["vmax"] == pytest.approx(max(details["max_change_fraction"]))
+
+
+def test_a_fixed_slice_movie_uses_one_map_for_every_frame(crowd):
+    maps = vol.slice_change_fraction(crowd, np.zeros((1, 4)), GRID, "all", threads=1)
+    np.testing.assert_array_equal(maps.values[0], exact_change_fraction(crowd, np.zeros(4)))
+    frames = vol.movie_frames(crowd, steps=4, window="all", slice="fixed",
+                              grid=vol.StateGrid.parse(GRID), threads=1)
+    assert frames.shape[0] == 4
+
+
+def test_a_decisions_movie_has_one_frame_per_chosen_update(crowd, tmp_path):
+    frames = vol.movie_frames(crowd, decisions=True, every=3, grid=GRID, threads=1)
+    assert frames.shape[0] == len(range(0, crowd.complete_updates, 3))
+    assert frames.shape[1] % 16 == 0 and frames.shape[2] % 16 == 0
+    assert not np.array_equal(frames[0], frames[-1])
+
+
+def test_an_interrupted_write_leaves_no_partial_file(single, tmp_path, monkeypatch):
+    target = tmp_path / "m.mp4"
+    target.write_bytes(b"an older movie")
+
+    def fail(path, frames, fps):
+        path.write_bytes(b"half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(video_module, "_write_mp4", fail)
+    with pytest.raises(KeyboardInterrupt):
+        vol.movie(single, target, steps=2, window="all", grid=GRID, threads=1)
+    assert target.read_bytes() == b"an older movie"
+    assert list(tmp_path.iterdir()) == [target]
