@@ -15,6 +15,7 @@ from agents.algorithms.crowdq import CrowdQConfig
 from agents.core.driver import train_pixels, train_swingup
 
 ANALYSIS_GRID = "theta=-3.1416:3.1416:16,theta_dot=-10:10:12"
+MOVIE_GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 
 
 def train_tiny_runs(root: Path, sizes=(1, 3), seeds=(0, 1), **config) -> Path:
@@ -69,6 +70,36 @@ def pixel_runs(tmp_path_factory) -> Path:
 def low_dim(tmp_path_factory) -> Path:
     """One tiny low-dimensional swing-up run, N_e = 1, seed 0."""
     return train_tiny_runs(tmp_path_factory.mktemp("low"), sizes=(1,), seeds=(0,))
+
+
+@pytest.fixture(scope="module")
+def movie_runs(tmp_path_factory) -> Path:
+    """Tiny real runs for the movies, N_e = 1 and 5, seed 0; every evaluation 'solves'
+    (9 updates)."""
+    return train_tiny_runs(tmp_path_factory.mktemp("runs"), sizes=(1, 5), seeds=(0,),
+                           total_steps=800, batch_size=64, scg_iterations=3,
+                           evaluation_steps=60)
+
+
+@pytest.fixture(scope="module")
+def single(movie_runs):
+    """The N_e = 1 run of ``movie_runs``."""
+    return vol.open_run(movie_runs / "swingup-crowdq-e1-s0")
+
+
+@pytest.fixture(scope="module")
+def crowd(movie_runs):
+    """The N_e = 5 run of ``movie_runs`` (a module's own ``crowd`` replaces it)."""
+    return vol.open_run(movie_runs / "swingup-crowdq-e5-s0")
+
+
+def exact_change_fraction(run, state, grid_spec=MOVIE_GRID, window="all"):
+    """The analysis path (torch, q_values -> vote -> change_fraction) on the slice at ``state``."""
+    fixed = {v: float(x) for v, x in zip(run.state_variables, state)
+             if v not in ("theta", "theta_dot")}
+    grid = vol.StateGrid.parse(grid_spec, ",".join(f"{k}={v!r}" for k, v in fixed.items()))
+    q = vol.q_values(run, grid, updates=vol.select_window(run, window), threads=1)
+    return vol.change_fraction(vol.ensemble_decision(q)).values
 
 
 def copy_runs(runs: Path, dest: Path, pattern: str = "*") -> Path:

@@ -37,3 +37,10 @@ RETURNS = {
     (3, 0): [1800, 1800, 1900, 1900, 1900],
     (3, 1): [0, 1000, 1800, -500],
 }
+
+
+def write_runs(root: Path) -> Path:
+    """The runs of :data:`RETURNS` below ``root``."""
+    for (size, seed), returns in RETURNS.items():
+        write_run(root, size, seed, returns)
+    return root

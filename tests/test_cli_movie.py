@@ -1,7 +1,6 @@
 """`volatility movie`: the file and what it drew, the default folder, bad options as one-line
 errors."""
 
-from pathlib import Path
 
 import matplotlib
 
@@ -10,7 +9,6 @@ matplotlib.use("Agg")
 
 import matplotlib
 import pytest  # noqa: E402
-from conftest import train_tiny_runs  # noqa: E402
 
 import volatility as vol
 from volatility.cli.main import main  # noqa: E402
@@ -18,29 +16,21 @@ from volatility.cli.main import main  # noqa: E402
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> Path:
-    """Tiny real runs, N_e = 1 and 5, seed 0; every evaluation 'solves' (9 updates)."""
-    return train_tiny_runs(tmp_path_factory.mktemp("runs"), sizes=(1, 5), seeds=(0,),
-                           total_steps=800, batch_size=64, scg_iterations=3,
-                           evaluation_steps=60)
-
-
-def test_the_cli_writes_a_movie_and_prints_what_it_drew(runs, tmp_path, capsys):
+def test_the_cli_writes_a_movie_and_prints_what_it_drew(movie_runs, tmp_path, capsys):
     out = tmp_path / "cmp.mp4"
-    code = main(["movie", str(runs / "swingup-crowdq-e1-s0"), "--compare",
-                 str(runs / "swingup-crowdq-e5-s0"), "--steps", "5", "--window", "all",
+    code = main(["movie", str(movie_runs / "swingup-crowdq-e1-s0"), "--compare",
+                 str(movie_runs / "swingup-crowdq-e5-s0"), "--steps", "5", "--window", "all",
                  "--grid", GRID, "--threads", "1", "--no-progress", "--out", str(out)])
     assert code == 0 and out.is_file()
     printed = capsys.readouterr().out
     assert "5 frames" in printed and "colour scale" in printed
 
 
-def test_the_default_output_lands_in_the_analysis_folder(runs, capsys):
-    code = main(["movie", str(runs / "swingup-crowdq-e5-s0"), "--steps", "2", "--window",
+def test_the_default_output_lands_in_the_analysis_folder(movie_runs, capsys):
+    code = main(["movie", str(movie_runs / "swingup-crowdq-e5-s0"), "--steps", "2", "--window",
                  "all", "--grid", GRID, "--threads", "1", "--no-progress", "--format", "gif"])
     assert code == 0
-    assert (runs / "analysis" / "movie-swingup-crowdq-e5-s0.gif").is_file()
+    assert (movie_runs / "analysis" / "movie-swingup-crowdq-e5-s0.gif").is_file()
 
 
 @pytest.mark.parametrize("extra, message", [
@@ -53,10 +43,10 @@ def test_the_default_output_lands_in_the_analysis_folder(runs, capsys):
     (["--out", "movie.avi"], "must end in .mp4 or .gif"),
     (["--window", "solved"], "window 'solved' is empty"),
 ])
-def test_bad_options_give_one_line_errors_and_write_nothing(runs, tmp_path, capsys, extra,
+def test_bad_options_give_one_line_errors_and_write_nothing(movie_runs, tmp_path, capsys, extra,
                                                             message):
     before = sorted(p.name for p in tmp_path.iterdir())
-    args = ["movie", str(runs / "swingup-crowdq-e1-s0"), "--no-progress", "--threads", "1"]
+    args = ["movie", str(movie_runs / "swingup-crowdq-e1-s0"), "--no-progress", "--threads", "1"]
     if "--out" not in extra:
         args += ["--out", str(tmp_path / "m.mp4")]
     code = main(args + extra)

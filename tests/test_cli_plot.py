@@ -9,7 +9,7 @@ matplotlib.use("Agg")
 
 import pytest  # noqa: E402
 from conftest import tree  # noqa: E402
-from evaluation_runs import RETURNS, write_run
+from evaluation_runs import write_runs
 
 from volatility.cli.plot import add_parser, run_plot  # noqa: E402
 from volatility.errors import UsageError  # noqa: E402
@@ -20,10 +20,7 @@ from volatility.stats import curves as tc  # noqa: E402
 
 @pytest.fixture
 def runs(tmp_path) -> Path:
-    root = tmp_path / "runs"
-    for (size, seed), returns in RETURNS.items():
-        write_run(root, size, seed, returns)
-    return root
+    return write_runs(tmp_path / "runs")
 
 
 # --- the command line ---------------------------------------------------------------------------

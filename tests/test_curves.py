@@ -9,7 +9,7 @@ matplotlib.use("Agg")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from evaluation_runs import RETURNS, THRESHOLD, write_run
+from evaluation_runs import RETURNS, THRESHOLD, write_run, write_runs
 
 from volatility.data.records import RunError  # noqa: E402
 from volatility.plots import training as tp  # noqa: E402
@@ -20,10 +20,7 @@ from volatility.stats import curves as tc  # noqa: E402
 
 @pytest.fixture
 def runs(tmp_path) -> Path:
-    root = tmp_path / "runs"
-    for (size, seed), returns in RETURNS.items():
-        write_run(root, size, seed, returns)
-    return root
+    return write_runs(tmp_path / "runs")
 
 
 # --- data ---------------------------------------------------------------------------------------

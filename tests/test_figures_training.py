@@ -9,7 +9,7 @@ matplotlib.use("Agg")
 
 import pytest  # noqa: E402
 from conftest import tree  # noqa: E402
-from evaluation_runs import RETURNS, write_run
+from evaluation_runs import write_runs
 
 from volatility.report.figures import write_training_figures  # noqa: E402
 
@@ -18,10 +18,7 @@ from volatility.report.figures import write_training_figures  # noqa: E402
 
 @pytest.fixture
 def runs(tmp_path) -> Path:
-    root = tmp_path / "runs"
-    for (size, seed), returns in RETURNS.items():
-        write_run(root, size, seed, returns)
-    return root
+    return write_runs(tmp_path / "runs")
 
 
 FILES = ["fig1a", "fig1b", "fig2", "forgetting"]

@@ -1,7 +1,6 @@
 """plots/movies.py: movies (Figures 8, 9) of tiny real swing-up runs: their frames, shared colour
 scales, fixed slices, decisions, interrupted writes."""
 
-from pathlib import Path
 
 import matplotlib
 
@@ -10,7 +9,7 @@ matplotlib.use("Agg")
 import imageio.v2 as imageio  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from conftest import train_tiny_runs  # noqa: E402
+from conftest import exact_change_fraction  # noqa: E402
 from PIL import Image  # noqa: E402
 
 import volatility as vol  # noqa: E402
@@ -18,33 +17,6 @@ from volatility.plots import video as video_module  # noqa: E402
 from volatility.plots.canvases import swingup  # noqa: E402
 
 GRID = "theta=-pi:pi:20,theta_dot=-10:10:12"
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> Path:
-    """Tiny real runs, N_e = 1 and 5, seed 0; every evaluation 'solves' (9 updates)."""
-    return train_tiny_runs(tmp_path_factory.mktemp("runs"), sizes=(1, 5), seeds=(0,),
-                           total_steps=800, batch_size=64, scg_iterations=3,
-                           evaluation_steps=60)
-
-
-@pytest.fixture(scope="module")
-def single(runs):
-    return vol.open_run(runs / "swingup-crowdq-e1-s0")
-
-
-@pytest.fixture(scope="module")
-def crowd(runs):
-    return vol.open_run(runs / "swingup-crowdq-e5-s0")
-
-
-def exact_change_fraction(run, state, grid_spec=GRID, window="all"):
-    """The analysis path (torch, q_values -> vote -> change_fraction) on the slice at ``state``."""
-    fixed = {v: float(x) for v, x in zip(run.state_variables, state)
-             if v not in ("theta", "theta_dot")}
-    grid = vol.StateGrid.parse(grid_spec, ",".join(f"{k}={v!r}" for k, v in fixed.items()))
-    q = vol.q_values(run, grid, updates=vol.select_window(run, window), threads=1)
-    return vol.change_fraction(vol.ensemble_decision(q)).values
 
 
 def test_an_mp4_movie_has_the_frames_asked_for_and_sizes_divisible_by_16(single, tmp_path):

@@ -3,7 +3,6 @@ decision space (the vote of a discrete crowd; a box run's actor through the deci
 own forward pass), and the movie composer picking its canvas from the same two facts."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,19 +99,6 @@ def test_one_decider_per_space_one_canvas_per_kind_and_other_options_refused(swi
 
 
 # --- the swing-up rollout against what training evaluated -----------------------------------
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> Path:
-    """Tiny real runs, N_e = 1 and 5, seed 0; every evaluation 'solves' (9 updates)."""
-    return train_tiny_runs(tmp_path_factory.mktemp("runs"), sizes=(1, 5), seeds=(0,),
-                           total_steps=800, batch_size=64, scg_iterations=3,
-                           evaluation_steps=60)
-
-
-@pytest.fixture(scope="module")
-def crowd(runs):
-    return vol.open_run(runs / "swingup-crowdq-e5-s0")
 
 
 def test_the_rollout_is_the_agent_that_training_evaluated(crowd):

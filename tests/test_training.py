@@ -9,7 +9,7 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import pytest  # noqa: E402
-from evaluation_runs import RETURNS, write_run
+from evaluation_runs import write_runs
 
 from volatility.plots import training as tp  # noqa: E402
 from volatility.stats import curves as tc  # noqa: E402
@@ -19,10 +19,7 @@ from volatility.stats import curves as tc  # noqa: E402
 
 @pytest.fixture
 def runs(tmp_path) -> Path:
-    root = tmp_path / "runs"
-    for (size, seed), returns in RETURNS.items():
-        write_run(root, size, seed, returns)
-    return root
+    return write_runs(tmp_path / "runs")
 
 
 # --- plots --------------------------------------------------------------------------------------
