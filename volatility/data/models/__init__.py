@@ -26,7 +26,8 @@ __all__ = ["DecisionModel", "Networks", "register", "model_for", "model_from_met
 
 _REGISTRY: dict[str, Any] = {}
 _BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn",
-            "actor-critics": "volatility.data.models.actor_critics"}
+            "actor-critics": "volatility.data.models.actor_critics",
+            "recorded": "volatility.data.models.recorded"}
 """Built-in kinds, imported when first asked for."""
 ALIASES = {"ddpg": "actor-critics"}
 """Old names of kinds, still read: ``decision_model.kind`` ``ddpg`` (format 2 runs written before
