@@ -26,10 +26,13 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 COMMON = ["--threads", "1", "--no-progress"]
+NEUTRAL = tempfile.mkdtemp(prefix="same-bits-")
+"""An empty folder the commands run in (nothing there to import)."""
 TRAIN = {
     "swingup": ["swingup", "--ensemble-size", "1", "3", "--seeds", "0-1", "--steps", "2000",
                 "--steps-per-episode", "200", "--scg-iterations", "2"],
@@ -50,11 +53,23 @@ SB3 = ("sb3-dqn", "sb3-sac", "sb3-td3")
 KINDS = (*TRAIN, *SB3)
 
 
+def tree_root() -> Path:
+    """The source tree whose ``volatility`` this process imports (``PYTHONPATH``)."""
+    import volatility
+    return Path(volatility.__file__).resolve().parent.parent
+
+
 def volatility(*args: str) -> None:
-    """One ``volatility`` command of the tree on ``sys.path``; its output shown on failure."""
+    """One ``volatility`` command of the tree on ``sys.path``; its output shown on failure.
+
+    The command runs in a neutral folder with that tree first on ``PYTHONPATH``: ``python -m``
+    puts its working folder first on ``sys.path``, so run from a checkout it would otherwise
+    run that checkout's code, not the tree under test."""
     started = time.perf_counter()
+    path = os.pathsep.join([str(tree_root()), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     done = subprocess.run([sys.executable, "-m", "volatility", *args], capture_output=True,
-                          text=True, env={**os.environ, "MPLBACKEND": "Agg"})
+                          text=True, cwd=NEUTRAL,
+                          env={**os.environ, "MPLBACKEND": "Agg", "PYTHONPATH": path})
     took = time.perf_counter() - started
     print(f"  {took:6.1f} s  volatility {' '.join(args)}  -> {done.returncode}", flush=True)
     if done.returncode != 0:
@@ -88,8 +103,8 @@ def main() -> int:
     parser.add_argument("--only", nargs="+", choices=KINDS, default=list(KINDS))
     parser.add_argument("--no-workers", action="store_true", help="skip --workers 2 analyses")
     args = parser.parse_args()
-    import volatility as tree
-    print(f"tree: {Path(tree.__file__).resolve().parent.parent}")
+    args.out = args.out.resolve()  # the commands run in another folder
+    print(f"tree: {tree_root()}")
     for kind in args.only:
         runs = args.out / "runs" / kind
         print(f"{kind}:")
