@@ -53,7 +53,9 @@ TASK_GRIDS: dict[str, dict[str, tuple[float, float, int]]] = {
 }
 """Default analysis grids where a sensible range is known: the walker's hull tilt and its rate
 (observation units: radians, and 2 x angular velocity / FPS), which cover the upright gaits. Other
-environments grid their first two variables over the probe states' range."""
+environments grid their first two variables over the probe states' range; one whose observation
+holds an angle as cosine and sine (Pendulum-v1) also has an angle grid, the analysis's default
+(:meth:`~agents.tasks.gym_env.GymEnvTask.set_angle_grid`: ``theta`` x ``theta_dot``)."""
 
 
 class GymBoxTask(GymEnvTask):
@@ -100,6 +102,7 @@ class GymBoxTask(GymEnvTask):
                                       else (threshold if threshold is not None else 0.0))
         self.grid = dict(TASK_GRIDS.get(self.env_id, {}))
         self.fixed = "reference"
+        self.set_angle_grid(obs.low, obs.high)
         self.reference_state = None
         self.start_state = None  # where the environment's (seeded) reset puts it
 

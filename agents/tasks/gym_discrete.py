@@ -17,7 +17,9 @@ The default grid (:data:`TASK_GRIDS`) is CartPole's pole angle ``theta`` in [-0.
 rest in the middle (``x = x_dot = 0``); MountainCar's ``position`` x ``velocity`` over the
 whole observation box. Other environments grid their first two variables over the range of
 states visited before the first update (:meth:`GymDiscreteTask.choose_grid`), the others fixed
-at a visited state (``fixed = "reference"``).
+at a visited state (``fixed = "reference"``). An observation with angles as cosine and sine
+(Acrobot-v1) also has an angle grid (:meth:`~agents.tasks.gym_env.GymEnvTask.set_angle_grid`:
+``theta1`` x ``theta1_dot``, the second link in line at rest), the analysis's default.
 
 Environments are made with :meth:`GymDiscreteTask.make`; an id gymnasium does not know, or an
 environment whose spaces are not a 1-D Box and Discrete, is a one-line ``ValueError`` saying why.
@@ -33,7 +35,7 @@ import numpy as np
 from agents.tasks.gym_env import GymEnvTask
 
 __all__ = ["GymDiscreteTask", "OBSERVATION_NAMES", "OBSERVATION_UNITS", "ACTION_VALUES",
-           "TASK_GRIDS", "TASK_FIXED", "DEFAULT_EVALUATION_STEPS"]
+           "TASK_GRIDS", "TASK_FIXED", "ANGLE_FIXED", "DEFAULT_EVALUATION_STEPS"]
 
 DEFAULT_EVALUATION_STEPS = 1000
 """Steps of one evaluation of an environment without a time limit of its own."""
@@ -74,6 +76,9 @@ TASK_FIXED: dict[str, dict[str, float]] = {
     "MountainCar-v0": {},
 }
 """The values of the variables off a known grid (the cart at rest in the middle)."""
+ANGLE_FIXED: dict[str, dict[str, float]] = {"Acrobot-v1": {"theta2_dot": 0.0}}
+"""The values of the coordinates off an angle grid, besides the other angles at 0 (Acrobot:
+the second link in line with the first, at rest)."""
 
 
 class GymDiscreteTask(GymEnvTask):
@@ -125,6 +130,7 @@ class GymDiscreteTask(GymEnvTask):
             else None
         self.grid = dict(known or {})
         self.fixed = dict(TASK_FIXED.get(self.env_id, {})) if known else "reference"
+        self.set_angle_grid(low, high, ANGLE_FIXED.get(self.env_id))
         self.reference_state = None
         self.start_state = None  # where the environment's (seeded) reset puts it
 

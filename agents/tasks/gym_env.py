@@ -1,5 +1,12 @@
 """What the two gymnasium tasks share: making the environment, reading its spaces and limits,
-naming its variables, the default grid from visited states, and run names.
+naming its variables, the default grid from visited states, angle coordinates, and run names.
+
+An observation that holds an angle as two features ``cos_X`` and ``sin_X`` (Pendulum-v1's
+``cos_theta``/``sin_theta``, Acrobot-v1's two joints) has the *angle coordinate* ``X``
+(:func:`angle_pairs`): its default analysis grid (:attr:`GymEnvTask.angle_grid`, run.json
+``task.coordinates``) sweeps ``X`` over [-pi, pi] and its velocity ``X_dot`` over the
+observation's bounds, the cosine and sine derived from the angle, so every grid state is one
+the environment can be in; the other angles are held at 0 (cos 1, sin 0).
 
 :class:`GymEnvTask` is the base of :class:`agents.tasks.gym_box.GymBoxTask` (id ``gym``: Box
 actions, the DDPG learner's) and :class:`agents.tasks.gym_discrete.GymDiscreteTask` (id
@@ -8,6 +15,7 @@ actions, the DDPG learner's) and :class:`agents.tasks.gym_discrete.GymDiscreteTa
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from typing import Any
@@ -16,7 +24,11 @@ import numpy as np
 
 from agents.tasks.spec import StateVariable, TaskSpec
 
-__all__ = ["GymEnvTask", "EnvFacts", "env_slug", "variable_names"]
+__all__ = ["GymEnvTask", "EnvFacts", "env_slug", "variable_names", "angle_pairs",
+           "ANGLE_POINTS"]
+
+ANGLE_POINTS = 64
+"""Points per axis of an angle grid."""
 
 
 def env_slug(env_id: str) -> str:
@@ -30,6 +42,14 @@ def variable_names(known: tuple[str, ...] | None, count: int, prefix: str) -> tu
     if known is not None and len(known) == count:
         return tuple(known)
     return tuple(f"{prefix}{i}" for i in range(count))
+
+
+def angle_pairs(names: tuple[str, ...]) -> dict[str, tuple[str, str]]:
+    """``{X: (cos_X, sin_X)}`` for every angle whose cosine and sine are both among ``names``,
+    in the order of the cosines."""
+    present = set(names)
+    return {name[4:]: (name, f"sin_{name[4:]}") for name in names
+            if name.startswith("cos_") and len(name) > 4 and f"sin_{name[4:]}" in present}
 
 
 @dataclass(frozen=True)
@@ -52,6 +72,16 @@ class GymEnvTask(TaskSpec):
     default_fps = 30.0
     env_id: str
     kwargs: dict[str, Any]
+    angles: dict[str, tuple[str, str]] = {}
+    """The angle coordinates of the observation (:func:`angle_pairs`)."""
+    angle_grid: dict[str, tuple[float, float, int]] = {}
+    """The default grid over angle coordinates and state variables (run.json
+    ``task.coordinates.grid``); empty without angles."""
+    angle_fixed: dict[str, float] = {}
+    """The values of the coordinates off :attr:`angle_grid` that the task sets (the other
+    angles at 0; the rest: :attr:`fixed`)."""
+    angle_axes: tuple[str, ...] = ()
+    """The two axes of :attr:`angle_grid` (the second's range may wait for visited states)."""
 
     def inspect(self, check) -> EnvFacts:
         """Make the environment once and return its :class:`EnvFacts`. Its observation must
@@ -81,6 +111,57 @@ class GymEnvTask(TaskSpec):
         names = variable_names(known, dim, "obs")
         units = units if names == known and units is not None else ("",) * dim
         self.state = tuple(StateVariable(n, u) for n, u in zip(names, units))
+
+    def set_angle_grid(self, low: Any, high: Any, fixed: dict[str, float] | None = None) -> None:
+        """Set :attr:`angles`, :attr:`angle_grid` and :attr:`angle_fixed` from the state's
+        names and the observation's bounds ``low``/``high``: the first angle over [-pi, pi]
+        beside its velocity ``X_dot`` (else the second angle, else the first other variable)
+        over its bounds where they are finite (else over visited states: :meth:`choose_grid`);
+        the other angles at 0, and ``fixed`` (coordinate -> value) besides."""
+        names = self.state_names
+        self.angles = angle_pairs(names)
+        self.angle_grid, self.angle_fixed, self.angle_axes = {}, {}, ()
+        if not self.angles:
+            return
+        first, *others = self.angles
+        paired = {v for pair in self.angles.values() for v in pair}
+        plain = [n for n in names if n not in paired]
+        second = (f"{first}_dot" if f"{first}_dot" in names
+                  else others[0] if others else plain[0] if plain else None)
+        if second is None:
+            return
+        self.angle_axes = (first, second)
+        grid: dict[str, tuple[float, float, int]] = {first: (-math.pi, math.pi, ANGLE_POINTS)}
+        if second in self.angles:
+            grid[second] = (-math.pi, math.pi, ANGLE_POINTS)
+        else:
+            k = names.index(second)
+            lo, hi = float(low[k]), float(high[k])
+            if math.isfinite(lo) and math.isfinite(hi) and lo < hi:
+                grid[second] = (lo, hi, ANGLE_POINTS)
+        self.angle_grid = grid
+        self.angle_fixed = {a: 0.0 for a in self.angles if a not in grid}
+        self.angle_fixed.update({k: float(v) for k, v in (fixed or {}).items() if k not in grid})
+
+    def coordinates_meta(self) -> dict[str, Any] | None:
+        """run.json ``task.coordinates`` (docs/run-format.md): the angle coordinates, their
+        grid and fixed values; ``None`` without a whole angle grid."""
+        if len(self.angle_grid) != 2:
+            return None
+        return {"angles": {a: {"cos": c, "sin": s, "units": "rad"}
+                           for a, (c, s) in self.angles.items()},
+                "grid": {k: [float(lo), float(hi), int(n)]
+                         for k, (lo, hi, n) in self.angle_grid.items()},
+                "fixed": {k: float(v) for k, v in self.angle_fixed.items()}}
+
+    def to_meta(self) -> dict[str, Any]:
+        """run.json's ``task`` (format 2), with ``coordinates`` where the observation holds
+        angles as cosine and sine."""
+        meta = super().to_meta()
+        coordinates = self.coordinates_meta()
+        if coordinates is not None:
+            meta["coordinates"] = coordinates
+        return meta
 
     @property
     def slug(self) -> str:
@@ -128,6 +209,12 @@ class GymEnvTask(TaskSpec):
                 pad = 0.1 * (hi - lo) if hi > lo else 1.0
                 grid[name] = (lo - pad, hi + pad, 64)
             self.grid = grid
+        if self.angles and len(self.angle_grid) == 1:  # the velocity's range: the visited one
+            second = self.angle_axes[1]
+            k = self.state_names.index(second)
+            lo, hi = float(states[:, k].min()), float(states[:, k].max())
+            pad = 0.1 * (hi - lo) if hi > lo else 1.0
+            self.angle_grid = {**self.angle_grid, second: (lo - pad, hi + pad, ANGLE_POINTS)}
         spread = states.std(0)
         spread[spread == 0] = 1.0
         distance = np.abs((states - np.median(states, 0)) / spread).sum(1)

@@ -12,6 +12,13 @@ and a grid built without a run (``StateGrid()``) takes the same swing-up default
 
 The first axis is the horizontal axis of plots, the second the vertical one. Arrays over a grid
 have the dimensions ``(<axis 2>, <axis 1>)`` (rows, then columns), e.g. ``(theta_dot, theta)``.
+
+An axis or a fixed value may also name an *angle coordinate* of the task (``task.angles``:
+Pendulum-v1's ``theta``, whose state variables are ``cos_theta`` and ``sin_theta``): the grid's
+states then hold the cosine and sine of the angle (:meth:`StateGrid.states`), so they lie on
+the unit circle, and :meth:`StateGrid.project` gives the angle of a state back::
+
+    StateGrid.for_run(pendulum_run)   # theta in [-pi, pi] x theta_dot in [-8, 8], 64 x 64
 """
 
 from __future__ import annotations
@@ -82,7 +89,10 @@ class StateGrid:
         if state_variables is None and task is not None:
             state_variables = task.state_variables
         self.state_variables = tuple(state_variables or STATE_VARIABLES)
-        valid = ", ".join(self.state_variables)
+        self.angles: dict[str, tuple[str, str]] = {
+            name: tuple(pair) for name, pair in (getattr(task, "angles", None) or {}).items()
+            if all(v in self.state_variables for v in pair)}
+        valid = ", ".join([*self.state_variables, *self.angles])
         if axes is None:
             if task is not None and len(task.grid) == 2:
                 axes = dict(task.grid)
@@ -92,19 +102,25 @@ class StateGrid:
                 raise ValueError(f"the run's task has no default grid: give two axes, e.g. "
                                  f"--grid NAME=LOW:HIGH:POINTS,NAME=LOW:HIGH:POINTS, of {valid}")
         axes = dict(axes)
-        # The task's fixed values of the variables off the axes, then the ones given.
-        defaults = dict(task.fixed) if task is not None else {}
-        fixed = {**{k: v for k, v in defaults.items() if k not in axes}, **dict(fixed or {})}
+        given = dict(fixed or {})
         if len(axes) != 2:
             raise ValueError(f"a grid varies exactly two state variables, got {len(axes)} "
                              f"({', '.join(axes) or 'none'}); choose two of {valid}")
-        for name in [*axes, *fixed]:
-            if name not in self.state_variables:
+        for name in [*axes, *given]:
+            if name not in self.state_variables and name not in self.angles:
                 raise ValueError(f"unknown state variable {name!r}; the state variables are "
                                  f"{valid}")
-        both = sorted(set(axes) & set(fixed))
+        both = sorted(set(self._variables(axes)) & set(self._variables(given)))
         if both:
             raise ValueError(f"{', '.join(both)} cannot be both a grid axis and fixed")
+        on_axes = set(self._variables(axes))
+        if len(on_axes) != sum(len(self._variables([a])) for a in axes):
+            raise ValueError(f"the axes {', '.join(axes)} vary one state variable twice (an "
+                             "angle and its cosine or sine)")
+        # The task's fixed values of the variables off the axes, then the ones given.
+        defaults = dict(task.fixed) if task is not None else {}
+        fixed = {**{k: v for k, v in self._expand(defaults).items() if k not in on_axes},
+                 **self._expand(given)}
         self.axes: dict[str, Axis] = {}
         for name, spec in axes.items():
             try:
@@ -126,9 +142,26 @@ class StateGrid:
                                  "are not distinct floats; give wider bounds or fewer points")
             self.axes[name] = (low, high, points)
         # Every variable not on an axis has a value: the ones given, else 0 (the track centre,
-        # at rest, for the swing-up's x and x_dot).
-        self.fixed = {v: float(fixed.get(v, 0.0)) for v in self.state_variables if v not in axes}
+        # at rest, for the swing-up's x and x_dot; an angle's cosine and sine: the angle 0).
+        unset = self._expand({a: 0.0 for a, (c, s) in self.angles.items()
+                              if c not in fixed and s not in fixed})
+        self.fixed = {v: float(fixed.get(v, unset.get(v, 0.0))) for v in self.state_variables
+                      if v not in on_axes}
 
+    def _variables(self, names) -> list[str]:
+        """The state variables that coordinates ``names`` set (an angle: its cosine and sine)."""
+        return [v for n in names for v in self.angles.get(n, (n,))]
+
+    def _expand(self, values: Mapping[str, float]) -> dict[str, float]:
+        """Coordinate values as state-variable values: an angle as its cosine and sine."""
+        out: dict[str, float] = {}
+        for name, value in values.items():
+            if name in self.angles:
+                cos, sin = self.angles[name]
+                out[cos], out[sin] = math.cos(float(value)), math.sin(float(value))
+            else:
+                out[name] = value
+        return out
     @classmethod
     def parse(cls, grid_spec: str | None = None, fixed_spec: str | None = None,
               state_variables: Sequence[str] | None = None, *, task=None) -> StateGrid:
@@ -235,18 +268,40 @@ class StateGrid:
         return f"{name} ({unit})" if unit else name
 
     def states(self) -> np.ndarray:
-        """Every grid state, ``[points of axis 2, points of axis 1, n_variables]``, state order."""
+        """Every grid state, ``[points of axis 2, points of axis 1, n_variables]``, state order
+        (an angle axis: its cosine and sine)."""
         first, second = self.names
         coords = self.coords
+        along = {}
+        for name, values in ((first, coords[first][None, :]), (second, coords[second][:, None])):
+            if name in self.angles:
+                cos, sin = self.angles[name]
+                along[cos], along[sin] = np.cos(values), np.sin(values)
+            else:
+                along[name] = values
         out = np.empty((*self.shape, len(self.state_variables)), dtype=np.float64)
         for k, name in enumerate(self.state_variables):
-            if name == first:
-                out[..., k] = coords[first][None, :]
-            elif name == second:
-                out[..., k] = coords[second][:, None]
-            else:
-                out[..., k] = self.fixed[name]
+            out[..., k] = along[name] if name in along else self.fixed[name]
         return out
+
+    @property
+    def varied(self) -> tuple[str, ...]:
+        """The state variables the axes set, in state order (an angle's cosine and sine)."""
+        on_axes = set(self._variables(self.axes))
+        return tuple(v for v in self.state_variables if v in on_axes)
+
+    def project(self, states: np.ndarray) -> np.ndarray:
+        """The grid coordinates ``[..., 2]`` (axis 1, axis 2) of ``states [..., n_variables]``:
+        a variable's value, an angle's ``atan2(sin, cos)`` in [-pi, pi]."""
+        states = np.asarray(states, dtype=np.float64)
+        out = []
+        for name in self.names:
+            if name in self.angles:
+                cos, sin = (self.state_variables.index(v) for v in self.angles[name])
+                out.append(np.arctan2(states[..., sin], states[..., cos]))
+            else:
+                out.append(states[..., self.state_variables.index(name)])
+        return np.stack(out, axis=-1)
 
     def check(self, state_variables: Sequence[str]) -> None:
         """Raise ``ValueError`` unless this grid is over ``state_variables`` (a run's)."""
