@@ -10,6 +10,11 @@ decision space) says which options apply: a gymnasium run with box actions (DDPG
 gets one evaluation episode re-simulated from its checkpoint, the walker beside its action and
 critic-spread traces; one with discrete actions (SB3 DQN) one greedy episode, the environment's
 frame beside the decision map with the agent's path; other options are refused in one line.
+A run of one's own whose task names a gymnasium environment (``task.env_id``) is drawn the same
+way, its environment made only from an id already registered (``--allow-env-module`` for a
+``module:`` id): an environment registered in one's own process is drawn from Python
+(:func:`volatility.movie`). ``--decisions`` draws any discrete run's decision map during
+training, beside ``--compare`` runs.
 """
 
 from __future__ import annotations
@@ -59,7 +64,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     movie.add_argument("run", help="a run directory")
     movie.add_argument("--compare", nargs="+", default=None, metavar="RUN",
-                       help="run directories drawn beside RUN, on the same colour scale")
+                       help="run directories drawn beside RUN, on the same colour scale "
+                       "(swing-up movies, and --decisions of any discrete run)")
     movie.add_argument("--steps", type=int, default=None,
                        help="frames: time steps of the rollout, the start state first "
                        f"(default {STEPS}, as in the paper; at most {MAX_FRAMES}, one evaluation "
@@ -91,7 +97,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="with --slice fixed or --decisions: the other variables, "
                        "NAME=VALUE,... (default x=0,x_dot=0)")
     movie.add_argument("--decisions", action="store_true",
-                       help="animate the ensemble's decision map over the training updates")
+                       help="animate the ensemble's decision map over the training updates "
+                       "(any discrete run: the swing-up's, a gymnasium run's)")
     movie.add_argument("--every", type=int, default=1, metavar="K",
                        help="with --decisions: one frame every K updates (default 1; at most "
                        f"{MAX_FRAMES} frames); DDPG runs: one frame every K time steps")
@@ -224,7 +231,7 @@ def _run_movie(args: argparse.Namespace) -> int:
             raise UsageError(f"--window: {error}") from None
     try:
         first = open_run(args.run)
-        canvas = canvas_of(first)
+        canvas = canvas_of(first, args.decisions)
     except (RunError, ValueError) as error:
         raise UsageError(str(error)) from None
     given = [flag for key, (option, flag) in FLAGS.items()
@@ -291,6 +298,11 @@ def _walker_lines(runs: list, args: argparse.Namespace, info: dict, path: Path, 
                   ) -> list:
     """What the movie of a gymnasium run with box actions drew."""
     (run,), episode = runs, info["episode"]
+    if episode.attrs["evaluation"] < 0:
+        return [f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}",
+                f"  {run.name}: update {episode.attrs['update']}, env seed "
+                f"{episode.attrs['env_seed']} (no evaluation record): return "
+                f"{info['return']:+.2f} over {episode.sizes['time'] - 1} steps"]
     return [f"wrote {path}: {info['frames']} frames at {info['fps']:g} fps, {fmt}",
             f"  {run.name}: evaluation {episode.attrs['evaluation']} (episode "
             f"{episode.attrs['episode']}, update {episode.attrs['update']}, env seed "

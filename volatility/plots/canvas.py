@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 __all__ = ["Blitter", "frame_size", "action_colours", "MapPanel", "DPI", "SIGNED_COLOURS",
-           "MAX_FRAMES", "GYM_SIZE", "slice_words"]
+           "MAX_FRAMES", "GYM_SIZE", "slice_words", "fit_text"]
 
 MAX_FRAMES = 2000
 """The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
@@ -64,6 +64,27 @@ def slice_words(grid, follow: bool, symbols: dict[str, str] | None = None) -> st
     fixed = ", ".join(f"{(symbols or {}).get(v, v)} = {x:g}" for v, x in grid.fixed.items())
     return ("slice through the agent's state" if follow
             else f"fixed slice ({fixed or 'defaults'})")
+
+
+def fit_text(text, margin: float = 8.0, smallest: float = 6.0) -> None:
+    """Shrink the font of ``text`` (a matplotlib Text of an Agg figure, its string set) until
+    it lies inside its figure with ``margin`` pixels to spare on each side (at most to
+    ``smallest`` points; a string still too wide then loses its end to an ellipsis), so a long
+    title is never clipped by the frame's edge."""
+    figure = text.get_figure()
+    renderer = figure.canvas.get_renderer()
+    bounds = figure.bbox
+
+    def fits() -> bool:
+        box = text.get_window_extent(renderer)
+        return box.x0 >= bounds.x0 + margin and box.x1 <= bounds.x1 - margin
+
+    while not fits() and text.get_fontsize() > smallest:
+        text.set_fontsize(max(smallest, text.get_fontsize() - 0.5))
+    words = text.get_text()
+    while not fits() and len(words) > 1:
+        words = words[:-1]
+        text.set_text(words.rstrip() + "…")
 
 
 class Blitter:

@@ -20,9 +20,13 @@ actions: the agent's path over its decision-change map beside the cart-pole, the
 pixel agent saw; or, ``decisions=True``, the decision map during training), ``gym_env`` (a
 gymnasium environment with discrete actions: its picture beside the greedy decision map) and
 ``walker`` (a gymnasium environment with box actions: its picture beside the action and
-critic-spread traces). Each takes the options in its ``OPTIONS``; another option given is a
-one-line ``ValueError``. Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p)
-or GIF; both sides of a frame are multiples of 16.
+critic-spread traces). A ``decisions`` movie of any discrete run (the swing-up's, a gymnasium
+run's) is the ``swingup`` canvas's decision map over training (:data:`DECISIONS`), with
+``compare`` side by side. A run of one's own whose task names a gymnasium environment
+(``task.env_id``) is drawn as the gymnasium runs are (:func:`volatility.stats.rollout.task_of`).
+Each takes the options in its ``OPTIONS``; another option given is a one-line ``ValueError``.
+Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF; both sides of a
+frame are multiples of 16.
 
 A movie has at most :data:`MAX_FRAMES` frames. Failures say which side failed: reading a run
 (a damaged or unreadable store) raises :class:`~volatility.data.records.RunError` naming it;
@@ -57,6 +61,10 @@ MOVIES: dict[tuple[str, str], str] = {
     ("environment", "box"): "volatility.plots.canvases.walker",
 }
 """The canvas module of a run, by (how its task is driven, its decision space's kind)."""
+DECISIONS: dict[str, str] = {"discrete": "volatility.plots.canvases.swingup"}
+"""The canvas module of a ``decisions`` movie (the decision map over training updates), by the
+decision space's kind: any discrete run's, whatever drives its task (the swing-up, a
+gymnasium environment), side by side with ``compare``."""
 DEFAULTS: dict[str, Any] = {"compare": None, "steps": None, "update": "last",
                             "evaluation": None, "window": None, "slice": "follow",
                             "grid": None, "vmax": None, "decisions": False, "every": 1,
@@ -77,12 +85,14 @@ def _runs(run: RunLike, compare: RunLike | Sequence[RunLike] | None) -> list[Run
     return [_open(r) for r in [run, *others]]
 
 
-def canvas_of(run: RunLike) -> ModuleType:
-    """The canvas module that draws ``run``'s movie (:data:`MOVIES`); a ValueError where no
-    canvas draws its kind of task and actions."""
+def canvas_of(run: RunLike, decisions: bool = False) -> ModuleType:
+    """The canvas module that draws ``run``'s movie (:data:`MOVIES`; with ``decisions``,
+    :data:`DECISIONS`); a ValueError where no canvas draws its kind of task and actions."""
     from volatility.stats.rollout import driver
 
     run = _open(run)
+    if decisions and run.decision_space.kind in DECISIONS:
+        return importlib.import_module(DECISIONS[run.decision_space.kind])
     key = (driver(run), run.decision_space.kind)
     if key not in MOVIES:
         raise ValueError(f"{run.name}: no movie draws a {key[0]} task with {key[1]} actions")
@@ -112,7 +122,7 @@ def _frames(runs: list[Run], threads: int | None, progress: bool, options: dict[
     drew, computed on ``threads`` torch threads (where the canvas takes none itself)."""
     from volatility.progress import progress_bar
 
-    canvas = canvas_of(runs[0])
+    canvas = canvas_of(runs[0], options["decisions"])
 
     if options["slice"] not in ("follow", "fixed"):
         raise ValueError(f"slice {options['slice']!r}: use 'follow' (through the agent's state) "
@@ -205,7 +215,7 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
         so an interrupted call leaves no partial movie.
     """
     first, *others = _runs(run, compare)
-    canvas_of(first)  # a run no canvas draws is refused before the file's name is checked
+    canvas_of(first, decisions)  # a run no canvas draws is refused before the file's name
     path, fmt = movie_destination(out, lambda f: default_output(first, others, decisions, f),
                                   format, fps)
     options = dict(steps=steps, update=update, evaluation=evaluation, window=window,

@@ -8,9 +8,10 @@ decision model's forward pass, one state at a time as the learner acts). Two dri
 
 * a simulator task (the swing-up, from states or from pixels): the evaluation protocol of
   training (the task's ``evaluate``) from its start state, for ``steps`` steps;
-* a gymnasium task (``gym-discrete``, ``gym``): the environment reset with an evaluation
-  record's ``env_seed`` (:func:`choose_evaluation`), so the episode is that evaluation
-  re-simulated; where the re-simulated rewards differ from the record's, a one-line
+* a gymnasium task (``gym-discrete``, ``gym``, or a task of one's own whose ``run.json``
+  ``task.env_id`` names a gymnasium environment: :func:`task_of`): the environment reset with
+  an evaluation record's ``env_seed`` (:func:`choose_evaluation`), so the episode is that
+  evaluation re-simulated; where the re-simulated rewards differ from the record's, a one-line
   :class:`ResimulationWarning`. :func:`replay_frames` renders the environment's pictures of an
   episode, replaying its actions (``frames=True`` keeps them in the Dataset).
 
@@ -47,14 +48,25 @@ from volatility.stats.slices import read_steps, reading
 
 __all__ = ["rollout", "replay_frames", "trajectory", "driver", "decider", "task_of",
            "resolve_update", "choose_evaluation", "ResimulationWarning", "DECIDERS", "DRIVERS",
-           "RETURN_RTOL", "REWARD_ATOL"]
+           "RETURN_RTOL", "REWARD_ATOL", "FLOAT32_ROUNDING", "return_tolerance"]
 
 RunLike = Run | str | os.PathLike
 RETURN_RTOL = 1e-9
 REWARD_ATOL = 2e-6
+FLOAT32_ROUNDING = 2.0 ** -24
 """A re-simulated episode matches its record when its return is the record's within
-``RETURN_RTOL`` (relative, at least 1e-9 absolute) and every step's reward the record's (rounded
-to 6 decimals) within ``REWARD_ATOL``, over the same number of steps."""
+:func:`return_tolerance` and every step's reward the record's (rounded to 6 decimals) within
+``REWARD_ATOL`` plus ``FLOAT32_ROUNDING`` of the reward, over the same number of steps.
+
+Why float32: the episode's rewards are float32 numbers (gymnasium's classic-control and Box2D
+environments compute in float32, and an agent's actions are float32), and a recorder may sum
+them in float32 (a learner's own ``episode_return += reward`` on float32 arrays) where the
+re-simulation sums them in float64. Summing ``n`` numbers in float32 is wrong by at most ``n *
+u * sum |r_i|`` (``u`` = :data:`FLOAT32_ROUNDING`, float32's unit roundoff: the classical
+bound of recursive summation), and a float32 action that differs in its last bit moves one
+step's reward by about ``u |r|``. A return within that of the record's is the same episode;
+a genuine difference (another action, another seed, other weights) is orders of magnitude
+larger (a step's reward)."""
 
 
 class ResimulationWarning(UserWarning):
@@ -67,17 +79,63 @@ def _open(run: RunLike) -> Run:
 
 def task_of(run: Run):
     """The run's task from the task registry (:func:`agents.tasks.get`), with its stored
-    settings (the swing-up: the physics, its version included); a RunError where this version
-    does not know the task, cannot read its settings or cannot make its environment."""
+    settings (the swing-up: the physics, its version included).
+
+    A task of one's own (an id the registry does not know) whose ``run.json`` ``task`` names a
+    gymnasium environment (``env_id``, or ``settings.env_id``) is that environment as the
+    registry's gymnasium task of the run's actions (``gym-discrete`` for discrete actions,
+    ``gym`` for box ones), with ``settings.kwargs`` and ``task.evaluation.steps``: it is made
+    with ``gymnasium.make`` when the id is registered with gymnasium (by gymnasium, by an
+    installed package, or by ``gymnasium.register`` in this process before the call). A
+    RunError where this version does not know the task, cannot read its settings or cannot
+    make its environment (the message names the id and the fix)."""
     import agents.tasks
 
     settings = dict(run.task_spec.settings)
+    where = printable(str(run.path / "run.json"))
+    own = run.task not in agents.tasks.known_tasks()
     try:
+        if own:
+            return _gym_task(run, where)
         return agents.tasks.get(run.task, settings)
     except (TypeError, ValueError) as error:
-        raise RunError(f"{printable(str(run.path / 'run.json'))}: its task {run.task!r} cannot "
-                       f"be simulated ({error}); rollouts and movies need a task this version "
-                       "knows (or a newer crowd-volatility)") from None
+        raise RunError(f"{where}: its task {run.task!r} cannot be simulated ({error}); "
+                       + ("rollouts and movies of a task of one's own make its gymnasium "
+                          "environment: register it (gymnasium.register) in your own process "
+                          "and call volatility.movie(run) there, or install the package that "
+                          "registers it" if own else
+                          "rollouts and movies need a task this version knows (or a newer "
+                          "crowd-volatility)")) from None
+
+
+def _gym_task(run: Run, where: str):
+    """A task of one's own as the registry's gymnasium task of its actions (:func:`task_of`)."""
+    import agents.tasks
+
+    view = run.task_spec
+    env_id = view.env_id or view.settings.get("env_id")
+    if not isinstance(env_id, str) or not env_id:
+        raise RunError(f"{where}: its task {run.task!r} is not one this version knows, and it "
+                       "names no gymnasium environment (task.env_id), so it cannot be "
+                       "simulated: write the gymnasium id of its environment as task.env_id "
+                       "(docs/run-format.md) to roll it out")
+    kind = run.decision_space.kind
+    task_id = {"discrete": "gym-discrete", "box": "gym"}.get(kind)
+    if task_id is None:
+        raise RunError(f"{where}: no rollout acts with {kind} actions")
+    settings: dict[str, Any] = {"env_id": env_id, "kwargs": dict(view.settings.get("kwargs")
+                                                                 or {})}
+    steps = view.evaluation.get("steps")
+    if isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1:
+        settings["evaluation_steps"] = steps
+    task = agents.tasks.get(task_id, settings)
+    if task.state_dim != len(run.state_variables):
+        raise RunError(f"{where}: gymnasium's {printable(env_id)} observes {task.state_dim} "
+                       f"numbers but the run's task has {len(run.state_variables)} state "
+                       "variables (an environment wrapped to change its observations?), so it "
+                       "cannot be simulated: register the wrapped environment under an id of "
+                       "its own (gymnasium.register) and write that id as task.env_id")
+    return task
 
 
 def resolve_update(run: Run, update: int | str | None) -> int:
@@ -334,23 +392,33 @@ def _choose(run: Run, update: int | str | None, evaluation: int | None
     """``(checkpoint, env seed, record)`` of a gymnasium episode: an evaluation record's; a
     :class:`Box` run's record must have its checkpoint row (else a RunError); a
     :class:`Discrete` run's acts by the nearest kept checkpoint at or before, and without a
-    record (none kept yet, no --evaluation) by the last, on a seed derived from the run's."""
+    record (none kept yet, no --evaluation) by the last, on a seed derived from the run's; so
+    does a :class:`Box` run without any evaluation record (an agent of one's own that writes
+    none). A record chosen by default that has no ``env_seed`` cannot be re-simulated: its
+    checkpoint acts on the derived seed, compared with no record."""
     chosen = None if update in ("last", None) else int(update)
     strict = DECIDERS[type(run.decision_space)].strict
     try:
         index, record = choose_evaluation(run, evaluation, chosen)
     except ValueError:
-        if evaluation is not None or strict:
+        if evaluation is not None or (strict and read_records(run.path, "evaluation",
+                                                               run.meta)):
             raise
-        seed = int(np.random.SeedSequence([run.seed, 13, 99]).generate_state(1)[0])
+        seed = _own_seed(run)
         index, record = resolve_update(run, "last" if chosen is None else chosen), {}
     else:
-        if record.get("env_seed") is None:
+        if record.get("env_seed") is None and evaluation is not None:
             raise RunError(f"{run.name}: evaluation {index} has no env_seed, so its episode "
-                           "cannot be re-simulated")
-        seed, record = int(record["env_seed"]), {**record, "index": index}
-        index = int(record.get("update", -1))
-    if strict and not (0 <= index < run.complete_updates and run.has_weights([index])):
+                           "cannot be re-simulated (a writer records the seed it reset the "
+                           "environment with as env_seed)")
+        if record.get("env_seed") is None:  # not re-simulable: its checkpoint on a seed of ours
+            seed = _own_seed(run)
+            index, record = max(0, int(record.get("update", -1))), {}
+        else:
+            seed, record = int(record["env_seed"]), {**record, "index": index}
+            index = int(record.get("update", -1))
+    if strict and record and not (0 <= index < run.complete_updates
+                                  and run.has_weights([index])):
         raise RunError(f"{run.name}: evaluation {record['index']} is of update {index}, which "
                        f"has no checkpoint row (weights are kept every {run.checkpoint_every} "
                        "updates), so it cannot be re-simulated: choose another --evaluation")
@@ -360,6 +428,11 @@ def _choose(run: Run, update: int | str | None, evaluation: int | None
     return index, seed, record
 
 
+def _own_seed(run: Run) -> int:
+    """The env seed of an episode that re-simulates no record: derived from the run's seed."""
+    return int(np.random.SeedSequence([run.seed, 13, 99]).generate_state(1)[0])
+
+
 def _make(run: Run, task: Any, render: bool = False) -> Any:
     try:
         return task.make(max_episode_steps=task.evaluation_steps,
@@ -367,6 +440,24 @@ def _make(run: Run, task: Any, render: bool = False) -> Any:
     except ValueError as error:
         raise RunError(f"{printable(run.name)}: its environment cannot be made "
                        f"({error})") from None
+
+
+def _render(run: Run, task: Any, env: Any) -> np.ndarray:
+    """The environment's picture (``rgb_array``); a RunError naming the id and the fix where
+    it cannot draw (a missing extra such as pygame, or no ``rgb_array`` mode)."""
+    import gymnasium as gym
+
+    try:
+        picture = env.render()
+    except gym.error.DependencyNotInstalled as error:
+        raise RunError(f"{printable(run.name)}: {task.env_id} cannot draw its picture "
+                       f"({printable(str(error))}); for gymnasium's own environments: pip "
+                       "install 'gymnasium[classic-control]' (or [box2d])") from None
+    if picture is None or np.ndim(picture) != 3:
+        raise RunError(f"{printable(run.name)}: {task.env_id} draws no rgb_array picture "
+                       "(render_mode='rgb_array' gave none), so no movie can show it: give the "
+                       "environment an rgb_array render mode")
+    return np.asarray(picture, dtype=np.uint8)
 
 
 def _episode(run: Run, task: Any, update: int | str | None, evaluation: int | None,
@@ -387,7 +478,7 @@ def _episode(run: Run, task: Any, update: int | str | None, evaluation: int | No
         fps = float(env.metadata.get("render_fps") or task.default_fps)
         for t in range(limit + 1):
             states.append(np.asarray(observation, dtype=np.float32))
-            pictures += [np.asarray(env.render(), dtype=np.uint8)] if frames else []
+            pictures += [_render(run, task, env)] if frames else []
             chosen, q = decide(states[-1][None])
             values.append(q)
             if t == limit:
@@ -397,7 +488,7 @@ def _episode(run: Run, task: Any, update: int | str | None, evaluation: int | No
             rewards.append(float(reward))
             if terminated or truncated:
                 states.append(np.asarray(observation, dtype=np.float32))
-                pictures += [np.asarray(env.render(), dtype=np.uint8)] if frames else []
+                pictures += [_render(run, task, env)] if frames else []
                 values.append(decide(states[-1][None])[1])
                 break
     finally:
@@ -429,18 +520,34 @@ def _mismatch(run: Run, record: dict[str, Any], rewards: np.ndarray, ret: float,
     if cut:  # cut short: the first steps' rewards alone
         recorded, length = recorded[:limit], limit
     want = float(ret) if cut else float(record["return"])
-    close = math.isclose(ret, want, rel_tol=RETURN_RTOL, abs_tol=1e-9)
+    tolerance = return_tolerance(rewards)
+    close = abs(ret - want) <= tolerance
     n = min(recorded.size, rewards.size)
-    off = np.flatnonzero(np.abs(np.round(rewards[:n], 6) - recorded[:n]) > REWARD_ATOL)
+    off = np.flatnonzero(np.abs(np.round(rewards[:n], 6) - recorded[:n])
+                         > REWARD_ATOL + FLOAT32_ROUNDING * np.abs(recorded[:n]))
     same_length = rewards.size == length
     if close and same_length and (recorded.size == 0 or (off.size == 0
                                                          and n == recorded.size)):
         return ""
-    first = (f"; the rewards first differ at step {int(off[0])}" if off.size else "")
+    at = int(off[0]) if off.size else 0
+    first = (f"; the rewards first differ at step {at} ({float(rewards[at])!r} against "
+             f"{float(recorded[at])!r} recorded)" if off.size else "")
     return (f"{run.name}: the re-simulated evaluation (episode {record.get('episode')}, update "
             f"{record.get('update')}, env seed {record.get('env_seed')}) does not reproduce its "
-            f"record: return {ret:.6f} over {rewards.size} steps, recorded {want:.6f} over "
-            f"{record.get('length')}{first}; the movie shows the re-simulation")
+            f"record: return {ret!r} over {rewards.size} steps, recorded {want!r} over "
+            f"{record.get('length')} (they differ by {ret - want:.3g}; float32 rounding allows "
+            f"{tolerance:.3g}){first}; the movie shows the re-simulation")
+
+
+def return_tolerance(rewards: np.ndarray) -> float:
+    """How far a re-simulated return may lie from its record's and still be the same episode:
+    float32's summation bound ``n * u * sum |r_i|`` over the episode's ``n`` rewards (``u``:
+    :data:`FLOAT32_ROUNDING`; module docstring), at least ``RETURN_RTOL`` of the return and
+    1e-9."""
+    rewards = np.asarray(rewards, dtype=np.float64)
+    total = float(np.sum(np.abs(rewards)))
+    return max(rewards.size * FLOAT32_ROUNDING * total, RETURN_RTOL * abs(float(np.sum(rewards))),
+               1e-9)
 
 
 def replay_frames(run: RunLike, episode: xr.Dataset, times: Iterable[int]) -> Iterator[np.ndarray]:
@@ -457,7 +564,7 @@ def replay_frames(run: RunLike, episode: xr.Dataset, times: Iterable[int]) -> It
         env.reset(seed=int(episode.attrs["env_seed"]))
         for t in range(wanted[-1] + 1 if wanted else 0):
             if t in wanted:
-                yield np.asarray(env.render(), dtype=np.uint8)
+                yield _render(run, task, env)
             if t < wanted[-1]:
                 env.step(decide.env_action(taken[t]))
     finally:

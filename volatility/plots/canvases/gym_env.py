@@ -10,7 +10,12 @@ shows, left, the environment's frame at time step ``t`` and, right, the greedy d
 action, with the path of the agent's states so far projected on the slice and a red dot at the
 agent. ``slice="follow"`` (the default) passes every frame's slice through the agent's current
 state (the variables off the grid at the agent's values; a 32 x 32 grid); ``"fixed"`` draws one
-slice at the grid's fixed values (the task's: the cart at rest in the middle).
+slice at the grid's fixed values (the task's: the cart at rest in the middle). An axis that is an
+angle coordinate (Acrobot-v1's ``theta1``, from ``cos_theta1`` and ``sin_theta1``) places the
+agent at ``atan2(sin, cos)`` (:meth:`~volatility.data.grid.StateGrid.project`).
+
+A run of one's own whose task names a gymnasium environment (:func:`volatility.stats.rollout.
+task_of`) is drawn the same way.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from volatility.plots.canvas import (
     Blitter,
     MapPanel,
     action_colours,
+    fit_text,
     frame_size,
     slice_words,
 )
@@ -44,7 +50,8 @@ OPTIONS = frozenset({"steps", "update", "evaluation", "slice", "grid", "every", 
 """The options of :func:`volatility.plots.movies.movie` this movie takes."""
 DESCRIPTION = "the environment beside the greedy decision map"
 CHOOSE = ("choose the episode with --update or --evaluation, the slice with --slice, --grid and "
-          "--fixed")
+          "--fixed; runs side by side (--compare) and --vmax, --window are for the decision map "
+          "over training: add --decisions")
 """What to give instead of the options this movie does not take."""
 
 
@@ -78,8 +85,7 @@ def _decision_maps(run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
     if not follow:
         one = decide(base)[0]
         return np.broadcast_to(one, (len(times), *one.shape))
-    first, second = grid.names
-    keep = [k for k, v in enumerate(run.state_variables) if v not in (first, second)]
+    keep = [k for k, v in enumerate(run.state_variables) if v not in grid.varied]
     states = episode["state"].values[times]  # [T, S]
     out = np.empty((len(times), *grid.shape), dtype=np.int64)
     cells = int(np.prod(grid.shape))
@@ -111,10 +117,10 @@ class _GymCanvas(Blitter):
         env_ax.set_axis_off()
         self.env_image = env_ax.imshow(frame, interpolation="nearest", aspect="auto")
         size = "single Q-network" if run.ensemble_size == 1 else "ensemble"
-        env_ax.set_title(f"{episode.attrs['env_id']}: N_e = {run.ensemble_size} ({size}), seed "
-                         f"{run.seed}, update {episode.attrs['update']} (step "
-                         f"{episode.attrs['step']}), env seed {episode.attrs['env_seed']}",
-                         fontsize=8)
+        fit_text(env_ax.set_title(
+            f"{episode.attrs['env_id']}: N_e = {run.ensemble_size} ({size}), seed {run.seed}, "
+            f"update {episode.attrs['update']} (step {episode.attrs['step']}), env seed "
+            f"{episode.attrs['env_seed']}", fontsize=8))  # a narrow picture's: not clipped
         first, second = grid.names
         (lo1, hi1, _), (lo2, hi2, _) = grid.axes[first], grid.axes[second]
         self.map_ax = self.figure.add_axes((700 / base_w, 70 / base_h, 430 / base_w,
@@ -139,15 +145,14 @@ class _GymCanvas(Blitter):
         self.text = self.figure.text(24 / base_w, 12 / base_h, "", fontsize=8, ha="left",
                                      va="bottom")
         self.title = self.figure.suptitle("", fontsize=11, y=1 - 8 / base_h, va="top")
-        self.first = run.state_variables.index(first)
-        self.second = run.state_variables.index(second)
+        self.path = grid.project(episode["state"].values)  # [time, 2]: on the slice's axes
         self.animate([self.env_image, *self.panel.artists, self.text, self.title])
 
     def draw(self, t: int, decisions: np.ndarray, fps: float) -> np.ndarray:
         episode = self.episode
         states = episode["state"].values
         self.env_image.set_data(episode["frame"].values[t])
-        xs, ys = states[: t + 1, self.first], states[: t + 1, self.second]
+        xs, ys = self.path[: t + 1, 0], self.path[: t + 1, 1]
         self.panel.path.set_data(xs, ys)
         self.panel.show(decisions, xs[-1], ys[-1])
         q = episode["q"].values[t].mean(0)

@@ -31,9 +31,11 @@ from volatility.data.windows import (
 )
 from volatility.plots.canvas import (
     MAX_FRAMES,
+    SIGNED_COLOURS,
     Blitter,
     MapPanel,
     action_colours,
+    fit_text,
     frame_size,
     slice_words,
 )
@@ -279,23 +281,29 @@ class _DecisionMovie:
             evaluations = run.evaluations
             curve.plot(evaluations["step"].values, evaluations["return"].values, lw=0.8,
                        color="0.3")
-            curve.axhline(run.solved_threshold, ls="--", lw=0.6, color="0.5")
+            if np.isfinite(run.solved_threshold):  # a gymnasium run may have none
+                curve.axhline(run.solved_threshold, ls="--", lw=0.6, color="0.5")
             curve.set_xlabel("training steps", fontsize=8)
             curve.set_ylabel("eval. return", fontsize=8)
             curve.tick_params(labelsize=7)
             self.markers.append(curve.axvline(0, color="red", lw=1))
         from matplotlib.patches import Patch
 
-        handles = [Patch(color=c, label=f"push {a:+g}" if a else "no push")
-                   for a, c in zip(self.actions, colours)]
-        self.canvas.figure.legend(handles=handles, ncol=len(handles), loc="upper center",
-                                  bbox_to_anchor=(0.5, 1 - 40 / 640),
+        handles = [Patch(color=c, label=label)
+                   for label, c in zip(_action_labels(runs[0], self.actions), colours)]
+        single = all(run.ensemble_size == 1 for run in runs)
+        self.canvas.figure.legend(handles=handles, ncol=min(len(handles), 6),
+                                  loc="upper center", bbox_to_anchor=(0.5, 1 - 40 / 640),
                                   fontsize=8, frameon=False,
-                                  title="ensemble decision (lighter: smaller majority)",
+                                  title="greedy decision" if single else
+                                  "ensemble decision (lighter: smaller majority)",
                                   title_fontsize=8)
         fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
         self.where = f"slice at {fixed}" if fixed else "slice"
         self._stream = [self._decisions(run, u) for run, u in zip(runs, updates)]
+        whose = "decisions" if single else "ensemble decisions"
+        self.canvas.title.set_text(f"{whose} during training — {self.where}")
+        fit_text(self.canvas.title)  # a long slice (many fixed variables) is never clipped
         self.canvas.animate([*self.images, *self.labels, *self.markers])
 
     def _decisions(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
@@ -328,8 +336,17 @@ class _DecisionMovie:
                 text += f"\nlast evaluation return {evaluations['return'].values[at][-1]:+.0f}"
             self.labels[k].set_text(text)
             self.markers[k].set_xdata([step, step])
-        self.canvas.title.set_text(f"ensemble decisions during training — {self.where}")
         return self.canvas.frame()
+
+
+def _action_labels(run: Run, actions: Sequence[float]) -> list[str]:
+    """The legend's name of each action: the swing-up's pushes, else the run's action name
+    (run.json ``action_space.name``) with the value."""
+    if run.task in ("swingup", "swingup-pixels"):
+        return [f"push {a:+g}" if a else "no push" for a in actions]
+    name = str(run.action_space.get("name") or "action")
+    signed = set(actions) <= set(SIGNED_COLOURS)
+    return [f"{name} {a:+g}" if signed else f"{name} {a:g}" for a in actions]
 
 
 # --- the public functions ---------------------------------------------------------------------

@@ -4,7 +4,9 @@ walker) beside its action and critic-spread traces.
 One evaluation episode is re-simulated from the checkpoint it evaluated
 (:func:`volatility.stats.rollout.rollout`: the record's ``env_seed``, the checkpoint's actor,
 the decision model's forward pass one state at a time as the learner acts, for the record's
-``length`` steps); only evaluations whose update has a checkpoint row can be. Each frame shows
+``length`` steps); only evaluations whose update has a checkpoint row can be (a run without
+any evaluation record, an agent of one's own, acts from its last kept checkpoint on a seed of
+its own, for the environment's evaluation length). Each frame shows
 the walker (``render_mode="rgb_array"``, rendered again by replaying the episode's actions:
 :func:`volatility.stats.rollout.replay_frames`) at time step ``t`` beside two traces over the
 whole episode with a cursor at ``t``: the action's components (hip and knee torques) and the
@@ -56,10 +58,12 @@ class _WalkerCanvas(Blitter):
                                        w / base_w, h / base_h))
         walker.set_axis_off()  # the walker is pasted into each frame, pixel for pixel
         size = "single critic" if episode.attrs["ensemble_size"] == 1 else "crowd of critics"
+        which = (f"evaluation after episode {episode.attrs['episode']} (update "
+                 f"{episode.attrs['update']})" if episode.attrs["evaluation"] >= 0 else
+                 f"update {episode.attrs['update']} (no evaluation record)")
         walker.set_title(f"N_e = {episode.attrs['ensemble_size']} ({size}), seed "
-                         f"{episode.attrs['seed']}: evaluation after episode "
-                         f"{episode.attrs['episode']} (update {episode.attrs['update']}), "
-                         f"env seed {episode.attrs['env_seed']}", fontsize=8)
+                         f"{episode.attrs['seed']}: {which}, env seed "
+                         f"{episode.attrs['env_seed']}", fontsize=8)
         time = episode["time"].values
         end = max(int(time[-1]) if time.size else 1, 1)
         left, right = 700 / base_w, (base_w - 20 - 700) / base_w
