@@ -72,7 +72,6 @@ def _plural(n: int, word: str) -> str:
 def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
     """The full check of one run directory, or of a run at a URL (never raises for a damaged
     or unreadable run)."""
-    from volatility.data.models import model_from_meta
     from volatility.data.records import (
         RunError,
         cannot_read,
@@ -81,12 +80,13 @@ def check_run_folder(path: Path, name: str | None = None) -> RunCheck:
         printable,
         read_meta,
     )
+    from volatility.data.runs import check_declarations
 
     path = location(path)
     name = printable(path.name if name is None else name)
     try:
         meta = read_meta(path)
-        model_from_meta(meta, path)  # the run's own decision model: any kind this reader knows
+        check_declarations(path, meta)  # as open_run and the writer check them
     except RunError as error:
         return RunCheck(path, name, "unreadable", str(error))
     try:

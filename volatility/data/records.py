@@ -29,6 +29,8 @@ import xarray as xr
 from xarray.backends import BackendArray
 from xarray.core import indexing
 
+from agents.core.declaration import DeclarationError, Shapes
+from agents.core.declaration import check_declaration as _check_declaration
 from agents.core.integrity import Damage, MetaError
 from agents.core.integrity import check_meta as _check_meta
 from agents.core.remote import UrlPath, is_url, url_path
@@ -39,7 +41,7 @@ __all__ = ["RunError", "Skipped", "find_runs", "read_meta", "check_meta", "read_
            "evaluation_dataset", "solved_threshold", "printable", "cannot_read",
            "damaged_message", "check_command", "one_line", "GuardedArray", "guarded",
            "location", "store_exists", "zarr_source", "check_damage", "first_record",
-           "record_columns", "COUNTED"]
+           "record_columns", "COUNTED", "check_declared"]
 
 STORE_FOLDERS = ("checkpoints.zarr", "replay.zarr", "decisions.zarr")
 """A folder holding one of these looks like a run, with or without its run.json."""
@@ -126,6 +128,17 @@ def check_meta(meta: Any, path: Path) -> dict[str, Any]:
         raise RunError(str(error)) from None
     _check_simulated_task(meta, path)
     return meta
+
+
+def check_declared(meta: dict[str, Any], where: Path | str, shapes: Shapes | None = None
+                   ) -> None:
+    """The writer's check of a (version-2) run.json's declarations, and with ``shapes`` of
+    the arrays on disk (:func:`agents.core.declaration.check_declaration`): a mistake is one
+    :class:`RunError` line, in the words the writer refuses it with."""
+    try:
+        _check_declaration(meta, shapes)
+    except DeclarationError as error:
+        raise RunError(printable(f"{printable(where)}: {error}")) from None
 
 
 def _check_simulated_task(meta: dict[str, Any], path: Path) -> None:

@@ -15,6 +15,7 @@ with the same checks and the same one-line errors. :attr:`Run.location` says whe
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Iterator, Sequence
 from functools import cached_property
 from pathlib import Path
@@ -23,8 +24,10 @@ from typing import Any
 import numpy as np
 import torch
 import xarray as xr
+import zarr
 
 from agents.core.format import upgrade_meta
+from agents.core.layout import row_dim
 from agents.core.remote import UrlPath
 from volatility.data.models import DecisionModel, model_from_meta
 from volatility.data.models.mlp import MemberNetworks, NetworkSpec
@@ -34,6 +37,7 @@ from volatility.data.records import (
     cannot_read,
     check_command,
     check_damage,
+    check_declared,
     damaged_message,
     evaluation_dataset,
     find_runs,
@@ -51,7 +55,7 @@ from volatility.data.spaces import DecisionSpace, space_of
 from volatility.data.taskview import StateVariables, TaskView
 
 __all__ = ["Run", "RunCollection", "NetworkSpec", "MemberNetworks", "TaskView", "StateVariables",
-           "open_run", "open_runs", "RunError"]
+           "open_run", "open_runs", "RunError", "stored_shapes", "check_declarations"]
 
 
 def _as_ints(values: Sequence[Any] | np.ndarray) -> np.ndarray:
@@ -407,6 +411,45 @@ class Run:
                            "volatility.q_values_at_states") from None
 
 
+def stored_shapes(run_dir: Path | UrlPath, meta: dict[str, Any]) -> dict[str, dict]:
+    """The shapes of the arrays ``run.json`` declares, as stored (a row array's after its row
+    dim, a fixed array's whole: :data:`agents.core.declaration.Shapes`). An array or store
+    whose metadata cannot be read is left out: the integrity check names it as damage."""
+    out: dict[str, dict] = {}
+    for store, entry in (upgrade_meta(meta).get("stores") or {}).items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("arrays"), dict):
+            continue
+        try:
+            if not store_exists(run_dir / store):
+                continue
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                group = zarr.open_group(zarr_source(run_dir / store), mode="r",
+                                        use_consolidated=False)
+        except Exception:  # unreadable metadata is damage, said elsewhere
+            continue
+        rows, shapes = row_dim(entry), {}
+        for name, spec in entry["arrays"].items():
+            try:
+                shape = tuple(int(n) for n in group[name].shape)
+            except Exception:  # as above
+                continue
+            dims = spec.get("dims") if isinstance(spec, dict) else None
+            along = isinstance(dims, list) and dims[:1] == [rows] and len(shape) == len(dims)
+            shapes[name] = shape[1:] if along else shape
+        out[store] = shapes
+    return out
+
+
+def check_declarations(path: Path | UrlPath, meta: dict[str, Any]) -> None:
+    """A checked run.json's declarations (:func:`agents.core.declaration.check_declaration`),
+    the decision model's own first (its kind's ``from_meta``), then against the arrays as
+    stored: one :class:`RunError` line, the same from :func:`open_run`, ``volatility check``
+    and the writer (never called damage: run.json disagrees with itself)."""
+    model_from_meta(upgrade_meta(meta), path)
+    check_declared(upgrade_meta(meta), path, stored_shapes(path, meta))
+
+
 def open_run(path: str | Path) -> Run:
     """Open one run directory; raise :class:`RunError` with a one-line message if it is not one.
 
@@ -429,6 +472,7 @@ def open_run(path: str | Path) -> Run:
             raise RunError(f"{printable(path)} does not exist: give the path of a run directory "
                            "(a folder holding run.json)")
     meta = read_meta(path)
+    check_declarations(path, meta)  # as `volatility check` and the writer check them
     if meta["complete_updates"] < 1:
         raise RunError(f"{printable(path)} has zero complete updates (nothing flushed yet): wait "
                        "for its first flush, or resume/retrain it")

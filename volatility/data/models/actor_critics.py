@@ -31,7 +31,6 @@ intermediates. Never a Python loop over critics or states.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -39,16 +38,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.core.declaration import COMBINES
 from agents.core.nets import ACTIVATIONS
-from volatility.data.models import DecisionModel, Networks, check_space, format_fault, register
+from volatility.data.models import DecisionModel, Networks, register
+from volatility.data.records import check_declared
 
 __all__ = ["ActorCriticsModel", "ActorCriticsNetworks", "BLOCK_FLOATS", "COMBINES"]
 
 BLOCK_FLOATS = 1 << 23
 """The most float32 intermediates (32 MiB) one block of updates x critics x states holds on its
 widest layer: blocks bound the memory of a large grid whatever its size."""
-COMBINES = ("mean", "median")
-"""How the crowd combines its critics (``decision_model.combine``)."""
 
 _OUTPUTS = {"tanh": torch.tanh, "identity": ACTIVATIONS["identity"]}
 
@@ -102,63 +101,21 @@ class ActorCriticsModel(DecisionModel):
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], where: Path | str) -> ActorCriticsModel:
-        """Parse and check a version-2 run.json's ``decision_model``; raise :class:`RunError`
-        naming the problem."""
-        net = meta.get("decision_model")
-        bad = format_fault(where, "actor-critics")
-        space = check_space(cls, meta, where)
+        """Parse and check a version-2 run.json's ``decision_model`` by the writer's checker
+        (:func:`volatility.data.records.check_declared`); raise :class:`RunError` naming the
+        problem."""
+        check_declared(meta, where)  # the writer's checks (agents.core.declaration)
+        net, space = meta["decision_model"], meta["action_space"]
         state_variables = [v["name"] for v in (meta.get("task") or {}).get("state", [])]
-        try:
-            actor, critic = dict(net["actor"]), dict(net["critic"])
-            actor_layers, critic_layers = _layers(actor["layers"]), _layers(critic["layers"])
-            actor_names = [str(n) for n in actor["parameters"]]
-            critic_names = [str(n) for n in critic["parameters"]]
-            low = [float(v) for v in actor.get("action_low", space["low"])]
-            high = [float(v) for v in actor.get("action_high", space["high"])]
-            action_layer = int(critic.get("action_layer", 1))
-        except (KeyError, TypeError, ValueError, AttributeError) as error:
-            raise bad(f"lacks or mangles {error}") from None
-        for what, layers, names in (("actor", actor_layers, actor_names),
-                                    ("critic", critic_layers, critic_names)):
-            if not layers or any(a < 1 or b < 1 for a, b in layers):
-                raise bad(f"has an {what} without layers or with an empty one")
-            if len(names) != 2 * len(layers):
-                raise bad(f"lists {len(names)} {what} parameters for {len(layers)} layers")
-        for key, table, default in (("activation", ACTIVATIONS, "relu"),
-                                    ("output", _OUTPUTS, "tanh")):
-            for part in ((actor, critic) if key == "activation" else (actor,)):
-                if part.get(key, default) not in table:
-                    raise bad(f"has {key} {part.get(key)!r}; this reader knows "
-                              f"{', '.join(table)}")
-        n_state, n_action = len(state_variables), len(low)
-        if len(high) != n_action or not all(math.isfinite(v) for v in low + high) or \
-                any(a > b for a, b in zip(low, high)):
-            raise bad(f"has action bounds {low} .. {high} (finite, one length, low <= high)")
-        if actor_layers[0][0] != n_state or actor_layers[-1][1] != n_action:
-            raise bad(f"has an actor {[list(x) for x in actor_layers]} for {n_state} state "
-                      f"variables and {n_action} action components")
-        if any(actor_layers[k][1] != actor_layers[k + 1][0]
-               for k in range(len(actor_layers) - 1)):
-            raise bad(f"has actor layers that do not chain: {[list(x) for x in actor_layers]}")
-        if not 0 <= action_layer < len(critic_layers):
-            raise bad(f"has action_layer {action_layer} outside its {len(critic_layers)} "
-                      "critic layers")
-        fan_in = [n_state] + [b for _, b in critic_layers[:-1]]
-        fan_in[action_layer] += n_action
-        if [a for a, _ in critic_layers] != fan_in or critic_layers[-1][1] != 1:
-            raise bad(f"has critic layers {[list(x) for x in critic_layers]}, expected inputs "
-                      f"{fan_in} ({n_state} state variables, the {n_action} action components "
-                      f"joining layer {action_layer}) and one output")
+        actor, critic = dict(net["actor"]), dict(net["critic"])
+        actor_layers, critic_layers = _layers(actor["layers"]), _layers(critic["layers"])
+        actor_names = [str(n) for n in actor["parameters"]]
+        critic_names = [str(n) for n in critic["parameters"]]
+        low = [float(v) for v in actor.get("action_low", space["low"])]
+        high = [float(v) for v in actor.get("action_high", space["high"])]
+        action_layer = int(critic.get("action_layer", 1))
         combine = net.get("combine", "mean")
-        if combine not in COMBINES:
-            raise bad(f"has combine {combine!r}; this reader knows {', '.join(COMBINES)}")
-        shared = list(net.get("shared", actor_names))
-        if sorted(shared) != sorted(actor_names):
-            raise bad(f"shares {sorted(shared)}; this reader evaluates runs whose shared "
-                      f"arrays are exactly the actor's ({sorted(actor_names)})")
-        listed = net.get("parameters")
-        if listed is not None and sorted(map(str, listed)) != sorted(actor_names + critic_names):
-            raise bad("lists parameters other than its actor's and critics'")
+        n_action = len(low)
         names = space.get("names") or ()
         return cls(actor_layers=actor_layers, critic_layers=critic_layers,
                    actor_parameters=actor_names, critic_parameters=critic_names,

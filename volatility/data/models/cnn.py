@@ -40,8 +40,8 @@ import torch
 import torch.nn.functional as F
 
 from agents.core.nets import ACTIVATIONS
-from volatility.data.models import DecisionModel, Networks, check_space, format_fault, register
-from volatility.data.records import RunError
+from volatility.data.models import DecisionModel, Networks, register
+from volatility.data.records import RunError, check_declared
 
 __all__ = ["ConvNetSpec", "ConvNetworks", "conv_features", "BLOCK_FLOATS", "FRAME_CACHE_BYTES"]
 
@@ -112,52 +112,18 @@ class ConvNetSpec(DecisionModel):
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], where: Path | str) -> ConvNetSpec:
-        """Parse and check a version-2 run.json's ``decision_model``; raise :class:`RunError`
-        naming the problem."""
-        net = meta.get("decision_model")
-        bad = format_fault(where, "cnn")
-        space = check_space(cls, meta, where)
-        try:
-            conv = [(c["weights"], c["bias"], int(c.get("stride", 1))) for c in net["conv"]]
-            dense = [(w, b) for w, b in net["dense"]]
-            actions = [float(a) for a in space["values"]]
-            names = list(net.get("parameters") or [n for pair in
-                                                   [*(c[:2] for c in conv), *dense]
-                                                   for n in pair])
-            shared = list(net.get("shared", [n for c in conv for n in c[:2]]))
-            observation = dict(net.get("observation") or {})
-        except (KeyError, TypeError, ValueError, AttributeError) as error:
-            raise bad(f"lacks or mangles {error}") from None
-        if not conv or not dense:
-            raise bad("needs at least one conv and one dense layer")
-        if any(s < 1 for _, _, s in conv):
-            raise bad("has a stride below 1")
-        for key in ("conv_activation", "dense_activation"):
-            if net.get(key, "relu" if key == "conv_activation" else "tanh") not in ACTIVATIONS:
-                raise bad(f"has {key} {net.get(key)!r}; this reader knows "
-                          f"{', '.join(ACTIVATIONS)}")
-        used = [n for c in conv for n in c[:2]] + [n for pair in dense for n in pair]
-        if not all(isinstance(n, str) for n in [*names, *used, *shared]):
-            raise bad("names a parameter that is not a string")
-        missing = [n for n in used if n not in names]
-        if missing:
-            raise bad(f"uses {', '.join(missing)}, which are not among its parameters")
-        trunk = {n for c in conv for n in c[:2]}
-        if set(shared) != trunk:
-            raise bad(f"shares {sorted(shared)}; this reader evaluates runs whose shared arrays "
-                      f"are exactly the convolutions' ({sorted(trunk)})")
-        scale = observation.get("scale", 1.0 / 255.0)
-        if not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale == 0:
-            raise bad(f"has an observation scale of {scale!r}")
-        arrays = (meta.get("stores") or {}).get("checkpoints.zarr", {}).get("arrays", {})
-        for name in used:
-            dims = (arrays.get(name) or {}).get("dims")
-            if isinstance(dims, list) and ("member" in dims) == (name in trunk):
-                raise bad(f"has {name} {'with' if name in trunk else 'without'} a member "
-                          f"dimension in stores; the convolutions are shared, the dense layers "
-                          "one per member")
-        if not actions:
-            raise bad("has no actions (action_space.values)")
+        """Parse and check a version-2 run.json's ``decision_model`` by the writer's checker
+        (:func:`volatility.data.records.check_declared`); raise :class:`RunError` naming the
+        problem."""
+        check_declared(meta, where)  # the writer's checks (agents.core.declaration)
+        net = meta["decision_model"]
+        conv = [(c["weights"], c["bias"], int(c.get("stride", 1))) for c in net["conv"]]
+        dense = [(w, b) for w, b in net["dense"]]
+        actions = [float(a) for a in meta["action_space"]["values"]]
+        names = list(net.get("parameters") or [n for pair in [*(c[:2] for c in conv), *dense]
+                                               for n in pair])
+        shared = list(net.get("shared", [n for c in conv for n in c[:2]]))
+        observation = dict(net.get("observation") or {})
         task = meta.get("task") or {}
         return cls(conv=conv, dense=dense, conv_activation=net.get("conv_activation", "relu"),
                    dense_activation=net.get("dense_activation", "tanh"), parameter_names=names,

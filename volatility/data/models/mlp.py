@@ -25,7 +25,6 @@ hidden layer, the action an input):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +35,8 @@ import torch
 
 from agents.core.format import upgrade_meta
 from agents.core.nets import ACTIVATIONS, mlp_forward
-from volatility.data.models import DecisionModel, Networks, check_space, format_fault, register
+from volatility.data.models import DecisionModel, Networks, register
+from volatility.data.records import check_declared
 
 __all__ = ["NetworkSpec", "MemberNetworks", "network_inputs", "BLOCK_BYTES"]
 
@@ -98,54 +98,25 @@ class NetworkSpec(DecisionModel):
     @classmethod
     def from_meta(cls, meta: dict[str, Any], where: Path | str) -> NetworkSpec:
         """Parse and check a run.json's ``decision_model`` (any format version: v1's
-        ``network`` is read through :func:`agents.core.format.upgrade_meta`); raise
-        :class:`RunError` naming the problem."""
+        ``network`` is read through :func:`agents.core.format.upgrade_meta`) by the writer's
+        checker (:func:`volatility.data.records.check_declared`); raise :class:`RunError`
+        naming the problem."""
         meta = upgrade_meta(meta)
-        net = meta.get("decision_model")
+        check_declared(meta, where)  # the writer's checks (agents.core.declaration)
+        net = meta["decision_model"]
         state_variables = tuple(v["name"] for v in meta["task"]["state"])
-        bad = format_fault(where)
-        if not isinstance(net, dict):
-            raise bad("is not an object")
-        space = check_space(cls, meta, where)
-        try:
-            layers = tuple((int(a), int(b)) for a, b in net["layers"])
-            actions = tuple(float(a) for a in space["values"])
-            action_input = bool(net.get("action_input", True))
-            inputs = list(net["inputs"])
-        except (KeyError, TypeError, ValueError) as error:
-            raise bad(f"lacks or mangles {error}") from None
-        if not layers or any(a < 1 or b < 1 for a, b in layers):
-            raise bad("has no layers or an empty one")
-        if any(layers[i][1] != layers[i + 1][0] for i in range(len(layers) - 1)):
-            raise bad(f"has layers that do not chain: {list(layers)}")
+        layers = tuple((int(a), int(b)) for a, b in net["layers"])
+        actions = tuple(float(a) for a in meta["action_space"]["values"])
+        action_input = bool(net.get("action_input", True))
+        inputs = list(net["inputs"])
         activation = net.get("activation", "tanh")
-        if activation not in _activation_names():
-            raise bad(f"has activation {activation!r}; this reader knows "
-                      f"{', '.join(_activation_names())}")
         names = tuple(net.get("parameters")
                       or [f"{k}{i}" for i in range(len(layers)) for k in "wb"])
-        if len(names) != 2 * len(layers) or not all(isinstance(n, str) for n in names):
-            raise bad("has parameters that do not match its layers")
-        if not actions:
-            raise bad("has no actions (action_space.values)")
-        n_in, n_out = layers[0][0], layers[-1][1]
-        n_state = len(state_variables)
-        if len(inputs) != n_in:
-            raise bad(f"lists {len(inputs)} inputs for a first layer of {n_in}")
-        if n_in != n_state + int(action_input):
-            raise bad(f"has {n_in} inputs for {n_state} state variables"
-                      f"{' and the action' if action_input else ''}")
-        if n_out != (1 if action_input else len(actions)):
-            raise bad(f"has {n_out} outputs; expected {1 if action_input else len(actions)}")
-        try:
-            scales = [float(i.get("scale", 1.0)) for i in inputs]
-        except (AttributeError, TypeError, ValueError):
-            raise bad("has inputs that are not {name, scale} objects") from None
-        if any(s == 0 or not math.isfinite(s) for s in scales):
-            raise bad("has an input scale of zero or not finite")
+        n_in, n_state = layers[0][0], len(state_variables)
+        scales = [float(i.get("scale", 1.0)) for i in inputs]
         # State inputs by name when the inputs are named after the state variables, else in
         # state order; the action, when an input, is the last one (the format says so).
-        input_names = [i.get("name") for i in inputs[:n_state]]
+        input_names = [str(i.get("name")) for i in inputs[:n_state]]
         if sorted(input_names) == sorted(state_variables):
             state_inputs = tuple(input_names.index(v) for v in state_variables)
         else:
