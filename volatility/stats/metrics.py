@@ -23,7 +23,7 @@ import torch
 import xarray as xr
 
 from agents.algorithms.crowdq import vote
-from volatility.data.runs import Run
+from volatility.data.runs import Run, RunError
 from volatility.stats.qvalues import Updates, q_values_at_states, resolve_updates
 
 __all__ = [
@@ -75,13 +75,31 @@ def _result(template: xr.DataArray, values: np.ndarray, name: str, long_name: st
                         attrs={"long_name": long_name})
 
 
+def _values_at(q: xr.DataArray, index: np.ndarray) -> np.ndarray:
+    """The action values of action indices ``index``; NaN where the index is -1 (no finite
+    member: no greedy action, no decision), the values then as floats."""
+    values = _action_values(q)
+    if not index.size or index.min() >= 0:
+        return values[index]
+    out = values.astype(np.float64)[np.maximum(index, 0)]
+    out[index < 0] = np.nan
+    return out
+
+
 def _greedy(q: xr.DataArray) -> xr.DataArray:
-    """Each member's greedy action index (``action`` dropped); ties to the first action.
+    """Each member's greedy action index (``action`` dropped); ties to the first action; -1
+    where the member's Q-values are not all finite (it has no greedy action there).
 
     NumPy's argmax along the action axis in place (no transposed copy) picks the same index as
     torch's argmax in :func:`agents.algorithms.crowdq.vote`: the first maximum.
     """
-    index = np.argmax(q.values, axis=q.get_axis_num("action"))
+    values = q.values
+    axis = q.get_axis_num("action")
+    index = np.argmax(values, axis=axis)
+    if values.dtype.kind == "f":
+        finite = np.isfinite(values).all(axis=axis)
+        if not finite.all():
+            index = np.where(finite, index, -1)
     return _result(_without(q, "action"), index, "greedy_index", "greedy action index")
 
 
@@ -89,9 +107,10 @@ def greedy_actions(q: xr.DataArray | Run, states: np.ndarray | None = None,
                    updates: Updates = None, *, source: str = "auto") -> xr.DataArray:
     """Each member's greedy action argmax_a Q, as an action value; ``action`` dimension removed.
 
-    Ties go to the first action, as in training. Given Q-values (a DataArray with an
-    ``action`` dimension), their greedy actions. Given a run, its members' greedy actions
-    ``(update, member, state)`` at ``states`` (evaluated from the weights), or, with
+    Ties go to the first action, as in training; a member whose Q-values at a cell are not all
+    finite (NaN or inf: a diverged member) has no greedy action there: NaN. Given Q-values (a
+    DataArray with an ``action`` dimension), their greedy actions. Given a run, its members'
+    greedy actions ``(update, member, state)`` at ``states`` (evaluated from the weights), or, with
     ``states=None``, on the run's probe set (``probe_state`` of its decision records), read
     from the records or the weights as ``source`` says (:func:`probe_decisions`).
     """
@@ -103,7 +122,7 @@ def greedy_actions(q: xr.DataArray | Run, states: np.ndarray | None = None,
         return greedy_actions(values)
     check_dims(q, "action")
     index = _greedy(q)
-    return index.copy(data=_action_values(q)[index.values]).rename("greedy_action").assign_attrs(
+    return index.copy(data=_values_at(q, index.values)).rename("greedy_action").assign_attrs(
         long_name="greedy action")
 
 
@@ -162,14 +181,32 @@ def read_records(run: Run, index: np.ndarray, rows: np.ndarray | None = None) ->
     return run.decision_records.isel(update=selection)
 
 
+def _indices(run: Run, part: xr.Dataset, name: str, index: np.ndarray) -> np.ndarray:
+    """The recorded action indices ``name`` (int64), refused in one :class:`RunError` line
+    (the run, the array, the value) where one lies outside the action set."""
+    values = np.asarray(part[name].values)
+    n = len(run.actions)
+    if values.dtype.kind not in "biu":
+        raise RunError(f"{run.name}: decisions.zarr/{name} is of {values.dtype}, not action "
+                       "indices (integers): fix the writer and record the run again")
+    values = values.astype(np.int64)
+    bad = (values < 0) | (values >= n)
+    if bad.any():
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise RunError(f"{run.name}: decisions.zarr/{name} holds action index {values[at]} at "
+                       f"update {int(index[at[0]])}, outside 0..{n - 1} (the {n} actions of "
+                       "action_space.values): fix the writer and record the run again")
+    return values
+
+
 def _from_records(run: Run, index: np.ndarray, rows: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Recorded greedy indices ``[U, M, P]``, steps ``[U]`` and decision indices ``[U, P]``."""
     part = read_records(run, index, rows)
-    greedy = np.asarray(part["greedy"].values, dtype=np.int64)
+    greedy = _indices(run, part, "greedy", index)
     steps = np.asarray(part["step"].values, dtype=np.int64)
     if "decision" in part:  # the vote as the learner cast it
-        return greedy, steps, np.asarray(part["decision"].values, dtype=np.int64)
+        return greedy, steps, _indices(run, part, "decision", index)
     q_mean = None
     if "q" in part:  # (update, member, action, probe) -> mean over members (update, probe, A)
         q = np.asarray(part["q"].values, dtype=np.float32)
@@ -261,9 +298,26 @@ def probe_decisions(run: Run, updates: Updates = None, *, source: str = "auto",
         coords=coords, attrs={"source": source, "run": run.name})
 
 
+def _finite_vote(q: np.ndarray, voting: np.ndarray) -> np.ndarray:
+    """The training vote on cells ``q [n, member, action]`` among the members ``voting [n,
+    member]`` only (those whose Q-values there are finite): the most votes win, a tie goes to
+    the highest mean Q over the voting members, then to the lowest index; -1 where none votes.
+    """
+    n_actions = q.shape[-1]
+    greedy = np.argmax(np.where(voting[..., None], q, -np.inf), axis=-1)
+    counts = np.stack([((greedy == a) & voting).sum(-1) for a in range(n_actions)], axis=-1)
+    top = counts == counts.max(-1, keepdims=True)
+    n_voting = voting.sum(-1)
+    mean = np.where(voting[..., None], q, 0).sum(-2) / np.maximum(n_voting, 1)[:, None]
+    chosen = np.argmax(np.where(top, mean, -np.inf), axis=-1)
+    chosen[n_voting == 0] = -1
+    return chosen
+
+
 def _decision_index(q: xr.DataArray) -> np.ndarray:
     """:func:`agents.algorithms.crowdq.vote` on ``q`` ordered ``[..., member, action]``, in
-    blocks of cells."""
+    blocks of cells; where a member's Q-values are not all finite it does not vote
+    (:func:`_finite_vote`; -1 where no member does)."""
     values = np.ascontiguousarray(q.values)
     members, actions = values.shape[-2:]
     flat = torch.from_numpy(values.reshape(-1, members, actions))
@@ -271,7 +325,14 @@ def _decision_index(q: xr.DataArray) -> np.ndarray:
     step = max(1, _VOTE_BLOCK // (members * actions))
     for start in range(0, flat.shape[0], step):
         out[start:start + step] = vote(flat[start:start + step])
-    return out.numpy().reshape(values.shape[:-2])
+    index = out.numpy()
+    if values.dtype.kind == "f":
+        voting = np.isfinite(values.reshape(-1, members, actions)).all(-1)
+        cells = np.flatnonzero(~voting.all(-1))
+        if cells.size:
+            index[cells] = _finite_vote(values.reshape(-1, members, actions)[cells],
+                                        voting[cells])
+    return index.reshape(values.shape[:-2])
 
 
 def ensemble_decision(q: xr.DataArray) -> xr.DataArray:
@@ -279,20 +340,24 @@ def ensemble_decision(q: xr.DataArray) -> xr.DataArray:
 
     Every member votes for its greedy action; the most votes win; a tie between actions goes to
     the highest mean Q over members, then to the first action
-    (:func:`agents.algorithms.crowdq.vote`).
-    ``member`` and ``action`` dimensions removed.
+    (:func:`agents.algorithms.crowdq.vote`). A member whose Q-values at a cell are not all
+    finite (NaN or inf: a diverged member) does not vote there, and the mean of a tie is over
+    the members that vote; a cell where no member's Q is finite has no decision: NaN (the
+    result is then of floats). ``member`` and ``action`` dimensions removed.
     """
     check_dims(q, "member", "action")
     ordered = q.transpose(..., "member", "action")
     index = _decision_index(ordered)
-    return _result(_without(ordered, "member", "action"), _action_values(q)[index], "decision",
+    return _result(_without(ordered, "member", "action"), _values_at(q, index), "decision",
                    "ensemble decision")
 
 
 def majority_size(q: xr.DataArray, decision: xr.DataArray | None = None) -> xr.DataArray:
     """Members whose greedy action equals the ensemble decision, per cell (and update).
 
-    ``decision`` is :func:`ensemble_decision` of ``q`` when already at hand (saves a vote).
+    ``decision`` is :func:`ensemble_decision` of ``q`` when already at hand (saves a vote). A
+    member without finite Q at a cell is not counted there (it has no greedy action); a cell
+    without a finite member has majority 0.
     """
     check_dims(q, "member", "action")
     if decision is None:
@@ -300,8 +365,7 @@ def majority_size(q: xr.DataArray, decision: xr.DataArray | None = None) -> xr.D
     greedy = _greedy(q)
     # Compare values by position, with the dimensions matched by name.
     chosen = decision.transpose(*[d for d in greedy.dims if d != "member"]).values
-    greedy_values = _action_values(q)[np.moveaxis(greedy.values, greedy.get_axis_num("member"),
-                                                  -1)]
+    greedy_values = _values_at(q, np.moveaxis(greedy.values, greedy.get_axis_num("member"), -1))
     agree = (greedy_values == chosen[..., None]).sum(-1).astype(np.int64)
     template = _without(greedy, "member")
     return _result(template, agree, "majority_size", "members agreeing with the ensemble decision")
