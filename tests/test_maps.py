@@ -56,3 +56,22 @@ def test_q_difference_is_centred_at_zero_and_sizes_default_sensibly(dataset):
     assert plots.plot_majority_size(dataset).collections[0].get_clim() == (0.0, 3.0)
     with pytest.raises(ValueError, match="no ensemble size 7"):
         plots.plot_q_surface(dataset, 7)
+
+
+def test_titles_carry_the_papers_numbers_only_when_numbered(dataset):
+    numbered = plots.plot_q_surface(dataset).get_title()
+    plain = plots.plot_q_surface(dataset, numbered=False).get_title()
+    assert numbered.startswith("Fig. 6a: Q surface") and plain.startswith("Q surface")
+    assert plain == numbered.removeprefix("Fig. 6a: ")
+    assert plots.plot_majority_size(dataset, numbered=False).get_title().startswith(
+        "Majority size\nN_e = 3")
+    title = plots.plot_decision_changes(dataset, numbered=False).get_title()
+    assert title.startswith("Decision changes per cell") and "Fig" not in title
+    axes = plots.plot_q_per_action(dataset, numbered=False)
+    assert axes[0].figure._suptitle.get_text().startswith("Q(s, a) per action")
+    # the actions are named by the analysis's own values, whatever they are
+    other = dataset.assign_coords(action=[0.0, 1.0, 2.0])
+    assert plots.q_difference_name(other) == "Q(a=0) - Q(a=+2)"
+    assert "Q(a=0) - Q(a=+2)" in plots.plot_q_difference(other, numbered=False).get_title()
+    assert [ax.get_title() for ax in plots.plot_q_per_action(other)] == ["a = 0", "a = +1",
+                                                                        "a = +2"]

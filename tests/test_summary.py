@@ -92,3 +92,26 @@ def test_find_runs_follows_links_to_runs_gathered_elsewhere(tmp_path):
     (gathered / "a-run").symlink_to(real, target_is_directory=True)
     (gathered / "loop").symlink_to(gathered, target_is_directory=True)  # must not hang
     assert [p.name for p in find_runs(gathered)] == ["a-run"]
+
+
+def test_the_steps_reported_follow_the_runs(tmp_path):
+    from volatility.stats.summary import PAPER_BY, paper_task, run_steps
+
+    write_run(tmp_path / "paper", 1, 0, [0, 1900, 1950], every=50_000)
+    # the swing-up (a paper's task): its steps, given or followed
+    assert [g.solved_by for g in summarize(tmp_path / "paper", None, None)] == [
+        dict.fromkeys(PAPER_BY, 1.0)]
+    assert "mean return, last 5e4" in format_table(summarize(tmp_path / "paper", None, None))
+    run = write_run(tmp_path / "mine", 1, 0, [0, 100, 200, 500, 500], every=400)
+    meta = json.loads((run / "run.json").read_text())
+    meta["task"] = "gym-discrete"  # format 1: the task id; not one of the paper's
+    (run / "run.json").write_text(json.dumps(meta))
+    assert not paper_task("gym-discrete") and paper_task("swingup")
+    assert paper_task("gym", "BipedalWalker-v3") and not paper_task("gym", "Pendulum-v1")
+    assert run_steps([meta], [2000]) == ((1000, 2000), 400)
+    (group,) = summarize(tmp_path / "mine", None, None, until=1600)
+    assert group.solved_by == {800: 0.0, 1600: 0.0} and group.final_window == 320
+    header = format_table(summarize(tmp_path / "mine", None, None)).splitlines()[0]
+    assert "solved by 1e+03" in header and "solved by 2e+03" in header
+    assert "mean return, last 400" in header
+    assert summarize(tmp_path / "mine")[0].solved_by == dict.fromkeys(PAPER_BY, 0.0)  # given

@@ -26,7 +26,7 @@ from typing import Any
 import xarray as xr
 from matplotlib.axes import Axes
 
-from volatility.plots.training import draw_learning_curves, draw_solved, size_colors
+from volatility.plots.training import draw_learning_curves, draw_solved, paper_task, size_colors
 from volatility.stats.episodes import (
     BINS,
     CHOICE_SEED,
@@ -42,28 +42,38 @@ __all__ = ["plot_episode_returns", "plot_episode_solved", "plot_reward_histogram
            "reward_panel_title"]
 
 
-def _heading(curves: xr.Dataset, number: str) -> str:
+def _heading(curves: xr.Dataset, number: str, numbered: bool | None = None) -> str:
+    """``Fig. 4a: bipedal walker (BipedalWalker-v3)\n``; without the number where
+    ``numbered`` is false (default: on the paper's walker only, :func:`paper_task`)."""
     title = env_title(curves)
+    if numbered is None:
+        numbered = paper_task("gym", curves.attrs.get("env_id"))
+    if not numbered:
+        return f"{title}\n" if title else ""
     return f"Fig. {number}: {title}\n" if title else f"Fig. {number}: "
 
 
 def plot_episode_returns(runs: Any, ax: Axes | None = None, ci: float = 0.95,
-                         n_boot: int = 1000, seed: int = 0, smooth: int = 1) -> Axes:
+                         n_boot: int = 1000, seed: int = 0, smooth: int = 1, *,
+                         numbered: bool | None = None) -> Axes:
     """Figure 4a: the mean evaluation return over runs against training episodes, per
     ensemble size, with the percentile bootstrap band of
-    :func:`~volatility.stats.episodes.episode_learning_curves` and the solved threshold dashed."""
+    :func:`~volatility.stats.episodes.episode_learning_curves` and the solved threshold dashed.
+    ``numbered``: the paper's figure number in the title (default: on its walker only)."""
     curves = episode_curves(runs)
     stats = episode_learning_curves(curves, ci, n_boot, seed, smooth)
-    return draw_learning_curves(ax, curves, stats, "episode", _heading(curves, "4a"), ci,
-                                smooth)
+    return draw_learning_curves(ax, curves, stats, "episode",
+                                _heading(curves, "4a", numbered), ci, smooth)
 
 
-def plot_episode_solved(runs: Any, ax: Axes | None = None) -> Axes:
+def plot_episode_solved(runs: Any, ax: Axes | None = None, *,
+                        numbered: bool | None = None) -> Axes:
     """Figure 4b: the fraction of runs that have solved (an evaluation ``solved``: return >=
-    the threshold) by each training episode, per ensemble size."""
+    the threshold) by each training episode, per ensemble size (``numbered`` as
+    :func:`plot_episode_returns`')."""
     curves = episode_curves(runs)
     return draw_solved(ax, episode_solved_fraction(curves), curves, "episode",
-                       _heading(curves, "4b"))
+                       _heading(curves, "4b", numbered))
 
 
 def reward_panel_title(histograms: xr.Dataset, size: int) -> str:

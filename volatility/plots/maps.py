@@ -10,6 +10,9 @@ ensemble size where one is plotted, and an optional ``ax``, and returns the matp
     plot_decision_changes(ds, 20, vmax=vmax)               # Figure 7b, on 6d's colour scale
 
 Nothing here calls ``pyplot.show``; with ``ax`` given, no pyplot state is touched at all.
+``numbered=False`` leaves the paper's figure number out of a title (``volatility analyze`` does
+for runs that are not the paper's tasks: :func:`volatility.plots.training.paper_task`); the
+actions are named by their values in the analysis (``a = -1``, ``a = 2``: :func:`action_name`).
 The horizontal axis is the grid's first axis, the vertical one its second (``docs/analysis.md``).
 """
 
@@ -35,6 +38,8 @@ __all__ = [
     "plot_churn",
     "decision_changes_limit",
     "default_ensemble_size",
+    "action_name",
+    "q_difference_name",
 ]
 
 
@@ -93,10 +98,22 @@ def _context(ds: xr.Dataset, size: int) -> str:
     return f"N_e = {size}, mean of {runs} run{'s' if runs != 1 else ''}, window {window}"
 
 
-def _action_name(value: float) -> str:
+def action_name(value: float) -> str:
+    """An action as the figures name it, by its value: ``-1``, ``0``, ``+1``, ``+0.5``."""
     value = float(value)
     text = f"{int(value):+d}" if value.is_integer() else f"{value:+g}"
     return "0" if text in ("+0", "-0") else text
+
+
+def q_difference_name(ds: xr.Dataset) -> str:
+    """``Q(a=-1) - Q(a=+1)``: the analysis's first minus its last action (``q_difference``)."""
+    actions = ds["action"].values
+    return f"Q(a={action_name(actions[0])}) - Q(a={action_name(actions[-1])})"
+
+
+def _title(number: str, text: str, numbered: bool) -> str:
+    """``Fig. 6a: text`` with the paper's number, else ``Text``."""
+    return f"Fig. {number}: {text}" if numbered else text[:1].upper() + text[1:]
 
 
 def _heatmap(ds: xr.Dataset, values: xr.DataArray, ax: Axes, *, cmap: str,
@@ -125,7 +142,8 @@ def _finite_max(values: np.ndarray, default: float) -> float:
 
 
 def plot_q_surface(ds: xr.Dataset, ensemble_size: int | None = None, ax: Axes | None = None,
-                   cmap: str = "viridis", colorbar: bool = True) -> Axes:
+                   cmap: str = "viridis", colorbar: bool = True, *,
+                   numbered: bool = True) -> Axes:
     """Figure 6a: the Q surface max_a Q(s, a) over the grid at the window's last update.
 
     ``q_surface``: per run the max over actions of the member-mean Q, then the mean over reruns.
@@ -135,13 +153,15 @@ def plot_q_surface(ds: xr.Dataset, ensemble_size: int | None = None, ax: Axes | 
     ax = axes_or_new(ax)
     _heatmap(ds, ds["q_surface"].sel(ensemble_size=size), ax, cmap=cmap, colorbar=colorbar,
              cbar_label="max_a Q(s, a)",
-             title=f"Fig. 6a: Q surface max_a Q, final update\n{_context(ds, size)}")
+             title=_title("6a", "Q surface max_a Q, final update\n"
+                          f"{_context(ds, size)}", numbered))
     return ax
 
 
 def plot_q_per_action(ds: xr.Dataset, ensemble_size: int | None = None,
                       axes: Sequence[Axes] | None = None, cmap: str = "viridis",
-                      colorbar: bool = True, contours: int = 8) -> np.ndarray:
+                      colorbar: bool = True, contours: int = 8, *,
+                      numbered: bool = True) -> np.ndarray:
     """Figure 6b: Q(s, a) per action at the window's last update, one panel per action.
 
     The panels share one colour scale (the paper's point: the actions' surfaces are only
@@ -167,14 +187,15 @@ def plot_q_per_action(ds: xr.Dataset, ensemble_size: int | None = None,
     for ax, action in zip(axes, actions):
         surface = q.sel(action=action)
         mesh = _heatmap(ds, surface, ax, cmap=cmap, norm=norm, colorbar=False,
-                        title=f"a = {_action_name(action)}")
+                        title=f"a = {action_name(action)}")
         if contours and norm is not None and norm.vmax > norm.vmin:
             ax.contour(ds[horizontal].values, ds[vertical].values,
                        surface.transpose(vertical, horizontal).values,
                        levels=np.linspace(norm.vmin, norm.vmax, contours + 2)[1:-1],
                        colors="white", linewidths=0.6, linestyles="solid", alpha=0.7)
     figure = axes[0].figure
-    figure.suptitle(f"Fig. 6b: Q(s, a) per action, final update; {_context(ds, size)}",
+    figure.suptitle(_title("6b", "Q(s, a) per action, final update; "
+                           f"{_context(ds, size)}", numbered),
                     fontsize="medium")
     if colorbar and mesh is not None:
         figure.colorbar(mesh, ax=list(axes), label="Q(s, a)")
@@ -182,20 +203,22 @@ def plot_q_per_action(ds: xr.Dataset, ensemble_size: int | None = None,
 
 
 def plot_q_difference(ds: xr.Dataset, ensemble_size: int | None = None, ax: Axes | None = None,
-                      cmap: str = "RdBu_r", colorbar: bool = True) -> Axes:
-    """Figure 6c: Q(s, a=-1) - Q(s, a=+1) at the window's last update (first minus last action).
+                      cmap: str = "RdBu_r", colorbar: bool = True, *,
+                      numbered: bool = True) -> Axes:
+    """Figure 6c: Q(s, a=-1) - Q(s, a=+1) at the window's last update (first minus last action,
+    named by the run's action values: :func:`q_difference_name`).
 
-    A diverging colour map centred at 0 (symmetric limits): red where pushing left is valued
-    more, blue where pushing right is.
+    A diverging colour map centred at 0 (symmetric limits): red where the first action is
+    valued more (the swing-up's push left), blue where the last one is.
     """
     size = _size(ds, ensemble_size)
     ax = axes_or_new(ax)
     values = ds["q_difference"].sel(ensemble_size=size)
     limit = _finite_max(np.abs(values.values), 1.0) or 1.0
-    actions = ds["action"].values
-    name = f"Q(a={_action_name(actions[0])}) - Q(a={_action_name(actions[-1])})"
+    name = q_difference_name(ds)
     _heatmap(ds, values, ax, cmap=cmap, norm=Normalize(-limit, limit), colorbar=colorbar,
-             cbar_label=name, title=f"Fig. 6c: {name}, final update\n{_context(ds, size)}")
+             cbar_label=name,
+             title=_title("6c", f"{name}, final update\n{_context(ds, size)}", numbered))
     return ax
 
 
@@ -209,7 +232,7 @@ def decision_changes_limit(ds: xr.Dataset, *ensemble_sizes: int) -> float:
 def plot_decision_changes(ds: xr.Dataset, ensemble_size: int | None = None,
                           ax: Axes | None = None, vmax: float | None = None,
                           cmap: str = "inferno", colorbar: bool = True,
-                          figure: str | None = None) -> Axes:
+                          figure: str | None = None, *, numbered: bool = True) -> Axes:
     """Figure 6d (N_e = 1) and Figure 7b (N_e = 20): mean decision-change count per cell.
 
     How many consecutive update pairs of each run's window changed the ensemble decision
@@ -226,7 +249,8 @@ def plot_decision_changes(ds: xr.Dataset, ensemble_size: int | None = None,
     updates = _window_updates(ds, size)
     _heatmap(ds, values, ax, cmap=cmap, norm=Normalize(0.0, top), colorbar=colorbar,
              cbar_label=f"decision changes (mean over runs; {updates})",
-             title=f"Fig. {figure}: decision changes per cell\n{_context(ds, size)}")
+             title=_title(figure, "decision changes per cell\n"
+                          f"{_context(ds, size)}", numbered))
     return ax
 
 
@@ -246,7 +270,7 @@ def _window_updates(ds: xr.Dataset, size: int) -> str:
 
 def plot_majority_size(ds: xr.Dataset, ensemble_size: int | None = None,
                        ax: Axes | None = None, fraction: bool = False, cmap: str = "viridis",
-                       colorbar: bool = True) -> Axes:
+                       colorbar: bool = True, *, numbered: bool = True) -> Axes:
     """Figure 7a: mean majority size (members agreeing with the ensemble's decision).
 
     Mean over the window's updates, then over reruns, on a colour scale 0..N_e (``fraction``:
@@ -261,7 +285,8 @@ def plot_majority_size(ds: xr.Dataset, ensemble_size: int | None = None,
     label = (f"fraction of the {size} members agreeing" if fraction
              else f"members agreeing with the decision (of {size})")
     _heatmap(ds, values, ax, cmap=cmap, norm=Normalize(0.0, top), colorbar=colorbar,
-             cbar_label=label, title=f"Fig. 7a: majority size\n{_context(ds, size)}")
+             cbar_label=label,
+             title=_title("7a", f"majority size\n{_context(ds, size)}", numbered))
     return ax
 
 

@@ -3,7 +3,9 @@
 Runs of the pixel task (``swingup-pixels``) give the paper's Figures 3 (the learning curves)
 and 4b (the solved fraction) with the same functions, titled with the task
 (:data:`PAPER_FIGURES`, :func:`figure_numbers`); runs of several tasks are refused (their
-returns share no curve).
+returns share no curve). The paper's figure numbers are only on the paper's tasks
+(:func:`paper_task`): a user's or an SB3 run on an environment of its own (task ``gym-discrete``,
+``gym``, ...) gets the same figures titled by what they show alone (``numbered``).
 
 The numbers come from :mod:`volatility.stats.curves`; ``runs`` is what its functions take (a
 folder of runs, a :class:`volatility.data.runs.RunCollection`, Runs, or the Dataset of
@@ -45,6 +47,7 @@ from volatility.stats.curves import (
     solved_fraction,
     task_title,
 )
+from volatility.stats.summary import PAPER_ENVS, PAPER_TASKS, paper_task
 
 __all__ = [
     "plot_learning_curves",
@@ -55,8 +58,11 @@ __all__ = [
     "draw_learning_curves",
     "draw_solved",
     "figure_numbers",
+    "paper_task",
     "COLORMAP",
     "PAPER_FIGURES",
+    "PAPER_TASKS",
+    "PAPER_ENVS",
 ]
 
 COLORMAP = "turbo"
@@ -69,6 +75,7 @@ PAPER_FIGURES = {
 """The paper's figure numbers of the learning curves, the solved fraction and the runs drawn,
 by task id (``""``: every task not listed, as the low-dimensional swing-up). ``None``: the
 paper has no such figure for the task. A listed task is also named in the titles."""
+
 _COLOR_RANGE = (0.05, 0.9)  # turbo's ends are near black and dark red
 _MAX_LIGHTNESS = 0.42
 
@@ -79,11 +86,14 @@ def figure_numbers(task: str) -> dict[str, str | None]:
     return dict(PAPER_FIGURES.get(task, PAPER_FIGURES[""]))
 
 
-def _heading(curves: xr.Dataset, role: str) -> str:
+def _heading(curves: xr.Dataset, role: str, numbered: bool | None = None) -> str:
     """``"Fig. 1a: "`` for the low-dimensional swing-up (as before), ``"Fig. 3: cart-pole
     swing-up from pixels\n"`` for a task :data:`PAPER_FIGURES` lists (the task's name alone
-    where the paper has no such figure)."""
+    where the paper has no such figure); ``""`` where ``numbered`` is false (default: whether
+    the runs' task is one of :data:`PAPER_TASKS`)."""
     task = curves_task(curves)
+    if not (task in PAPER_TASKS if numbered is None else numbered):
+        return ""
     number = figure_numbers(task)[role]
     if task in PAPER_FIGURES and task:
         return (f"Fig. {number}: " if number else "") + f"{task_title(task)}\n"
@@ -155,17 +165,19 @@ def draw_learning_curves(ax: Axes | None, curves: Any, stats: Any, dim: str, hea
 
 
 def plot_learning_curves(runs: Any, ax: Axes | None = None, ci: float = 0.95,
-                         n_boot: int = 1000, seed: int = 0, smooth: int = 1) -> Axes:
+                         n_boot: int = 1000, seed: int = 0, smooth: int = 1, *,
+                         numbered: bool | None = None) -> Axes:
     """Figure 1a: mean evaluation return against training steps per ensemble size.
 
     With the percentile bootstrap band of :func:`learning_curves` (``ci``, ``n_boot``,
     ``seed``, ``smooth``: a rolling mean over that many evaluations per run first) and the
-    solved threshold dashed.
+    solved threshold dashed. ``numbered``: the paper's figure number in the title (default:
+    on the paper's tasks, :func:`paper_task`).
     """
     curves = evaluation_curves(runs)
     stats = learning_curves(curves, ci, n_boot, seed, smooth)
-    return draw_learning_curves(ax, curves, stats, "step", _heading(curves, "learning"), ci,
-                                smooth)
+    return draw_learning_curves(ax, curves, stats, "step",
+                                _heading(curves, "learning", numbered), ci, smooth)
 
 
 def draw_solved(ax: Axes | None, fraction: Any, curves: Any, dim: str, heading: str) -> Axes:
@@ -196,20 +208,23 @@ def draw_solved(ax: Axes | None, fraction: Any, curves: Any, dim: str, heading: 
     return ax
 
 
-def plot_solved_fraction(runs: Any, ax: Axes | None = None) -> Axes:
-    """Figure 1b: the fraction of runs that have solved against training steps, per size."""
+def plot_solved_fraction(runs: Any, ax: Axes | None = None, *,
+                         numbered: bool | None = None) -> Axes:
+    """Figure 1b: the fraction of runs that have solved against training steps, per size
+    (``numbered`` as :func:`plot_learning_curves`')."""
     curves = evaluation_curves(runs)
     return draw_solved(ax, solved_fraction(curves), curves, "step",
-                       _heading(curves, "solved"))
+                       _heading(curves, "solved", numbered))
 
 
 def plot_runs(runs: Any, ensemble_size: int | None = None, n: int = 4, seed: int = 2019,
-              ax: Axes | None = None) -> Axes:
+              ax: Axes | None = None, *, numbered: bool | None = None) -> Axes:
     """Figure 2: the evaluation returns of ``n`` runs of one size drawn by :func:`choose_runs`.
 
     One line per run, labelled by seed; the threshold dashed, half of it dotted (below it, a
     post-solve evaluation is a forgetting event). ``ensemble_size`` defaults to 1, else the
     smallest size. The axes get ``chosen_runs`` (names) and ``chosen_seeds`` (ints).
+    ``numbered`` as :func:`plot_learning_curves`'.
     """
     from matplotlib import colormaps
 
@@ -231,7 +246,7 @@ def plot_runs(runs: Any, ensemble_size: int | None = None, n: int = 4, seed: int
     ax.set_xlabel("training steps")
     ax.set_ylabel("evaluation return")
     ax.set_xlim(0, curves["step"].values.max())
-    ax.set_title(f"{_heading(curves, 'runs')}N_e = {size}, {len(names)} of "
+    ax.set_title(f"{_heading(curves, 'runs', numbered)}N_e = {size}, {len(names)} of "
                  f"{_runs_text(total)} drawn with default_rng({seed})", fontsize="medium")
     # below the axes: inside, it would hide the dips that Figure 2 is about
     ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=3,

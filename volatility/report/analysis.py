@@ -26,7 +26,7 @@ from volatility.errors import UsageError
 from volatility.report.figures import DPI
 
 __all__ = ["analyze_folder", "Analysis", "Kind", "KINDS", "FILES", "TRAINING_FILES", "REPORT",
-           "CONTINUOUS_FILES"]
+           "CONTINUOUS_FILES", "paper_runs"]
 
 TRAINING_FILES = ("fig1a.png", "fig1b.png", "fig2.png", "forgetting.png", "forgetting.md")
 """The training figures (``volatility plot``'s files), drawn from the evaluation records."""
@@ -71,6 +71,9 @@ class Analysis:
     kind: str = "discrete"
     """The runs' ``action_space.kind``: ``discrete`` (Figures 6 and 7) or ``box`` (DDPG runs,
     :data:`CONTINUOUS_FILES`); :data:`KINDS` says what differs."""
+    numbered: bool = True
+    """Whether the figures and the page name the paper's figures: the runs are the paper's
+    tasks' (:func:`paper_runs`); a user's or an SB3 run's are named by what they show."""
 
     def report(self, movies: dict[str, str] | None = None):
         """The page again (:func:`~volatility.report.analysis_page.analysis_report`), with
@@ -78,7 +81,17 @@ class Analysis:
         from volatility.report.analysis_page import analysis_report
 
         return analysis_report(self.out, self.ds, self.runs, self.command,
-                               self.training_figures, self.root, movies, self.kind)
+                               self.training_figures, self.root, movies, self.kind,
+                               self.numbered)
+
+
+def paper_runs(runs) -> bool:
+    """Whether every run is one of the paper's tasks (:func:`volatility.plots.training.
+    paper_task` of its task id and environment), so that its figures carry the paper's
+    numbers."""
+    from volatility.plots.training import paper_task
+
+    return all(paper_task(run.task, run.task_spec.env_id) for run in runs)
 
 
 def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str | None = None,
@@ -185,7 +198,8 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
         page = PAGES[space.kind]
-        small, large, figure_notes = page.figure_sizes(ds)
+        numbered = paper_runs(runs)
+        small, large, figure_notes = page.figure_sizes(ds, numbered)
         images = {k: v for k, v in training.captions.items() if k in training.figures}
         notes = analysis_notes(ds) + figure_notes + list(training.notes)
         # The training figures under the names the runs' task gives them (fig3 and fig4b for
@@ -193,9 +207,9 @@ def analyze_folder(root: str | Path, *, out: str | Path | None = None, grid: str
         files = [f for f in kind.files if f not in TRAINING_FILES]
         files[1:1] = training.files
         written = Analysis(out, ds, runs, images, command, root, small, large,
-                           dict(training.chosen), notes, files, space.kind)
+                           dict(training.chosen), notes, files, space.kind, numbered)
         try:
-            _write(out, ds, written.report(), training, page.draw(ds, small, large))
+            _write(out, ds, written.report(), training, page.draw(ds, small, large, numbered))
         except MemoryError:
             raise UsageError(_out_of_memory(estimate)) from None
     return written

@@ -3,9 +3,11 @@
 
 What differs between the spaces is data, :data:`PAGES` (by ``action_space.kind``): the title and
 intro, the sections and the figures they show (drawn by :mod:`volatility.report.figures`), the
-table's columns. :func:`analysis_report` builds the page (a :class:`volatility.report.page.Report`;
-nothing is written here) from the analysis Dataset, the runs and the command line;
-:func:`format_summary` is the printed table.
+table's columns. The paper's figure numbers name the figures of its tasks' runs only
+(``numbered``; :func:`volatility.plots.training.paper_task`): a user's or an SB3 run's page
+names them by what they show (:func:`figure_caption`). :func:`analysis_report` builds the page
+(a :class:`volatility.report.page.Report`; nothing is written here) from the analysis Dataset,
+the runs and the command line; :func:`format_summary` is the printed table.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 import xarray as xr
 
 __all__ = ["analysis_report", "format_summary", "summary_rows", "summary_line", "analysis_notes",
-           "Page", "PAGES", "SUMMARY_HEADER", "CAPTIONS"]
+           "Page", "PAGES", "SUMMARY_HEADER", "CAPTIONS", "figure_caption", "UNNUMBERED"]
 
 
 # --- the summary table --------------------------------------------------------------------------
@@ -103,9 +105,10 @@ def format_summary(ds: xr.Dataset, space: str = "discrete") -> str:
     return format_table(*summary_rows(ds, space))
 
 
-def summary_line(ds: xr.Dataset, space: str, small: int = 1, large: int = 1) -> str:
+def summary_line(ds: xr.Dataset, space: str, small: int = 1, large: int = 1,
+                 numbered: bool = True) -> str:
     """The line ``volatility analyze`` prints above the table: the grid, window and sizes."""
-    return PAGES[space].printed.format(**_fields(ds, small, large))
+    return PAGES[space].printed.format(**_fields(ds, small, large, numbered))
 
 
 def analysis_notes(ds: xr.Dataset) -> list[str]:
@@ -159,7 +162,17 @@ CAPTIONS = {  # the analysis figures' captions on the page
     "final_action.png": "The actor's action at the last checkpoint, per component (columns) "
                         "and ensemble size (rows), mean over the reruns, on the action bounds.",
 }
-"""Every analysis figure's caption, by file."""
+"""Every analysis figure's caption, by file (the paper's tasks' runs: :func:`figure_caption`)."""
+UNNUMBERED = (("Q(a=-1) - Q(a=+1)", "{q_difference}"),
+              ("; on Figure 7b's colour scale", "; on the colour scale of the majority vote's "
+                                                "decision changes"),
+              (", on Figure 6d's colour scale", ", on the colour scale of the first decision-"
+                                                "change map"),
+              ("the analogue of Figures 6d/7b", "the analogue of a discrete run's decision "
+                                                "changes"),
+              ("the analogue of Figure 7a", "the analogue of a discrete crowd's majority size"))
+"""What the captions of a run that is not one of the paper's tasks say instead of the paper's
+figures (and the swing-up's actions): (paper's words, the run's)."""
 ALT = {"fig6a.png": "Figure 6a, N_e = {small}: max over actions of Q",
        "fig6b.png": "Figure 6b, N_e = {small}: Q per action",
        "fig6c.png": "Figure 6c, N_e = {small}: Q difference",
@@ -170,6 +183,33 @@ ALT = {"fig6a.png": "Figure 6a, N_e = {small}: max over actions of Q",
 """The figures' alternative texts (the others' is their caption)."""
 MOVIES = None
 """A section's files that are the page's movies (shown where any are given)."""
+
+
+def figure_caption(name: str, ds: xr.Dataset, numbered: bool = True) -> str:
+    """The caption of the analysis figure ``name``: :data:`CAPTIONS`' (Figure 6c's actions
+    named by the analysis's own), or without the paper's numbers (:data:`UNNUMBERED`)."""
+    text = CAPTIONS[name]
+    actions = "Q(a=-1) - Q(a=+1)"
+    if "action" in ds.coords and actions in text:
+        from volatility.plots.maps import q_difference_name
+
+        text = text.replace(actions, "{q_difference}")
+        actions = q_difference_name(ds)
+    if numbered:
+        return text.replace("{q_difference}", actions)
+    head, dot, rest = text.partition(". ")
+    if dot and head.startswith("Figure "):
+        text = rest
+    for paper, mine in UNNUMBERED:
+        text = text.replace(paper, mine)
+    return text.replace("{q_difference}", actions)
+
+
+def _alt(name: str, fields: dict, numbered: bool) -> str | None:
+    alt = ALT.get(name)
+    if alt is not None and not numbered and alt.startswith("Figure "):
+        alt = alt.split(", ", 1)[1]
+    return None if alt is None else alt.format(**fields)
 
 
 @dataclass(frozen=True)
@@ -201,13 +241,16 @@ class Page:
     """``module:function`` choosing the ensemble sizes of the figures and their notes
     (``(ds)`` -> small, large, notes); ``None``: every size in each figure."""
 
-    def draw(self, ds: xr.Dataset, small: int = 1, large: int = 1) -> dict:
-        """The analysis figures: file name -> matplotlib Figure."""
-        return _function(self.figures)(ds, small, large)
+    def draw(self, ds: xr.Dataset, small: int = 1, large: int = 1,
+             numbered: bool = True) -> dict:
+        """The analysis figures: file name -> matplotlib Figure (``numbered``: the paper's
+        figure numbers in their titles)."""
+        return _function(self.figures)(ds, small, large, numbered)
 
-    def figure_sizes(self, ds: xr.Dataset) -> tuple[int, int, list[str]]:
+    def figure_sizes(self, ds: xr.Dataset, numbered: bool = True
+                     ) -> tuple[int, int, list[str]]:
         """The ensemble sizes of the figures (Figures 6 and 7) and the notes that say why."""
-        return (1, 1, []) if self.sizes is None else _function(self.sizes)(ds)
+        return (1, 1, []) if self.sizes is None else _function(self.sizes)(ds, numbered)
 
 
 def _function(name: str) -> Callable:
@@ -220,33 +263,31 @@ PAGES = {
     "discrete": Page(
         "Decision-space volatility: {root}",
         "{n} runs below {root} ({groups}).\n\nGrid {grid} (the other state variables fixed: "
-        "{fixed}); window {window}. Figure 6 shows N_e = {small}, Figure 7 N_e = {large}; every "
-        "figure is a mean over the analysed reruns of one ensemble size. Written by volatility "
-        "analyze into {out}.",
-        (("Figure 6: N_e = {small}", "Q and the decisions of N_e = {small} ({small_analysed} "
+        "{fixed}); window {window}. {sizes}; every figure is a mean over the analysed reruns of "
+        "one ensemble size. Written by volatility analyze into {out}.",
+        (("{fig6}", "Q and the decisions of N_e = {small} ({small_analysed} "
           "runs analysed).", ("fig6a.png", "fig6b.png", "fig6c.png", "fig6d.png")),
-         ("Figure 7: N_e = {large}", "The majority vote of N_e = {large} ({large_analysed} "
+         ("{fig7}", "The majority vote of N_e = {large} ({large_analysed} "
           "runs analysed).", ("fig7a.png", "fig7b.png")),
-         ("Figures 8 and 9: the agent's path through its decision space", "Each frame: the "
+         ("{fig89}", "Each frame: the "
           "slice of state space through the agent's current state, coloured by the fraction "
           "of the window's updates at which the ensemble's decision there changed; the red "
           "dot is the agent.", MOVIES),
          ("Churn", "", ("churn.png",))),
         DISCRETE_COLUMNS, ".4f",
         "One row per ensemble size, as volatility analyze printed it. Mean change fraction: "
-        "the mean over the cells of the rerun-mean map (Figures 6d and 7b over the window's "
+        "the mean over the cells of the rerun-mean map ({maps} over the window's "
         "update pairs); max change fraction: the highest cell of any single run; mean churn: "
         "the mean over the window's updates and the reruns (the same number as the mean "
         "change fraction, counted per update pair).",
         "This analysis ({where}):",
         "The runs, one command per configuration (the seeds of a command train side by side, "
         "each with its own random streams):",
-        "grid {grid} (fixed {fixed}), window {window}; Figure 6 from N_e = {small}, Figure 7 "
-        "from N_e = {large}", True,
+        "grid {grid} (fixed {fixed}), window {window}; {printed_sizes}", True,
         "volatility.report.figures:analysis_figures", "volatility.report.figures:figure_sizes"),
     "box": Page(
         "Continuous-action volatility: {root}",
-        "{n} DDPG runs below {root} ({groups}).\n\nPer-update curves on each run's probe "
+        "{n} {box_runs} below {root} ({groups}).\n\nPer-update curves on each run's probe "
         "states (its decision records), window {window}; maps over the grid {grid} (the other "
         "state variables fixed: {fixed}) from every kept checkpoint. A move is an action "
         "change larger than {tolerance:g} (action units). Every figure is a mean over the "
@@ -261,19 +302,40 @@ PAGES = {
         "updates, then over the reruns; '-' where undefined (the critic spread of a single "
         "critic).",
         "This analysis:", "The runs, one command per configuration:",
-        "DDPG runs: curves on the probe states, window {window}; maps over the grid {grid} "
+        "{box_runs}: curves on the probe states, window {window}; maps over the grid {grid} "
         "(fixed {fixed}) from every kept checkpoint; a move is a change larger than "
         "{tolerance:g}", False, "volatility.report.figures:box_figures"),
 }
 """What the page and the table show, by the runs' ``action_space.kind``."""
 
 
-def _fields(ds: xr.Dataset, small: int, large: int, **more) -> dict:
-    """The values :class:`Page`'s templates name."""
+PAPER_WORDS = {
+    "sizes": "Figure 6 shows N_e = {small}, Figure 7 N_e = {large}",
+    "fig6": "Figure 6: N_e = {small}", "fig7": "Figure 7: N_e = {large}",
+    "fig89": "Figures 8 and 9: the agent's path through its decision space",
+    "maps": "Figures 6d and 7b",
+    "printed_sizes": "Figure 6 from N_e = {small}, Figure 7 from N_e = {large}",
+    "box_runs": "DDPG runs"}
+"""How a page of the paper's tasks' runs names its parts (the templates' fields)."""
+RUN_WORDS = {
+    "sizes": "The Q and decision maps show N_e = {small}, the majority vote N_e = {large}",
+    "fig6": "Q and decisions: N_e = {small}", "fig7": "Majority vote: N_e = {large}",
+    "fig89": "The agent's path through its decision space",
+    "maps": "the decision-change maps",
+    "printed_sizes": "the Q and decision maps from N_e = {small}, the majority vote from "
+                     "N_e = {large}",
+    "box_runs": "actor-critic runs"}
+"""How a page of other runs (a user's, SB3's) names them, without the paper's figures."""
+
+
+def _fields(ds: xr.Dataset, small: int, large: int, numbered: bool = True, **more) -> dict:
+    """The values :class:`Page`'s templates name (``numbered``: the paper's figure names)."""
     def analysed(size: int) -> int:
         return int(ds["runs_analyzed"].sel(ensemble_size=size))
 
-    return {"grid": ds.attrs["grid"], "fixed": ds.attrs.get("fixed") or "none",
+    words = PAPER_WORDS if numbered else RUN_WORDS
+    return {**{k: v.format(small=small, large=large) for k, v in words.items()},
+            "grid": ds.attrs["grid"], "fixed": ds.attrs.get("fixed") or "none",
             "window": ds.attrs["window"], "small": small, "large": large,
             "tolerance": float(ds.attrs.get("tolerance", math.nan)),
             "small_analysed": analysed(small) if small in ds["ensemble_size"] else 0,
@@ -283,7 +345,7 @@ def _fields(ds: xr.Dataset, small: int, large: int, **more) -> dict:
 def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
                     extra_figures: dict[str, str] | None = None,
                     root: Path | str | None = None, movies: dict[str, str] | None = None,
-                    space: str | None = None):
+                    space: str | None = None, numbered: bool = True):
     """The page ``volatility analyze`` writes as ``out/index.html``
     (a :class:`volatility.report.page.Report`; nothing is written here).
 
@@ -291,9 +353,11 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
     from, ``command`` the command line shown under "Commands"
     (:func:`volatility.report.provenance.analysis_command`), ``root`` the runs folder (default:
     the folder holding every run), ``space`` the runs' decision space (default the first
-    run's: :data:`PAGES`). ``extra_figures`` (file -> caption, files relative to ``out``) go
-    into a "Training" section before the analysis figures; ``movies`` (file -> caption; MP4 or
-    GIF) into a "Figures 8 and 9" section after Figure 7 (discrete runs). Add more blocks to
+    run's: :data:`PAGES`), ``numbered`` whether the paper's figure numbers name the figures
+    (its tasks' runs; else :data:`RUN_WORDS` and :func:`figure_caption`'s). ``extra_figures``
+    (file -> caption, files relative to ``out``) go into a "Training" section before the
+    analysis figures; ``movies`` (file -> caption; MP4 or GIF) into a "Figures 8 and 9" section
+    after Figure 7 (discrete runs). Add more blocks to
     the returned report before writing it; every file it shows must be in the folder it is
     written into.
     """
@@ -306,12 +370,12 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
     groups = "; ".join(f"{label}: {len(members)} run{'s' * (len(members) != 1)}, seeds "
                        f"{seed_ranges(r.seed for r in members)}"
                        for label, members in runs.groups.items())
-    small, large, figure_notes = page.figure_sizes(ds)
+    small, large, figure_notes = page.figure_sizes(ds, numbered)
     try:
         where = f"paths as given, from {os.getcwd()}"
     except OSError:  # the working folder was removed
         where = "paths as given"
-    fields = _fields(ds, small, large, root=root, n=len(runs), groups=groups, out=out,
+    fields = _fields(ds, small, large, numbered, root=root, n=len(runs), groups=groups, out=out,
                      where=where)
     report = Report(title=page.title.format(**fields), intro=page.intro.format(**fields))
     report.link("volatility.nc", description="holds every number here (the analysis Dataset; "
@@ -329,9 +393,8 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
             continue
         report.section(title.format(**fields), text=text.format(**fields))
         for name in files:
-            alt = ALT.get(name)
-            report.figure(name, caption=CAPTIONS[name],
-                          alt=None if alt is None else alt.format(**fields))
+            report.figure(name, caption=figure_caption(name, ds, numbered),
+                          alt=_alt(name, fields, numbered))
     report.section("Summary", text=page.table_text)
     report.table(*summary_rows(ds, space or runs.runs[0].decision_space.kind))
     notes = analysis_notes(ds) + figure_notes

@@ -13,20 +13,23 @@
 * The analysis figures (``volatility analyze``'s fig6a-d, fig7a-b and churn):
   :func:`analysis_figures` draws them from the analysis Dataset with :mod:`volatility.plots.maps`;
   :func:`figure_sizes` says which ensemble sizes Figures 6 and 7 show. Box-action runs' figures
-  (:func:`box_figures`): the curves per ensemble size against updates and the maps, from the
-  tables :data:`BOX_CURVES` and :data:`BOX_MAPS` (which variables, labels and colour maps).
+  (:func:`box_figures`, in :mod:`volatility.report.box_figures`): the curves per ensemble size
+  against updates and the maps, from the tables :data:`BOX_CURVES` and :data:`BOX_MAPS` (which
+  variables, labels and colour maps).
+* The paper's figure numbers are in the titles and captions of the paper's tasks' runs only
+  (:func:`volatility.plots.training.paper_task`); a user's or an SB3 run on an environment of
+  its own gets the same figures (and files) titled by what they show.
 """
 
 from __future__ import annotations
 
 import json
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
+from volatility.report.box_figures import BOX_CURVES, BOX_MAPS, PLOT_POINTS, box_figures
 
 if TYPE_CHECKING:
     import xarray as xr
@@ -95,11 +98,14 @@ def draw_training_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, 
 
 
 def draw_step_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4, *,
-                      smooth: int = SMOOTH, progress: bool = False) -> TrainingFigures:
+                      smooth: int = SMOOTH, progress: bool = False,
+                      numbered: bool | None = None) -> TrainingFigures:
     """The training figures against training steps (no pyplot; safe on any backend): Figures
     1a, 1b, 2 (under the paper's names for the task, :func:`paper_names`), the forgetting chart
     and ``forgetting.md``; ``runs`` may be :func:`volatility.stats.curves.evaluation_curves`'
-    Dataset. Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
+    Dataset. ``numbered``: the paper's figure numbers in the titles and captions (default: on
+    the paper's tasks, :func:`volatility.plots.training.paper_task`; the files keep their
+    names). Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
     """
     from matplotlib.figure import Figure
 
@@ -111,34 +117,39 @@ def draw_step_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: i
     if n < 1:
         raise ValueError(f"the runs drawn per size for Figure 2 must be at least 1, got {n}")
     curves = tc.evaluation_curves(runs, progress=progress)
+    task = tc.curves_task(curves)
+    numbered = tp.paper_task(task) if numbered is None else bool(numbered)
     sizes = sorted({int(s) for s in curves["ensemble_size"].values})
     figures, captions = {}, {}
 
-    figure = Figure(figsize=(7.5, 4.6), layout="constrained")
-    tp.plot_learning_curves(curves, ax=figure.add_subplot(), smooth=smooth)
-    figures[f"fig1a.{fmt}"] = figure
-    smoothing = f" (rolling mean over {smooth} evaluations)" if smooth > 1 else ""
-    captions[f"fig1a.{fmt}"] = ("Figure 1a: mean evaluation return per ensemble size, 95% "
-                                f"bootstrap band over runs{smoothing}")
+    def caption(number: str, text: str) -> str:
+        return f"Figure {number}: {text}" if numbered else text[:1].upper() + text[1:]
 
     figure = Figure(figsize=(7.5, 4.6), layout="constrained")
-    tp.plot_solved_fraction(curves, ax=figure.add_subplot())
+    tp.plot_learning_curves(curves, ax=figure.add_subplot(), smooth=smooth, numbered=numbered)
+    figures[f"fig1a.{fmt}"] = figure
+    smoothing = f" (rolling mean over {smooth} evaluations)" if smooth > 1 else ""
+    captions[f"fig1a.{fmt}"] = caption("1a", "mean evaluation return per ensemble size, 95% "
+                                       f"bootstrap band over runs{smoothing}")
+
+    figure = Figure(figsize=(7.5, 4.6), layout="constrained")
+    tp.plot_solved_fraction(curves, ax=figure.add_subplot(), numbered=numbered)
     figures[f"fig1b.{fmt}"] = figure
-    captions[f"fig1b.{fmt}"] = "Figure 1b: fraction of runs solved against training steps"
+    captions[f"fig1b.{fmt}"] = caption("1b", "fraction of runs solved against training steps")
 
     panels = tc.figure2_sizes(curves)
     figure = Figure(figsize=(6.2 * len(panels), 4.6), layout="constrained")
     axes = figure.subplots(1, len(panels), sharey=True, squeeze=False)[0]
     chosen = {}
     for ax, size in zip(axes, panels):
-        tp.plot_runs(curves, size, n, choice_seed, ax=ax)
+        tp.plot_runs(curves, size, n, choice_seed, ax=ax, numbered=numbered)
         chosen[size] = ax.chosen_seeds
     for ax in axes[1:]:
         ax.set_ylabel("")
         ax.tick_params(labelleft=True)
     figures[f"fig2.{fmt}"] = figure
-    captions[f"fig2.{fmt}"] = ("Figure 2: evaluation returns of runs drawn at random, "
-                               + " and ".join(f"N_e = {s}" for s in panels))
+    captions[f"fig2.{fmt}"] = caption("2", "evaluation returns of runs drawn at random, "
+                                      + " and ".join(f"N_e = {s}" for s in panels))
 
     summary = tc.forgetting_summary(curves)
     figure = Figure(figsize=(6.6, 4.4), layout="constrained")
@@ -150,9 +161,11 @@ def draw_step_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: i
     table = tc.format_forgetting(summary)
     texts = {TABLE: _table_file(table, curves)}
     captions[TABLE] = "forgetting table (Markdown): solving and forgetting per ensemble size"
-    drawn = TrainingFigures(figures, texts, captions, chosen, table,
-                            _training_notes(curves, sizes))
-    return paper_names(drawn, tc.curves_task(curves), fmt)
+    notes = _training_notes(curves, sizes)
+    if not numbered:
+        notes = [note.replace("Figure 2", "the runs-drawn figure") for note in notes]
+    drawn = TrainingFigures(figures, texts, captions, chosen, table, notes)
+    return paper_names(drawn, task, fmt) if numbered else drawn
 
 
 def draw_episode_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: int = 4, *,
@@ -164,16 +177,19 @@ def draw_episode_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n
     evaluation return per ensemble size against training episodes, bootstrap band; ``smooth``
     as Figure 1a's), ``fig4b`` (fraction of runs solved against episodes), ``fig5`` (per
     size, the histogram of the reward per step of ``solutions`` solutions, default 10, found
-    after ``solutions_after`` training episodes, default 1000, drawn with
-    ``default_rng(choice_seed)``), ``runs`` (``n`` runs drawn per size, against steps, as
-    Figure 2), ``forgetting`` and ``forgetting.md``; :data:`EPISODE_FIGURE_NAMES`.
+    after ``solutions_after`` training episodes, default the paper's 1000 on its walker and 0
+    on another environment, drawn with ``default_rng(choice_seed)``), ``runs`` (``n`` runs
+    drawn per size, against steps, as Figure 2), ``forgetting`` and ``forgetting.md``;
+    :data:`EPISODE_FIGURE_NAMES`. The paper's figure numbers are in the titles and captions of
+    its walker's runs only (:func:`volatility.plots.training.paper_task`).
     Raises :class:`volatility.data.records.RunError` or ``ValueError`` on bad input.
     """
     from matplotlib.figure import Figure
 
     from volatility.plots import episodes as dp
+    from volatility.plots.training import paper_task
     from volatility.stats import episodes as td
-    from volatility.stats.curves import evaluation_curves
+    from volatility.stats.curves import curves_task, evaluation_curves
 
     after = td.SOLUTIONS_AFTER if solutions_after is None else int(solutions_after)
     drawn_per_size = td.SOLUTIONS_DRAWN if solutions is None else int(solutions)
@@ -183,24 +199,34 @@ def draw_episode_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
     curves = td.episode_curves(runs, after, progress=progress)
+    steps = evaluation_curves(runs, progress=progress)
+    numbered = paper_task(curves_task(steps), curves.attrs.get("env_id"))
+    if solutions_after is None and not numbered:  # another environment: every solution
+        after = 0
+        curves = td.episode_curves(runs, after)
     # Figure 2's runs drawn and the forgetting chart and table, as for every learner
-    base = draw_step_figures(evaluation_curves(runs, progress=progress), fmt, choice_seed, n,
-                             smooth=smooth)
+    base = draw_step_figures(steps, fmt, choice_seed, n, smooth=smooth, numbered=numbered)
     figures, captions = {}, {}
     figure = Figure(figsize=(7.5, 4.6), layout="constrained")
-    dp.plot_episode_returns(curves, ax=figure.add_subplot(), smooth=smooth)
+    dp.plot_episode_returns(curves, ax=figure.add_subplot(), smooth=smooth, numbered=numbered)
     title = td.env_title(curves)
     named = f", {title}" if title else ""
+
+    def caption(number: str, text: str) -> str:
+        if numbered:
+            return f"Figure {number}{named}: {text}"
+        return f"{title}: {text}" if title else text[:1].upper() + text[1:]
+
     figures[f"fig4a.{fmt}"] = figure
     smoothing = f" (rolling mean over {smooth} evaluations)" if smooth > 1 else ""
-    captions[f"fig4a.{fmt}"] = (f"Figure 4a{named}: mean evaluation return per ensemble size "
-                                f"against training episodes, 95% bootstrap band over "
-                                f"runs{smoothing}")
+    captions[f"fig4a.{fmt}"] = caption("4a", "mean evaluation return per ensemble size "
+                                       "against training episodes, 95% bootstrap band over "
+                                       f"runs{smoothing}")
     figure = Figure(figsize=(7.5, 4.6), layout="constrained")
-    dp.plot_episode_solved(curves, ax=figure.add_subplot())
+    dp.plot_episode_solved(curves, ax=figure.add_subplot(), numbered=numbered)
     figures[f"fig4b.{fmt}"] = figure
-    captions[f"fig4b.{fmt}"] = (f"Figure 4b{named}: fraction of runs solved against training "
-                                "episodes")
+    captions[f"fig4b.{fmt}"] = caption("4b", "fraction of runs solved against training "
+                                       "episodes")
     hist = td.reward_histograms(curves, drawn_per_size, choice_seed)
     sizes = [int(s) for s in hist["ensemble_size"].values]
     figure = Figure(figsize=(max(3.6 * len(sizes) + 0.8, 7.5), 4.0), layout="constrained")
@@ -208,13 +234,16 @@ def draw_episode_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n
     dp.plot_reward_histograms(hist, axes=axes)
     for ax in axes[1:]:
         ax.tick_params(labelleft=True)
-    figure.suptitle(f"Fig. 5: solution efficiency{named}\nreward per step of up to "
+    efficiency = (f"Fig. 5: solution efficiency{named}" if numbered
+                  else f"Solution efficiency{named}")
+    figure.suptitle(f"{efficiency}\nreward per step of up to "
                     f"{drawn_per_size} solutions per N_e found after episode {after} (drawn "
                     f"with default_rng({choice_seed}))", fontsize="medium")
     figures[f"fig5.{fmt}"] = figure
-    captions[f"fig5.{fmt}"] = (f"Figure 5{named}: histograms of the reward per step of "
-                               f"{drawn_per_size} solutions per ensemble size found after "
-                               f"{after} episodes")
+    captions[f"fig5.{fmt}"] = caption("5", f"histograms of the reward per step of "
+                                      f"{drawn_per_size} solutions per ensemble size found "
+                                      f"after {after} episodes")
+    figure5 = "Figure 5" if numbered else "solution efficiency"
     chosen_solutions, notes = {}, []
     for k, size in enumerate(sizes):
         used = int(hist["drawn"].values[k])
@@ -223,14 +252,14 @@ def draw_episode_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n
                                   for i in range(used)]
         available = int(hist["available"].values[k])
         if available == 0:
-            notes.append(f"Figure 5: N_e = {size} has no solution after episode {after}"
+            notes.append(f"{figure5}: N_e = {size} has no solution after episode {after}"
                          + (" (shorter runs: a lower threshold, volatility plot "
                             "--solutions-after)" if after else ""))
         elif available < drawn_per_size:
-            notes.append(f"Figure 5: N_e = {size} has {available} solution(s) after episode "
+            notes.append(f"{figure5}: N_e = {size} has {available} solution(s) after episode "
                          f"{after}, fewer than {drawn_per_size}: all are shown")
     if curves.attrs.get("unrewarded"):
-        notes.append(f"Figure 5: {curves.attrs['unrewarded']} solved evaluation(s) have no "
+        notes.append(f"{figure5}: {curves.attrs['unrewarded']} solved evaluation(s) have no "
                      "rewards recorded and were left out")
     rest = {k: v for k, v in base.captions.items() if not k.startswith(("fig1a.", "fig1b."))}
     figures.update({k: v for k, v in base.figures.items() if k in rest})
@@ -394,9 +423,10 @@ def write_training_figures(runs: Any, folder: str | Path, fmt: str = "png",
 # --- the analysis figures (from the analysis Dataset) ------------------------------------------
 
 
-def figure_sizes(ds: xr.Dataset) -> tuple[int, int, list[str]]:
+def figure_sizes(ds: xr.Dataset, numbered: bool = True) -> tuple[int, int, list[str]]:
     """Figure 6's ensemble size (1, else the smallest analysed), Figure 7's (the largest) and
-    the notes that say why, where that is not N_e = 1 and another size."""
+    the notes that say why, where that is not N_e = 1 and another size (``numbered``: the notes
+    name the paper's figures; else the maps by what they show)."""
     from volatility.plots.maps import default_ensemble_size
 
     small = default_ensemble_size(ds)
@@ -406,16 +436,19 @@ def figure_sizes(ds: xr.Dataset) -> tuple[int, int, list[str]]:
         sizes = [int(s) for s in ds["ensemble_size"].values]
         why = ("there are no N_e = 1 runs" if 1 not in sizes
                else "every N_e = 1 run was left out")
-        notes.append(f"Figure 6 (fig6a-d) shows N_e = {small}, the smallest ensemble size "
-                     f"analysed: {why}")
+        maps = "Figure 6 (fig6a-d) shows" if numbered else "The Q and decision maps show"
+        notes.append(f"{maps} N_e = {small}, the smallest ensemble size analysed: {why}")
     if large == small:
-        notes.append(f"only N_e = {small} was analysed, so Figures 6 and 7 show the same runs")
+        figures = ("Figures 6 and 7 show" if numbered
+                   else "the Q maps and the majority-vote maps show")
+        notes.append(f"only N_e = {small} was analysed, so {figures} the same runs")
     return small, large, notes
 
 
-def analysis_figures(ds: xr.Dataset, small: int, large: int) -> dict:
+def analysis_figures(ds: xr.Dataset, small: int, large: int, numbered: bool = True) -> dict:
     """Figures 6a-d (N_e = ``small``), 7a-b (N_e = ``large``; 6d and 7b on one colour scale) and
-    the churn plot by file name (matplotlib Figures, no pyplot: safe on any backend)."""
+    the churn plot by file name (matplotlib Figures, no pyplot: safe on any backend);
+    ``numbered``: the paper's figure numbers in the titles."""
     from matplotlib.figure import Figure
 
     from volatility.plots import maps as plots
@@ -426,167 +459,30 @@ def analysis_figures(ds: xr.Dataset, small: int, large: int) -> dict:
 
     out = {}
     figure, ax = new()
-    plots.plot_q_surface(ds, small, ax=ax)
+    plots.plot_q_surface(ds, small, ax=ax, numbered=numbered)
     out["fig6a.png"] = figure
     actions = ds.sizes["action"]
     figure = Figure(figsize=(4.2 * actions + 1.2, 4.4), layout="constrained")
     axes = figure.subplots(1, actions, sharex=True, sharey=True, squeeze=False)[0]
-    plots.plot_q_per_action(ds, small, axes=axes)
+    plots.plot_q_per_action(ds, small, axes=axes, numbered=numbered)
     out["fig6b.png"] = figure
     figure, ax = new()
-    plots.plot_q_difference(ds, small, ax=ax)
+    plots.plot_q_difference(ds, small, ax=ax, numbered=numbered)
     out["fig6c.png"] = figure
     vmax = plots.decision_changes_limit(ds, small, large)
     figure, ax = new()
-    plots.plot_decision_changes(ds, small, ax=ax, vmax=vmax, figure="6d")
+    plots.plot_decision_changes(ds, small, ax=ax, vmax=vmax, figure="6d",
+                                numbered=numbered)
     out["fig6d.png"] = figure
     figure, ax = new()
-    plots.plot_majority_size(ds, large, ax=ax)
+    plots.plot_majority_size(ds, large, ax=ax, numbered=numbered)
     out["fig7a.png"] = figure
     figure, ax = new()
-    plots.plot_decision_changes(ds, large, ax=ax, vmax=vmax, figure="7b")
+    plots.plot_decision_changes(ds, large, ax=ax, vmax=vmax, figure="7b",
+                                numbered=numbered)
     out["fig7b.png"] = figure
     figure, ax = new((7.0, 4.2))
     updates = ds.sizes["window_update"]
     plots.plot_churn(ds, ax=ax, log="auto", smooth=max(1, updates // 100))
     out["churn.png"] = figure
     return out
-
-
-# --- the box-action analysis figures (from the analysis Dataset) ------------------------------
-
-PLOT_POINTS = 400
-"""The curves are drawn as means over at most this many equal bins of updates (a 1e6-update
-run drawn point by point is a solid band)."""
-BOX_CURVES = (
-    ("action_change.png", 7.5, "Action change per update (mean over reruns)", False,
-     (("action_change", "mean ||a_k - a_(k-1)|| over probe states", True),)),
-    ("moved_fraction.png", 7.5,
-     "Moved fraction per update (tolerance {tolerance:g}; mean over reruns)", False,
-     (("moved_fraction", "fraction of probe states moved > {tolerance:g}", False),)),
-    ("critic_spread.png", 11,
-     "Critic disagreement per update (mean over probe states, then reruns)", True,
-     (("critic_std", "std over critics of Q_i(s, pi(s))", True),
-      ("critic_range", "max - min over critics of Q_i(s, pi(s))", True))))
-"""The curve figures: file, width, title, whether only sizes of several critics are drawn, and
-the panels: ``run_<variable>``, y label, log scale."""
-BOX_MAPS = (("map_moves.png", "map_moves", "checkpoint moves > {tolerance:g}", "viridis"),
-            ("map_action_change.png", "map_mean_action_change",
-             "mean ||a_k - a_(k-1)|| between checkpoints", "magma"),
-            ("map_critic_spread.png", "map_mean_critic_std",
-             "std over critics of Q_i(s, pi(s))", "cividis"))
-"""The map figures: file, variable, colour-bar label, colour map."""
-
-
-def box_figures(ds: xr.Dataset, small: int = 1, large: int = 1) -> dict:
-    """The figures of a box-action analysis (file name -> matplotlib Figure; ``small`` and
-    ``large`` are unused: every analysed size is drawn): :data:`BOX_CURVES`, :data:`BOX_MAPS`
-    and the final action per component."""
-    from matplotlib.colors import Normalize
-    from matplotlib.figure import Figure
-
-    sizes = [int(s) for s in ds["ensemble_size"].values
-             if int(ds["runs_analyzed"].sel(ensemble_size=s)) > 0]
-    tolerance = float(ds.attrs["tolerance"])
-    out = {}
-    for file, width, title, crowds, panels in BOX_CURVES:
-        figure = Figure(figsize=(width, 4.4), layout="constrained")
-        axes = [figure.add_subplot()] if len(panels) == 1 else figure.subplots(1, len(panels))
-        for ax, (name, ylabel, log) in zip(axes, panels):
-            _curve(ds, name, ax, ylabel.format(tolerance=tolerance), log,
-                   [s for s in sizes if s > 1] if crowds else sizes)
-        if len(panels) == 1:
-            axes[0].set_title(title.format(tolerance=tolerance), fontsize="medium")
-        else:
-            figure.suptitle(title, fontsize="medium")
-        out[file] = figure
-    for file, name, label, cmap in BOX_MAPS:
-        figure = Figure(figsize=(3.2 * len(sizes) + 1.4, 3.6), layout="constrained")
-        _maps(ds, name, label.format(tolerance=tolerance), cmap, figure, sizes)
-        out[file] = figure
-    n_action = ds.sizes["action_dim"]
-    figure = Figure(figsize=(2.9 * n_action + 1.2, 2.6 * len(sizes) + 0.4),
-                    layout="constrained")
-    axes = figure.subplots(len(sizes), n_action, squeeze=False)
-    low = np.atleast_1d(ds.attrs["action_low"]).astype(float)
-    high = np.atleast_1d(ds.attrs["action_high"]).astype(float)
-    vertical, horizontal = ds["final_action"].dims[-2:]
-    for row, size in zip(axes, sizes):
-        for k, ax in enumerate(row):
-            mesh = ax.pcolormesh(ds[horizontal].values, ds[vertical].values,
-                                 ds["final_action"].sel(ensemble_size=size).isel(
-                                     action_dim=k).values, shading="nearest", cmap="coolwarm",
-                                 norm=Normalize(low[k], high[k]))
-            ax.set_title(f"N_e = {size}: {ds['action_dim'].values[k]}", fontsize="medium")
-            ax.set_xlabel(_axis_label(ds, horizontal))
-            ax.set_ylabel(_axis_label(ds, vertical))
-            figure.colorbar(mesh, ax=ax)
-    out["final_action.png"] = figure
-    return out
-
-
-def _binned(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Means of ``y [runs, n]`` (over runs, NaN-aware) in at most :data:`PLOT_POINTS` bins of
-    ``x``: the bin centres and means."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        mean = np.nanmean(y, axis=0)
-        if x.size <= PLOT_POINTS:
-            return x.astype(np.float64), mean
-        edges = np.linspace(0, x.size, PLOT_POINTS + 1).astype(int)
-        centres = np.array([x[a:b].mean() for a, b in zip(edges[:-1], edges[1:])])
-        means = np.array([np.nanmean(mean[a:b]) for a, b in zip(edges[:-1], edges[1:])])
-    return centres, means
-
-
-def _curve(ds: xr.Dataset, name: str, ax, ylabel: str, log: bool, sizes) -> None:
-    x = ds["update"].values
-    run_sizes = ds["run_ensemble_size"].values
-    drawn = False
-    for size in sizes:
-        values = ds[f"run_{name}"].values[run_sizes == size].astype(np.float64)
-        if values.size == 0 or not np.isfinite(values).any():
-            continue
-        cx, cy = _binned(x, values)
-        runs = values.shape[0]
-        ax.plot(cx, cy, lw=1.2, label=f"N_e = {int(size)} ({runs} run{'s' * (runs != 1)})")
-        drawn = True
-    if log and drawn:
-        ax.set_yscale("log", nonpositive="mask")
-    ax.set_xlabel("optimiser update")
-    ax.set_ylabel(ylabel)
-    ax.grid(True, alpha=0.3)
-    if drawn:
-        ax.legend(fontsize="small")
-    else:
-        ax.text(0.5, 0.5, "undefined: every ensemble size here has one critic"
-                if name.startswith("critic") else "no values", ha="center", va="center",
-                transform=ax.transAxes)
-
-
-def _maps(ds: xr.Dataset, name: str, label: str, cmap: str, figure, sizes) -> None:
-    from matplotlib.colors import Normalize
-
-    vertical, horizontal = ds[name].dims[-2:]
-    values = np.stack([ds[name].sel(ensemble_size=s).values for s in sizes])
-    finite = values[np.isfinite(values)]
-    norm = Normalize(float(finite.min()) if finite.size else 0.0,
-                     float(finite.max()) if finite.size and finite.max() > finite.min()
-                     else (float(finite.min()) + 1 if finite.size else 1.0))
-    axes = figure.subplots(1, len(sizes), squeeze=False)[0]
-    mesh = None
-    for ax, size, panel in zip(axes, sizes, values):
-        mesh = ax.pcolormesh(ds[horizontal].values, ds[vertical].values, panel,
-                             shading="nearest", cmap=cmap, norm=norm)
-        ax.set_title(f"N_e = {int(size)}", fontsize="medium")
-        ax.set_xlabel(_axis_label(ds, horizontal))
-        if not np.isfinite(panel).any():
-            ax.text(0.5, 0.5, "undefined\n(one critic)", ha="center", va="center",
-                    transform=ax.transAxes)
-    axes[0].set_ylabel(_axis_label(ds, vertical))
-    figure.colorbar(mesh, ax=list(axes), label=label)
-
-
-def _axis_label(ds: xr.Dataset, name: str) -> str:
-    units = ds[name].attrs.get("units", "")
-    return f"{name} ({units})" if units else name

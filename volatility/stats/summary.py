@@ -1,5 +1,9 @@
 """The Figure 1 / Figure 2 numbers from training records: solving, returns, forgetting.
 
+The steps they are reported at follow the runs (:func:`run_steps`): the paper's (solved by
+1.7e5 and 3e5 steps, the mean return over the last 5e4) for the paper's tasks
+(:func:`paper_task`), the runs' own length for any other run (a user's, an SB3 recording).
+
 Definitions (``docs/reproduction.md``):
 
 * solved by step S: some evaluation at a training step <= S returned >= the run's threshold;
@@ -20,7 +24,47 @@ import xarray as xr
 from volatility.data.records import Skipped, evaluation_dataset, find_runs, printable, read_meta
 
 __all__ = ["RunSummary", "GroupSummary", "summarize_run", "summarize", "format_table",
-           "check_options", "NoMatchingSeeds", "diverged_note"]
+           "check_options", "NoMatchingSeeds", "diverged_note", "paper_task", "run_steps",
+           "PAPER_TASKS", "PAPER_ENVS", "PAPER_BY", "PAPER_FINAL_WINDOW", "FINAL_SHARE"]
+
+PAPER_TASKS = ("", "swingup", "swingup-pixels")
+"""The task ids of the paper's experiments, whose figures carry its numbers and whose summary
+its steps (``""``: a run that names no task, as the oldest swing-up runs); task ``gym`` is the
+paper's on the environments of :data:`PAPER_ENVS`."""
+PAPER_ENVS = ("BipedalWalker",)
+"""The environments (id prefixes) of task ``gym`` that are the paper's (its Figures 4 and 5)."""
+PAPER_BY = (170_000, 300_000)
+"""The paper's steps to report solving by (Figure 1b's)."""
+PAPER_FINAL_WINDOW = 50_000
+"""The paper's steps at the end over which the final return is taken."""
+FINAL_SHARE = 5
+"""Another run's final return is over its last 1/FINAL_SHARE of steps."""
+
+
+def paper_task(task: str, env_id: str | None = None) -> bool:
+    """Whether runs of task id ``task`` (on environment ``env_id``) are one of the paper's
+    experiments (:data:`PAPER_TASKS`, :data:`PAPER_ENVS`): their figures carry the paper's
+    figure numbers, their summary its steps."""
+    return str(task) in PAPER_TASKS or (str(task) == "gym"
+                                        and str(env_id or "").startswith(PAPER_ENVS))
+
+
+def _task_of(meta: dict) -> tuple[str, str | None]:
+    task = meta.get("task")
+    if isinstance(task, dict):
+        return str(task.get("id", "")), task.get("env_id")
+    return str(task or ""), None
+
+
+def run_steps(metas: list[dict], last_steps: list[int]) -> tuple[tuple[int, ...], int]:
+    """The steps a summary reports at, following the runs: :data:`PAPER_BY` and
+    :data:`PAPER_FINAL_WINDOW` where every run (``run.json`` ``metas``) is one of the paper's
+    tasks, else half and all of the shortest run's training (its last evaluation step, of
+    ``last_steps``) and its last 1/:data:`FINAL_SHARE`."""
+    if all(paper_task(*_task_of(meta)) for meta in metas):
+        return PAPER_BY, PAPER_FINAL_WINDOW
+    last = max(1, min(last_steps, default=1))
+    return tuple(sorted({last // 2, last})), max(1, last // FINAL_SHARE)
 
 
 class NoMatchingSeeds(ValueError):
@@ -78,25 +122,30 @@ class GroupSummary:
     """The training steps at the end over which ``final_return`` is taken."""
 
 
-def check_options(checkpoints: tuple[int, ...] = (170_000, 300_000), final_window: int = 50_000,
+def check_options(checkpoints: tuple[int, ...] | None = PAPER_BY,
+                  final_window: int | None = PAPER_FINAL_WINDOW,
                   until: int | None = None) -> None:
-    """Refuse settings that would give NaN or an empty table (``ValueError``, one line)."""
-    if final_window < 1:
+    """Refuse settings that would give NaN or an empty table (``ValueError``, one line);
+    ``None``: the runs' own (:func:`run_steps`)."""
+    if final_window is not None and final_window < 1:
         raise ValueError(f"the final window must be at least 1 training step, got {final_window}")
     if until is not None and until < 0:
         raise ValueError(f"until must be a training step >= 0, got {until}")
-    bad = [c for c in checkpoints if c < 0]
+    bad = [c for c in checkpoints or () if c < 0]
     if bad:
         raise ValueError(f"the steps to report solving by must be >= 0, got {bad[0]}")
 
 
-def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
-              final_window: int = 50_000, seeds: list[int] | None = None,
+def summarize(root: Path, checkpoints: tuple[int, ...] | None = PAPER_BY,
+              final_window: int | None = PAPER_FINAL_WINDOW, seeds: list[int] | None = None,
               until: int | None = None, skipped: list[Skipped] | None = None,
               notes: list[str] | None = None) -> list[GroupSummary]:
     """Per ensemble size, over every run below ``root`` (or only ``seeds``), up to ``until``.
 
-    ``notes`` gets one line per diverged run (its returns end before the divergence).
+    ``checkpoints`` (the steps to report solving by) and ``final_window`` (the steps at the end
+    of the final return): ``None`` follows the runs (:func:`run_steps`: the paper's for its
+    tasks, else the runs' own length). ``notes`` gets one line per diverged run (its returns
+    end before the divergence).
 
     Raises ``ValueError`` for a negative or zero ``final_window``, a negative ``until`` or
     checkpoint, and ``seeds`` that match no run (naming the seeds there are). Folders that
@@ -105,12 +154,21 @@ def summarize(root: Path, checkpoints: tuple[int, ...] = (170_000, 300_000),
     check_options(checkpoints, final_window, until)
     groups: dict[int, list[RunSummary]] = defaultdict(list)
     found: set[int] = set()
+    chosen = []
     for path in find_runs(root, skipped):
         meta = read_meta(path)
         evaluation = evaluation_dataset(path, meta)
         found.add(int(evaluation.attrs["seed"]))
-        if seeds is not None and evaluation.attrs["seed"] not in seeds:
-            continue
+        if seeds is None or evaluation.attrs["seed"] in seeds:
+            chosen.append((path, meta, evaluation))
+    if checkpoints is None or final_window is None:
+        steps = [evaluation["step"].values for _, _, evaluation in chosen]
+        last = [int(s[s <= until].max() if until is not None and (s <= until).any()
+                    else s.max()) for s in steps if s.size]
+        by, window = run_steps([meta for _, meta, _ in chosen], last)
+        checkpoints = by if checkpoints is None else checkpoints
+        final_window = window if final_window is None else final_window
+    for path, meta, evaluation in chosen:
         summary = summarize_run(evaluation, final_window, until)
         groups[summary.ensemble_size].append(summary)
         if notes is not None and meta.get("status") == "diverged":
