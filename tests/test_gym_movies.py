@@ -339,6 +339,15 @@ def test_an_own_box_run_is_re_simulated_drawn_and_mapped_on_its_angle_grid(pendu
     maps = vol.policy_maps(run)
     assert maps["final_action"].sizes["theta"] == 64
     maps["final_action"].isel(action_dim=0).plot()
+    # asked for a map, the episode is drawn beside the actor's torque over the angle grid
+    assert canvas_of(run, mapped=True).__name__ == "volatility.plots.canvases.gym_env"
+    info: dict = {}
+    fixed = vol.movie_frames(run, steps=4, slice="fixed")
+    following = vol.movie_frames(run, steps=4, grid="theta=-pi:pi:12,theta_dot=-8:8:10")
+    assert fixed.shape == following.shape == (5, *frames.shape[1:])
+    assert not np.array_equal(fixed[2], following[2]) and not np.array_equal(fixed[0], fixed[3])
+    vol.movie(run, Path(run.path).parent / "m.gif", steps=2, slice="fixed", info=info)
+    assert info["frames"] == 3 and info["episode"].attrs["matches"]
 
 
 def test_a_box_run_without_evaluation_records_acts_from_its_last_kept_weights(pendulum,

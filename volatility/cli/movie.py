@@ -231,7 +231,8 @@ def _run_movie(args: argparse.Namespace) -> int:
             raise UsageError(f"--window: {error}") from None
     try:
         first = open_run(args.run)
-        canvas = canvas_of(first, args.decisions)
+        canvas = canvas_of(first, args.decisions,
+                           bool(args.grid or args.fixed or args.slice == "fixed"))
     except (RunError, ValueError) as error:
         raise UsageError(str(error)) from None
     given = [flag for key, (option, flag) in FLAGS.items()

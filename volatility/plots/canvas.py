@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 __all__ = ["Blitter", "frame_size", "action_colours", "MapPanel", "DPI", "SIGNED_COLOURS",
-           "MAX_FRAMES", "GYM_SIZE", "slice_words", "fit_text"]
+           "MAX_FRAMES", "GYM_SIZE", "slice_words", "fit_text", "inside", "broken_path"]
 
 MAX_FRAMES = 2000
 """The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
@@ -66,18 +66,21 @@ def slice_words(grid, follow: bool, symbols: dict[str, str] | None = None) -> st
             else f"fixed slice ({fixed or 'defaults'})")
 
 
+def inside(text, margin: float = 8.0) -> bool:
+    """Whether ``text`` (a matplotlib Text of an Agg figure) lies inside its figure, with
+    ``margin`` pixels to spare on the left and the right."""
+    figure = text.get_figure()
+    box = text.get_window_extent(figure.canvas.get_renderer())
+    return box.x0 >= figure.bbox.x0 + margin and box.x1 <= figure.bbox.x1 - margin
+
+
 def fit_text(text, margin: float = 8.0, smallest: float = 6.0) -> None:
     """Shrink the font of ``text`` (a matplotlib Text of an Agg figure, its string set) until
     it lies inside its figure with ``margin`` pixels to spare on each side (at most to
     ``smallest`` points; a string still too wide then loses its end to an ellipsis), so a long
     title is never clipped by the frame's edge."""
-    figure = text.get_figure()
-    renderer = figure.canvas.get_renderer()
-    bounds = figure.bbox
-
     def fits() -> bool:
-        box = text.get_window_extent(renderer)
-        return box.x0 >= bounds.x0 + margin and box.x1 <= bounds.x1 - margin
+        return inside(text, margin)
 
     while not fits() and text.get_fontsize() > smallest:
         text.set_fontsize(max(smallest, text.get_fontsize() - 0.5))
@@ -85,6 +88,19 @@ def fit_text(text, margin: float = 8.0, smallest: float = 6.0) -> None:
     while not fits() and len(words) > 1:
         words = words[:-1]
         text.set_text(words.rstrip() + "…")
+
+
+def broken_path(xs: np.ndarray, ys: np.ndarray, wrap_x: bool, wrap_y: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """A path's points with a gap (NaN) where an angle coordinate wraps (a step longer than pi
+    across the -pi/pi edge), so the line drawn does not cross the whole map."""
+    xs, ys = np.asarray(xs, np.float64), np.asarray(ys, np.float64)
+    jumps = np.zeros(max(len(xs) - 1, 0), dtype=bool)
+    for values, wraps in ((xs, wrap_x), (ys, wrap_y)):
+        if wraps:
+            jumps |= np.abs(np.diff(values)) > np.pi
+    where = np.flatnonzero(jumps) + 1
+    return np.insert(xs, where, np.nan), np.insert(ys, where, np.nan)
 
 
 class Blitter:

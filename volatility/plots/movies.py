@@ -20,10 +20,12 @@ actions: the agent's path over its decision-change map beside the cart-pole, the
 pixel agent saw; or, ``decisions=True``, the decision map during training), ``gym_env`` (a
 gymnasium environment with discrete actions: its picture beside the greedy decision map) and
 ``walker`` (a gymnasium environment with box actions: its picture beside the action and
-critic-spread traces). A ``decisions`` movie of any discrete run (the swing-up's, a gymnasium
-run's) is the ``swingup`` canvas's decision map over training (:data:`DECISIONS`), with
-``compare`` side by side. A run of one's own whose task names a gymnasium environment
-(``task.env_id``) is drawn as the gymnasium runs are (:func:`volatility.stats.rollout.task_of`).
+critic-spread traces; with ``grid`` or ``slice="fixed"``, the ``gym_env`` canvas's map of the
+actor's action instead, :data:`MAPPED`). A ``decisions`` movie of any discrete run (the
+swing-up's, a gymnasium run's) is the ``swingup`` canvas's decision map over training
+(:data:`DECISIONS`), with ``compare`` side by side. A run of one's own whose task names a
+gymnasium environment (``task.env_id``) is drawn as the gymnasium runs are
+(:func:`volatility.stats.rollout.task_of`).
 Each takes the options in its ``OPTIONS``; another option given is a one-line ``ValueError``.
 Frames are drawn off-screen (Agg) and written as H.264 MP4 (yuv420p) or GIF; both sides of a
 frame are multiples of 16.
@@ -65,6 +67,10 @@ DECISIONS: dict[str, str] = {"discrete": "volatility.plots.canvases.swingup"}
 """The canvas module of a ``decisions`` movie (the decision map over training updates), by the
 decision space's kind: any discrete run's, whatever drives its task (the swing-up, a
 gymnasium environment), side by side with ``compare``."""
+MAPPED: dict[str, str] = {"box": "volatility.plots.canvases.gym_env"}
+"""The canvas module of a gymnasium episode movie asked for a map (``grid`` given, or
+``slice="fixed"``), by the decision space's kind: a box run's actor's action over the slice
+beside the environment (by default a box run's movie is the walker canvas's traces)."""
 DEFAULTS: dict[str, Any] = {"compare": None, "steps": None, "update": "last",
                             "evaluation": None, "window": None, "slice": "follow",
                             "grid": None, "vmax": None, "decisions": False, "every": 1,
@@ -85,18 +91,27 @@ def _runs(run: RunLike, compare: RunLike | Sequence[RunLike] | None) -> list[Run
     return [_open(r) for r in [run, *others]]
 
 
-def canvas_of(run: RunLike, decisions: bool = False) -> ModuleType:
+def canvas_of(run: RunLike, decisions: bool = False, mapped: bool = False) -> ModuleType:
     """The canvas module that draws ``run``'s movie (:data:`MOVIES`; with ``decisions``,
-    :data:`DECISIONS`); a ValueError where no canvas draws its kind of task and actions."""
+    :data:`DECISIONS`; a gymnasium episode with ``mapped``, a map asked for, :data:`MAPPED`); a
+    ValueError where no canvas draws its kind of task and actions."""
     from volatility.stats.rollout import driver
 
     run = _open(run)
-    if decisions and run.decision_space.kind in DECISIONS:
-        return importlib.import_module(DECISIONS[run.decision_space.kind])
-    key = (driver(run), run.decision_space.kind)
+    kind = run.decision_space.kind
+    if decisions and kind in DECISIONS:
+        return importlib.import_module(DECISIONS[kind])
+    key = (driver(run), kind)
+    if mapped and not decisions and key[0] == "environment" and kind in MAPPED:
+        return importlib.import_module(MAPPED[kind])
     if key not in MOVIES:
         raise ValueError(f"{run.name}: no movie draws a {key[0]} task with {key[1]} actions")
     return importlib.import_module(MOVIES[key])
+
+
+def _mapped(options: dict[str, Any]) -> bool:
+    """Whether a map is asked for: a grid given, or a fixed slice (:data:`MAPPED`)."""
+    return options["grid"] is not None or options["slice"] == "fixed"
 
 
 @contextlib.contextmanager
@@ -122,7 +137,7 @@ def _frames(runs: list[Run], threads: int | None, progress: bool, options: dict[
     drew, computed on ``threads`` torch threads (where the canvas takes none itself)."""
     from volatility.progress import progress_bar
 
-    canvas = canvas_of(runs[0], options["decisions"])
+    canvas = canvas_of(runs[0], options["decisions"], _mapped(options))
 
     if options["slice"] not in ("follow", "fixed"):
         raise ValueError(f"slice {options['slice']!r}: use 'follow' (through the agent's state) "
@@ -194,7 +209,9 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
             ``"fixed"``: one slice at the grid's fixed values (cheaper).
         grid: the slice's axes (a :class:`StateGrid` or a spec string); default
             :data:`SLICE_GRID` when following, the analysis grid (64 x 64, x = x_dot = 0) for
-            a fixed slice or ``decisions``.
+            a fixed slice or ``decisions``; a gymnasium run's: its task's grid. A box run's
+            episode with ``grid`` (or ``slice="fixed"``) shows the actor's action over the
+            slice instead of its traces.
         vmax: the top of the colour scale (default: the highest change fraction of any frame
             of any run shown).
         decisions: animate the decision map over training updates instead of a rollout.
@@ -215,7 +232,8 @@ def movie(run: RunLike, out: str | os.PathLike | None = None,
         so an interrupted call leaves no partial movie.
     """
     first, *others = _runs(run, compare)
-    canvas_of(first, decisions)  # a run no canvas draws is refused before the file's name
+    canvas_of(first, decisions, grid is not None or slice == "fixed")  # refused before the
+    # file's name is checked: a run no canvas draws
     path, fmt = movie_destination(out, lambda f: default_output(first, others, decisions, f),
                                   format, fps)
     options = dict(steps=steps, update=update, evaluation=evaluation, window=window,

@@ -34,11 +34,13 @@ from volatility.plots.canvas import (
     Blitter,
     MapPanel,
     action_colours,
+    broken_path,
     fit_text,
     frame_size,
+    inside,
     slice_words,
 )
-from volatility.stats.rollout import decider, rollout
+from volatility.stats.rollout import decider, replay_frames, rollout
 
 __all__ = ["frames", "FOLLOW_POINTS", "OPTIONS", "DESCRIPTION", "CHOOSE", "grid_from_flags"]
 
@@ -48,7 +50,7 @@ STATES_PER_BLOCK = 1 << 16
 """States evaluated at once when the maps of many frames are computed."""
 OPTIONS = frozenset({"steps", "update", "evaluation", "slice", "grid", "every", "width"})
 """The options of :func:`volatility.plots.movies.movie` this movie takes."""
-DESCRIPTION = "the environment beside the greedy decision map"
+DESCRIPTION = "the environment beside the greedy decision map (box actions: the actor's action)"
 CHOOSE = ("choose the episode with --update or --evaluation, the slice with --slice, --grid and "
           "--fixed; runs side by side (--compare) and --vmax, --window are for the decision map "
           "over training: add --decisions")
@@ -79,15 +81,21 @@ def _slice_grid(run: Run, grid: StateGrid | str | None, follow: bool) -> StateGr
 def _decision_maps(run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
                    times: np.ndarray) -> np.ndarray:
     """The ensemble's decision index over ``grid`` at each of ``times`` ``[T, n2, n1]`` (one
-    map repeated for a fixed slice)."""
-    decide = decider(run, run.network(int(episode.attrs["update"])))
+    map repeated for a fixed slice); a box run's: its actor's first action component."""
+    net = run.network(int(episode.attrs["update"]))
+    if run.decision_space.kind == "box":
+        def decide(states):
+            return (np.asarray(net.act(states))[..., 0],)
+        dtype = np.float64
+    else:
+        decide, dtype = decider(run, net), np.int64
     base = grid.states().astype(np.float32)  # [n2, n1, S]
     if not follow:
         one = decide(base)[0]
         return np.broadcast_to(one, (len(times), *one.shape))
     keep = [k for k, v in enumerate(run.state_variables) if v not in grid.varied]
     states = episode["state"].values[times]  # [T, S]
-    out = np.empty((len(times), *grid.shape), dtype=np.int64)
+    out = np.empty((len(times), *grid.shape), dtype=dtype)
     cells = int(np.prod(grid.shape))
     block = max(1, STATES_PER_BLOCK // cells)
     for t0 in range(0, len(times), block):
@@ -101,14 +109,14 @@ class _GymCanvas(Blitter):
     """One figure redrawn in place per frame (blitting): the environment left, the map right."""
 
     def __init__(self, run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
-                 width: int | None, action_name: str):
+                 width: int | None, action_name: str, frame: np.ndarray):
         from matplotlib.colors import ListedColormap
         from matplotlib.patches import Patch
 
         base_w, base_h = GYM_SIZE
         super().__init__(*frame_size(width, GYM_SIZE), base_w)
         self.run, self.episode, self.grid = run, episode, grid
-        frame = episode["frame"].values[0]
+        self.box = run.decision_space.kind == "box"
         fh, fw = frame.shape[:2]
         scale = min(560 / fw, 380 / fh)
         w, h = fw * scale, fh * scale
@@ -116,52 +124,83 @@ class _GymCanvas(Blitter):
                                        w / base_w, h / base_h))
         env_ax.set_axis_off()
         self.env_image = env_ax.imshow(frame, interpolation="nearest", aspect="auto")
-        size = "single Q-network" if run.ensemble_size == 1 else "ensemble"
-        fit_text(env_ax.set_title(
-            f"{episode.attrs['env_id']}: N_e = {run.ensemble_size} ({size}), seed {run.seed}, "
-            f"update {episode.attrs['update']} (step {episode.attrs['step']}), env seed "
-            f"{episode.attrs['env_seed']}", fontsize=8))  # a narrow picture's: not clipped
+        size = ("single critic" if run.ensemble_size == 1 else "crowd of critics") if self.box \
+            else "single Q-network" if run.ensemble_size == 1 else "ensemble"
+        heading = (f"{episode.attrs['env_id']}: N_e = {run.ensemble_size} ({size}), seed "
+                   f"{run.seed}, update {episode.attrs['update']} (step "
+                   f"{episode.attrs['step']}), env seed {episode.attrs['env_seed']}")
+        title = env_ax.set_title(heading, fontsize=8)
+        if not inside(title):  # a narrow picture (a square one): from its left edge instead
+            title.set_text("")
+            fit_text(env_ax.set_title(heading, fontsize=8, loc="left"))
         first, second = grid.names
         (lo1, hi1, _), (lo2, hi2, _) = grid.axes[first], grid.axes[second]
         self.map_ax = self.figure.add_axes((700 / base_w, 70 / base_h, 430 / base_w,
                                             340 / base_h))
-        actions = tuple(float(a) for a in run.actions)
-        self.cmap = ListedColormap(action_colours(actions))
-        self.panel = MapPanel(self.map_ax, (lo1, hi1, lo2, hi2), np.zeros(grid.shape),
-                              dot_size=60, path=True, cmap=self.cmap, vmin=-0.5,
-                              vmax=len(actions) - 0.5)
+        if self.box:
+            self._box_panel(run, grid, follow, (lo1, hi1, lo2, hi2), base_w, base_h)
+        else:
+            actions = tuple(float(a) for a in run.actions)
+            self.cmap = ListedColormap(action_colours(actions))
+            self.panel = MapPanel(self.map_ax, (lo1, hi1, lo2, hi2), np.zeros(grid.shape),
+                                  dot_size=60, path=True, cmap=self.cmap, vmin=-0.5,
+                                  vmax=len(actions) - 0.5)
         self.map_ax.set_xlim(lo1, hi1)
         self.map_ax.set_ylim(lo2, hi2)
         self.map_ax.set_xlabel(grid.label(first), fontsize=9)
         self.map_ax.set_ylabel(grid.label(second), fontsize=9)
         self.map_ax.tick_params(labelsize=8)
-        self.map_ax.set_title(f"greedy decision, {slice_words(grid, follow)}", fontsize=9)
-        signed = set(actions) <= set(SIGNED_COLOURS)
-        handles = [Patch(color=c, label=f"{action_name} {a:+g}" if signed
-                         else f"{action_name} {a:g}")
-                   for a, c in zip(actions, action_colours(actions))]
-        self.map_ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12),
-                           ncol=min(len(handles), 5), fontsize=8, frameon=False)
+        if not self.box:
+            self.map_ax.set_title(f"greedy decision, {slice_words(grid, follow)}", fontsize=9)
+            signed = set(actions) <= set(SIGNED_COLOURS)
+            handles = [Patch(color=c, label=f"{action_name} {a:+g}" if signed
+                             else f"{action_name} {a:g}")
+                       for a, c in zip(actions, action_colours(actions))]
+            self.map_ax.legend(handles=handles, loc="upper center",
+                               bbox_to_anchor=(0.5, -0.12), ncol=min(len(handles), 5),
+                               fontsize=8, frameon=False)
         self.text = self.figure.text(24 / base_w, 12 / base_h, "", fontsize=8, ha="left",
                                      va="bottom")
         self.title = self.figure.suptitle("", fontsize=11, y=1 - 8 / base_h, va="top")
         self.path = grid.project(episode["state"].values)  # [time, 2]: on the slice's axes
+        self.wraps = tuple(name in grid.angles for name in grid.names)
         self.animate([self.env_image, *self.panel.artists, self.text, self.title])
 
-    def draw(self, t: int, decisions: np.ndarray, fps: float) -> np.ndarray:
+    def _box_panel(self, run: Run, grid: StateGrid, follow: bool, extent: tuple,
+                   base_w: float, base_h: float) -> None:
+        """A box run's map: the actor's first action component over the slice, on a diverging
+        scale over the action's bounds, its colour bar beside."""
+        space = run.action_space
+        name = (space.get("names") or ["a0"])[0]
+        low, high = float(space["low"][0]), float(space["high"][0])
+        self.panel = MapPanel(self.map_ax, extent, np.zeros(grid.shape), dot_size=60, path=True,
+                              cmap="coolwarm", vmin=low, vmax=high)
+        bar_ax = self.figure.add_axes((1140 / base_w, 70 / base_h, 12 / base_w, 340 / base_h))
+        bar = self.figure.colorbar(self.panel.image, cax=bar_ax)
+        bar.set_label(f"actor's {name}", fontsize=8)
+        bar.ax.tick_params(labelsize=7)
+        self.map_ax.set_title(f"actor's {name}, {slice_words(grid, follow)}", fontsize=9)
+
+    def draw(self, t: int, decisions: np.ndarray, fps: float, image: np.ndarray) -> np.ndarray:
         episode = self.episode
         states = episode["state"].values
-        self.env_image.set_data(episode["frame"].values[t])
+        self.env_image.set_data(image)
         xs, ys = self.path[: t + 1, 0], self.path[: t + 1, 1]
-        self.panel.path.set_data(xs, ys)
+        self.panel.path.set_data(*broken_path(xs, ys, *self.wraps))
         self.panel.show(decisions, xs[-1], ys[-1])
-        q = episode["q"].values[t].mean(0)
-        actions = episode["action_value"].values
-        shown = ", ".join(f"{a:+g}: {v:.2f}" for a, v in zip(actions, q))
+        if self.box:
+            action = episode["action"].values[t]
+            names = episode["action_dim"].values
+            shown = "action (" + ", ".join(f"{n}: {a:+.2f}" for n, a in zip(names, action)) + \
+                f"), value {float(episode['value'].values[t]):.2f}"
+        else:
+            q = episode["q"].values[t].mean(0)
+            actions = episode["action_value"].values
+            shown = "Q (" + ", ".join(f"{a:+g}: {v:.2f}" for a, v in zip(actions, q)) + ")"
         so_far = float(np.nansum(episode["reward"].values[1:t + 1]))
         variables = ", ".join(f"{n} = {v:+.3f}" for n, v in
                               zip(self.run.state_variables, states[t]))
-        self.text.set_text(f"{variables}\nQ ({shown}); return so far {so_far:+.0f}")
+        self.text.set_text(f"{variables}\n{shown}; return so far {so_far:+.0f}")
         self.title.set_text(f"time step {t} ({t / fps:.2f} s)")
         return self.frame()
 
@@ -177,13 +216,22 @@ def frames(runs: list[Run], *, update: int | str = "last", evaluation: int | Non
         raise ValueError(f"steps must lie in 1..{MAX_FRAMES}, got {steps}")
     follow = slice == "follow"
     chosen = _slice_grid(run, grid, follow)
-    episode = rollout(run, update, evaluation=evaluation, steps=steps, frames=True)
+    box = run.decision_space.kind == "box"  # its pictures replayed: one at a time in memory
+    episode = rollout(run, update, evaluation=evaluation, steps=steps, frames=not box)
     times = np.arange(0, episode.sizes["time"], every)
     if len(times) > MAX_FRAMES:
         raise ValueError(f"the movie would have {len(times)} frames, more than {MAX_FRAMES}: "
                          f"give --every {-(-episode.sizes['time'] // MAX_FRAMES)} or --steps")
     maps = _decision_maps(run, episode, chosen, follow, times)
     action_name = str(run.action_space.get("name") or "action")
-    canvas = _GymCanvas(run, episode, chosen, follow, width, action_name)
-    stream = (canvas.draw(int(t), maps[k], episode.attrs["fps"]) for k, t in enumerate(times))
-    return stream, len(times), {"episode": episode, "fps": episode.attrs["fps"] / every}
+    images = (replay_frames(run, episode, times) if box
+              else (episode["frame"].values[t] for t in times))
+
+    def drawn() -> Iterator[np.ndarray]:
+        canvas = None
+        for k, (t, image) in enumerate(zip(times, images)):
+            if canvas is None:
+                canvas = _GymCanvas(run, episode, chosen, follow, width, action_name, image)
+            yield canvas.draw(int(t), maps[k], episode.attrs["fps"], image)
+
+    return drawn(), len(times), {"episode": episode, "fps": episode.attrs["fps"] / every}

@@ -31,7 +31,8 @@ __all__ = ["frames", "OPTIONS", "DESCRIPTION", "CHOOSE"]
 OPTIONS = frozenset({"steps", "update", "evaluation", "every", "width"})
 """The options of :func:`volatility.plots.movies.movie` this movie takes."""
 DESCRIPTION = "the walker beside its action and critic-spread traces"
-CHOOSE = "choose the episode with --evaluation or --update, the frames with --steps and --every"
+CHOOSE = ("choose the episode with --evaluation or --update, the frames with --steps and --every; "
+          "--grid or --slice fixed draw the actor's action over a slice beside the environment")
 """What to give instead of the options this movie does not take."""
 
 
