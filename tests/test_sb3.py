@@ -238,9 +238,10 @@ def test_actor_critic_records_on_pendulum(algorithm, tmp_path):
     cls = getattr(sb3, algorithm)
     model = cls("MlpPolicy", "Pendulum-v1", seed=0, learning_starts=100,
                 policy_kwargs={"net_arch": [32, 32]})
+    writer = capture_logger(model)
     record = RecordRun(tmp_path, weights="probe", checkpoint_every=40, probe_size=50,
-                       evaluation_every=150, flush_every=120)
-    model.learn(300, callback=record)
+                       evaluation_every=150, flush_every=120, live=True)
+    model.learn(300, callback=record, log_interval=1)
     run = vol.open_run(record.path)
     name = algorithm.lower()
     assert run.name == f"pendulum-v1-sb3-{name}-e2-s0" and run.ensemble_size == 2
@@ -271,6 +272,27 @@ def test_actor_critic_records_on_pendulum(algorithm, tmp_path):
                    .splitlines()]
     assert [r["step"] for r in evaluations] == [150, 300]
     assert all(len(r["rewards"]) == r["length"] == 200 for r in evaluations)
+    # every evaluation's weights are kept (49 and 199 are no multiple of 40), so it rolls out
+    from volatility.stats.rollout import rollout
+
+    assert [r["update"] for r in evaluations] == [49, 199]
+    assert set(r["update"] for r in evaluations) <= set(run.weight_updates.tolist())
+    for index, recorded in enumerate(evaluations):
+        episode = rollout(run, evaluation=index, warn=False)
+        assert episode.attrs["update"] == recorded["update"]
+        assert episode.attrs["return"] == pytest.approx(recorded["return"], rel=1e-4)
+    # the live view: the moved fraction at the analysis's default tolerance, per update
+    from agents.sb3.live import MOVE_TOLERANCE_FRACTION
+    from volatility.data.spaces import TOLERANCE_FRACTION, default_tolerance
+    from volatility.stats.box import action_change, moved_fraction
+
+    assert MOVE_TOLERANCE_FRACTION == TOLERANCE_FRACTION
+    tolerance = default_tolerance([-2.0], [2.0])
+    change = action_change(records["action"])
+    churn = moved_fraction(change, tolerance).values
+    changed = (change > tolerance).values
+    # (a row per 200-step episode; SAC's actor moves by less than the tolerance per step)
+    check_live_view(live_rows(writer, 1), churn, changed, moved=name == "td3")
 
 
 def test_a_killed_recording_leaves_a_readable_run(tmp_path):
@@ -362,3 +384,200 @@ def test_a_big_network_gets_decision_records(tmp_path):
     assert run.meta["config"]["parameters"] == 67_586
     assert list(run.weight_updates) == [0, run.complete_updates - 1]  # update 0, the last
     assert run.decision_records["greedy"].shape == (run.complete_updates, 1, 32 * 32)
+
+
+class Captured:
+    """An SB3 logger output that keeps every row SB3 dumps (what TensorBoard would get)."""
+
+    def __init__(self):
+        self.rows: list[dict] = []
+
+    def write(self, key_values, key_excluded, step=0):
+        self.rows.append({**key_values, "_step": step})
+
+    def close(self):
+        pass
+
+
+def capture_logger(model) -> Captured:
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    class Writer(Captured, KVWriter):
+        pass
+
+    writer = Writer()
+    model.set_logger(Logger(folder=None, output_formats=[writer]))
+    return writer
+
+
+def live_rows(writer: Captured, least: int = 3) -> list[dict]:
+    rows = [r for r in writer.rows if "decisions/churn" in r]
+    assert len(rows) >= least, writer.rows  # SB3 dumped rows with the live view
+    return rows
+
+
+def check_live_view(rows: list[dict], churn: np.ndarray, changed: np.ndarray,
+                    moved: bool = True) -> None:
+    """Each row's live values against ``churn [U]`` (NaN at update 0) and ``changed [U, P]``
+    (the decision changes of each update against the one before; row 0 unused) counted by the
+    analysis's own functions on the recorded probe states (``moved``: some decision changed,
+    so that the check is not on zeros alone)."""
+    previous = 0
+    for row in rows:
+        update = int(row["decisions/update"])
+        assert update > previous
+        assert row["decisions/churn"] == pytest.approx(churn[update], abs=1e-12)
+        assert row["decisions/churn_mean"] == pytest.approx(
+            float(np.mean(churn[previous + 1:update + 1])), abs=1e-12)
+        assert row["decisions/change_fraction"] == pytest.approx(
+            float(changed[1:update + 1].mean()), abs=1e-12)
+        previous = update
+    assert np.nanmax(churn) > 0 or not moved
+
+
+def test_probe_mode_keeps_every_evaluations_weights_and_logs_the_live_view(tmp_path):
+    from volatility.stats.rollout import rollout
+
+    model = sb3.DQN("MlpPolicy", "CartPole-v1", seed=2, learning_starts=100,
+                    learning_rate=2e-3, train_freq=2)
+    writer = capture_logger(model)
+    record = RecordRun(tmp_path, weights="probe", checkpoint_every=100, probe_points=8,
+                       evaluation_every=250, flush_every=10_000, live=True)
+    model.learn(1000, callback=record, log_interval=2)
+    run = vol.open_run(record.path)
+    evaluations = [json.loads(line) for line in (run.path / "evaluation.jsonl").read_text()
+                   .splitlines()]
+    updates = [r["update"] for r in evaluations]
+    assert [r["step"] for r in evaluations] == [250, 500, 750, 1000]
+    assert any(u % 100 for u in updates)  # between kept checkpoints: kept for the evaluation
+    assert set(updates) <= set(run.weight_updates.tolist())
+    for index, recorded in enumerate(evaluations):  # each one rolls out again, as recorded
+        episode = rollout(run, evaluation=index, warn=False)
+        assert episode.attrs["update"] == recorded["update"]
+        assert episode.attrs["return"] == recorded["return"] and episode.attrs["matches"] == 1
+    # the live view: what the analysis counts on the recorded probe states
+    decision = vol.probe_decisions(run, source="records")["decision"]
+    churn = np.concatenate([[np.nan], vol.policy_churn(decision).values])
+    values = decision.values
+    changed = np.concatenate([np.zeros_like(values[:1], bool), values[1:] != values[:-1]])
+    rows = live_rows(writer)
+    check_live_view(rows, churn, changed)
+    assert rows[-1]["decisions/change_fraction"] == pytest.approx(
+        float(vol.change_fraction(decision.isel(update=slice(0, rows[-1]["decisions/update"]
+                                                              + 1))).mean()), abs=1e-12)
+
+
+PAPER_NUMBER = r"\bFig(ure)?s?\.? ?\d"  # Figure 6, Fig. 6a, Figures 8 and 9
+
+
+def figure_texts(figures: dict) -> list[str]:
+    """Every title, suptitle and legend text of matplotlib Figures."""
+    texts = []
+    for figure in figures.values():
+        if figure._suptitle is not None:
+            texts.append(figure._suptitle.get_text())
+        for ax in figure.axes:
+            texts.append(ax.get_title())
+            legend = ax.get_legend()
+            texts += [t.get_text() for t in legend.get_texts()] if legend else []
+    return texts
+
+
+def test_a_dqn_runs_page_figures_and_summary_follow_the_run(cartpole):
+    import re
+
+    from volatility.report.analysis import analyze_folder
+    from volatility.report.figures import draw_training_figures
+    from volatility.stats.summary import format_table, summarize
+
+    out = cartpole["root"] / "analysis-follow"
+    analysis = analyze_folder(cartpole["path"].parent, out=out, window="all",
+                              grid="theta=-0.21:0.21:12,theta_dot=-2:2:12", progress=False)
+    assert not analysis.numbered  # CartPole-v1 is none of the paper's tasks
+    page = (out / "index.html").read_text(encoding="utf-8")
+    assert not re.search(PAPER_NUMBER, page), re.search(PAPER_NUMBER, page)
+    assert "Q and decisions: N_e = 1" in page and "Q(a=-1) - Q(a=+1)" in page
+    from volatility.report.analysis_page import PAGES
+
+    drawn = PAGES["discrete"].draw(analysis.ds, 1, 1, numbered=False)
+    texts = figure_texts(drawn)
+    assert not [t for t in texts if re.search(PAPER_NUMBER, t)]
+    panels = [ax.get_title() for ax in drawn["fig6b.png"].axes if ax.get_title()]
+    assert panels == ["a = -1", "a = +1"]  # CartPole's two actions (the swing-up has three)
+    training = draw_training_figures(cartpole["path"].parent)
+    texts = figure_texts(training.figures) + list(training.captions.values()) + training.notes
+    assert not [t for t in texts if re.search(PAPER_NUMBER, t)]
+    assert training.captions["fig1a.png"].startswith("Mean evaluation return per ensemble")
+    # the summary reports at the run's own length: 2000 steps, not the paper's 3e5
+    table = format_table(summarize(cartpole["path"].parent, None, None))
+    header = table.splitlines()[0]
+    assert "solved by 1e+03" in header and "solved by 2e+03" in header
+    assert "mean return, last 400" in header and "3e+05" not in header
+
+
+def test_a_sac_runs_page_figures_and_summary_follow_the_run(tmp_path):
+    import re
+
+    from volatility.report.analysis import analyze_folder
+    from volatility.report.analysis_page import PAGES
+    from volatility.report.figures import draw_training_figures
+    from volatility.stats.summary import format_table, summarize
+
+    model = sb3.SAC("MlpPolicy", "Pendulum-v1", seed=0, learning_starts=100,
+                    policy_kwargs={"net_arch": [16, 16]})
+    record = RecordRun(tmp_path / "runs", weights="probe", checkpoint_every=40, probe_size=20,
+                       evaluation_every=150)
+    model.learn(300, callback=record)
+    analysis = analyze_folder(tmp_path / "runs", out=tmp_path / "analysis", progress=False)
+    assert not analysis.numbered and analysis.kind == "box"
+    page = (tmp_path / "analysis" / "index.html").read_text(encoding="utf-8")
+    assert not re.search(PAPER_NUMBER, page), re.search(PAPER_NUMBER, page)
+    assert "actor-critic runs below" in page and "DDPG" not in page
+    drawn = PAGES["box"].draw(analysis.ds, 1, 1, numbered=False)
+    assert not [t for t in figure_texts(drawn) if re.search(PAPER_NUMBER, t)]
+    final = [ax.get_title() for ax in drawn["final_action.png"].axes if ax.get_title()]
+    assert final == [f"N_e = 2: {run_action}" for run_action in
+                     vol.open_run(record.path).action_space["names"]]
+    training = draw_training_figures(tmp_path / "runs")
+    texts = figure_texts(training.figures) + list(training.captions.values()) + training.notes
+    assert not [t for t in texts if re.search(PAPER_NUMBER, t)], texts
+    assert training.captions["fig4a.png"].startswith("Pendulum-v1: mean evaluation return")
+    assert "after episode 0" in training.figures["fig5.png"]._suptitle.get_text()
+    header = format_table(summarize(tmp_path / "runs", None, None)).splitlines()[0]
+    assert "solved by 1.5e+02" in header and "solved by 3e+02" in header
+    assert "mean return, last 60" in header
+
+
+def test_the_live_view_counts_moves_as_the_box_analysis_does():
+    from agents.sb3.live import LiveView, move_tolerance
+    from volatility.stats.box import action_change, moved_fraction
+
+    class Logger:
+        def __init__(self):
+            self.values, self.means = {}, {}
+
+        def record(self, key, value):
+            self.values[key] = value
+
+        def record_mean(self, key, value):
+            self.means.setdefault(key, []).append(value)
+
+    rng = np.random.default_rng(0)
+    actions = rng.normal(0, 0.15, (6, 2, 40)).cumsum(0).astype(np.float32)  # [U, A, P]
+    actions[3, 1, 5] = np.nan  # a non-finite action: its two changes are not counted
+    logger = Logger()
+    tolerance = move_tolerance([-1, -2], [1, 2])
+    assert tolerance == pytest.approx(0.05 * 3)
+    view = LiveView(logger, tolerance)
+    change = action_change(xr.DataArray(actions, dims=("update", "action_dim", "probe")))
+    expected = moved_fraction(change, tolerance).values
+    for update, decisions in enumerate(actions):
+        view.add(update, decisions)
+        if update:
+            assert logger.values["decisions/churn"] == pytest.approx(expected[update])
+    assert 0 < expected[1:].min() and expected[1:].max() < 1  # some moved, not all
+    assert logger.means["decisions/churn_mean"] == pytest.approx(list(expected[1:]))
+    finite = np.isfinite(change.values[1:])
+    assert logger.values["decisions/change_fraction"] == pytest.approx(
+        (change.values[1:] > tolerance).sum() / finite.sum())
+    assert logger.values["decisions/update"] == 5

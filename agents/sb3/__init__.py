@@ -37,7 +37,10 @@ initial weights. Every transition is kept (``replay.zarr``, with ``terminated``)
 record per episode and one evaluation every ``evaluation_every`` training steps: the
 deterministic policy for ``evaluation_steps`` steps on a fresh environment reset with a seed
 derived from the run's seed (stored as ``env_seed``); ``solved`` when the return reaches the
-environment's ``spec.reward_threshold`` or ``solved_threshold``. On the swing-up
+environment's ``spec.reward_threshold`` or ``solved_threshold``. The weights of every
+evaluated update are kept (with ``weights="probe"``, an evaluation between two kept
+checkpoints flushes, and the format keeps the last update before a flush), so every evaluation
+can be rolled out again (``volatility movie --evaluation I``). On the swing-up
 (``agents:CartPoleSwingUp-v0``) the task is :class:`~agents.tasks.swingup.SwingUpTask` and the
 evaluation is the house's: the greedy policy for 2000 steps from the pole hanging down, every
 1000 training steps, solved at 1800.
@@ -52,6 +55,11 @@ next one waits for it; the last one, at the end of ``learn``, is waited for), so
 takes the compression. The run directory is locked from the start of ``learn`` to its end.
 The recording draws no random numbers from the training's generators, so a run trains the same
 with and without it.
+
+With ``live=True`` the decision changes on the probe states are written to SB3's logger after
+every gradient step (``decisions/churn``, ``decisions/churn_mean``,
+``decisions/change_fraction``, ``decisions/update``; :mod:`agents.sb3.live`), so TensorBoard
+shows them while training runs.
 """
 
 from __future__ import annotations
@@ -87,7 +95,7 @@ _DOC = """A Stable-Baselines3 callback that records the training as a run (run f
     ``RecordRun(out="runs/sb3", *, name=None, weights="auto", probe=None, probe_points=32,
     probe_size=128, record_q=False, checkpoint_every=1000, evaluation_every=None,
     evaluation_steps=None, solved_threshold=None, flush_every=10_000, seed=None, force=False,
-    verbose=0)``
+    live=False, verbose=0)``
 
     Args:
         out: the folder of runs; the run is ``out/<name>``.
@@ -100,7 +108,8 @@ _DOC = """A Stable-Baselines3 callback that records the training as a run (run f
             default grid at ``probe_points`` per axis; an actor-critic's ``probe_size`` states
             visited before the first gradient step).
         record_q: DQN decision records keep every action's Q (float16) beside the greedy one.
-        checkpoint_every: gradient steps between full weights where records are kept.
+        checkpoint_every: gradient steps between full weights where records are kept (and
+            the weights of every evaluated update).
         evaluation_every: training steps between evaluations (default 5000; the swing-up's
             1000; 0: none).
         evaluation_steps: steps of one evaluation (default the environment's time limit; the
@@ -111,6 +120,11 @@ _DOC = """A Stable-Baselines3 callback that records the training as a run (run f
             once 16 MB of weights are buffered, :data:`FLUSH_BYTES`).
         seed: the run's seed (default the model's, else 0).
         force: replace a run already at the path.
+        live: write the decision-change fraction and churn on the probe states to SB3's logger
+            after every gradient step (TensorBoard with ``tensorboard_log``; the keys
+            ``decisions/...`` of :mod:`agents.sb3.live`), the numbers ``volatility analyze``
+            computes on the same probe states. A DQN recorded with ``weights="every"`` and no
+            ``probe`` gets a probe grid of ``probe_points`` per axis for it (not stored).
 
     See the module :mod:`agents.sb3` for what is recorded and ``docs/sb3.md``.
     """

@@ -45,11 +45,22 @@ class EvaluationMixin:
             self._episode_done(step, terminated)
         if self.evaluation_every and step % self.evaluation_every == 0:
             self.evaluations.append(self._evaluate(step))
+            self._keep_evaluated()
         if self._group is not None and (step - self.last_flush >= self.flush_every
                                         or self.buffered >= FLUSH_BYTES
                                         or len(self.rows) >= self.flush_rows):
             self._flush()
         return True
+
+    def _keep_evaluated(self) -> None:
+        """Keep the weights of the update just evaluated, so that every evaluation can be
+        rolled out again (``volatility movie``): with ``weights="probe"`` an update between two
+        kept checkpoints gets its weights by a flush now (the format keeps the last update
+        before each flush; the networks have not moved since it, as evaluations are made
+        between ``train`` calls)."""
+        evaluated = self.updates - 1
+        if self._group is not None and self.rows and evaluated % self.every:
+            self._flush()
 
     def _on_rollout_start(self) -> None:
         if self.stepped:

@@ -48,7 +48,7 @@ class Recording(EvaluationMixin):
                  checkpoint_every: int = CHECKPOINT_EVERY, evaluation_every: int | None = None,
                  evaluation_steps: int | None = None, solved_threshold: float | None = None,
                  flush_every: int = FLUSH_EVERY, seed: int | None = None, force: bool = False,
-                 verbose: int = 0):
+                 live: bool = False, verbose: int = 0):
         super().__init__(verbose=verbose)
         if weights not in ("auto", "every", "probe"):
             raise SB3RecordError(f"weights={weights!r}: give 'auto', 'every' (the weights after "
@@ -82,6 +82,8 @@ class Recording(EvaluationMixin):
         self.flush_every = int(flush_every)
         self.seed = seed
         self.force = bool(force)
+        self.live = bool(live)
+        self._live = None
         self.path: Path | None = None
         """The run directory (known once ``learn`` has started)."""
         self._lock: contextlib.ExitStack | None = None
@@ -252,7 +254,11 @@ class Recording(EvaluationMixin):
         ``every`` updates; the last before a flush gets them at the flush) and its decision
         record."""
         self.pending = False
-        decisions = self._decisions() if self.records else None
+        decisions = self._decisions() if self.records or self.live else None
+        if self._live is not None:
+            self._live.add(self.updates, self._live_decisions(decisions))
+        if not self.records:
+            decisions = None
         arrays = None
         if self.updates % self.every == 0:
             arrays = {k: v.copy() for k, v in self.nets.arrays().items()}
@@ -270,6 +276,10 @@ class Recording(EvaluationMixin):
         if self.record_q:
             out["q"] = q.T.to(torch.float16).cpu().numpy()[None, None]
         return out
+
+    def _live_decisions(self, decisions: dict[str, np.ndarray]) -> np.ndarray:
+        """What the live view compares: the greedy indices ``[P]`` or the actions ``[A, P]``."""
+        return decisions["greedy"][0, 0] if self.algorithm == "dqn" else decisions["action"][0]
 
     def _train_done(self) -> None:
         """After a ``train`` call: its last gradient step recorded, the count checked against
@@ -336,9 +346,12 @@ class Recording(EvaluationMixin):
             task.choose_grid(probe.astype(np.float64))
             records_meta = {"store": "decisions.zarr", "probe": "probe_state", "every": 1,
                             "records": ["action", "critic_q"], "probe_from": source}
-        self.probe_states = np.asarray(probe, np.float32) if self.records else None
+        if self.live and not self.records:  # the live view's probe grid, not stored
+            probe, _ = self._probe_grid(task, self.probe_points)
+        self.probe_states = (np.asarray(probe, np.float32) if self.records or self.live
+                             else None)
         self.probe_tensor = (torch.as_tensor(self.probe_states, device=self.device)
-                             if self.records else None)
+                             if self.probe_states is not None else None)
         specs = self.nets.specs()
         chunk = chunk_rows(specs)
         if self.mode == "every":  # whole chunks per flush, about FLUSH_BYTES of them
@@ -361,7 +374,16 @@ class Recording(EvaluationMixin):
             meta["decision_records"] = records_meta
         self._group = RunGroupWriter.create(self.path.parent, [self.path.name], [meta], stores,
                                             force=True, checkpoint_every=self.every)
-        decisions = self._initial_decisions() if self.records else None
+        decisions = self._initial_decisions() if self.records or self.live else None
+        if self.live:
+            from agents.sb3.live import LiveView, move_tolerance
+
+            tolerance = (None if algorithm == "dqn"
+                         else move_tolerance(self.nets.low, self.nets.high))
+            self._live = LiveView(self.logger, tolerance)
+            self._live.add(0, self._live_decisions(decisions))
+        if not self.records:
+            decisions = None
         self.rows.insert(0, [self.initial, 0, 0, 0, decisions])
         self.initial = None
 
@@ -370,13 +392,16 @@ class Recording(EvaluationMixin):
         first gradient step has not been made)."""
         return self._decisions()
 
-    def _probe_grid(self, task: Any) -> tuple[np.ndarray, dict[str, Any]]:
+    def _probe_grid(self, task: Any, points: int | None = None
+                    ) -> tuple[np.ndarray, dict[str, Any]]:
         from agents.algorithms.crowddqn import probe_grid
 
         fixed = task.fixed
         if fixed == "reference":
             fixed = dict(zip(task.state_names, task.reference_state or ()))
-        view = SimpleNamespace(grid=task.grid, fixed=fixed, state_names=task.state_names)
+        grid = task.grid if points is None else {
+            k: (lo, hi, points) for k, (lo, hi, _) in task.grid.items()}
+        view = SimpleNamespace(grid=grid, fixed=fixed, state_names=task.state_names)
         return probe_grid(view)
 
     def _replay_spec(self) -> Any:
