@@ -97,9 +97,11 @@ def _common(meta: dict[str, Any], where: Path | str, kind: str):
     return net, bad, _ProbeTable(meta, where, bad)
 
 
-def _no_networks(kind: str):
-    raise NotImplementedError(f"decision model {kind!r} keeps its module's decisions, not a "
-                              "network a reader can call")
+def _no_networks(table: _ProbeTable):
+    raise RunError(f"{table.where}: its decision model is 'recorded': its decisions come from its "
+                   f"records (the agent's own module at the {len(table.states)} states of its "
+                   "grid), so no network can act at other states; a rollout (a movie of an "
+                   "episode) needs the module: analyse the records, or record plain MLPs")
 
 
 @register("recorded")
@@ -140,7 +142,7 @@ class RecordedQ(DecisionModel):
         return params[0].to(states.device, torch.float32).index_select(-1, index)
 
     def networks(self, params: Sequence[torch.Tensor], update: int = -1, step: int = -1) -> Any:
-        _no_networks(self.kind)
+        _no_networks(self.table)
 
     def hidden_width(self) -> int:
         return 1
@@ -217,7 +219,7 @@ class RecordedActorCritics(DecisionModel):
         return params[1].to(states.device, torch.float32).index_select(-1, index).unsqueeze(1)
 
     def networks(self, params: Sequence[torch.Tensor], update: int = -1, step: int = -1) -> Any:
-        _no_networks(self.kind)
+        _no_networks(self.table)
 
     def hidden_width(self) -> int:
         return 1
