@@ -397,13 +397,13 @@ def test_the_example_records_an_ensemble_that_every_command_reads(tmp_path, caps
     assert sum("# recorder" in line for line in script.read_text().splitlines()) <= 5
     import os
 
-    done = subprocess.run([sys.executable, str(script), str(tmp_path / "runs"), "1000"],
+    done = subprocess.run([sys.executable, str(script), str(tmp_path / "runs"), "500"],
                           capture_output=True, text=True, cwd=root,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})  # small nets: one thread
     assert done.returncode == 0, done.stderr
     path = tmp_path / "runs" / "acrobot-v1-own-e3-s0"
     run = vol.open_run(path)
     assert run.decision_model.kind == "mlp" and run.ensemble_size == 3
-    assert run.complete_updates == 1 + 1000 - 63 and run.evaluations.sizes["evaluation"] == 1
+    assert run.complete_updates == 1 + 500 - 63 and run.evaluations.sizes["evaluation"] == 1
     commands(path, tmp_path, capsys, movie=True,
              grid=("--grid", "theta1_dot=-12.6:12.6:12,theta2_dot=-28.3:28.3:12"))

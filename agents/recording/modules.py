@@ -292,8 +292,15 @@ class QModules(_Modules):
                                      "each member's Q at the probe states, by its own module")}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The mlp kind's arrays now: ``w<i> [M, fan_in, fan_out]``, ``b<i> [M, fan_out]``."""
-        per_member = [_weights(linears, copy=False) for linears in self.linears]  # stacked
+        """The mlp kind's arrays now: ``w<i> [M, fan_in, fan_out]``, ``b<i> [M, fan_out]``
+        (new arrays, stacked from views of the parameters made again only when a parameter's
+        storage moved: the optimiser updates them in place)."""
+        where = tuple(p.data_ptr() for m in self.all for p in m.parameters())
+        if (where != getattr(self, "_where", None) or self.device.type != "cpu"
+                or self.dtype != torch.float32):  # else numpy() gives copies, not views
+            self._views = [_weights(linears, copy=False) for linears in self.linears]
+            self._where = where
+        per_member = self._views
         out = {}
         for i in range(len(per_member[0])):
             out[f"w{i}"] = np.stack([m[i][0] for m in per_member])

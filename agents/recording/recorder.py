@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -128,6 +129,8 @@ class Recorder:
         slug = getattr(self.task, "slug", None) or self.task.id
         self.path = Path(out) / (name or f"{slug}-{algorithm}-e{members_n}-s{self.seed}")
         self._group = None
+        self._flusher: threading.Thread | None = None
+        self._flush_error: BaseException | None = None
         self._closed = False
         self.updates = 0  # updates buffered or written (update 0 included once created)
         self._rows: list[list] = []
@@ -305,7 +308,7 @@ class Recorder:
             self._create()
         self._buffer_update(step=step, episode=episode)
         if len(self._rows) >= self.flush_every:
-            self.flush()
+            self.flush(background=True)
 
     def _buffer_update(self, *, step: int, episode: int, initial: Any = None) -> None:
         index = self.updates
@@ -386,6 +389,8 @@ class Recorder:
         if self.box:
             record.update({"distance": None, "traversed": None})
         self._evaluations.append(record)
+        if self._group is not None and (self.updates - 1) % self.every:
+            self.flush()  # the last update before a flush keeps its state_dict: the evaluated one
 
     def training(self, *, step: int, ret: float, length: int, episode: int | None = None,
                  **more: Any) -> None:
@@ -405,30 +410,59 @@ class Recorder:
             raise ValueError(f"the recorder of {self.path} is closed; record another run with "
                              "a new agents.record(...)")
 
-    def flush(self) -> None:
-        """Write everything buffered (crash-safe: the data, then run.json)."""
+    def flush(self, background: bool = False) -> None:
+        """Write everything buffered (crash-safe: the data, then run.json); ``background``:
+        in a thread of its own while training goes on (the next flush waits for it)."""
         if self._group is None:
             return
-        group = self._group
+        self._join()
         rows = self._rows
         if rows and rows[-1][0] is None:  # the format keeps the last update before a flush
             rows[-1][0] = (self.nets.arrays() if self.nets.weights else
                            self._table(rows[-1][4]))
-        for arrays, step, episode, replay, decisions in rows:
-            group.add_update(None if arrays is None else {k: v[None] for k, v in arrays.items()},
-                             step=step, episode=episode, replay=replay,
-                             decisions=None if decisions is None else
-                             {k: v[None] for k, v in decisions.items()})
-        if self._transitions:
-            columns = list(zip(*self._transitions))
-            names = ("state", "action", "reward", "next_state", "terminated")
-            group.add_transitions({n: np.stack(c)[None] for n, c in zip(names, columns)})
-        for record in self._training:
-            group.add_training([record])
-        for record in self._evaluations:
-            group.add_evaluation([record])
+        batch = (rows, self._transitions, self._training, self._evaluations)
         self._rows, self._transitions, self._training, self._evaluations = [], [], [], []
-        group.flush(None)
+        if background:
+            self._flusher = threading.Thread(target=self._write, args=(batch,),
+                                             name="agents.record flush", daemon=True)
+            self._flusher.start()
+        else:
+            self._write(batch)
+            self._join()
+
+    def _write(self, batch: tuple) -> None:
+        """Hand ``batch`` to the run's writer and flush it; an error is raised by
+        :meth:`_join`."""
+        try:
+            group = self._group
+            rows, transitions, training, evaluations = batch
+            for arrays, step, episode, replay, decisions in rows:
+                group.add_update(None if arrays is None else
+                                 {k: v[None] for k, v in arrays.items()},
+                                 step=step, episode=episode, replay=replay,
+                                 decisions=None if decisions is None else
+                                 {k: v[None] for k, v in decisions.items()})
+            if transitions:
+                columns = list(zip(*transitions))
+                names = ("state", "action", "reward", "next_state", "terminated")
+                group.add_transitions({n: np.stack(c)[None] for n, c in zip(names, columns)})
+            for record in training:
+                group.add_training([record])
+            for record in evaluations:
+                group.add_evaluation([record])
+            group.flush(None)
+        except BaseException as error:  # raised in the training's thread at the next join
+            self._flush_error = error
+
+    def _join(self) -> None:
+        """Wait for the flush in progress; raise its error, if it had one (one line)."""
+        if self._flusher is not None:
+            self._flusher.join()
+            self._flusher = None
+        if self._flush_error is not None:
+            error, self._flush_error = self._flush_error, None
+            raise ValueError(f"writing {self.path} failed: {type(error).__name__}: "
+                             f"{' '.join(str(error).split())}") from error
 
     def close(self, status: str = "complete", error: str | None = None) -> None:
         """Flush (unless ``status`` is ``failed``), set the run's status and release its lock.
@@ -440,6 +474,11 @@ class Recorder:
             if self._group is None and status != "failed":
                 self._create()
             if self._group is not None:
+                try:
+                    self._join()
+                except ValueError:
+                    if status != "failed":
+                        raise
                 if status != "failed":
                     self.flush()
                 self._group.finish(status, error=error)

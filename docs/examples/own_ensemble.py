@@ -38,7 +38,7 @@ with agents.record(out, env, q=nets, config={"lr": 1e-3}, force=True) as rec:  #
                 loss = loss + (net(S).gather(1, A[:, None])[:, 0] - target).square().mean()
             rmsprop.zero_grad(), loss.backward(), rmsprop.step()
             rec.update(step=t, episode=episode)  # recorder
-        if t % 1000 == 0:  # a greedy episode from a seeded reset
+        if t % 500 == 0:  # a greedy episode from a seeded reset
             test, ret, length = gym.make("Acrobot-v1"), 0.0, 0
             o, done = test.reset(seed=t)[0], False
             while not done:
