@@ -38,3 +38,19 @@ def test_captions_name_the_runs_actions_and_the_papers_figures_only_when_numbere
     figures = PAGES["discrete"].draw(dataset, 1, 3, numbered=False)
     titles = [ax.get_title() for f in figures.values() for ax in f.axes]
     assert titles and not [t for t in titles if re.search(r"\bFig\. ?\d", t)]
+
+
+def test_the_page_names_the_papers_figures_only_for_its_tasks(runs, dataset, tmp_path):
+    import re
+
+    from volatility.report.analysis_page import analysis_report
+
+    collection = vol.open_runs(runs)
+    paper = analysis_report(tmp_path, dataset, collection, "volatility analyze x").render()
+    assert "(Figures 6d and 7b over the window" in paper and "Figure 6: N_e = 1" in paper
+    mine = analysis_report(tmp_path, dataset, collection, "volatility analyze x",
+                           numbered=False).render()
+    assert not re.search(r"\bFig(ure)?s?\.? ?\d", mine)
+    assert not re.search(r"\{\w+\}", paper) and not re.search(r"\{\w+\}", mine)
+    assert "(the decision-change maps over the window" in mine
+    assert "Q and decisions: N_e = 1" in mine

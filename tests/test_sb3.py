@@ -496,6 +496,8 @@ def test_a_dqn_runs_page_figures_and_summary_follow_the_run(cartpole):
     assert not analysis.numbered  # CartPole-v1 is none of the paper's tasks
     page = (out / "index.html").read_text(encoding="utf-8")
     assert not re.search(PAPER_NUMBER, page), re.search(PAPER_NUMBER, page)
+    assert not re.search(r"\{\w+\}", page)  # every template field filled
+    assert "the decision-change maps over the window" in page
     assert "Q and decisions: N_e = 1" in page and "Q(a=-1) - Q(a=+1)" in page
     from volatility.report.analysis_page import PAGES
 
@@ -533,6 +535,7 @@ def test_a_sac_runs_page_figures_and_summary_follow_the_run(tmp_path):
     page = (tmp_path / "analysis" / "index.html").read_text(encoding="utf-8")
     assert not re.search(PAPER_NUMBER, page), re.search(PAPER_NUMBER, page)
     assert "actor-critic runs below" in page and "DDPG" not in page
+    assert not re.search(r"\{\w+\}", page)
     drawn = PAGES["box"].draw(analysis.ds, 1, 1, numbered=False)
     assert not [t for t in figure_texts(drawn) if re.search(PAPER_NUMBER, t)]
     final = [ax.get_title() for ax in drawn["final_action.png"].axes if ax.get_title()]

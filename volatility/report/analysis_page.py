@@ -395,7 +395,7 @@ def analysis_report(out: Path, ds: xr.Dataset, runs, command: str,
         for name in files:
             report.figure(name, caption=figure_caption(name, ds, numbered),
                           alt=_alt(name, fields, numbered))
-    report.section("Summary", text=page.table_text)
+    report.section("Summary", text=page.table_text.format(**fields))
     report.table(*summary_rows(ds, space or runs.runs[0].decision_space.kind))
     notes = analysis_notes(ds) + figure_notes
     report.section("Notes")
