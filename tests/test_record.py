@@ -352,6 +352,9 @@ def test_arguments_are_checked_in_one_line(tmp_path):
     with agents.record(tmp_path / "runs", env, q=net, name="one") as rec:
         with pytest.raises(ValueError, match="action must be the action index"):
             rec.transition(np.zeros(4), 5, 0.0, np.zeros(4))
+        with pytest.raises(ValueError) as held:  # one writer at a time, force or not
+            agents.record(tmp_path / "runs", env, q=net, name="one", force=True)
+        assert "\n" not in str(held.value) and str(rec.path) in str(held.value)
         rec.update(step=1)
     with pytest.raises(ValueError, match="already holds a run; give force=True"):
         agents.record(tmp_path / "runs", env, q=net, name="one")
