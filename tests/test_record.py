@@ -410,3 +410,20 @@ def test_the_example_records_an_ensemble_that_every_command_reads(tmp_path, caps
     assert run.complete_updates == 1 + 500 - 63 and run.evaluations.sizes["evaluation"] == 1
     commands(path, tmp_path, capsys, movie=True,
              grid=("--grid", "theta1_dot=-12.6:12.6:12,theta2_dot=-28.3:28.3:12"))
+
+
+def test_a_recorded_swingup_run_has_a_decisions_movie(tmp_path, capsys):
+    env = gym.make("agents:CartPoleSwingUp-v0")
+    torch.manual_seed(5)
+    nets = [nn.Sequential(nn.Linear(4, 8), nn.SiLU(), nn.Linear(8, 3)) for _ in range(2)]
+    with agents.record(tmp_path / "runs", env, q=nets, probe_points=6, checkpoint_every=2) as rec:
+        snapshots, _ = train_discrete(rec, nets, env, updates=4)
+    run = vol.open_run(rec.path)
+    assert run.task == "swingup" and run.decision_model.kind == "recorded"
+    x = torch.as_tensor(run.decision_records["probe_state"].values)
+    own = torch.stack([q.T for q in _outputs(snapshots[4], nets, x)]).numpy()
+    np.testing.assert_allclose(run.decision_records["q"].values[4], own, rtol=1e-6, atol=1e-6)
+    film = tmp_path / "decisions.mp4"  # the decision maps over the records' grid, from its table
+    code = main(["movie", str(rec.path), "--decisions", "--out", str(film), "--no-progress"])
+    assert code == 0, capsys.readouterr()
+    assert film.stat().st_size > 1000
