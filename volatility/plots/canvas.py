@@ -67,25 +67,25 @@ def slice_words(grid, follow: bool, symbols: dict[str, str] | None = None) -> st
 
 
 def inside(text, margin: float = 8.0) -> bool:
-    """Whether ``text`` (a matplotlib Text of an Agg figure) lies inside its figure, with
-    ``margin`` pixels to spare on the left and the right."""
+    """Whether ``text`` (a matplotlib Text of a canvas's Agg figure) lies inside its figure,
+    with ``margin`` base pixels to spare on the left and the right (scaled with the figure's
+    dpi, as everything else a canvas draws)."""
     figure = text.get_figure()
+    pad = margin * figure.dpi / DPI
     box = text.get_window_extent(figure.canvas.get_renderer())
-    return box.x0 >= figure.bbox.x0 + margin and box.x1 <= figure.bbox.x1 - margin
+    return box.x0 >= figure.bbox.x0 + pad and box.x1 <= figure.bbox.x1 - pad
 
 
 def fit_text(text, margin: float = 8.0, smallest: float = 6.0) -> None:
-    """Shrink the font of ``text`` (a matplotlib Text of an Agg figure, its string set) until
-    it lies inside its figure with ``margin`` pixels to spare on each side (at most to
-    ``smallest`` points; a string still too wide then loses its end to an ellipsis), so a long
-    title is never clipped by the frame's edge."""
-    def fits() -> bool:
-        return inside(text, margin)
-
-    while not fits() and text.get_fontsize() > smallest:
+    """Shrink the font of ``text`` (a matplotlib Text of a canvas's Agg figure, its string set)
+    until it lies inside its figure with ``margin`` base pixels to spare on each side (at most
+    to ``smallest`` points; a string still too wide then loses its end to an ellipsis, keeping
+    its first dozen characters), so a long title is never clipped by the frame's edge. A text
+    that fits is left as it is."""
+    while not inside(text, margin) and text.get_fontsize() > smallest:
         text.set_fontsize(max(smallest, text.get_fontsize() - 0.5))
     words = text.get_text()
-    while not fits() and len(words) > 1:
+    while not inside(text, margin) and len(words) > 12:
         words = words[:-1]
         text.set_text(words.rstrip() + "…")
 
