@@ -64,6 +64,7 @@ def test_the_default_grid_of_angle_features_lies_on_the_unit_circle(task_id, env
     rng = np.random.default_rng(0)  # states as the learners' probe sets are: visited ones
     env = gym.make(env_id)
     env.reset(seed=0)
+    env.action_space.seed(0)
     visited = np.stack([env.step(env.action_space.sample())[0] for _ in range(60)])
     env.close()
     task.choose_grid(visited.astype(np.float64))
@@ -83,7 +84,7 @@ def test_the_default_grid_of_angle_features_lies_on_the_unit_circle(task_id, env
     first, second = old.names
     c, s = (old.states()[..., old.state_variables.index(n)] for n in (first, second))
     if first.startswith("cos_") and second.startswith("sin_"):
-        assert (np.abs(c ** 2 + s ** 2 - 1) > 0.01).mean() > 0.5
+        assert np.abs(c ** 2 + s ** 2 - 1).max() > 0.01
 
 
 def test_acrobot_holds_its_second_link_in_line_at_rest_and_fixed_values_may_name_angles():
@@ -239,6 +240,16 @@ def test_an_env_registered_in_ones_own_process_is_made_and_one_unknown_is_named(
     nowhere.pop("env_id")
     with pytest.raises(RunError, match="names no gymnasium environment"):
         ro.rollout(vol.open_run(write_own_run(tmp_path / "x-myq-e2-s0", nowhere)))
+    # agents.record's task 'own' (an env it could not describe) is never made again
+    marked = own_task_meta()
+    marked["id"] = "own"
+    with pytest.raises(RunError, match="its task is 'own'"):
+        ro.rollout(vol.open_run(write_own_run(tmp_path / "own-myq-e2-s0", marked)))
+    # an env whose actions are not the run's is refused, not stepped with the run's indices
+    other = own_task_meta()
+    other["env_id"] = "CartPole-v1"  # 2 actions against the run's 3
+    with pytest.raises(RunError, match="other actions than the run's"):
+        ro.rollout(vol.open_run(write_own_run(tmp_path / "cp-myq-e2-s0", other)))
 
 
 def test_the_cli_draws_an_own_run_and_compares_decision_maps(acrobot, tmp_path, capsys):

@@ -51,6 +51,7 @@ __all__ = ["rollout", "replay_frames", "trajectory", "driver", "decider", "task_
            "RETURN_RTOL", "REWARD_ATOL", "FLOAT32_ROUNDING", "return_tolerance"]
 
 RunLike = Run | str | os.PathLike
+OWN_TASK = "own"  # agents.record's task of an env the registry cannot describe: not simulated
 RETURN_RTOL = 1e-9
 REWARD_ATOL = 2e-6
 FLOAT32_ROUNDING = 2.0 ** -24
@@ -113,6 +114,11 @@ def _gym_task(run: Run, where: str):
     import agents.tasks
 
     view = run.task_spec
+    if run.task == OWN_TASK:
+        raise RunError(f"{where}: its task is {OWN_TASK!r} (agents.record's for an environment "
+                       "the registry does not describe: unregistered, wrapped, or made with "
+                       "settings run.json cannot hold), so it cannot be simulated: record it on "
+                       "a registered id (gymnasium.register the wrapped env) for its movies")
     env_id = view.env_id or view.settings.get("env_id")
     if not isinstance(env_id, str) or not env_id:
         raise RunError(f"{where}: its task {run.task!r} is not one this version knows, and it "
@@ -129,6 +135,12 @@ def _gym_task(run: Run, where: str):
     if isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1:
         settings["evaluation_steps"] = steps
     task = agents.tasks.get(task_id, settings)
+    acts = (task.action_count == len(run.actions) if kind == "discrete"
+            else task.action_dim == len(run.action_space.get("low") or ()))
+    if not acts:
+        raise RunError(f"{where}: gymnasium's {printable(env_id)} has other actions than the "
+                       f"run's ({task.action_space}), so it cannot be simulated: write the id "
+                       "of the environment the agent acted in as task.env_id")
     if task.state_dim != len(run.state_variables):
         raise RunError(f"{where}: gymnasium's {printable(env_id)} observes {task.state_dim} "
                        f"numbers but the run's task has {len(run.state_variables)} state "
