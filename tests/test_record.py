@@ -427,3 +427,60 @@ def test_a_recorded_swingup_run_has_a_decisions_movie(tmp_path, capsys):
     code = main(["movie", str(rec.path), "--decisions", "--out", str(film), "--no-progress"])
     assert code == 0, capsys.readouterr()
     assert film.stat().st_size > 1000
+
+
+def test_a_nan_member_during_recording_is_noted_and_not_voted(tmp_path, capsys):
+    """A member that diverges to NaN while recording is kept as given, noted in run.json
+    ``non_finite`` (as RunWriter notes it), warned about once, and given no vote."""
+    env = gym.make("CartPole-v1")
+    torch.manual_seed(1)
+    nets = [nn.Sequential(nn.Linear(4, 8), nn.ReLU(), nn.Linear(8, 2)) for _ in range(3)]
+    with pytest.warns(RuntimeWarning, match=r"update 5: the weights of member\(s\) 1 are not"):
+        with agents.record(tmp_path / "runs", env, q=nets, flush_every=2) as rec:
+            train_discrete(rec, nets, env, updates=4)
+            with torch.no_grad():
+                nets[1][2].bias[0] = float("nan")
+            rec.update(step=40, episode=5)
+            rec.update(step=41, episode=5)
+    meta = json.loads((rec.path / "run.json").read_text())
+    assert meta["non_finite"] == {"update": 5, "members": [1]}
+    run = vol.open_run(rec.path)
+    q = vol.q_values(run, updates=[4, 5])
+    greedy = vol.greedy_actions(q)
+    assert np.isfinite(greedy.isel(update=0).values).all()
+    assert np.isnan(greedy.isel(update=1, member=1).values).all()
+    size = vol.majority_size(q).isel(update=1).values
+    assert size.max() <= 2  # two members vote at most: the NaN member is not counted
+    assert main(["check", str(rec.path.parent), "--no-progress"]) == 0, capsys.readouterr()
+
+
+def test_a_recorder_run_passes_check_and_a_bad_declaration_is_refused_at_creation(
+        tmp_path, capsys, monkeypatch):
+    """What the recorder declares is checked by the one checker when the run is created
+    (agents.core.declaration.check_declaration): a run it writes is one ``volatility check``
+    and ``open_run`` accept, and a declaration they would refuse is refused at the first
+    update, in one line naming the field, with nothing written and the lock let go."""
+    env = gym.make("CartPole-v1")
+    torch.manual_seed(2)
+    nets = [nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2)) for _ in range(2)]
+    with agents.record(tmp_path / "runs", env, q=nets) as rec:
+        train_discrete(rec, nets, env, updates=3)
+    assert main(["check", str(rec.path.parent), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "1 run: 1 complete, 0 resumable, 0 damaged, 0 unreadable" in out, out
+    vol.open_run(rec.path)
+
+    from agents.recording.modules import QModules
+
+    model = QModules.decision_model
+    monkeypatch.setattr(QModules, "decision_model", lambda self, *a: {
+        **model(self, *a), "activation": "gelu"})
+    rec = agents.record(tmp_path / "bad", env, q=nets)
+    with pytest.raises(ValueError, match="activation") as refused:
+        rec.update(step=1)
+    assert "\n" not in str(refused.value) and "damaged" not in str(refused.value)
+    assert not (rec.path / "run.json").exists()
+    monkeypatch.undo()
+    again = agents.record(tmp_path / "bad", env, q=nets)  # the lock was let go
+    again.close()
+    vol.open_run(again.path)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -131,6 +132,8 @@ class Recorder:
         self._group = None
         self._flusher: threading.Thread | None = None
         self._flush_error: BaseException | None = None
+        self._warning: str | None = None
+        self._dims: dict[str, Any] = {}
         self._closed = False
         self.updates = 0  # updates buffered or written (update 0 included once created)
         self._rows: list[list] = []
@@ -217,11 +220,40 @@ class Recorder:
                                                  fixed={"probe_state": probe})
             meta["decision_records"] = {"store": "decisions.zarr", "probe": "probe_state",
                                         "every": 1, "records": list(records), "grid": grid_meta}
+        self._check(meta, stores)
         self._group = RunGroupWriter.create(self.path.parent, [self.path.name], [meta], stores,
                                             force=True, checkpoint_every=self.every)
+        arrays = self._group.runs[0].meta["stores"]["checkpoints.zarr"]["arrays"]
+        self._dims = {n: arrays[n]["dims"][1:] for n in arrays}
         with self.nets.with_state(self._initial_state):
             self._buffer_update(step=0, episode=0, initial=self._initial_arrays)
         self._initial_state = self._initial_arrays = None
+
+    def _check(self, meta: dict[str, Any], stores: Mapping[str, Any]) -> None:
+        """Check what the run declares as :class:`~agents.core.store.RunWriter` checks it
+        (run.json's format, then :func:`agents.core.declaration.check_declaration` with the
+        declared shapes), so a recorded run is never one that ``open_run`` refuses; a refusal
+        is one :class:`~agents.core.declaration.DeclarationError` line, and the lock is let
+        go (the recorder is closed)."""
+        from agents.core.declaration import DeclarationError, check_declaration
+        from agents.core.format import MetaError, check_meta
+        from agents.core.layout import empty_counts, stores_meta
+
+        written = {**meta, "stores": stores_meta(stores), "checkpoint_every": self.every,
+                   "status": "running", "complete_updates": 0, "counts": empty_counts(stores)}
+        shapes = {name: {**{a: spec.shape for a, spec in store.arrays.items()},
+                         **{a: np.shape(v) for a, v in store.fixed.items()}}
+                  for name, store in stores.items()}
+        try:
+            try:
+                check_meta(written, "run.json")
+            except MetaError as error:
+                raise DeclarationError(f"agents.record: {error}") from None
+            check_declaration(written, shapes)
+        except DeclarationError:
+            self._closed = True
+            self._lock.close()
+            raise
 
     @staticmethod
     def _chunk(specs: Mapping[str, Any]) -> int:
@@ -437,6 +469,8 @@ class Recorder:
             group = self._group
             rows, transitions, training, evaluations = batch
             for arrays, step, episode, replay, decisions in rows:
+                if arrays is not None:
+                    self._note_non_finite(arrays)
                 group.add_update(None if arrays is None else
                                  {k: v[None] for k, v in arrays.items()},
                                  step=step, episode=episode, replay=replay,
@@ -454,11 +488,34 @@ class Recorder:
         except BaseException as error:  # raised in the training's thread at the next join
             self._flush_error = error
 
+    def _note_non_finite(self, arrays: Mapping[str, np.ndarray]) -> None:
+        """As :class:`~agents.core.store.RunWriter` does: members whose weights hold a NaN or an
+        infinity are noted in run.json ``non_finite`` (the first such update, every such
+        member; the analysis gives them no vote) and warned about once (at the next join)."""
+        from agents.core.declaration import non_finite_members
+
+        bad = non_finite_members(arrays, self._dims, self.nets.members)
+        if not bad:
+            return
+        run = self._group.runs[0]
+        update = int(run.meta["counts"]["updates"] + self._group.pending_updates)
+        note = run.meta.get("non_finite") or {"update": update, "members": []}
+        run.meta["non_finite"] = {"update": int(note["update"]),
+                                  "members": sorted({*note["members"], *bad})}
+        if not note["members"]:
+            self._warning = (f"{self.path}: update {update}: the weights of member(s) "
+                             f"{', '.join(map(str, bad))} are not finite (NaN or inf); they "
+                             "are kept as given and noted in run.json non_finite, and the "
+                             "analysis gives a member without finite Q no vote")
+
     def _join(self) -> None:
         """Wait for the flush in progress; raise its error, if it had one (one line)."""
         if self._flusher is not None:
             self._flusher.join()
             self._flusher = None
+        if self._warning is not None:
+            warning, self._warning = self._warning, None
+            warnings.warn(warning, RuntimeWarning, stacklevel=3)
         if self._flush_error is not None:
             error, self._flush_error = self._flush_error, None
             raise ValueError(f"writing {self.path} failed: {type(error).__name__}: "
