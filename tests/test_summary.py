@@ -115,3 +115,20 @@ def test_the_steps_reported_follow_the_runs(tmp_path):
     assert "solved by 1e+03" in header and "solved by 2e+03" in header
     assert "mean return, last 400" in header
     assert summarize(tmp_path / "mine")[0].solved_by == dict.fromkeys(PAPER_BY, 0.0)  # given
+
+
+def test_volatility_summary_follows_the_runs_unless_told(tmp_path, capsys):
+    # the command line's defaults are the runs' own, as summarize(root, None, None) gives
+    run = write_run(tmp_path / "mine", 1, 0, [0, 100, 200, 500, 500], every=400)
+    meta = json.loads((run / "run.json").read_text())
+    meta["task"] = "gym-discrete"
+    (run / "run.json").write_text(json.dumps(meta))
+    assert main(["summary", str(tmp_path / "mine")]) == 0
+    header = capsys.readouterr().out.splitlines()[0]
+    assert "solved by 1e+03" in header and "mean return, last 400" in header
+    assert main(["summary", str(tmp_path / "mine"), "--by", "800", "--final-window", "800"]) == 0
+    header = capsys.readouterr().out.splitlines()[0]
+    assert "solved by 8e+02" in header and "mean return, last 800" in header
+    write_run(tmp_path / "paper", 1, 0, [0, 1900, 1950], every=50_000)
+    assert main(["summary", str(tmp_path / "paper")]) == 0
+    assert "mean return, last 5e4" in capsys.readouterr().out

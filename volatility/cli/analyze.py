@@ -106,10 +106,12 @@ def print_analysis(analysis: Any) -> None:
 
     ds = analysis.ds
     print(printable(f"wrote {analysis.out}: {', '.join(analysis.files)}"))
-    print(printable(summary_line(ds, analysis.kind, analysis.small, analysis.large)))
+    print(printable(summary_line(ds, analysis.kind, analysis.small, analysis.large,
+                                 analysis.numbered)))
     print(printable(format_summary(ds, analysis.kind), lines=True))
+    drawn = "Figure 2" if analysis.numbered else "runs drawn"
     for size, seeds in analysis.chosen.items() if PAGES[analysis.kind].seeds else ():
-        print(f"Figure 2: N_e = {size} seeds {', '.join(map(str, seeds))} (drawn with "
+        print(f"{drawn}: N_e = {size} seeds {', '.join(map(str, seeds))} (drawn with "
               "default_rng(2019))")
     _print_notes(analysis.notes)
 

@@ -17,12 +17,12 @@ def _summary(args: argparse.Namespace) -> int:
     from volatility.data.records import RunError, Skipped, printable
     from volatility.stats.summary import NoMatchingSeeds, format_table, summarize
 
-    if args.final_window < 1:
+    if args.final_window is not None and args.final_window < 1:
         raise UsageError(f"--final-window must be at least 1 training step, got "
                          f"{args.final_window}")
     if args.until is not None and args.until < 0:
         raise UsageError(f"--until must be a training step >= 0, got {args.until}")
-    if min(args.by) < 0:
+    if args.by is not None and min(args.by) < 0:
         raise UsageError(f"--by takes training steps >= 0, got {min(args.by)}")
     from volatility.cli.flags import parse_seeds
 
@@ -30,8 +30,8 @@ def _summary(args: argparse.Namespace) -> int:
     skipped: list[Skipped] = []
     notes: list[str] = []  # diverged runs
     try:
-        groups = summarize(Path(args.runs), tuple(args.by), args.final_window, seeds, args.until,
-                           skipped, notes)
+        groups = summarize(Path(args.runs), args.by and tuple(args.by), args.final_window, seeds,
+                           args.until, skipped, notes)
     except NoMatchingSeeds as error:
         raise UsageError(f"--seeds: {error}") from None
     except RunError as error:
@@ -87,10 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
         "catastrophic-forgetting events (evaluations below half the threshold after solving).",
     )
     summary.add_argument("runs", help="a run directory or a folder of runs")
-    summary.add_argument("--by", type=int, nargs="+", default=[170_000, 300_000], metavar="STEP",
-                         help="report the fraction solved by these steps (default 170000 300000)")
-    summary.add_argument("--final-window", type=int, default=50_000,
-                         help="steps at the end over which the mean return is taken (50000)")
+    summary.add_argument("--by", type=int, nargs="+", default=None, metavar="STEP",
+                         help="report the fraction solved by these steps (default: the paper's "
+                         "170000 300000 for its tasks, else half and all of the shortest run)")
+    summary.add_argument("--final-window", type=int, default=None,
+                         help="steps at the end over which the mean return is taken (default: "
+                         "the paper's 50000 for its tasks, else the shortest run's last fifth)")
     summary.add_argument("--seeds", nargs="+", default=None, metavar="S",
                          help="only these seeds (a range 0-3 or a list 0,1,2)")
     summary.add_argument("--until", type=int, default=None, metavar="STEP",

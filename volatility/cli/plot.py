@@ -122,13 +122,15 @@ def run_plot(args: argparse.Namespace) -> int:
     width = max(len(name) for name in drawn.files)
     for name in drawn.files:
         print(printable(f"  {name.ljust(width)}  {drawn.captions[name]}"))
-    runs_figure = "Figure 2" if "fig2" in " ".join(drawn.files) else "runs drawn"
+    runs_figure = ("Figure 2" if drawn.numbered and "fig2" in " ".join(drawn.files)
+                   else "runs drawn")
     for size, seeds in drawn.chosen.items():
         print(f"{runs_figure}: N_e = {size} seeds {', '.join(map(str, seeds))} "
               f"(drawn with default_rng({args.choice_seed}))")
     for size, solutions in drawn.solutions.items():
         shown = ", ".join(f"{run} episode {episode}" for run, episode in solutions) or "none"
-        print(printable(f"Figure 5: N_e = {size} solutions {shown} (after episode "
+        print(printable(f"{'Figure 5' if drawn.numbered else 'solution efficiency'}: "
+                        f"N_e = {size} solutions {shown} (after episode "
                         f"{args.solutions_after}, drawn with default_rng({args.choice_seed}))"))
     print(printable(drawn.table, lines=True))
     if drawn.notes:

@@ -77,6 +77,8 @@ class TrainingFigures:
     notes: list[str] = field(default_factory=list)
     solutions: dict[int, list[tuple[str, int]]] = field(default_factory=dict)
     """Figure 5 (DDPG runs): ensemble size -> the solutions drawn, (run, episode)."""
+    numbered: bool = True
+    """Whether the figures carry the paper's numbers (runs of the paper's tasks)."""
 
     @property
     def files(self) -> list[str]:
@@ -164,7 +166,7 @@ def draw_step_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n: i
     notes = _training_notes(curves, sizes)
     if not numbered:
         notes = [note.replace("Figure 2", "the runs-drawn figure") for note in notes]
-    drawn = TrainingFigures(figures, texts, captions, chosen, table, notes)
+    drawn = TrainingFigures(figures, texts, captions, chosen, table, notes, numbered=numbered)
     return paper_names(drawn, task, fmt) if numbered else drawn
 
 
@@ -269,7 +271,7 @@ def draw_episode_figures(runs: Any, fmt: str = "png", choice_seed: int = 2019, n
                for k, v in figures.items()}
     base_notes = [note.replace("Figure 2", "the runs-drawn figure") for note in base.notes]
     return TrainingFigures(figures, dict(base.texts), captions, dict(base.chosen), base.table,
-                           base_notes + notes, chosen_solutions)
+                           base_notes + notes, chosen_solutions, numbered=numbered)
 
 
 @dataclass(frozen=True)
