@@ -10,7 +10,10 @@ convolutional trunk) per update, :meth:`~volatility.data.models.DecisionModel.up
 the weights as stored (:func:`update_decisions_at`), the states of all frames' slices in one
 batch whose frames are rendered once (:meth:`volatility.data.models.cnn.ConvNetSpec.keep_frames`,
 up to :data:`RENDER_BYTES`); else per network (:func:`ensemble_decisions_at`). Both give the same
-decisions (``tests/test_pixel_slices.py``)::
+decisions (``tests/test_pixel_slices.py``). A member whose Q at a cell is not finite (a diverged
+member) casts no vote there, as in :func:`volatility.stats.metrics.ensemble_decision`; a cell
+where no member is finite has no decision (:data:`NO_DECISION`), which differs from every
+decision, itself included, as metrics' NaN decision does in its change counts::
 
     maps = vol.slice_change_fraction(run, states)    # (frame, theta_dot, theta)
 """
@@ -36,10 +39,12 @@ from volatility.data.windows import (
     window_spec,
     with_weights,
 )
+from volatility.stats.metrics import ensemble_decision
 
 __all__ = ["slice_change_fraction", "slice_change_counts", "ensemble_decisions_at",
            "update_decisions_at", "slice_grid", "reading", "read_steps", "numba_threads",
-           "SLICE_GRID", "READ_FAILURES", "RENDER_BYTES"]
+           "crowd_decisions", "count_changes", "SLICE_GRID", "READ_FAILURES", "RENDER_BYTES",
+           "NO_DECISION", "NO_PREVIOUS"]
 
 SLICE_GRID = "theta=-pi:pi:32,theta_dot=-10:10:32"
 """The default slice of a movie that follows the agent: every frame is a new slice, so every
@@ -52,6 +57,13 @@ RENDER_BYTES = 512 << 20
 to this they are rendered once for the whole window (a 120-frame movie of 32 x 32 slices of
 two 64 x 24 frames: 377 MiB); beyond it the slices go in groups of frames, each rendered again
 for every chunk of updates (rendering costs a few percent of the evaluation)."""
+
+NO_DECISION = -2
+"""The decision index of a cell where no member's Q is finite (no member votes): it differs
+from every decision, itself included (metrics' NaN decision, compared in
+:func:`volatility.stats.metrics.decision_changes`)."""
+NO_PREVIOUS = -1
+"""The ``previous`` decision index before the first update (nothing to compare with)."""
 
 RunLike = Run | str | os.PathLike
 
@@ -99,7 +111,7 @@ def ensemble_decisions_at(run: Run, params: Sequence[torch.Tensor], states: torc
     flat = [p.reshape(c * members, *p.shape[2:]) for p in params]
     q = run.decision_model.values(flat, states)  # [c*M, A, P]
     q = q.view(c, members, q.shape[-2], q.shape[-1]).permute(0, 3, 1, 2)  # [c, P, M, A]
-    return vote(q).numpy()
+    return crowd_decisions(q)
 
 
 def update_decisions_at(run: Run, params: Sequence[torch.Tensor], states: torch.Tensor
@@ -109,7 +121,33 @@ def update_decisions_at(run: Run, params: Sequence[torch.Tensor], states: torch.
     model's :meth:`~volatility.data.models.DecisionModel.update_values`: a ``cnn`` runs its
     trunk once per update. The same decisions."""
     q = run.decision_model.update_values(params, states)  # [c, M, A, P]
-    return vote(q.permute(0, 3, 1, 2)).numpy()
+    return crowd_decisions(q.permute(0, 3, 1, 2))
+
+
+def crowd_decisions(q: torch.Tensor) -> np.ndarray:
+    """The ensemble decision indices of Q-values ``[..., member, action]``: the training vote
+    (:func:`agents.algorithms.crowdq.vote`, the same bits where every member is finite); at a
+    cell where a member's Q is not finite, :func:`volatility.stats.metrics.ensemble_decision`'s
+    rule (that member casts no vote; :data:`NO_DECISION` where no member is finite)."""
+    decisions = vote(q).numpy()
+    finite = torch.isfinite(q).all(-1)  # [..., member]: the members that vote
+    cells = ~finite.all(-1)
+    if bool(cells.any()):
+        where = cells.numpy()
+        chosen = ensemble_decision(xr.DataArray(q[cells].numpy(),
+                                                dims=("cell", "member", "action"))).values
+        decisions[where] = np.where(np.isnan(chosen), NO_DECISION,
+                                    np.nan_to_num(chosen)).astype(decisions.dtype)
+    return decisions
+
+
+def count_changes(previous: np.ndarray, decisions: np.ndarray, counts: np.ndarray) -> None:
+    """Add the cells whose decision ``decisions`` differs from ``previous`` to ``counts`` and
+    keep ``decisions`` in ``previous`` (in place): no count against :data:`NO_PREVIOUS`; a
+    :data:`NO_DECISION` on either side is a change (NaN differs from everything)."""
+    counts += (previous != NO_PREVIOUS) & ((previous != decisions)
+                                           | (decisions == NO_DECISION))
+    previous[:] = decisions
 
 
 def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
@@ -190,7 +228,7 @@ def slice_change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np
     per_update = 4 * members * max(frames * hidden, n_actions * frames * n2 * n1 * (not fast))
     chunk = max(1, min(50, CHUNK_BYTES // max(1, per_update)))
     counts = np.zeros((frames, n2, n1), dtype=np.int32)
-    previous = np.full((frames, n2, n1), -1, dtype=np.int8)
+    previous = np.full((frames, n2, n1), NO_PREVIOUS, dtype=np.int8)
     flat_states = torch.empty(0)
     if not fast:  # every frame's slice: the grid's states with the frame's fixed values
         slices = np.repeat(grid.states()[None], frames, axis=0)
@@ -216,8 +254,7 @@ def slice_change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np
                 decisions = (parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
                              ).reshape(-1, frames, n2, n1).astype(np.int8)
                 for d in decisions:
-                    counts += (previous >= 0) & (previous != d)
-                    previous[:] = d
+                    count_changes(previous, d, counts)
             bar.update(len(params[0]))
     bar.close()
     return counts

@@ -10,6 +10,14 @@ per-frame vectors, the hidden units, each member's greedy action, the ensemble v
 :func:`agents.algorithms.crowdq.vote` and the comparison with the previous update, without
 materialising any Q-value array.
 
+A member whose Q at a cell is not finite (NaN or inf: a diverged member) casts no vote there and
+is left out of the tie's mean, the rule of :func:`volatility.stats.metrics.ensemble_decision`; a
+cell where no member is finite has no decision (:data:`NO_DECISION`, a change against every
+decision, itself included, as a NaN decision is in metrics' change counts). The loops are
+compiled with every fast-math flag but ``nnan`` and ``ninf`` (:data:`FASTMATH`), so that a NaN
+stays a NaN and the finiteness test is kept; the flags left out do not change the arithmetic of
+finite values (the same bits as with all of them).
+
 ``tanh`` is a rational approximation that the compiler can vectorise (numba's ``math.tanh`` is
 a scalar library call): ``x P(x^2) / Q(x^2)`` with ``x`` clipped to [-9, 9], fitted (minimax,
 Lawson iterations) for this module. In float32 its largest error is 3.5e-7 against 5.5e-8 for
@@ -21,6 +29,7 @@ The machine code is cached beside this file like the simulator's (``agents.tasks
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numba
@@ -28,7 +37,16 @@ import numpy as np
 
 from agents.core.nets import ACTIVATIONS as _ACTIVATION_TABLE
 
-__all__ = ["slice_decision_changes", "KERNEL_CODES", "tanh_approx"]
+__all__ = ["slice_decision_changes", "KERNEL_CODES", "tanh_approx", "NO_DECISION",
+           "NO_PREVIOUS", "FASTMATH"]
+
+NO_DECISION = -2
+"""The decision index of a cell where no member's Q is finite
+(:data:`volatility.stats.slices.NO_DECISION`)."""
+NO_PREVIOUS = -1
+"""The ``previous`` index before the first update: nothing to compare with."""
+FASTMATH = frozenset({"nsz", "arcp", "contract", "afn", "reassoc"})
+"""LLVM's fast-math flags but ``nnan`` and ``ninf``: with those, a NaN test folds to false."""
 
 _BRANCHES = {"identity": 0, "tanh": 1, "relu": 2}
 """The kernel's activation branches (integer codes inside the compiled loop)."""
@@ -55,7 +73,7 @@ def _jit(**options):
     return wrap
 
 
-@_jit(fastmath=True, inline="always")
+@_jit(fastmath=set(FASTMATH), inline="always")
 def _tanh(x):
     x = min(max(x, np.float32(-_LIMIT)), np.float32(_LIMIT))
     z = x * x
@@ -66,7 +84,7 @@ def _tanh(x):
     return x * p / q
 
 
-@_jit(fastmath=True)
+@_jit(fastmath=set(FASTMATH))
 def _tanh_array(x):
     out = np.empty_like(x)
     for i in range(x.size):
@@ -80,7 +98,7 @@ def tanh_approx(x: np.ndarray) -> np.ndarray:
     return _tanh_array(flat).reshape(np.shape(x))
 
 
-@_jit(parallel=True, fastmath=True)
+@_jit(parallel=True, fastmath=set(FASTMATH))
 def _changes(frame_part, row_part, action_part, column_part, w_out, b_out, activation,
              previous, counts):
     n_updates, members, frames, hidden = frame_part.shape
@@ -112,8 +130,15 @@ def _changes(frame_part, row_part, action_part, column_part, w_out, b_out, activ
                         else:
                             for i in range(columns):
                                 q[a, i] += w * (pre + column_part[u, m, j, i])
-                # Each member votes for its greedy action (ties to the lowest index) ...
+                # Each member votes for its greedy action (ties to the lowest index), where
+                # its Q-values are finite (else it casts no vote and is left out of the mean) ...
                 for i in range(columns):
+                    finite = True
+                    for a in range(n_actions):
+                        if not math.isfinite(q[a, i]):
+                            finite = False
+                    if not finite:
+                        continue
                     best = 0
                     for a in range(1, n_actions):
                         if q[a, i] > q[best, i]:
@@ -138,15 +163,20 @@ def _changes(frame_part, row_part, action_part, column_part, w_out, b_out, activ
                             break
                     if decided:
                         break
-            # ... the most votes win; a tie goes to the higher mean Q, then the lower index.
+            # ... the most votes win; a tie goes to the higher mean Q, then the lower index;
+            # no vote at all, no decision (a change against anything).
             for i in range(columns):
                 best = 0
+                cast = votes[0, i]
                 for a in range(1, n_actions):
+                    cast += votes[a, i]
                     if votes[a, i] > votes[best, i] or (votes[a, i] == votes[best, i]
                                                         and q_sum[a, i] > q_sum[best, i]):
                         best = a
+                if cast == 0:
+                    best = NO_DECISION
                 before = previous[f, k, i]
-                if before >= 0 and before != best:
+                if before != NO_PREVIOUS and (before != best or best == NO_DECISION):
                     counts[f, k, i] += 1
                 previous[f, k, i] = best
 
@@ -161,8 +191,9 @@ def slice_decision_changes(frame_part: np.ndarray, row_part: np.ndarray, action_
     + column_part[u, m, :, i]`` (vectors over the hidden units: the bias and the fixed state
     variables, the vertical axis, the action and the horizontal axis); ``w_out [U, M, H]`` and
     ``b_out [U, M]`` are the output layer. ``previous [F, n2, n1]`` (int8) holds the decision
-    index of the update before the chunk (``-1`` for none) and is left holding the chunk's last;
-    ``counts [F, n2, n1]`` (int32) is incremented where consecutive decisions differ.
+    index of the update before the chunk (:data:`NO_PREVIOUS` for none) and is left holding the
+    chunk's last (:data:`NO_DECISION` where no member's Q is finite); ``counts [F, n2, n1]``
+    (int32) is incremented where consecutive decisions differ (a :data:`NO_DECISION` always).
     """
     f32 = [np.ascontiguousarray(a, dtype=np.float32)
            for a in (frame_part, row_part, action_part, column_part, w_out, b_out)]
