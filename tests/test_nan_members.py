@@ -150,3 +150,53 @@ def test_slice_maps_kernel_and_general_path_follow_metrics_with_nan_members(nan_
     # ... and the single member's NaN update has no decision anywhere: both of its pairs change.
     pairs = single.complete_updates - 1
     assert (np.round(after * pairs) >= 2).all() and not np.array_equal(before, after)
+
+
+# --- the final Q surface of a run measured from its records: where it comes from -----------
+
+
+def _recorded_run(out, weights):
+    """A small CartPole run of two GELU networks through ``agents.record`` (``weights``:
+    "records": the ``recorded`` decision model; "every": plain MLPs as ``mlp`` weights)."""
+    import gymnasium as gym
+    from torch import nn
+
+    import agents
+
+    env = gym.make("CartPole-v1")
+    torch.manual_seed(3)
+    activation = nn.GELU if weights == "records" else nn.ReLU
+    nets = [nn.Sequential(nn.Linear(4, 8), activation(), nn.Linear(8, 2)) for _ in range(2)]
+    opt = torch.optim.SGD([p for n in nets for p in n.parameters()], lr=0.1)
+    rng = np.random.default_rng(0)
+    with agents.record(out, env, q=nets, weights=weights, probe_points=5,
+                       checkpoint_every=2) as rec:
+        s, _ = env.reset(seed=0)
+        for update in range(1, 5):
+            for _ in range(4):
+                a = int(rng.integers(2))
+                s2, r, terminated, truncated, _ = env.step(a)
+                rec.transition(s, a, r, s2, terminated)
+                s = env.reset(seed=update)[0] if terminated or truncated else s2
+            x = torch.as_tensor(np.asarray(s, np.float32))[None]
+            loss = sum(n(x).square().sum() for n in nets)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            rec.update(step=4 * update, episode=update)
+    return vol.open_run(rec.path)
+
+
+def test_the_final_q_note_of_a_recorded_model_says_it_comes_from_its_table(tmp_path):
+    from volatility.stats.discrete import analyze_run, final_source
+
+    run = _recorded_run(tmp_path / "records", "records")
+    assert run.decision_model.kind == "recorded"
+    measured = analyze_run(run, window="all", min_step=0, threads=1)
+    note = next(n for n in measured.notes if "final Q surface" in n)
+    assert "evaluated from its weights" not in note
+    assert "own module recorded" in note and "'recorded' decision model's table" in note
+    # A run of weights (the mlp kind) still says its final Q is evaluated from them.
+    run = _recorded_run(tmp_path / "weights", "every")
+    assert run.decision_model.kind == "mlp"
+    assert final_source(run) == "evaluated from its weights"

@@ -39,7 +39,8 @@ from volatility.stats.metrics import (
 )
 from volatility.stats.qvalues import chunk_updates, grid_coords, iter_q_values
 
-__all__ = ["DiscreteMeasures", "DiscreteRecordMeasures", "from_records", "records_grid_problem",
+__all__ = ["DiscreteMeasures", "DiscreteRecordMeasures", "from_records", "final_source",
+           "records_grid_problem",
            "WindowPlan", "plan_window", "analyze_run", "measure_plan", "sparse_weights_note",
            "check_comparable", "DiscreteAnalysis"]
 
@@ -150,12 +151,21 @@ def from_records(run: Run, index: np.ndarray, grid: StateGrid,
     self.notes = [f"{printable(run.name)}: decision changes, majority size and churn over "
                   f"all {n} updates of the window from its decision records on its probe "
                   f"grid (the learner's recorded vote); the final Q surface is update "
-                  f"{last}'s (step {int(run.steps[last])}), {where}, evaluated from its "
-                  "weights"]
+                  f"{last}'s (step {int(run.steps[last])}), {where}, {final_source(run)}"]
     if not np.isfinite(self.q_final.values).all():
         self.notes.append(f"{printable(run.name)}: Q is not finite (NaN or inf) on the grid "
                           f"at update {last}, the final Q surface")
     return self
+
+
+def final_source(run: Run) -> str:
+    """Where the final Q surface of a run measured from its records comes from: the Q table
+    its own module recorded (the ``recorded`` decision model, no weights evaluated), or the
+    evaluation of its weights."""
+    if run.decision_model.kind == "recorded":
+        return ("the Q-values the agent's own module recorded at its grid's states (its "
+                "'recorded' decision model's table, kept with its checkpoints)")
+    return "evaluated from its weights"
 
 
 def records_grid_problem(run: Run, grid: StateGrid, index: np.ndarray | None = None
