@@ -293,18 +293,29 @@ class QModules(_Modules):
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The mlp kind's arrays now: ``w<i> [M, fan_in, fan_out]``, ``b<i> [M, fan_out]``
-        (new arrays, stacked from views of the parameters made again only when a parameter's
-        storage moved: the optimiser updates them in place)."""
-        where = tuple(p.data_ptr() for m in self.all for p in m.parameters())
+        (new arrays, views of one buffer, copied from views of the parameters made again only
+        when a parameter's storage moved: the optimiser updates them in place)."""
+        if getattr(self, "_parameters", None) is None:  # walking the modules costs 80 us
+            self._parameters = [p for linears in self.linears for x in linears
+                                for p in (x.weight, x.bias) if p is not None]
+        where = tuple(p.data_ptr() for p in self._parameters)
         if (where != getattr(self, "_where", None) or self.device.type != "cpu"
                 or self.dtype != torch.float32):  # else numpy() gives copies, not views
             self._views = [_weights(linears, copy=False) for linears in self.linears]
             self._where = where
-        per_member = self._views
-        out = {}
-        for i in range(len(per_member[0])):
-            out[f"w{i}"] = np.stack([m[i][0] for m in per_member])
-            out[f"b{i}"] = np.stack([m[i][1] for m in per_member])
+            shapes = [(f"{k}{i}", (self.members, *pair[j].shape))
+                      for i, pair in enumerate(self._views[0]) for j, k in enumerate("wb")]
+            sizes = [int(np.prod(shape)) for _, shape in shapes]
+            ends = np.cumsum(sizes).tolist()
+            self._layout = [(name, shape, end - size, end)
+                            for (name, shape), size, end in zip(shapes, sizes, ends)]
+        flat = np.empty(self._layout[-1][3], np.float32)
+        out = {name: flat[start:end].reshape(shape)  # one allocation; each member copied once
+               for name, shape, start, end in self._layout}
+        for m, layers in enumerate(self._views):
+            for i, (w, b) in enumerate(layers):
+                out[f"w{i}"][m] = w
+                out[f"b{i}"][m] = b
         return out
 
     def decision_model(self, state_names: Sequence[str], module_meta: dict[str, Any]
