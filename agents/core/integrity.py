@@ -29,13 +29,11 @@ from typing import Any, TypeVar
 
 import zarr
 
-from agents.core.declaration import DeclarationError, check_declaration
 from agents.core.format import FORMAT, FORMAT_VERSION, MetaError, check_meta, upgrade_meta
 from agents.core.layout import fixed_names, row_dim
-from agents.core.rundir import RunStoreError
 
-__all__ = ["Damage", "check_run", "check_store", "check_meta", "check_declared_arrays",
-           "DeclaredMistake", "MetaError", "FORMAT", "FORMAT_VERSION", "REPLAY_ARRAYS"]
+__all__ = ["Damage", "check_run", "check_store", "check_meta", "MetaError", "FORMAT",
+           "FORMAT_VERSION", "REPLAY_ARRAYS"]
 
 REPLAY_ARRAYS = ("state", "action", "reward", "next_state")
 """The arrays every replay.zarr holds."""
@@ -57,13 +55,6 @@ class Damage:
 
     def __str__(self) -> str:
         return f"{self.path}: {self.problem}"
-
-
-class DeclaredMistake(RunStoreError):
-    """run.json disagrees with the run's own arrays (a member count that is not
-    ``ensemble_size``, a weight of another shape than its layers): a declaration mistake in the
-    words of :func:`agents.core.declaration.check_declaration`, never called damage (the fix is
-    in run.json or its writer, not a copy of the files)."""
 
 
 def counted(counts: dict[str, Any], key: str) -> int | None:
@@ -304,15 +295,12 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
     four replay arrays, ``step`` and (with decision records) ``update`` and ``greedy`` (box
     actions: ``action`` and ``critic_q``) exist.
     Empty when the run is whole up to its counts. ``decode=False`` is the quick form (files and
-    shapes only, no chunk is read). First the declarations against the arrays as stored
-    (:func:`check_declared_arrays`): a run.json that disagrees with its own arrays is a
-    :class:`DeclaredMistake`, raised, not damage (``train --resume`` says so in its words).
+    shapes only, no chunk is read).
     """
     run_dir = Path(run_dir)
     linked = _links(run_dir, [*store_layout(meta)[0], *(file for file, _, _ in RECORDS)])
     if linked:  # reading would follow it out of the run folder, a resume write through it
         return linked
-    check_declared_arrays(run_dir, meta)
 
     def check_one(name: str, dim: str, count: int, **options: Any) -> list[Damage]:
         return check_store(run_dir / name, dim, count, **options)
@@ -354,40 +342,3 @@ def check_layout(run: RunPath, meta: dict[str, Any], *, decode: bool, store_chec
                               fixed=tuple(fixed_names(store)))
     damage += check_records(run, counts, decode, size=size, head=head)
     return damage
-
-
-def _stored_shapes(run_dir: Path, meta: dict[str, Any]) -> dict[str, dict[str, tuple]]:
-    """The shapes of the arrays ``meta`` declares, as stored (a row array's after its row dim,
-    a fixed array's whole: :data:`agents.core.declaration.Shapes`); what cannot be opened is
-    left out (the damage check names it)."""
-    out: dict[str, dict[str, tuple]] = {}
-    for store, entry in (upgrade_meta(meta).get("stores") or {}).items():
-        if not isinstance(entry, dict) or not isinstance(entry.get("arrays"), dict) \
-                or not (run_dir / store).is_dir():
-            continue
-        try:
-            group = _open_group(run_dir / store)
-        except Exception:  # unreadable metadata is damage, named by the damage check
-            continue
-        rows, shapes = row_dim(entry), {}
-        for name, spec in entry["arrays"].items():
-            try:
-                shape = tuple(int(n) for n in group[name].shape)
-            except Exception:  # as above
-                continue
-            dims = spec.get("dims") if isinstance(spec, dict) else None
-            along = isinstance(dims, list) and dims[:1] == [rows] and len(shape) == len(dims)
-            shapes[name] = shape[1:] if along else shape
-        out[store] = shapes
-    return out
-
-
-def check_declared_arrays(run_dir: Path, meta: dict[str, Any]) -> None:
-    """Raise :class:`DeclaredMistake` (one line: the run, then the declaration checker's words)
-    where ``meta``'s declarations disagree with each other or with the run's arrays as stored
-    (:func:`agents.core.declaration.check_declaration`, as the writer and the readers check
-    them)."""
-    try:
-        check_declaration(upgrade_meta(meta), _stored_shapes(Path(run_dir), meta))
-    except DeclarationError as error:
-        raise DeclaredMistake(f"{run_dir}: {error}") from None
