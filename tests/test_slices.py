@@ -41,3 +41,47 @@ def test_the_solved_window_of_a_short_run_opens_with_a_lower_min_step(single):
         vol.slice_change_fraction(single, np.zeros((1, 4)), GRID, "solved")
     maps = vol.slice_change_fraction(single, np.zeros((1, 4)), GRID, "solved", min_step=0)
     assert maps.attrs["window_updates"] == len(vol.select_window(single, "solved", 0))
+
+
+def test_slices_of_an_angle_grid_keep_the_angle_and_hold_the_frame_elsewhere(tmp_path):
+    """An Acrobot ensemble recorded as mlp weights; a slice over (theta1, theta1_dot) sets
+    cos/sin theta1 from the axis and takes every other feature from the frame, so the maps are
+    the hand count of vote changes over those states (and the default grid is the task's)."""
+    import gymnasium as gym
+    import torch
+    from torch import nn
+
+    import agents
+    from agents.core.voting import vote
+
+    torch.manual_seed(0)
+    nets = [nn.Sequential(nn.Linear(6, 8), nn.ReLU(), nn.Linear(8, 3)) for _ in range(3)]
+    env = gym.make("Acrobot-v1")
+    rec = agents.record(tmp_path / "runs", env, q=nets)
+    s, _ = env.reset(seed=0)
+    for update in range(6):
+        for _ in range(4):
+            s2, r, term, trunc, _ = env.step(int(update % 3))
+            rec.transition(s, update % 3, r, s2, term)
+            s = s2
+        with torch.no_grad():  # a large random step: decisions change over the slice
+            for p in (p for n in nets for p in n.parameters()):
+                p.add_(torch.randn_like(p) * 0.3)
+        rec.update(step=4 * (update + 1))
+    rec.close()
+    run = vol.open_run(rec.path)
+    frames = np.array([[0.6, 0.8, -0.28, 0.96, 0.5, -1.0], [1.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+    maps = vol.slice_change_fraction(run, frames, "theta1=-pi:pi:9,theta1_dot=-4:4:5", "all")
+    grid = vol.StateGrid.parse("theta1=-pi:pi:9,theta1_dot=-4:4:5", None, run.state_variables,
+                               task=run.task_spec)
+    for k, frame in enumerate(frames):
+        states = grid.states()
+        states[..., [2, 3, 5]] = frame[[2, 3, 5]]  # cos/sin theta2 and theta2_dot: the frame's
+        flat = torch.tensor(states.reshape(-1, 6), dtype=torch.float32)
+        decisions = [vote(run.network(u)(flat).movedim(0, -2)).numpy()
+                     for u in range(run.complete_updates)]
+        changes = sum((a != b) for a, b in zip(decisions, decisions[1:]))
+        np.testing.assert_array_equal(maps.values[k].ravel(), changes / (len(decisions) - 1))
+    assert maps.values.std() > 0  # the angle varies across the slice
+    default = vol.slice_change_fraction(run, frames[:1], None, "all")
+    assert default.dims[1:] == ("theta1_dot", "theta1") and default.shape[1:] == (32, 32)

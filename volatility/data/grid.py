@@ -285,6 +285,12 @@ class StateGrid:
         return out
 
     @property
+    def linear(self) -> bool:
+        """Whether every axis is a state variable itself (no angle axis): the grid's states are
+        then affine in its coordinates, as the fused grid and slice kernels assume."""
+        return not any(name in self.angles for name in self.names)
+
+    @property
     def varied(self) -> tuple[str, ...]:
         """The state variables the axes set, in state order (an angle's cosine and sine)."""
         on_axes = set(self._variables(self.axes))

@@ -193,10 +193,11 @@ def chunk_updates(per_update_bytes: int, chunk: int | None, run: Run | None = No
 # --- the kernels ------------------------------------------------------------------------------
 
 
-def uses_fast_grid(run: Run) -> bool:
+def uses_fast_grid(run: Run, grid: StateGrid | None = None) -> bool:
     """Whether the run's decision model offers the fast path over grids (the swing-up MLP's
-    outer sum, :meth:`volatility.data.models.mlp.NetworkSpec.grid_values`)."""
-    return bool(run.decision_model.fast_grid)
+    outer sum, :meth:`volatility.data.models.mlp.NetworkSpec.grid_values`) and ``grid`` (when
+    given) is one it takes: no angle axis (:attr:`StateGrid.linear`)."""
+    return bool(run.decision_model.fast_grid) and (grid is None or grid.linear)
 
 
 @contextmanager
@@ -266,7 +267,7 @@ def model_chunks(run: Run, index: np.ndarray, size: int, states: np.ndarray | No
         states = grid.states().reshape(-1, len(run.state_variables))
     model = run.decision_model
     members = run.ensemble_size
-    fast = (grid is not None and evaluate == "update_values" and uses_fast_grid(run)
+    fast = (grid is not None and evaluate == "update_values" and uses_fast_grid(run, grid)
             and device.type == "cpu")
     # float32, as the probe states of decision records are stored (a cnn renders from these)
     states = torch.tensor(np.asarray(states), dtype=torch.float32, device=device)

@@ -99,7 +99,13 @@ def slice_grid(run: Run, grid: StateGrid | str | None, default: str) -> StateGri
     if isinstance(grid, StateGrid):
         grid.check(run.state_variables)
         return grid
-    return StateGrid.parse(grid or default, None, run.state_variables)
+    if not (grid and grid.strip()) and default == SLICE_GRID and not set(
+            StateGrid.parse(SLICE_GRID).names) <= set(run.state_variables):
+        base = StateGrid.for_run(run)  # another task: its own grid, as coarse as SLICE_GRID
+        n = StateGrid.parse(SLICE_GRID).shape[0]
+        return StateGrid.for_run(run, {k: (lo, hi, n) for k, (lo, hi, _) in base.axes.items()},
+                                 base.fixed)
+    return StateGrid.parse(grid or default, None, run.state_variables, task=run.task_spec)
 
 
 def ensemble_decisions_at(run: Run, params: Sequence[torch.Tensor], states: torch.Tensor
@@ -164,8 +170,9 @@ def slice_change_fraction(run: RunLike, states: np.ndarray | xr.Dataset,
             variable); the grid's two axes vary over the slice, every other variable takes
             the state's value.
         grid: the slice's two axes, a :class:`StateGrid` or a spec such as
-            ``theta=-pi:pi:32,theta_dot=-10:10:32`` (its fixed values are ignored);
-            default :data:`SLICE_GRID`.
+            ``theta=-pi:pi:32,theta_dot=-10:10:32`` (its fixed values are ignored; an axis
+            may be an angle of the task's ``coordinates``); default :data:`SLICE_GRID`, or for
+            a run without its variables its task's own grid at as many points per axis.
         window: the updates whose consecutive decisions are compared
             (:func:`volatility.select_window`).
         min_step: the ``solved`` window starts no earlier than this training step (the
@@ -218,13 +225,14 @@ def slice_change_counts(run: Run, grid: StateGrid, states: np.ndarray, index: np
     n2, n1 = grid.shape
     frames = len(states)
     members, n_actions = run.ensemble_size, len(run.actions)
-    fixed_names = [v for v in run.state_variables if v not in grid.names]
+    fixed_names = [v for v in run.state_variables if v not in grid.varied]
     fixed_cols = [run.state_variables.index(v) for v in fixed_names]
     if fast is None:
-        fast = bool(model.fast_slices)
-    elif fast and not model.fast_slices:
-        raise ValueError(f"{run.name}'s decision model has no fused slice kernel; use "
-                         "fast=None or False")
+        fast = bool(model.fast_slices) and grid.linear
+    elif fast and not (model.fast_slices and grid.linear):
+        raise ValueError(f"{run.name}'s decision model has no fused slice kernel"
+                         + ("" if model.fast_slices else " for a grid with an angle axis")
+                         + "; use fast=None or False")
     layers = getattr(model, "layers", None)
     hidden = layers[0][1] if layers else max(1, model.hidden_width())
     per_update = 4 * members * max(frames * hidden, n_actions * frames * n2 * n1 * (not fast))
