@@ -83,3 +83,21 @@ def test_an_interrupted_write_leaves_no_partial_file(single, tmp_path, monkeypat
         vol.movie(single, target, steps=2, window="all", grid=GRID, threads=1)
     assert target.read_bytes() == b"an older movie"
     assert list(tmp_path.iterdir()) == [target]
+
+
+def test_a_decisions_movie_draws_no_decision_grey_where_no_member_is_finite(single, tmp_path):
+    import shutil
+
+    import zarr
+
+    copy = shutil.copytree(single.path, tmp_path / "nan")
+    array = zarr.open_array(copy / "checkpoints.zarr" / "b1", mode="r+")
+    values = array[:]
+    values[2] = np.nan  # update 2: the only member's Q NaN everywhere
+    array[:] = values
+    run = vol.open_run(copy)
+    grid = vol.StateGrid.parse(GRID)
+    movie = swingup._DecisionMovie([run], grid, [np.arange(4)], None, 1, False)
+    maps = dict(next(movie._stream[0]) for _ in range(4))
+    assert (maps[2] == swingup.NO_DECISION_RGBA).all()  # grey, not the colour of an action
+    assert not (maps[1] == swingup.NO_DECISION_RGBA).all(axis=-1).any()

@@ -111,3 +111,29 @@ def test_the_rollout_is_the_agent_that_training_evaluated(crowd):
     np.testing.assert_array_equal(path["theta"].values[0], np.pi)  # the start state: hanging
     assert np.nansum(path["reward"].values) == last["return"]
     assert set(np.unique(path["action"].values[:-1])) <= {-1.0, 0.0, 1.0}
+
+
+def test_a_member_with_nan_weights_casts_no_vote_and_a_checkpoint_without_any_is_refused(
+        swingup, tmp_path):
+    import shutil
+
+    import zarr
+
+    def poisoned(name, members):
+        copy = shutil.copytree(swingup.path, tmp_path / name)
+        for array_name in ("w1", "b1"):
+            array = zarr.open_array(copy / "checkpoints.zarr" / array_name, mode="r+")
+            values = array[:]
+            values[-1, 0] *= -1  # member 0 turned round: its greedy action another one's
+            values[-1, members] = np.nan  # the last checkpoint: Q NaN everywhere for these
+            array[:] = values
+        return vol.open_run(copy)
+
+    episode = ro.rollout(poisoned("two", [1, 2]), steps=12)
+    q = episode["q"].values[:-1]  # [time, member, action]: members 1 and 2 NaN
+    assert np.isnan(q[:, 1:]).all() and np.isfinite(q[:, 0]).all()
+    # member 0 decides alone (not two NaN votes for the first action, as a raw vote counts)
+    np.testing.assert_array_equal(episode["action_index"].values[:-1], q[:, 0].argmax(-1))
+    assert (q[:, 0].argmax(-1) != vote(torch.as_tensor(q)).numpy()).any()
+    with pytest.raises(vol.RunError, match="no member of the checkpoint has a finite Q"):
+        ro.rollout(poisoned("all", [0, 1, 2]), steps=12)

@@ -33,17 +33,16 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
 import torch
 import xarray as xr
 
-from agents.core.voting import vote
 from volatility.data.records import RunError, printable, read_records
 from volatility.data.runs import Run, open_run
-from volatility.data.spaces import Box, Discrete
+from volatility.stats.deciders import DECIDERS, decider
 from volatility.stats.slices import read_steps, reading
 
 __all__ = ["rollout", "replay_frames", "trajectory", "driver", "decider", "task_of",
@@ -125,19 +124,16 @@ def _gym_task(run: Run, where: str):
                        "names no gymnasium environment (task.env_id), so it cannot be "
                        "simulated: write the gymnasium id of its environment as task.env_id "
                        "(docs/run-format.md) to roll it out")
-    kind = run.decision_space.kind
-    task_id = {"discrete": "gym-discrete", "box": "gym"}.get(kind)
-    if task_id is None:
-        raise RunError(f"{where}: no rollout acts with {kind} actions")
+    rule = DECIDERS.get(type(run.decision_space))
+    if rule is None:
+        raise RunError(f"{where}: no rollout acts with {run.decision_space.kind} actions")
     settings: dict[str, Any] = {"env_id": env_id, "kwargs": dict(view.settings.get("kwargs")
                                                                  or {})}
     steps = view.evaluation.get("steps")
     if isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1:
         settings["evaluation_steps"] = steps
-    task = agents.tasks.get(task_id, settings)
-    acts = (task.action_count == len(run.actions) if kind == "discrete"
-            else task.action_dim == len(run.action_space.get("low") or ()))
-    if not acts:
+    task = agents.tasks.get(rule.gym_task, settings)
+    if not rule.acts_in(task, run):
         raise RunError(f"{where}: gymnasium's {printable(env_id)} has other actions than the "
                        f"run's ({task.action_space}), so it cannot be simulated: write the id "
                        "of the environment the agent acted in as task.env_id")
@@ -204,107 +200,6 @@ def choose_evaluation(run: Run, evaluation: int | None = None,
         raise ValueError(f"evaluation {index}: {run.name} has {len(records)} evaluation "
                          f"records (0..{len(records) - 1}, or -1 for the last)")
     return index % len(records), records[index]
-
-
-# --- decisions, from the decision space -------------------------------------------------------
-
-
-class _Vote:
-    """A :class:`Discrete` run's decision: the vote of the members' greedy actions of ``net``
-    (``net(states) -> Q [member, ..., action]``) at states ``[n, S]`` (torch or NumPy)."""
-
-    strict = False
-    """An episode without a record whose weights are kept acts by the nearest kept
-    checkpoint, on a seed derived from the run's (SB3 recordings keep few)."""
-
-    def __init__(self, run: Run, net: Any):
-        self.net, self.values = net, np.asarray(run.actions, dtype=np.float64)
-        self.frames = getattr(net, "takes_frames", False)  # a cnn takes a pixel task's frames
-
-    def __call__(self, observed: Any) -> tuple[np.ndarray, np.ndarray]:
-        """``(action index [n], Q [member, n, action])``."""
-        if isinstance(observed, torch.Tensor) and not self.frames:
-            observed = observed.to(torch.float32)
-        q = self.net(observed)
-        return vote(torch.as_tensor(q).movedim(0, -2)).numpy(), np.asarray(q)
-
-    replayed = "action_index"
-    """The variable of an episode whose entries are given to the environment again."""
-
-    @staticmethod
-    def env_action(index: Any) -> Any:
-        """What the environment is given: the action index."""
-        return int(np.asarray(index).reshape(-1)[0])
-
-    def variables(self, taken: list, values: list, states: np.ndarray) -> dict:
-        """The decision's variables of the Dataset along the ``len(states)`` times: the
-        action, its index (-1 where none was taken) and Q (NaN where it was not evaluated)."""
-        n = len(states)
-        index = np.asarray([int(i[0]) for i in taken] + [-1] * (n - len(taken)), np.int64)
-        action = np.where(index >= 0, self.values[np.maximum(index, 0)], np.nan)
-        q = np.asarray(np.stack([v[:, 0] for v in values]), dtype=np.float32)
-        q = np.concatenate([q, np.full((n - len(q), *q.shape[1:]), np.nan, np.float32)])
-        return {"action": ("time", action), "action_index": ("time", index),
-                "q": (("time", "member", "action_value"), q)}
-
-    def coords(self) -> dict:
-        return {"action_value": list(self.values)}
-
-
-class _Actor:
-    """A :class:`Box` run's decision: its actor, the decision model's forward pass on the
-    checkpoint's stored weights, one state at a time (a 2-D ``addmm`` per layer, as the learner
-    acts); the critics' ``Q_i(s, pi(s))`` along the whole episode afterwards."""
-
-    strict = True
-    """Only an evaluation whose checkpoint row is kept is re-simulated (a RunError else), for
-    its record's length."""
-
-    def __init__(self, run: Run, net: Any):
-        model = net.model
-        n = len(model.actor_parameters)
-        self.net, self.model = net, model
-        self.layers = [(net.params[2 * k], net.params[2 * k + 1]) for k in range(n // 2)]
-
-    def __call__(self, observed: Any) -> tuple[np.ndarray, None]:
-        with torch.inference_mode():
-            x = torch.as_tensor(np.asarray(observed), dtype=torch.float32).reshape(1, -1)
-            return self.model.actor_forward(self.layers, x)[0].numpy(), None
-
-    replayed = "action"
-    """The variable of an episode whose entries are given to the environment again."""
-
-    @staticmethod
-    def env_action(action: Any) -> Any:
-        """What the environment is given: the action vector."""
-        return action
-
-    def variables(self, taken: list, values: list, states: np.ndarray) -> dict:
-        """The action and the critics' values at the ``len(taken)`` states acted on, and at the
-        last state (evaluated by itself, so the acting states' values are as before)."""
-        dim = self.model.action_dim
-        actions = np.concatenate([np.stack(taken) if taken else np.zeros((0, dim), np.float32),
-                                  np.full((1, dim), np.nan, np.float32)])
-        with torch.inference_mode():
-            q = np.concatenate([np.asarray(self.net(states[: len(taken)]), dtype=np.float64),
-                                np.asarray(self.net(states[len(taken):]), dtype=np.float64)],
-                               axis=1)  # [member, time]
-        combined = q.mean(0) if self.model.combine == "mean" else np.median(q, 0)
-        return {"action": (("time", "action_dim"), actions),
-                "critic_q": (("member", "time"), q),
-                "critic_spread": ("time", q.std(0)), "value": ("time", combined)}
-
-    def coords(self) -> dict:
-        return {"action_dim": list(self.model.action_names)}
-
-
-DECIDERS: dict[type, Callable[[Run, Any], Any]] = {Discrete: _Vote, Box: _Actor}
-"""How a run of each decision space decides, by the space's class."""
-
-
-def decider(run: Run, net: Any) -> Any:
-    """The run's decision rule over checkpoint networks ``net`` (:data:`DECIDERS`)."""
-    return DECIDERS[type(run.decision_space)](run, net)
 
 
 # --- the rollout ------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ from volatility.data.records import RunError
 __all__ = ["DecisionModel", "Networks", "register", "model_for", "model_from_meta", "known_kinds",
            "ALIASES", "canonical_kind", "check_space", "format_fault"]
 
-_REGISTRY: dict[str, Any] = {}
+_REGISTRY: dict[str, dict[str, Any]] = {}
 _BUILTIN = {"mlp": "volatility.data.models.mlp", "cnn": "volatility.data.models.cnn",
             "actor-critics": "volatility.data.models.actor_critics",
             "recorded": "volatility.data.models.recorded"}
@@ -109,10 +109,11 @@ class DecisionModel:
 
 
 def register(kind: str) -> Callable[[type], type]:
-    """A class decorator: the class is the decision model of ``kind`` (it has ``from_meta``)."""
+    """A class decorator: the class is the decision model of ``kind`` (it has ``from_meta``)
+    for runs of its :attr:`DecisionModel.space`; one kind may have a class per space."""
 
     def add(cls: type) -> type:
-        _REGISTRY[kind] = cls
+        _REGISTRY.setdefault(kind, {})[getattr(cls, "space", "")] = cls
         cls.kind = kind
         return cls
 
@@ -175,7 +176,7 @@ def _model_class(kind: str) -> Any:
     kind = canonical_kind(kind)
     if kind not in _REGISTRY and kind in _BUILTIN:
         import_module(_BUILTIN[kind])
-    return _REGISTRY.get(kind)
+    return _REGISTRY.get(kind)  # {space: class}
 
 
 def model_from_meta(meta: dict[str, Any], where: Path | str) -> DecisionModel:
@@ -185,12 +186,16 @@ def model_from_meta(meta: dict[str, Any], where: Path | str) -> DecisionModel:
     """
     model = meta.get("decision_model") if isinstance(meta, dict) else None
     kind = model.get("kind") if isinstance(model, dict) else None
-    cls = _model_class(kind) if isinstance(kind, str) else None
-    if cls is None:
+    variants = _model_class(kind) if isinstance(kind, str) else None
+    if not variants:
         raise RunError(f"{where}: run.json decision_model kind {kind!r} is unknown; this "
                        f"reader knows {', '.join(map(repr, known_kinds()))}: upgrade "
                        "crowd-volatility, or analyse the run with the program that wrote it")
-    return cls.from_meta(meta, where)
+    space = meta.get("action_space")
+    space = space.get("kind") if isinstance(space, dict) else None
+    # the kind's class for the run's actions; else its first, whose from_meta names the mismatch
+    cls = variants.get(space) if isinstance(space, str) else None
+    return (cls or next(iter(variants.values()))).from_meta(meta, where)
 
 
 def model_for(run: Any) -> DecisionModel:

@@ -101,7 +101,8 @@ def _no_networks(table: _ProbeTable):
     raise RunError(f"{table.where}: its decision model is 'recorded': its decisions come from its "
                    f"records (the agent's own module at the {len(table.states)} states of its "
                    "grid), so no network can act at other states; a rollout (a movie of an "
-                   "episode) needs the module: analyse the records, or record plain MLPs")
+                   "episode) needs the module: make the movie of its decisions over training "
+                   "(volatility movie RUN --decisions), or record plain MLPs")
 
 
 @register("recorded")
@@ -121,14 +122,12 @@ class RecordedQ(DecisionModel):
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], where: Path | str) -> DecisionModel:
-        """The model of a version-2 run.json (box actions: :class:`RecordedActorCritics`)."""
+        """The model of a version-2 run.json with discrete actions."""
         space = meta.get("action_space") or {}
         kind = space.get("kind")
         if kind not in RECORDED_PARAMETERS:
             raise RunError(f"{where}: the recorded decision model needs a discrete or box "
                            f"action_space, got kind {kind!r}; fix the writer or the file")
-        if kind == "box":
-            return RecordedActorCritics.from_box_meta(meta, where)
         net, bad, table = _common(meta, where, "discrete")
         actions = space.get("values") or []
         if not actions:
@@ -148,13 +147,13 @@ class RecordedQ(DecisionModel):
         return 1
 
 
+@register("recorded")
 class RecordedActorCritics(DecisionModel):
     """A box-action ``recorded`` model: the actor's action (``probe_action [update, action_dim,
     probe]``, shared by the members) and each critic's Q(s, pi(s)) (``probe_critic_q [update,
     member, probe]``) at the probe states, as the agent's own modules gave them."""
 
     space = "box"
-    kind = "recorded"
 
     def __init__(self, *, action_low: Sequence[float], action_high: Sequence[float],
                  action_names: Sequence[str], combine: str, state_variables: Sequence[str],
@@ -170,7 +169,7 @@ class RecordedActorCritics(DecisionModel):
         self.shared = ("probe_action",)
 
     @classmethod
-    def from_box_meta(cls, meta: dict[str, Any], where: Path | str) -> RecordedActorCritics:
+    def from_meta(cls, meta: dict[str, Any], where: Path | str) -> RecordedActorCritics:
         net, bad, table = _common(meta, where, "box")
         space = meta["action_space"]
         try:

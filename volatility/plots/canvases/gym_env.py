@@ -27,6 +27,7 @@ import xarray as xr
 
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run
+from volatility.data.spaces import Box, Discrete
 from volatility.plots.canvas import (
     GYM_SIZE,
     MAX_FRAMES,
@@ -82,16 +83,11 @@ def _decision_maps(run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
                    times: np.ndarray) -> np.ndarray:
     """The ensemble's decision index over ``grid`` at each of ``times`` ``[T, n2, n1]`` (one
     map repeated for a fixed slice); a box run's: its actor's first action component."""
-    net = run.network(int(episode.attrs["update"]))
-    if run.decision_space.kind == "box":
-        def decide(states):
-            return (np.asarray(net.act(states))[..., 0],)
-        dtype = np.float64
-    else:
-        decide, dtype = decider(run, net), np.int64
+    rule = decider(run, run.network(int(episode.attrs["update"])))
+    decide, dtype = rule.map, rule.map_dtype
     base = grid.states().astype(np.float32)  # [n2, n1, S]
     if not follow:
-        one = decide(base)[0]
+        one = decide(base)
         return np.broadcast_to(one, (len(times), *one.shape))
     keep = [k for k, v in enumerate(run.state_variables) if v not in grid.varied]
     states = episode["state"].values[times]  # [T, S]
@@ -101,22 +97,81 @@ def _decision_maps(run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
     for t0 in range(0, len(times), block):
         chunk = np.repeat(base[None], min(block, len(times) - t0), axis=0)
         chunk[..., keep] = states[t0:t0 + block, None, None, keep]
-        out[t0:t0 + block] = decide(chunk)[0]
+        out[t0:t0 + block] = decide(chunk)
     return out
+
+
+class _ActionMap:
+    """A :class:`Discrete` run's map: the crowd's decision coloured by action (grey where no
+    member is finite), a legend of the actions below; its text: the members' mean Q."""
+
+    def __init__(self, canvas: _GymCanvas, run: Run, grid: StateGrid, follow: bool,
+                 extent: tuple) -> None:
+        from matplotlib.colors import ListedColormap
+        from matplotlib.patches import Patch
+
+        actions = tuple(float(a) for a in run.actions)
+        # grey under the scale: NO_DECISION, where every member is non-finite
+        cmap = ListedColormap(action_colours(actions)).with_extremes(under="lightgrey")
+        self.panel = MapPanel(canvas.map_ax, extent, np.zeros(grid.shape), dot_size=60,
+                              path=True, cmap=cmap, vmin=-0.5, vmax=len(actions) - 0.5)
+        canvas.map_ax.set_title(f"greedy decision, {slice_words(grid, follow)}", fontsize=9)
+        name = str(run.action_space.get("name") or "action")
+        signed = set(actions) <= set(SIGNED_COLOURS)
+        handles = [Patch(color=c, label=f"{name} {a:+g}" if signed else f"{name} {a:g}")
+                   for a, c in zip(actions, action_colours(actions))]
+        canvas.map_ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12),
+                             ncol=min(len(handles), 5), fontsize=8, frameon=False)
+
+    @staticmethod
+    def shown(episode: xr.Dataset, t: int) -> str:
+        q = episode["q"].values[t].mean(0)
+        actions = episode["action_value"].values
+        return "Q (" + ", ".join(f"{a:+g}: {v:.2f}" for a, v in zip(actions, q)) + ")"
+
+
+class _ActorMap:
+    """A :class:`Box` run's map: the actor's first action component over the slice, on a
+    diverging scale over the action's bounds, its colour bar beside; its text: the action and
+    the critics' combined value."""
+
+    def __init__(self, canvas: _GymCanvas, run: Run, grid: StateGrid, follow: bool,
+                 extent: tuple) -> None:
+        base_w, base_h = GYM_SIZE
+        space = run.action_space
+        name = (space.get("names") or ["a0"])[0]
+        low, high = float(space["low"][0]), float(space["high"][0])
+        self.panel = MapPanel(canvas.map_ax, extent, np.zeros(grid.shape), dot_size=60,
+                              path=True, cmap="coolwarm", vmin=low, vmax=high)
+        bar_ax = canvas.figure.add_axes((1140 / base_w, 70 / base_h, 12 / base_w, 340 / base_h))
+        bar = canvas.figure.colorbar(self.panel.image, cax=bar_ax)
+        bar.set_label(f"actor's {name}", fontsize=8)
+        bar.ax.tick_params(labelsize=7)
+        canvas.map_ax.set_title(f"actor's {name}, {slice_words(grid, follow)}", fontsize=9)
+
+    @staticmethod
+    def shown(episode: xr.Dataset, t: int) -> str:
+        action = episode["action"].values[t]
+        names = episode["action_dim"].values
+        return ("action (" + ", ".join(f"{n}: {a:+.2f}" for n, a in zip(names, action))
+                + f"), value {float(episode['value'].values[t]):.2f}")
+
+
+MAPS = {Discrete: _ActionMap, Box: _ActorMap}
+"""The map beside the environment, by the run's decision space."""
+SIZES = {Discrete: ("single Q-network", "ensemble"), Box: ("single critic", "crowd of critics")}
+"""What one member and a crowd are called in the heading, by decision space."""
 
 
 class _GymCanvas(Blitter):
     """One figure redrawn in place per frame (blitting): the environment left, the map right."""
 
     def __init__(self, run: Run, episode: xr.Dataset, grid: StateGrid, follow: bool,
-                 width: int | None, action_name: str, frame: np.ndarray):
-        from matplotlib.colors import ListedColormap
-        from matplotlib.patches import Patch
-
+                 width: int | None, frame: np.ndarray):
         base_w, base_h = GYM_SIZE
         super().__init__(*frame_size(width, GYM_SIZE), base_w)
         self.run, self.episode, self.grid = run, episode, grid
-        self.box = run.decision_space.kind == "box"
+        space = type(run.decision_space)
         fh, fw = frame.shape[:2]
         scale = min(560 / fw, 380 / fh)
         w, h = fw * scale, fh * scale
@@ -124,8 +179,7 @@ class _GymCanvas(Blitter):
                                        w / base_w, h / base_h))
         env_ax.set_axis_off()
         self.env_image = env_ax.imshow(frame, interpolation="nearest", aspect="auto")
-        size = ("single critic" if run.ensemble_size == 1 else "crowd of critics") if self.box \
-            else "single Q-network" if run.ensemble_size == 1 else "ensemble"
+        size = SIZES[space][run.ensemble_size > 1]
         heading = (f"{episode.attrs['env_id']}: N_e = {run.ensemble_size} ({size}), seed "
                    f"{run.seed}, update {episode.attrs['update']} (step "
                    f"{episode.attrs['step']}), env seed {episode.attrs['env_seed']}")
@@ -137,49 +191,19 @@ class _GymCanvas(Blitter):
         (lo1, hi1, _), (lo2, hi2, _) = grid.axes[first], grid.axes[second]
         self.map_ax = self.figure.add_axes((700 / base_w, 70 / base_h, 430 / base_w,
                                             340 / base_h))
-        if self.box:
-            self._box_panel(run, grid, follow, (lo1, hi1, lo2, hi2), base_w, base_h)
-        else:
-            actions = tuple(float(a) for a in run.actions)
-            self.cmap = ListedColormap(action_colours(actions))
-            self.panel = MapPanel(self.map_ax, (lo1, hi1, lo2, hi2), np.zeros(grid.shape),
-                                  dot_size=60, path=True, cmap=self.cmap, vmin=-0.5,
-                                  vmax=len(actions) - 0.5)
+        self.map = MAPS[space](self, run, grid, follow, (lo1, hi1, lo2, hi2))
+        self.panel = self.map.panel
         self.map_ax.set_xlim(lo1, hi1)
         self.map_ax.set_ylim(lo2, hi2)
         self.map_ax.set_xlabel(grid.label(first), fontsize=9)
         self.map_ax.set_ylabel(grid.label(second), fontsize=9)
         self.map_ax.tick_params(labelsize=8)
-        if not self.box:
-            self.map_ax.set_title(f"greedy decision, {slice_words(grid, follow)}", fontsize=9)
-            signed = set(actions) <= set(SIGNED_COLOURS)
-            handles = [Patch(color=c, label=f"{action_name} {a:+g}" if signed
-                             else f"{action_name} {a:g}")
-                       for a, c in zip(actions, action_colours(actions))]
-            self.map_ax.legend(handles=handles, loc="upper center",
-                               bbox_to_anchor=(0.5, -0.12), ncol=min(len(handles), 5),
-                               fontsize=8, frameon=False)
         self.text = self.figure.text(24 / base_w, 12 / base_h, "", fontsize=8, ha="left",
                                      va="bottom")
         self.title = self.figure.suptitle("", fontsize=11, y=1 - 8 / base_h, va="top")
         self.path = grid.project(episode["state"].values)  # [time, 2]: on the slice's axes
         self.wraps = tuple(name in grid.angles for name in grid.names)
         self.animate([self.env_image, *self.panel.artists, self.text, self.title])
-
-    def _box_panel(self, run: Run, grid: StateGrid, follow: bool, extent: tuple,
-                   base_w: float, base_h: float) -> None:
-        """A box run's map: the actor's first action component over the slice, on a diverging
-        scale over the action's bounds, its colour bar beside."""
-        space = run.action_space
-        name = (space.get("names") or ["a0"])[0]
-        low, high = float(space["low"][0]), float(space["high"][0])
-        self.panel = MapPanel(self.map_ax, extent, np.zeros(grid.shape), dot_size=60, path=True,
-                              cmap="coolwarm", vmin=low, vmax=high)
-        bar_ax = self.figure.add_axes((1140 / base_w, 70 / base_h, 12 / base_w, 340 / base_h))
-        bar = self.figure.colorbar(self.panel.image, cax=bar_ax)
-        bar.set_label(f"actor's {name}", fontsize=8)
-        bar.ax.tick_params(labelsize=7)
-        self.map_ax.set_title(f"actor's {name}, {slice_words(grid, follow)}", fontsize=9)
 
     def draw(self, t: int, decisions: np.ndarray, fps: float, image: np.ndarray) -> np.ndarray:
         episode = self.episode
@@ -188,15 +212,7 @@ class _GymCanvas(Blitter):
         xs, ys = self.path[: t + 1, 0], self.path[: t + 1, 1]
         self.panel.path.set_data(*broken_path(xs, ys, *self.wraps))
         self.panel.show(decisions, xs[-1], ys[-1])
-        if self.box:
-            action = episode["action"].values[t]
-            names = episode["action_dim"].values
-            shown = "action (" + ", ".join(f"{n}: {a:+.2f}" for n, a in zip(names, action)) + \
-                f"), value {float(episode['value'].values[t]):.2f}"
-        else:
-            q = episode["q"].values[t].mean(0)
-            actions = episode["action_value"].values
-            shown = "Q (" + ", ".join(f"{a:+g}: {v:.2f}" for a, v in zip(actions, q)) + ")"
+        shown = self.map.shown(episode, t)
         so_far = float(np.nansum(episode["reward"].values[1:t + 1]))
         variables = ", ".join(f"{n} = {v:+.3f}" for n, v in
                               zip(self.run.state_variables, states[t]))
@@ -216,22 +232,20 @@ def frames(runs: list[Run], *, update: int | str = "last", evaluation: int | Non
         raise ValueError(f"steps must lie in 1..{MAX_FRAMES}, got {steps}")
     follow = slice == "follow"
     chosen = _slice_grid(run, grid, follow)
-    box = run.decision_space.kind == "box"  # its pictures replayed: one at a time in memory
-    episode = rollout(run, update, evaluation=evaluation, steps=steps, frames=not box)
+    # the pictures are replayed from the episode's actions: one at a time in memory
+    episode = rollout(run, update, evaluation=evaluation, steps=steps)
     times = np.arange(0, episode.sizes["time"], every)
     if len(times) > MAX_FRAMES:
         raise ValueError(f"the movie would have {len(times)} frames, more than {MAX_FRAMES}: "
                          f"give --every {-(-episode.sizes['time'] // MAX_FRAMES)} or --steps")
     maps = _decision_maps(run, episode, chosen, follow, times)
-    action_name = str(run.action_space.get("name") or "action")
-    images = (replay_frames(run, episode, times) if box
-              else (episode["frame"].values[t] for t in times))
+    images = replay_frames(run, episode, times)
 
     def drawn() -> Iterator[np.ndarray]:
         canvas = None
         for k, (t, image) in enumerate(zip(times, images)):
             if canvas is None:
-                canvas = _GymCanvas(run, episode, chosen, follow, width, action_name, image)
+                canvas = _GymCanvas(run, episode, chosen, follow, width, image)
             yield canvas.draw(int(t), maps[k], episode.attrs["fps"], image)
 
     return drawn(), len(times), {"episode": episode, "fps": episode.attrs["fps"] / every}

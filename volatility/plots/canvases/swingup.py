@@ -255,6 +255,10 @@ class _FollowMovie:
         return self.canvas.frame()
 
 
+NO_DECISION_RGBA = (0.83, 0.83, 0.83, 1.0)
+"""The colour of a state where no member's Q is finite (a NaN member casts no vote)."""
+
+
 class _DecisionMovie:
     """Frames of the ensemble decision map over a fixed slice, one per chosen update."""
 
@@ -314,11 +318,13 @@ class _DecisionMovie:
             decision = ensemble_decision(q)
             majority = majority_size(q, decision).values / run.ensemble_size
             action_index = np.searchsorted(np.asarray(self.actions), decision.values)
-            for u, d, m in zip(q["update"].values, action_index, majority):
-                rgba = self.cmap(d)
-                light = 1.0 - (np.clip(m, 0.0, 1.0) - 1.0 / len(self.actions)) / (
+            for u, d, m, v in zip(q["update"].values, action_index, majority, decision.values):
+                none = np.isnan(v)  # every member non-finite: no decision, drawn grey
+                rgba = self.cmap(np.where(none, 0, d))
+                light = 1.0 - (np.clip(np.nan_to_num(m), 0.0, 1.0) - 1.0 / len(self.actions)) / (
                     1.0 - 1.0 / len(self.actions))
                 rgba[..., :3] += (1.0 - rgba[..., :3]) * 0.7 * light[..., None]
+                rgba[none] = NO_DECISION_RGBA
                 yield int(u), rgba
 
     def __len__(self) -> int:
