@@ -150,7 +150,8 @@ def evaluate_discrete(rec, nets, env, step, env_seed=11):
 
 
 def commands(path, tmp_path, capsys, movie: bool, grid: tuple[str, ...] = ()):
-    """analyze, summary, check (and movie) on the run: each exits 0."""
+    """analyze, summary, check and a movie on the run: each exits 0 (``movie``: an episode's,
+    else the decisions over training, which every run has)."""
     out = tmp_path / "analysis"
     for argv in (["analyze", str(path), "--window", "all", "--out", str(out), "--no-progress",
                   *grid],
@@ -158,11 +159,11 @@ def commands(path, tmp_path, capsys, movie: bool, grid: tuple[str, ...] = ()):
         code = main(argv)
         assert code == 0, (argv[0], capsys.readouterr())
     assert (out / "volatility.nc").is_file() and (out / "index.html").is_file()
-    if movie:
-        film = tmp_path / "movie.mp4"
-        code = main(["movie", str(path), "--steps", "6", "--out", str(film), "--no-progress"])
-        assert code == 0, capsys.readouterr()
-        assert film.stat().st_size > 1000
+    film = tmp_path / "movie.mp4"
+    kind = ["--steps", "6"] if movie else ["--decisions"]
+    code = main(["movie", str(path), *kind, "--out", str(film), "--no-progress"])
+    assert code == 0, capsys.readouterr()
+    assert film.stat().st_size > 1000
 
 
 def check_records(run, snapshots, nets, inputs):
@@ -233,7 +234,7 @@ def test_other_q_networks_are_recorded_by_their_own_module(family, tmp_path, cap
     code = main(["movie", str(rec.path), "--steps", "4", "--out", str(tmp_path / "m.mp4"),
                  "--no-progress"])
     err = capsys.readouterr().err.strip()
-    assert code != 0 and "\n" not in err and "records" in err  # a rollout needs the module
+    assert code != 0 and "\n" not in err and "--decisions" in err  # a rollout needs the module
 
 
 def test_a_conv_net_on_image_observations(tmp_path, capsys):

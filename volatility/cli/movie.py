@@ -13,8 +13,9 @@ frame beside the decision map with the agent's path; other options are refused i
 A run of one's own whose task names a gymnasium environment (``task.env_id``) is drawn the same
 way, its environment made only from an id already registered (``--allow-env-module`` for a
 ``module:`` id): an environment registered in one's own process is drawn from Python
-(:func:`volatility.movie`). ``--decisions`` draws any discrete run's decision map during
-training, beside ``--compare`` runs.
+(:func:`volatility.movie`). ``--decisions`` draws any run's decision map during training
+(a discrete run's crowd decision, a box run's actor's first action component), beside
+``--compare`` runs.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     movie.add_argument("run", help="a run directory")
     movie.add_argument("--compare", nargs="+", default=None, metavar="RUN",
                        help="run directories drawn beside RUN, on the same colour scale "
-                       "(swing-up movies, and --decisions of any discrete run)")
+                       "(swing-up movies, and --decisions of any run)")
     movie.add_argument("--steps", type=int, default=None,
                        help="frames: time steps of the rollout, the start state first "
                        f"(default {STEPS}, as in the paper; at most {MAX_FRAMES}, one evaluation "
@@ -97,8 +98,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="with --slice fixed or --decisions: the other variables, "
                        "NAME=VALUE,... (default x=0,x_dot=0)")
     movie.add_argument("--decisions", action="store_true",
-                       help="animate the ensemble's decision map over the training updates "
-                       "(any discrete run: the swing-up's, a gymnasium run's)")
+                       help="animate the decision map over the training updates (any run: a "
+                       "discrete run's crowd decision, a box run's actor's first action)")
     movie.add_argument("--every", type=int, default=1, metavar="K",
                        help="with --decisions: one frame every K updates (default 1; at most "
                        f"{MAX_FRAMES} frames); DDPG runs: one frame every K time steps")

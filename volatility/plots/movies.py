@@ -63,10 +63,12 @@ MOVIES: dict[tuple[str, str], str] = {
     ("environment", "box"): "volatility.plots.canvases.walker",
 }
 """The canvas module of a run, by (how its task is driven, its decision space's kind)."""
-DECISIONS: dict[str, str] = {"discrete": "volatility.plots.canvases.swingup"}
-"""The canvas module of a ``decisions`` movie (the decision map over training updates), by the
-decision space's kind: any discrete run's, whatever drives its task (the swing-up, a
-gymnasium environment), side by side with ``compare``."""
+DECISIONS: dict[str, str] = {"discrete": "volatility.plots.canvases.swingup",
+                             "box": "volatility.plots.canvases.swingup"}
+"""The canvas module of a ``decisions`` movie (the decision map over training updates: a
+discrete run's crowd decision, a box run's actor's first action component), by the decision
+space's kind, whatever drives its task (the swing-up, a gymnasium environment), side by side
+with ``compare``."""
 MAPPED: dict[str, str] = {"box": "volatility.plots.canvases.gym_env"}
 """The canvas module of a gymnasium episode movie asked for a map (``grid`` given, or
 ``slice="fixed"``), by the decision space's kind: a box run's actor's action over the slice

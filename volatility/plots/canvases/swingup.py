@@ -22,6 +22,7 @@ import xarray as xr
 
 from volatility.data.grid import StateGrid
 from volatility.data.runs import Run
+from volatility.data.spaces import Box, Discrete
 from volatility.data.windows import (
     SOLVED_MIN_STEP,
     Window,
@@ -259,19 +260,83 @@ NO_DECISION_RGBA = (0.83, 0.83, 0.83, 1.0)
 """The colour of a state where no member's Q is finite (a NaN member casts no vote)."""
 
 
+class _VotePaint:
+    """A :class:`Discrete` run's decision map: the crowd's decision coloured by action, lighter
+    where its majority is smaller (grey where no member is finite)."""
+
+    def __init__(self, runs: list[Run], grid: StateGrid, threads: int | None):
+        from matplotlib.colors import ListedColormap
+
+        self.grid, self.threads = grid, threads
+        self.actions = [float(a) for a in runs[0].actions]
+        self.colours = action_colours(self.actions, other="#777777")
+        self.cmap = ListedColormap(self.colours)
+        self.labels = _action_labels(runs[0], self.actions)
+        single = all(run.ensemble_size == 1 for run in runs)
+        self.whose = "decisions" if single else "ensemble decisions"
+        self.heading = ("greedy decision" if single
+                        else "ensemble decision (lighter: smaller majority)")
+
+    def stream(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+        from volatility.stats.metrics import ensemble_decision, majority_size
+
+        for q in _read_stream(run, iter_q_values(run, self.grid, updates,
+                                                 threads=self.threads)):
+            decision = ensemble_decision(q)
+            majority = majority_size(q, decision).values / run.ensemble_size
+            action_index = np.searchsorted(np.asarray(self.actions), decision.values)
+            for u, d, m, v in zip(q["update"].values, action_index, majority, decision.values):
+                none = np.isnan(v)  # every member non-finite: no decision, drawn grey
+                rgba = self.cmap(np.where(none, 0, d))
+                light = 1.0 - (np.clip(np.nan_to_num(m), 0.0, 1.0) - 1.0 / len(self.actions)) / (
+                    1.0 - 1.0 / len(self.actions))
+                rgba[..., :3] += (1.0 - rgba[..., :3]) * 0.7 * light[..., None]
+                rgba[none] = NO_DECISION_RGBA
+                yield int(u), rgba
+
+
+class _ActionPaint:
+    """A :class:`Box` run's decision map: its actor's first action component, on a diverging
+    scale over the component's bounds (grey where it is not finite)."""
+
+    def __init__(self, runs: list[Run], grid: StateGrid, threads: int | None):
+        from matplotlib import colormaps
+        from matplotlib.colors import Normalize
+
+        self.grid = grid
+        space = runs[0].action_space
+        name = (space.get("names") or ["a0"])[0]
+        low, high = float(space["low"][0]), float(space["high"][0])
+        self.cmap, self.norm = colormaps["coolwarm"], Normalize(low, high)
+        marks = (low, (low + high) / 2, high)
+        self.colours = [self.cmap(self.norm(v)) for v in marks]
+        self.labels = [f"{name} = {v:+.3g}" for v in marks]
+        self.whose = "actor's actions"
+        self.heading = f"the actor's {name}"
+
+    def stream(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+        from volatility.stats.box import iter_policy_values
+
+        for part in _read_stream(run, iter_policy_values(run, self.grid, updates)):
+            for u, action in zip(part["update"].values, part["action"].values[:, 0]):
+                rgba = self.cmap(self.norm(action))
+                rgba[~np.isfinite(action)] = NO_DECISION_RGBA
+                yield int(u), rgba
+
+
+PAINTS = {Discrete: _VotePaint, Box: _ActionPaint}
+"""How a decisions movie colours a run's map, by its decision space."""
+
+
 class _DecisionMovie:
     """Frames of the ensemble decision map over a fixed slice, one per chosen update."""
 
     def __init__(self, runs: list[Run], grid: StateGrid, updates: list[np.ndarray],
                  width: int | None, threads: int | None, progress: bool):
-        from matplotlib.colors import ListedColormap
-
         self.runs, self.grid, self.updates = runs, grid, updates
         self.threads, self.progress = threads, progress
         self.canvas = _Canvas(len(runs), width, colourbar=False, below="curve")
-        self.actions = [float(a) for a in runs[0].actions]
-        colours = action_colours(self.actions, other="#777777")
-        self.cmap = ListedColormap(colours)
+        self.paint = PAINTS[type(runs[0].decision_space)](runs, grid, threads)
         self.images, self.labels, self.markers = [], [], []
         for k, (run, ax) in enumerate(zip(runs, self.canvas.maps)):
             image = MapPanel.over(ax, grid, np.zeros((*grid.shape, 4)), dot_size=None).image
@@ -294,38 +359,17 @@ class _DecisionMovie:
         from matplotlib.patches import Patch
 
         handles = [Patch(color=c, label=label)
-                   for label, c in zip(_action_labels(runs[0], self.actions), colours)]
-        single = all(run.ensemble_size == 1 for run in runs)
+                   for label, c in zip(self.paint.labels, self.paint.colours)]
         self.canvas.figure.legend(handles=handles, ncol=min(len(handles), 6),
                                   loc="upper center", bbox_to_anchor=(0.5, 1 - 40 / 640),
-                                  fontsize=8, frameon=False,
-                                  title="greedy decision" if single else
-                                  "ensemble decision (lighter: smaller majority)",
+                                  fontsize=8, frameon=False, title=self.paint.heading,
                                   title_fontsize=8)
         fixed = ", ".join(f"{_SYMBOLS.get(v, v)} = {x:g}" for v, x in grid.fixed.items())
         self.where = f"slice at {fixed}" if fixed else "slice"
-        self._stream = [self._decisions(run, u) for run, u in zip(runs, updates)]
-        whose = "decisions" if single else "ensemble decisions"
-        self.canvas.title.set_text(f"{whose} during training — {self.where}")
+        self._stream = [self.paint.stream(run, u) for run, u in zip(runs, updates)]
+        self.canvas.title.set_text(f"{self.paint.whose} during training — {self.where}")
         fit_text(self.canvas.title)  # a long slice (many fixed variables) is never clipped
         self.canvas.animate([*self.images, *self.labels, *self.markers])
-
-    def _decisions(self, run: Run, updates: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
-        from volatility.stats.metrics import ensemble_decision, majority_size
-
-        for q in _read_stream(run, iter_q_values(run, self.grid, updates,
-                                                 threads=self.threads)):
-            decision = ensemble_decision(q)
-            majority = majority_size(q, decision).values / run.ensemble_size
-            action_index = np.searchsorted(np.asarray(self.actions), decision.values)
-            for u, d, m, v in zip(q["update"].values, action_index, majority, decision.values):
-                none = np.isnan(v)  # every member non-finite: no decision, drawn grey
-                rgba = self.cmap(np.where(none, 0, d))
-                light = 1.0 - (np.clip(np.nan_to_num(m), 0.0, 1.0) - 1.0 / len(self.actions)) / (
-                    1.0 - 1.0 / len(self.actions))
-                rgba[..., :3] += (1.0 - rgba[..., :3]) * 0.7 * light[..., None]
-                rgba[none] = NO_DECISION_RGBA
-                yield int(u), rgba
 
     def __len__(self) -> int:
         return min(len(u) for u in self.updates)
