@@ -200,3 +200,34 @@ def test_the_final_q_note_of_a_recorded_model_says_it_comes_from_its_table(tmp_p
     run = _recorded_run(tmp_path / "weights", "every")
     assert run.decision_model.kind == "mlp"
     assert final_source(run) == "evaluated from its weights"
+
+
+# --- train --resume: a member count run.json does not declare is a declaration mistake -------
+
+
+def test_resume_words_a_member_count_mismatch_as_a_declaration_mistake(tmp_path, capsys):
+    import json
+
+    from volatility.cli.main import main
+
+    train = ["train", "swingup", "--ensemble-size", "2", "--seeds", "0", "--steps", "400",
+             "--steps-per-episode", "200", "--scg-iterations", "1", "--out", str(tmp_path),
+             "--threads", "1", "--no-progress"]
+    assert main(train) == 0, capsys.readouterr()
+    run = tmp_path / "swingup-crowdq-e2-s0"
+    meta = json.loads((run / "run.json").read_text())
+    meta["ensemble_size"] = 3
+    (run / "run.json").write_text(json.dumps(meta))
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert main([*train, "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err
+    # The declaration checker's words (agents.core.declaration), as open_run says them ...
+    assert "has 2 members but run.json says ensemble_size 3: declare ensemble_size 2" in err
+    assert "damage" not in err and "copy" not in err and "restore" not in err
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    with pytest.raises(vol.RunError) as opened:
+        vol.open_run(run)
+    assert "has 2 members but run.json says ensemble_size 3: declare ensemble_size 2" in \
+        str(opened.value)

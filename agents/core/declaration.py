@@ -29,8 +29,8 @@ from agents.core.layout import row_dim
 from agents.core.nets import ACTIVATIONS
 
 __all__ = ["DeclarationError", "MODEL_KINDS", "KIND_ALIASES", "ACTOR_OUTPUTS", "COMBINES",
-           "check_declaration", "check_update", "non_finite_members", "default_inputs",
-           "Shapes"]
+           "check_declaration", "check_stored_arrays", "check_update", "non_finite_members",
+           "default_inputs", "Shapes", "Dtypes", "INDEX_RECORDS"]
 
 MODEL_KINDS = ("mlp", "cnn", "actor-critics")
 """The decision-model kinds the format defines (``docs/run-format.md``); others are checked by
@@ -44,6 +44,10 @@ COMBINES = ("mean", "median")
 Shapes = Mapping[str, Mapping[str, Sequence[int]]]
 """``store -> array -> shape``: a row array's shape after its row dim (as
 :class:`agents.core.layout.ArraySpec` declares it), a fixed array's whole shape."""
+Dtypes = Mapping[str, Mapping[str, str]]
+"""``store -> array -> dtype`` of the arrays as stored."""
+INDEX_RECORDS = ("greedy", "decision")
+"""The decision-record arrays that hold action indices."""
 TRANSPOSE_FIX = "transpose Linear.weight: the format keeps [fan_in, fan_out]"
 
 
@@ -280,8 +284,8 @@ def _actor_critics(meta: Mapping[str, Any], net: dict[str, Any]) -> dict[str, tu
     n_state, n_action = len(_state_names(meta)), len(low)
     if len(high) != n_action or not all(math.isfinite(v) for v in low + high) or \
             any(a > b for a, b in zip(low, high)):
-        raise DeclarationError(f"decision_model.actor has action bounds {low} .. {high}: "
-                               "finite, one length, low <= high")
+        raise DeclarationError(f"decision_model.actor.action_low/action_high are {low} .. "
+                               f"{high}: declare finite bounds of one length, low <= high")
     if actor_layers[0][0] != n_state or actor_layers[-1][1] != n_action:
         raise DeclarationError(
             f"decision_model.actor.layers is {[list(x) for x in actor_layers]} for {n_state} "
@@ -290,18 +294,20 @@ def _actor_critics(meta: Mapping[str, Any], net: dict[str, Any]) -> dict[str, tu
     _chain(actor_layers, "decision_model.actor.layers")
     if not 0 <= action_layer < len(critic_layers):
         raise DeclarationError(f"decision_model.critic.action_layer is {action_layer}, outside "
-                               f"its {len(critic_layers)} critic layers")
+                               f"its {len(critic_layers)} critic layers: declare the layer "
+                               "the action joins the input of (0 for the first)")
     fan_in = [n_state] + [b for _, b in critic_layers[:-1]]
     fan_in[action_layer] += n_action
     if [a for a, _ in critic_layers] != fan_in or critic_layers[-1][1] != 1:
         raise DeclarationError(
-            f"decision_model has critic layers {[list(x) for x in critic_layers]}, expected "
+            f"decision_model.critic.layers is {[list(x) for x in critic_layers]}: declare "
             f"inputs {fan_in} ({n_state} state variables, the {n_action} action components "
-            f"joining layer {action_layer}) and one output")
+            f"joining layer {action_layer}) and one output (Q)")
     combine = net.get("combine", "mean")
     if combine not in COMBINES:
-        raise DeclarationError(f"decision_model has combine {combine!r}; the actor-critics "
-                               f"kind knows {', '.join(COMBINES)}")
+        raise DeclarationError(f"decision_model.combine is {combine!r}, which the "
+                               f"actor-critics kind does not know: declare one of "
+                               f"{', '.join(COMBINES)}")
     shared = net.get("shared", actor_names)
     if not isinstance(shared, list) or sorted(map(str, shared)) != sorted(actor_names):
         raise DeclarationError(f"decision_model.shared is {shared!r}: the actor-critics kind "
@@ -386,7 +392,7 @@ def _cnn_shapes(meta: Mapping[str, Any], net: dict[str, Any], shapes: Shapes) ->
             raise DeclarationError(f"checkpoints.zarr/{c['bias']} is {b}: the bias of "
                                    f"decision_model.conv[{k}] is [{w[0]}], one per channel")
         channels = w[0]
-    fan_in = None
+    fan_in, before = None, None
     n_actions = len((meta.get("action_space") or {}).get("values") or [])
     for k, (wn, bn) in enumerate(net["dense"]):
         w, b = _per_member(meta, wn, shapes), _per_member(meta, bn, shapes)
@@ -394,6 +400,11 @@ def _cnn_shapes(meta: Mapping[str, Any], net: dict[str, Any], shapes: Shapes) ->
             fan_in = None
             continue
         last = k == len(net["dense"]) - 1
+        if before is not None and len(w) == 2 and w[0] != fan_in and w[0] == before[1][0]:
+            raise DeclarationError(f"checkpoints.zarr/{before[0]} is {before[1]} per member, "
+                                   f"but {wn} takes {w[0]}: it is stored [out, in]; "
+                                   f"{TRANSPOSE_FIX}")
+        before = (wn, w)
         if len(w) != 2 or (fan_in is not None and w[0] != fan_in) or (last and
                                                                     w[1] != n_actions):
             want = f"[{fan_in if fan_in is not None else 'fan_in'}, " \
@@ -403,19 +414,53 @@ def _cnn_shapes(meta: Mapping[str, Any], net: dict[str, Any], shapes: Shapes) ->
                 f"checkpoints.zarr/{wn} is {w} per member: decision_model.dense[{k}] weights "
                 f"are {want}{' (one Q per action)' if last else ''}{hint}")
         if b is not None and b != [w[1]]:
+            hint = f" ({wn} is {w}: stored [out, in]; {TRANSPOSE_FIX})" if b == [w[0]] else ""
             raise DeclarationError(f"checkpoints.zarr/{bn} is {b} per member: the bias of "
-                                   f"decision_model.dense[{k}] is [{w[1]}]")
+                                   f"decision_model.dense[{k}] is [{w[1]}]{hint}")
         fan_in = w[1]
 
 
-def _records(meta: Mapping[str, Any], shapes: Shapes) -> None:
-    """The decision records' probe states are ``[P, state variables]``, and every record
+def _replay(meta: Mapping[str, Any], shapes: Shapes) -> None:
+    """The replay's states hold one value per ``task.state`` variable (the ``state_dim`` the
+    writer was given)."""
+    names = _state_names(meta)
+    for name in ("state", "next_state"):
+        shape = shapes.get("replay.zarr", {}).get(name)
+        if shape is None or not names or _after_row(meta, "replay.zarr", name) != ["variable"] \
+                or len(shape) != 1 or shape[0] == len(names):
+            continue
+        raise DeclarationError(
+            f"replay.zarr/{name} holds {shape[0]} values per transition but task.state lists "
+            f"{len(names)} variables ({', '.join(names)}): state_dim is the number of "
+            "task.state variables; store one value per variable")
+
+
+def _integer(dtype: Any) -> bool:
+    try:
+        return np.dtype(dtype).kind in "iu"
+    except TypeError:
+        return False
+
+
+def _records(meta: Mapping[str, Any], shapes: Shapes, dtypes: Dtypes | None = None) -> None:
+    """The decision records' probe states are ``[P, state variables]``, every record
     array's ``probe``, ``action`` and ``action_dim`` dimensions agree with them and the
-    actions."""
+    actions, and the recorded action indices (:data:`INDEX_RECORDS`) are integers, declared
+    and (``dtypes``) stored."""
     records = meta.get("decision_records")
     if not isinstance(records, dict) or not isinstance(records.get("store"), str):
         return
     store = records["store"]
+    declared = _arrays(meta, store)
+    for name in INDEX_RECORDS:
+        entry = declared.get(name) if isinstance(declared.get(name), dict) else {}
+        for how, dtype in (("declared", entry.get("dtype")),
+                           ("stored as", (dtypes or {}).get(store, {}).get(name))):
+            if dtype is not None and not _integer(dtype):
+                raise DeclarationError(
+                    f"{store}/{name} is {how} {dtype}: action indices are integers (int8, "
+                    "each an index of action_space.values); write argmax(q) as an integer "
+                    "array")
     arrays = shapes.get(store, {})
     probe = records.get("probe") or "probe_state"
     n_state = len(_state_names(meta))
@@ -443,7 +488,8 @@ def _records(meta: Mapping[str, Any], shapes: Shapes) -> None:
                 raise DeclarationError(f"{store}/{name} has {held} along {dim}, not {what}")
 
 
-def check_declaration(meta: Mapping[str, Any], shapes: Shapes | None = None) -> None:
+def check_declaration(meta: Mapping[str, Any], shapes: Shapes | None = None,
+                      dtypes: Dtypes | None = None) -> None:
     """Raise :class:`DeclarationError` (one line) unless ``meta``'s declarations agree.
 
     ``meta`` is a version-2 ``run.json`` that passed :func:`agents.core.format.check_meta`. Its
@@ -451,8 +497,9 @@ def check_declaration(meta: Mapping[str, Any], shapes: Shapes | None = None) -> 
     :data:`MODEL_KINDS`; another kind is left to the reader that registers it), every
     parameter is declared in ``stores``; with ``shapes`` (:data:`Shapes`: what the learner
     declares, or the arrays on disk) every ``member`` dimension holds ``ensemble_size``, each
-    parameter has the shape its layers give (torch-style ``[out, in]`` weights named), and the
-    decision records' probe states are ``[P, state variables]``.
+    parameter has the shape its layers give (torch-style ``[out, in]`` weights named), the
+    replay's states and the decision records' probe states are one value per state variable;
+    the recorded action indices are integers (as declared, and with ``dtypes``, as stored).
     """
     net = meta.get("decision_model")
     kind = net.get("kind") if isinstance(net, dict) else None
@@ -476,7 +523,20 @@ def check_declaration(meta: Mapping[str, Any], shapes: Shapes | None = None) -> 
     _parameter_shapes(meta, expected, shapes)
     if check is _cnn:
         _cnn_shapes(meta, net, shapes)
-    _records(meta, shapes)
+    _replay(meta, shapes)
+    _records(meta, shapes, dtypes)
+
+
+def check_stored_arrays(meta: Mapping[str, Any], shapes: Shapes,
+                        dtypes: Dtypes | None = None) -> None:
+    """The part of :func:`check_declaration` that holds for any run whatever its decision
+    model says (and however old its ``run.json``): every ``member`` dimension holds
+    ``ensemble_size``, the replay's states and the probe states one value per ``task.state``
+    variable, the recorded action indices are integers. ``train --resume`` checks this much
+    (:func:`agents.core.integrity.check_run`): the readers check the rest."""
+    _members(meta, shapes)
+    _replay(meta, shapes)
+    _records(meta, shapes, dtypes)
 
 
 # --- one update --------------------------------------------------------------------------------

@@ -27,13 +27,17 @@ from dataclasses import dataclass
 from pathlib import Path, PurePath
 from typing import Any, TypeVar
 
+import numpy as np
 import zarr
 
+from agents.core.declaration import INDEX_RECORDS, DeclarationError, check_stored_arrays
 from agents.core.format import FORMAT, FORMAT_VERSION, MetaError, check_meta, upgrade_meta
 from agents.core.layout import fixed_names, row_dim
+from agents.core.rundir import RunStoreError
 
-__all__ = ["Damage", "check_run", "check_store", "check_meta", "MetaError", "FORMAT",
-           "FORMAT_VERSION", "REPLAY_ARRAYS"]
+__all__ = ["Damage", "check_run", "check_store", "check_meta", "check_declared_arrays",
+           "check_recorded_indices", "DeclaredMistake", "MetaError", "FORMAT", "FORMAT_VERSION",
+           "REPLAY_ARRAYS"]
 
 REPLAY_ARRAYS = ("state", "action", "reward", "next_state")
 """The arrays every replay.zarr holds."""
@@ -55,6 +59,13 @@ class Damage:
 
     def __str__(self) -> str:
         return f"{self.path}: {self.problem}"
+
+
+class DeclaredMistake(RunStoreError):
+    """run.json disagrees with the run's own arrays (a member count that is not
+    ``ensemble_size``, replay states of another width than ``task.state``): a declaration
+    mistake in the words of :mod:`agents.core.declaration`, never called damage (the fix is in
+    run.json or its writer, not a copy of the files)."""
 
 
 def counted(counts: dict[str, Any], key: str) -> int | None:
@@ -286,7 +297,8 @@ def _links(run_dir: Path, names: Sequence[str]) -> list[Damage]:
     return []
 
 
-def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> list[Damage]:
+def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True,
+              declarations: bool = True) -> list[Damage]:
     """Every damaged part of the run at ``run_dir`` whose checked ``run.json`` is ``meta``.
 
     Generic over ``meta["stores"]`` (a format-1 run: its v1 layout): each store's arrays along
@@ -295,12 +307,17 @@ def check_run(run_dir: Path, meta: dict[str, Any], *, decode: bool = True) -> li
     four replay arrays, ``step`` and (with decision records) ``update`` and ``greedy`` (box
     actions: ``action`` and ``critic_q``) exist.
     Empty when the run is whole up to its counts. ``decode=False`` is the quick form (files and
-    shapes only, no chunk is read).
+    shapes only, no chunk is read). First (``declarations``; the readers, which check every
+    declaration before, skip it) what any run's arrays answer to whatever its decision model
+    (:func:`check_declared_arrays`): a run.json that disagrees with its own arrays is a
+    :class:`DeclaredMistake`, raised, not damage (``train --resume`` says so in its words).
     """
     run_dir = Path(run_dir)
     linked = _links(run_dir, [*store_layout(meta)[0], *(file for file, _, _ in RECORDS)])
     if linked:  # reading would follow it out of the run folder, a resume write through it
         return linked
+    if declarations:
+        check_declared_arrays(run_dir, meta)
 
     def check_one(name: str, dim: str, count: int, **options: Any) -> list[Damage]:
         return check_store(run_dir / name, dim, count, **options)
@@ -342,3 +359,74 @@ def check_layout(run: RunPath, meta: dict[str, Any], *, decode: bool, store_chec
                               fixed=tuple(fixed_names(store)))
     damage += check_records(run, counts, decode, size=size, head=head)
     return damage
+
+
+def _stored(run_dir: Path, meta: dict[str, Any]) -> tuple[dict[str, dict], dict[str, dict]]:
+    """The shapes (a row array's after its row dim, a fixed array's whole:
+    :data:`agents.core.declaration.Shapes`) and dtypes of the arrays ``meta`` declares, as
+    stored; what cannot be opened is left out (the damage check names it)."""
+    shapes: dict[str, dict] = {}
+    dtypes: dict[str, dict] = {}
+    for store, entry in (upgrade_meta(meta).get("stores") or {}).items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("arrays"), dict) \
+                or not (run_dir / store).is_dir():
+            continue
+        try:
+            group = _open_group(run_dir / store)
+        except Exception:  # unreadable metadata is damage, named by the damage check
+            continue
+        rows = row_dim(entry)
+        shapes[store], dtypes[store] = {}, {}
+        for name, spec in entry["arrays"].items():
+            try:
+                array = group[name]
+                shape = tuple(int(n) for n in array.shape)
+                dtypes[store][name] = str(array.dtype)
+            except Exception:  # as above
+                continue
+            dims = spec.get("dims") if isinstance(spec, dict) else None
+            along = isinstance(dims, list) and dims[:1] == [rows] and len(shape) == len(dims)
+            shapes[store][name] = shape[1:] if along else shape
+    return shapes, dtypes
+
+
+def check_declared_arrays(run_dir: Path, meta: dict[str, Any]) -> None:
+    """Raise :class:`DeclaredMistake` (one line: the run, then the declaration checker's words)
+    where ``meta`` (as upgraded to the current format) disagrees with the run's arrays as
+    stored in what holds whatever the decision model says
+    (:func:`agents.core.declaration.check_stored_arrays`: members, state widths, index
+    dtypes). The decision model's own declarations are the readers' to check: a resume
+    continues the learner that wrote them."""
+    run_dir = Path(run_dir)
+    try:
+        check_stored_arrays(upgrade_meta(meta), *_stored(run_dir, meta))
+    except DeclarationError as error:
+        raise DeclaredMistake(f"{run_dir}: {error}") from None
+
+
+def check_recorded_indices(meta: dict[str, Any], open_array: Callable[[str, str], Any]) -> None:
+    """Raise :class:`~agents.core.declaration.DeclarationError` (one line, in the words
+    ``volatility analyze`` refuses it with) where a recorded action index (``greedy``,
+    ``decision`` of the decision records, discrete actions) of a counted record lies outside
+    the action set. ``open_array(store, name)`` gives the stored array; read chunk by chunk."""
+    records = meta.get("decision_records")
+    space = meta.get("action_space") if isinstance(meta.get("action_space"), dict) else {}
+    count = counted(meta.get("counts") or {}, "decisions") or 0
+    if not isinstance(records, dict) or not isinstance(records.get("store"), str) or \
+            space.get("kind") != "discrete" or count <= 0:
+        return
+    store, n = records["store"], len(space.get("values") or [])
+    declared = (meta.get("stores") or {}).get(store, {}).get("arrays") or {}
+    for name in (r for r in INDEX_RECORDS if r in declared):
+        array = open_array(store, name)
+        for start, stop in _chunk_rows(array, min(count, array.shape[0])):
+            values = np.asarray(array[start:stop])
+            bad = (values < 0) | (values >= n)
+            if not bad.any():
+                continue
+            at = tuple(int(i) for i in np.argwhere(bad)[0])
+            update = int(np.asarray(open_array(store, "update")[start + at[0]]))
+            raise DeclarationError(
+                f"{store}/{name} holds action index {int(values[at])} at update {update}, "
+                f"outside 0..{n - 1} (the {n} actions of action_space.values): fix the writer "
+                "and record the run again")

@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 import xarray as xr
+import zarr
 from xarray.backends import BackendArray
 from xarray.core import indexing
 
-from agents.core.declaration import DeclarationError, Shapes
+from agents.core.declaration import DeclarationError, Dtypes, Shapes
 from agents.core.declaration import check_declaration as _check_declaration
 from agents.core.integrity import Damage, MetaError
 from agents.core.integrity import check_meta as _check_meta
@@ -99,12 +100,24 @@ def zarr_source(store: Path | UrlPath) -> Any:
 def check_damage(run_dir: Path | UrlPath, meta: dict[str, Any], *,
                  decode: bool) -> list[Damage]:
     """:func:`agents.core.integrity.check_run` of a local run, or
-    :func:`agents.core.remote.check_remote_run` of one at a URL."""
-    if isinstance(run_dir, UrlPath):
-        return _remote("check_remote_run", run_dir, meta, decode=decode)
-    from agents.core.integrity import check_run
+    :func:`agents.core.remote.check_remote_run` of one at a URL; the full form (``decode``)
+    also refuses a recorded action index outside the action set (one :class:`RunError` line,
+    as ``volatility analyze`` says it)."""
+    from agents.core.integrity import check_recorded_indices, check_run
 
-    return check_run(run_dir, meta, decode=decode)
+    if isinstance(run_dir, UrlPath):
+        damage = _remote("check_remote_run", run_dir, meta, decode=decode)
+    else:  # its declarations: check_declarations, before
+        damage = check_run(run_dir, meta, decode=decode, declarations=False)
+    if decode and not damage:  # the full form reads every record: their action indices too
+
+        def open_array(store: str, name: str) -> Any:
+            return zarr.open_array(zarr_source(run_dir / store / name), mode="r")
+        try:
+            check_recorded_indices(meta, open_array)
+        except DeclarationError as error:
+            raise RunError(printable(f"{printable(run_dir)}: {error}")) from None
+    return damage
 
 
 def cannot_read(path: Path, error: OSError) -> str:
@@ -130,13 +143,13 @@ def check_meta(meta: Any, path: Path) -> dict[str, Any]:
     return meta
 
 
-def check_declared(meta: dict[str, Any], where: Path | str, shapes: Shapes | None = None
-                   ) -> None:
+def check_declared(meta: dict[str, Any], where: Path | str, shapes: Shapes | None = None,
+                   dtypes: Dtypes | None = None) -> None:
     """The writer's check of a (version-2) run.json's declarations, and with ``shapes`` of
     the arrays on disk (:func:`agents.core.declaration.check_declaration`): a mistake is one
     :class:`RunError` line, in the words the writer refuses it with."""
     try:
-        _check_declaration(meta, shapes)
+        _check_declaration(meta, shapes, dtypes)
     except DeclarationError as error:
         raise RunError(printable(f"{printable(where)}: {error}")) from None
 

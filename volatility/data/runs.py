@@ -415,7 +415,13 @@ def stored_shapes(run_dir: Path | UrlPath, meta: dict[str, Any]) -> dict[str, di
     """The shapes of the arrays ``run.json`` declares, as stored (a row array's after its row
     dim, a fixed array's whole: :data:`agents.core.declaration.Shapes`). An array or store
     whose metadata cannot be read is left out: the integrity check names it as damage."""
+    return _stored(run_dir, meta)[0]
+
+
+def _stored(run_dir: Path | UrlPath, meta: dict[str, Any]) -> tuple[dict, dict]:
+    """:func:`stored_shapes`, and the arrays' dtypes as stored (``store -> array -> dtype``)."""
     out: dict[str, dict] = {}
+    dtypes: dict[str, dict] = {}
     for store, entry in (upgrade_meta(meta).get("stores") or {}).items():
         if not isinstance(entry, dict) or not isinstance(entry.get("arrays"), dict):
             continue
@@ -428,26 +434,29 @@ def stored_shapes(run_dir: Path | UrlPath, meta: dict[str, Any]) -> dict[str, di
                                         use_consolidated=False)
         except Exception:  # unreadable metadata is damage, said elsewhere
             continue
-        rows, shapes = row_dim(entry), {}
+        rows, shapes, dtypes[store] = row_dim(entry), {}, {}
         for name, spec in entry["arrays"].items():
             try:
-                shape = tuple(int(n) for n in group[name].shape)
+                array = group[name]
+                shape = tuple(int(n) for n in array.shape)
+                dtypes[store][name] = str(array.dtype)
             except Exception:  # as above
                 continue
             dims = spec.get("dims") if isinstance(spec, dict) else None
             along = isinstance(dims, list) and dims[:1] == [rows] and len(shape) == len(dims)
             shapes[name] = shape[1:] if along else shape
         out[store] = shapes
-    return out
+    return out, dtypes
 
 
 def check_declarations(path: Path | UrlPath, meta: dict[str, Any]) -> None:
     """A checked run.json's declarations (:func:`agents.core.declaration.check_declaration`),
     the decision model's own first (its kind's ``from_meta``), then against the arrays as
-    stored: one :class:`RunError` line, the same from :func:`open_run`, ``volatility check``
-    and the writer (never called damage: run.json disagrees with itself)."""
+    stored (their shapes and dtypes): one :class:`RunError` line, the same from
+    :func:`open_run`, ``volatility check`` and the writer (never called damage: run.json
+    disagrees with itself)."""
     model_from_meta(upgrade_meta(meta), path)
-    check_declared(upgrade_meta(meta), path, stored_shapes(path, meta))
+    check_declared(upgrade_meta(meta), path, *_stored(path, meta))
 
 
 def open_run(path: str | Path) -> Run:
