@@ -36,8 +36,8 @@ from agents.core.layout import fixed_names, row_dim
 from agents.core.rundir import RunStoreError
 
 __all__ = ["Damage", "check_run", "check_store", "check_meta", "check_declared_arrays",
-           "check_recorded_indices", "DeclaredMistake", "MetaError", "FORMAT", "FORMAT_VERSION",
-           "REPLAY_ARRAYS"]
+           "check_recorded_indices", "stored_arrays", "DeclaredMistake", "MetaError", "FORMAT",
+           "FORMAT_VERSION", "REPLAY_ARRAYS"]
 
 REPLAY_ARRAYS = ("state", "action", "reward", "next_state")
 """The arrays every replay.zarr holds."""
@@ -361,19 +361,23 @@ def check_layout(run: RunPath, meta: dict[str, Any], *, decode: bool, store_chec
     return damage
 
 
-def _stored(run_dir: Path, meta: dict[str, Any]) -> tuple[dict[str, dict], dict[str, dict]]:
+def stored_arrays(meta: dict[str, Any], open_store: Callable[[str], Any]
+                  ) -> tuple[dict[str, dict], dict[str, dict]]:
     """The shapes (a row array's after its row dim, a fixed array's whole:
-    :data:`agents.core.declaration.Shapes`) and dtypes of the arrays ``meta`` declares, as
-    stored; what cannot be opened is left out (the damage check names it)."""
+    :data:`agents.core.declaration.Shapes`) and dtypes (``store -> array -> dtype``) of the
+    arrays ``meta`` declares, as stored; ``open_store(name)`` gives a store's zarr group, or
+    ``None`` where it is absent. What cannot be opened is left out (the damage check names
+    it)."""
     shapes: dict[str, dict] = {}
     dtypes: dict[str, dict] = {}
     for store, entry in (upgrade_meta(meta).get("stores") or {}).items():
-        if not isinstance(entry, dict) or not isinstance(entry.get("arrays"), dict) \
-                or not (run_dir / store).is_dir():
+        if not isinstance(entry, dict) or not isinstance(entry.get("arrays"), dict):
             continue
         try:
-            group = _open_group(run_dir / store)
+            group = open_store(store)
         except Exception:  # unreadable metadata is damage, named by the damage check
+            continue
+        if group is None:
             continue
         rows = row_dim(entry)
         shapes[store], dtypes[store] = {}, {}
@@ -388,6 +392,12 @@ def _stored(run_dir: Path, meta: dict[str, Any]) -> tuple[dict[str, dict], dict[
             along = isinstance(dims, list) and dims[:1] == [rows] and len(shape) == len(dims)
             shapes[store][name] = shape[1:] if along else shape
     return shapes, dtypes
+
+
+def _stored(run_dir: Path, meta: dict[str, Any]) -> tuple[dict[str, dict], dict[str, dict]]:
+    """:func:`stored_arrays` of a local run folder."""
+    return stored_arrays(meta, lambda store: _open_group(run_dir / store)
+                         if (run_dir / store).is_dir() else None)
 
 
 def check_declared_arrays(run_dir: Path, meta: dict[str, Any]) -> None:

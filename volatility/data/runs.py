@@ -27,7 +27,7 @@ import xarray as xr
 import zarr
 
 from agents.core.format import upgrade_meta
-from agents.core.layout import row_dim
+from agents.core.integrity import stored_arrays
 from agents.core.remote import UrlPath
 from volatility.data.models import DecisionModel, model_from_meta
 from volatility.data.models.mlp import MemberNetworks, NetworkSpec
@@ -420,33 +420,16 @@ def stored_shapes(run_dir: Path | UrlPath, meta: dict[str, Any]) -> dict[str, di
 
 def _stored(run_dir: Path | UrlPath, meta: dict[str, Any]) -> tuple[dict, dict]:
     """:func:`stored_shapes`, and the arrays' dtypes as stored (``store -> array -> dtype``)."""
-    out: dict[str, dict] = {}
-    dtypes: dict[str, dict] = {}
-    for store, entry in (upgrade_meta(meta).get("stores") or {}).items():
-        if not isinstance(entry, dict) or not isinstance(entry.get("arrays"), dict):
-            continue
-        try:
-            if not store_exists(run_dir / store):
-                continue
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                group = zarr.open_group(zarr_source(run_dir / store), mode="r",
-                                        use_consolidated=False)
-        except Exception:  # unreadable metadata is damage, said elsewhere
-            continue
-        rows, shapes, dtypes[store] = row_dim(entry), {}, {}
-        for name, spec in entry["arrays"].items():
-            try:
-                array = group[name]
-                shape = tuple(int(n) for n in array.shape)
-                dtypes[store][name] = str(array.dtype)
-            except Exception:  # as above
-                continue
-            dims = spec.get("dims") if isinstance(spec, dict) else None
-            along = isinstance(dims, list) and dims[:1] == [rows] and len(shape) == len(dims)
-            shapes[name] = shape[1:] if along else shape
-        out[store] = shapes
-    return out, dtypes
+
+    def open_store(store: str) -> Any:
+        if not store_exists(run_dir / store):
+            return None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return zarr.open_group(zarr_source(run_dir / store), mode="r",
+                                   use_consolidated=False)
+
+    return stored_arrays(meta, open_store)
 
 
 def check_declarations(path: Path | UrlPath, meta: dict[str, Any]) -> None:
