@@ -173,8 +173,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"torch threads: {torch.get_num_threads()}; cpus: {os.cpu_count()}; "
-          f"load: {os.getloadavg()[0]:.2f}")
+    load = os.getloadavg()[0]
+    print(f"torch threads: {torch.get_num_threads()}; cpus: {os.cpu_count()}; load: {load:.2f}")
     with tempfile.TemporaryDirectory() as tmp:
         rows = [case("mlp 3 x 64-64", 64, 3, "every", args.updates, args.rounds, Path(tmp)),
                 case("records 1 x 256-256", 256, 1, "records", args.records_updates,
@@ -193,7 +193,8 @@ def main() -> None:
     result = {"benchmark": "bench_record", "command": " ".join(["python", *sys.argv]),
               "mlp_parts": where,
               "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(),
-              "load_at_start": os.getloadavg()[0], "python": platform.python_version(),
+              "load_at_start": load, "load_at_end": os.getloadavg()[0],
+              "python": platform.python_version(),
               "torch": torch.__version__, "env": "Acrobot-v1", "batch": BATCH, "cases": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")

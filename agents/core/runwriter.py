@@ -35,6 +35,7 @@ from agents.core.layout import (
     replay_spec,
     stores_meta,
 )
+from agents.core.recorders import Closing
 from agents.core.rundir import (
     RunStoreError,
     environment_versions,
@@ -143,7 +144,7 @@ def _declared(*, task: dict[str, Any], action_space: Any, decision_model: Any,
     return meta, stores
 
 
-class RunWriter:
+class RunWriter(Closing):
     """One run, written crash-safely: the lockstep group writer with a single run.
 
     A context manager: leaving the block flushes and marks the run ``complete``; an exception
@@ -163,9 +164,13 @@ class RunWriter:
                 run.add_transitions(*batch)  # states, actions, rewards, next states
     """
 
-    def __init__(self, group: RunGroupWriter, lock: contextlib.ExitStack):
+    def __init__(self, group: RunGroupWriter, lock: contextlib.ExitStack,
+                 before_close: Any = None):
+        """``group`` and its held ``lock`` (:meth:`create` makes both); ``before_close(status)``
+        is called first by :meth:`close` (a recorder's last flush of its own buffers)."""
         self._group = group
         self._lock = lock
+        self._before_close = before_close
         self._closed = False
 
     @classmethod
@@ -339,18 +344,10 @@ class RunWriter:
             return
         self._closed = True
         try:
+            if self._before_close is not None:
+                self._before_close(status)
             if status != "failed":
                 self.flush()
             self._group.finish(status, error=error)
         finally:
             self._lock.close()
-
-    def __enter__(self) -> RunWriter:
-        return self
-
-    def __exit__(self, kind, error, traceback) -> bool:
-        if error is None:
-            self.close("complete")
-        else:
-            self.close("failed", error=f"{kind.__name__}: {error}")
-        return False

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from agents.core.nets import ACTIVATIONS
+from agents.core.recorders import layer_specs
 
 __all__ = ["QModules", "ActorCriticModules", "plain_mlp", "state_arrays", "ACTIVATION_MODULES"]
 
@@ -148,15 +149,19 @@ class _Arrays:
                 for name, (key, member, _) in self.parts.items()}
 
     def copy_now(self) -> None:
-        """Copy the modules' current tensors into the buffers (they are updated in place)."""
-        with torch.no_grad():
+        """Copy the modules' current tensors into the buffers (they are updated in place;
+        CPU tensors through NumPy views of them made once)."""
+        if getattr(self, "_pairs", None) is None:
+            self._pairs = []
             for name, (_, member, tensors) in self.parts.items():
                 out = self.buffers[name]
-                if member:
-                    for i, t in enumerate(tensors):
-                        out[i] = _host(t)
-                else:
-                    out[...] = _host(tensors[0])
+                for i, t in enumerate(tensors):
+                    view = (_host(t) if t.device.type == "cpu" and t.dtype != torch.bfloat16
+                            else None)
+                    self._pairs.append((out[i] if member else out, t, view))
+        with torch.no_grad():
+            for out, tensor, view in self._pairs:
+                out[...] = _host(tensor) if view is None else view
 
     def snapshot(self) -> dict[str, np.ndarray]:
         return {k: v.copy() for k, v in self.buffers.items()}
@@ -184,18 +189,35 @@ class _Modules:
     def evaluating(self):
         """A context: no gradients, every module in eval mode (restored after)."""
         modules = self.all
+        if getattr(self, "_submodules", None) is None:
+            inner = [s for m in modules for s in m.modules()]
+            # where no module has a train() of its own, eval() only sets every submodule's
+            # flag: set them directly (a recursive train() per update costs 0.1 ms)
+            plain = all(type(s).train is nn.Module.train and "training" in vars(s)
+                        and not isinstance(s, torch.jit.ScriptModule) for s in inner)
+            self._submodules = inner if plain else None
+        submodules = self._submodules
 
         class _Eval:
             def __enter__(self_inner):
-                self_inner.modes = [m.training for m in modules]
                 self_inner.grad = torch.no_grad()
                 self_inner.grad.__enter__()
+                if submodules is not None:
+                    self_inner.flags = [s.training for s in submodules]
+                    for s in submodules:
+                        s.__dict__["training"] = False
+                    return
+                self_inner.modes = [m.training for m in modules]
                 for m in modules:
                     m.eval()
 
             def __exit__(self_inner, *exc):
-                for m, mode in zip(modules, self_inner.modes):
-                    m.train(mode)
+                if submodules is not None:
+                    for s, flag in zip(submodules, self_inner.flags):
+                        s.__dict__["training"] = flag
+                else:
+                    for m, mode in zip(modules, self_inner.modes):
+                        m.train(mode)
                 self_inner.grad.__exit__(*exc)
                 return False
 
@@ -254,6 +276,10 @@ class QModules(_Modules):
     def q(self, states: torch.Tensor) -> torch.Tensor:
         """Every member's Q at states ``[P, S]`` -> ``[M, A, P]`` float32 on the CPU, by the
         user's own modules (eval mode, no gradients)."""
+        return self.q_by_state(states).transpose(1, 2).contiguous()
+
+    def q_by_state(self, states: torch.Tensor) -> torch.Tensor:
+        """Every member's Q at states ``[P, S]`` as the modules give it, ``[M, P, A]``."""
         x = self.inputs(states)
         with self.evaluating():
             out = []
@@ -263,26 +289,19 @@ class QModules(_Modules):
                     shape = tuple(q.shape) if isinstance(q, torch.Tensor) else type(q).__name__
                     raise ValueError(f"q member {i} gives {shape} for {len(x)} states; it must "
                                      f"give one Q per action, [{len(x)}, {self.n_actions}]")
-                out.append(q.T)
+                out.append(q)
             return torch.stack(out).to("cpu", torch.float32)
 
     # -- the mlp kind --------------------------------------------------------------------------
 
     def specs(self) -> dict[str, Any]:
-        from agents.core.store import ArraySpec
-
         if not self.weights:
             return {**self.table_specs(None), **self.state.specs()}
         n = len(self.linears[0])
         dims = ["input", *(f"hidden{k}" for k in range(n - 1)), "output"]
-        out = {}
-        for i, (fan_in, fan_out) in enumerate(_layers(self.linears[0])):
-            out[f"w{i}"] = ArraySpec(("update", "member", dims[i], dims[i + 1]),
-                                     (self.members, fan_in, fan_out), "float32",
-                                     f"layer {i} weights [fan_in, fan_out]")
-            out[f"b{i}"] = ArraySpec(("update", "member", dims[i + 1]), (self.members, fan_out),
-                                     "float32", f"layer {i} bias")
-        return out
+        return layer_specs("", _layers(self.linears[0]), dims, self.members,
+                           lambda i: f"layer {i} weights [fan_in, fan_out]",
+                           lambda i: f"layer {i} bias")
 
     def table_specs(self, probes: int | None) -> dict[str, Any]:
         from agents.core.store import ArraySpec
@@ -332,8 +351,9 @@ class QModules(_Modules):
     def record(self, probe: torch.Tensor) -> tuple[dict[str, np.ndarray], torch.Tensor]:
         """The decision record at the probe states (``greedy [M, P]`` int8, ``q [M, A, P]``
         float32) and the Q ``[M, A, P]``."""
-        q = self.q(probe)
-        return {"greedy": q.argmax(1).to(torch.int8).numpy(), "q": q.numpy()}, q
+        by_state = self.q_by_state(probe)  # [M, P, A]: the argmax along its last axis
+        q = by_state.transpose(1, 2).contiguous()
+        return {"greedy": by_state.argmax(2).to(torch.int8).numpy(), "q": q.numpy()}, q
 
 
 def _takes_two(module: nn.Module) -> bool:
@@ -410,27 +430,17 @@ class ActorCriticModules(_Modules):
             return a.T.to("cpu", torch.float32), torch.stack(q).to("cpu", torch.float32)
 
     def specs(self) -> dict[str, Any]:
-        from agents.core.store import ArraySpec
-
         if not self.weights:
             return {**self.table_specs(None), **self.state.specs()}
-        out = {}
         n = len(self.actor_linears)
         dims = ["observation", *(f"actor_hidden{k}" for k in range(n - 1)), "action_dim"]
-        for i, (fan_in, fan_out) in enumerate(_layers(self.actor_linears)):
-            out[f"actor_w{i}"] = ArraySpec(("update", dims[i], dims[i + 1]), (fan_in, fan_out),
-                                           "float32", f"actor layer {i} weights")
-            out[f"actor_b{i}"] = ArraySpec(("update", dims[i + 1]), (fan_out,), "float32",
-                                           f"actor layer {i} bias")
+        out = layer_specs("actor_", _layers(self.actor_linears), dims, None,
+                          lambda i: f"actor layer {i} weights", lambda i: f"actor layer {i} bias")
         n = len(self.critic_linears[0])
         dims = ["critic_input0", *(f"critic_hidden{k}" for k in range(n - 1)), "critic_output"]
-        for i, (fan_in, fan_out) in enumerate(_layers(self.critic_linears[0])):
-            out[f"critic_w{i}"] = ArraySpec(("update", "member", dims[i], dims[i + 1]),
-                                            (self.members, fan_in, fan_out), "float32",
-                                            f"critic layer {i} weights")
-            out[f"critic_b{i}"] = ArraySpec(("update", "member", dims[i + 1]),
-                                            (self.members, fan_out), "float32",
-                                            f"critic layer {i} bias")
+        out.update(layer_specs("critic_", _layers(self.critic_linears[0]), dims, self.members,
+                               lambda i: f"critic layer {i} weights",
+                               lambda i: f"critic layer {i} bias"))
         return out
 
     def table_specs(self, probes: int | None) -> dict[str, Any]:

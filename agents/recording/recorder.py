@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import threading
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -16,7 +15,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from agents.core.recorders import Closing, Flusher, write_batch
 from agents.recording.modules import ActorCriticModules, QModules
+from agents.recording.rows import WeightRows
 from agents.recording.task import GRID_POINTS, choose_grid, derive_task, probe_grid
 
 __all__ = ["Recorder", "WEIGHTS", "AUTO_MAX_PARAMETERS", "CHECKPOINT_EVERY", "FLUSH_EVERY",
@@ -59,7 +60,7 @@ def _module_meta(modules: Sequence[nn.Module]) -> dict[str, Any]:
             "parameters": int(sum(p.numel() for m in modules for p in m.parameters()))}
 
 
-class Recorder:
+class Recorder(Closing):
     """One run of a torch agent (made by :func:`agents.record`; see it for the arguments).
 
     Call :meth:`update` after every optimiser step, :meth:`transition` for every environment
@@ -130,8 +131,11 @@ class Recorder:
         slug = getattr(self.task, "slug", None) or self.task.id
         self.path = Path(out) / (name or f"{slug}-{algorithm}-e{members_n}-s{self.seed}")
         self._group = None
-        self._flusher: threading.Thread | None = None
-        self._flush_error: BaseException | None = None
+        self._writer: Any = None
+        self._flusher = Flusher("agents.record flush")
+        # an ensemble's weights every update: one row copy each (the flush transposes them)
+        self._weight_rows = (WeightRows(self.nets.linears)
+                             if self.nets.weights and not self.box else None)
         self._warning: str | None = None
         self._dims: dict[str, Any] = {}
         self._closed = False
@@ -142,7 +146,8 @@ class Recorder:
         self._training: list[dict] = []
         self._evaluations: list[dict] = []
         self._initial_state = self.nets.initial_state()
-        self._initial_arrays = self.nets.arrays() if self.nets.weights else None
+        self._initial_arrays = (self.nets.arrays() if self.nets.weights
+                                and self._weight_rows is None else None)
         self._previous: Any = None
         self.probe_tensor: torch.Tensor | None = None
         self._lock = self._take(force)  # last: a refused argument leaves no lock behind
@@ -187,7 +192,13 @@ class Recorder:
     def _create(self) -> None:
         """Create the run: the grid (from the visited states where needed), the probe states,
         run.json and the stores; then update 0 (the modules' weights when recording began)."""
-        from agents.core.store import RunGroupWriter, StoreSpec, environment_versions, now
+        from agents.core.store import (
+            RunGroupWriter,
+            RunWriter,
+            StoreSpec,
+            environment_versions,
+            now,
+        )
 
         task = self.task
         visited = (np.stack(self._visited) if self._visited
@@ -223,6 +234,7 @@ class Recorder:
         self._check(meta, stores)
         self._group = RunGroupWriter.create(self.path.parent, [self.path.name], [meta], stores,
                                             force=True, checkpoint_every=self.every)
+        self._writer = RunWriter(self._group, self._lock, before_close=self._settle)
         arrays = self._group.runs[0].meta["stores"]["checkpoints.zarr"]["arrays"]
         self._dims = {n: arrays[n]["dims"][1:] for n in arrays}
         with self.nets.with_state(self._initial_state):
@@ -348,7 +360,9 @@ class Recorder:
         if self.probe_tensor is not None:
             decisions, values = self.nets.record(self.probe_tensor)
         arrays = None
-        if self.nets.weights:
+        if self._weight_rows is not None:
+            arrays = self._weight_rows.add()  # the row's index among the buffered weights
+        elif self.nets.weights:
             arrays = initial if initial is not None else self.nets.arrays()
         else:
             self.nets.state.copy_now()  # the last update's state_dict, for the next flush
@@ -452,41 +466,38 @@ class Recorder:
         if rows and rows[-1][0] is None:  # the format keeps the last update before a flush
             rows[-1][0] = (self.nets.arrays() if self.nets.weights else
                            self._table(rows[-1][4]))
-        batch = (rows, self._transitions, self._training, self._evaluations)
+        weights = None if self._weight_rows is None else self._weight_rows.take()
+        batch = (rows, weights, self._transitions, self._training, self._evaluations)
         self._rows, self._transitions, self._training, self._evaluations = [], [], [], []
-        if background:
-            self._flusher = threading.Thread(target=self._write, args=(batch,),
-                                             name="agents.record flush", daemon=True)
-            self._flusher.start()
-        else:
-            self._write(batch)
+        self._flusher.run(self._write, batch, background)
+        if not background:
             self._join()
 
     def _write(self, batch: tuple) -> None:
-        """Hand ``batch`` to the run's writer and flush it; an error is raised by
-        :meth:`_join`."""
-        try:
-            group = self._group
-            rows, transitions, training, evaluations = batch
-            for arrays, step, episode, replay, decisions in rows:
-                if arrays is not None:
-                    self._note_non_finite(arrays)
-                group.add_update(None if arrays is None else
-                                 {k: v[None] for k, v in arrays.items()},
-                                 step=step, episode=episode, replay=replay,
-                                 decisions=None if decisions is None else
-                                 {k: v[None] for k, v in decisions.items()})
-            if transitions:
-                columns = list(zip(*transitions))
-                names = ("state", "action", "reward", "next_state", "terminated")
-                group.add_transitions({n: np.stack(c)[None] for n, c in zip(names, columns)})
-            for record in training:
-                group.add_training([record])
-            for record in evaluations:
-                group.add_evaluation([record])
-            group.flush(None)
-        except BaseException as error:  # raised in the training's thread at the next join
-            self._flush_error = error
+        """Hand ``batch`` to the run's writer and flush it (in the flush's thread where in
+        the background; an error is raised by :meth:`_join`)."""
+        rows, weights, transitions, training, evaluations = batch
+        write_batch(self._group, self._updates(rows, weights), transitions, training,
+                    evaluations)
+
+    def _updates(self, rows: list[list], weights: Any):
+        """The buffered updates as the group writer takes them (a run axis first), each
+        update's weights checked for NaN and infinity just before it is handed over."""
+        named = finite = None
+        if weights is not None:
+            named = self._weight_rows.arrays(weights)
+            finite = WeightRows.finite_rows(weights)
+        for arrays, step, episode, replay, decisions in rows:
+            if isinstance(arrays, int):  # a row of the buffered weights
+                j = arrays
+                if not finite[j]:
+                    self._note_non_finite({k: v[j] for k, v in named.items()})
+                arrays = {k: v[j:j + 1] for k, v in named.items()}
+            elif arrays is not None:
+                self._note_non_finite(arrays)
+                arrays = {k: v[None] for k, v in arrays.items()}
+            yield (arrays, step, episode, replay,
+                   None if decisions is None else {k: v[None] for k, v in decisions.items()})
 
     def _note_non_finite(self, arrays: Mapping[str, np.ndarray]) -> None:
         """As :class:`~agents.core.store.RunWriter` does: members whose weights hold a NaN or an
@@ -510,14 +521,11 @@ class Recorder:
 
     def _join(self) -> None:
         """Wait for the flush in progress; raise its error, if it had one (one line)."""
-        if self._flusher is not None:
-            self._flusher.join()
-            self._flusher = None
+        error = self._flusher.join()
         if self._warning is not None:
             warning, self._warning = self._warning, None
             warnings.warn(warning, RuntimeWarning, stacklevel=3)
-        if self._flush_error is not None:
-            error, self._flush_error = self._flush_error, None
+        if error is not None:
             raise ValueError(f"writing {self.path} failed: {type(error).__name__}: "
                              f"{' '.join(str(error).split())}") from error
 
@@ -527,35 +535,32 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        try:
-            if self._group is None and status != "failed":
+        if self._writer is None and status != "failed":
+            try:
                 self._create()
-            if self._group is not None:
-                try:
-                    self._join()
-                except ValueError:
-                    if status != "failed":
-                        raise
-                if status != "failed":
-                    self.flush()
-                self._group.finish(status, error=error)
-        finally:
+            except BaseException:
+                self._lock.close()
+                raise
+        if self._writer is None:
             self._lock.close()
+            return
+        self._writer.close(status, error=error)  # _settle, the status, then the lock
+
+    def _settle(self, status: str) -> None:
+        """Before the status is set: the flush in progress waited for (its error raised
+        unless the run failed anyway), then the last buffered updates flushed."""
+        try:
+            self._join()
+        except ValueError:
+            if status != "failed":
+                raise
+        if status != "failed":
+            self.flush()
 
     @property
     def meta(self) -> dict[str, Any] | None:
         """The run's run.json as last committed (``None`` before the run exists)."""
         return None if self._group is None else self._group.runs[0].meta
-
-    def __enter__(self) -> Recorder:
-        return self
-
-    def __exit__(self, kind, error, traceback) -> bool:
-        if error is None:
-            self.close("complete")
-        else:
-            self.close("failed", error=f"{kind.__name__}: {error}")
-        return False
 
     def __repr__(self) -> str:
         kind = "weights" if self.nets.weights else "records"

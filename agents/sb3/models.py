@@ -72,17 +72,12 @@ class DQNNets:
         return [[int(x.in_features), int(x.out_features)] for x in self.linears]
 
     def specs(self) -> dict[str, Any]:
-        from agents.core.store import ArraySpec
+        from agents.core.recorders import layer_specs
 
         n = len(self.linears)
         dims = ["input", *(f"hidden{k}" for k in range(n - 1)), "output"]
-        out = {}
-        for i, (fan_in, fan_out) in enumerate(self.layers()):
-            out[f"w{i}"] = ArraySpec(("update", "member", dims[i], dims[i + 1]),
-                                     (1, fan_in, fan_out), "float32", f"layer {i} weights")
-            out[f"b{i}"] = ArraySpec(("update", "member", dims[i + 1]), (1, fan_out), "float32",
-                                     f"layer {i} bias")
-        return out
+        return layer_specs("", self.layers(), dims, 1, lambda i: f"layer {i} weights",
+                           lambda i: f"layer {i} bias")
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The weights now, ``name -> [run, member, ...]``: on the CPU, views of the
@@ -184,26 +179,21 @@ class ActorCriticNets:
         return [[int(x.in_features), int(x.out_features)] for x in linears]
 
     def specs(self) -> dict[str, Any]:
-        from agents.core.store import ArraySpec
+        from agents.core.recorders import layer_specs
 
-        out = {}
         n = len(self.actor_linears)
         dims = ["observation", *(f"actor_hidden{k}" for k in range(n - 1)), "action_dim"]
-        for i, (fan_in, fan_out) in enumerate(self._layers(self.actor_linears)):
-            out[f"actor_w{i}"] = ArraySpec(("update", dims[i], dims[i + 1]), (fan_in, fan_out),
-                                           "float32", f"actor layer {i} weights")
-            out[f"actor_b{i}"] = ArraySpec(("update", dims[i + 1]), (fan_out,), "float32",
-                                           f"actor layer {i} bias")
+        out = layer_specs("actor_", self._layers(self.actor_linears), dims, None,
+                          lambda i: f"actor layer {i} weights", lambda i: f"actor layer {i} bias")
         n = len(self.critic_linears[0])
         dims = ["critic_input0", *(f"critic_hidden{k}" for k in range(n - 1)), "critic_output"]
-        m = self.members
-        for i, (fan_in, fan_out) in enumerate(self._layers(self.critic_linears[0])):
-            what = " (action rows in the environment's units)" if i == 0 else ""
-            out[f"critic_w{i}"] = ArraySpec(("update", "member", dims[i], dims[i + 1]),
-                                            (m, fan_in, fan_out), "float32",
-                                            f"critic layer {i} weights{what}")
-            out[f"critic_b{i}"] = ArraySpec(("update", "member", dims[i + 1]), (m, fan_out),
-                                            "float32", f"critic layer {i} bias{what}")
+
+        def what(i: int) -> str:
+            return " (action rows in the environment's units)" if i == 0 else ""
+
+        out.update(layer_specs("critic_", self._layers(self.critic_linears[0]), dims,
+                               self.members, lambda i: f"critic layer {i} weights{what(i)}",
+                               lambda i: f"critic layer {i} bias{what(i)}"))
         return out
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -15,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.core.recorders import Flusher, write_batch
 from agents.core.text import printable
 from agents.sb3.common import (
     AUTO_MAX_PARAMETERS,
@@ -88,8 +88,7 @@ class Recording(EvaluationMixin):
         """The run directory (known once ``learn`` has started)."""
         self._lock: contextlib.ExitStack | None = None
         self._group = None
-        self._flusher: threading.Thread | None = None
-        self._flush_error: BaseException | None = None
+        self._flusher = Flusher("RecordRun flush")
         self._used = False
         self._closed = False
         self._hooks: list = []
@@ -495,31 +494,12 @@ class Recording(EvaluationMixin):
     def _write(self, batch: tuple) -> None:
         """Hand ``batch`` to the run's writer and flush it (crash-safe: data, then
         ``run.json``). Runs in the flush thread; its error is raised by :meth:`_join`."""
-        try:
-            group = self._group
-            rows, transitions, training, evaluations = batch
-            for arrays, step, episode, replay, decisions in rows:
-                group.add_update(arrays, step=step, episode=episode, replay=replay,
-                                 decisions=decisions)
-            if transitions:
-                columns = list(zip(*transitions))
-                names = ("state", "action", "reward", "next_state", "terminated")
-                group.add_transitions({n: np.stack(c)[None] for n, c in zip(names, columns)})
-            for record in training:
-                group.add_training([record])
-            for record in evaluations:
-                group.add_evaluation([record])
-            group.flush(None)
-        except BaseException as error:  # raised in the training's thread at the next join
-            self._flush_error = error
+        write_batch(self._group, *batch)
 
     def _join(self) -> None:
         """Wait for the flush in progress; raise its error, if it had one."""
-        if self._flusher is not None:
-            self._flusher.join()
-            self._flusher = None
-        if self._flush_error is not None:
-            error, self._flush_error = self._flush_error, None
+        error = self._flusher.join()
+        if error is not None:
             raise SB3RecordError(f"writing {self.path} failed: {type(error).__name__}: "
                                  f"{error}") from error
 
@@ -529,12 +509,8 @@ class Recording(EvaluationMixin):
         self._join()
         batch = self._take()
         self.last_flush = int(self.model.num_timesteps)
-        if background:
-            self._flusher = threading.Thread(target=self._write, args=(batch,),
-                                             name="RecordRun flush", daemon=True)
-            self._flusher.start()
-        else:
-            self._write(batch)
+        self._flusher.run(self._write, batch, background)
+        if not background:
             self._join()
 
     def _on_training_end(self) -> None:
