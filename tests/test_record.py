@@ -380,9 +380,8 @@ def test_the_live_view_writes_churn_per_update(tmp_path):
     assert len(churn) == 4 and all(0.0 <= v <= 1.0 for v, _ in churn)
     assert vol.open_run(rec.path).decision_records is None  # weights: records only live
     from agents.core.voting import vote
-    from agents.recording.task import probe_grid
 
-    states, _ = probe_grid(copy.copy(rec.task), 8)
+    states, _ = rec.task.probe_grid(8)
     x = torch.as_tensor(states)
     decisions = [vote(torch.stack(_outputs(s, nets, x)).permute(1, 0, 2)) for s in snapshots]
     expected = float((decisions[1] != decisions[0]).float().mean())
@@ -485,3 +484,28 @@ def test_a_recorder_run_passes_check_and_a_bad_declaration_is_refused_at_creatio
     again = agents.record(tmp_path / "bad", env, q=nets)  # the lock was let go
     again.close()
     vol.open_run(again.path)
+
+
+def test_records_of_angle_features_lie_on_the_unit_circle_and_are_the_default_grid(
+        tmp_path, capsys):
+    """Acrobot observes cos/sin of its angles: the probe grid is its angle grid (theta1 x
+    theta1_dot, the second link in line), every probe state on both circles, and the reader's
+    default grid is the records' grid, to the bit."""
+    env = gym.make("Acrobot-v1")
+    torch.manual_seed(5)
+    nets = [LayerNormQ(6, 3) for _ in range(2)]
+    rec = agents.record(tmp_path / "runs", env, q=nets, probe_points=6, checkpoint_every=3)
+    snapshots, step = train_discrete(rec, nets, env)
+    evaluate_discrete(rec, nets, env, step)
+    rec.close()
+    run = vol.open_run(rec.path)
+    probe = run.decision_records["probe_state"].values
+    names = list(run.state_variables)
+    for angle in ("theta1", "theta2"):
+        c, s = probe[:, names.index(f"cos_{angle}")], probe[:, names.index(f"sin_{angle}")]
+        assert np.abs(c * c + s * s - np.float32(1)).max() <= 2 * np.finfo(np.float32).eps
+    grid = vol.StateGrid.for_run(run)
+    assert grid.names == ("theta1", "theta1_dot") and grid.shape == (6, 6)
+    np.testing.assert_array_equal(grid.states().reshape(-1, 6).astype(np.float32), probe)
+    check_records(run, snapshots, nets, (6,))
+    commands(rec.path, tmp_path, capsys, movie=False)

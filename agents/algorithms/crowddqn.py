@@ -49,7 +49,7 @@ from agents.core.streams import (
     stream_states,
 )
 from agents.core.voting import vote
-from agents.tasks.spec import TaskSpec
+from agents.tasks.spec import TaskSpec, grid_states
 from agents.tasks.swingup.pixels import render_grey
 
 __all__ = ["CrowdDQNConfig", "CrowdDQN", "crowddqn_for", "probe_grid"]
@@ -156,24 +156,10 @@ class CrowdDQNConfig(EpisodeSchedule):
 def probe_grid(task: TaskSpec) -> tuple[np.ndarray, dict[str, Any]]:
     """The probe states ``[n2 * n1, D]`` float32 of the task's default grid, and run.json's
     ``decision_records.grid``: the first grid axis varies fastest (``index = i2 * n1 + i1``),
-    the other variables take the task's fixed values (0 where it gives none)."""
-    (first, (lo1, hi1, n1)), (second, (lo2, hi2, n2)) = list(task.grid.items())
+    the other variables take the task's fixed values (0 where it gives none)
+    (:func:`agents.tasks.spec.grid_states`)."""
     fixed = task.fixed if isinstance(task.fixed, dict) else {}
-    names = task.state_names
-    a = np.linspace(lo1, hi1, n1)
-    b = np.linspace(lo2, hi2, n2)
-    states = np.zeros((n2, n1, len(names)), dtype=np.float64)
-    for k, name in enumerate(names):
-        if name == first:
-            states[..., k] = a[None, :]
-        elif name == second:
-            states[..., k] = b[:, None]
-        else:
-            states[..., k] = float(fixed.get(name, 0.0))
-    meta = {"axes": {first: [float(lo1), float(hi1), int(n1)],
-                     second: [float(lo2), float(hi2), int(n2)]},
-            "fixed": {n: float(fixed.get(n, 0.0)) for n in names if n not in (first, second)}}
-    return states.reshape(n2 * n1, len(names)).astype(np.float32), meta
+    return grid_states(dict(task.grid), {}, fixed, tuple(task.state_names))
 
 
 def crowddqn_for(task: TaskSpec, config: CrowdDQNConfig, seeds: list[int],

@@ -18,7 +18,7 @@ from torch import nn
 from agents.core.recorders import Closing, Flusher, write_batch
 from agents.recording.modules import ActorCriticModules, QModules
 from agents.recording.rows import WeightRows
-from agents.recording.task import GRID_POINTS, choose_grid, derive_task, probe_grid
+from agents.recording.task import GRID_POINTS, choose_grid, derive_task
 
 __all__ = ["Recorder", "WEIGHTS", "AUTO_MAX_PARAMETERS", "CHECKPOINT_EVERY", "FLUSH_EVERY",
            "PROBE_POINTS", "MOVE_FRACTION"]
@@ -203,14 +203,16 @@ class Recorder(Closing):
         task = self.task
         visited = (np.stack(self._visited) if self._visited
                    else np.zeros((0, task.state_dim), np.float32))
-        if self.grid is not None:
+        if self.grid is not None:  # the user's grid over state variables, not an angle grid
             task.grid = dict(self.grid)
+            if hasattr(task, "angle_grid"):
+                task.angle_grid = {}
         points = self.probe_points if self.records else GRID_POINTS
         choose_grid(task, visited, points, self.image)
         if self.records or self.tensorboard is not None:
-            probe, grid_meta = probe_grid(task, self.probe_points)
-            if not self.records:  # the live view's probe grid; the analysis grid stays 64 x 64
-                task.grid = {k: (lo, hi, GRID_POINTS) for k, (lo, hi, _) in task.grid.items()}
+            probe, grid_meta = task.probe_grid(self.probe_points)  # on an angle grid if any
+            if self.records:  # the default analysis grid is the records' grid
+                task.set_grid_points(self.probe_points)
             self.probe_tensor = torch.as_tensor(probe)
         specs = self.nets.specs()
         if not self.nets.weights:

@@ -14,7 +14,7 @@ import numpy as np
 
 from agents.tasks.spec import StateVariable, TaskSpec
 
-__all__ = ["OwnTask", "derive_task", "choose_grid", "probe_grid", "GRID_POINTS", "SWINGUP_IDS"]
+__all__ = ["OwnTask", "derive_task", "choose_grid", "GRID_POINTS", "SWINGUP_IDS"]
 
 GRID_POINTS = 64
 """Points per axis of the default analysis grid of a run whose weights are kept."""
@@ -213,19 +213,3 @@ def choose_grid(task: TaskSpec, visited: np.ndarray, points: int, image: bool) -
                                    high if high is not None else [0.0] * task.state_dim)]
             task.fixed = {n: float(v) for n, v in zip(task.state_names, mid)
                           if n not in task.grid}
-
-
-def probe_grid(task: TaskSpec, points: int) -> tuple[np.ndarray, dict[str, Any]]:
-    """The probe states of the task's grid at ``points`` per axis (which become the task's
-    grid: the run's default analysis grid is its records' grid) and run.json's
-    ``decision_records.grid`` (:func:`agents.algorithms.crowddqn.probe_grid`)."""
-    from types import SimpleNamespace
-
-    from agents.algorithms.crowddqn import probe_grid as grid_states
-
-    task.grid = {k: (lo, hi, int(points)) for k, (lo, hi, _) in task.grid.items()}
-    fixed = task.fixed
-    if fixed == "reference":
-        fixed = dict(zip(task.state_names, task.reference_state or ()))
-    return grid_states(SimpleNamespace(grid=task.grid, fixed=fixed,
-                                       state_names=task.state_names))

@@ -8,7 +8,6 @@ import json
 import math
 import time
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -316,15 +315,14 @@ class Recording(EvaluationMixin):
             if task.id != "swingup" and not task.grid:
                 task.choose_grid(visited if len(visited) else np.zeros((1, task.state_dim)))
             if self.mode == "probe" and self.probe is None:
-                task.grid = {k: (lo, hi, self.probe_points) for k, (lo, hi, _) in
-                             task.grid.items()}  # the probe grid is the default grid
+                task.set_grid_points(self.probe_points)  # the probe grid is the default grid
             if self.records:
                 if self.probe is not None:
                     probe = self.probe
                     records_meta = {"store": "decisions.zarr", "probe": "probe_state",
                                     "every": 1, "records": ["greedy"] + ["q"] * self.record_q}
                 else:
-                    probe, grid = self._probe_grid(task)
+                    probe, grid = task.probe_grid()  # on the angle grid where there is one
                     records_meta = {"store": "decisions.zarr", "probe": "probe_state",
                                     "every": 1, "records": ["greedy"] + ["q"] * self.record_q,
                                     "grid": grid}
@@ -346,7 +344,7 @@ class Recording(EvaluationMixin):
             records_meta = {"store": "decisions.zarr", "probe": "probe_state", "every": 1,
                             "records": ["action", "critic_q"], "probe_from": source}
         if self.live and not self.records:  # the live view's probe grid, not stored
-            probe, _ = self._probe_grid(task, self.probe_points)
+            probe, _ = task.probe_grid(self.probe_points)
         self.probe_states = (np.asarray(probe, np.float32) if self.records or self.live
                              else None)
         self.probe_tensor = (torch.as_tensor(self.probe_states, device=self.device)
@@ -390,18 +388,6 @@ class Recording(EvaluationMixin):
         """Update 0's decision record: the current networks are still the initial ones (the
         first gradient step has not been made)."""
         return self._decisions()
-
-    def _probe_grid(self, task: Any, points: int | None = None
-                    ) -> tuple[np.ndarray, dict[str, Any]]:
-        from agents.algorithms.crowddqn import probe_grid
-
-        fixed = task.fixed
-        if fixed == "reference":
-            fixed = dict(zip(task.state_names, task.reference_state or ()))
-        grid = task.grid if points is None else {
-            k: (lo, hi, points) for k, (lo, hi, _) in task.grid.items()}
-        view = SimpleNamespace(grid=grid, fixed=fixed, state_names=task.state_names)
-        return probe_grid(view)
 
     def _replay_spec(self) -> Any:
         from agents.core.store import ArraySpec, StoreSpec

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.tasks.spec import StateVariable, TaskSpec
+from agents.tasks.spec import StateVariable, TaskSpec, grid_states
 
 __all__ = ["GymEnvTask", "EnvFacts", "env_slug", "variable_names", "angle_pairs",
            "ANGLE_POINTS"]
@@ -153,6 +153,24 @@ class GymEnvTask(TaskSpec):
                 "grid": {k: [float(lo), float(hi), int(n)]
                          for k, (lo, hi, n) in self.angle_grid.items()},
                 "fixed": {k: float(v) for k, v in self.angle_fixed.items()}}
+
+    def set_grid_points(self, points: int) -> None:
+        """The default grid, and the angle grid where there is one, at ``points`` per axis."""
+        super().set_grid_points(points)
+        self.angle_grid = {k: (lo, hi, int(points)) for k, (lo, hi, _) in self.angle_grid.items()}
+
+    def probe_grid(self, points: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """The states of the angle grid where there is a whole one (every state on the unit
+        circle of each angle: ``cos_X``, ``sin_X`` from ``X``), else of the default grid
+        (:meth:`TaskSpec.probe_grid`)."""
+        if len(self.angle_grid) != 2:
+            return super().probe_grid(points)
+        axes = self.angle_grid if points is None else {
+            k: (lo, hi, int(points)) for k, (lo, hi, _) in self.angle_grid.items()}
+        covered = {v for pair in self.angles.values() for v in pair}
+        rest = {k: v for k, v in self.resolved_fixed().items() if k not in covered}
+        return grid_states(axes, dict(self.angles), {**rest, **self.angle_fixed},
+                           self.state_names)
 
     def to_meta(self) -> dict[str, Any]:
         """run.json's ``task`` (format 2), with ``coordinates`` where the observation holds

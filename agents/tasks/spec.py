@@ -9,13 +9,14 @@ over its states, its start state and evaluation protocol, and gives a batched si
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["StateVariable", "TaskSpec"]
+__all__ = ["StateVariable", "TaskSpec", "grid_states"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,26 @@ class TaskSpec:
                            "solved_threshold": float(self.solved_threshold)},
         }
 
+    def resolved_fixed(self) -> dict[str, float]:
+        """:attr:`fixed` as values (``"reference"``: the reference state's)."""
+        if self.fixed == "reference":
+            return dict(zip(self.state_names, self.reference_state or ()))
+        return dict(self.fixed) if isinstance(self.fixed, dict) else {}
+
+    def set_grid_points(self, points: int) -> None:
+        """The default analysis grid at ``points`` per axis (a run whose decision records are
+        made on :meth:`probe_grid` analyses that grid by default)."""
+        self.grid = {k: (lo, hi, int(points)) for k, (lo, hi, _) in self.grid.items()}
+
+    def probe_grid(self, points: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """The states ``[n2 * n1, state_dim]`` float32 of the default grid (at ``points`` per
+        axis; ``None``: its own) and run.json's ``decision_records.grid`` for them: the first
+        axis varies fastest (``index = i2 * n1 + i1``), the other variables at the fixed values
+        (0 where none is given). The task is left as it is."""
+        grid = self.grid if points is None else {
+            k: (lo, hi, int(points)) for k, (lo, hi, _) in self.grid.items()}
+        return grid_states(grid, {}, self.resolved_fixed(), self.state_names)
+
     def batch(self, n: int):
         """A batched simulator of ``n`` independent copies of the task."""
         raise NotImplementedError
@@ -124,3 +145,37 @@ class TaskSpec:
         """Frames ``[N, H, W, 3]`` uint8 of states ``[N, state_dim]``; ``None`` if the task
         cannot draw itself."""
         return None
+
+
+def grid_states(axes: dict[str, tuple[float, float, int]], angles: dict[str, tuple[str, str]],
+                fixed: dict[str, float], names: tuple[str, ...]
+                ) -> tuple[np.ndarray, dict[str, Any]]:
+    """The states ``[n2 * n1, len(names)]`` float32 of a grid over two ``axes`` (state variables,
+    or angle coordinates of ``angles``: ``{X: (cos variable, sin variable)}``, whose cosine and
+    sine the states hold), the first varying fastest, the other variables at ``fixed`` (state
+    variables or angles; 0 where none is given), and run.json's ``decision_records.grid``
+    (``fixed`` there as state variables: an angle's cosine and sine). The same states as a
+    reader's ``StateGrid`` of that declaration, to the bit."""
+    (first, (lo1, hi1, n1)), (second, (lo2, hi2, n2)) = list(axes.items())
+    along: dict[str, np.ndarray] = {}
+    for name, values in ((first, np.linspace(lo1, hi1, n1)[None, :]),
+                         (second, np.linspace(lo2, hi2, n2)[:, None])):
+        cos_sin = angles.get(name)
+        if cos_sin:
+            along[cos_sin[0]], along[cos_sin[1]] = np.cos(values), np.sin(values)
+        else:
+            along[name] = values
+    values: dict[str, float] = {}
+    for name, value in fixed.items():
+        cos_sin = angles.get(name)
+        if cos_sin:
+            values[cos_sin[0]], values[cos_sin[1]] = math.cos(value), math.sin(value)
+        else:
+            values[name] = float(value)
+    states = np.zeros((n2, n1, len(names)), dtype=np.float64)
+    for k, name in enumerate(names):
+        states[..., k] = along[name] if name in along else values.get(name, 0.0)
+    meta = {"axes": {first: [float(lo1), float(hi1), int(n1)],
+                     second: [float(lo2), float(hi2), int(n2)]},
+            "fixed": {n: float(values.get(n, 0.0)) for n in names if n not in along}}
+    return states.reshape(n2 * n1, len(names)).astype(np.float32), meta

@@ -25,8 +25,9 @@ class TaskView:
     (cos variable, sin variable)}``, :func:`angle_coordinates`); where the task declares an
     angle grid (``task.coordinates.grid``) it is ``grid`` (its axes may be angles, whose
     cosine and sine a grid derives) and ``fixed`` may name angles too; ``units`` holds the
-    angles' units. A run whose decision records were made on a grid
-    (``decision_records.grid``) keeps ``task.grid``, the grid its records serve.
+    angles' units. A run whose decision records were made on a grid of state variables
+    (``decision_records.grid`` without an angle axis: every run recorded before angle grids)
+    keeps ``task.grid``, the grid its records serve.
     """
 
     id: str
@@ -61,7 +62,7 @@ class TaskView:
         angles, angle_units = angle_coordinates(task, names)
         coordinates = task.get("coordinates") or {}
         records = meta.get("decision_records") or {}
-        if angles and coordinates.get("grid") and not records.get("grid"):
+        if angles and coordinates.get("grid") and _records_on_angles(records, angles):
             grid, fixed = _angle_grid(coordinates, names, angles, fixed)
         units.update(angle_units)
         start = task.get("start_state")
@@ -76,6 +77,14 @@ class TaskView:
             settings=MappingProxyType(dict(task.get("settings") or {})),
             evaluation=MappingProxyType(dict(task.get("evaluation") or {})),
             angles=MappingProxyType(angles))
+
+
+def _records_on_angles(records: Mapping[str, Any], angles: Mapping[str, Any]) -> bool:
+    """Whether a run's decision records (``decision_records``) leave the angle grid its
+    default: none on a grid, or a grid with an angle axis."""
+    grid = records.get("grid") if isinstance(records, Mapping) else None
+    axes = grid.get("axes") if isinstance(grid, Mapping) else None
+    return not grid or (isinstance(axes, Mapping) and any(a in angles for a in axes))
 
 
 def _fault(problem: str) -> Exception:

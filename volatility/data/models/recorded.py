@@ -35,12 +35,22 @@ import torch
 from volatility.data.grid import StateGrid
 from volatility.data.models import DecisionModel, format_fault, register
 from volatility.data.records import RunError
+from volatility.data.taskview import angle_coordinates
 
 __all__ = ["RecordedQ", "RecordedActorCritics", "RECORDED_PARAMETERS"]
 
 RECORDED_PARAMETERS = {"discrete": ("probe_q",), "box": ("probe_action", "probe_critic_q")}
 """The checkpoint arrays a ``recorded`` model reads, by action-space kind."""
 _COMBINES = ("mean", "median")
+
+
+class _Angles:
+    """The angle coordinates of a run's task, all a records' grid needs of it (an axis may be
+    an angle: ``task.coordinates``)."""
+
+    def __init__(self, meta: dict[str, Any], names: list[str]):
+        self.angles = angle_coordinates((meta.get("task") or {}), names)[0]
+        self.state_variables, self.grid, self.fixed, self.units = tuple(names), {}, {}, {}
 
 
 class _ProbeTable:
@@ -56,7 +66,7 @@ class _ProbeTable:
         try:
             axes = {str(k): (float(a), float(b), int(n)) for k, (a, b, n) in spec["axes"].items()}
             fixed = {str(k): float(v) for k, v in (spec.get("fixed") or {}).items()}
-            grid = StateGrid(axes, fixed, names)
+            grid = StateGrid(axes, fixed, names, task=_Angles(meta, names))
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise bad(f"has a decision_records.grid that is not a grid over the task's state "
                       f"variables ({error})") from None
