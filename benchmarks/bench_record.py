@@ -8,10 +8,13 @@ sample of 64, one Adam step of every member's TD loss, per update. Cases:
 * ``records``: one 6-256-256-3 ReLU Q-network, ``weights="records"`` (each update: its Q on the
   32 x 32 probe grid; every 100 updates its state_dict).
 
-Each round trains ``--updates`` updates; the recorded round includes ``agents.record`` and
-``rec.close()`` (its last flush; also shown without it: the loop alone, what a long run pays
-per update). Printed: per-update milliseconds (median of the rounds), the overhead as a
-fraction of the plain loop, and the bytes on disk per update. Written to
+Each round trains ``--updates`` updates. Printed: the plain loop's milliseconds per update
+and the recorded loop's *per update* (without the run's creation at the first ``rec.update``
+and the last flush at ``rec.close()``: what each update costs in a long run), as a fraction of
+the plain loop (of the medians, and the median of the rounds' paired ratios); the *fixed*
+seconds of creation and close, once per run; the whole round's milliseconds per update and
+fraction (fixed costs included, which a 2000-update round makes large); the bytes on disk per
+update. Written to
 ``benchmarks/results/bench_record.json``, with where the mlp case's time goes (the hot path
 of ``rec.transition`` / ``rec.update``, and the flush)::
 
@@ -48,9 +51,11 @@ def make_nets(hidden: int, members: int, seed: int) -> list[nn.Module]:
                           nn.Linear(hidden, 3)) for _ in range(members)]
 
 
-def train(nets: list[nn.Module], updates: int, seed: int, rec=None) -> tuple[float, float]:
+def train(nets: list[nn.Module], updates: int, seed: int, rec=None
+          ) -> tuple[float, float, float]:
     """``updates`` updates at one per env step; the wall seconds of the whole round (the
-    recorder's close, its last flush, included) and of its training loop alone."""
+    recorder's close, its last flush, included), of its training loop alone, and of the first
+    ``rec.update`` (which creates the run: stores, run.json)."""
     env = gym.make("Acrobot-v1")
     rng = np.random.default_rng(seed)
     adam = torch.optim.Adam([p for n in nets for p in n.parameters()], lr=1e-3)
@@ -58,7 +63,7 @@ def train(nets: list[nn.Module], updates: int, seed: int, rec=None) -> tuple[flo
     memory = {"s": np.zeros((size, 6), np.float32), "a": np.zeros(size, np.int64),
               "r": np.zeros(size, np.float32), "s2": np.zeros((size, 6), np.float32),
               "d": np.zeros(size, np.float32)}
-    s, episode, filled = env.reset(seed=seed)[0], 0, 0
+    s, episode, filled, created = env.reset(seed=seed)[0], 0, 0, None
     start = time.perf_counter()
     for t in range(1, updates + BATCH):
         if rng.random() < 0.1:
@@ -88,12 +93,16 @@ def train(nets: list[nn.Module], updates: int, seed: int, rec=None) -> tuple[flo
         adam.zero_grad()
         loss.backward()
         adam.step()
-        if rec is not None:
+        if rec is not None and created is None:
+            before = time.perf_counter()
+            rec.update(step=t, episode=episode)
+            created = time.perf_counter() - before
+        elif rec is not None:
             rec.update(step=t, episode=episode)
     looped = time.perf_counter() - start
     if rec is not None:
         rec.close()
-    return time.perf_counter() - start, looped
+    return time.perf_counter() - start, looped, created or 0.0
 
 
 def disk(path: Path) -> dict[str, int]:
@@ -110,19 +119,23 @@ def disk(path: Path) -> dict[str, int]:
 
 def case(name: str, hidden: int, members: int, weights: str, updates: int, rounds: int,
          root: Path) -> dict:
-    plain, recorded, looped, sizes = [], [], [], None
+    plain, recorded, looped, steady, fixed, sizes = [], [], [], [], [], None
     for k in range(rounds):  # alternating: the machine's load falls on both alike
         plain.append(train(make_nets(hidden, members, k), updates, k)[0] / updates)
         nets = make_nets(hidden, members, k)
         rec = agents.record(root / name, gym.make("Acrobot-v1"), q=nets, weights=weights,
                             seed=k, force=True)
-        whole, loop = train(nets, updates, k, rec)
+        whole, loop, created = train(nets, updates, k, rec)
         recorded.append(whole / updates)
         looped.append(loop / updates)
+        steady.append((loop - created) / updates)  # what each update costs in a long run
+        fixed.append(created + whole - loop)  # the run's creation and the close's last flush
         sizes = disk(rec.path)
         kind = rec.meta["decision_model"]["kind"]
     plain_ms, rec_ms = statistics.median(plain) * 1e3, statistics.median(recorded) * 1e3
     loop_ms = statistics.median(looped) * 1e3
+    steady_ms = statistics.median(steady) * 1e3
+    ratios = [r / p for r, p in zip(steady, plain)]  # round by round, side by side
     per_update = {k: v / (updates + 1) for k, v in sizes.items()}
     return {"case": name, "hidden": [hidden, hidden], "members": members, "weights": weights,
             "kind": kind, "parameters": sum(p.numel() for n in nets for p in n.parameters()),
@@ -135,6 +148,12 @@ def case(name: str, hidden: int, members: int, weights: str, updates: int, round
             "recorded_loop_ms_per_update": [round(x * 1e3, 4) for x in looped],
             "recorded_loop_ms": round(loop_ms, 4),
             "loop_overhead_fraction": round((loop_ms - plain_ms) / plain_ms, 4),
+            "steady_ms_per_update": [round(x * 1e3, 4) for x in steady],
+            "steady_ms": round(steady_ms, 4),
+            "steady_overhead_fraction": round((steady_ms - plain_ms) / plain_ms, 4),
+            "steady_overhead_fraction_paired_median": round(statistics.median(ratios) - 1, 4),
+            "fixed_s": [round(x, 4) for x in fixed],
+            "fixed_s_median": round(statistics.median(fixed), 4),
             "bytes_per_update": {k: round(v, 1) for k, v in per_update.items()}}
 
 
@@ -169,7 +188,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=2000, help="updates per round (mlp)")
     parser.add_argument("--records-updates", type=int, default=300,
                         help="updates per round (records)")
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=7,
+                        help="rounds of each case, plain and recorded alternating")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -180,13 +200,18 @@ def main() -> None:
                 case("records 1 x 256-256", 256, 1, "records", args.records_updates,
                      args.rounds, Path(tmp))]
         where = parts(Path(tmp))
-    print(f"{'case':22} {'kind':9} {'plain ms':>9} {'recorded':>9} {'overhead':>9} "
-          f"{'  %':>6} {'% w/o close':>11} {'bytes/update':>13}")
+    print(f"{'case':22} {'kind':9} {'plain ms':>9} {'per update':>10} {'  %':>6} "
+          f"{'paired %':>8} {'fixed s':>8} {'round ms':>9} {'round %':>8} {'bytes/update':>13}")
     for r in rows:
-        print(f"{r['case']:22} {r['kind']:9} {r['plain_ms']:9.3f} {r['recorded_ms']:9.3f} "
-              f"{r['overhead_ms']:9.3f} {100 * r['overhead_fraction']:6.1f} "
-              f"{100 * r['loop_overhead_fraction']:11.1f} "
-              f"{r['bytes_per_update']['total']:13.0f}")
+        print(f"{r['case']:22} {r['kind']:9} {r['plain_ms']:9.3f} {r['steady_ms']:10.3f} "
+              f"{100 * r['steady_overhead_fraction']:6.1f} "
+              f"{100 * r['steady_overhead_fraction_paired_median']:8.1f} "
+              f"{r['fixed_s_median']:8.3f} {r['recorded_ms']:9.3f} "
+              f"{100 * r['overhead_fraction']:8.1f} {r['bytes_per_update']['total']:13.0f}")
+    print("per update: the recorded loop without the run's creation (its first rec.update) and "
+          "close (the last flush), what a long run pays per update; paired: the median of the "
+          "rounds' ratios; fixed: creation + close, once per run; round: all of it over "
+          f"{args.updates} updates")
     print(f"mlp 3 x 64-64 parts: rec.transition {where['transition_us']} us, rec.update "
           f"{where['update_us']} us (the training's thread), flush "
           f"{where['flush_ms_per_update']} ms per update (the writer's thread)")

@@ -71,10 +71,26 @@ class _Run:
         write_json_atomic(self.path / "run.json", self.meta)
 
 
-def _as_numpy(value: Any, dtype: str) -> np.ndarray:
+def _as_numpy(value: Any, dtype: str, copy: bool = True) -> np.ndarray:
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
-    return np.array(value, dtype=dtype, copy=True)
+    return np.array(value, dtype=dtype, copy=True) if copy else np.asarray(value, dtype=dtype)
+
+
+def _stacked(rows: list[np.ndarray]) -> np.ndarray:
+    """``np.stack(rows)``; without a copy where the rows are consecutive rows of one array (a
+    recorder's buffered block, handed over row by row with ``copy=False``)."""
+    first = rows[0]
+    base = first.base
+    step = first.nbytes
+    if (base is not None and first.flags.c_contiguous and step
+            and all(r.base is base and r.flags.c_contiguous and r.shape == first.shape
+                    and r.dtype == first.dtype for r in rows)):
+        start = first.__array_interface__["data"][0]
+        if all(r.__array_interface__["data"][0] == start + k * step for k, r in enumerate(rows)):
+            return np.lib.stride_tricks.as_strided(first, (len(rows), *first.shape),
+                                                   (step, *first.strides), writeable=False)
+    return np.stack(rows)
 
 
 def _append(array: zarr.Array, data: np.ndarray) -> None:
@@ -266,14 +282,15 @@ class RunGroupWriter:
 
     # -- buffering -----------------------------------------------------------------------------
 
-    def _rows(self, store: str, values: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    def _rows(self, store: str, values: Mapping[str, Any], copy: bool = True
+              ) -> dict[str, np.ndarray]:
         names = self.names[store]
         if set(values) != set(names):
             raise ValueError(f"{store} holds {', '.join(names)}; got {', '.join(values)}")
         out = {}
         for name in names:
             spec = self.runs[0].meta["stores"][store]["arrays"][name]
-            out[name] = _as_numpy(values[name], spec["dtype"])
+            out[name] = _as_numpy(values[name], spec["dtype"], copy)
             want = (len(self.runs), *self.runs[0].stores[store][name].shape[1:])
             if out[name].shape != want:
                 raise ValueError(f"{store}/{name} takes arrays of shape {list(want)} (runs first), "
@@ -282,22 +299,24 @@ class RunGroupWriter:
 
     def add_update(self, arrays: Mapping[str, Any] | None, *, step: int, episode: int,
                    replay: int,
-                   decisions: Mapping[str, Any] | None = None) -> None:
+                   decisions: Mapping[str, Any] | None = None, copy: bool = True) -> None:
         """Buffer one optimiser update of every run (update 0 = the initial arrays).
 
         ``arrays`` (``name -> [R, ...]``) are kept as a checkpoint row when the update index is
         a multiple of ``checkpoint_every``, and always for the last update before a flush (so a
         resume has the exact arrays); they may be ``None`` for an update that keeps no row.
         ``decisions`` is this update's decision-record row (``greedy [R, M, P]``, ...).
+        ``copy=False``: the arrays are the caller's to give away (NumPy arrays of the stored
+        dtypes, left unchanged until the flush), buffered without a copy.
         """
         index = self.runs[0].meta["counts"]["updates"] + len(self._updates)
         if self._updates and self._updates[-1][0] % self.every:
             self._updates[-1][1] = None  # no longer the last before a flush: no row kept
-        rows = None if arrays is None else self._rows(CHECKPOINTS, arrays)
+        rows = None if arrays is None else self._rows(CHECKPOINTS, arrays, copy)
         if decisions is not None and DECISIONS not in self.names:
             raise ValueError("decision records were passed but the run declares no "
                              "decisions.zarr store")
-        record = None if decisions is None else self._rows(DECISIONS, decisions)
+        record = None if decisions is None else self._rows(DECISIONS, decisions, copy)
         self._updates.append([index, rows, int(step), int(episode), int(replay), record])
 
     def add_transitions(self, transitions: Mapping[str, Any]) -> None:
@@ -341,7 +360,7 @@ class RunGroupWriter:
             if self._updates:
                 ckpt = run.stores[CHECKPOINTS]
                 for name in self.names[CHECKPOINTS]:
-                    _append(ckpt[name], np.stack([u[1][name][i] for u in kept]))
+                    _append(ckpt[name], _stacked([u[1][name][i] for u in kept]))
                 for coord, column in (("update", 0), ("step", 2), ("episode", 3), ("replay", 4)):
                     _append(ckpt[coord], np.array([u[column] for u in kept], np.int64))
                 counts["checkpoints"] += len(kept)
@@ -349,7 +368,7 @@ class RunGroupWriter:
             if decided:
                 record = run.stores[DECISIONS]
                 for name in self.names[DECISIONS]:
-                    _append(record[name], np.stack([u[5][name][i] for u in decided]))
+                    _append(record[name], _stacked([u[5][name][i] for u in decided]))
                 _append(record["update"], np.array([u[0] for u in decided], np.int64))
                 _append(record["step"], np.array([u[2] for u in decided], np.int64))
                 counts["decisions"] += len(decided)

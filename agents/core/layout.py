@@ -48,9 +48,10 @@ CHECKPOINT_CHUNK = 50
 """Rows per chunk of checkpoints.zarr (as format 1 wrote)."""
 TRANSITION_CHUNK = 10_000
 """Rows per chunk of replay.zarr (as format 1 wrote)."""
-COMPRESSORS = (ZstdCodec(level=0, checksum=True),)
+COMPRESSORS = (ZstdCodec(level=1, checksum=True),)
 """Chunks carry a checksum, so a flipped or overwritten byte fails to decode instead of reading
-as other numbers."""
+as other numbers. Level 1: trained float32 weights compress as well as at zstd's default level
+3, at half the CPU (``benchmarks/bench_record.py``); any level reads back the same."""
 WRITE_CONFIG = {"write_empty_chunks": True}
 """zarr skips chunks that hold only the fill value unless told otherwise; the format wants every
 chunk on disk, so that a missing one means damage (``docs/run-format.md``, Integrity)."""

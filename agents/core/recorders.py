@@ -22,8 +22,9 @@ def write_batch(group: Any, rows: Iterable[Sequence[Any]], transitions: Sequence
     one run) and flush it (crash-safe: the data, then run.json). ``rows``: ``(arrays, step,
     episode, replay, decisions)`` per update, the arrays with their leading run axis;
     ``transitions``: tuples of :data:`REPLAY_COLUMNS`."""
-    for arrays, step, episode, replay, decisions in rows:
-        group.add_update(arrays, step=step, episode=episode, replay=replay, decisions=decisions)
+    for arrays, step, episode, replay, decisions in rows:  # the recorder's own arrays: no copy
+        group.add_update(arrays, step=step, episode=episode, replay=replay, decisions=decisions,
+                         copy=False)
     if transitions:
         columns = list(zip(*transitions))
         group.add_transitions({n: np.stack(c)[None] for n, c in zip(REPLAY_COLUMNS, columns)})

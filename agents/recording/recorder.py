@@ -487,8 +487,8 @@ class Recorder(Closing):
         update's weights checked for NaN and infinity just before it is handed over."""
         named = finite = None
         if weights is not None:
-            named = self._weight_rows.arrays(weights)
             finite = WeightRows.finite_rows(weights)
+            named = self._weight_rows.arrays(weights)  # last: it hands the blocks back
         for arrays, step, episode, replay, decisions in rows:
             if isinstance(arrays, int):  # a row of the buffered weights
                 j = arrays

@@ -47,6 +47,7 @@ class WeightRows:
         self._where: tuple[int, ...] | None = None
         self.blocks: list[np.ndarray] = []
         self.count = 0
+        self._spare: list[np.ndarray] = []  # blocks a flush is done with, for the next rows
 
     def _sources(self) -> list[Any]:
         """Flat views of the parameters (made again when a storage moved: the optimiser
@@ -64,8 +65,9 @@ class WeightRows:
     def add(self) -> int:
         """Copy the parameters now into the next row; its index among the buffered rows."""
         block, row = divmod(self.count, BLOCK_ROWS)
-        if block == len(self.blocks):
-            self.blocks.append(np.empty((BLOCK_ROWS, self.size), np.float32))
+        if block == len(self.blocks):  # a spare block's pages are already mapped: cheaper
+            self.blocks.append(self._spare.pop() if self._spare
+                               else np.empty((BLOCK_ROWS, self.size), np.float32))
         np.concatenate(self._sources(), out=self.blocks[block][row])
         self.count += 1
         return self.count - 1
@@ -77,7 +79,8 @@ class WeightRows:
         return taken
 
     def arrays(self, taken: tuple[list[np.ndarray], int]) -> dict[str, np.ndarray]:
-        """The stored arrays of ``taken`` rows: ``name -> [U, ...]`` (new arrays)."""
+        """The stored arrays of ``taken`` rows: ``name -> [U, ...]`` (new arrays); the blocks
+        are reused for later rows (call it once per :meth:`take`, after :meth:`finite_rows`)."""
         blocks, count = taken
         out = {}
         for name, shape, offset in self.layout:
@@ -95,6 +98,7 @@ class WeightRows:
                 else:
                     part = part.reshape(n, *shape)
                 value[start:start + n] = part
+        self._spare.extend(blocks)  # copied out: the training's thread may fill them again
         return out
 
     @staticmethod
