@@ -41,6 +41,7 @@ from agents.core.divergence import check_finite_fields, check_update
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
 from agents.core.replay import RingReplay
+from agents.core.saturation import episode_saturation
 from agents.core.streams import (
     acting_threads,
     ou_path,
@@ -296,7 +297,8 @@ class CrowdDDPG:
                        for k, v in episode.items()}
         return EpisodeResult(episode=self.episode, step=self.step, updates=updates,
                              transitions=transitions, training=training, evaluation=evaluation,
-                             decisions=decisions, wall_time=wall_time)
+                             decisions=decisions, wall_time=wall_time,
+                             extra=episode_saturation(decisions, self.low, self.high))
 
     def _act(self, updates: list, decisions: list, losses: list,
              timings: dict[str, float]) -> dict[str, np.ndarray]:

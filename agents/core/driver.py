@@ -64,6 +64,10 @@ class EpisodeProgress:
     last_returns: list[float] | None
     flush_seconds: float | None
     """Duration of the flush that ended with this episode, if one did."""
+    saturated: list[float] | None = None
+    """Per seed, the highest over the action components of the fraction of probe actions
+    within 1% of a bound at the episode's last update (:mod:`agents.core.saturation`), where
+    the learner reports it (``EpisodeResult.extra["saturated_fraction"]``: box learners)."""
 
 
 def check_device(device: str | torch.device) -> torch.device:
@@ -367,7 +371,8 @@ def _train_loop(learner, writer, paths, flush_every, on_episode, stop_after_epis
             if on_episode is not None:
                 on_episode(EpisodeProgress(result.step, learner.config.total_steps,
                                            result.episode, sum(solved), len(seeds), last,
-                                           flush_seconds))
+                                           flush_seconds,
+                                           result.extra.get("saturated_fraction")))
             if stopping:
                 break
             if stop.requested and not learner.done:

@@ -84,7 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="print the Figure 1 numbers of the runs below a folder (solving, forgetting)",
         description="Per ensemble size: the fraction of runs solved by given training steps, "
         "the median first-solve step, the mean evaluation return over the last steps and the "
-        "catastrophic-forgetting events (evaluations below half the threshold after solving).",
+        "catastrophic-forgetting events (evaluations below half the threshold after solving); "
+        "for box-action runs with decision records, the final saturated fraction (probe actions "
+        "within 1% of a bound at the last recorded update, the highest component).",
     )
     summary.add_argument("runs", help="a run directory or a folder of runs")
     summary.add_argument("--by", type=int, nargs="+", default=None, metavar="STEP",

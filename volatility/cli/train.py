@@ -356,7 +356,8 @@ def _train_on_cluster(client, groups, configs, out, device, options, *, progress
 def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
                         kind: str = "swingup", **options) -> list:
     """:func:`agents.core.driver.train_group` of the algorithm ``kind`` with a progress bar
-    (steps, steps/s, solved seeds, the range of the latest evaluation returns; a bar per seed
+    (steps, steps/s, solved seeds, the range of the latest evaluation returns, a box learner's
+    saturated fraction of probe actions at its last update; a bar per seed
     where seeds train one after another)."""
     lockstep = algorithm(kind).lockstep
     bar = tqdm(total=config.total_steps, unit="step", unit_scale=True, dynamic_ncols=True,
@@ -370,6 +371,9 @@ def train_with_progress(config, seeds: list[int], out, *, progress: bool = True,
         post = {"solved": f"{p.solved}/{p.seeds}"}
         if p.last_returns:
             post["eval"] = f"{min(p.last_returns):.0f}..{max(p.last_returns):.0f}"
+        if p.saturated:  # box learners: probe actions within 1% of a bound
+            low, high = f"{min(p.saturated):.2f}", f"{max(p.saturated):.2f}"
+            post["saturated"] = low if low == high else f"{low}..{high}"
         if p.flush_seconds is not None:
             post["flush"] = f"{p.flush_seconds:.2f}s"
         bar.set_postfix(post, refresh=False)

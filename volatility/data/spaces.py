@@ -22,6 +22,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from agents.core.saturation import saturated_fraction
+
 __all__ = ["DecisionSpace", "Discrete", "Box", "SPACES", "space_of", "TOLERANCE_FRACTION",
            "UnknownSpaceError"]
 
@@ -50,6 +52,9 @@ class DecisionSpace:
     required."""
     window: ClassVar[str]
     """The analysis window of these runs when none is given (``volatility analyze``)."""
+    saturation_record: ClassVar[str | None] = None
+    """The decision record whose values can saturate at the space's bounds
+    (:meth:`saturated_fraction`), ``None`` where the space has no bounds."""
 
     @classmethod
     def from_meta(cls, meta: Mapping[str, Any]) -> DecisionSpace:
@@ -108,6 +113,7 @@ class Box(DecisionSpace):
     kind: ClassVar[str] = "box"
     records: ClassVar[tuple[str, ...]] = ("action", "critic_q")
     window: ClassVar[str] = "all"
+    saturation_record: ClassVar[str | None] = "action"
 
     @classmethod
     def from_meta(cls, meta: Mapping[str, Any]) -> Box:
@@ -139,6 +145,13 @@ class Box(DecisionSpace):
 
     def changed(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
         return self.distance(before, after) > self.move_tolerance
+
+    def saturated_fraction(self, actions: np.ndarray, axis: int = 0,
+                           over: int | tuple[int, ...] = -1) -> np.ndarray:
+        """Per component (along ``axis``), the fraction of the finite actions along ``over``
+        within 1% of the component's width of a bound (:mod:`agents.core.saturation`; NaN
+        where none is finite)."""
+        return saturated_fraction(actions, self.low, self.high, axis, over)
 
     def required_records(self, listed: Sequence[str] | None) -> list[str]:
         """The action, and each critic's Q(s, pi(s)) unless the listed records leave it out."""

@@ -50,6 +50,15 @@ def _box_mean(name: str) -> Callable:
     return lambda ds, row, mine: float(row[f"mean_{name}"])
 
 
+def _final_saturated(ds, row, mine) -> float:
+    """The highest over the action components of the rerun-mean saturated fraction at the runs'
+    last update (NaN: undefined, or an analysis from before the measure)."""
+    if "final_saturated_fraction" not in row:
+        return math.nan
+    values = row["final_saturated_fraction"].values
+    return float(np.nanmax(values)) if np.isfinite(values).any() else math.nan
+
+
 _SIZE = ("ensemble size", lambda ds, row, mine: int(row["ensemble_size"]))
 DISCRETE_COLUMNS = (
     _SIZE, ("runs", _count("runs_total")), ("solved", _count("runs_solved")),
@@ -66,7 +75,8 @@ BOX_COLUMNS = (
     ("updates", _updates),
     *((f"mean {name.replace('_', ' ')}", _box_mean(name))
       for name in ("moved_fraction", "action_change", "critic_std", "critic_range")),
-    ("mean moves per cell", lambda ds, row, mine: float(np.nanmean(row["map_moves"].values))))
+    ("mean moves per cell", lambda ds, row, mine: float(np.nanmean(row["map_moves"].values))),
+    ("final saturated fraction", _final_saturated))
 """The box table's columns."""
 SUMMARY_HEADER = tuple(header for header, _ in DISCRETE_COLUMNS)
 
@@ -98,7 +108,9 @@ def format_summary(ds: xr.Dataset, space: str = "discrete") -> str:
     over the window's update pairs); *max change fraction*: the highest cell of any single run
     (the paper's "just over 47%"); *mean churn*: ``churn_mean``. Box runs: the means over
     updates (then reruns) of the moved fraction, action change and critic std and range, and
-    the maps' mean moves per cell.
+    the maps' mean moves per cell, and the final saturated fraction (the highest over the
+    action components of the fraction of probe actions within 1% of a bound at each run's last
+    update, mean over reruns).
     """
     from volatility.report.page import format_table
 
@@ -151,6 +163,11 @@ CAPTIONS = {  # the analysis figures' captions on the page
                          "the standard deviation (left) and the max - min (right) over the "
                          "critics of Q_i(s, pi(s)), mean over the reruns (undefined for "
                          "N_e = 1).",
+    "saturation.png": "Saturated fraction per update, one panel per action component: the "
+                      "fraction of probe actions within 1% of the component's width of a "
+                      "bound (non-finite actions not counted), mean over the reruns. At 1 the "
+                      "actor acts at the bounds everywhere (a tanh actor's gradient vanishes "
+                      "there).",
     "map_moves.png": "Moves per grid cell: how many checkpoint-to-checkpoint moves of the "
                      "action were larger than the tolerance, mean over the reruns (the "
                      "analogue of Figures 6d/7b), one colour scale.",
@@ -293,14 +310,16 @@ PAGES = {
         "change larger than {tolerance:g} (action units). Every figure is a mean over the "
         "analysed reruns of one ensemble size. Written by volatility analyze into {out}.",
         (("How the actions move", "Per optimiser update, on the probe states.",
-          ("action_change.png", "moved_fraction.png", "critic_spread.png")),
+          ("action_change.png", "moved_fraction.png", "critic_spread.png",
+           "saturation.png")),
          ("Maps", "Over the grid, from the checkpoints.",
           ("map_moves.png", "map_action_change.png", "map_critic_spread.png",
            "final_action.png"))),
         BOX_COLUMNS, ".4g",
         "One row per ensemble size, as volatility analyze printed it: means over each run's "
         "updates, then over the reruns; '-' where undefined (the critic spread of a single "
-        "critic).",
+        "critic). Final saturated fraction: at each run's last update, the fraction of probe "
+        "actions within 1% of a bound, mean over the reruns, the highest component.",
         "This analysis:", "The runs, one command per configuration:",
         "{box_runs}: curves on the probe states, window {window}; maps over the grid {grid} "
         "(fixed {fixed}) from every kept checkpoint; a move is a change larger than "

@@ -1,7 +1,8 @@
 """The figures of a box-action (actor-critics) analysis, drawn from the analysis Dataset
 (matplotlib Figures, no pyplot): the curves per ensemble size against updates and the maps,
-from the tables :data:`BOX_CURVES` and :data:`BOX_MAPS` (which variables, labels and colour
-maps), and the final action per component. :mod:`volatility.report.figures` re-exports them."""
+from the tables :data:`BOX_CURVES`, :data:`BOX_COMPONENT_CURVES` and :data:`BOX_MAPS` (which
+variables, labels and colour maps), and the final action per component.
+:mod:`volatility.report.figures` re-exports them."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 if TYPE_CHECKING:
     import xarray as xr
 
-__all__ = ["box_figures", "BOX_CURVES", "BOX_MAPS", "PLOT_POINTS"]
+__all__ = ["box_figures", "BOX_CURVES", "BOX_COMPONENT_CURVES", "BOX_MAPS", "PLOT_POINTS"]
 
 
 # --- the box-action analysis figures (from the analysis Dataset) ------------------------------
@@ -33,6 +34,11 @@ BOX_CURVES = (
       ("critic_range", "max - min over critics of Q_i(s, pi(s))", True))))
 """The curve figures: file, width, title, whether only sizes of several critics are drawn, and
 the panels: ``run_<variable>``, y label, log scale."""
+BOX_COMPONENT_CURVES = (
+    ("saturation.png", "Saturated fraction per update (mean over reruns)", "saturated_fraction",
+     "fraction of probe actions within 1% of a bound"),)
+"""The curve figures with a panel per action component: file, title, ``run_<variable>``
+``(run, update, action_dim)``, y label (linear, 0..1)."""
 BOX_MAPS = (("map_moves.png", "map_moves", "checkpoint moves > {tolerance:g}", "viridis"),
             ("map_action_change.png", "map_mean_action_change",
              "mean ||a_k - a_(k-1)|| between checkpoints", "magma"),
@@ -44,7 +50,8 @@ BOX_MAPS = (("map_moves.png", "map_moves", "checkpoint moves > {tolerance:g}", "
 def box_figures(ds: xr.Dataset, small: int = 1, large: int = 1, numbered: bool = True) -> dict:
     """The figures of a box-action analysis (file name -> matplotlib Figure; ``small``,
     ``large`` and ``numbered`` are unused: every analysed size is drawn, and no title names a
-    paper figure): :data:`BOX_CURVES`, :data:`BOX_MAPS` and the final action per component."""
+    paper figure): :data:`BOX_CURVES`, :data:`BOX_COMPONENT_CURVES`, :data:`BOX_MAPS` and the
+    final action per component."""
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
@@ -62,6 +69,16 @@ def box_figures(ds: xr.Dataset, small: int = 1, large: int = 1, numbered: bool =
             axes[0].set_title(title.format(tolerance=tolerance), fontsize="medium")
         else:
             figure.suptitle(title, fontsize="medium")
+        out[file] = figure
+    for file, title, name, ylabel in BOX_COMPONENT_CURVES:
+        n_action = ds.sizes["action_dim"]
+        figure = Figure(figsize=(min(4.2 * n_action, 16) + 1, 4.4), layout="constrained")
+        for k, ax in enumerate(figure.subplots(1, n_action, squeeze=False)[0]):
+            part = ds.assign({f"run_{name}": ds[f"run_{name}"].isel(action_dim=k)})
+            _curve(part, name, ax, ylabel if k == 0 else "", False, sizes)
+            ax.set_title(str(ds["action_dim"].values[k]), fontsize="medium")
+            ax.set_ylim(-0.02, 1.02)
+        figure.suptitle(title, fontsize="medium")
         out[file] = figure
     for file, name, label, cmap in BOX_MAPS:
         figure = Figure(figsize=(3.2 * len(sizes) + 1.4, 3.6), layout="constrained")

@@ -19,6 +19,7 @@ from volatility.data.windows import Window, first_solved_update, window_spec
 from volatility.stats.box import ACTION_DIM, CURVES
 from volatility.stats.measure import SpaceAnalysis
 from volatility.stats.qvalues import grid_coords
+from volatility.stats.saturation import SATURATED, saturated_and_stayed, saturation_note
 
 __all__ = ["assemble", "over_reruns", "mean_churn", "grid_coords", "VARIABLES",
            "discrete_variables", "box_variables", "per_run_variables", "NOTES",
@@ -204,7 +205,9 @@ def per_run_variables(measured: list, cells: tuple[str, ...]) -> dict:
 def box_variables(space, all_runs: list[Run], measured: list, sizes: list[int]
                   ) -> tuple[dict, dict, dict]:
     """The box runs' variables (:class:`~volatility.stats.box.BoxAnalysis`): per-update curves,
-    per-run means, maps and final actions, each per run and averaged over reruns."""
+    per-run means, maps and final actions, each per run and averaged over reruns; the saturated
+    fraction per update and component, at each run's last update, and where an actor saturated
+    and stayed (:mod:`volatility.stats.saturation`)."""
     cells, shape = space.grid.dims, space.grid.shape
     curves, maps, runs = ([m.curves for m in measured], [m.maps for m in measured],
                           [m.run for m in measured])
@@ -212,15 +215,17 @@ def box_variables(space, all_runs: list[Run], measured: list, sizes: list[int]
     per_run = {name: np.full((len(runs), len(updates)), np.nan, dtype=np.float32)
                for name in CURVES}
     run_step = np.full((len(runs), len(updates)), -1, dtype=np.int64)
+    model = runs[0].decision_model
+    saturated = np.full((len(runs), len(updates), model.action_dim), np.nan, dtype=np.float32)
     for i, c in enumerate(curves):
         at = np.searchsorted(updates, c["update"].values)
         for name in CURVES:
             per_run[name][i, at] = c[name].values
         run_step[i, at] = c["step"].values
+        saturated[i, at] = c["saturated_fraction"].transpose("update", ACTION_DIM).values
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         run_means = {name: np.nanmean(per_run[name], axis=1) for name in CURVES}
-    model = runs[0].decision_model
     data: dict = {"run_step": (("run", "update"), run_step, {
         "long_name": "training step of each update (-1: not analysed)"})}
     for name in CURVES:
@@ -238,6 +243,8 @@ def box_variables(space, all_runs: list[Run], measured: list, sizes: list[int]
                     shape, {"long_name": f"{maps[0][name].attrs.get('long_name', name)} "
                                          "(mean over reruns)"},
                     f"run_map_{name}", dict(maps[0][name].attrs))
+    data.update(_saturation_variables(saturated, updates, runs, sizes,
+                                      dict(curves[0]["saturated_fraction"].attrs)))
     final = "the actor's action at the last checkpoint"
     over_reruns(data, "final_action", (ACTION_DIM, *cells),
                 [m["final_action"].transpose(ACTION_DIM, *cells).values for m in maps], runs,
@@ -255,6 +262,42 @@ def box_variables(space, all_runs: list[Run], measured: list, sizes: list[int]
         "kind": "continuous", "tolerance": space.tolerance,
         "action_low": list(model.action_low), "action_high": list(model.action_high),
         "combine": model.combine}
+
+
+def _last_defined(values: np.ndarray) -> np.ndarray:
+    """Per component of ``values [update, action_dim]``: the last finite value (NaN: none)."""
+    out = np.full(values.shape[1], np.nan, dtype=values.dtype)
+    for k in range(values.shape[1]):
+        defined = np.flatnonzero(np.isfinite(values[:, k]))
+        if defined.size:
+            out[k] = values[defined[-1], k]
+    return out
+
+
+def _saturation_variables(saturated: np.ndarray, updates: np.ndarray, runs: list[Run],
+                          sizes: list[int], attrs: dict) -> dict:
+    """The saturated fraction's variables of ``saturated [run, update, action_dim]``."""
+    data: dict = {}
+    dims = ("update", ACTION_DIM)
+    over_reruns(data, "saturated_fraction", dims, list(saturated), runs, sizes, _mean,
+                saturated.shape[1:], {"long_name": f"{attrs['long_name']} (mean over reruns)"},
+                "run_saturated_fraction", attrs)
+    over_reruns(data, "final_saturated_fraction", (ACTION_DIM,),
+                [_last_defined(s) for s in saturated], runs, sizes, _mean, saturated.shape[2:],
+                {"long_name": "fraction of probe actions within 1% of a bound at each run's "
+                              "last analysed update (mean over reruns)"},
+                "run_final_saturated_fraction",
+                {"long_name": "fraction of probe actions within 1% of a bound at the run's last "
+                              "analysed update"})
+    found = [saturated_and_stayed(s, updates, range(s.shape[1])) for s in saturated]
+    data["run_saturated_from"] = (("run",), np.array(
+        [-1 if f is None else f.update for f in found], dtype=np.int64), {
+        "long_name": f"first update from which the fraction of saturated probe actions stayed "
+                     f">= {SATURATED:g} to the last update on some component (-1: never)"})
+    data["run_saturated_component"] = (("run",), np.array(
+        [-1 if f is None else f.index for f in found], dtype=np.int64), {
+        "long_name": "the action component of run_saturated_from (index; -1: none)"})
+    return data
 
 
 VARIABLES = {"discrete": discrete_variables, "box": box_variables}
@@ -282,9 +325,11 @@ def _non_finite_note(name: str, curves: xr.Dataset) -> str | None:
 
 def box_notes(all_runs: list[Run], measured: list, skipped: list[str]) -> list[str]:
     """The box runs' notes after the runs' own: the folders skipped, the non-finite decision
-    records and maps, and the one critic of N_e = 1."""
+    records and maps, a line per run whose actor saturated and stayed
+    (:func:`~volatility.stats.saturation.saturation_note`), and the one critic of N_e = 1."""
     notes = skipped + [n for n in (_non_finite_note(m.run.name, m.curves) for m in measured) if n]
     notes += [note for m in measured for note in m.maps.attrs.get("notes", [])]
+    notes += [n for n in (saturation_note(m.run.name, m.curves) for m in measured) if n]
     if 1 in {r.ensemble_size for r in all_runs}:
         notes.append("N_e = 1 (plain DDPG) has one critic: its critic disagreement is "
                      "undefined (NaN)")

@@ -11,7 +11,9 @@ functions on DataArrays with named dimensions:
   decision changes), :func:`moved_fraction`, :func:`moves`;
 * critic disagreement: per update and state, the spread over the critics of Q_i(s, pi(s)) --
   the population standard deviation and max - min (the analogue of the majority size), NaN for
-  a single critic (N_e = 1: no crowd to disagree), :func:`critic_disagreement`.
+  a single critic (N_e = 1: no crowd to disagree), :func:`critic_disagreement`;
+* saturated fraction: per update and action component, the fraction of the probe states whose
+  action is within 1% of a bound (:mod:`volatility.stats.saturation`).
 
 Reading them from a run: :func:`probe_policy` (the decision records on the probe states, or
 the weights there), :func:`iter_policy_values` (the actor and critics over a grid, a chunk of
@@ -55,9 +57,9 @@ from volatility.stats.qvalues import (
 __all__ = ["TOLERANCE_FRACTION", "default_tolerance", "action_change", "moves",
            "moved_fraction", "critic_std", "critic_range", "critic_disagreement",
            "probe_policy", "iter_policy_values", "policy_chunk", "policy_attrs", "BoxMeasures",
-           "BoxRecordMeasures", "NO_MEAN",
-           "ACTION_DIM", "CURVES", "run_curves", "policy_maps", "maps_dataset", "record_updates",
-           "map_updates", "check_box_runs", "BoxRun", "BoxAnalysis"]
+           "BoxRecordMeasures", "NO_MEAN", "ACTION_DIM", "CURVES", "COMPONENT_CURVES",
+           "run_curves", "policy_maps", "maps_dataset", "record_updates", "map_updates",
+           "check_box_runs", "BoxRun", "BoxAnalysis"]
 
 ACTION_DIM = "action_dim"
 """The dimension of the action components (``decisions.zarr`` ``action``)."""
@@ -290,6 +292,8 @@ def iter_policy_values(run: Run, grid: StateGrid | None = None, updates: Updates
 
 CURVES = ("action_change", "moved_fraction", "critic_std", "critic_range")
 """The per-update curves (each a mean over the probe states, or a fraction of them)."""
+COMPONENT_CURVES = ("saturated_fraction",)
+"""The per-update curves per action component (``update, action_dim``)."""
 RECORD_CHUNK_BYTES = 32 << 20
 """Decision records read at once (float32 actions and critic values)."""
 
@@ -389,11 +393,14 @@ def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | N
                chunk: int | None = None, progress=None) -> xr.Dataset:
     """Per recorded update (default all) of ``run``, on its probe states: the mean action
     change, the moved fraction (beyond ``tolerance``, default the run's
-    :func:`default_tolerance`), and the mean critic std and range.
+    :func:`default_tolerance`), the mean critic std and range, and per action component the
+    saturated fraction (:func:`~volatility.stats.saturation.saturated_fraction` of the run's
+    box; over the finite actions, so kept at non-finite updates too).
 
     The records are read ``chunk`` updates at a time (default about 32 MiB), the last action of
     a chunk paired with the next chunk's first. Returns a Dataset along ``update`` (coordinate
-    ``step``) of :data:`CURVES`, float64; the first update's changes are NaN."""
+    ``step``) of :data:`CURVES` and :data:`COMPONENT_CURVES` (``update, action_dim``), float64;
+    the first update's changes are NaN."""
     index = record_updates(run) if updates is None else np.asarray(updates, dtype=np.int64)
     records = run.decision_records
     per_update = 4 * records.sizes["probe"] * (run.ensemble_size + records.sizes[ACTION_DIM])
@@ -402,16 +409,17 @@ def run_curves(run: Run, updates: np.ndarray | None = None, tolerance: float | N
     measured = RunVolatility(run, index, None, size, progress=progress, measures=measures)
     out = {"action_change": np.concatenate([[NO_MEAN], measured.curves["action_change"]]),
            "moved_fraction": np.concatenate([[np.nan], measured.churn]),
-           "critic_std": measured.curves["critic_std"].astype(np.float64),
-           "critic_range": measured.curves["critic_range"].astype(np.float64)}
-    steps = measured.curves["step"].astype(np.int64)
-    tol = measures.tolerance
+           **{n: measured.curves[n].astype(np.float64) for n in ("critic_std", "critic_range")}}
+    steps, tol = measured.curves["step"].astype(np.int64), measures.tolerance
     long = {"action_change": "mean over probe states of ||a_k - a_(k-1)||",
             "moved_fraction": "fraction of probe states whose action moved beyond the tolerance",
             "critic_std": "mean over probe states of the std over critics of Q_i(s, pi(s))",
             "critic_range": "mean over probe states of max - min over critics of Q_i(s, pi(s))"}
-    return xr.Dataset({name: ("update", out[name], {"long_name": long[name]}) for name in CURVES},
-                      coords={"update": index, "step": ("update", steps)},
+    data = {name: ("update", out[name], {"long_name": long[name]}) for name in CURVES}
+    data["saturated_fraction"] = (("update", ACTION_DIM), measured.curves["saturated_fraction"], {
+        "long_name": "fraction of probe actions within 1% of a bound"})
+    return xr.Dataset(data, coords={"update": index, "step": ("update", steps),
+                                    ACTION_DIM: list(measures.model.action_names)},
                       attrs={"run": run.name, "tolerance": tol,
                              "non_finite_updates": measured.non_finite})
 
@@ -454,7 +462,7 @@ class BoxMeasures(Measures):
         return policy_chunk(run, grid, chunk)
 
     def __init__(self, run: Run, tolerance: float | None = None):
-        self.model = _model(run)
+        self.model, self.space = _model(run), run.decision_space
         self.tolerance = _tolerance(xr.DataArray(0.0, attrs=policy_attrs(run)), tolerance)
 
     def chunks(self, run, grid, index, chunk, threads, device):
@@ -499,20 +507,22 @@ class BoxRecordMeasures(BoxMeasures):
     per-update curves of :data:`CURVES`: the mean action
     change over the probe states (pair curve ``action_change``), the critics' std and range
     (``critic_std``, ``critic_range``) and the training ``step``; the moved fraction is the
-    engine's churn. A non-finite update is NaN in them, and so are the pairs touching it."""
+    engine's churn. A non-finite update is NaN in them, and so are the pairs touching it. Per
+    component, ``saturated_fraction [update, action_dim]`` over the finite actions."""
 
     def chunks(self, run, grid, index, chunk, threads, device):
         for start in range(0, len(index), chunk):
             yield probe_policy(run, index[start:start + chunk], source="records")
 
     def update_curves(self, values, ok):
-
         with warnings.catch_warnings():  # all-NaN slices: one critic
             warnings.simplefilter("ignore", RuntimeWarning)
             spread = critic_disagreement(values["critic_q"]).mean("probe")
         curves = {name: spread[name].values for name in ("critic_std", "critic_range")}
         for name in curves:
             curves[name][~ok] = NO_MEAN
+        action = values["action"].transpose("update", ACTION_DIM, "probe").values
+        curves["saturated_fraction"] = self.space.saturated_fraction(action, axis=1)
         return {**curves, "step": values["step"].values}
 
     def pair_curves(self, per_pair, valid):

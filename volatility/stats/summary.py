@@ -9,7 +9,10 @@ Definitions (``docs/reproduction.md``):
 * solved by step S: some evaluation at a training step <= S returned >= the run's threshold;
 * first-solve step: the step of the first such evaluation;
 * final return: the mean evaluation return over the last ``final_window`` training steps;
-* a forgetting event: an evaluation below half the threshold after the run first solved.
+* a forgetting event: an evaluation below half the threshold after the run first solved;
+* final saturated fraction (box-action runs with decision records only): at the run's last
+  recorded update (up to ``until``), the fraction of its probe actions within 1% of a bound,
+  the highest over the action components (:mod:`volatility.stats.saturation`).
 """
 
 from __future__ import annotations
@@ -21,7 +24,15 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from volatility.data.records import Skipped, evaluation_dataset, find_runs, printable, read_meta
+from volatility.data.records import (
+    RunError,
+    Skipped,
+    evaluation_dataset,
+    find_runs,
+    printable,
+    read_meta,
+)
+from volatility.data.spaces import UnknownSpaceError, space_of
 
 __all__ = ["RunSummary", "GroupSummary", "summarize_run", "summarize", "format_table",
            "check_options", "NoMatchingSeeds", "diverged_note", "paper_task", "run_steps",
@@ -81,6 +92,31 @@ class RunSummary:
     final_return: float
     forgetting_events: int
     last_step: int
+    saturated: float | None = None
+    """The final saturated fraction (:func:`final_saturated`; ``None``: not defined)."""
+
+
+def final_saturated(path: Path, meta: dict, until: int | None = None) -> float | None:
+    """The final saturated fraction of the run at ``path`` (``run.json`` ``meta``): the highest
+    over the action components of :func:`volatility.stats.saturation.final_saturation`;
+    ``None`` for a run whose actions have no bounds (discrete), that keeps no decision records,
+    whose records cannot be read, or where no probe action is finite."""
+    try:
+        if space_of(meta.get("action_space", {})).saturation_record is None or not meta.get(
+                "decision_records"):
+            return None
+    except UnknownSpaceError:
+        return None
+    from volatility.data.runs import open_run
+    from volatility.stats.saturation import final_saturation
+
+    try:
+        fraction = final_saturation(open_run(path), until)
+    except (RunError, OSError, ValueError, KeyError):
+        return None
+    if fraction is None or not np.isfinite(fraction).any():
+        return None
+    return float(np.nanmax(fraction))
 
 
 def summarize_run(evaluation: xr.Dataset, final_window: int = 50_000,
@@ -120,6 +156,9 @@ class GroupSummary:
     last_step: int
     final_window: int = 50_000
     """The training steps at the end over which ``final_return`` is taken."""
+    final_saturated: float | None = None
+    """The mean over the runs where it is defined of their final saturated fraction
+    (:func:`final_saturated`); ``None`` where no run has one."""
 
 
 def check_options(checkpoints: tuple[int, ...] | None = PAPER_BY,
@@ -170,6 +209,7 @@ def summarize(root: Path, checkpoints: tuple[int, ...] | None = PAPER_BY,
         final_window = window if final_window is None else final_window
     for path, meta, evaluation in chosen:
         summary = summarize_run(evaluation, final_window, until)
+        summary.saturated = final_saturated(path, meta, until)
         groups[summary.ensemble_size].append(summary)
         if notes is not None and meta.get("status") == "diverged":
             notes.append(diverged_note(path.name, meta, summary.last_step))
@@ -181,6 +221,7 @@ def summarize(root: Path, checkpoints: tuple[int, ...] | None = PAPER_BY,
     for size in sorted(groups):
         runs = groups[size]
         firsts = [r.first_solve_step for r in runs if r.first_solve_step is not None]
+        saturated = [r.saturated for r in runs if r.saturated is not None]
         out.append(GroupSummary(
             ensemble_size=size,
             runs=len(runs),
@@ -193,6 +234,7 @@ def summarize(root: Path, checkpoints: tuple[int, ...] | None = PAPER_BY,
             forgetting_events=sum(r.forgetting_events for r in runs),
             last_step=min(r.last_step for r in runs),
             final_window=final_window,
+            final_saturated=float(np.mean(saturated)) if saturated else None,
         ))
     return out
 
@@ -226,12 +268,15 @@ def _steps(value: int) -> str:
 
 
 def format_table(groups: list[GroupSummary]) -> str:
-    """A Markdown table of :func:`summarize`'s result."""
+    """A Markdown table of :func:`summarize`'s result; the column *final saturated* (the mean
+    final saturated fraction, ``-`` where no run of the size has one) where some group has it
+    (box-action runs)."""
     checkpoints = list(groups[0].solved_by) if groups else []
     window = _steps(groups[0].final_window) if groups else _steps(50_000)
+    saturation = any(g.final_saturated is not None for g in groups)
     head = ["N_e", "runs"] + [f"solved by {c:.2g}" for c in checkpoints] + [
         "median first solve", f"mean return, last {window}", "runs that forgot",
-        "forgetting evals"]
+        "forgetting evals"] + ["final saturated"] * saturation
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for g in groups:
         median = f"{g.median_first_solve:.0f}" if g.median_first_solve is not None else "-"
@@ -239,5 +284,7 @@ def format_table(groups: list[GroupSummary]) -> str:
         cells += [f"{round(g.solved_by[c] * g.runs)}/{g.runs}" for c in checkpoints]
         cells += [median, f"{g.final_return:.0f}", f"{g.forgetting_runs}/{g.runs}",
                   str(g.forgetting_events)]
+        if saturation:
+            cells.append("-" if g.final_saturated is None else f"{g.final_saturated:.2f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
