@@ -331,12 +331,12 @@ def test_a_bad_ddpg_decision_model_is_one_line(toy, tmp_path):
     bad["decision_model"]["critic"]["layers"][1][0] = 5  # the action does not join layer 1
     from volatility.data.models import model_from_meta
 
-    with pytest.raises(RunError, match=r"critic layers .* expected inputs \[3, 7, 4\]") as error:
+    with pytest.raises(RunError, match=r"critic\.layers is .*: declare inputs \[3, 7, 4\]") as e:
         model_from_meta(bad, "run")
-    assert "\n" not in str(error.value)
+    assert "\n" not in str(e.value)
     bad = json.loads(json.dumps(meta))
     bad["decision_model"]["combine"] = "max"
-    with pytest.raises(RunError, match="combine 'max'"):
+    with pytest.raises(RunError, match="combine is 'max'"):
         model_from_meta(bad, "run")
     bad = json.loads(json.dumps(meta))
     bad["action_space"] = {"kind": "discrete", "values": [-1, 1]}
