@@ -101,6 +101,7 @@ def _specs() -> tuple[AlgorithmSpec, AlgorithmSpec, AlgorithmSpec]:
     from agents.algorithms.crowddqn import CrowdDQNConfig
     from agents.algorithms.crowdq import CrowdQConfig
     from agents.algorithms.ddpg import DDPGConfig
+    from agents.algorithms.ddpg_config import PRESETS as DDPG_PRESETS
 
     crowdq = AlgorithmSpec(
         word="swingup", algorithm="crowdq", task="swingup", config=CrowdQConfig,
@@ -132,11 +133,12 @@ def _specs() -> tuple[AlgorithmSpec, AlgorithmSpec, AlgorithmSpec]:
         flags=("batch_size", "evaluation_every", "checkpoint_every", "schedule",
                "updates_per_episode", "actor_learning_rate", "critic_learning_rate",
                "critic_weight_decay", "tau", "gamma", "combine", "ou_sigma", "warmup_steps",
-               "warmup_policy", "probe_size", "replay_capacity"),
+               "warmup_policy", "probe_size", "replay_capacity", "critic_action_layer", "noise",
+               "noise_sigma", "policy_delay", "critic_warmup_updates"),
         lockstep=False, settings_over_defaults=False, memory=_ddpg_memory,
         smaller="a smaller --ensemble-size, --batch-size or --replay-capacity, or fewer --steps",
         threads=1,  # small matmuls and a Python environment: one thread is fastest
-        python="agents.core.driver.train_ddpg")
+        python="agents.core.driver.train_ddpg", presets=DDPG_PRESETS)
     return crowdq, crowddqn, ddpg
 
 

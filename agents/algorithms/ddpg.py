@@ -27,17 +27,29 @@ lengths, so seeds cannot share a step count.
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from agents.core.critics import PAPER_HIDDEN, Actor, StackedCritics, copy_params, flush_denormals
-from agents.core.divergence import check_finite_fields, check_update
+from agents.algorithms.ddpg_config import (
+    COMBINES,
+    NOISES,
+    PRESETS,
+    SCHEDULES,
+    WARMUP_POLICIES,
+    DDPGConfig,
+)
+from agents.core.critics import (
+    Actor,
+    StackedCritics,
+    copy_params,
+    critic_values,
+    flush_denormals,
+)
+from agents.core.divergence import check_update
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
 from agents.core.replay import RingReplay
@@ -50,123 +62,15 @@ from agents.core.streams import (
     stream_states,
 )
 
-__all__ = ["DDPGConfig", "CrowdDDPG", "ddpg_for", "SCHEDULES", "COMBINES", "WARMUP_POLICIES"]
+__all__ = ["DDPGConfig", "CrowdDDPG", "ddpg_for", "PRESETS", "SCHEDULES", "COMBINES",
+           "WARMUP_POLICIES", "NOISES"]
 
 SEED_SALT = 12
 """Keys this learner's random streams (:func:`agents.core.streams.seed_streams`)."""
-SCHEDULES, WARMUP_POLICIES, COMBINES = ("episode", "step"), ("uniform", "actor"), ("mean", "median")
 CHECKPOINT_CHUNK = 1
 """Weight rows per zarr chunk (a row of ten critics, their targets and Adam moments is ~23 MB)."""
 DECISION_CHUNK = 100
 TRANSITION_CHUNK = 10_000
-
-
-@dataclass(frozen=True)
-class DDPGConfig:
-    """Every hyper-parameter of the crowd DDPG (the environment and episode lengths are the
-    task's settings). Defaults: the authors' crowd settings where they give one (REFERENCE.md),
-    else Lillicrap et al. (2016)."""
-
-    ensemble_size: int = 10
-    """N_e: critics (1 = plain DDPG)."""
-    total_steps: int = 1_000_000
-    """Training steps of a run; training stops at the end of the first episode that reaches it."""
-    schedule: Literal["episode", "step"] = "episode"
-    """``episode``: ``updates_per_episode`` updates after each episode (the authors');
-    ``step``: one update after every step (Lillicrap's)."""
-    updates_per_episode: int = 100
-    """Optimiser updates after each episode (the ``episode`` schedule)."""
-    batch_size: int = 128
-    """Transitions each critic (and the actor) samples per update (the authors'; Lillicrap 64)."""
-    actor_learning_rate: float = 1e-3
-    """Adam's step size for the actor (the authors'; Lillicrap 1e-4)."""
-    critic_learning_rate: float = 1e-3
-    """Adam's step size for the critics."""
-    critic_weight_decay: float = 1e-2
-    """L2 penalty on the critics' weights (Lillicrap's), added to their gradients."""
-    gamma: float = 0.99
-    """Discount factor."""
-    tau: float = 1e-3
-    """Polyak rate of the target networks."""
-    hidden: tuple[int, int] = PAPER_HIDDEN
-    ou_theta: float = 0.15
-    ou_sigma: float = 0.2
-    """Ornstein-Uhlenbeck exploration noise (in units of half the action range), reset every
-    episode."""
-    replay_capacity: int = 1_000_000
-    """Transitions the replay holds (the oldest are overwritten)."""
-    combine: Literal["mean", "median"] = "mean"
-    """How the actor combines the critics: ``mean`` (the authors') or ``median``."""
-    warmup_steps: int = 2000
-    """Steps (whole episodes) before the first update."""
-    warmup_policy: Literal["actor", "uniform"] = "actor"
-    """How the warm-up acts: ``actor`` (the initial actor with the noise, as the authors' first
-    episodes act) or ``uniform`` (uniformly random actions over the bounds, as SB3's
-    ``learning_starts`` and TD3's start steps)."""
-    probe_size: int = 128
-    """Probe states (drawn from the warm-up's) on which every update's decisions are recorded."""
-    evaluation_every: int = 5
-    """Evaluate the deterministic actor after every this many episodes."""
-    solved_threshold: float = 300.0
-    checkpoint_every: int = 1000
-    """Keep the full weights every this many updates (decision records after every one)."""
-
-    def __post_init__(self) -> None:
-        check_finite_fields(self)  # inf and nan are refused as settings
-        checks = [
-            (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
-            (self.total_steps >= 1, "total_steps must be >= 1"),
-            (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
-            (self.warmup_policy in WARMUP_POLICIES,
-             f"warmup_policy must be one of {', '.join(WARMUP_POLICIES)}"),
-            (self.updates_per_episode >= 0, "updates_per_episode must be >= 0"),
-            (self.batch_size >= 1, "batch_size must be >= 1"),
-            (self.actor_learning_rate > 0 and self.critic_learning_rate > 0,
-             "learning rates must be > 0"),
-            (self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0"),
-            (0.0 <= self.gamma < 1.0, "gamma must lie in [0, 1)"),
-            (0.0 < self.tau <= 1.0, "tau must lie in (0, 1]"),
-            (len(self.hidden) == 2 and min(self.hidden) >= 1, "hidden needs two positive sizes"),
-            (self.ou_theta >= 0 and self.ou_sigma >= 0, "ou_theta and ou_sigma must be >= 0"),
-            (self.replay_capacity >= 1, "replay_capacity must be >= 1"),
-            (self.combine in COMBINES, f"combine must be one of {', '.join(COMBINES)}"),
-            (self.probe_size >= 1, "probe_size must be >= 1"),
-            (self.total_steps > self.warmup_steps, "total_steps must exceed warmup_steps"),
-            (self.warmup_steps >= self.probe_size,
-             "warmup_steps must be >= probe_size (the probe states are drawn from the warm-up)"),
-            (self.evaluation_every >= 1, "evaluation_every must be >= 1"),
-            (self.checkpoint_every >= 1, "checkpoint_every must be >= 1"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
-
-    @property
-    def steps_per_episode(self) -> int:
-        """Steps of a full exploration episode (what a progress display steps by)."""
-        return 1
-
-    def extendable(self) -> bool:
-        """A complete run can always train on exactly: it stops at an episode's end, and
-        evaluations are on the episode schedule only."""
-        return True
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dictionary (``from_dict`` inverts it)."""
-        out = dataclasses.asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> DDPGConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``."""
-        values = dict(values)
-        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown DDPGConfig fields: {sorted(unknown)}")
-        if "hidden" in values:
-            values["hidden"] = tuple(values["hidden"])
-        return cls(**values)
 
 
 def ddpg_for(task: Any, config: DDPGConfig, seed: int,
@@ -197,7 +101,8 @@ class CrowdDDPG:
         s, a = task.state_dim, len(low)
         self.actor = Actor(s, low, high, config.hidden, generator=generator, device=self.device)
         self.critics = StackedCritics(config.ensemble_size, s, a, config.hidden,
-                                      generator=generator, device=self.device)
+                                      generator=generator, device=self.device,
+                                      action_layer=config.critic_action_layer)
         self.target_actor = copy_params(self.actor.params)
         self.target_critics = copy_params(self.critics.params)
         self.actor_opt = self._adam(self.actor.params, config.actor_learning_rate, 0.0)
@@ -282,7 +187,7 @@ class CrowdDDPG:
             timings["evaluate"] = time.perf_counter() - t0
         wall_time = time.perf_counter() - started
         critic = [c for c, _ in losses]
-        actor = [a for _, a in losses]
+        actor = [a for _, a in losses if a is not None]  # updates that stepped the actor
         training = [{"episode": self.episode, "step": self.step,
                      "return": float(np.sum(episode["reward"], dtype=np.float64)),
                      "length": int(len(episode["reward"])),
@@ -305,7 +210,10 @@ class CrowdDDPG:
         """One exploration episode from a reset seeded by (seed, episode)."""
         cfg, task = self.config, self.task
         cap = task.exploration_steps
-        noise = ou_path(self.explore_rng, cap, len(self.low), cfg.ou_theta, cfg.ou_sigma)
+        if cfg.noise == "ou":
+            noise = ou_path(self.explore_rng, cap, len(self.low), cfg.ou_theta, cfg.ou_sigma)
+        else:  # one draw per episode of the same size: its length never depends on the episode
+            noise = cfg.noise_sigma * self.explore_rng.standard_normal((cap, len(self.low)))
         noise *= self.half_range
         uniform = self.probe_states is None and cfg.warmup_policy == "uniform"
         if uniform:  # the warm-up: uniformly random actions, from the exploration stream
@@ -363,9 +271,11 @@ class CrowdDDPG:
         timings["update"] += t1 - t0
         decisions.append(self.decision_record())
         timings["record"] += time.perf_counter() - t1
-        check_update(self.updates, self.seeds, critic_loss=losses[-1][:1],  # a non-finite
-                     actor_loss=losses[-1][1:], weights=[*self.actor.params, *self.critics.params],
-                     decision_records=[*decisions[-1].values()])  # update stops the run
+        critic_loss, actor_loss = losses[-1]  # a non-finite update stops the run
+        stepped = {} if actor_loss is None else {"actor_loss": [actor_loss]}  # a delayed actor
+        check_update(self.updates, self.seeds, critic_loss=[critic_loss], **stepped,
+                     weights=[*self.actor.params, *self.critics.params],
+                     decision_records=[*decisions[-1].values()])
 
     def _combine(self, q: Tensor) -> Tensor:
         return q.mean(0) if self.config.combine == "mean" else q.median(0).values
@@ -386,23 +296,30 @@ class CrowdDDPG:
         self.critic_opt.zero_grad(set_to_none=True)
         td.sum().backward()
         self.critic_opt.step()
-        states = batch["state"][m]
-        for p in self.critics.params:  # the actor's step needs no gradient of the critics
-            p.requires_grad_(False)
-        try:
-            actor_loss = -self._combine(self.critics.on_shared(states, self.actor(states))).mean()
-            self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_opt.step()
-        finally:
-            for p in self.critics.params:
-                p.requires_grad_(True)
+        k = self.updates + 1  # this update's index
+        if k % cfg.policy_delay:  # TD3's delay: the critics alone this time
+            return float(td.detach().mean()), None
+        actor_loss = None
+        if k > cfg.critic_warmup_updates:
+            states = batch["state"][m]
+            for p in self.critics.params:  # the actor's step needs no gradient of the critics
+                p.requires_grad_(False)
+            try:
+                actor_loss = -self._combine(self.critics.on_shared(states,
+                                                                   self.actor(states))).mean()
+                self.actor_opt.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                self.actor_opt.step()
+            finally:
+                for p in self.critics.params:
+                    p.requires_grad_(True)
         with torch.no_grad():
             for target, online in ((self.target_critics, self.critics.params),
                                    (self.target_actor, self.actor.params)):
                 for t, p in zip(target, online):
                     t.lerp_(p, cfg.tau)
-        return float(td.detach().mean()), float(actor_loss.detach())
+        return (float(td.detach().mean()),
+                None if actor_loss is None else float(actor_loss.detach()))
 
     def _target_actor(self, states: Tensor) -> Tensor:
         """The target actor on ``states [M, B, S]``."""
@@ -414,10 +331,7 @@ class CrowdDDPG:
         return self.actor.low + (h + 1) * (0.5 * (self.actor.high - self.actor.low))
 
     def _target_critics(self, states: Tensor, actions: Tensor) -> Tensor:
-        w0, b0, w1, b1, w2, b2 = self.target_critics
-        h = torch.relu(torch.baddbmm(b0.unsqueeze(1), states, w0))
-        h = torch.relu(torch.baddbmm(b1.unsqueeze(1), torch.cat((h, actions), -1), w1))
-        return torch.baddbmm(b2.unsqueeze(1), h, w2).squeeze(-1)
+        return critic_values(self.target_critics, states, actions, self.critics.action_layer)
 
     # -- evaluation ------------------------------------------------------------------------------
 
@@ -590,11 +504,15 @@ class CrowdDDPG:
             for name, tensor, _ in self._names():
                 if not name.startswith("adam_"):
                     tensor.copy_(checkpoint[name][0].to(tensor.device))
-        for opt, names, params in ((self.actor_opt, self.actor.names, self.actor.params),
-                                   (self.critic_opt, self.critics.names, self.critics.params)):
-            if self.updates == 0:
+        cfg = self.config  # the actor has stepped at every policy_delay-th update after the
+        stepped = max(0, self.updates // cfg.policy_delay  # critics' warm-up
+                      - cfg.critic_warmup_updates // cfg.policy_delay)
+        for opt, names, params, steps in (
+                (self.actor_opt, self.actor.names, self.actor.params, stepped),
+                (self.critic_opt, self.critics.names, self.critics.params, self.updates)):
+            if steps == 0:
                 continue
             for n, p in zip(names, params):
-                opt.state[p] = {"step": torch.tensor(float(self.updates)),
+                opt.state[p] = {"step": torch.tensor(float(steps)),
                                 "exp_avg": checkpoint[f"adam_m_{n}"][0].to(p.device).clone(),
                                 "exp_avg_sq": checkpoint[f"adam_v_{n}"][0].to(p.device).clone()}

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["Actor", "StackedCritics", "FINAL_SCALE", "PAPER_HIDDEN", "uniform_layer", "copy_params",
-           "flush_denormals"]
+           "critic_values", "flush_denormals"]
 
 FINAL_SCALE = 3e-3
 """Half-width of the uniform initialisation of both networks' last layer (Lillicrap et al.)."""
@@ -95,13 +95,18 @@ class StackedCritics:
 
     def __init__(self, members: int, obs_dim: int, action_dim: int,
                  hidden: Sequence[int] = PAPER_HIDDEN, *, generator: torch.Generator,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", action_layer: int = 1):
         if len(hidden) != 2:
-            raise ValueError("a critic has two hidden layers (the action joins the second)")
+            raise ValueError("a critic has two hidden layers")
+        if action_layer not in (0, 1):
+            raise ValueError(f"action_layer must be 0 (the action joins the state at the input) "
+                             f"or 1 (it joins the second layer, Lillicrap's), got {action_layer}")
         self.members, self.obs_dim, self.action_dim = int(members), int(obs_dim), int(action_dim)
         self.hidden = tuple(int(h) for h in hidden)
+        self.action_layer = int(action_layer)
         h0, h1 = self.hidden
-        self.layers = [[self.obs_dim, h0], [h0 + self.action_dim, h1], [h1, 1]]
+        a0, a1 = (self.action_dim, 0) if self.action_layer == 0 else (0, self.action_dim)
+        self.layers = [[self.obs_dim + a0, h0], [h0 + a1, h1], [h1, 1]]
         per_member = []
         for _ in range(self.members):  # member by member: member i's draw is the same for any M
             drawn: list[Tensor] = []
@@ -116,33 +121,49 @@ class StackedCritics:
     def __call__(self, states: Tensor, actions: Tensor) -> Tensor:
         """Every critic on its own batch: ``states [M, B, S]``, ``actions [M, B, A]`` ->
         ``[M, B]``."""
-        w0, b0, w1, b1, w2, b2 = self.params
-        h = torch.relu(torch.baddbmm(b0.unsqueeze(1), states, w0))
-        h = torch.relu(torch.baddbmm(b1.unsqueeze(1), torch.cat((h, actions), -1), w1))
-        return torch.baddbmm(b2.unsqueeze(1), h, w2).squeeze(-1)
+        return critic_values(self.params, states, actions, self.action_layer)
 
     def on_shared(self, states: Tensor, actions: Tensor) -> Tensor:
         """Every critic on one batch: ``states [B, S]``, ``actions [B, A]`` -> ``[M, B]`` (the
         first layer as one matmul of the batch with all critics' weights side by side)."""
         w0, b0, w1, b1, w2, b2 = self.params
         m, s, h0 = w0.shape
-        first = (states @ w0.permute(1, 0, 2).reshape(s, m * h0)).view(-1, m, h0)
+        x = states if self.action_layer else torch.cat((states, actions), -1)
+        first = (x @ w0.permute(1, 0, 2).reshape(s, m * h0)).view(-1, m, h0)
         h = torch.relu(first.transpose(0, 1) + b0.unsqueeze(1))
-        a = actions.unsqueeze(0).expand(m, *actions.shape)
-        h = torch.relu(torch.baddbmm(b1.unsqueeze(1), torch.cat((h, a), -1), w1))
+        if self.action_layer:
+            a = actions.unsqueeze(0).expand(m, *actions.shape)
+            h = torch.cat((h, a), -1)
+        h = torch.relu(torch.baddbmm(b1.unsqueeze(1), h, w1))
         return torch.baddbmm(b2.unsqueeze(1), h, w2).squeeze(-1)
 
     def array_dims(self) -> dict[str, tuple[str, ...]]:
         """Each array's dims after the update and member dims (run format ``stores``)."""
-        return {"critic_w0": ("observation", "critic_hidden0"), "critic_b0": ("critic_hidden0",),
-                "critic_w1": ("critic_input1", "critic_hidden1"),
+        first = "observation" if self.action_layer else "critic_input0"
+        second = "critic_input1" if self.action_layer else "critic_hidden0"
+        return {"critic_w0": (first, "critic_hidden0"), "critic_b0": ("critic_hidden0",),
+                "critic_w1": (second, "critic_hidden1"),
                 "critic_b1": ("critic_hidden1",),
                 "critic_w2": ("critic_hidden1", "critic_output"),
                 "critic_b2": ("critic_output",)}
 
     def describe(self) -> dict[str, Any]:
-        return {"layers": self.layers, "activation": "relu", "action_layer": 1,
+        return {"layers": self.layers, "activation": "relu", "action_layer": self.action_layer,
                 "parameters": list(self.names)}
+
+
+def critic_values(params: Sequence[Tensor], states: Tensor, actions: Tensor,
+                  action_layer: int) -> Tensor:
+    """Stacked critics ``params`` (a :class:`StackedCritics`' or its target's) on their own
+    batches: ``states [M, B, S]``, ``actions [M, B, A]`` -> ``[M, B]``, the action joining the
+    input of layer ``action_layer`` (0 or 1)."""
+    w0, b0, w1, b1, w2, b2 = params
+    x = states if action_layer else torch.cat((states, actions), -1)
+    h = torch.relu(torch.baddbmm(b0.unsqueeze(1), x, w0))
+    if action_layer:
+        h = torch.cat((h, actions), -1)
+    h = torch.relu(torch.baddbmm(b1.unsqueeze(1), h, w1))
+    return torch.baddbmm(b2.unsqueeze(1), h, w2).squeeze(-1)
 
 
 def copy_params(params: Sequence[Tensor]) -> list[Tensor]:

@@ -31,7 +31,7 @@ import dataclasses
 import importlib
 import importlib.metadata
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -79,6 +79,9 @@ class AlgorithmSpec:
     another) before the config is built."""
     python: str = "agents.core.driver.train_group"
     """The Python function that trains it with settings no flag sets (the report names it)."""
+    presets: Mapping[str, Mapping[str, Any]] | None = None
+    """Named settings of its config (``volatility train --preset NAME``; the flags given
+    besides win); ``None``: it has none."""
 
     def make_task(self, config: Any, settings: dict[str, Any] | None = None) -> Any:
         """The task of ``settings`` (run.json ``task.settings``; ``None``: the task's
@@ -114,9 +117,17 @@ class AlgorithmSpec:
         base = get(self.task).settings() if self.settings_over_defaults else {}
         return get(self.task, {**base, **given} if (base or given) else None).settings()
 
-    def build_config(self, values: dict[str, Any]) -> Any:
-        """The config of ``values`` (``overrides`` applied first); the config's ``ValueError``
-        where it refuses them."""
+    def build_config(self, values: dict[str, Any], preset: str | None = None) -> Any:
+        """The config of ``values`` over the settings of ``preset`` (:attr:`presets`;
+        ``overrides`` applied first); a ``ValueError`` naming the presets for an unknown one,
+        and the config's where it refuses them."""
+        if preset is not None:
+            known = dict(self.presets or {})
+            if preset not in known:
+                raise ValueError(f"{self.word} has no preset {preset!r}" + (
+                    f"; its presets are {', '.join(sorted(known))}" if known else
+                    " (it has none)"))
+            values = {**known[preset], **values}
         if self.overrides is not None:
             values = self.overrides(dict(values))
         return self.config(**values)

@@ -60,6 +60,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     train.add_argument("--resume", action="store_true",
                        help="continue unfinished runs from their last flush (bit-identical)")
     train.add_argument("--force", action="store_true", help="replace existing runs")
+    presets = {w: sorted(s.presets) for w, s in specs.items() if s.presets}
+    train.add_argument("--preset", default=None, metavar="NAME",
+                       help="named settings of the algorithm's config, the flags given besides "
+                       "over them (" + "; ".join(f"{w}: {', '.join(p)}" for w, p in
+                                                 presets.items())
+                       + "; docs/reproduction.md); default the config's own defaults")
     add_training_options(train)
     train.add_argument("--flush-every", type=int, default=10,
                        help="episodes between flushes to disk (default 10)")
@@ -107,7 +113,8 @@ def config_from_args(args: argparse.Namespace, ensemble_size: int):
     overrides = {"ensemble_size": ensemble_size, "total_steps": args.steps,
                  **_given(args, spec, task=False)}
     try:
-        return spec.build_config({k: v for k, v in overrides.items() if v is not None})
+        return spec.build_config({k: v for k, v in overrides.items() if v is not None},
+                                 getattr(args, "preset", None))
     except ValueError as error:
         raise UsageError(f"invalid option: {error}") from None
 
