@@ -26,7 +26,6 @@ are kept with the weights, so a run resumes exactly.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -35,6 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from agents.core.configs import config_from_dict, config_to_dict
 from agents.core.convnets import PAPER_CONV, PAPER_HIDDEN, PIXEL_SCALE, ConvCrowd
 from agents.core.divergence import check_finite_fields, check_update, finite_rows
 from agents.core.layout import ArraySpec, StoreSpec, replay_spec
@@ -132,25 +132,12 @@ class CrowdDQNConfig(EpisodeSchedule):
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dictionary (``from_dict`` inverts it)."""
-        out = dataclasses.asdict(self)
-        out["conv"] = [list(c) for c in self.conv]
-        out["hidden"] = list(self.hidden)
-        out["adam_betas"] = list(self.adam_betas)
-        return out
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> CrowdDQNConfig:
         """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``."""
-        values = dict(values)
-        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown CrowdDQNConfig fields: {sorted(unknown)}")
-        for key in ("hidden", "adam_betas"):
-            if key in values:
-                values[key] = tuple(values[key])
-        if "conv" in values:
-            values["conv"] = tuple(tuple(c) for c in values["conv"])
-        return cls(**values)
+        return config_from_dict(cls, values, ("hidden", "adam_betas", "conv"))
 
 
 def probe_grid(task: TaskSpec) -> tuple[np.ndarray, dict[str, Any]]:

@@ -20,7 +20,6 @@ defaults. The simulator runs on the CPU; the networks, the replay and the update
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -29,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from agents.core.configs import config_from_dict, config_to_dict
 from agents.core.divergence import check_finite_fields, check_update
 from agents.core.layout import ArraySpec, StoreSpec
 from agents.core.learner import EpisodeResult
@@ -133,23 +133,14 @@ class CrowdQConfig(EpisodeSchedule):
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dictionary (``from_dict`` inverts it)."""
-        out = dataclasses.asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> CrowdQConfig:
         """Inverse of :meth:`to_dict`; unknown keys are an error. A version-1 run's config
         still holds ``physics`` (now the task's settings): it is dropped here; take it first
         with :func:`split_v1_config`."""
-        values, _ = split_v1_config(values)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown CrowdQConfig fields: {sorted(unknown)}")
-        if "hidden" in values:
-            values["hidden"] = tuple(values["hidden"])
-        return cls(**values)
+        return config_from_dict(cls, split_v1_config(values)[0], ("hidden",))
 
 
 def split_v1_config(config: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:

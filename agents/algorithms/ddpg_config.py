@@ -8,10 +8,10 @@ field given besides a preset wins (:meth:`DDPGConfig.preset`).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from agents.core.configs import config_from_dict, config_to_dict
 from agents.core.critics import PAPER_HIDDEN
 from agents.core.divergence import check_finite_fields
 
@@ -131,20 +131,12 @@ class DDPGConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dictionary (``from_dict`` inverts it)."""
-        out = dataclasses.asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> DDPGConfig:
         """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``."""
-        values = dict(values)
-        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown DDPGConfig fields: {sorted(unknown)}")
-        if "hidden" in values:
-            values["hidden"] = tuple(values["hidden"])
-        return cls(**values)
+        return config_from_dict(cls, values, ("hidden",))
 
     @classmethod
     def preset(cls, name: str, **fields: Any) -> DDPGConfig:
