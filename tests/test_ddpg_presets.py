@@ -153,4 +153,29 @@ def test_volatility_train_takes_a_preset_under_the_flags_given(tmp_path, capsys)
     assert config["batch_size"] == 16 and config["tau"] == 0.005
     code = main(["train", "ddpg", "--preset", "fast", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err.strip()
-    assert code == 2 and "ddpg has no preset 'fast'; its presets are paper, zoo" in err
+    assert code == 2 and "ddpg has no preset 'fast'; its presets are paper, warm, zoo" in err
+
+
+def test_the_warm_actor_does_not_saturate_where_the_paper_actor_saturates_and_stays(tmp_path):
+    """BipedalWalker, one critic, the same seed and 1000 warm-up steps: the paper preset's actor
+    puts (nearly) every probe action at a bound within its first updates and keeps it there;
+    the warm preset's (its critics alone for 1000 updates, then the actor) never does."""
+    from agents.core.saturation import saturated_fraction
+    from volatility.stats.saturation import saturated_and_stayed
+
+    fractions = {}
+    for name, steps in (("paper", 2600), ("warm", 3300)):
+        config = DDPGConfig.preset(name, ensemble_size=1, total_steps=steps, warmup_steps=1000,
+                                   checkpoint_every=10**6, evaluation_every=10**6)
+        (path,) = train_ddpg(config, [0], tmp_path / name, settings={"env_id": "BipedalWalker-v3"},
+                             flush_every=50, threads=1)
+        run = vol.open_run(path)
+        actions = run.decision_records["action"].values  # [update, action_dim, probe]
+        fractions[name] = saturated_fraction(actions, [-1.0] * 4, [1.0] * 4, axis=1)
+    paper, warm = fractions["paper"], fractions["warm"]
+    assert len(paper) > 300 and len(warm) > 2000  # the warm actor stepped 1000+ times
+    stayed = saturated_and_stayed(paper, np.arange(len(paper)), ["hip1", "knee1", "hip2",
+                                                                 "knee2"])
+    assert stayed is not None and stayed.update <= 100
+    assert warm.max() < 0.5 and saturated_and_stayed(warm, np.arange(len(warm)), list("abcd")) \
+        is None

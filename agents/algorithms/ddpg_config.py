@@ -156,9 +156,14 @@ PRESETS: dict[str, dict[str, Any]] = {
             "warmup_policy": "uniform", "replay_capacity": 200_000, "critic_action_layer": 0,
             "policy_delay": 2},
 }
+PRESETS["warm"] = {**PRESETS["zoo"], "critic_warmup_updates": 1000}
 """Named settings over the dataclass defaults: ``paper``, the paper's (the defaults
 themselves); ``zoo``, rl-baselines3-zoo's TD3 settings for BipedalWalker-v3 and
 Pendulum-v1 as far as they fit a crowd DDPG (one update per step, batch 256, Adam at 1e-3 for
 both, no weight decay, gamma 0.98, tau 0.005, Gaussian noise 0.1, 10 000 uniform warm-up
 steps, a replay of 200 000, the action at the critics' input, the actor and targets every second
-update), the candidate for a default that learns (``docs/reproduction.md``)."""
+update); ``warm``, ``zoo`` with the critics trained alone for their first 1000 updates, so
+that the actor's first steps follow critics that have learnt something (on BipedalWalker the
+``zoo`` actor saturates within 50 updates and comes back after about 1000; the ``paper`` actor
+saturates and stays; the ``warm`` one did neither: ``docs/reproduction.md``), the candidate
+for a default that learns."""
