@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The paper's BipedalWalker protocol (Figures 4 and 5; docs/reproduction.md, "BipedalWalker"),
+# The paper's BipedalWalker protocol (Figures 4 and 5; docs/reproduction.md, "BipedalWalker"; the
+# DDPG preset "paper", whatever the default is),
 # on a GPU when torch sees one: DDPG with N_e in {1, 5, 10, 20, 50} critics, SEEDS seeds each
 # (default 10), STEPS steps per run (default 1e6, the budget of rl-baselines3-zoo's scores), then
 # the training figures, Figure 5 and the continuous-action volatility analysis.
@@ -21,7 +22,7 @@ echo "device: $DEVICE, $PARALLEL seeds at a time"
 for N in 1 5 10 20 50; do
     for ((S = 0; S < SEEDS; S++)); do
         if [ -d "$OUT/bipedalwalker-v3-ddpg-e$N-s$S" ]; then RESUME=--resume; else RESUME=; fi
-        volatility train ddpg --env BipedalWalker-v3 --ensemble-size "$N" --seeds "$S" \
+        volatility train ddpg --preset paper --env BipedalWalker-v3 --ensemble-size "$N" --seeds "$S" \
             --steps "$STEPS" --device "$DEVICE" --threads 1 --out "$OUT" --no-progress \
             $RESUME > "$OUT.e$N-s$S.log" 2>&1 &
         while [ "$(jobs -rp | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
