@@ -204,9 +204,7 @@ class Recorder(Closing):
         visited = (np.stack(self._visited) if self._visited
                    else np.zeros((0, task.state_dim), np.float32))
         if self.grid is not None:  # the user's grid over state variables, not an angle grid
-            task.grid = dict(self.grid)
-            if hasattr(task, "angle_grid"):
-                task.angle_grid = {}
+            task.use_grid(self.grid)
         points = self.probe_points if self.records else GRID_POINTS
         choose_grid(task, visited, points, self.image)
         if self.records or self.tensorboard is not None:

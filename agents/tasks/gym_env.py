@@ -154,6 +154,11 @@ class GymEnvTask(TaskSpec):
                          for k, (lo, hi, n) in self.angle_grid.items()},
                 "fixed": {k: float(v) for k, v in self.angle_fixed.items()}}
 
+    def use_grid(self, grid: dict[str, tuple[float, float, int]]) -> None:
+        """Make ``grid`` (over state variables) the default grid, in place of the angle grid."""
+        super().use_grid(grid)
+        self.angle_grid = {}
+
     def set_grid_points(self, points: int) -> None:
         """The default grid, and the angle grid where there is one, at ``points`` per axis."""
         super().set_grid_points(points)

@@ -109,6 +109,10 @@ class TaskSpec:
             return dict(zip(self.state_names, self.reference_state or ()))
         return dict(self.fixed) if isinstance(self.fixed, dict) else {}
 
+    def use_grid(self, grid: dict[str, tuple[float, float, int]]) -> None:
+        """Make ``grid`` (over state variables) the default analysis grid."""
+        self.grid = dict(grid)
+
     def set_grid_points(self, points: int) -> None:
         """The default analysis grid at ``points`` per axis (a run whose decision records are
         made on :meth:`probe_grid` analyses that grid by default)."""

@@ -15,8 +15,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["Blitter", "frame_size", "action_colours", "MapPanel", "DPI", "SIGNED_COLOURS",
-           "MAX_FRAMES", "GYM_SIZE", "slice_words", "fit_text", "inside", "broken_path"]
+__all__ = ["Blitter", "frame_size", "action_colours", "action_labels", "MapPanel", "DPI",
+           "SIGNED_COLOURS", "MAX_FRAMES", "GYM_SIZE", "slice_words", "fit_text", "inside",
+           "broken_path"]
 
 MAX_FRAMES = 2000
 """The most frames a movie may have: a rollout of one whole evaluation episode (2000 steps), or
@@ -45,6 +46,14 @@ def frame_size(width: int | None, base: tuple[int, int], min_height: int = 160
     width = base_w if width is None else max(320, int(round(width / 16)) * 16)
     height = max(min_height, int(round(width * base_h / base_w / 16)) * 16)
     return width, height
+
+
+def action_labels(action_space: dict, actions: Sequence[float]) -> list[str]:
+    """A legend's name of each action: the run's action name (run.json ``action_space.name``,
+    default ``action``) with the value, signed where every action is -1, 0 or +1."""
+    name = str(action_space.get("name") or "action")
+    signed = set(float(a) for a in actions) <= set(SIGNED_COLOURS)
+    return [f"{name} {a:+g}" if signed else f"{name} {a:g}" for a in actions]
 
 
 def action_colours(actions: Sequence[float], other: str | None = None) -> list[str]:

@@ -99,10 +99,11 @@ def slice_grid(run: Run, grid: StateGrid | str | None, default: str) -> StateGri
     if isinstance(grid, StateGrid):
         grid.check(run.state_variables)
         return grid
+    coarse = StateGrid.parse(SLICE_GRID)
     if not (grid and grid.strip()) and default == SLICE_GRID and not set(
-            StateGrid.parse(SLICE_GRID).names) <= set(run.state_variables):
+            coarse.names) <= set(run.state_variables):
         base = StateGrid.for_run(run)  # another task: its own grid, as coarse as SLICE_GRID
-        n = StateGrid.parse(SLICE_GRID).shape[0]
+        n = coarse.shape[0]
         return StateGrid.for_run(run, {k: (lo, hi, n) for k, (lo, hi, _) in base.axes.items()},
                                  base.fixed)
     return StateGrid.parse(grid or default, None, run.state_variables, task=run.task_spec)

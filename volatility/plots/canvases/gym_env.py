@@ -31,10 +31,10 @@ from volatility.data.spaces import Box, Discrete
 from volatility.plots.canvas import (
     GYM_SIZE,
     MAX_FRAMES,
-    SIGNED_COLOURS,
     Blitter,
     MapPanel,
     action_colours,
+    action_labels,
     broken_path,
     fit_text,
     frame_size,
@@ -116,10 +116,8 @@ class _ActionMap:
         self.panel = MapPanel(canvas.map_ax, extent, np.zeros(grid.shape), dot_size=60,
                               path=True, cmap=cmap, vmin=-0.5, vmax=len(actions) - 0.5)
         canvas.map_ax.set_title(f"greedy decision, {slice_words(grid, follow)}", fontsize=9)
-        name = str(run.action_space.get("name") or "action")
-        signed = set(actions) <= set(SIGNED_COLOURS)
-        handles = [Patch(color=c, label=f"{name} {a:+g}" if signed else f"{name} {a:g}")
-                   for a, c in zip(actions, action_colours(actions))]
+        handles = [Patch(color=c, label=label) for label, c in
+                   zip(action_labels(run.action_space, actions), action_colours(actions))]
         canvas.map_ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12),
                              ncol=min(len(handles), 5), fontsize=8, frameon=False)
 

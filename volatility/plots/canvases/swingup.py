@@ -32,10 +32,10 @@ from volatility.data.windows import (
 )
 from volatility.plots.canvas import (
     MAX_FRAMES,
-    SIGNED_COLOURS,
     Blitter,
     MapPanel,
     action_colours,
+    action_labels,
     fit_text,
     frame_size,
     slice_words,
@@ -394,9 +394,7 @@ def _action_labels(run: Run, actions: Sequence[float]) -> list[str]:
     (run.json ``action_space.name``) with the value."""
     if run.task in ("swingup", "swingup-pixels"):
         return [f"push {a:+g}" if a else "no push" for a in actions]
-    name = str(run.action_space.get("name") or "action")
-    signed = set(actions) <= set(SIGNED_COLOURS)
-    return [f"{name} {a:+g}" if signed else f"{name} {a:g}" for a in actions]
+    return action_labels(run.action_space, actions)
 
 
 # --- the public functions ---------------------------------------------------------------------
