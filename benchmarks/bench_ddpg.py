@@ -10,11 +10,15 @@
   repetition by repetition. The
   loop is checked to compute the same update (same weights after one step, to float tolerance).
 * ``throughput``: env steps/s of a whole run including its updates, for N_e = 1 and 10, beside
-  Stable-Baselines3's DDPG (one critic) and TD3 (``n_critics`` = N_e) with the same networks
-  (400-300), minibatch (128), warm-up and update schedule (``pip install -e ".[sb3]"``). Two
-  schedules: ``step`` (one update per env step; steps/s is then updates/s, free of episode
-  lengths) and ``episode`` (100 updates after each episode, the authors'; episodes of different
-  policies last differently long, so updates/s is shown too).
+  Stable-Baselines3 with the same networks (400-300), minibatch, warm-up and update schedule
+  (``pip install -e ".[sb3]"``), in three settings: the paper preset with the ``step`` schedule
+  (one update per env step; steps/s is then updates/s, free of episode lengths) and with the
+  ``episode`` schedule (100 updates after each episode, the authors'; episodes of different
+  policies last differently long, so updates/s is shown too), both beside SB3's DDPG (one
+  critic) and TD3 (``n_critics`` = N_e) with minibatch 128; and ``zoo``, the preset of the
+  defaults' per-update cost (the defaults are ``zoo`` after their first 1000 critic-only
+  updates: minibatch 256, the actor and targets every second update, one update per step)
+  beside SB3's TD3 with the zoo's settings and ``n_critics`` = N_e (N_e = 1 too).
 * ``records``: the decision records' share of training time (goal < 15%), from a short run of
   the default settings per N_e: the learner's own timings (``seconds`` in training.jsonl).
 
@@ -119,7 +123,7 @@ class LoopUpdate:
 
 def _warm_learner(members: int, device: str, hidden: tuple[int, int] = (400, 300)
                   ) -> CrowdDDPG:
-    config = DDPGConfig(ensemble_size=members, warmup_steps=1000, hidden=hidden)
+    config = DDPGConfig.preset("paper", ensemble_size=members, warmup_steps=1000, hidden=hidden)
     learner = CrowdDDPG(config, 0, task=agents.tasks.get("gym", {"env_id": ENV}), device=device)
     learner.prepare()
     return learner
@@ -174,11 +178,20 @@ def bench_update(sizes: list[int], repeats: int, device: str,
 # --- whole-run throughput beside Stable-Baselines3 ----------------------------------------------
 
 
-def _ours(members: int, schedule: str, steps: int, warmup: int) -> dict:
+SETTINGS = ("step", "episode", "zoo")
+"""The throughput part's settings: the paper preset on either schedule, and the zoo preset."""
+
+
+def _ours(members: int, setting: str, steps: int, warmup: int) -> dict:
     from agents.core.driver import train_ddpg
 
-    config = DDPGConfig(ensemble_size=members, total_steps=steps, schedule=schedule,
-                        warmup_steps=warmup, evaluation_every=10 ** 6)
+    if setting == "zoo":
+        config = DDPGConfig.preset("zoo", ensemble_size=members, total_steps=steps,
+                                   warmup_steps=warmup, evaluation_every=10 ** 6)
+    else:
+        config = DDPGConfig.preset("paper", ensemble_size=members, total_steps=steps,
+                                   schedule=setting, warmup_steps=warmup,
+                                   evaluation_every=10 ** 6)
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
         (path,) = train_ddpg(config, [0], Path(out), flush_every=10 ** 6)
@@ -191,9 +204,16 @@ def _ours(members: int, schedule: str, steps: int, warmup: int) -> dict:
 def _sb3(kind: str, members: int, schedule: str, steps: int, warmup: int) -> dict:
     import gymnasium as gym
     from stable_baselines3 import DDPG, TD3
-    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+    from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
     env = gym.make(ENV, max_episode_steps=1600)
+    if schedule == "zoo":  # rl-baselines3-zoo's TD3 for the walker; SB3's TD3 defaults else
+        model = TD3("MlpPolicy", env, policy_kwargs=dict(net_arch=[400, 300], n_critics=members),
+                    learning_rate=1e-3, buffer_size=200_000, learning_starts=warmup,
+                    batch_size=256, tau=0.005, gamma=0.98, train_freq=1, gradient_steps=1,
+                    action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)), seed=0,
+                    device="cpu")
+        return _learned(model, steps)
     noise = OrnsteinUhlenbeckActionNoise(np.zeros(4), 0.2 * np.ones(4), theta=0.15)
     common = dict(learning_rate=1e-3, buffer_size=steps + 2000, learning_starts=warmup,
                   batch_size=128, tau=1e-3, gamma=0.99, action_noise=noise, seed=0, device="cpu",
@@ -204,6 +224,10 @@ def _sb3(kind: str, members: int, schedule: str, steps: int, warmup: int) -> dic
     else:
         model = TD3("MlpPolicy", env, policy_kwargs=dict(net_arch=[400, 300], n_critics=members),
                     policy_delay=1, target_policy_noise=0.0, **common)
+    return _learned(model, steps)
+
+
+def _learned(model, steps: int) -> dict:
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     seconds = time.perf_counter() - t0
@@ -222,8 +246,9 @@ def bench_throughput(schedules: list[str], steps: int, warmup: int) -> list[dict
         for members in (1, 10):
             runs = {f"ours N_e={members}": _ours(members, schedule, steps, warmup)}
             if have_sb3:
-                kind = "DDPG" if members == 1 else "TD3"
-                runs[f"SB3 {kind}" + (f" n_critics={members}" if members > 1 else "")] = _sb3(
+                kind = "DDPG" if members == 1 and schedule != "zoo" else "TD3"
+                critics = f" n_critics={members}" if kind == "TD3" else ""
+                runs[f"SB3 {kind}{critics}"] = _sb3(
                     kind, members, schedule, steps, warmup)
             for name, r in runs.items():
                 rows.append({"schedule": schedule, "members": members, "learner": name,
@@ -263,6 +288,10 @@ def main() -> None:
     parser.add_argument("--sizes", default="10,50", help="ensemble sizes of the update part")
     parser.add_argument("--steps", type=int, default=6000,
                         help="env steps of each throughput and records run (default 6000)")
+    parser.add_argument("--settings", default=",".join(SETTINGS),
+                        help="comma-separated settings of the throughput part: step, episode "
+                        "(the paper preset on that schedule), zoo (the defaults' per-update "
+                        "cost)")
     parser.add_argument("--device", default="cpu", help="torch device of the update part")
     parser.add_argument("--json", default="benchmarks/results/bench_ddpg.json")
     args = parser.parse_args()
@@ -285,8 +314,8 @@ def main() -> None:
                   f"{r['one_critic_ms']:>14.2f} {r['loop_over_stacked']:>13.2f} "
                   f"{r['stacked_over_one']:>12.2f}")
     if "throughput" in parts:
-        out["throughput"] = bench_throughput(["step", "episode"], args.steps, 2000)
-        print(f"\n{'schedule':>8} {'learner':<22} {'steps':>6} {'updates':>8} {'steps/s':>8} "
+        out["throughput"] = bench_throughput(args.settings.split(","), args.steps, 2000)
+        print(f"\n{'settings':>8} {'learner':<22} {'steps':>6} {'updates':>8} {'steps/s':>8} "
               f"{'updates/s':>10}")
         for r in out["throughput"]:
             print(f"{r['schedule']:>8} {r['learner']:<22} {r['steps']:>6} {r['updates']:>8} "

@@ -31,8 +31,8 @@ from agents.core.driver import swingup_task
 
 def _ddpg(members: int, device: str) -> CrowdDDPG:
     task = agents.tasks.get("gym", {"exploration_cap": 200})
-    config = DDPGConfig(ensemble_size=members, total_steps=10_000, warmup_steps=1000,
-                        probe_size=128)
+    config = DDPGConfig.preset("paper", ensemble_size=members, total_steps=10_000,
+                               warmup_steps=1000, probe_size=128)
     learner = CrowdDDPG(config, 0, task=task, device=device)
     learner.prepare()
     return learner

@@ -9,7 +9,8 @@ the interfaces both trees share, so the script runs unchanged against a tree fro
 redesign. It writes, under OUT:
 
 - ``runs/<kind>/``: small trainings of every kind, one thread: ``swingup`` (N_e = 1 and 3, two
-  seeds), ``pixels`` (N_e = 2, two seeds), ``ddpg`` (Pendulum-v1 and BipedalWalker-v3, N_e = 2),
+  seeds), ``pixels`` (N_e = 2, two seeds), ``ddpg`` (Pendulum-v1 and BipedalWalker-v3, N_e = 2,
+  the paper preset: the defaults before issue 25),
   ``sb3-dqn`` (CartPole-v1), ``sb3-sac`` and ``sb3-td3`` (Pendulum-v1; stable-baselines3 needed);
 - ``analysis/<kind>/``: ``volatility analyze`` of each folder (``--window all``), serially, and
   ``analysis-workers/<kind>/`` with ``--workers 2``;
@@ -40,12 +41,12 @@ TRAIN = {
                "--steps-per-episode", "40", "--batch-size", "8", "--adam-steps", "2",
                "--replays-per-episode", "1", "--checkpoint-every", "3",
                "--evaluation-every", "2"],
-    "ddpg": ["ddpg", "--env", "Pendulum-v1", "--ensemble-size", "2", "--seeds", "0-1",
-             "--steps", "1000", "--warmup-steps", "200", "--probe-size", "8",
+    "ddpg": ["ddpg", "--preset", "paper", "--env", "Pendulum-v1", "--ensemble-size", "2",
+             "--seeds", "0-1", "--steps", "1000", "--warmup-steps", "200", "--probe-size", "8",
              "--updates-per-episode", "5", "--batch-size", "8", "--checkpoint-every", "3",
              "--evaluation-every", "2", "--evaluation-steps", "30"],
-    "walker": ["ddpg", "--env", "BipedalWalker-v3", "--ensemble-size", "2", "--seeds", "0",
-               "--steps", "300", "--warmup-steps", "100", "--probe-size", "8",
+    "walker": ["ddpg", "--preset", "paper", "--env", "BipedalWalker-v3", "--ensemble-size", "2",
+               "--seeds", "0", "--steps", "300", "--warmup-steps", "100", "--probe-size", "8",
                "--updates-per-episode", "5", "--batch-size", "8", "--checkpoint-every", "2",
                "--evaluation-every", "1", "--evaluation-steps", "40"],
 }

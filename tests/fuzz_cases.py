@@ -49,10 +49,10 @@ _TRAIN = {
     "pixels": (["train", "swingup-pixels", "--ensemble-size", "2", "--seeds", "0",
                 "--steps-per-episode", "40", "--batch-size", "4", "--adam-steps", "1",
                 "--replays-per-episode", "1", "--checkpoint-every", "2"], 80, 120),
-    "ddpg": (["train", "ddpg", "--env", "Pendulum-v1", "--ensemble-size", "2", "--seeds", "0",
-              "--warmup-steps", "200", "--probe-size", "8", "--updates-per-episode", "3",
-              "--batch-size", "8", "--evaluation-every", "1", "--evaluation-steps", "30"],
-             400, 600),
+    "ddpg": (["train", "ddpg", "--preset", "paper", "--env", "Pendulum-v1", "--ensemble-size", "2",
+              "--seeds", "0", "--warmup-steps", "200", "--probe-size", "8", "--updates-per-episode",
+              "3", "--batch-size", "8", "--evaluation-every", "1", "--evaluation-steps",
+              "30"], 400, 600),
 }
 _QUIET = ["--no-progress", "--threads", "1"]
 

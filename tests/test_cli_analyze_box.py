@@ -26,10 +26,10 @@ from volatility.stats import box as cont  # noqa: E402
 torch.set_num_threads(1)
 CONTINUOUS_FIGURES = [name for name in CONTINUOUS_FILES if name.endswith(".png")]
 
-TINY = ["--steps", "300", "--warmup-steps", "100", "--updates-per-episode", "5",
-        "--probe-size", "16", "--checkpoint-every", "4", "--evaluation-every", "1",
-        "--evaluation-steps", "30", "--exploration-cap", "100", "--batch-size", "16",
-        "--threads", "1", "--no-progress"]
+TINY = ["--preset", "paper", "--steps", "300", "--warmup-steps", "100", "--updates-per-episode",
+        "5", "--probe-size", "16", "--checkpoint-every", "4", "--evaluation-every", "1",
+        "--evaluation-steps", "30", "--exploration-cap", "100", "--batch-size", "16", "--threads",
+        "1", "--no-progress"]
 """A BipedalWalker run of the learner in about 2 s: 300 steps, 100 of warm-up, episodes of at
 most 100 steps with 5 updates after each, weights every 4 updates."""
 GRID = "hull_angle=-0.5:0.5:6,hull_angular_velocity=-0.2:0.2:5"

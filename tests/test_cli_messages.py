@@ -30,9 +30,9 @@ def ddpg_run(tmp_path_factory) -> Path:
     from agents.core.driver import train_ddpg
 
     root = tmp_path_factory.mktemp("walker")
-    config = DDPGConfig(ensemble_size=2, total_steps=400, warmup_steps=150, probe_size=16,
-                        updates_per_episode=5, batch_size=8, evaluation_every=1,
-                        checkpoint_every=5, hidden=(16, 12))
+    config = DDPGConfig.preset("paper", ensemble_size=2, total_steps=400, warmup_steps=150,
+                               probe_size=16, updates_per_episode=5, batch_size=8,
+                               evaluation_every=1, checkpoint_every=5, hidden=(16, 12))
     train_ddpg(config, [0], root, settings={"evaluation_steps": 60, "exploration_cap": 100},
                flush_every=2, threads=1)
     return root / "bipedalwalker-v3-ddpg-e2-s0"
@@ -76,8 +76,9 @@ def test_a_learner_too_big_for_memory_is_refused_before_allocating(capsys, tmp_p
 
 def test_a_ddpg_batch_too_big_for_memory_is_refused_before_a_run_is_written(capsys, tmp_path):
     out = tmp_path / "out"
-    err = refused(capsys, ["train", "ddpg", "--batch-size", 10**12, "--steps", 3000,
-                           "--ensemble-size", 2, "--out", out, "--threads", 1, "--no-progress"])
+    err = refused(capsys, ["train", "ddpg", "--preset", "paper", "--batch-size", 10**12, "--steps",
+                           3000, "--ensemble-size", 2, "--out", out, "--threads", 1,
+                           "--no-progress"])
     assert "--batch-size" in err and "memory" in err
     assert not out.exists()  # it used to fail at the first update, a run folder half written
 

@@ -25,9 +25,9 @@ from agents.core.streams import ou_path
 
 torch.set_num_threads(1)
 
-SMALL = DDPGConfig(ensemble_size=3, total_steps=700, warmup_steps=200, probe_size=16,
-                   updates_per_episode=6, batch_size=8, evaluation_every=2,
-                   checkpoint_every=4, hidden=(16, 12))
+SMALL = DDPGConfig.preset("paper", ensemble_size=3, total_steps=700, warmup_steps=200,
+                          probe_size=16, updates_per_episode=6, batch_size=8, evaluation_every=2,
+                          checkpoint_every=4, hidden=(16, 12))
 
 
 SETTINGS = {"evaluation_steps": 120, "exploration_cap": 100}
@@ -265,8 +265,8 @@ def _cli(*args):
                           text=True)
 
 
-TINY = ["train", "ddpg", "--ensemble-size", "2", "--seeds", "0", "--steps", "500",
-        "--warmup-steps", "150", "--probe-size", "16", "--updates-per-episode", "5",
+TINY = ["train", "ddpg", "--preset", "paper", "--ensemble-size", "2", "--seeds", "0", "--steps",
+        "500", "--warmup-steps", "150", "--probe-size", "16", "--updates-per-episode", "5",
         "--batch-size", "8", "--checkpoint-every", "3", "--evaluation-every", "2",
         "--evaluation-steps", "80", "--exploration-cap", "60", "--flush-every", "1",
         "--no-progress"]
@@ -313,7 +313,8 @@ def test_bad_options_get_one_line(tmp_path, args, message):
 
 
 def test_any_box_environment_trains_unchanged(tmp_path):
-    done = _cli("train", "ddpg", "--env", "Pendulum-v1", "--steps", "450", "--warmup-steps",
+    done = _cli("train", "ddpg", "--preset", "paper", "--env", "Pendulum-v1", "--steps", "450",
+                "--warmup-steps",
                 "200", "--probe-size", "8", "--updates-per-episode", "3", "--batch-size", "8",
                 "--evaluation-every", "1", "--evaluation-steps", "30", "--out", str(tmp_path),
                 "--no-progress", "--ensemble-size", "2")

@@ -1,8 +1,8 @@
 """agents/algorithms/ddpg_config.py and the learner's options beside Lillicrap's layout (issue 25):
-the paper preset is the defaults; the action at the critics' input against a hand-written
-critic and the reader's evaluation of the stored weights; TD3's policy delay and a critic
-warm-up leave the actor alone when they say; Gaussian noise; an old run's config reads as the
-paper's; exact resume with the options on."""
+the paper preset is the old defaults, the default the warm preset; the action at the critics'
+input against a hand-written critic and the reader's evaluation of the stored weights; TD3's
+policy delay and a critic warm-up leave the actor alone when they say; Gaussian noise; an old
+run's config reads as the paper's; exact resume with the options on."""
 
 from __future__ import annotations
 
@@ -23,9 +23,9 @@ from agents.core.driver import train_ddpg
 torch.set_num_threads(1)
 
 SETTINGS = {"evaluation_steps": 120, "exploration_cap": 100}
-SMALL = DDPGConfig(ensemble_size=3, total_steps=700, warmup_steps=200, probe_size=16,
-                   updates_per_episode=6, batch_size=8, evaluation_every=2,
-                   checkpoint_every=4, hidden=(16, 12))
+SMALL = DDPGConfig.preset("paper", ensemble_size=3, total_steps=700, warmup_steps=200,
+                          probe_size=16, updates_per_episode=6, batch_size=8, evaluation_every=2,
+                          checkpoint_every=4, hidden=(16, 12))
 NEW_FIELDS = {"critic_action_layer": 1, "noise": "ou", "noise_sigma": 0.1, "policy_delay": 1,
               "critic_warmup_updates": 0}
 """The fields added beside Lillicrap's layout, at the values that train as before them."""
@@ -37,11 +37,27 @@ def warm(config: DDPGConfig, seed: int = 0) -> CrowdDDPG:
     return learner
 
 
-def test_the_paper_preset_is_the_defaults_and_an_old_config_reads_as_it():
-    assert DDPGConfig.preset("paper") == DDPGConfig()
-    assert {k: getattr(DDPGConfig(), k) for k in NEW_FIELDS} == NEW_FIELDS
+BEFORE = {"ensemble_size": 10, "total_steps": 1_000_000, "schedule": "episode",
+          "updates_per_episode": 100, "batch_size": 128, "actor_learning_rate": 0.001,
+          "critic_learning_rate": 0.001, "critic_weight_decay": 0.01, "gamma": 0.99,
+          "tau": 0.001, "hidden": [400, 300], "ou_theta": 0.15, "ou_sigma": 0.2,
+          "replay_capacity": 1_000_000, "combine": "mean", "warmup_steps": 2000,
+          "warmup_policy": "actor", "probe_size": 128, "evaluation_every": 5,
+          "solved_threshold": 300.0, "checkpoint_every": 1000, "critic_action_layer": 1,
+          "noise": "ou", "noise_sigma": 0.1, "policy_delay": 1, "critic_warmup_updates": 0}
+"""``DDPGConfig()`` before the default moved (commit e8c3c8c): what the paper preset must be."""
+
+
+def test_the_paper_preset_is_the_old_defaults_and_an_old_config_reads_as_it():
+    assert DDPGConfig.preset("paper").to_dict() == BEFORE
+    assert DDPGConfig() == DDPGConfig.preset("warm") != DDPGConfig.preset("paper")
+    default = DDPGConfig()
+    assert (default.schedule, default.critic_action_layer, default.policy_delay,
+            default.critic_warmup_updates, default.noise) == ("step", 0, 2, 1000, "gaussian")
     old = {k: v for k, v in SMALL.to_dict().items() if k not in NEW_FIELDS}  # written before
     assert DDPGConfig.from_dict(old) == SMALL
+    assert DDPGConfig.from_dict({}) == DDPGConfig.preset("paper")  # every field read as before
+    assert DDPGConfig.from_dict(default.to_dict()) == default
     zoo = DDPGConfig.preset("zoo", ensemble_size=3)
     assert zoo.ensemble_size == 3 and zoo.critic_action_layer == 0 and zoo.policy_delay == 2
     assert all(getattr(zoo, k) == v for k, v in PRESETS["zoo"].items())
@@ -151,6 +167,15 @@ def test_volatility_train_takes_a_preset_under_the_flags_given(tmp_path, capsys)
     assert config["critic_action_layer"] == 0 and config["policy_delay"] == 2
     assert config["noise"] == "gaussian" and config["warmup_steps"] == 200  # the flag wins
     assert config["batch_size"] == 16 and config["tau"] == 0.005
+    code = main(["train", "ddpg", "--env", "Pendulum-v1", "--ensemble-size", "1", "--steps",
+                 "300", "--warmup-steps", "200", "--probe-size", "16", "--batch-size", "16",
+                 "--out", str(tmp_path / "default"), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    (run,) = (tmp_path / "default").glob("pendulum-v1-ddpg-e1-s0")
+    config = json.loads((run / "run.json").read_text())["config"]
+    assert config == {**DDPGConfig.preset("warm").to_dict(), "ensemble_size": 1,
+                      "total_steps": 300, "warmup_steps": 200, "probe_size": 16,
+                      "batch_size": 16}  # no --preset: the defaults, the warm preset
     code = main(["train", "ddpg", "--preset", "fast", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "ddpg has no preset 'fast'; its presets are paper, warm, zoo" in err

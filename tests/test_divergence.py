@@ -34,11 +34,11 @@ from test_box import write_ddpg_run  # noqa: E402
 torch.set_num_threads(1)
 
 SETTINGS = {"evaluation_steps": 60, "exploration_cap": 80}
-SMALL = DDPGConfig(ensemble_size=2, total_steps=420, warmup_steps=150, probe_size=8,
+SMALL = DDPGConfig.preset("paper", ensemble_size=2, total_steps=420, warmup_steps=150, probe_size=8,
                    updates_per_episode=6, batch_size=8, evaluation_every=2,
                    checkpoint_every=4, hidden=(8, 6))
-TINY = ["train", "ddpg", "--ensemble-size", "2", "--seeds", "0", "--steps", "500",
-        "--warmup-steps", "150", "--probe-size", "16", "--updates-per-episode", "5",
+TINY = ["train", "ddpg", "--preset", "paper", "--ensemble-size", "2", "--seeds", "0", "--steps",
+        "500", "--warmup-steps", "150", "--probe-size", "16", "--updates-per-episode", "5",
         "--batch-size", "8", "--checkpoint-every", "3", "--evaluation-every", "2",
         "--evaluation-steps", "80", "--exploration-cap", "60", "--flush-every", "1",
         "--no-progress", "--threads", "1"]

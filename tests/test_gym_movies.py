@@ -308,9 +308,9 @@ def test_the_decisions_title_lies_inside_the_frame(which, crowd, acrobot, monkey
 def pendulum(tmp_path_factory) -> Path:
     """A tiny DDPG Pendulum run, its task id replaced by one of the user's own."""
     root = tmp_path_factory.mktemp("pendulum")
-    config = DDPGConfig(ensemble_size=2, total_steps=400, warmup_steps=100, probe_size=8,
-                        updates_per_episode=5, batch_size=8, evaluation_every=1,
-                        checkpoint_every=5, hidden=(8, 8))
+    config = DDPGConfig.preset("paper", ensemble_size=2, total_steps=400, warmup_steps=100,
+                               probe_size=8, updates_per_episode=5, batch_size=8,
+                               evaluation_every=1, checkpoint_every=5, hidden=(8, 8))
     train_ddpg(config, [0], root, settings={"env_id": "Pendulum-v1", "evaluation_steps": 25},
                flush_every=1, threads=1)
     path = next(root.glob("pendulum-v1-*"))

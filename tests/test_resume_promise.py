@@ -30,11 +30,11 @@ SWINGUP = CrowdQConfig(ensemble_size=2, total_steps=400, steps_per_episode=200,
 PIXELS = CrowdDQNConfig(ensemble_size=2, total_steps=40, steps_per_episode=40,
                         replays_per_episode=1, adam_steps=1, batch_size=4, evaluation_every=1,
                         evaluation_steps=20, checkpoint_every=2)
-DDPG = ["train", "ddpg", "--env", "Pendulum-v1", "--ensemble-size", "2", "--seeds", "0",
-        "--warmup-steps", "100", "--probe-size", "8", "--updates-per-episode", "3",
+DDPG = ["train", "ddpg", "--preset", "paper", "--env", "Pendulum-v1", "--ensemble-size", "2",
+        "--seeds", "0", "--warmup-steps", "100", "--probe-size", "8", "--updates-per-episode", "3",
         "--batch-size", "8", "--checkpoint-every", "3", "--evaluation-every", "2",
-        "--evaluation-steps", "30", "--exploration-cap", "50", "--flush-every", "1",
-        "--threads", "1", "--no-progress"]
+        "--evaluation-steps", "30", "--exploration-cap", "50", "--flush-every", "1", "--threads",
+        "1", "--no-progress"]
 """The DDPG run is trained and resumed through the command line (``volatility train``), the
 others through the driver (the command line has no option for their evaluation length)."""
 KINDS = {"swingup": "swingup-crowdq-e2-s0", "pixels": "swingup-pixels-crowddqn-e2-s0",

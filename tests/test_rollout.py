@@ -32,9 +32,9 @@ def swingup(tmp_path_factory):
 @pytest.fixture(scope="module")
 def pendulum(tmp_path_factory):
     root = tmp_path_factory.mktemp("pendulum")
-    config = DDPGConfig(ensemble_size=2, total_steps=400, warmup_steps=100, probe_size=8,
-                        updates_per_episode=5, batch_size=8, evaluation_every=1,
-                        checkpoint_every=5, hidden=(8, 8))
+    config = DDPGConfig.preset("paper", ensemble_size=2, total_steps=400, warmup_steps=100,
+                               probe_size=8, updates_per_episode=5, batch_size=8,
+                               evaluation_every=1, checkpoint_every=5, hidden=(8, 8))
     train_ddpg(config, [0], root, settings={"env_id": "Pendulum-v1", "evaluation_steps": 25},
                flush_every=1, threads=1)
     return vol.open_run(next(root.glob("pendulum-v1-*")))

@@ -159,9 +159,10 @@ def test_a_saturating_tiny_ddpg_shows_its_fraction_in_the_progress_and_volatilit
     from agents.core.driver import train_ddpg
 
     # an actor learning rate far too high: the tanh saturates within a few dozen updates
-    config = DDPGConfig(ensemble_size=2, total_steps=800, warmup_steps=100, probe_size=16,
-                        updates_per_episode=100, batch_size=16, evaluation_every=3,
-                        checkpoint_every=20, hidden=(8, 8), actor_learning_rate=0.3)
+    config = DDPGConfig.preset("paper", ensemble_size=2, total_steps=800, warmup_steps=100,
+                               probe_size=16, updates_per_episode=100, batch_size=16,
+                               evaluation_every=3, checkpoint_every=20, hidden=(8, 8),
+                               actor_learning_rate=0.3)
     shown = []
     train_ddpg(config, [0], tmp_path / "runs", settings={"env_id": "Pendulum-v1",
                                                           "evaluation_steps": 25},

@@ -29,9 +29,9 @@ if "Evil-v0" not in gymnasium.envs.registry:
                        entry_point="gymnasium.envs.classic_control.pendulum:PendulumEnv")
 '''
 EVIL_ID = "evilmod:Evil-v0"
-DDPG = ["--ensemble-size", "2", "--seeds", "0", "--steps", "300", "--warmup-steps", "100",
-        "--probe-size", "8", "--updates-per-episode", "3", "--batch-size", "8",
-        "--checkpoint-every", "3", "--evaluation-every", "1", "--evaluation-steps", "20",
+DDPG = ["--preset", "paper", "--ensemble-size", "2", "--seeds", "0", "--steps", "300",
+        "--warmup-steps", "100", "--probe-size", "8", "--updates-per-episode", "3", "--batch-size",
+        "8", "--checkpoint-every", "3", "--evaluation-every", "1", "--evaluation-steps", "20",
         "--exploration-cap", "100", "--no-progress", "--threads", "1"]
 GRID = "theta=-3.1416:3.1416:8,theta_dot=-10:10:6"
 QUICK = ["--window", "all", "--grid", GRID, "--no-progress", "--threads", "1"]

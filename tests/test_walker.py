@@ -35,7 +35,7 @@ SETTINGS = {"evaluation_steps": 60, "exploration_cap": 100}
 def runs(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("walker")
     for size in (1, 3):
-        config = DDPGConfig(ensemble_size=size, total_steps=600, warmup_steps=150,
+        config = DDPGConfig.preset("paper", ensemble_size=size, total_steps=600, warmup_steps=150,
                             probe_size=16, updates_per_episode=5, batch_size=8,
                             evaluation_every=1, checkpoint_every=5, hidden=(16, 12))
         train_ddpg(config, [0], root, settings=SETTINGS, flush_every=2, threads=1)

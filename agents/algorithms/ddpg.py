@@ -6,19 +6,24 @@ plain DDPG (Lillicrap et al. 2016). The critics are stacked tensors
 (:class:`agents.core.critics.StackedCritics`): one batched matmul per layer for all of them, one
 Adam step, Polyak averaging on the stacked targets.
 
-One episode of :class:`CrowdDDPG` (the ``episode`` schedule, the authors'): act with the actor
-plus Ornstein-Uhlenbeck noise until the environment ends the episode or the exploration cap
-(1600 steps) cuts it, then ``updates_per_episode`` optimiser updates. With the ``step``
-schedule (Lillicrap's), one update follows every step. Each update is: every critic ``i``
+One episode of :class:`CrowdDDPG`: act with the actor plus exploration noise (Gaussian by
+default, Ornstein-Uhlenbeck in the paper preset) until the environment ends the episode or the
+exploration cap (1600 steps) cuts it. With the ``step`` schedule (the default, Lillicrap's), one
+optimiser update follows every step; with the ``episode`` schedule (the authors'),
+``updates_per_episode`` updates follow the episode. Each update is: every critic ``i``
 regresses ``Q_i(s, a)`` on ``r + gamma (1 - terminated) Q'_i(s', pi'(s'))`` (its own batch, its
-own target ``Q'_i``, the target actor ``pi'``); then the actor ascends the combined ``Q_i(s,
-pi(s))`` of the updated critics; then every target moves ``tau`` of the way to its network.
+own target ``Q'_i``, the target actor ``pi'``); then, at every ``policy_delay``-th update once
+the first ``critic_warmup_updates`` are done, the actor ascends the combined ``Q_i(s, pi(s))``
+of the updated critics and every target moves ``tau`` of the way to its network (the targets
+move at every such update during the critic warm-up too).
 
-The first ``warmup_steps`` steps (whole episodes) are taken by the initial actor with the noise
-and no update; ``probe_size`` of their states, drawn without replacement, are the *probe set*.
-After every update the actor's action and each critic's ``Q_i(s, pi(s))`` there are recorded
-(``decisions.zarr``); the full weights (and targets and Adam moments, for an exact resume)
-every ``checkpoint_every`` updates and at every flush. The choices and their reasons are in
+The first ``warmup_steps`` steps (whole episodes) take uniformly random actions (the default)
+or the initial actor's with the noise (the paper preset), and no update; ``probe_size`` of
+their states, drawn without replacement, are the *probe set*. After every update the actor's
+action and each critic's ``Q_i(s, pi(s))`` there are recorded (``decisions.zarr``); the full
+weights (and targets and Adam moments, for an exact resume) every ``checkpoint_every`` updates
+and at every flush. The settings (:mod:`agents.algorithms.ddpg_config`: the defaults that
+learn, and the paper's as the preset ``paper``) and their measurements are in
 ``docs/reproduction.md`` (BipedalWalker).
 
 A learner trains one seed (a lockstep group of one): the environment's episodes have their own

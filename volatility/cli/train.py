@@ -61,11 +61,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                        help="continue unfinished runs from their last flush (bit-identical)")
     train.add_argument("--force", action="store_true", help="replace existing runs")
     presets = {w: sorted(s.presets) for w, s in specs.items() if s.presets}
+    defaults = [f"{w}'s are {n}" for w, s in specs.items() for n, v in (s.presets or {}).items()
+                if not v]  # the preset that changes nothing is the defaults
     train.add_argument("--preset", default=None, metavar="NAME",
                        help="named settings of the algorithm's config, the flags given besides "
                        "over them (" + "; ".join(f"{w}: {', '.join(p)}" for w, p in
                                                  presets.items())
-                       + "; docs/reproduction.md); default the config's own defaults")
+                       + "; docs/reproduction.md); default the config's own defaults"
+                       + (f" ({'; '.join(defaults)})" if defaults else ""))
     add_training_options(train)
     train.add_argument("--flush-every", type=int, default=10,
                        help="episodes between flushes to disk (default 10)")
