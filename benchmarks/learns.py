@@ -3,9 +3,10 @@
 Issue 25's must-show "the default learns". On one gymnasium continuous-control task this trains,
 one run after another in this one process:
 
-* our DDPG (``agents/algorithms/ddpg.py``) with the preset ``--preset`` (default ``zoo``:
-  rl-baselines3-zoo's TD3 settings as a crowd DDPG takes them, ``agents/algorithms/
-  ddpg_config.py``), for every critic count of ``--sizes`` (N_e) and every seed of ``--seeds``;
+* our DDPG (``agents/algorithms/ddpg.py``) with the preset ``--preset`` (default ``warm``, the
+  defaults: rl-baselines3-zoo's TD3 settings as a crowd DDPG takes them and 1000 critic-only
+  updates first, ``agents/algorithms/ddpg_config.py``; ``zoo`` without those, ``paper`` the
+  paper's), for every critic count of ``--sizes`` (N_e) and every seed of ``--seeds``;
 * Stable-Baselines3's TD3 with the zoo's settings for the task (:data:`ZOO`) on the same seeds;
 
 all for the zoo's budget for the task (``--steps``, default its ``n_timesteps``: :data:`ZOO`).
@@ -28,10 +29,10 @@ script is resumable: a run of ours that is complete is skipped, one left unfinis
 exactly (the driver's ``resume``); an SB3 run with a ``result.json`` for the same steps is
 skipped, any other is trained again from the start (SB3 cannot continue a run exactly). The
 table is printed and written, with every run's numbers, to
-``benchmarks/results/learns_<env>.json``. torch runs on one thread (``--threads``).
+``benchmarks/results/learns_<env>_<preset>.json``. torch runs on one thread (``--threads``).
 
     python benchmarks/learns.py [--env Pendulum-v1] [--seeds 0 1 2] [--sizes 1 3]
-        [--preset zoo] [--steps 20000] [--out runs/learns/Pendulum-v1] [--no-sb3]
+        [--preset warm] [--steps 20000] [--out runs/learns/Pendulum-v1] [--no-sb3]
 """
 
 from __future__ import annotations
@@ -221,15 +222,19 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", default="Pendulum-v1", choices=sorted(ZOO))
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 3])
-    parser.add_argument("--preset", default="zoo")
+    parser.add_argument("--env", default="Pendulum-v1", choices=sorted(ZOO),
+                        help="the gymnasium task (default Pendulum-v1)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                        help="seeds of every learner (default 0 1 2)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 3],
+                        help="our critic counts N_e (default 1 3)")
+    parser.add_argument("--preset", default="warm",
+                        help="our DDPG preset (default warm, the defaults; zoo; paper)")
     parser.add_argument("--steps", type=int, default=None,
                         help="env steps per run (default: the zoo's n_timesteps for --env)")
     parser.add_argument("--out", type=Path, default=None,
                         help="run folder (default runs/learns/<env>)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--no-sb3", action="store_true", help="train and evaluate ours only")
     args = parser.parse_args(argv)
     steps = args.steps or ZOO[args.env]["n_timesteps"]
@@ -267,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
               "machine": {"cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                           "platform": platform.platform(), "load_average": os.getloadavg()},
               "command": " ".join(["python", *sys.argv]), "rows": rows, "runs": runs}
-    path = RESULTS / f"learns_{args.env}.json"
+    path = RESULTS / f"learns_{args.env}_{args.preset}.json"
     path.write_text(json.dumps(result, indent=1))
     print(f"-> {path}")
     return 0

@@ -62,7 +62,8 @@ PIXELS = ["train", "swingup-pixels", "--ensemble-size", "2", "--seeds", "0-1", "
           "--steps-per-episode", "40", "--batch-size", "8", "--adam-steps", "2",
           "--replays-per-episode", "1", "--checkpoint-every", "3", "--evaluation-every", "2",
           "--flush-every", "1", "--threads", "1", "--no-progress"]
-DDPG = ["train", "ddpg", "--env", "Pendulum-v1", "--ensemble-size", "2", "--seeds", "0-1",
+DDPG = ["train", "ddpg", "--preset", "paper", "--env", "Pendulum-v1", "--ensemble-size", "2",
+        "--seeds", "0-1",
         "--steps", "1000", "--warmup-steps", "200", "--probe-size", "8",
         "--updates-per-episode", "5", "--batch-size", "8", "--checkpoint-every", "3",
         "--evaluation-every", "2", "--evaluation-steps", "30", "--flush-every", "1",
