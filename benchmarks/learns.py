@@ -236,16 +236,22 @@ def main(argv: list[str] | None = None) -> int:
                         help="run folder (default runs/learns/<env>)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--no-sb3", action="store_true", help="train and evaluate ours only")
+    parser.add_argument("--no-ours", action="store_true",
+                        help="train and evaluate SB3's only (another process may train ours: "
+                        "a last run with neither flag, every run complete, gives the whole "
+                        "table)")
     args = parser.parse_args(argv)
     steps = args.steps or ZOO[args.env]["n_timesteps"]
     out = args.out or Path("runs/learns") / args.env
     torch.set_num_threads(args.threads)
-    print(f"{args.env}: {steps} steps per run, seeds {args.seeds}, ours ({args.preset}) with "
-          f"N_e {args.sizes}{'' if args.no_sb3 else ' and SB3 TD3 (zoo)'}, into {out}; "
+    ours = "" if args.no_ours else f"ours ({args.preset}) with N_e {args.sizes}"
+    sb3 = "" if args.no_sb3 else "SB3 TD3 (zoo)"
+    print(f"{args.env}: {steps} steps per run, seeds {args.seeds}, "
+          f"{' and '.join(filter(None, (ours, sb3)))}, into {out}; "
           f"torch threads {torch.get_num_threads()}, {os.cpu_count()} cores", flush=True)
 
     runs = []
-    for size in args.sizes:
+    for size in [] if args.no_ours else args.sizes:
         for seed in args.seeds:
             runs.append(train_ours(args.env, args.preset, size, seed, steps,
                                    out / f"ddpg-{args.preset}"))
@@ -279,4 +285,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # the driver stops at an episode's end: the run resumes exactly
+        print("learns.py: stopped; the same command resumes our runs exactly (an unfinished "
+              "SB3 run trains again)", file=sys.stderr)
+        sys.exit(130)
