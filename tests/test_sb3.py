@@ -293,6 +293,13 @@ def test_actor_critic_records_on_pendulum(algorithm, tmp_path):
     changed = (change > tolerance).values
     # (a row per 200-step episode; SAC's actor moves by less than the tolerance per step)
     check_live_view(live_rows(writer, 1), churn, changed, moved=name == "td3")
+    # and the saturated fraction of the newest update's probe actions, as the analysis counts it
+    from agents.core.saturation import saturated_fraction
+
+    for row in live_rows(writer, 1):
+        update = int(row["decisions/update"])
+        want = float(np.nanmax(saturated_fraction(action[update], [-2.0], [2.0])))
+        assert row["decisions/saturated_fraction"] == pytest.approx(want, abs=1e-12)
 
 
 def test_a_killed_recording_leaves_a_readable_run(tmp_path):
@@ -584,3 +591,26 @@ def test_the_live_view_counts_moves_as_the_box_analysis_does():
     assert logger.values["decisions/change_fraction"] == pytest.approx(
         (change.values[1:] > tolerance).sum() / finite.sum())
     assert logger.values["decisions/update"] == 5
+
+
+def test_the_live_view_records_the_saturated_fraction_of_box_actions():
+    from agents.sb3.live import LiveView
+
+    class Logger:
+        def __init__(self):
+            self.values = {}
+
+        def record(self, key, value):
+            self.values[key] = value
+
+        record_mean = record
+
+    logger = Logger()
+    view = LiveView(logger, tolerance=0.2, bounds=([-2.0, 0.0], [2.0, 1.0]))
+    view.add(0, np.array([[-2.0, -1.97, 0.0, 2.5], [0.5, 0.5, 0.5, 0.5]]))  # [A, P]
+    assert logger.values["decisions/saturated_fraction"] == 0.75  # -2, -1.97 (1%), 2.5 outside
+    view.add(1, np.array([[0.0, 0.0, 0.0, np.nan], [1.0, 0.0, 0.5, 0.5]]))
+    assert logger.values["decisions/saturated_fraction"] == 0.5  # the highest component's
+    discrete = Logger()
+    LiveView(discrete).add(0, np.array([0, 1, 2]))
+    assert "decisions/saturated_fraction" not in discrete.values

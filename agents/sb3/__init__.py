@@ -58,7 +58,8 @@ with and without it.
 
 With ``live=True`` the decision changes on the probe states are written to SB3's logger after
 every gradient step (``decisions/churn``, ``decisions/churn_mean``,
-``decisions/change_fraction``, ``decisions/update``; :mod:`agents.sb3.live`), so TensorBoard
+``decisions/change_fraction``, ``decisions/update``, and for box actions
+``decisions/saturated_fraction``; :mod:`agents.sb3.live`), so TensorBoard
 shows them while training runs.
 """
 

@@ -15,6 +15,10 @@ The numbers are those ``volatility analyze`` computes from the same probe states
 * ``decisions/change_fraction``: the decision changes counted at every probe state over the
   update pairs from update 0 to the newest, over the pairs and states (the mean over the
   probe states of ``volatility analyze --window all``'s change fraction up to that update);
+* ``decisions/saturated_fraction`` (box actions only): the newest update's fraction of probe
+  actions within 1% of a bound, the highest over the action components
+  (:mod:`agents.core.saturation`, what ``volatility train``'s progress line shows as
+  ``saturated=`` and ``volatility analyze``'s ``run_saturated_fraction`` holds);
 * ``decisions/update``: the newest update (0: the initial networks).
 
 SB3 writes a row of its log every ``log_interval`` episodes (``learn(log_interval=...)``), with
@@ -27,6 +31,8 @@ import math
 
 import numpy as np
 
+from agents.core.saturation import saturated_fraction
+
 MOVE_TOLERANCE_FRACTION = 0.05
 """A box action's move counts above this fraction of the mean width of the action components:
 ``volatility.data.spaces.TOLERANCE_FRACTION``, the analysis's default (``agents`` imports
@@ -38,11 +44,14 @@ PREFIX = "decisions/"
 class LiveView:
     """Counts decision changes on the probe states update by update and records them to an
     SB3 logger. ``tolerance``: ``None`` for discrete decisions (action indices ``[P]``), else a
-    box action's move tolerance (actions ``[A, P]``)."""
+    box action's move tolerance (actions ``[A, P]``); ``bounds``: a box's ``(low, high)``, to
+    record the saturated fraction too."""
 
-    def __init__(self, logger, tolerance: float | None = None):
+    def __init__(self, logger, tolerance: float | None = None,
+                 bounds: tuple | None = None):
         self.logger = logger
         self.tolerance = tolerance
+        self.bounds = bounds
         self.previous: np.ndarray | None = None
         self.update = -1
         self.changes = 0  # decision changes summed over the probe states and the update pairs
@@ -52,6 +61,11 @@ class LiveView:
         """The decisions of ``update`` (the first call: the baseline, update 0)."""
         decisions = np.asarray(decisions)
         previous, self.previous, self.update = self.previous, decisions, int(update)
+        if self.bounds is not None:
+            fractions = saturated_fraction(decisions, *self.bounds)
+            self.logger.record(f"{PREFIX}saturated_fraction",
+                               float(np.nanmax(fractions)) if np.isfinite(fractions).any()
+                               else math.nan)
         if previous is None:
             self.logger.record(f"{PREFIX}update", self.update)
             return

@@ -377,7 +377,8 @@ class Recording(EvaluationMixin):
 
             tolerance = (None if algorithm == "dqn"
                          else move_tolerance(self.nets.low, self.nets.high))
-            self._live = LiveView(self.logger, tolerance)
+            bounds = None if algorithm == "dqn" else (self.nets.low, self.nets.high)
+            self._live = LiveView(self.logger, tolerance, bounds)
             self._live.add(0, self._live_decisions(decisions))
         if not self.records:
             decisions = None
