@@ -305,6 +305,7 @@ def test_kill_9_then_resume_is_bit_identical(tmp_path):
     (["--screen", "84x84"], "--screen does not apply to ddpg"),
     (["--schedule", "weekly"], "invalid choice"),
     (["--warmup-steps", "10", "--probe-size", "20"], "warmup_steps must be >= probe_size"),
+    ([], "total_steps (100, --steps) must exceed warmup_steps (10000, --warmup-steps"),
 ])
 def test_bad_options_get_one_line(tmp_path, args, message):
     done = _cli("train", "ddpg", "--steps", "100", "--out", str(tmp_path), *args)

@@ -113,7 +113,10 @@ class DDPGConfig:
             (self.replay_capacity >= 1, "replay_capacity must be >= 1"),
             (self.combine in COMBINES, f"combine must be one of {', '.join(COMBINES)}"),
             (self.probe_size >= 1, "probe_size must be >= 1"),
-            (self.total_steps > self.warmup_steps, "total_steps must exceed warmup_steps"),
+            (self.total_steps > self.warmup_steps,
+             f"total_steps ({self.total_steps}, --steps) must exceed warmup_steps "
+             f"({self.warmup_steps}, --warmup-steps: the steps before the first update): train "
+             "longer or give a shorter warm-up"),
             (self.warmup_steps >= self.probe_size,
              "warmup_steps must be >= probe_size (the probe states are drawn from the warm-up)"),
             (self.evaluation_every >= 1, "evaluation_every must be >= 1"),
