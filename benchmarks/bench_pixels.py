@@ -10,17 +10,21 @@
   records, evaluation) for N_e = 1 and 10 on the default settings; the renderer's share counts
   every frame drawn (acting, sampled batches, evaluation); goals: rendering < 10%, decision
   records < 1/3 of training time.
-* ``throughput``: env steps/s with updates of a whole run for N_e = 1 and 10, beside
-  Stable-Baselines3 DQN with its CnnPolicy on the same frames at the same minibatch and update
-  rate (``pip install -e ".[sb3]"``; its NatureCNN needs frames of 36 pixels or more, so
-  that comparison runs on the 84 x 84 screen, ours on both screens).
+* ``throughput``: env steps/s and samples/s with updates of a whole run (ours: N_e of
+  ``--members`` on 64 x 24, 1 on 84 x 84, its decision records after every update included)
+  beside Stable-Baselines3 DQN on the same frames at the same minibatch (128) and update rate
+  (100 per 1000 steps): with the paper's CNN as its features extractor
+  (``agents.sb3.paper_cnn``, the same network as ours) on both screens, and with its
+  CnnPolicy's NatureCNN (which needs frames of 36 pixels or more) on 84 x 84; one torch thread
+  (``--throughput-threads``), one episode of each in turn, median of ``--repeats``
+  (``pip install -e ".[sb3]"``).
 
 * ``projection``: one episode per ensemble size of a protocol (``--sizes``, ``--seeds`` in
   lockstep, ``--steps`` per run) on ``--device``, projected to the whole protocol's hours
   (what ``benchmarks/reproduce_pixels.sh`` prints before it starts).
 
     python benchmarks/bench_pixels.py [--threads 2] [--parts update,shares,throughput]
-        [--repeats 5] [--json PATH]
+        [--repeats 5] [--members 1,10] [--json PATH]
     python benchmarks/bench_pixels.py --parts projection --device cuda --seeds 10
 """
 
@@ -192,43 +196,122 @@ def _eval_render_share(learner: CrowdDQN) -> float:
 
 # --- whole-run throughput beside Stable-Baselines3 ------------------------------------------------
 
+SB3_NETS = {"paper": "SB3 DQN paper CNN", "nature": "SB3 DQN CnnPolicy"}
+"""The SB3 rows: its DQN with our network (agents.sb3.paper_cnn) or with its NatureCNN."""
+SCREENS = {"64x24": None, "84x84": {"screen": {"width": 84, "height": 84}}}
 
-def ours_throughput(members: int, settings, episodes: int) -> float:
-    """Env steps/s with updates (no evaluation) of one seed on ``settings``' screen."""
+
+def ours_episode(members: int, settings):
+    """One episode of ours (1000 steps, 100 updates, the decision records after every update,
+    the weights once; no evaluation) of one seed on ``settings``' screen, as a closure."""
     config = CrowdDQNConfig(ensemble_size=members, evaluation_every=10**9)
     learner = CrowdDQN(config, [0], task=get_task("swingup-pixels", settings))
-    learner.run_episode()
-    t0 = time.perf_counter()
-    for _ in range(episodes):
-        learner.run_episode()
-    return episodes * config.steps_per_episode / (time.perf_counter() - t0)
+    return learner.run_episode
 
 
-def sb3_throughput(episodes: int) -> float | None:
-    """Stable-Baselines3 DQN (CnnPolicy) on CartPoleSwingUpPixels-v0 at 84 x 84 with our
-    minibatch (128) and update rate (100 updates per 1000 steps): env steps/s."""
+def sb3_model(net: str, screen: str, budget: int):
+    """Stable-Baselines3 DQN on CartPoleSwingUpPixels-v0 at ``screen`` with our minibatch (128)
+    and update rate (100 gradient steps per 1000 steps, each on a fresh minibatch), replay room
+    for ``budget`` steps; ``net`` ``paper`` (our network: :mod:`agents.sb3.paper_cnn`) or
+    ``nature`` (its CnnPolicy's NatureCNN, 84 x 84 only). None without SB3."""
     try:
         import gymnasium
         from stable_baselines3 import DQN
     except ImportError:
         return None
     import agents  # noqa: F401  (registers the envs)
-
-    config = CrowdDQNConfig()
+    from agents.sb3.paper_cnn import paper_policy_kwargs
     from agents.tasks.swingup.pixels import Screen
 
-    env = gymnasium.make("agents:CartPoleSwingUpPixels-v0", screen=Screen.fit(None, 84, 84))
-    model = DQN("CnnPolicy", env, batch_size=config.batch_size, learning_starts=0,
-                train_freq=(config.steps_per_episode, "step"),
-                gradient_steps=config.replays_per_episode * config.adam_steps,
-                buffer_size=(episodes + 1) * config.steps_per_episode, learning_rate=1e-3,
-                gamma=config.gamma, exploration_initial_eps=0.1, exploration_final_eps=0.1,
-                policy_kwargs={"normalize_images": True}, device="cpu", verbose=0, seed=0)
-    model.learn(total_timesteps=config.steps_per_episode)  # warm-up
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=episodes * config.steps_per_episode,
-                reset_num_timesteps=False)
-    return episodes * config.steps_per_episode / (time.perf_counter() - t0)
+    config = CrowdDQNConfig()
+    width, height = (int(v) for v in screen.split("x"))
+    env = gymnasium.make("agents:CartPoleSwingUpPixels-v0",
+                         screen=Screen.fit(None, width, height))
+    kwargs = paper_policy_kwargs(normalize_images=True) if net == "paper" else \
+        {"normalize_images": True}
+    return DQN("CnnPolicy", env, batch_size=config.batch_size, learning_starts=0,
+               train_freq=(config.steps_per_episode, "step"),
+               gradient_steps=config.replays_per_episode * config.adam_steps,
+               buffer_size=budget, learning_rate=1e-3,
+               gamma=config.gamma, exploration_initial_eps=0.1, exploration_final_eps=0.1,
+               policy_kwargs=kwargs, device="cpu", verbose=0, seed=0)
+
+
+def sb3_episode(model, callback=None):
+    """One episode's worth of SB3 training (1000 steps and its 100 gradient steps)."""
+    steps = CrowdDQNConfig().steps_per_episode
+
+    def run():
+        model.learn(total_timesteps=steps, reset_num_timesteps=False, callback=callback)
+    return run
+
+
+def record_run_verdict(model) -> str | None:
+    """None if agents.sb3.RecordRun records this SB3 DQN (on its image observations), else why
+    not (its own message): tried on one step of training into a scratch folder."""
+    import tempfile
+
+    from agents.sb3 import RecordRun, SB3RecordError
+
+    with tempfile.TemporaryDirectory() as folder:
+        try:
+            model.learn(total_timesteps=1, reset_num_timesteps=False,
+                        callback=RecordRun(folder, force=True))
+        except SB3RecordError as error:
+            return str(error)
+    return None
+
+
+def measure_throughput(members: list[int], repeats: int, threads: int) -> dict:
+    """Env steps/s and samples/s (minibatch x members x updates per second) of ours (``members``
+    on 64 x 24, N_e = 1 on 84 x 84) and SB3's DQN (our network on both screens, NatureCNN on
+    84 x 84), one seed, ``threads`` torch
+    threads; every contender built and warmed up first, then one episode of each in turn,
+    ``repeats`` times (the median episode counts); ``load_average``: the 1, 5 and 15 minute
+    load averages at the end."""
+    torch.set_num_threads(threads)
+    config = CrowdDQNConfig()
+    per_episode = config.replays_per_episode * config.adam_steps
+    budget = (repeats + 3) * config.steps_per_episode
+    contenders: dict[tuple, tuple] = {}
+    verdict = None
+    for screen, settings in SCREENS.items():
+        for m in members if screen == "64x24" else [1]:  # a crowd at 84 x 84: minutes
+            contenders[("crowd DQN", screen, m)] = (ours_episode(m, settings), m)
+        for net in ("paper",) + (("nature",) if screen == "84x84" else ()):
+            model = sb3_model(net, screen, budget)
+            if model is None:
+                continue
+            if net == "paper" and screen == "64x24":
+                verdict = record_run_verdict(model)
+            contenders[(SB3_NETS[net], screen, 1)] = (sb3_episode(model), 1)
+    times: dict[tuple, list[float]] = {k: [] for k in contenders}
+    for run, _ in contenders.values():  # warm-up
+        run()
+    for _ in range(repeats):
+        for key, (run, _) in contenders.items():
+            t0 = time.perf_counter()
+            run()
+            times[key].append(time.perf_counter() - t0)
+    rows = []
+    for (learner, screen, m), seconds in times.items():
+        episode = statistics.median(seconds)
+        rows.append({"learner": learner, "screen": screen, "members": m,
+                     "episode_seconds": episode,
+                     "steps_per_second": config.steps_per_episode / episode,
+                     "samples_per_second": m * config.batch_size * per_episode / episode,
+                     "records_decisions": learner == "crowd DQN"})
+    return {"threads": threads, "repeats": repeats, "batch": config.batch_size,
+            "updates_per_1000_steps": per_episode, "rows": rows,
+            "sb3_installed": any(r["learner"] != "crowd DQN" for r in rows),
+            "record_run_on_pixels": "records" if verdict is None else f"cannot: {verdict}",
+            "load_average": list(_load())}
+
+
+def _load() -> tuple[float, float, float]:
+    import os
+
+    return os.getloadavg()
 
 
 # --- the full protocol's expected time ----------------------------------------------------------
@@ -266,6 +349,10 @@ def main() -> None:
                         help="episodes per shares/throughput measurement (default 2)")
     parser.add_argument("--batch", type=int, default=CrowdDQNConfig.batch_size,
                         help="per-member minibatch of the update part (default: the config's)")
+    parser.add_argument("--members", default="1",
+                        help="throughput: our ensemble sizes on 64x24 (default 1; e.g. 1,10)")
+    parser.add_argument("--throughput-threads", type=int, default=1,
+                        help="throughput: torch threads of every contender (default 1)")
     parser.add_argument("--sizes", default="1,5,10,20,50",
                         help="projection: the ensemble sizes (default 1,5,10,20,50)")
     parser.add_argument("--seeds", type=int, default=10,
@@ -306,22 +393,26 @@ def main() -> None:
                   f"{100 * r['renderer_share']:>12.1f}{100 * r['record_share']:>11.1f}"
                   f"{r['steps_per_second']:>9.0f}")
     if "throughput" in parts:
-        print("\nenv steps/s with updates (no evaluation), one seed")
-        rows = []
-        for label, settings in (("64x24", None),
-                                ("84x84", {"screen": {"width": 84, "height": 84}})):
-            for members in (1, 10):
-                rows.append({"learner": "crowd DQN", "screen": label, "members": members,
-                             "steps_per_second": ours_throughput(members, settings,
-                                                                 args.episodes)})
-        sb3 = sb3_throughput(args.episodes)
-        rows.append({"learner": "SB3 DQN CnnPolicy", "screen": "84x84", "members": 1,
-                     "steps_per_second": sb3})
-        result["throughput"] = rows
-        for row in rows:
-            value = "not installed" if row["steps_per_second"] is None else \
-                f"{row['steps_per_second']:.0f}"
-            print(f"{row['learner']:>20}{row['screen']:>7} N_e={row['members']:<3}{value:>14}")
+        members = [int(v) for v in args.members.split(",")]
+        r = measure_throughput(members, args.repeats, args.throughput_threads)
+        result["throughput"] = r
+        torch.set_num_threads(args.threads)
+        print(f"\nwhole-run throughput (1000 steps and 100 updates of {r['batch']} samples per "
+              f"member; no evaluation), one seed, torch threads = {r['threads']}, median of "
+              f"{r['repeats']} episodes interleaved; load average at the end "
+              f"{' '.join(f'{v:.2f}' for v in r['load_average'])}")
+        print(f"{'learner':>20}{'screen':>7}{'N_e':>5}{'s/episode':>11}{'steps/s':>9}"
+              f"{'samples/s':>11}  decision records")
+        for row in r["rows"]:
+            print(f"{row['learner']:>20}{row['screen']:>7}{row['members']:>5}"
+                  f"{row['episode_seconds']:>11.2f}{row['steps_per_second']:>9.0f}"
+                  f"{row['samples_per_second']:>11.0f}  "
+                  f"{'every update' if row['records_decisions'] else 'none'}")
+        if not r["sb3_installed"]:
+            print("Stable-Baselines3 is not installed: pip install -e \".[sb3]\"")
+        else:
+            print(f"agents.sb3.RecordRun on SB3 DQN with image observations: "
+                  f"{r['record_run_on_pixels']}")
     if "projection" in parts:
         sizes = [int(v) for v in args.sizes.split(",")]
         r = measure_projection(sizes, args.seeds, args.steps, args.device)
