@@ -12,7 +12,6 @@ paper's value: the runs written before a field existed trained that way.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -150,9 +149,7 @@ class DDPGConfig:
         """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``. A field ``values``
         lacks reads as the paper's (:data:`PAPER`): a run written before the field existed
         trained with that value."""
-        missing = {f.name: PAPER.get(f.name, f.default) for f in dataclasses.fields(cls)
-                   if f.name not in values and f.name in PAPER}
-        return config_from_dict(cls, {**missing, **values}, ("hidden",))
+        return config_from_dict(cls, {**PAPER, **values}, ("hidden",))
 
     @classmethod
     def preset(cls, name: str, **fields: Any) -> DDPGConfig:

@@ -375,9 +375,8 @@ class Recording(EvaluationMixin):
         if self.live:
             from agents.sb3.live import LiveView, move_tolerance
 
-            tolerance = (None if algorithm == "dqn"
-                         else move_tolerance(self.nets.low, self.nets.high))
             bounds = None if algorithm == "dqn" else (self.nets.low, self.nets.high)
+            tolerance = None if bounds is None else move_tolerance(*bounds)
             self._live = LiveView(self.logger, tolerance, bounds)
             self._live.add(0, self._live_decisions(decisions))
         if not self.records:
